@@ -1,0 +1,1 @@
+"""Data: synthetic world, clip format, token store, training sequences, grain loaders."""

@@ -1,0 +1,1 @@
+"""Configs and entry points (`python -m experiments.NAME`)."""

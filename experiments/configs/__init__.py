@@ -1,0 +1,1 @@
+"""Python config files (ml_collections ConfigDict); each defines get_config()."""

@@ -1,0 +1,1 @@
+"""Geometry (NumPy only): the geometrizer Gamma and the persistent scene memory mu."""

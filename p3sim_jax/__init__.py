@@ -1,0 +1,1 @@
+"""P3Sim-JAX: the world model Psi, its tokenizers, sampling and the simulator."""
