@@ -5,6 +5,7 @@ made before anything imports pyrender. Default: OSMesa (Mesa llvmpipe; measured
 faster here than EGL). Set PYOPENGL_PLATFORM=egl (or `glx` with a display) to
 pick another. Everything in this project that renders imports pyrender from here.
 """
+import atexit
 import os
 
 os.environ.setdefault("PYOPENGL_PLATFORM", "osmesa")
@@ -22,6 +23,15 @@ def offscreen_renderer(width: int, height: int) -> "pyrender.OffscreenRenderer":
     if key not in _renderers:
         _renderers[key] = pyrender.OffscreenRenderer(viewport_width=key[0], viewport_height=key[1])
     return _renderers[key]
+
+
+
+@atexit.register
+def _release_renderers() -> None:
+    # Deleting GL contexts while the interpreter tears down modules prints PyOpenGL
+    # import errors; release them while everything is still importable.
+    while _renderers:
+        _renderers.popitem()[1].delete()
 
 
 __all__ = ["pyrender", "BACKEND", "offscreen_renderer"]
