@@ -13,6 +13,7 @@ short flags such as --out for convenience).
 from __future__ import annotations
 
 import os
+import sys
 from typing import Callable
 
 from absl import app, flags
@@ -28,9 +29,12 @@ def config_path(name: str) -> str:
 
 def define_config(default: str, name: str = "config") -> flags.FlagHolder:
     """Declare `--config` (a path to a config file) with `--config.a.b=v` overrides."""
-    return config_flags.DEFINE_config_file(
-        name, config_path(default), f"Python config file (default: configs/{default}.py).",
-        lock_config=True)
+    try:  # config_flags already applies the command line's overrides here
+        return config_flags.DEFINE_config_file(
+            name, config_path(default), f"Python config file (default: configs/{default}.py).",
+            lock_config=True)
+    except (KeyError, AttributeError) as e:
+        _exit_unknown_field(e, sys.argv)
 
 
 def set_if_given(config: ConfigDict, dotted: str, value) -> None:
@@ -46,5 +50,24 @@ def set_if_given(config: ConfigDict, dotted: str, value) -> None:
     node[leaf] = type(node[leaf])(value) if node[leaf] is not None else value
 
 
+def _parse_flags(argv: list[str]) -> list[str]:
+    """absl's parser, with a clear message for `--config.x=v` naming a field that does not exist.
+
+    (config_flags raises a bare KeyError/AttributeError there; wrong types already give
+    a flags error naming the field.)
+    """
+    try:
+        return flags.FLAGS(argv)
+    except (KeyError, AttributeError) as e:
+        _exit_unknown_field(e, argv)
+
+
+def _exit_unknown_field(error: Exception, argv: list[str]):
+    key = str(error).strip("\"'")
+    bad = [a for a in argv[1:] if a.startswith("--") and key in a.split("=")[0].split(".")]
+    raise SystemExit(f"error: unknown config field {key!r} in {' '.join(bad) or argv[1:]}; "
+                     "see the config file for the fields it defines") from None
+
+
 def run(main: Callable[[list[str]], None]) -> None:
-    app.run(main)
+    app.run(main, flags_parser=_parse_flags)

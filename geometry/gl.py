@@ -10,7 +10,24 @@ import os
 
 os.environ.setdefault("PYOPENGL_PLATFORM", "osmesa")
 
-import pyrender  # noqa: E402  (must follow the environment choice)
+import ctypes  # noqa: E402
+
+import OpenGL.contextdata  # noqa: E402  (must follow the environment choice)
+import pyrender  # noqa: E402
+
+
+def _hashable_context_id(get_context):
+    """OSMesa context ids are fresh ctypes pointer objects that never compare equal, so
+    pyrender's shader cache (keyed by context) misses on every draw and recompiles every
+    shader: ~4x slower renders and a leak. Key by the pointer's address instead. EGL and
+    GLX already return ints and are unaffected."""
+    def get_context_id(context=None):
+        ctx = get_context(context)
+        return ctx if isinstance(ctx, int) else ctypes.cast(ctx, ctypes.c_void_p).value
+    return get_context_id
+
+
+OpenGL.contextdata.getContext = _hashable_context_id(OpenGL.contextdata.getContext)
 
 BACKEND = os.environ["PYOPENGL_PLATFORM"]
 
@@ -25,13 +42,15 @@ def offscreen_renderer(width: int, height: int) -> "pyrender.OffscreenRenderer":
     return _renderers[key]
 
 
-
 @atexit.register
 def _release_renderers() -> None:
     # Deleting GL contexts while the interpreter tears down modules prints PyOpenGL
     # import errors; release them while everything is still importable.
     while _renderers:
-        _renderers.popitem()[1].delete()
+        try:
+            _renderers.popitem()[1].delete()
+        except Exception:  # e.g. EGL's display already terminated by its own atexit hook
+            pass
 
 
 __all__ = ["pyrender", "BACKEND", "offscreen_renderer"]
