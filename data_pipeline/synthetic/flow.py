@@ -2,14 +2,16 @@
 
 Not from a renderer's motion pass: each pixel's 3D point (back-projected z-depth) is
 moved by its own object's world-frame SE(3) and projected into the next camera. The
-flow is valid where that point lands inside frame t+1, in front of the camera, is
-not occluded there (depth test against frame t+1's depth) and lands on the same label.
+flow is valid where that point lands inside frame t+1, in front of the camera, the
+four pixel centres around it carry the same label, and frame t+1's depth interpolated
+there equals the point's depth (not occluded). The four-neighbour rule keeps sub-pixel
+landings next to a silhouette (hidden, though the nearest pixel is not) out.
 """
 from __future__ import annotations
 
 import numpy as np
 
-DEPTH_TEST_RTOL = 0.02  # relative: nearest-pixel lookup on slanted surfaces needs slack
+DEPTH_TEST_RTOL = 0.01  # relative, against bilinearly interpolated depth of frame t+1
 
 
 def pixel_grid(h: int, w: int) -> np.ndarray:
@@ -53,12 +55,24 @@ def forward_flow(depth0, seg0, depth1, seg1, K, pose0, pose1, motions: dict[int,
 
     has_depth = np.isfinite(depth0) & (depth0 > 0)
     ok = has_depth & (z > 1e-6) & np.all(np.isfinite(xy), axis=-1)
-    cols = np.round(np.where(ok, xy[..., 0], -1)).astype(np.int64)
-    rows = np.round(np.where(ok, xy[..., 1], -1)).astype(np.int64)
-    ok &= (cols >= 0) & (cols < w) & (rows >= 0) & (rows < h)
-    r, c = np.where(ok, rows, 0), np.where(ok, cols, 0)
-    d1 = depth1[r, c]
-    ok &= np.abs(d1 - z) <= DEPTH_TEST_RTOL * z  # not occluded in frame 1
-    ok &= seg1[r, c] == seg0  # lands on the same object
+    x = np.where(ok, xy[..., 0], -1.0)
+    y = np.where(ok, xy[..., 1], -1.0)
+    # The landing point must have all four neighbouring pixel centres inside frame 1 ...
+    eps = 1e-6  # round-off of a landing exactly on the border pixel centre
+    ok &= (x >= -eps) & (x <= w - 1 + eps) & (y >= -eps) & (y <= h - 1 + eps)
+    x0 = np.clip(np.floor(x).astype(np.int64), 0, w - 2)
+    y0 = np.clip(np.floor(y).astype(np.int64), 0, h - 2)
+    fx, fy = np.clip(x - x0, 0, 1), np.clip(y - y0, 0, 1)
+    # ... all on the same object (so no silhouette passes between them and the point) ...
+    corners = [(y0, x0), (y0, x0 + 1), (y0 + 1, x0), (y0 + 1, x0 + 1)]
+    weights = [(1 - fy) * (1 - fx), (1 - fy) * fx, fy * (1 - fx), fy * fx]
+    d1 = np.zeros_like(z)
+    for (r, c), wt in zip(corners, weights):
+        needed = wt > 1e-6  # a landing exactly on a pixel centre needs only that pixel
+        d = depth1[r, c]
+        ok &= ~needed | ((seg1[r, c] == seg0) & np.isfinite(d) & (d > 0))
+        d1 += np.where(ok & needed, wt * d, 0.0)
+    # ... and frame 1's depth there, interpolated, equal to the point's depth (not occluded).
+    ok &= np.abs(d1 - z) <= DEPTH_TEST_RTOL * z
     flow[~ok] = 0.0
     return flow, ok
