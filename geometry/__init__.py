@@ -1,1 +1,8 @@
-"""Geometry (NumPy only): the geometrizer Gamma and the persistent scene memory mu."""
+"""Geometry (NumPy only): the geometrizer Gamma and the persistent scene memory mu.
+
+    from geometry import geometrize, SceneMemory
+"""
+from geometry.conditioning import Conditioning
+from geometry.geometrizer import GeometrizerConfig, geometrize
+
+__all__ = ["Conditioning", "GeometrizerConfig", "geometrize"]

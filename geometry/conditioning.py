@@ -1,0 +1,119 @@
+"""Gamma's outputs, and the two steps shared by the single-frame and the memory geometrizer:
+rendering the moved composite geometry from the target camera (sparse depth) and reprojecting
+moved source points (flow)."""
+from __future__ import annotations
+
+import dataclasses
+
+import numpy as np
+
+from geometry.camera import backproject, project, transform_points, world_to_camera
+from geometry.render import NO_HIT, RenderItem, render_first_hit
+
+BACKGROUND = 0  # the label that keeps the scene's full hidden volume
+
+# What a pixel's first hit is (`Conditioning.hit_kind`).
+HIT_NOTHING, HIT_SURFACE, HIT_UNKNOWN_SURFACE, HIT_UNDERSURFACE = 0, 1, 2, 3
+_KIND_SHIFT = 16
+
+
+@dataclasses.dataclass
+class Conditioning:
+    """Geometric conditioning for the target frame (arrays are on the (H, W) pixel grid).
+
+    `flow` lives on the *source* grid (target = source + flow); `depth` on the target grid.
+    `hit_kind` / `hit_label` say what the target ray hit first (diagnostics and pictures).
+    """
+
+    flow: np.ndarray  # (H, W, 2) float32, (dx, dy) pixels, 0 where invalid
+    flow_valid: np.ndarray  # (H, W) bool
+    depth: np.ndarray  # (H, W) float32 sparse target z-depth, 0 where invalid
+    depth_valid: np.ndarray  # (H, W) bool
+    hit_kind: np.ndarray  # (H, W) int8, HIT_* codes
+    hit_label: np.ndarray  # (H, W) int64 label of the first hit (-1 if none)
+
+    def patch_valid(self, patch: int, which: str = "depth") -> np.ndarray:
+        """(H/patch, W/patch) bool: true where every pixel of the patch is valid."""
+        valid = {"depth": self.depth_valid, "flow": self.flow_valid}.get(which)
+        if valid is None:
+            raise ValueError(f"which must be 'depth' or 'flow', got {which!r}")
+        h, w = valid.shape
+        if not isinstance(patch, (int, np.integer)) or patch <= 0 or h % patch or w % patch:
+            raise ValueError(f"patch must be a positive integer dividing the image size {(h, w)}, got {patch!r}")
+        return valid.reshape(h // patch, patch, w // patch, patch).all(axis=(1, 3))
+
+
+@dataclasses.dataclass
+class ObjectGeometry:
+    """One object's surface and undersurface in a common (world) frame."""
+
+    label: int
+    surface: tuple[np.ndarray, np.ndarray]  # (vertices (V, 3), faces (F, 3))
+    undersurface: tuple[np.ndarray, np.ndarray]
+
+
+def motion_of(label: int, motions: dict[int, np.ndarray] | None) -> np.ndarray | None:
+    """The object's SE(3), identity for a static scene, None where unknown."""
+    if motions is None:
+        return np.eye(4)
+    return motions.get(label)
+
+
+def render_sparse_depth(objects: list[ObjectGeometry], motions, K: np.ndarray, target_pose: np.ndarray,
+                        shape: tuple[int, int]):
+    """(depth, depth_valid, hit_kind, hit_label): first hits of the moved composite geometry.
+
+    Objects of unknown motion stay where they were seen; hitting them first is invalid.
+    """
+    items, labels = [], []
+    for index, obj in enumerate(objects):
+        transform = motion_of(obj.label, motions)
+        kind = HIT_SURFACE if transform is not None else HIT_UNKNOWN_SURFACE
+        transform = np.eye(4) if transform is None else transform
+        labels.append(obj.label)
+        for (verts, faces), k in ((obj.surface, kind), (obj.undersurface, HIT_UNDERSURFACE)):
+            if len(faces):
+                items.append(RenderItem(transform_points(transform, verts), faces, (k << _KIND_SHIFT) | index))
+    depth = np.zeros(shape, np.float32)
+    kind = np.full(shape, HIT_NOTHING, np.int8)
+    label = np.full(shape, -1, np.int64)
+    if not items:
+        return depth, np.zeros(shape, bool), kind, label
+    # The depth buffer is 24-bit: its error grows like z^2 / znear, so znear is set as far
+    # out as the nearest *surface* allows (half its distance), not at some tiny constant.
+    z_all = world_to_camera(np.concatenate([it.vertices for it in items]), target_pose)[:, 2]
+    far = max(float(np.abs(z_all).max()), 1e-3)
+    z_surf = [world_to_camera(it.vertices, target_pose)[:, 2] for it in items
+              if (it.code >> _KIND_SHIFT) != HIT_UNDERSURFACE]
+    z_surf = np.concatenate(z_surf) if z_surf else np.zeros(0)
+    z_surf = z_surf[z_surf > 0]
+    near = 0.5 * float(z_surf.min()) if z_surf.size else far * 1e-3
+    near = min(max(near, far * 1e-5), far * 0.5)
+    code, rendered = render_first_hit(items, K, target_pose, shape, znear=near, zfar=far * 2.0)
+    hit = code != NO_HIT
+    kind[hit] = code[hit] >> _KIND_SHIFT
+    label[hit] = np.asarray(labels)[code[hit] & ((1 << _KIND_SHIFT) - 1)]
+    depth_valid = hit & (kind == HIT_SURFACE) & (rendered > 0)
+    return np.where(depth_valid, rendered, np.float32(0)), depth_valid, kind, label
+
+
+def reproject_flow(depth: np.ndarray, valid: np.ndarray, seg: np.ndarray, K: np.ndarray, pose: np.ndarray,
+                   target_pose: np.ndarray, motions) -> tuple[np.ndarray, np.ndarray]:
+    """Flow on the source grid: back-project, move by the pixel's own object, re-project."""
+    shape = depth.shape
+    points = backproject(depth, K, pose)
+    known = np.zeros(shape, bool)
+    moved = points.copy()
+    for label in np.unique(seg[valid]):
+        transform = motion_of(int(label), motions)
+        if transform is None:
+            continue
+        m = valid & (seg == label)
+        known |= m
+        moved[m] = transform_points(transform, points[m])
+    uv, z = project(world_to_camera(moved, target_pose), K)
+    cols, rows = np.meshgrid(np.arange(shape[1], dtype=np.float64), np.arange(shape[0], dtype=np.float64))
+    source_uv = np.stack([cols, rows], -1)
+    flow_valid = known & (z > 1e-9) & np.all(np.isfinite(uv), axis=-1)
+    flow = np.where(flow_valid[..., None], uv - source_uv, 0.0).astype(np.float32)
+    return flow, flow_valid

@@ -1,0 +1,97 @@
+"""Gamma: sparse target depth and flow from one depth map, a target camera and object motions.
+
+    cond = geometrize(depth, K, pose, target_pose, seg=None, motions=None)
+
+Per object (label), a surface mesh of its pixels (grazing triangles dropped) and an
+undersurface (boundary of unobserved space) from a frustum-aligned occupancy volume carved
+with depth + epsilon. Each object's pair is moved by its SE(3) and the composite is rendered
+from the target camera with back faces culled: depth is valid where the first hit is the
+surface of an object of known motion. Flow moves each back-projected source point by its
+own object's motion and re-projects it. See DESIGN.md sections 3 and 5.
+"""
+from __future__ import annotations
+
+import dataclasses
+
+import numpy as np
+
+from geometry import validation
+from geometry.camera import backproject
+from geometry.conditioning import BACKGROUND, Conditioning, ObjectGeometry, motion_of, render_sparse_depth, \
+    reproject_flow
+from geometry.frustum_volume import background_undersurface, object_undersurface
+from geometry.surface import surface_meshes
+
+
+@dataclasses.dataclass(frozen=True)
+class GeometrizerConfig:
+    epsilon: float = 0.03  # carve to depth + epsilon: the undersurface lies this far behind
+    max_angle_deg: float = 80.0  # keep surface triangles facing the camera within this angle
+    # An object's hidden slab is extent_scale x the largest side of its visible points'
+    # bounding box deep (at least min_extent): deep enough to hold its unseen back.
+    extent_scale: float = 1.5
+    min_extent: float = 0.1
+
+    def __post_init__(self):
+        validation.check_positive("epsilon", self.epsilon)
+        validation.check_positive("extent_scale", self.extent_scale)
+        validation.check_positive("min_extent", self.min_extent)
+        if not 0 < self.max_angle_deg < 90:
+            raise ValueError(f"max_angle_deg must be in (0, 90), got {self.max_angle_deg}")
+
+
+def object_extent(points: np.ndarray, cfg: GeometrizerConfig) -> float:
+    """Plausible depth of an object from its visible (N, 3) points."""
+    if len(points) == 0:
+        return cfg.min_extent
+    return max(cfg.min_extent, cfg.extent_scale * float(np.ptp(points, axis=0).max()))
+
+
+def frame_geometry(depth: np.ndarray, valid: np.ndarray, seg: np.ndarray, K: np.ndarray, pose: np.ndarray,
+                   motions, cfg: GeometrizerConfig) -> list[ObjectGeometry]:
+    """Every label's (surface, undersurface) in world coordinates, from one validated frame."""
+    points = backproject(depth, K, pose)
+    surfaces = surface_meshes(points, valid, seg, pose[:3, 3], cfg.max_angle_deg)
+    labels = sorted(set(np.unique(seg[valid]).tolist()) | {BACKGROUND})
+    background_motion = motion_of(BACKGROUND, motions)
+    background_motion = np.eye(4) if background_motion is None else background_motion
+    empty = (np.zeros((0, 3)), np.zeros((0, 3), np.int32))
+    out = []
+    for label in labels:
+        s = surfaces.get(label)
+        surface = (s.vertices, s.faces) if s is not None else empty
+        if label == BACKGROUND:
+            under = background_undersurface(depth, valid, K, pose, cfg.epsilon)
+        else:
+            motion = motion_of(label, motions)
+            motion = np.eye(4) if motion is None else motion
+            if np.allclose(motion, background_motion, atol=1e-9):
+                under = empty  # moves with the background: its slab is inside the background's volume
+            else:
+                mask = valid & (seg == label)
+                extent = object_extent(points[mask], cfg)
+                under = object_undersurface(depth, mask, K, pose, cfg.epsilon, extent)
+        out.append(ObjectGeometry(label, surface, under))
+    return out
+
+
+def geometrize(depth, K, pose, target_pose, seg=None, motions=None,
+               config: GeometrizerConfig | None = None) -> Conditioning:
+    """Gamma(D, K, P_src, P_tgt, {T_o}) -> Conditioning (flow, flow_valid, depth, depth_valid).
+
+    depth: (H, W) float z-depth, 0 or non-finite = no measurement. K: (3, 3). pose,
+    target_pose: (4, 4) world-from-camera (OpenCV axes). seg: (H, W) int labels (None = all 0).
+    motions: None (static) or {label: (4, 4) world-frame SE(3) source -> target}; a label
+    missing from it has unknown motion (no flow, no depth where it is hit first).
+    """
+    cfg = config or GeometrizerConfig()
+    depth, valid = validation.check_depth(depth)
+    K = validation.check_intrinsics(K)
+    pose = validation.check_se3("pose", pose)
+    target_pose = validation.check_se3("target_pose", target_pose)
+    seg = validation.check_seg(seg, depth.shape)
+    motions = validation.check_motions(motions)
+    objects = frame_geometry(depth, valid, seg, K, pose, motions, cfg)
+    sparse, sparse_valid, kind, label = render_sparse_depth(objects, motions, K, target_pose, depth.shape)
+    flow, flow_valid = reproject_flow(depth, valid, seg, K, pose, target_pose, motions)
+    return Conditioning(flow, flow_valid, sparse, sparse_valid, kind, label)

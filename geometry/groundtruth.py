@@ -1,0 +1,204 @@
+"""Exact ground truth for Gamma and mu by ray casting trimesh meshes (Embree when installed).
+
+Independent of the code under test on purpose: it imports nothing from `geometry` and uses
+no renderer, no depth-map triangulation and no voxels, only rays against the true meshes.
+
+    gt = GroundTruth(meshes_src, meshes_tgt, K, pose, target_pose, shape, motions)
+    report = evaluate(cond, gt)   # precision, recall, flow and depth errors as in issue #3
+"""
+from __future__ import annotations
+
+import dataclasses
+
+import numpy as np
+import trimesh
+
+
+def _pixel_rays(K: np.ndarray, pose: np.ndarray, shape: tuple[int, int]):
+    h, w = shape
+    cols, rows = np.meshgrid(np.arange(w, dtype=np.float64), np.arange(h, dtype=np.float64))
+    cam = np.stack([(cols - K[0, 2]) / K[0, 0], (rows - K[1, 2]) / K[1, 1], np.ones_like(cols)], -1).reshape(-1, 3)
+    dirs = cam @ pose[:3, :3].T
+    return np.broadcast_to(pose[:3, 3], dirs.shape).copy(), dirs
+
+
+class MeshScene:
+    """Labelled world meshes behind one ray intersector: first hits with their labels."""
+
+    def __init__(self, meshes: list[tuple[int, trimesh.Trimesh]]):
+        verts, faces, labels, offset = [], [], [], 0
+        for label, mesh in meshes:
+            verts.append(np.asarray(mesh.vertices, np.float64))
+            faces.append(np.asarray(mesh.faces) + offset)
+            labels.append(np.full(len(mesh.faces), label, np.int64))
+            offset += len(mesh.vertices)
+        self.mesh = trimesh.Trimesh(np.concatenate(verts), np.concatenate(faces), process=False)
+        self.face_label = np.concatenate(labels)
+
+    def first_hit(self, origins: np.ndarray, dirs: np.ndarray):
+        """(t along dirs (N,) inf if none, label (N,) -1 if none) of the first hits."""
+        n = len(origins)
+        t = np.full(n, np.inf)
+        label = np.full(n, -1, np.int64)
+        tri, ray, loc = self.mesh.ray.intersects_id(origins, dirs, multiple_hits=False, return_locations=True)
+        if len(ray):
+            # Embree works in float32: refine t exactly against the hit triangle's plane.
+            v = self.mesh.vertices[self.mesh.faces[tri]]
+            normal = np.cross(v[:, 1] - v[:, 0], v[:, 2] - v[:, 0])
+            denom = np.einsum("ij,ij->i", normal, dirs[ray])
+            with np.errstate(divide="ignore", invalid="ignore"):
+                exact = np.einsum("ij,ij->i", normal, v[:, 0] - origins[ray]) / denom
+            rough = np.einsum("ij,ij->i", loc - origins[ray], dirs[ray]) / np.einsum("ij,ij->i", dirs[ray], dirs[ray])
+            t[ray] = np.where(np.isfinite(exact), exact, rough)
+            label[ray] = self.face_label[tri]
+        return t, label
+
+
+def _apply(transform, points):
+    return points @ transform[:3, :3].T + transform[:3, 3]
+
+
+@dataclasses.dataclass
+class GroundTruth:
+    """Per-pixel truth for a source view, a target view and object motions.
+
+    `motions` None = static scene; otherwise {label: SE(3)} for the labels whose motion is
+    *given to the code under test* (the meshes themselves move however they truly move).
+    """
+
+    source_depth: np.ndarray  # (H, W) z-depth of the source view, 0 where no hit
+    source_seg: np.ndarray  # (H, W) labels, -1 where no hit
+    flow: np.ndarray  # (H, W, 2) true flow of known-motion source pixels (NaN elsewhere)
+    flow_defined: np.ndarray  # (H, W) source pixels with a hit and known motion
+    target_depth: np.ndarray  # (H, W) true target z-depth
+    target_seg: np.ndarray
+    covisible: np.ndarray  # (H, W) target pixels whose first hit was visible in the source, known motion
+
+    @classmethod
+    def build(cls, meshes_src, meshes_tgt, K, pose, target_pose, shape, motions=None, true_motions=None,
+              visibility_tol: float = 1e-3) -> "GroundTruth":
+        """`true_motions`: {label: SE(3)} how each object really moved (default: `motions`)."""
+        K, pose, target_pose = (np.asarray(a, np.float64) for a in (K, pose, target_pose))
+        true_motions = motions if true_motions is None else true_motions
+        src, tgt = MeshScene(meshes_src), MeshScene(meshes_tgt)
+        h, w = shape
+
+        def known(labels):
+            if motions is None:
+                return labels >= 0
+            return np.isin(labels, list(motions.keys())) & (labels >= 0)
+
+        def motion(label):
+            if true_motions is None or label not in true_motions:
+                return np.eye(4)
+            return np.asarray(true_motions[label], np.float64)
+
+        o, d = _pixel_rays(K, pose, shape)
+        t, lab = src.first_hit(o, d)
+        hit = np.isfinite(t)
+        src_pts = o + d * np.where(hit, t, 0)[:, None]
+        flow = np.full((h * w, 2), np.nan)
+        defined = hit & known(lab)
+        cols, rows = np.meshgrid(np.arange(w, dtype=np.float64), np.arange(h, dtype=np.float64))
+        for label in np.unique(lab[defined]):
+            m = defined & (lab == label)
+            p = _apply(motion(int(label)), src_pts[m])
+            cam = (p - target_pose[:3, 3]) @ target_pose[:3, :3]
+            uv = np.stack([K[0, 0] * cam[:, 0] / cam[:, 2] + K[0, 2], K[1, 1] * cam[:, 1] / cam[:, 2] + K[1, 2]], -1)
+            flow[m] = uv - np.stack([cols.ravel()[m], rows.ravel()[m]], -1)
+            defined[np.nonzero(m)[0][cam[:, 2] <= 0]] = False
+
+        ot, dt = _pixel_rays(K, target_pose, shape)
+        tt, labt = tgt.first_hit(ot, dt)
+        hit_t = np.isfinite(tt)
+        tgt_pts = ot + dt * np.where(hit_t, tt, 0)[:, None]
+        covisible = np.zeros(h * w, bool)
+        candidates = hit_t & known(labt)
+        back = np.zeros((h * w, 3))
+        for label in np.unique(labt[candidates]):
+            m = candidates & (labt == label)
+            back[m] = _apply(np.linalg.inv(motion(int(label))), tgt_pts[m])
+        idx = np.nonzero(candidates)[0]
+        if len(idx):
+            p = back[idx]
+            cam = (p - pose[:3, 3]) @ pose[:3, :3]
+            in_front = cam[:, 2] > 0
+            with np.errstate(divide="ignore", invalid="ignore"):
+                u = K[0, 0] * cam[:, 0] / cam[:, 2] + K[0, 2]
+                v = K[1, 1] * cam[:, 1] / cam[:, 2] + K[1, 2]
+            inside = in_front & (u >= -0.5) & (u < w - 0.5) & (v >= -0.5) & (v < h - 0.5)
+            ray_d = p - pose[:3, 3]
+            dist = np.linalg.norm(ray_d, axis=1)
+            ray_d /= np.maximum(dist, 1e-12)[:, None]
+            ts, ls = src.first_hit(np.broadcast_to(pose[:3, 3], ray_d.shape).copy(), ray_d)
+            seen = np.abs(ts - dist) <= visibility_tol * dist + 1e-6
+            covisible[idx] = inside & seen & (ls == labt[idx])
+
+        z_src = np.where(hit, t, 0.0)  # dirs have camera z = 1, so t is z-depth
+        z_tgt = np.where(hit_t, tt, 0.0)
+        return cls(z_src.reshape(h, w).astype(np.float32), lab.reshape(h, w),
+                   flow.reshape(h, w, 2), defined.reshape(h, w), z_tgt.reshape(h, w), labt.reshape(h, w),
+                   covisible.reshape(h, w))
+
+
+def evaluate(cond, gt: GroundTruth) -> dict:
+    """Issue #3's figures for one Conditioning against its ground truth."""
+    fv = cond.flow_valid
+    both = fv & gt.flow_defined
+    err = np.linalg.norm(cond.flow - gt.flow, axis=-1)[both]
+    dv = cond.depth_valid
+    with np.errstate(divide="ignore", invalid="ignore"):
+        rel = np.abs(cond.depth - gt.target_depth)[dv] / gt.target_depth[dv]
+    tp = int(np.sum(dv & gt.covisible))
+    return {
+        "flow_max_err_px": float(err.max()) if err.size else 0.0,
+        "flow_median_err_px": float(np.median(err)) if err.size else 0.0,
+        "flow_coverage": float(both.sum() / max(gt.flow_defined.sum(), 1)),
+        "flow_on_undefined": int(np.sum(fv & ~gt.flow_defined)),
+        "depth_rel_err_median": float(np.median(rel)) if rel.size else 0.0,
+        "depth_rel_err_p99": float(np.percentile(rel, 99)) if rel.size else 0.0,
+        "precision": float(tp / max(dv.sum(), 1)),
+        "recall": float(tp / max(gt.covisible.sum(), 1)),
+        "valid_fraction": float(dv.mean()),
+        "covisible_fraction": float(gt.covisible.mean()),
+    }
+
+
+def look_at(eye, target, up=(0.0, 0.0, 1.0)) -> np.ndarray:
+    """World-from-camera pose in OpenCV axes (x right, y down, z towards `target`)."""
+    eye, target, up = (np.asarray(a, np.float64) for a in (eye, target, up))
+    z = (target - eye) / np.linalg.norm(target - eye)
+    x = np.cross(z, up)
+    x /= np.linalg.norm(x)
+    pose = np.eye(4)
+    pose[:3, :3] = np.stack([x, np.cross(z, x), z], axis=1)
+    pose[:3, 3] = eye
+    return pose
+
+
+def toy_world() -> list[tuple[int, trimesh.Trimesh]]:
+    """A small test world: a floor and a back wall (label 0) and three primitives (1, 2, 3)."""
+    floor = trimesh.Trimesh([[-8, -8, 0], [8, -8, 0], [8, 8, 0], [-8, 8, 0]], [[0, 1, 2], [0, 2, 3]])
+    wall = trimesh.Trimesh([[-8, 4, 0], [8, 4, 0], [8, 4, 5], [-8, 4, 5]], [[0, 2, 1], [0, 3, 2]])
+    room = trimesh.util.concatenate([floor, wall])
+    sphere = trimesh.creation.icosphere(subdivisions=4, radius=0.45).apply_translation([0.0, 0.3, 0.45])
+    box = trimesh.creation.box(extents=[0.6, 0.5, 0.7]).apply_translation([1.1, 0.8, 0.35])
+    cylinder = trimesh.creation.cylinder(radius=0.3, height=0.9, sections=64).apply_translation([-1.1, 0.6, 0.45])
+    return [(0, room), (1, sphere), (2, box), (3, cylinder)]
+
+
+def intrinsics(size: int, fov_deg: float = 60.0) -> np.ndarray:
+    f = 0.5 * size / np.tan(np.deg2rad(fov_deg) / 2)
+    c = (size - 1) / 2.0
+    return np.array([[f, 0, c], [0, f, c], [0, 0, 1.0]])
+
+
+def moved(meshes, motions) -> list[tuple[int, trimesh.Trimesh]]:
+    """The meshes after {label: SE(3)} (labels not in motions stay)."""
+    out = []
+    for label, mesh in meshes:
+        m = mesh.copy()
+        if motions is not None and label in motions:
+            m.apply_transform(np.asarray(motions[label], np.float64))
+        out.append((label, m))
+    return out

@@ -1,0 +1,98 @@
+"""Input checks for the public entry points: clear `ValueError`s that name the argument.
+
+Geometry is called at rollout time on model outputs; a silently wrong pose or a depth map
+of the wrong shape would give silently wrong conditioning, so every entry point checks.
+"""
+from __future__ import annotations
+
+from typing import Mapping
+
+import numpy as np
+
+SE3_ATOL = 1e-4  # float32 poses composed a few times stay well inside this
+
+
+def check_se3(name: str, transform) -> np.ndarray:
+    """(4, 4) float64 rigid transform, or ValueError saying what is wrong with `name`."""
+    t = np.asarray(transform)
+    if t.shape != (4, 4):
+        raise ValueError(f"{name} must be a (4, 4) SE(3) matrix, got shape {t.shape}")
+    if not np.issubdtype(t.dtype, np.floating) and not np.issubdtype(t.dtype, np.integer):
+        raise ValueError(f"{name} must be numeric, got dtype {t.dtype}")
+    t = t.astype(np.float64)
+    if not np.all(np.isfinite(t)):
+        raise ValueError(f"{name} has non-finite entries")
+    if not np.allclose(t[3], [0, 0, 0, 1], atol=SE3_ATOL):
+        raise ValueError(f"{name} is not SE(3): last row is {t[3]}, expected [0 0 0 1]")
+    r = t[:3, :3]
+    err = np.abs(r.T @ r - np.eye(3)).max()
+    if err > SE3_ATOL:
+        raise ValueError(f"{name} is not SE(3): rotation is not orthonormal (|R^T R - I| = {err:.2e})")
+    if np.linalg.det(r) < 0:
+        raise ValueError(f"{name} is not SE(3): rotation has det -1 (a reflection)")
+    return t
+
+
+def check_intrinsics(K) -> np.ndarray:
+    """(3, 3) float64 pinhole intrinsics without skew (the renderer has none)."""
+    k = np.asarray(K)
+    if k.shape != (3, 3):
+        raise ValueError(f"K must be (3, 3), got shape {k.shape}")
+    k = k.astype(np.float64)
+    if not np.all(np.isfinite(k)):
+        raise ValueError("K has non-finite entries")
+    if not (k[0, 0] > 0 and k[1, 1] > 0):
+        raise ValueError(f"K is singular or flipped: focal lengths fx={k[0, 0]}, fy={k[1, 1]} must be > 0")
+    if not np.allclose(k[2], [0, 0, 1]) or k[1, 0] != 0 or k[0, 1] != 0:
+        raise ValueError(f"K must be [[fx, 0, cx], [0, fy, cy], [0, 0, 1]] (no skew), got {k.tolist()}")
+    return k
+
+
+def check_depth(depth, name: str = "depth") -> tuple[np.ndarray, np.ndarray]:
+    """(float32 depth with invalid entries set to 0, bool validity) for an (H, W) z-depth map."""
+    d = np.asarray(depth)
+    if d.ndim != 2:
+        raise ValueError(f"{name} must be (H, W), got shape {d.shape}")
+    if d.shape[0] < 2 or d.shape[1] < 2:
+        raise ValueError(f"{name} must be at least 2x2, got {d.shape}")
+    if not np.issubdtype(d.dtype, np.floating):
+        raise ValueError(f"{name} must be a float array (z-depth), got dtype {d.dtype}")
+    d = d.astype(np.float32, copy=False)
+    finite = np.isfinite(d)
+    if np.any(d[finite] < 0):
+        raise ValueError(f"{name} has negative values (min {d[finite].min()}); use 0 or NaN for no measurement")
+    valid = finite & (d > 0)
+    return np.where(valid, d, np.float32(0)), valid
+
+
+def check_seg(seg, shape: tuple[int, int]) -> np.ndarray:
+    """(H, W) int64 labels; None means one label 0 everywhere."""
+    if seg is None:
+        return np.zeros(shape, dtype=np.int64)
+    s = np.asarray(seg)
+    if s.shape != tuple(shape):
+        raise ValueError(f"seg must have the depth's shape {tuple(shape)}, got {s.shape}")
+    if not np.issubdtype(s.dtype, np.integer) or s.dtype == np.bool_:
+        raise ValueError(f"seg must hold integer labels, got dtype {s.dtype}")
+    return s.astype(np.int64, copy=False)
+
+
+def check_motions(motions, name: str = "motions") -> dict[int, np.ndarray] | None:
+    """{int label: (4, 4) SE(3)} or None (a static scene)."""
+    if motions is None:
+        return None
+    if not isinstance(motions, Mapping):
+        raise ValueError(f"{name} must be None or a dict {{label: (4, 4) SE(3)}}, got {type(motions).__name__}")
+    out = {}
+    for label, transform in motions.items():
+        if isinstance(label, (bool, np.bool_)) or not isinstance(label, (int, np.integer)):
+            raise ValueError(f"{name} keys must be integer labels, got {label!r}")
+        out[int(label)] = check_se3(f"{name}[{int(label)}]", transform)
+    return out
+
+
+def check_positive(name: str, value: float) -> float:
+    v = float(value)
+    if not np.isfinite(v) or v <= 0:
+        raise ValueError(f"{name} must be a positive finite number, got {value}")
+    return v
