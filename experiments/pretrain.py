@@ -1,0 +1,91 @@
+"""Pretrain Psi.
+
+    python -m experiments.pretrain --config experiments/configs/tiny.py --workdir runs/tiny
+
+Resumes automatically from the latest checkpoint in --workdir (so after a preemption the
+same command continues). --config.train.steps=N stops after step N; the learning-rate
+schedule is set by config.schedule alone, so stopping and resuming changes nothing.
+
+On CPU the process simulates --cpu_devices devices (default 8) so the same sharded program
+as on a pod runs here. Multi-host: pass --distributed (TPU pods: every host runs the same
+command and jax.distributed.initialize() finds the others; elsewhere also give
+--coordinator_address, --num_processes and --process_id, e.g. 2 processes on loopback).
+"""
+from __future__ import annotations
+
+import os
+import sys
+
+
+def _preset_cpu_devices(argv) -> None:
+  """XLA reads this when the backend starts, i.e. before jax is imported."""
+  n = "8"
+  for a in argv:
+    if a.startswith("--cpu_devices="):
+      n = a.split("=", 1)[1]
+  if "xla_force_host_platform_device_count" not in os.environ.get("XLA_FLAGS", "") and int(n) > 0:
+    os.environ["XLA_FLAGS"] = (os.environ.get("XLA_FLAGS", "")
+                               + f" --xla_force_host_platform_device_count={n}").strip()
+
+
+_preset_cpu_devices(sys.argv)
+
+import json  # noqa: E402
+import logging  # noqa: E402
+
+import jax  # noqa: E402
+from absl import flags  # noqa: E402
+
+from experiments import cli  # noqa: E402
+
+CONFIG = cli.define_config("tiny")
+WORKDIR = flags.DEFINE_string("workdir", "runs/tiny", "Run directory (checkpoints, metrics, PNG); may be gs://.")
+flags.DEFINE_integer("cpu_devices", 8, "Simulated CPU devices (0: leave XLA_FLAGS alone).")
+DISTRIBUTED = flags.DEFINE_bool("distributed", False, "Call jax.distributed.initialize().")
+COORD = flags.DEFINE_string("coordinator_address", None, "host:port of process 0 (non-TPU).")
+NPROC = flags.DEFINE_integer("num_processes", None, "Number of processes (non-TPU).")
+PID = flags.DEFINE_integer("process_id", None, "This process's index (non-TPU).")
+
+
+def make_source(config, mesh):
+  """The data source named by config.data.source."""
+  from p3sim_jax.train import sharding as sharding_lib
+  d = config.data
+  sharding = sharding_lib.batch_sharding(mesh)
+  if d.source == "synthetic_tokens":
+    from p3sim_jax.train.synthetic_tokens import SyntheticTokenSource
+    return SyntheticTokenSource(seed=d.seed, global_batch=d.global_batch, grid=d.grid,
+                                frames=d.frames, codebook=d.codebook, sharding=sharding)
+  raise ValueError(f"unknown data.source {d.source!r} (known: 'synthetic_tokens')")
+
+
+class _QuietLibraries(logging.Filter):
+  """Keep INFO from our code; orbax logs a dozen INFO lines per checkpoint."""
+
+  def filter(self, record):
+    return record.levelno >= logging.WARNING or "/orbax/" not in record.pathname
+
+
+def main(argv):
+  del argv
+  logging.getLogger().setLevel(logging.INFO)
+  for h in logging.getLogger().handlers:
+    h.addFilter(_QuietLibraries())
+  if DISTRIBUTED.value:
+    kwargs = {}
+    if COORD.value:
+      kwargs = dict(coordinator_address=COORD.value, num_processes=NPROC.value,
+                    process_id=PID.value)
+    jax.distributed.initialize(**kwargs)
+  config = CONFIG.value
+  from p3sim_jax.train import sharding as sharding_lib
+  from p3sim_jax.train.loop import train
+  mesh = sharding_lib.make_mesh(config.mesh)
+  source = make_source(config, mesh)
+  summary = train(config, WORKDIR.value, source, mesh=mesh)
+  if jax.process_index() == 0:
+    print(json.dumps(summary))
+
+
+if __name__ == "__main__":
+  cli.run(main)

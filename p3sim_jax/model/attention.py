@@ -1,0 +1,139 @@
+"""Causal self-attention with 4-axis rotary embeddings and an optional KV cache.
+
+Kernels (PsiConfig.attention):
+- "xla":     jax.nn.dot_product_attention (bf16 in, fp32 logits and softmax).
+- "chunked": queries in blocks of `attention_chunk`, each block rematerialised in the
+             backward pass; peak memory O(chunk * L) instead of O(L^2). Same maths as "xla".
+- "splash":  the Pallas TPU splash kernel (block-sparse causal, never materialises L x L),
+             run per shard under shard_map; on a non-TPU backend it runs in Pallas interpret
+             mode, which is slow but lets tests check it against "xla".
+- "auto":    splash on TPU, xla elsewhere.
+
+KV cache (for the sampler): pass `cache=(k, v)` of shape (B, S_max, kv_heads, head_dim) and
+`cache_index` (int32 scalar, tokens already written). The new keys/values are written at
+[cache_index, cache_index + L) and queries attend to every cached key at or before their own
+absolute position. Returns the updated (k, v). Without a cache, attention is plain causal.
+"""
+from __future__ import annotations
+
+import functools
+import math
+
+import jax
+import jax.numpy as jnp
+from flax import nnx
+from jax.sharding import PartitionSpec as P
+
+from p3sim_jax.model import logical
+from p3sim_jax.model.config import PsiConfig
+from p3sim_jax.model.layers import param, project
+from p3sim_jax.model.rotary import apply_rotary
+
+
+def _xla_attention(q, k, v, mask=None):
+  if mask is None:
+    return jax.nn.dot_product_attention(q, k, v, is_causal=True, implementation="xla")
+  return jax.nn.dot_product_attention(q, k, v, mask=mask, implementation="xla")
+
+
+def _chunked_attention(q, k, v, chunk: int):
+  """Causal attention, queries in blocks; each block's L-wide logits recomputed in backward."""
+  b, length, h, hd = q.shape
+  if length % chunk:
+    return _xla_attention(q, k, v)
+  n = length // chunk
+  key_pos = jnp.arange(length)
+
+  @jax.checkpoint
+  def block(i, qi):
+    q_pos = i * chunk + jnp.arange(chunk)
+    mask = (key_pos[None, :] <= q_pos[:, None])[None, None]          # (1, 1, chunk, L)
+    return jax.nn.dot_product_attention(qi, k, v, mask=mask, implementation="xla")
+
+  qb = q.reshape(b, n, chunk, h, hd).swapaxes(0, 1)                   # (n, B, chunk, H, hd)
+  out = jax.lax.map(lambda args: block(*args), (jnp.arange(n), qb))
+  return out.swapaxes(0, 1).reshape(b, length, h, hd)
+
+
+@functools.lru_cache(maxsize=16)
+def _splash_kernel(num_heads: int, length: int, block: int, interpret: bool):
+  from jax.experimental.pallas.ops.tpu.splash_attention import splash_attention_kernel as sk
+  from jax.experimental.pallas.ops.tpu.splash_attention import splash_attention_mask as sm
+  block = min(block, length)
+  sizes = sk.BlockSizes(block_q=block, block_kv=block, block_kv_compute=block,
+                        block_q_dkv=block, block_kv_dkv=block, block_kv_dkv_compute=block,
+                        block_q_dq=block, block_kv_dq=block)
+  mask = sm.MultiHeadMask([sm.CausalMask((length, length)) for _ in range(num_heads)])
+  return sk.make_splash_mha(mask, block_sizes=sizes, head_shards=1, q_seq_shards=1,
+                            interpret=interpret)
+
+
+def _splash_attention(q, k, v, block: int):
+  """Splash kernel per (batch shard, head shard), q pre-scaled (splash does not scale)."""
+  interpret = jax.default_backend() != "tpu"
+  scale = 1.0 / math.sqrt(q.shape[-1])
+  if k.shape[2] != q.shape[2]:                     # grouped-query: repeat kv heads
+    rep = q.shape[2] // k.shape[2]
+    k, v = jnp.repeat(k, rep, axis=2), jnp.repeat(v, rep, axis=2)
+
+  def local(q, k, v):                              # (b, L, h, hd) per shard
+    kernel = _splash_kernel(q.shape[2], q.shape[1], block, interpret)
+    qh, kh, vh = (t.swapaxes(1, 2) for t in (q * jnp.asarray(scale, q.dtype), k, v))
+    out = jax.vmap(kernel)(qh, kh, vh)
+    return out.swapaxes(1, 2).astype(q.dtype)
+
+  ctx = logical.active()
+  if ctx is None:
+    return local(q, k, v)
+  mesh, rules = ctx
+  spec = logical.logical_to_spec(("batch", None, "act_heads", None), rules, mesh)
+  return jax.shard_map(local, mesh=mesh, in_specs=(spec, spec, spec), out_specs=spec,
+                       check_vma=False)(q, k, v)
+
+
+class Attention(nnx.Module):
+  def __init__(self, cfg: PsiConfig, rngs: nnx.Rngs, stack: int | None = None):
+    d, h, kv, hd = cfg.d_model, cfg.num_heads, cfg.kv_heads, cfg.head_dim
+    std_in = 1 / math.sqrt(d)
+    std_out = 1 / math.sqrt(h * hd) / math.sqrt(2 * cfg.num_layers)
+    self.wq = param(rngs, (d, h, hd), ("embed", "heads", "head_dim"), std_in, cfg.pdtype, stack)
+    self.wk = param(rngs, (d, kv, hd), ("embed", "kv_heads", "head_dim"), std_in, cfg.pdtype, stack)
+    self.wv = param(rngs, (d, kv, hd), ("embed", "kv_heads", "head_dim"), std_in, cfg.pdtype, stack)
+    self.wo = param(rngs, (h, hd, d), ("heads", "head_dim", "embed"), std_out, cfg.pdtype, stack)
+    self.cfg = cfg
+
+  def kernel_name(self) -> str:
+    impl = self.cfg.attention
+    if impl == "auto":
+      impl = "splash" if jax.default_backend() == "tpu" else "xla"
+    return impl
+
+  def __call__(self, x, angles, cache=None, cache_index=None):
+    cfg, dt = self.cfg, self.cfg.dtype
+    q = project(x, self.wq[...], "bld,dhk->blhk", dt, "q_proj")
+    k = project(x, self.wk[...], "bld,dhk->blhk", dt, "k_proj")
+    v = project(x, self.wv[...], "bld,dhk->blhk", dt, "v_proj")
+    q = logical.constrain(apply_rotary(q, angles), ("batch", "length", "act_heads", None))
+    k = logical.constrain(apply_rotary(k, angles), ("batch", "length", "act_kv_heads", None))
+    v = logical.constrain(v, ("batch", "length", "act_kv_heads", None))
+
+    new_cache = None
+    if cache is not None:
+      ck, cv = cache
+      start = jnp.asarray(cache_index, jnp.int32)
+      ck = jax.lax.dynamic_update_slice(ck, k.astype(ck.dtype), (0, start, 0, 0))
+      cv = jax.lax.dynamic_update_slice(cv, v.astype(cv.dtype), (0, start, 0, 0))
+      new_cache = (ck, cv)
+      q_pos = start + jnp.arange(x.shape[1])
+      mask = (jnp.arange(ck.shape[1])[None, :] <= q_pos[:, None])[None, None]
+      out = _xla_attention(q, ck.astype(dt), cv.astype(dt), mask=mask)
+    else:
+      impl = self.kernel_name()
+      if impl == "splash":
+        out = _splash_attention(q, k, v, cfg.splash_block)
+      elif impl == "chunked":
+        out = _chunked_attention(q, k, v, cfg.attention_chunk)
+      else:
+        out = _xla_attention(q, k, v)
+    out = logical.constrain(out.astype(dt), ("batch", "length", "act_heads", None))
+    return project(out, self.wo[...], "blhk,hkd->bld", dt, "out_proj"), new_cache

@@ -1,0 +1,133 @@
+"""Psi: the decoder-only world model over pointer-value token sequences.
+
+    h0 = E_tok[tokens] + E_mod[modality] + W_coord (positions / coord_scale) + b
+    h_{l+1} = h_l + Attn(RMSNorm(h_l)) ; h_{l+1} += MLP(RMSNorm(h_{l+1}))     (L blocks)
+    logits = RMSNorm(h_L) @ W_head       (untied head, fp32 logits)
+
+Attention uses rotary embeddings over the (x, y, t, c) coordinates (rotary.py). The blocks'
+parameters are stacked on a leading "layers" axis; with scan_layers the forward pass is one
+lax.scan over them (one block compiled once), otherwise a Python loop over slices (same
+parameters, so checkpoints are interchangeable). The remat policy wraps one block.
+"""
+from __future__ import annotations
+
+import math
+
+import jax
+import jax.numpy as jnp
+from flax import nnx
+
+from p3sim_jax.model.attention import Attention
+from p3sim_jax.model.config import PsiConfig
+from p3sim_jax.model.layers import MLP, RMSNorm, param, project
+from p3sim_jax.model.logical import constrain
+from p3sim_jax.model.rotary import rotary_angles
+
+ACT = ("batch", "length", "act_embed")
+
+
+def remat_policy(name: str):
+  if name == "full":
+    return jax.checkpoint_policies.nothing_saveable
+  if name == "save_projections":
+    return jax.checkpoint_policies.save_only_these_names(
+        "q_proj", "k_proj", "v_proj", "out_proj", "mlp_in", "mlp_out")
+  raise ValueError(f"unknown remat policy {name!r}")
+
+
+class Block(nnx.Module):
+  """Pre-norm residual attention + MLP; with `stack`, parameters carry a leading layer axis."""
+
+  def __init__(self, cfg: PsiConfig, rngs: nnx.Rngs, stack: int | None = None):
+    self.attn_norm = RMSNorm(cfg.d_model, cfg, stack)
+    self.attn = Attention(cfg, rngs, stack)
+    self.mlp_norm = RMSNorm(cfg.d_model, cfg, stack)
+    self.mlp = MLP(cfg, rngs, stack)
+
+  def __call__(self, x, angles, cache=None, cache_index=None):
+    a, new_cache = self.attn(self.attn_norm(x), angles, cache, cache_index)
+    x = constrain(x + a, ACT)
+    x = constrain(x + self.mlp(self.mlp_norm(x)), ACT)
+    return x, new_cache
+
+
+class Psi(nnx.Module):
+  def __init__(self, cfg: PsiConfig, *, rngs: nnx.Rngs):
+    d = cfg.d_model
+    self.cfg = cfg
+    self.token_embed = param(rngs, (cfg.vocab_size, d), ("vocab", "embed"), cfg.init_std, cfg.pdtype)
+    self.modality_embed = param(rngs, (cfg.num_token_types, d), (None, "embed"), cfg.init_std,
+                                cfg.pdtype)
+    self.coord_proj = param(rngs, (4, d), (None, "embed"), cfg.init_std, cfg.pdtype)
+    self.coord_bias = param(None, (d,), ("norm",), 0.0, cfg.pdtype, init="zeros")
+    self.blocks = Block(cfg, rngs, stack=cfg.num_layers)
+    self.final_norm = RMSNorm(d, cfg)
+    self.head = param(rngs, (d, cfg.vocab_size), ("embed", "vocab"), 1 / math.sqrt(d), cfg.pdtype)
+
+  # ---- pieces the trainer and sampler use -------------------------------------------------
+  def embed(self, tokens, positions, modality):
+    cfg = self.cfg
+    h = jnp.take(self.token_embed[...], tokens, axis=0)
+    h = h + jnp.take(self.modality_embed[...], modality, axis=0)
+    coords = positions.astype(jnp.float32) / jnp.asarray(cfg.coord_scale, jnp.float32)
+    h = h + coords @ self.coord_proj[...].astype(jnp.float32) + self.coord_bias[...]
+    return constrain(h.astype(cfg.dtype), ACT)
+
+  def init_cache(self, batch: int, max_len: int, dtype=None):
+    """Empty KV cache: (k, v), each (num_layers, batch, max_len, kv_heads, head_dim)."""
+    cfg = self.cfg
+    shape = (cfg.num_layers, batch, max_len, cfg.kv_heads, cfg.head_dim)
+    dt = dtype or cfg.dtype
+    return jnp.zeros(shape, dt), jnp.zeros(shape, dt)
+
+  def hidden(self, tokens, positions, modality, cache=None, cache_index=None):
+    """Final-normed hidden states (B, L, d_model) in the compute dtype, and the new cache."""
+    cfg = self.cfg
+    _check_inputs(tokens, positions, modality, cfg)
+    x = self.embed(tokens, positions, modality)
+    angles = rotary_angles(positions, cfg.sections, cfg.rope_theta)
+    graph, stacked = nnx.split(self.blocks)
+
+    def body(x, layer):
+      state, layer_cache = layer
+      y, new_cache = nnx.merge(graph, state)(x, angles, layer_cache, cache_index)
+      return y, new_cache
+
+    if cfg.remat != "none":
+      body = jax.checkpoint(body, policy=remat_policy(cfg.remat), prevent_cse=not cfg.scan_layers)
+    if cfg.scan_layers:
+      x, new_cache = jax.lax.scan(body, x, (stacked, cache))
+    else:
+      outs = []
+      for i in range(cfg.num_layers):
+        layer = jax.tree.map(lambda a: a[i], (stacked, cache))
+        x, c = body(x, layer)
+        outs.append(c)
+      new_cache = None if cache is None else jax.tree.map(lambda *a: jnp.stack(a), *outs)
+    return self.final_norm(x), new_cache
+
+  def logits(self, h):
+    """fp32 logits (B, L, vocab) from hidden states."""
+    out = jnp.einsum("bld,dv->blv", h, self.head[...].astype(h.dtype),
+                     preferred_element_type=jnp.float32)
+    return constrain(out, ("batch", "length", "act_vocab"))
+
+  def __call__(self, tokens, positions, modality, cache=None, cache_index=None):
+    """fp32 logits (B, L, vocab); logits[:, i] predicts token i + 1. With a cache, returns
+    (logits, new_cache) where the L new tokens sit at [cache_index, cache_index + L)."""
+    h, new_cache = self.hidden(tokens, positions, modality, cache, cache_index)
+    logits = self.logits(h)
+    return logits if cache is None else (logits, new_cache)
+
+
+def _check_inputs(tokens, positions, modality, cfg: PsiConfig):
+  """Shape/dtype validation that works on tracers (values are checked by the data loader)."""
+  if tokens.ndim != 2:
+    raise ValueError(f"tokens must be (B, L), got shape {tokens.shape}")
+  if positions.shape != (*tokens.shape, 4):
+    raise ValueError(f"positions must be (B, L, 4) = {(*tokens.shape, 4)}, got {positions.shape}")
+  if modality.shape != tokens.shape:
+    raise ValueError(f"modality must be {tokens.shape}, got {modality.shape}")
+  for name, a in (("tokens", tokens), ("positions", positions), ("modality", modality)):
+    if not jnp.issubdtype(a.dtype, jnp.integer):
+      raise TypeError(f"{name} must be an integer array, got {a.dtype}")

@@ -1,0 +1,151 @@
+"""The pretraining loop: init or resume, step, log, checkpoint, stop on preemption.
+
+`train(config, workdir, source)` is what experiments.pretrain runs on one CPU and on every
+host of a TPU pod alike. `source` is any object with
+    next_batch(seq_len) -> dict of global jax.Arrays (docs/interfaces.md "Batches for Psi"),
+    get_state() -> JSON-able dict,  set_state(dict),
+    vocab_size, num_token_types, type_names  (for checks and per-modality loss names).
+"""
+from __future__ import annotations
+
+import logging
+import os
+import time
+
+import jax
+import numpy as np
+
+from p3sim_jax.train import flops as flops_lib
+from p3sim_jax.train import schedule as schedule_lib
+from p3sim_jax.train import sharding as sharding_lib
+from p3sim_jax.train.checkpoint import Checkpointer
+from p3sim_jax.train.metrics import MetricsWriter
+from p3sim_jax.train.preemption import PreemptionWatch
+from p3sim_jax.train.state import TrainSetup, build
+from p3sim_jax.train.step import jit_train_step
+
+
+def check_batch_values(batch: dict, cfg, global_batch: int, seq_len: int) -> None:
+  """Host-side validation of one batch (this process's shards): shapes, ranges, finiteness."""
+  def local(a):
+    if isinstance(a, jax.Array):
+      return np.concatenate([np.asarray(s.data).reshape(-1) for s in a.addressable_shards])
+    return np.asarray(a).reshape(-1)
+  want = {"tokens": (global_batch, seq_len), "positions": (global_batch, seq_len, 4),
+          "modality": (global_batch, seq_len), "loss_weights": (global_batch, seq_len)}
+  for k, shape in want.items():
+    if k not in batch:
+      raise KeyError(f"batch is missing {k!r}; has {sorted(batch)}")
+    if tuple(batch[k].shape) != shape:
+      raise ValueError(f"batch[{k!r}] has shape {tuple(batch[k].shape)}, expected {shape}")
+  tok, mod, w, pos = (local(batch[k]) for k in ("tokens", "modality", "loss_weights", "positions"))
+  if tok.min() < 0 or tok.max() >= cfg.vocab_size:
+    raise ValueError(f"token ids span [{tok.min()}, {tok.max()}], model vocab_size={cfg.vocab_size}")
+  if mod.min() < 0 or mod.max() >= cfg.num_token_types:
+    raise ValueError(f"modality ids span [{mod.min()}, {mod.max()}], "
+                     f"num_token_types={cfg.num_token_types}")
+  if not np.isfinite(w).all() or w.min() < 0:
+    raise ValueError("loss_weights must be finite and >= 0")
+  if pos.min() < 0:
+    raise ValueError(f"positions must be >= 0, min is {pos.min()}")
+
+
+def seq_len_for(config, step: int) -> int:
+  d = config.data
+  return schedule_lib.seq_len_at(step, d.seq_len, d.final_seq_len, d.final_seq_len_steps,
+                                 config.schedule.total_steps)
+
+
+def microbatches_for(config, seq_len: int) -> int:
+  t = config.train
+  if seq_len != config.data.seq_len and t.get("final_microbatches", 0):
+    return int(t.final_microbatches)
+  return int(t.microbatches)
+
+
+def _train_cfg_for(config, micro: int):
+  t = config.train.copy_and_resolve_references()
+  with t.unlocked():
+    t.microbatches = micro
+  return t
+
+
+def train(config, workdir: str, source, *, mesh=None) -> dict:
+  mesh = mesh or sharding_lib.make_mesh(config.mesh)
+  setup: TrainSetup = build(config, mesh)
+  cfg = setup.model_cfg
+  gb = int(config.data.global_batch)
+  for phase_len in {config.data.seq_len, config.data.final_seq_len or config.data.seq_len}:
+    sharding_lib.check_batch(gb, microbatches_for(config, phase_len), mesh)
+  if source.vocab_size > cfg.vocab_size or source.num_token_types > cfg.num_token_types:
+    raise ValueError(f"data needs vocab {source.vocab_size} / {source.num_token_types} token "
+                     f"types; model has {cfg.vocab_size} / {cfg.num_token_types}")
+  primary = jax.process_index() == 0
+  logging.info("mesh %s; %s params (%.1fM); global batch %d", dict(mesh.shape),
+               f"{cfg.param_count():,}", cfg.param_count() / 1e6, gb)
+
+  ckpt = Checkpointer(os.path.join(workdir, "checkpoints"), keep=config.checkpoint.keep,
+                      every=config.checkpoint.every, async_save=config.checkpoint.async_save)
+  start = ckpt.latest_step() or 0
+  if start:
+    state, data_state = ckpt.restore(start, setup.abstract_state())
+    source.set_state(data_state)
+    logging.info("resumed from step %d (%s)", start, ckpt.directory)
+  else:
+    state = setup.init_state(config.seed)
+  steps = int(config.train.steps)
+  writer = MetricsWriter(workdir, total_steps=steps, start_step=start, enabled=primary)
+  watch = PreemptionWatch()
+  step_fns: dict[tuple[int, int], object] = {}
+  peak = float(config.train.get("peak_flops_per_device", 0.0))
+  names = list(getattr(source, "type_names", [f"type{i}" for i in range(cfg.num_token_types)]))
+  t_last, s_last, preempted, summary = None, start, False, {}
+  log_every = max(int(config.train.log_every), 1)
+
+  for step in range(start, steps):
+    seq_len = seq_len_for(config, step)
+    micro = microbatches_for(config, seq_len)
+    batch = source.next_batch(seq_len)
+    if (seq_len, micro) not in step_fns:
+      check_batch_values(batch, cfg, gb, seq_len)
+      logging.info("compiling train step for seq_len=%d, microbatches=%d", seq_len, micro)
+      step_fns[(seq_len, micro)] = jit_train_step(setup, _train_cfg_for(config, micro), config.schedule)
+      t_compile = time.time()
+    state, metrics = step_fns[(seq_len, micro)](state, batch)
+    s = step + 1
+    if t_last is None:                                    # first step: includes compilation
+      jax.block_until_ready(metrics)
+      summary["first_step_s"] = time.time() - t_compile
+      t_last, s_last = time.time(), s
+    if s % log_every == 0 or s == steps:
+      m = jax.device_get(metrics)
+      now = time.time()
+      scalars = {k: float(v) for k, v in m.items() if np.ndim(v) == 0}
+      for i, name in enumerate(names[: cfg.num_token_types]):
+        if m["per_type_weight"][i] > 0:
+          scalars[f"loss/{name}"] = float(m["per_type_loss"][i])
+      scalars["seq_len"] = seq_len
+      if s > s_last:
+        dt = (now - t_last) / (s - s_last)
+        fl = flops_lib.flops_per_step(cfg, gb, seq_len)
+        scalars.update(step_time_s=dt, tokens_per_s=gb * seq_len / dt,
+                       model_flops_per_s=fl / dt)
+        if peak > 0:
+          scalars["mfu"] = fl / dt / (peak * mesh.size)
+      writer.write(s, scalars)
+      summary.update(step=s, loss=scalars["loss"])
+      t_last, s_last = time.time(), s
+    ckpt.save(s, state, source.get_state())
+    if watch.should_stop(s) or ckpt.reached_preemption(s):
+      logging.warning("preemption: checkpointing step %d and exiting", s)
+      ckpt.save(s, state, source.get_state(), force=True)
+      preempted = True
+      break
+  else:
+    if steps > start:
+      ckpt.save(steps, state, source.get_state(), force=True)
+  ckpt.close()
+  watch.restore()
+  png = writer.close()
+  summary.update(preempted=preempted, loss_curve=png, workdir=workdir)
+  return summary

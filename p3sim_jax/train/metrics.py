@@ -1,0 +1,92 @@
+"""Metrics: metrics.jsonl (one object per logged step), TensorBoard event files
+(tensorboardX), a progress log line with rate and ETA, and loss_curve.png at the end."""
+from __future__ import annotations
+
+import json
+import logging
+import math
+import os
+import time
+
+import numpy as np
+
+
+class MetricsWriter:
+  def __init__(self, workdir: str, *, total_steps: int, start_step: int = 0, enabled: bool = True):
+    self.workdir, self.total, self.enabled = workdir, int(total_steps), enabled
+    self.path = os.path.join(workdir, "metrics.jsonl")
+    self._t0, self._s0 = time.time(), start_step
+    self._tb = None
+    if enabled:
+      os.makedirs(workdir, exist_ok=True)
+      if start_step > 0:
+        self._truncate_after(start_step)
+      from tensorboardX import SummaryWriter
+      self._tb = SummaryWriter(os.path.join(workdir, "tensorboard"))
+
+  def _truncate_after(self, step: int):
+    """On resume, drop lines logged after the checkpoint (they will be logged again)."""
+    if not os.path.exists(self.path):
+      return
+    with open(self.path) as f:
+      keep = [l for l in f if l.strip() and json.loads(l)["step"] <= step]
+    with open(self.path, "w") as f:
+      f.writelines(keep)
+
+  def write(self, step: int, scalars: dict) -> None:
+    if not self.enabled:
+      return
+    row = {"step": int(step)}
+    row.update({k: (float(v) if isinstance(v, (int, float, np.floating, np.integer)) else v)
+                for k, v in scalars.items()})
+    with open(self.path, "a") as f:
+      f.write(json.dumps(row) + "\n")
+    for k, v in row.items():
+      if k != "step" and isinstance(v, float) and math.isfinite(v):
+        self._tb.add_scalar(k, v, step)
+    done = step - self._s0
+    rate = done / max(time.time() - self._t0, 1e-9)
+    eta = (self.total - step) / rate if rate > 0 else float("inf")
+    extra = "".join(f" {k}={row[k]:.4g}" for k in ("lr", "grad_norm", "tokens_per_s", "mfu")
+                    if k in row and isinstance(row[k], float))
+    logging.info("step %d/%d loss=%.4f%s | %.2f steps/s, ETA %s", step, self.total,
+                 row.get("loss", float("nan")), extra, rate, _fmt_eta(eta))
+
+  def close(self) -> str | None:
+    if not self.enabled:
+      return None
+    self._tb.flush()
+    self._tb.close()
+    return plot_loss_curve(self.path, os.path.join(self.workdir, "loss_curve.png"))
+
+
+def _fmt_eta(s: float) -> str:
+  if not math.isfinite(s):
+    return "?"
+  return time.strftime("%H:%M:%S", time.gmtime(s)) if s < 86400 else f"{s / 86400:.1f}d"
+
+
+def plot_loss_curve(jsonl: str, png: str) -> str | None:
+  import matplotlib
+  matplotlib.use("Agg")
+  import matplotlib.pyplot as plt
+  if not os.path.exists(jsonl):
+    return None
+  rows = [json.loads(l) for l in open(jsonl) if l.strip()]
+  if not rows:
+    return None
+  steps = [r["step"] for r in rows]
+  fig, (ax, ax2) = plt.subplots(1, 2, figsize=(11, 4))
+  ax.plot(steps, [r["loss"] for r in rows], label="loss (value tokens)")
+  for k in sorted(k for k in rows[-1] if k.startswith("loss/")):
+    ax.plot(steps, [r.get(k, np.nan) for r in rows], label=k, alpha=0.7)
+  ax.set_xlabel("step"), ax.set_ylabel("cross entropy (nats)"), ax.legend(), ax.grid(alpha=0.3)
+  ax.set_title("Psi pretraining loss")
+  if "lr" in rows[-1]:
+    ax2.plot(steps, [r["lr"] for r in rows], color="tab:orange")
+    ax2.set_xlabel("step"), ax2.set_ylabel("learning rate"), ax2.grid(alpha=0.3)
+    ax2.set_title("WSD schedule")
+  fig.tight_layout()
+  fig.savefig(png, dpi=110)
+  plt.close(fig)
+  return png

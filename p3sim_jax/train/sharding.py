@@ -1,0 +1,135 @@
+"""Device mesh, logical-axis rules and the checks that a config can shard.
+
+Mesh axes are ("data", "fsdp", "tensor"). Parameters carry logical axis names (their
+`logical_axes` metadata); RULES map logical names to mesh axes. With the defaults, every
+weight matrix is split over "fsdp" along its embed dimension (ZeRO-3 / FSDP: XLA all-gathers
+a layer's weights for its matmuls and reduce-scatters its gradients), heads / mlp / vocab go
+over "tensor", and the batch goes over ("data", "fsdp").
+"""
+from __future__ import annotations
+
+import math
+from typing import Any, Sequence
+
+import jax
+import numpy as np
+from flax import nnx
+from jax.experimental import mesh_utils
+from jax.sharding import Mesh, NamedSharding, PartitionSpec as P
+
+from p3sim_jax.model.logical import logical_to_spec
+
+MESH_AXES = ("data", "fsdp", "tensor")
+
+RULES: tuple[tuple[str, Any], ...] = (
+    # activations
+    ("batch", ("data", "fsdp")),
+    ("length", None),
+    ("act_embed", None),
+    ("act_heads", "tensor"),
+    ("act_kv_heads", "tensor"),
+    ("act_mlp", "tensor"),
+    ("act_vocab", "tensor"),
+    # parameters
+    ("embed", "fsdp"),
+    ("vocab", "tensor"),
+    ("heads", "tensor"),
+    ("kv_heads", "tensor"),
+    ("mlp", "tensor"),
+    ("mlp_gate", None),
+    ("head_dim", None),
+    ("layers", None),
+    ("norm", None),
+)
+
+
+class ShardingConfigError(ValueError):
+  pass
+
+
+def mesh_shape(mesh_cfg, num_devices: int) -> tuple[int, int, int]:
+  """(data, fsdp, tensor) with one -1 filled in from the device count."""
+  shape = [int(mesh_cfg[a]) for a in MESH_AXES]
+  if shape.count(-1) > 1:
+    raise ShardingConfigError(f"at most one mesh axis may be -1, got {dict(zip(MESH_AXES, shape))}")
+  if -1 in shape:
+    rest = math.prod(s for s in shape if s != -1)
+    if num_devices % rest:
+      raise ShardingConfigError(
+          f"mesh {dict(zip(MESH_AXES, shape))}: {num_devices} devices not divisible by {rest}")
+    shape[shape.index(-1)] = num_devices // rest
+  if math.prod(shape) != num_devices:
+    raise ShardingConfigError(
+        f"mesh {dict(zip(MESH_AXES, shape))} has {math.prod(shape)} slots but there are "
+        f"{num_devices} devices (data * fsdp * tensor must equal the device count)")
+  return tuple(shape)
+
+
+def make_mesh(mesh_cfg, devices: Sequence[jax.Device] | None = None) -> Mesh:
+  devices = list(jax.devices() if devices is None else devices)
+  shape = mesh_shape(mesh_cfg, len(devices))
+  try:
+    grid = mesh_utils.create_device_mesh(shape, devices=devices)
+  except Exception:  # CPU / unusual topologies: plain order is fine
+    grid = np.asarray(devices).reshape(shape)
+  return Mesh(grid, MESH_AXES)
+
+
+def _logical_axes(abstract_state) -> Any:
+  return jax.tree.map(lambda v: v.get_metadata().get("logical_axes"), abstract_state,
+                      is_leaf=lambda x: isinstance(x, nnx.Variable))
+
+
+def param_specs(abstract_state, mesh: Mesh, rules=RULES):
+  """Pure dict of PartitionSpecs matching nnx.to_pure_dict(params)."""
+  rules = dict(rules)
+  names = nnx.to_pure_dict(_logical_axes(abstract_state))
+  return jax.tree.map(lambda n: logical_to_spec(n, rules, mesh), names,
+                      is_leaf=lambda x: isinstance(x, tuple))
+
+
+def to_shardings(specs, mesh: Mesh):
+  return jax.tree.map(lambda s: NamedSharding(mesh, s), specs, is_leaf=lambda x: isinstance(x, P))
+
+
+def check_divisible(shapes, specs, mesh: Mesh, what: str = "parameter") -> None:
+  """Every sharded dimension must divide by its mesh axes' product; errors name the array."""
+  flat_shapes = jax.tree_util.tree_flatten_with_path(shapes)[0]
+  flat_specs = jax.tree.leaves(specs, is_leaf=lambda x: isinstance(x, P))
+  problems = []
+  for (path, shp), spec in zip(flat_shapes, flat_specs):
+    for dim, axes in zip(shp.shape, tuple(spec)):
+      if axes is None:
+        continue
+      n = math.prod(mesh.shape[a] for a in ((axes,) if isinstance(axes, str) else axes))
+      if dim % n:
+        problems.append(f"{jax.tree_util.keystr(path)} dim {dim} over {axes} ({n} devices)")
+  if problems:
+    raise ShardingConfigError(f"{what}s do not shard evenly: " + "; ".join(problems[:8]))
+
+
+def check_batch(global_batch: int, microbatches: int, mesh: Mesh) -> None:
+  """The global batch must split into microbatches that each split over (data, fsdp)."""
+  shards = mesh.shape["data"] * mesh.shape["fsdp"]
+  if microbatches < 1 or global_batch % microbatches:
+    raise ShardingConfigError(
+        f"global batch {global_batch} is not divisible by microbatches={microbatches}")
+  micro = global_batch // microbatches
+  if micro % shards:
+    raise ShardingConfigError(
+        f"microbatch of {micro} sequences (global batch {global_batch} / {microbatches} "
+        f"microbatches) is not divisible by data*fsdp = {mesh.shape['data']}*"
+        f"{mesh.shape['fsdp']} = {shards} batch shards")
+
+
+def check_model(model_cfg, mesh: Mesh) -> None:
+  t = mesh.shape["tensor"]
+  for name, v in (("num_heads", model_cfg.num_heads), ("num_kv_heads", model_cfg.kv_heads),
+                  ("mlp_dim", model_cfg.mlp_dim), ("vocab_size", model_cfg.vocab_size)):
+    if v % t:
+      raise ShardingConfigError(f"{name}={v} is not divisible by tensor={t}")
+
+
+def batch_sharding(mesh: Mesh, rules=RULES) -> NamedSharding:
+  """Sharding of a (B, L, ...) batch array: B over the batch axes, the rest replicated."""
+  return NamedSharding(mesh, logical_to_spec(("batch",), dict(rules), mesh))
