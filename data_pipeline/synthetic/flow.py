@@ -67,10 +67,12 @@ def forward_flow(depth0, seg0, depth1, seg1, K, pose0, pose1, motions: dict[int,
     corners = [(y0, x0), (y0, x0 + 1), (y0 + 1, x0), (y0 + 1, x0 + 1)]
     weights = [(1 - fy) * (1 - fx), (1 - fy) * fx, fy * (1 - fx), fy * fx]
     d1 = np.zeros_like(z)
+    seg1_flat, depth1_flat = seg1.ravel(), depth1.ravel()
     for (r, c), wt in zip(corners, weights):
         needed = wt > 1e-6  # a landing exactly on a pixel centre needs only that pixel
-        d = depth1[r, c]
-        ok &= ~needed | ((seg1[r, c] == seg0) & np.isfinite(d) & (d > 0))
+        flat = r * w + c
+        d = depth1_flat[flat]
+        ok &= ~needed | ((seg1_flat[flat] == seg0) & np.isfinite(d) & (d > 0))
         d1 += np.where(ok & needed, wt * d, 0.0)
     # ... and frame 1's depth there, interpolated, equal to the point's depth (not occluded).
     ok &= np.abs(d1 - z) <= DEPTH_TEST_RTOL * z

@@ -97,7 +97,7 @@ def _room(rng: np.random.Generator) -> list[RoomSurface]:
         corners = np.asarray(corners, dtype=np.float64)
         mesh = _quad(corners, uv_scale=rng.uniform(1.0, 3.0))
         pattern = "checker" if name == "floor" and rng.uniform() < 0.5 else None
-        surfaces.append(RoomSurface(mesh, textures.texture_image(rng, 256, pattern)))
+        surfaces.append(RoomSurface(mesh, textures.texture_image(rng, 128, pattern)))  # tiles repeat
     return surfaces
 
 
