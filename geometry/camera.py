@@ -19,18 +19,30 @@ def pixel_rays(shape: tuple[int, int], K: np.ndarray) -> np.ndarray:
 def backproject(depth: np.ndarray, K: np.ndarray, pose: np.ndarray) -> np.ndarray:
     """(H, W, 3) float64 world points of a z-depth map (garbage where depth is invalid)."""
     cam = pixel_rays(depth.shape, K) * depth[..., None].astype(np.float64)
-    return cam @ pose[:3, :3].T + pose[:3, 3]
+    return transform_points(pose, cam)
+
+
+def rotate(points: np.ndarray, rotation: np.ndarray) -> np.ndarray:
+    """(..., 3) points times rotation^T. Written out: a (N, 3) @ (3, 3) BLAS call is ~5x
+    slower than this when the cores are busy (thread start-up per call)."""
+    r = np.asarray(rotation, points.dtype if points.dtype in (np.float32, np.float64) else np.float64)
+    return points[..., 0:1] * r[:, 0] + points[..., 1:2] * r[:, 1] + points[..., 2:3] * r[:, 2]
 
 
 def transform_points(transform: np.ndarray, points: np.ndarray) -> np.ndarray:
     """Apply a 4x4 transform to (..., 3) points."""
-    return points @ transform[:3, :3].T + transform[:3, 3]
+    return rotate(points, transform[:3, :3]) + transform[:3, 3].astype(points.dtype)
 
 
 def world_to_camera(points: np.ndarray, pose: np.ndarray) -> np.ndarray:
     """(..., 3) camera-frame coordinates of world points for a world-from-camera pose."""
-    r, t = pose[:3, :3], pose[:3, 3]
-    return (points - t) @ r
+    return rotate(points - pose[:3, 3].astype(points.dtype), pose[:3, :3].T)
+
+
+def camera_z(points: np.ndarray, pose: np.ndarray) -> np.ndarray:
+    """(...,) z-depth of world points in a camera."""
+    d = points - pose[:3, 3]
+    return d[..., 0] * pose[0, 2] + d[..., 1] * pose[1, 2] + d[..., 2] * pose[2, 2]
 
 
 def project(cam_points: np.ndarray, K: np.ndarray) -> tuple[np.ndarray, np.ndarray]:

@@ -7,13 +7,15 @@ import dataclasses
 
 import numpy as np
 
-from geometry.camera import backproject, project, transform_points, world_to_camera
+from geometry.camera import backproject, camera_z, project, transform_points, world_to_camera
 from geometry.render import NO_HIT, RenderItem, render_first_hit
 
 BACKGROUND = 0  # the label that keeps the scene's full hidden volume
 
-# What a pixel's first hit is (`Conditioning.hit_kind`).
-HIT_NOTHING, HIT_SURFACE, HIT_UNKNOWN_SURFACE, HIT_UNDERSURFACE = 0, 1, 2, 3
+# What a pixel's first hit is (`Conditioning.hit_kind`). HIT_BEHIND_SURFACE: the back of
+# the space just behind an observed surface, i.e. the ray came from hidden space through
+# something that was seen as solid (a camera behind a wall).
+HIT_NOTHING, HIT_SURFACE, HIT_UNKNOWN_SURFACE, HIT_UNDERSURFACE, HIT_BEHIND_SURFACE = 0, 1, 2, 3, 4
 _KIND_SHIFT = 16
 
 
@@ -50,6 +52,10 @@ class ObjectGeometry:
     label: int
     surface: tuple[np.ndarray, np.ndarray]  # (vertices (V, 3), faces (F, 3))
     undersurface: tuple[np.ndarray, np.ndarray]
+    # Undersurface faces whose *back* also invalidates: those lying just behind observed
+    # surfaces. The frustum walls are left one-sided, so a camera beside the source camera
+    # (outside its frustum) still sees into it (DESIGN.md section 5).
+    opaque_back: tuple[np.ndarray, np.ndarray] | None = None
 
 
 def motion_of(label: int, motions: dict[int, np.ndarray] | None) -> np.ndarray | None:
@@ -71,7 +77,10 @@ def render_sparse_depth(objects: list[ObjectGeometry], motions, K: np.ndarray, t
         kind = HIT_SURFACE if transform is not None else HIT_UNKNOWN_SURFACE
         transform = np.eye(4) if transform is None else transform
         labels.append(obj.label)
-        for (verts, faces), k in ((obj.surface, kind), (obj.undersurface, HIT_UNDERSURFACE)):
+        parts = [(obj.surface, kind), (obj.undersurface, HIT_UNDERSURFACE)]
+        if obj.opaque_back is not None:
+            parts.append(((obj.opaque_back[0], obj.opaque_back[1][:, [0, 2, 1]]), HIT_BEHIND_SURFACE))
+        for (verts, faces), k in parts:
             if len(faces):
                 items.append(RenderItem(transform_points(transform, verts), faces, (k << _KIND_SHIFT) | index))
     depth = np.zeros(shape, np.float32)
@@ -81,10 +90,9 @@ def render_sparse_depth(objects: list[ObjectGeometry], motions, K: np.ndarray, t
         return depth, np.zeros(shape, bool), kind, label
     # The depth buffer is 24-bit: its error grows like z^2 / znear, so znear is set as far
     # out as the nearest *surface* allows (half its distance), not at some tiny constant.
-    z_all = world_to_camera(np.concatenate([it.vertices for it in items]), target_pose)[:, 2]
-    far = max(float(np.abs(z_all).max()), 1e-3)
-    z_surf = [world_to_camera(it.vertices, target_pose)[:, 2] for it in items
-              if (it.code >> _KIND_SHIFT) != HIT_UNDERSURFACE]
+    far = max(max(float(np.abs(camera_z(it.vertices, target_pose)).max()) for it in items), 1e-3)
+    z_surf = [camera_z(it.vertices, target_pose) for it in items
+              if (it.code >> _KIND_SHIFT) in (HIT_SURFACE, HIT_UNKNOWN_SURFACE)]
     z_surf = np.concatenate(z_surf) if z_surf else np.zeros(0)
     z_surf = z_surf[z_surf > 0]
     near = 0.5 * float(z_surf.min()) if z_surf.size else far * 1e-3

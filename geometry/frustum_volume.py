@@ -18,7 +18,7 @@ from __future__ import annotations
 
 import numpy as np
 
-from geometry.camera import pixel_rays
+from geometry.camera import pixel_rays, transform_points
 from geometry.isosurface import free_space_boundary
 
 _BIG = np.float32(1e6)  # "infinitely" free / hidden: walls hug the finite side
@@ -34,8 +34,7 @@ def _padded_rays(rows: slice, cols: slice, K: np.ndarray) -> np.ndarray:
 
 def _nodes(rays: np.ndarray, z: np.ndarray, pose: np.ndarray) -> np.ndarray:
     """(R, C, L, 3) world positions of nodes at per-node z-depth `z` (R, C, L) along rays."""
-    cam = rays[:, :, None, :] * z[..., None]
-    return cam @ pose[:3, :3].T + pose[:3, 3]
+    return transform_points(pose, rays[:, :, None, :] * z[..., None])
 
 
 def _pad(a: np.ndarray, value) -> np.ndarray:

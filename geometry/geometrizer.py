@@ -19,7 +19,7 @@ from geometry import validation
 from geometry.camera import backproject
 from geometry.conditioning import BACKGROUND, Conditioning, ObjectGeometry, motion_of, render_sparse_depth, \
     reproject_flow
-from geometry.frustum_volume import background_undersurface, object_undersurface
+from geometry import frustum_mesh, frustum_volume
 from geometry.surface import surface_meshes
 
 
@@ -31,11 +31,16 @@ class GeometrizerConfig:
     # bounding box deep (at least min_extent): deep enough to hold its unseen back.
     extent_scale: float = 1.5
     min_extent: float = 0.1
+    # "mesh": the closed-form level set (frustum_mesh.py, default, fast); "marching_cubes":
+    # marching cubes on the frustum-aligned occupancy volume (frustum_volume.py, reference).
+    undersurface: str = "mesh"
 
     def __post_init__(self):
         validation.check_positive("epsilon", self.epsilon)
         validation.check_positive("extent_scale", self.extent_scale)
         validation.check_positive("min_extent", self.min_extent)
+        if self.undersurface not in ("mesh", "marching_cubes"):
+            raise ValueError(f"undersurface must be 'mesh' or 'marching_cubes', got {self.undersurface!r}")
         if not 0 < self.max_angle_deg < 90:
             raise ValueError(f"max_angle_deg must be in (0, 90), got {self.max_angle_deg}")
 
@@ -50,6 +55,7 @@ def object_extent(points: np.ndarray, cfg: GeometrizerConfig) -> float:
 def frame_geometry(depth: np.ndarray, valid: np.ndarray, seg: np.ndarray, K: np.ndarray, pose: np.ndarray,
                    motions, cfg: GeometrizerConfig) -> list[ObjectGeometry]:
     """Every label's (surface, undersurface) in world coordinates, from one validated frame."""
+    builder = frustum_mesh if cfg.undersurface == "mesh" else frustum_volume
     points = backproject(depth, K, pose)
     surfaces = surface_meshes(points, valid, seg, pose[:3, 3], cfg.max_angle_deg)
     labels = sorted(set(np.unique(seg[valid]).tolist()) | {BACKGROUND})
@@ -60,8 +66,12 @@ def frame_geometry(depth: np.ndarray, valid: np.ndarray, seg: np.ndarray, K: np.
     for label in labels:
         s = surfaces.get(label)
         surface = (s.vertices, s.faces) if s is not None else empty
-        if label == BACKGROUND:
-            under = background_undersurface(depth, valid, K, pose, cfg.epsilon)
+        opaque_back = None
+        if label == BACKGROUND and builder is frustum_mesh:
+            verts, faces, height = frustum_mesh.background_undersurface(depth, valid, K, pose, cfg.epsilon, True)
+            under, opaque_back = (verts, faces), (verts, faces[height])
+        elif label == BACKGROUND:
+            under = builder.background_undersurface(depth, valid, K, pose, cfg.epsilon)
         else:
             motion = motion_of(label, motions)
             motion = np.eye(4) if motion is None else motion
@@ -70,8 +80,8 @@ def frame_geometry(depth: np.ndarray, valid: np.ndarray, seg: np.ndarray, K: np.
             else:
                 mask = valid & (seg == label)
                 extent = object_extent(points[mask], cfg)
-                under = object_undersurface(depth, mask, K, pose, cfg.epsilon, extent)
-        out.append(ObjectGeometry(label, surface, under))
+                under = builder.object_undersurface(depth, mask, K, pose, cfg.epsilon, extent)
+        out.append(ObjectGeometry(label, surface, under, opaque_back))
     return out
 
 

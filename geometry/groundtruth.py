@@ -202,3 +202,54 @@ def moved(meshes, motions) -> list[tuple[int, trimesh.Trimesh]]:
             m.apply_transform(np.asarray(motions[label], np.float64))
         out.append((label, m))
     return out
+
+
+CASES = ("static", "object", "joint", "partial")
+
+
+@dataclasses.dataclass
+class Scenario:
+    """Inputs for the code under test plus their ground truth."""
+
+    case: str
+    depth: np.ndarray
+    seg: np.ndarray
+    K: np.ndarray
+    pose: np.ndarray
+    target_pose: np.ndarray
+    motions: dict | None  # what the code under test is told
+    gt: GroundTruth
+
+
+def scenario(scene, case: str, t0: int = 0, t1: int = 3) -> Scenario:
+    """One of issue #3's four motion cases between frames t0 and t1 of a scene.
+
+    `scene` is duck-typed like data_pipeline.synthetic.SyntheticScene: world_meshes(t),
+    camera_poses, K, labels, object_poses(t), config.size.
+      static:  objects frozen at t0, camera t0 -> t1, motions None
+      object:  camera fixed at t0, objects t0 -> t1, all motions given
+      joint:   camera and objects t0 -> t1, all motions given
+      partial: as joint, but the motion of the first moving object is withheld
+    """
+    if case not in CASES:
+        raise ValueError(f"case must be one of {CASES}, got {case!r}")
+    size = int(scene.config.size)
+    K = np.asarray(scene.K, np.float64)
+    pose = scene.camera_poses[t0]
+    target_pose = pose if case == "object" else scene.camera_poses[t1]
+    src = scene.world_meshes(t0)
+    true = {0: np.eye(4)}
+    p0, p1 = scene.object_poses(t0), scene.object_poses(t1)
+    for label, a, b in zip(scene.labels, p0, p1):
+        true[int(label)] = b @ np.linalg.inv(a)
+    if case == "static":
+        given, true, tgt = None, None, src
+    else:
+        tgt = scene.world_meshes(t1)
+        given = dict(true)
+        if case == "partial":
+            movers = [k for k, m in true.items() if k != 0 and not np.allclose(m, np.eye(4))]
+            given.pop(movers[0] if movers else max(true))
+    gt = GroundTruth.build(src, tgt, K, pose, target_pose, (size, size), motions=given, true_motions=true)
+    return Scenario(case, gt.source_depth, np.maximum(gt.source_seg, 0).astype(np.int32), K, pose, target_pose,
+                    given, gt)

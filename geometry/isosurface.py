@@ -10,6 +10,8 @@ from __future__ import annotations
 import numpy as np
 from skimage import measure
 
+from geometry.camera import transform_points
+
 
 def _signed_volume_sign(node_positions: np.ndarray) -> float:
     """Sign of the Jacobian of index space -> world at one interior cell."""
@@ -63,7 +65,7 @@ def free_space_boundary(free: np.ndarray, node_positions=None, *, origin=None, s
         world = np.asarray(origin, np.float64) + verts.astype(np.float64) * np.asarray(spacing, np.float64)
         sign = 1.0
         if transform is not None:
-            world = world @ transform[:3, :3].T + transform[:3, 3]
+            world = transform_points(transform, world)
     faces = faces.astype(np.int32)
     # skimage (gradient_direction="descent") winds faces so that their right-hand normals
     # point towards increasing values, i.e. into free space in index space; a mirroring

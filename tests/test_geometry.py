@@ -1,0 +1,114 @@
+"""Gamma (geometry.geometrize): API, invariants and bad input, on a small ray-cast toy world."""
+import numpy as np
+import pytest
+import trimesh.transformations as tf
+
+from geometry import GeometrizerConfig, geometrize
+from geometry import groundtruth as G
+from geometry.conditioning import HIT_UNKNOWN_SURFACE
+
+SIZE = 48
+
+
+@pytest.fixture(scope="module")
+def toy():
+    world = G.toy_world()
+    K = G.intrinsics(SIZE)
+    pose = G.look_at([0.3, -4.0, 2.0], [0.0, 0.3, 0.4])
+    gt = G.GroundTruth.build(world, world, K, pose, pose, (SIZE, SIZE))
+    return dict(world=world, K=K, pose=pose, depth=gt.source_depth, seg=np.maximum(gt.source_seg, 0))
+
+
+def test_identity_view_reproduces_depth_and_zero_flow(toy):
+    c = geometrize(toy["depth"], toy["K"], toy["pose"], toy["pose"], toy["seg"])
+    assert c.depth_valid.mean() > 0.85  # misses: label borders, grazing triangles
+    rel = np.abs(c.depth - toy["depth"])[c.depth_valid] / toy["depth"][c.depth_valid]
+    assert rel.max() < 1e-4
+    assert c.flow_valid.all() and np.abs(c.flow).max() < 1e-6
+    assert c.flow.dtype == np.float32 and c.depth.dtype == np.float32 and c.flow.shape == (SIZE, SIZE, 2)
+    assert np.all(c.depth[~c.depth_valid] == 0)
+
+
+def test_static_motions_none_equals_all_identity(toy):
+    target = G.look_at([0.9, -3.6, 2.2], [0.0, 0.3, 0.4])
+    a = geometrize(toy["depth"], toy["K"], toy["pose"], target, toy["seg"])
+    b = geometrize(toy["depth"], toy["K"], toy["pose"], target, toy["seg"], motions={k: np.eye(4) for k in range(4)})
+    np.testing.assert_array_equal(a.depth_valid, b.depth_valid)
+    np.testing.assert_allclose(a.flow, b.flow)
+
+
+def test_camera_behind_the_scene_sees_nothing_valid(toy):
+    # Behind the back wall looking back at the source camera: every surface faces away
+    # (culled) and everything it could see was unobserved, so nothing may be valid.
+    target = G.look_at([0.0, 7.0, 1.5], [0.0, -4.0, 1.5])
+    c = geometrize(toy["depth"], toy["K"], toy["pose"], target, toy["seg"])
+    assert c.depth_valid.sum() == 0
+
+
+def test_unknown_motion_gives_no_flow_and_no_depth(toy):
+    motions = {0: np.eye(4), 1: tf.translation_matrix([0.2, 0, 0]), 3: np.eye(4)}  # 2 unknown
+    c = geometrize(toy["depth"], toy["K"], toy["pose"], toy["pose"], toy["seg"], motions)
+    assert not c.flow_valid[toy["seg"] == 2].any()
+    assert c.flow_valid[toy["seg"] != 2].all()
+    assert (c.hit_kind == HIT_UNKNOWN_SURFACE).any()
+    assert not c.depth_valid[c.hit_label == 2].any()
+
+
+def test_patch_valid_requires_every_pixel(toy):
+    c = geometrize(toy["depth"], toy["K"], toy["pose"], toy["pose"], toy["seg"])
+    p = c.patch_valid(8)
+    assert p.shape == (SIZE // 8, SIZE // 8)
+    expected = c.depth_valid.reshape(6, 8, 6, 8).all(axis=(1, 3))
+    np.testing.assert_array_equal(p, expected)
+    c.depth_valid[3, 3] = False
+    assert not c.patch_valid(8)[0, 0]
+    assert c.patch_valid(8, "flow").all()
+    with pytest.raises(ValueError, match="patch"):
+        c.patch_valid(7)
+
+
+@pytest.mark.parametrize("bad", [np.zeros((SIZE, SIZE), np.float32), np.full((SIZE, SIZE), np.nan, np.float32)])
+def test_all_invalid_depth_gives_all_invalid_result(toy, bad):
+    c = geometrize(bad, toy["K"], toy["pose"], toy["pose"])
+    assert not c.depth_valid.any() and not c.flow_valid.any()
+    c = geometrize(bad, toy["K"], toy["pose"], toy["pose"], config=GeometrizerConfig(undersurface="marching_cubes"))
+    assert not c.depth_valid.any()
+
+
+def _scaled(pose, s):
+    p = pose.copy()
+    p[:3, :3] *= s
+    return p
+
+
+@pytest.mark.parametrize("change, match", [
+    (dict(pose=lambda t: _scaled(t["pose"], 1.1)), "pose is not SE"),
+    (dict(target_pose=lambda t: _scaled(t["pose"], -1.0)), "target_pose"),
+    (dict(pose=lambda t: t["pose"][:3]), r"pose must be a \(4, 4\)"),
+    (dict(K=lambda t: np.diag([0.0, 1.0, 1.0])), "K is singular"),
+    (dict(K=lambda t: np.eye(2)), "K must be"),
+    (dict(depth=lambda t: t["depth"].astype(np.int32)), "depth must be a float"),
+    (dict(depth=lambda t: -t["depth"]), "negative"),
+    (dict(depth=lambda t: t["depth"][None]), "depth must be"),
+    (dict(seg=lambda t: t["seg"][:-1]), "seg must have"),
+    (dict(seg=lambda t: t["seg"].astype(np.float32)), "integer labels"),
+    (dict(motions=lambda t: {1: np.diag([2.0, 1, 1, 1])}), r"motions\[1\]"),
+    (dict(motions=lambda t: {"a": np.eye(4)}), "integer labels"),
+    (dict(motions=lambda t: [np.eye(4)]), "dict"),
+])
+def test_bad_input_raises_naming_the_argument(toy, change, match):
+    args = dict(depth=toy["depth"], K=toy["K"], pose=toy["pose"], target_pose=toy["pose"], seg=toy["seg"], motions=None)
+    for key, make in change.items():
+        args[key] = make(toy)
+    with pytest.raises(ValueError, match=match):
+        geometrize(**args)
+
+
+def test_marching_cubes_reference_agrees_with_closed_form_mesh(toy):
+    target = G.look_at([1.0, -3.5, 2.3], [0.0, 0.3, 0.4])
+    motions = {0: np.eye(4), 1: tf.translation_matrix([0.25, 0, 0]), 2: np.eye(4), 3: tf.rotation_matrix(0.5, [0, 0, 1])}
+    a = geometrize(toy["depth"], toy["K"], toy["pose"], target, toy["seg"], motions)
+    b = geometrize(toy["depth"], toy["K"], toy["pose"], target, toy["seg"], motions,
+                   config=GeometrizerConfig(undersurface="marching_cubes"))
+    assert np.mean(a.depth_valid == b.depth_valid) > 0.98
+    assert np.mean(a.hit_kind == b.hit_kind) > 0.98
