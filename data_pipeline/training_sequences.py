@@ -1,0 +1,77 @@
+"""One training example = f(seed, epoch, index): plan (random choices), store read, serialise.
+
+`SequenceBuilder` is the picklable callable the grain pipeline maps over (epoch-shuffled)
+clip positions. Its randomness comes only from (seed, epoch, index-in-epoch), never from
+worker or host identity, so a global example is the same whatever reads it.
+"""
+from __future__ import annotations
+
+import numpy as np
+
+from data_pipeline.sequence_recipe import Plan, SequenceRecipe
+from data_pipeline.token_store import TokenStore
+from p3sim_jax.sequence.serialize import serialize_blocks
+
+
+def example_rng(seed: int, epoch: int, index_in_epoch: int) -> np.random.Generator:
+    return np.random.Generator(np.random.Philox(np.random.SeedSequence([int(seed), int(epoch), int(index_in_epoch)])))
+
+
+class SequenceBuilder:
+    def __init__(self, store: TokenStore, recipe: SequenceRecipe, seed: int, *, with_index: bool = False):
+        store.check_compatible(recipe.vocab)
+        self.store, self.recipe, self.seed, self.with_index = store, recipe, int(seed), with_index
+        self.vocab = recipe.vocab
+        self._has = [{m: bool(store.has[m][i]) for m in store.modalities} for i in range(len(store))]
+        self.usable_clips = np.flatnonzero([recipe.usable(int(store.frames[i]), self._has[i]).any()
+                                            for i in range(len(store))])
+
+    def plan(self, epoch: int, index_in_epoch: int, clip: int) -> Plan:
+        rng = example_rng(self.seed, epoch, index_in_epoch)
+        return self.recipe.plan(rng, int(self.store.frames[clip]), self._has[clip])
+
+    def build(self, plan: Plan, clip: int) -> dict[str, np.ndarray]:
+        v = self.vocab
+        # One store read per modality, covering every frame that modality needs.
+        need: dict[str, list[int]] = {}
+        for (m, t), k in zip(plan.segments, plan.counts):
+            if k:
+                f = int(plan.frames[t - 1]) if m == "flow" else int(plan.frames[t])   # flow t-1 -> t at t-1
+                need.setdefault(m, [])
+                if f not in need[m]:
+                    need[m].append(f)
+        mods = list(need)
+        arrays = self.store.read([(m, clip, need[m]) for m in mods])
+        grids = dict(zip(mods, arrays))
+
+        n = int(plan.counts.sum())
+        modality = np.empty(n, np.int64)
+        slot = np.empty(n, np.int64)
+        patch = np.concatenate(plan.patches) if n else np.zeros(0, np.int64)
+        codes = np.zeros((n, v.max_codes), np.int64)
+        sup = np.empty(n, bool)
+        o = 0
+        for (m, t), k, idx in zip(plan.segments, plan.counts, plan.patches):
+            if not k:
+                continue
+            f = int(plan.frames[t - 1]) if m == "flow" else int(plan.frames[t])
+            g = grids[m][need[m].index(f)].reshape(v.num_patches, -1)
+            modality[o:o + k] = v.modality_index[m]
+            slot[o:o + k] = t
+            codes[o:o + k, : g.shape[1]] = g[idx]
+            sup[o:o + k] = t >= v.unsupervised_slots
+            o += k
+        seq = serialize_blocks(v, modality, slot, patch, codes, sup, check=False)
+        out = {"tokens": seq.tokens, "positions": seq.positions, "modality": seq.modality,
+               "loss_weights": seq.loss_weights}
+        return out
+
+    def __call__(self, global_index: int, clip_position: int) -> dict[str, np.ndarray]:
+        """grain map_with_index: global index (epoch * N + i) and the epoch-shuffled clip position."""
+        n = len(self.usable_clips)
+        epoch, i = divmod(int(global_index), n)
+        clip = int(self.usable_clips[int(clip_position)])
+        out = self.build(self.plan(epoch, i, clip), clip)
+        if self.with_index:
+            out["example_index"] = np.int32(global_index % (1 << 31))
+        return out
