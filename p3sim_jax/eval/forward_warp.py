@@ -47,10 +47,11 @@ def forward_warp(rgb: np.ndarray, depth: np.ndarray, K: np.ndarray, source_poses
         raise ValueError(f"forward_warp: fill must be 'none' or 'nearest', got {fill!r}")
     rgb, depth = np.asarray(rgb), np.asarray(depth)
     if rgb.ndim == 3:
-        rgb, depth, source_poses = rgb[None], depth[None], np.asarray(source_poses)[None]
+        rgb, depth = rgb[None], depth[None]
     V, H, W, _ = rgb.shape
-    if depth.shape != (V, H, W):
-        raise ValueError(f"forward_warp: depth {depth.shape} does not match rgb {rgb.shape}")
+    source_poses = np.asarray(source_poses, np.float64).reshape(-1, 4, 4)
+    if depth.shape != (V, H, W) or source_poses.shape[0] != V:
+        raise ValueError(f"forward_warp: depth {depth.shape} / poses {source_poses.shape} do not match rgb {rgb.shape}")
     Ho, Wo = out_hw or (H, W)
     T_cw = np.linalg.inv(target_pose)
 

@@ -40,14 +40,12 @@ def psnr(pred: jax.Array, target: jax.Array, mask: jax.Array | None = None) -> j
 def _box_valid(x: jax.Array, size: int) -> jax.Array:
     """Mean over each size x size window that fits inside the image: (..., H, W) -> (..., H-s+1, W-s+1).
 
-    Separable sums via cumulative sums; computed in the input dtype.
+    Separable sums of shifted slices: `size` adds per axis, so float32 rounding stays at a
+    few ulps (running cumulative sums lose ~1e-4 of SSIM to cancellation).
     """
-    c = jnp.cumsum(x, axis=-1)
-    c = jnp.concatenate([jnp.zeros_like(c[..., :1]), c], axis=-1)
-    x = c[..., size:] - c[..., :-size]
-    c = jnp.cumsum(x, axis=-2)
-    c = jnp.concatenate([jnp.zeros_like(c[..., :1, :]), c], axis=-2)
-    return (c[..., size:, :] - c[..., :-size, :]) / (size * size)
+    h, w = x.shape[-2] - size + 1, x.shape[-1] - size + 1
+    rows = sum(x[..., :, k:k + w] for k in range(size))
+    return sum(rows[..., k:k + h, :] for k in range(size)) / (size * size)
 
 
 def ssim_map(pred: jax.Array, target: jax.Array, data_range: float = 1.0,
