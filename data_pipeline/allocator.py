@@ -51,18 +51,22 @@ def allocate(rng: np.random.Generator, costs, lo, hi, length: int) -> np.ndarray
     if not reach[0, length]:
         raise InfeasibleError(f"no patch counts fill {length} tokens exactly: costs {costs_t}, caps "
                               f"{list(zip(lo_t, hi_t))} (max {sum(c * h for c, h in zip(costs_t, hi_t))} tokens)")
-    c = np.asarray(costs_t, np.float64)
-    a = np.asarray(lo_t, np.float64)
-    b = np.asarray(hi_t, np.float64)
-    u = a + rng.random(len(c)) * (b - a)
-    total, low, high = (c * u).sum(), (c * a).sum(), (c * b).sum()
+    # Small n (<= ~13 segments): plain Python floats beat NumPy's per-call overhead here.
+    n = len(costs_t)
+    r = rng.random(n).tolist()
+    u = [a + ri * (b - a) for a, b, ri in zip(lo_t, hi_t, r)]
+    total = sum(c * x for c, x in zip(costs_t, u))
+    low = sum(c * a for c, a in zip(costs_t, lo_t))
+    high = sum(c * b for c, b in zip(costs_t, hi_t))
     if total > length:
-        u = a + (u - a) * ((length - low) / max(total - low, 1e-9))
+        f = (length - low) / max(total - low, 1e-9)
+        u = [a + (x - a) * f for a, x in zip(lo_t, u)]
     else:
-        u = u + (b - u) * ((length - total) / max(high - total, 1e-9))
-    k = np.empty(len(c), np.int64)
+        f = (length - total) / max(high - total, 1e-9)
+        u = [x + (b - x) * f for b, x in zip(hi_t, u)]
+    k = np.empty(n, np.int64)
     remaining = int(length)
-    for i in range(len(c)):
+    for i in range(n):
         ci, a_i, b_i, nxt = costs_t[i], lo_t[i], hi_t[i], reach[i + 1]
         # Nearest feasible count to the target, searching outward (usually 0-2 steps).
         k0 = min(max(int(round(u[i])), a_i), b_i)

@@ -121,6 +121,9 @@ class SequenceRecipe:
             log.warning("sequence length %d: skipping (mode/frames) that cannot fill it exactly: %s",
                         self.length, ", ".join(dropped))
         self.dropped = dropped
+        self._choice_cache: dict = {}
+        rp = np.array([r.prob for r in self.regimes])
+        self._regime_cum = np.cumsum(rp / rp.sum())
         self.mode_probs = {}
         for s, p in self.structures:
             self.mode_probs[s.mode.name] = self.mode_probs.get(s.mode.name, 0.0) + p
@@ -159,30 +162,38 @@ class SequenceRecipe:
         return np.array([s.num_frames <= frames and all(has.get(m, False) for m in s.mode.modalities)
                          for s, _ in self.structures])
 
+    def _choices(self, frames: int, has: Mapping[str, bool]):
+        key = (frames, tuple(sorted(m for m, v in has.items() if v)))
+        hit = self._choice_cache.get(key)
+        if hit is None:
+            ok = self.usable(frames, has)
+            if not ok.any():
+                raise ValueError(f"no mode fits a clip with {frames} frames and modalities {list(key[1])}")
+            probs = np.array([p for _, p in self.structures]) * ok
+            hit = self._choice_cache[key] = np.cumsum(probs / probs.sum())
+        return hit
+
     def plan(self, rng: np.random.Generator, frames: int, has: Mapping[str, bool]) -> Plan:
-        ok = self.usable(frames, has)
-        if not ok.any():
-            raise ValueError(f"no mode fits a clip with {frames} frames and modalities "
-                             f"{sorted(m for m, v in has.items() if v)}")
-        probs = np.array([p for _, p in self.structures]) * ok
-        s = self.structures[int(rng.choice(len(probs), p=probs / probs.sum()))][0]
+        cum = self._choices(frames, has)
+        s = self.structures[min(int(np.searchsorted(cum, rng.random(), side="right")), len(cum) - 1)][0]
         f = s.num_frames
         if "flow" in s.mode.modalities:
-            regime, gaps = "adjacent", np.ones(f - 1, np.int64)
+            regime, gaps = "adjacent", [1] * (f - 1)
         else:
-            rp = np.array([r.prob for r in self.regimes])
-            r = self.regimes[int(rng.choice(len(rp), p=rp / rp.sum()))]
+            r = self.regimes[min(int(np.searchsorted(self._regime_cum, rng.random(), side="right")),
+                                 len(self.regimes) - 1)]
             regime = r.name
-            gaps = rng.integers(r.gap[0], r.gap[1] + 1, size=f - 1)
-            if gaps.sum() > frames - 1:                  # clip too short for the regime: shrink gaps
-                gaps = np.maximum(1, (gaps * (frames - 1)) // gaps.sum())
-        start = int(rng.integers(0, frames - int(gaps.sum())))
-        clip_frames = start + np.concatenate([[0], np.cumsum(gaps)])
+            gaps = [int(g) for g in rng.integers(r.gap[0], r.gap[1] + 1, size=f - 1)]
+            total = sum(gaps)
+            if total > frames - 1:                       # clip too short for the regime: shrink gaps
+                gaps = [max(1, (g * (frames - 1)) // total) for g in gaps]
+        start = int(rng.integers(0, frames - sum(gaps)))
+        clip_frames = np.cumsum([start] + gaps)
 
         counts = allocate(rng, s.costs, s.lo, s.hi, self.length)
-        alloc = dict(zip(s.segments, counts))
+        alloc = dict(zip(s.segments, counts.tolist()))
         # Sequence order: per slot [flow into t] [depth] rgb [depth].
-        depth_first = rng.random(f) < self.depth_before_rgb_prob
+        depth_first = (rng.random(f) < self.depth_before_rgb_prob).tolist()
         order = []
         for t in range(f):
             if ("flow", t) in alloc:
@@ -192,7 +203,7 @@ class SequenceRecipe:
             order.append(("rgb", t))
             if ("depth", t) in alloc and not depth_first[t]:
                 order.append(("depth", t))
-        order_counts = np.array([alloc[k] for k in order], np.int64)
-        perms = np.argsort(rng.random((len(order), self.vocab.num_patches)), axis=1)
+        order_counts = [alloc[k] for k in order]
+        perms = np.argsort(rng.random((len(order), self.vocab.num_patches), dtype=np.float32), axis=1)
         patches = [perms[i, :c] for i, c in enumerate(order_counts)]
-        return Plan(s.mode.name, regime, clip_frames, order, order_counts, patches)
+        return Plan(s.mode.name, regime, clip_frames, order, np.asarray(order_counts, np.int64), patches)

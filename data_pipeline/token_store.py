@@ -188,9 +188,10 @@ def write_index(kv: _Kv, plan: dict, records: Sequence[dict], bad: Sequence[str]
 class TokenStore:
     """Read side. Cheap to construct and to pickle; arrays open lazily in each process."""
 
-    def __init__(self, path: str):
+    def __init__(self, path: str, cache_bytes: int = 32 << 20):
         self.path = path
         self.url = store_url(path)
+        self.cache_bytes = int(cache_bytes)   # tensorstore cache (keeps shard indexes); 0 disables
         index = _Kv(self.url).read_json("index.json")
         if index is None:
             raise StoreError(f"{path}: no index.json (not a token store, or preprocessing has not finished "
@@ -235,7 +236,7 @@ class TokenStore:
 
     def _open(self):
         if self._arrays is None:
-            ctx = ts.Context({"cache_pool": {"total_bytes_limit": 32 << 20}})  # keeps shard indexes
+            ctx = ts.Context({"cache_pool": {"total_bytes_limit": self.cache_bytes}})
             self._arrays = {m: ts.open(_array_spec(self.url, m), open=True, context=ctx).result()
                             for m in self.modalities}
         return self._arrays
@@ -249,13 +250,23 @@ class TokenStore:
         arrays = self._open()
         futures = []
         for m, i, frames in requests:
-            frames = list(frames)
-            futures.append(arrays[m][int(self.rows[i])][frames].read() if frames else None)
+            frames = [int(f) for f in frames]
+            if not frames:
+                futures.append(None)
+                continue
+            row = int(self.rows[i])
+            lo, hi = min(frames), max(frames) + 1
+            # A contiguous span reads faster than an index array (one request, chunks in
+            # order) unless it would fetch many frames that are not needed.
+            if hi - lo <= 2 * len(frames) + 4:
+                futures.append((arrays[m][row, lo:hi].read(), [f - lo for f in frames]))
+            else:
+                futures.append((arrays[m][row][frames].read(), None))
         out = []
         for (m, _, _), f in zip(requests, futures):
             if f is None:
-                spec = self.modalities[m]
-                out.append(np.zeros((0, self.grid, self.grid, spec["n_codes"]), np.int64))
-            else:
-                out.append(f.result())
+                out.append(np.zeros((0, self.grid, self.grid, self.modalities[m]["n_codes"]), np.int64))
+                continue
+            data = f[0].result()
+            out.append(data if f[1] is None else data[f[1]])
         return out

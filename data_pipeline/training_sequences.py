@@ -14,7 +14,11 @@ from p3sim_jax.sequence.serialize import serialize_blocks
 
 
 def example_rng(seed: int, epoch: int, index_in_epoch: int) -> np.random.Generator:
-    return np.random.Generator(np.random.Philox(np.random.SeedSequence([int(seed), int(epoch), int(index_in_epoch)])))
+    """A counter-based stream keyed by (seed, epoch, index): distinct keys, independent streams."""
+    seed, epoch, index = int(seed), int(epoch), int(index_in_epoch)
+    if not (0 <= seed < 1 << 64 and 0 <= epoch < 1 << 24 and 0 <= index < 1 << 40):
+        raise ValueError(f"example key out of range: seed {seed}, epoch {epoch}, index {index}")
+    return np.random.Generator(np.random.Philox(key=(seed << 64) | (epoch << 40) | index))
 
 
 class SequenceBuilder:
