@@ -15,7 +15,7 @@ from __future__ import annotations
 import numpy as np
 
 from geometry.camera import pixel_rays, transform_points
-from geometry.surface import grid_triangles
+from geometry.surface import compact, grid_triangles
 
 
 def _shift(k: np.ndarray, di: int, dj: int) -> np.ndarray:
@@ -75,10 +75,8 @@ def background_undersurface(depth: np.ndarray, valid: np.ndarray, K: np.ndarray,
     walls = np.concatenate([edges[:, [1]], edges[:, [0]], apex], 1)
     verts = np.concatenate([cam, np.zeros((1, 3))])
     faces = np.concatenate([tris, walls])
-    used = np.zeros(n + 1, bool)
-    used[faces] = True
-    remap = np.cumsum(used) - 1
-    out = transform_points(pose, verts[used]), remap[faces].astype(np.int32)
+    verts, faces, _ = compact(verts, faces)
+    out = transform_points(pose, verts), faces
     if return_height_field:
         out = out + (np.arange(len(faces)) < len(tris),)
     return out
@@ -107,7 +105,5 @@ def object_undersurface(depth: np.ndarray, mask: np.ndarray, K: np.ndarray, pose
     walls = np.concatenate([np.stack([b, a, a + n], 1), np.stack([b, a + n, b + n], 1)])
     faces = np.concatenate([tris, tris[:, [0, 2, 1]] + n, walls])
     verts = np.concatenate([front, back])
-    used = np.zeros(2 * n, bool)
-    used[faces] = True
-    remap = np.cumsum(used) - 1
-    return transform_points(pose, verts[used]), remap[faces].astype(np.int32)
+    verts, faces, _ = compact(verts, faces)
+    return transform_points(pose, verts), faces

@@ -253,3 +253,50 @@ def scenario(scene, case: str, t0: int = 0, t1: int = 3) -> Scenario:
     gt = GroundTruth.build(src, tgt, K, pose, target_pose, (size, size), motions=given, true_motions=true)
     return Scenario(case, gt.source_depth, np.maximum(gt.source_seg, 0).astype(np.int32), K, pose, target_pose,
                     given, gt)
+
+
+def surface_distance(meshes: list[tuple[int, trimesh.Trimesh]], points: np.ndarray, max_edge: float = 0.05,
+                     k: int = 8) -> np.ndarray:
+    """(N,) distance of each point to the nearest true surface (exact within the k nearest
+    triangles of a remesh to `max_edge`; no rtree needed)."""
+    from scipy.spatial import cKDTree
+
+    tris = []
+    for _, mesh in meshes:
+        v, f = trimesh.remesh.subdivide_to_size(mesh.vertices, mesh.faces, max_edge=max_edge)
+        tris.append(np.asarray(v)[np.asarray(f)])
+    tris = np.concatenate(tris)
+    tree = cKDTree(tris.mean(1))
+    _, idx = tree.query(points, k=k)
+    best = np.full(len(points), np.inf)
+    for j in range(k):
+        closest = trimesh.triangles.closest_point(tris[idx[:, j]], points)
+        best = np.minimum(best, np.linalg.norm(closest - points, axis=1))
+    return best
+
+
+def surface_samples(meshes: list[tuple[int, trimesh.Trimesh]], spacing: float = 0.02, seed: int = 0):
+    """(points (N, 3), labels (N,)) sampled uniformly on the true surfaces, about `spacing` apart."""
+    pts, labels = [], []
+    for label, mesh in meshes:
+        n = max(1, int(mesh.area / spacing ** 2))
+        p, _ = trimesh.sample.sample_surface(mesh, n, seed=seed)
+        pts.append(np.asarray(p))
+        labels.append(np.full(len(p), label))
+    return np.concatenate(pts), np.concatenate(labels)
+
+
+def visible_from(meshes: list[tuple[int, trimesh.Trimesh]], points: np.ndarray, K: np.ndarray, pose: np.ndarray,
+                 shape: tuple[int, int], tol: float = 1e-3) -> np.ndarray:
+    """(N,) whether each surface point is seen by the camera (in the image, nothing in front)."""
+    scene = MeshScene(meshes)
+    h, w = shape
+    cam = (points - pose[:3, 3]) @ pose[:3, :3]
+    with np.errstate(divide="ignore", invalid="ignore"):
+        u = K[0, 0] * cam[:, 0] / cam[:, 2] + K[0, 2]
+        v = K[1, 1] * cam[:, 1] / cam[:, 2] + K[1, 2]
+    inside = (cam[:, 2] > 0) & (u >= -0.5) & (u < w - 0.5) & (v >= -0.5) & (v < h - 0.5)
+    d = points - pose[:3, 3]
+    dist = np.linalg.norm(d, axis=1)
+    t, _ = scene.first_hit(np.broadcast_to(pose[:3, 3], d.shape).copy(), d / dist[:, None])
+    return inside & (t >= dist * (1 - tol) - 1e-6)
