@@ -54,9 +54,24 @@ def make_source(config, mesh):
   sharding = sharding_lib.batch_sharding(mesh)
   if d.source == "synthetic_tokens":
     from p3sim_jax.train.synthetic_tokens import SyntheticTokenSource
-    return SyntheticTokenSource(seed=d.seed, global_batch=d.global_batch, grid=d.grid,
-                                frames=d.frames, codebook=d.codebook, sharding=sharding)
-  raise ValueError(f"unknown data.source {d.source!r} (known: 'synthetic_tokens')")
+    s = d.synthetic
+    return SyntheticTokenSource(seed=d.seed, global_batch=d.global_batch, grid=s.grid,
+                                frames=s.frames, codebook=s.codebook, sharding=sharding)
+  if d.source == "pipeline":
+    from data_pipeline.loader import make_train_loader
+    from p3sim_jax.sequence import Vocabulary
+    from p3sim_jax.train.curriculum_source import CurriculumSource
+    store = str(d.store)
+    if "://" not in store and not os.path.exists(store):
+      raise FileNotFoundError(
+          f"token store {store!r} not found: build it (make quickstart, or "
+          f"python -m experiments.preprocess --clips DIR --out {store}) or train on the "
+          f"stand-in with --config.data.source=synthetic_tokens")
+    vocab = Vocabulary.from_config(config.sequence)
+    return CurriculumSource(lambda length: make_train_loader(config, mesh, sharding, length=length),
+                            vocab_size=vocab.vocab_size, num_token_types=vocab.num_token_types,
+                            type_names=vocab.token_type_names)
+  raise ValueError(f"unknown data.source {d.source!r} (known: 'pipeline', 'synthetic_tokens')")
 
 
 class _QuietLibraries(logging.Filter):

@@ -68,9 +68,18 @@ def _splash_kernel(num_heads: int, length: int, block: int, interpret: bool):
                             interpret=interpret)
 
 
+def target_platform() -> str:
+  """The platform the program is built for: the active mesh's devices (which may be an
+  abstract TPU topology during ahead-of-time compilation on a CPU host), else the backend."""
+  ctx = logical.active()
+  if ctx is not None:
+    return ctx[0].devices.flat[0].platform
+  return jax.default_backend()
+
+
 def _splash_attention(q, k, v, block: int):
   """Splash kernel per (batch shard, head shard), q pre-scaled (splash does not scale)."""
-  interpret = jax.default_backend() != "tpu"
+  interpret = target_platform() != "tpu"
   scale = 1.0 / math.sqrt(q.shape[-1])
   if k.shape[2] != q.shape[2]:                     # grouped-query: repeat kv heads
     rep = q.shape[2] // k.shape[2]
@@ -105,7 +114,7 @@ class Attention(nnx.Module):
   def kernel_name(self) -> str:
     impl = self.cfg.attention
     if impl == "auto":
-      impl = "splash" if jax.default_backend() == "tpu" else "xla"
+      impl = "splash" if target_platform() == "tpu" else "xla"
     return impl
 
   def __call__(self, x, angles, cache=None, cache_index=None):

@@ -131,3 +131,11 @@ def _check_inputs(tokens, positions, modality, cfg: PsiConfig):
   for name, a in (("tokens", tokens), ("positions", positions), ("modality", modality)):
     if not jnp.issubdtype(a.dtype, jnp.integer):
       raise TypeError(f"{name} must be an integer array, got {a.dtype}")
+
+
+def init_psi(cfg: PsiConfig, seed: int = 0) -> Psi:
+  """A Psi with freshly initialised parameters, initialised in one compiled call (eager
+  NNX initialisation dispatches hundreds of small ops)."""
+  graph, _ = nnx.split(nnx.eval_shape(lambda: Psi(cfg, rngs=nnx.Rngs(0))))
+  params = jax.jit(lambda k: nnx.state(Psi(cfg, rngs=nnx.Rngs(params=k))))(jax.random.key(seed))
+  return nnx.merge(graph, params)

@@ -52,13 +52,13 @@ def check_batch_values(batch: dict, cfg, global_batch: int, seq_len: int) -> Non
 
 def seq_len_for(config, step: int) -> int:
   d = config.data
-  return schedule_lib.seq_len_at(step, d.seq_len, d.final_seq_len, d.final_seq_len_steps,
-                                 config.schedule.total_steps)
+  return schedule_lib.seq_len_at(step, config.sequence.length, d.final_seq_len,
+                                 d.final_seq_len_steps, config.schedule.total_steps)
 
 
 def microbatches_for(config, seq_len: int) -> int:
   t = config.train
-  if seq_len != config.data.seq_len and t.get("final_microbatches", 0):
+  if seq_len != config.sequence.length and t.get("final_microbatches", 0):
     return int(t.final_microbatches)
   return int(t.microbatches)
 
@@ -75,7 +75,7 @@ def train(config, workdir: str, source, *, mesh=None) -> dict:
   setup: TrainSetup = build(config, mesh)
   cfg = setup.model_cfg
   gb = int(config.data.global_batch)
-  for phase_len in {config.data.seq_len, config.data.final_seq_len or config.data.seq_len}:
+  for phase_len in {config.sequence.length, config.data.final_seq_len or config.sequence.length}:
     sharding_lib.check_batch(gb, microbatches_for(config, phase_len), mesh)
   if source.vocab_size > cfg.vocab_size or source.num_token_types > cfg.num_token_types:
     raise ValueError(f"data needs vocab {source.vocab_size} / {source.num_token_types} token "
@@ -88,8 +88,7 @@ def train(config, workdir: str, source, *, mesh=None) -> dict:
                       every=config.checkpoint.every, async_save=config.checkpoint.async_save)
   start = ckpt.latest_step() or 0
   if start:
-    state, data_state = ckpt.restore(start, setup.abstract_state())
-    source.set_state(data_state)
+    state = ckpt.restore(start, setup.abstract_state(), source)
     logging.info("resumed from step %d (%s)", start, ckpt.directory)
   else:
     state = setup.init_state(config.seed)
@@ -135,15 +134,15 @@ def train(config, workdir: str, source, *, mesh=None) -> dict:
       writer.write(s, scalars)
       summary.update(step=s, loss=scalars["loss"])
       t_last, s_last = time.time(), s
-    ckpt.save(s, state, source.get_state())
+    ckpt.save(s, state, source)
     if watch.should_stop(s) or ckpt.reached_preemption(s):
       logging.warning("preemption: checkpointing step %d and exiting", s)
-      ckpt.save(s, state, source.get_state(), force=True)
+      ckpt.save(s, state, source, force=True)
       preempted = True
       break
   else:
     if steps > start:
-      ckpt.save(steps, state, source.get_state(), force=True)
+      ckpt.save(steps, state, source, force=True)
   ckpt.close()
   watch.restore()
   png = writer.close()

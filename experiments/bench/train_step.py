@@ -1,0 +1,177 @@
+"""Train-step speed on this machine, against its own bf16->fp32 matmul peak.
+
+    python -m experiments.bench.train_step [--config experiments/configs/small.py] [--profile]
+
+Runs on one CPU device (all cores; no simulated devices). Measures, in the same process:
+  peak      median FLOP/s of a large bf16 x bf16 -> fp32 matmul (the best of a few shapes),
+  step      median wall time of the jitted train step (after warm-up) for the config and
+            for tiny.py, with model FLOPs from p3sim_jax.train.flops (PaLM formula),
+and with --profile a breakdown of the step's device time by HLO op category from a
+jax.profiler trace. The last line printed is one JSON object; `mfu_vs_matmul_peak` is the
+config's model FLOP/s over the peak.
+"""
+from __future__ import annotations
+
+import collections
+import json
+import logging
+import os
+import re
+import statistics
+import tempfile
+import time
+
+import jax
+import jax.numpy as jnp
+import numpy as np
+from absl import flags
+
+from experiments import cli
+
+CONFIG = cli.define_config("small")
+REPEATS = flags.DEFINE_integer("repeats", 5, "Timed train steps per config (median reported).")
+PROFILE = flags.DEFINE_bool("profile", True, "Trace one step and break its time down by op.")
+TINY = flags.DEFINE_bool("tiny", True, "Also time experiments/configs/tiny.py.")
+
+
+def matmul_peak(repeats: int = 5) -> dict:
+  """Best median FLOP/s over a few square/rectangular bf16 matmuls with fp32 accumulation."""
+  best = {"flops_per_s": 0.0}
+  for m, k, n in ((2048, 2048, 2048), (4096, 2048, 2048), (2048, 4096, 1024)):
+    a = jnp.ones((m, k), jnp.bfloat16)
+    b = jnp.ones((k, n), jnp.bfloat16)
+    f = jax.jit(lambda a, b: jnp.dot(a, b, preferred_element_type=jnp.float32))
+    f(a, b).block_until_ready()
+    times = []
+    for _ in range(repeats):
+      t = time.perf_counter()
+      f(a, b).block_until_ready()
+      times.append(time.perf_counter() - t)
+    fl = 2.0 * m * k * n / statistics.median(times)
+    if fl > best["flops_per_s"]:
+      best = {"flops_per_s": fl, "shape": [m, k, n]}
+  return best
+
+
+def _setup(config):
+  from p3sim_jax.train import sharding as sharding_lib
+  from p3sim_jax.train.state import build
+  from p3sim_jax.train.step import jit_train_step
+  from p3sim_jax.train.synthetic_tokens import SyntheticTokenSource
+  with config.unlocked():
+    config.mesh.update(dict(data=1, fsdp=1, tensor=1))
+  mesh = sharding_lib.make_mesh(config.mesh, jax.devices()[:1])
+  setup = build(config, mesh)
+  state = setup.init_state(0)
+  src = SyntheticTokenSource(seed=0, global_batch=config.data.global_batch, grid=8, frames=4,
+                             codebook=64, sharding=sharding_lib.batch_sharding(mesh))
+  if src.vocab_size > setup.model_cfg.vocab_size:
+    raise ValueError("bench source vocabulary exceeds the model's")
+  batch = src.next_batch(int(config.sequence.length))
+  step = jit_train_step(setup, config.train, config.schedule)
+  return setup, state, batch, step
+
+
+def time_step(config, repeats: int) -> dict:
+  from p3sim_jax.train import flops as flops_lib
+  setup, state, batch, step = _setup(config)
+  t = time.perf_counter()
+  state, m = step(state, batch)
+  jax.block_until_ready(m)
+  first = time.perf_counter() - t
+  times = []
+  for _ in range(repeats):
+    t = time.perf_counter()
+    state, m = step(state, batch)
+    jax.block_until_ready(m)
+    times.append(time.perf_counter() - t)
+  cfg = setup.model_cfg
+  gb, length = int(config.data.global_batch), int(config.sequence.length)
+  fl = flops_lib.flops_per_step(cfg, gb, length)
+  med = statistics.median(times)
+  return {"params": cfg.param_count(), "global_batch": gb, "seq_len": length,
+          "tokens_per_step": gb * length, "model_flops_per_step": fl,
+          "step_s_median": med, "step_s_all": [round(x, 4) for x in times],
+          "first_step_s": first, "model_flops_per_s": fl / med, "tokens_per_s": gb * length / med,
+          "remat": cfg.remat, "attention": cfg.attention, "loss": float(m["loss"]),
+          "_state": state, "_step": step, "_batch": batch}
+
+
+_CATEGORIES = (
+    ("matmul (dot/conv)", r"dot|convolution|gemm|matmul|einsum"),
+    ("softmax/exp/reductions", r"reduce|exp|logistic|softmax|log"),
+    ("gather/scatter (embeddings, CE target)", r"gather|scatter|dynamic-slice|dynamic-update"),
+    ("copies/transposes/layout", r"copy|transpose|bitcast|reshape|concatenate|slice|pad|broadcast"),
+    ("elementwise fusions", r"fusion|add|multiply|subtract|divide|select|convert|compare|maximum|rsqrt"),
+)
+
+
+def profile_step(run: dict) -> dict:
+  """Trace one step; sum event durations by HLO op name and category (CPU thunk events)."""
+  step, state, batch = run["_step"], run["_state"], run["_batch"]
+  with tempfile.TemporaryDirectory() as d:
+    jax.profiler.start_trace(d)
+    state, m = step(state, batch)
+    jax.block_until_ready(m)
+    jax.profiler.stop_trace()
+    paths = [os.path.join(r, f) for r, _, fs in os.walk(d) for f in fs if f.endswith(".xplane.pb")]
+    if not paths:
+      return {"error": "no trace written"}
+    data = jax.profiler.ProfileData.from_file(paths[0])
+  by_op: dict[str, float] = collections.Counter()
+  for plane in data.planes:
+    for line in plane.lines:
+      if "XLA Ops" not in line.name and "Thunk" not in line.name and "thunk" not in line.name.lower():
+        continue
+      for ev in line.events:
+        by_op[ev.name] += ev.duration_ns / 1e9
+  if not by_op:                          # fall back: every event on host-thread lines
+    for plane in data.planes:
+      for line in plane.lines:
+        for ev in line.events:
+          by_op[ev.name] += ev.duration_ns / 1e9
+  total = sum(by_op.values()) or 1.0
+  cats: dict[str, float] = collections.Counter()
+  for name, s in by_op.items():
+    base = name.split(".")[0].lower()
+    for cat, pat in _CATEGORIES:
+      if re.search(pat, base):
+        cats[cat] += s
+        break
+    else:
+      cats["other"] += s
+  top = sorted(by_op.items(), key=lambda kv: -kv[1])[:12]
+  return {"total_op_s": total,
+          "by_category": {k: round(v / total, 3) for k, v in sorted(cats.items(), key=lambda kv: -kv[1])},
+          "top_ops": [[n, round(s, 4)] for n, s in top]}
+
+
+def main(argv):
+  del argv
+  logging.getLogger().setLevel(logging.INFO)
+  config = CONFIG.value
+  logging.info("devices: %s", jax.devices())
+  peak = matmul_peak()
+  logging.info("bf16->fp32 matmul peak: %.1f GFLOP/s %s", peak["flops_per_s"] / 1e9, peak["shape"])
+  run = time_step(config, REPEATS.value)
+  logging.info("step %.3fs (median of %d), %.1f GFLOP/s", run["step_s_median"], REPEATS.value,
+               run["model_flops_per_s"] / 1e9)
+  out = {"config": "small", "peak_matmul_flops_per_s": peak["flops_per_s"],
+         "peak_matmul_shape": peak["shape"],
+         **{k: v for k, v in run.items() if not k.startswith("_")}}
+  out["mfu_vs_matmul_peak"] = run["model_flops_per_s"] / peak["flops_per_s"]
+  if PROFILE.value:
+    out["profile"] = profile_step(run)
+    logging.info("profile: %s", json.dumps(out["profile"]))
+  if TINY.value:
+    from experiments.configs import tiny
+    t = time_step(tiny.get_config(), REPEATS.value)
+    out["tiny"] = {k: v for k, v in t.items() if not k.startswith("_")}
+    out["tiny"]["mfu_vs_matmul_peak"] = t["model_flops_per_s"] / peak["flops_per_s"]
+  peak2 = matmul_peak()                     # the machine is shared: bracket the run
+  out["peak_matmul_flops_per_s_after"] = peak2["flops_per_s"]
+  print(json.dumps(out))
+
+
+if __name__ == "__main__":
+  cli.run(main)

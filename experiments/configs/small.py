@@ -1,0 +1,20 @@
+"""Small Psi (~31M parameters): the CPU speed benchmark's model and a single-host GPU/TPU
+starting point.
+
+    python -m experiments.bench.train_step            # uses this config
+    python -m experiments.pretrain --config experiments/configs/small.py --workdir runs/small
+"""
+from experiments.configs import tiny
+
+
+def get_config():
+  c = tiny.get_config()
+  c.model.update(dict(d_model=512, num_layers=8, num_heads=8, head_dim=64, mlp_dim=1536,
+                      rope_theta=1000.0))
+  c.data.global_batch = 8
+  c.data.final_seq_len = 0
+  c.data.final_seq_len_steps = 0
+  c.train.update(dict(steps=2000, microbatches=1, ce_chunk=512, log_every=20))
+  c.schedule.update(dict(peak_lr=1e-3, total_steps=2000, warmup_steps=100, decay_steps=400))
+  c.checkpoint.update(dict(every=500))
+  return c

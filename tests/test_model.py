@@ -1,0 +1,123 @@
+"""Psi: parameter count, causality, KV-cache decoding, kernel and layout equivalences."""
+import jax
+import jax.numpy as jnp
+import numpy as np
+import pytest
+from flax import nnx
+
+from p3sim_jax.model import Psi, PsiConfig, init_psi
+from p3sim_jax.model.rotary import apply_rotary, rotary_angles
+from tests._psi_helpers import micro_batch, micro_cfg
+
+
+@pytest.fixture(scope="module")
+def model_and_batch():
+  model = init_psi(micro_cfg(), seed=0)
+  b = {k: jnp.asarray(v) for k, v in micro_batch().items()}
+  return model, b
+
+
+@pytest.fixture(scope="module")
+def forward():
+  @jax.jit
+  def f(params, tokens, positions, modality):
+    graph = nnx.graphdef(nnx.eval_shape(lambda: Psi(micro_cfg(), rngs=nnx.Rngs(0))))
+    return nnx.merge(graph, params)(tokens, positions, modality)
+  return f
+
+
+def test_param_count_matches_module(model_and_batch):
+  model, _ = model_and_batch
+  n = sum(x.size for x in jax.tree.leaves(nnx.state(model, nnx.Param)))
+  assert n == model.cfg.param_count()
+  other = micro_cfg(mlp_type="gelu", num_kv_heads=2)
+  abstract = nnx.eval_shape(lambda: Psi(other, rngs=nnx.Rngs(0)))
+  assert other.param_count() == sum(x.size for x in jax.tree.leaves(nnx.state(abstract, nnx.Param)))
+
+
+def test_logits_are_fp32_and_finite(model_and_batch):
+  model, b = model_and_batch
+  out = nnx.jit(lambda m, b: m(b["tokens"], b["positions"], b["modality"]))(model, b)
+  assert out.dtype == jnp.float32 and out.shape == (*b["tokens"].shape, model.cfg.vocab_size)
+  assert np.isfinite(np.asarray(out)).all()
+
+
+def test_causality_later_tokens_never_change_earlier_logits(model_and_batch, forward):
+  model, b = model_and_batch
+  params = nnx.state(model, nnx.Param)
+  j = 17
+  base = forward(params, b["tokens"], b["positions"], b["modality"])
+  tok = b["tokens"].at[:, j].set((b["tokens"][:, j] + 5) % model.cfg.vocab_size)
+  pos = b["positions"].at[:, j + 1:].add(1)
+  mod = b["modality"].at[:, j:].set(0)
+  changed = forward(params, tok, pos, mod)
+  np.testing.assert_array_equal(np.asarray(base[:, :j]), np.asarray(changed[:, :j]))
+  assert np.abs(np.asarray(base[:, j:]) - np.asarray(changed[:, j:])).max() > 1e-3
+
+
+def test_kv_cache_prefill_then_decode_matches_full_forward(model_and_batch):
+  model, b = model_and_batch
+  tok, pos, mod = b["tokens"], b["positions"], b["modality"]
+  full = nnx.jit(lambda m, t, p, o: m(t, p, o))(model, tok, pos, mod)
+  step = nnx.jit(lambda m, t, p, o, c, i: m(t, p, o, cache=c, cache_index=i))
+  cache = model.init_cache(tok.shape[0], tok.shape[1])
+  p = 20
+  logits, cache = step(model, tok[:, :p], pos[:, :p], mod[:, :p], cache, 0)
+  steps = [logits]
+  for i in range(p, tok.shape[1]):                       # one compiled decode step, reused
+    lg, cache = step(model, tok[:, i:i + 1], pos[:, i:i + 1], mod[:, i:i + 1], cache, i)
+    steps.append(lg)
+  np.testing.assert_allclose(np.concatenate(steps, axis=1), np.asarray(full), atol=1e-4, rtol=0)
+
+
+@pytest.mark.parametrize("variant", [dict(attention="chunked", attention_chunk=8),
+                                     dict(scan_layers=False), dict(remat="save_projections")])
+def test_variants_compute_the_same_function(model_and_batch, variant):
+  model, b = model_and_batch
+  params = nnx.state(model, nnx.Param)
+  other = nnx.merge(nnx.graphdef(nnx.eval_shape(lambda: Psi(micro_cfg(**variant), rngs=nnx.Rngs(1)))),
+                    params)
+
+  def loss(m):
+    return m(b["tokens"], b["positions"], b["modality"]).mean()
+  ref_l, ref_g = nnx.jit(nnx.value_and_grad(loss))(model)
+  l, g = nnx.jit(nnx.value_and_grad(loss))(other)
+  np.testing.assert_allclose(l, ref_l, rtol=1e-5)
+  for a, c in zip(jax.tree.leaves(ref_g), jax.tree.leaves(g)):
+    np.testing.assert_allclose(np.asarray(c), np.asarray(a), atol=1e-6, rtol=1e-4)
+
+
+def test_splash_kernel_matches_xla_in_interpret_mode():
+  from p3sim_jax.model.attention import _splash_attention, _xla_attention
+  k1, k2, k3 = jax.random.split(jax.random.key(0), 3)
+  q, k, v = (jax.random.normal(kk, (1, 256, 2, 64), jnp.float32) for kk in (k1, k2, k3))
+  ref = _xla_attention(q, k, v)
+  out = _splash_attention(q, k, v, block=128)
+  np.testing.assert_allclose(np.asarray(out), np.asarray(ref), atol=2e-3)
+
+
+def test_rotary_scores_depend_only_on_coordinate_differences():
+  cfg = micro_cfg()
+  rng = np.random.default_rng(0)
+  q = jnp.asarray(rng.normal(size=(1, 6, 1, cfg.head_dim)), jnp.float32)
+  k = jnp.asarray(rng.normal(size=(1, 6, 1, cfg.head_dim)), jnp.float32)
+  pos = jnp.asarray(rng.integers(0, 8, size=(1, 6, 4)))
+  def scores(p):
+    a = rotary_angles(p, cfg.sections, cfg.rope_theta)
+    return jnp.einsum("bqhd,bkhd->bqk", apply_rotary(q, a), apply_rotary(k, a))
+  shifted = pos + jnp.asarray([3, -2, 1, 5])
+  np.testing.assert_allclose(scores(shifted), scores(pos), atol=1e-4)
+  moved = pos.at[0, 2, 1].add(1)                     # one token moves along y only
+  assert np.abs(np.asarray(scores(moved) - scores(pos))).max() > 1e-3
+
+
+def test_invalid_inputs_and_configs_raise_clear_errors(model_and_batch):
+  model, b = model_and_batch
+  with pytest.raises(ValueError, match="positions must be"):
+    model(b["tokens"], b["positions"][..., :3], b["modality"])
+  with pytest.raises(TypeError, match="integer"):
+    model(b["tokens"].astype(jnp.float32), b["positions"], b["modality"])
+  with pytest.raises(ValueError, match="rope_sections"):
+    PsiConfig(**{**micro_cfg().__dict__, "rope_sections": (2, 2, 2, 4)})
+  with pytest.raises(ValueError, match="num_kv_heads"):
+    micro_cfg(num_kv_heads=3)
