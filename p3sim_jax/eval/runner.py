@@ -4,7 +4,10 @@ Writes into `out_dir`:
   run.json         what was evaluated (a resumed run must match it)
   items.jsonl      one JSON object per scored item (appended as it goes: resumable)
   failures.jsonl   items that were missing or corrupt, by name, with the error
-  aggregate.json   means over scored items (NaN-free: undefined values are skipped and counted)
+  aggregate.json   means over scored items of the per-item values (PSNR too, as the public
+                   benchmarks average it); undefined values (NaN) are skipped and the number
+                   of items that had one is given as `<metric>_items`; `by_group` splits
+                   by synthetic case or SEVA dataset folder; `median` holds per-item medians
   grid.png         source | prediction | target for the first few items
   predictions/     the predictor's images in the benchmark's predictions layout
 """
@@ -67,6 +70,8 @@ def _mean_metrics(records: list[dict]) -> dict:
                 vals[k].append(v)
     out = {k: float(np.mean(v)) for k, v in sorted(vals.items())}
     out.update({f"{k}_items": len(v) for k, v in sorted(vals.items()) if len(v) != len(records)})
+    if vals:
+        out["median"] = {k: float(np.median(v)) for k, v in sorted(vals.items())}
     return out
 
 
@@ -145,7 +150,7 @@ def evaluate(benchmark: Benchmark, out_dir: str, scorer: Scorer, predictor=None,
                 failures[name] = f"{type(e).__name__}: {e}"
                 log.warning("item %s failed: %s", name, failures[name])
                 continue
-            rec = _clean({"name": name, "group": item.meta.get("case"), "prediction": rel, "metrics": metrics})
+            rec = _clean({"name": name, "group": item.meta.get("group"), "prediction": rel, "metrics": metrics})
             items_f.write(json.dumps(rec) + "\n")
             items_f.flush()
             done[name] = rec

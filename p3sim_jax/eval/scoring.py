@@ -33,6 +33,7 @@ class Scorer:
         self.mask_source = mask_source or GroundTruthMasks()
 
     def __call__(self, item: EvalItem, pred: Prediction) -> dict[str, float]:
+        image_metrics.check_image_pair(pred.rgb, item.target_rgb, f"item {item.name!r}")
         p, t = jnp.asarray(pred.rgb, jnp.float32), jnp.asarray(item.target_rgb, jnp.float32)
         out = {"psnr": _f(_psnr(p, t)), "ssim": float(_ssim(p, t)), "lpips": float(self.lpips(pred.rgb, item.target_rgb))}
         if item.edit_labels:

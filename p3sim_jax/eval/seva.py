@@ -165,4 +165,6 @@ class SevaBenchmark:
             # differ are reported instead of silently mis-projected.
             raise BenchmarkError(f"item {name!r}: source and target intrinsics differ after cropping")
         return validate_item(EvalItem(inputs=inputs, target_rgb=tgt_rgb, prediction_file=name,
-                                      meta={"scene": scene_name, "test_index": t, "train_ids": train}))
+                                      meta={"scene": scene_name, "test_index": t, "train_ids": train,
+                                            # scenes under DATASET/SCENE folders group by DATASET
+                                            "group": scene_name.split(os.sep)[0] if os.sep in scene_name else None}))

@@ -102,7 +102,7 @@ def item_from_clip(clip, case: str, source_frame: int, target_frame: int, clip_n
         inputs=inputs, target_rgb=clip.rgb[t1].astype(np.float32),
         prediction_file=f"{case}/{clip_name}/{t1:03d}.png", target_seg=seg1, edit_labels=edited,
         regions={"covisible": cov, "disoccluded": ~cov},
-        meta={"case": case, "clip": clip_name, "source_frame": t0, "target_frame": t1,
+        meta={"case": case, "group": case, "clip": clip_name, "source_frame": t0, "target_frame": t1,
               "covisible_fraction": float(cov.mean())}))
 
 
