@@ -1,0 +1,216 @@
+"""Random-access sampling from Psi: evidence + a query pointer order -> values and code grids.
+
+    sampler = Sampler.from_model(psi)                          # or .from_train_state(setup, state)
+    prompt = build_prompt(vocab, evidence_segments, query_segments)
+    result = sampler.sample([prompt], key, PAPER, num_samples=8)
+    depth1 = result.code_grid(vocab, "depth", 1)               # (8, Hp, Wp, n_codes), -1 = absent
+
+The sampler writes every query pointer itself and draws only values, each from its code
+position's id range (QueryPlan.value_lo/hi), with per-call temperature / top-k / top-p /
+greedy (filters.py). Evidence is prefilled once per prompt (and shared by its samples);
+the values are then drawn by one compiled loop over a KV cache. Shapes are bucketed
+(length_bucket, step_bucket) so a new prompt of similar size reuses the compiled code.
+"""
+from __future__ import annotations
+
+import dataclasses
+import logging
+import time
+from typing import Sequence
+
+import jax
+import jax.numpy as jnp
+import numpy as np
+from flax import nnx
+from jax.sharding import Mesh
+
+from p3sim_jax.model import Psi
+from p3sim_jax.model import logical
+from p3sim_jax.sampling import decode as decode_lib
+from p3sim_jax.sampling import filters, plan
+from p3sim_jax.sequence import Prompt, Vocabulary, parse
+from p3sim_jax.train import sharding as sharding_lib
+
+
+@dataclasses.dataclass
+class SampleResult:
+  """Rows are prompt-major: row = prompt * num_samples + sample."""
+  tokens: np.ndarray         # int32 (R, L) full sequences (evidence + plan with drawn values), PAD-padded
+  lengths: np.ndarray        # int32 (R,)
+  values: np.ndarray         # int32 (R, M) drawn vocabulary ids in plan order, -1 past a row's count
+  codes: np.ndarray          # int32 (R, M) the same as code indices (id - value_lo), -1 padded
+  logprobs: np.ndarray       # float32 (R, M) log p(value) under the unfiltered model
+  num_values: np.ndarray     # int32 (R,)
+  prompt_index: np.ndarray   # int32 (R,)
+  sample_index: np.ndarray   # int32 (R,)
+  prefill_s: float           # wall time of the prefill call (incl. compilation on first use)
+  decode_s: float            # wall time of the decode loop
+  logits: np.ndarray | None = None        # float32 (R, M, width) raw logits over each range
+  logit_starts: np.ndarray | None = None  # int32 (R, M) vocabulary id of logits[..., 0]
+
+  def parse(self, vocab: Vocabulary, row: int):
+    """ParsedSequence of row `row`: code grids of every (modality, slot), evidence included."""
+    return parse(vocab, self.tokens[row, : self.lengths[row]])
+
+  def code_grid(self, vocab: Vocabulary, modality: str, slot: int) -> np.ndarray:
+    """(R, Hp, Wp, n_codes) int32 codes of one (modality, slot): evidence and drawn values
+    merged (a later value for the same patch wins), -1 where a row has no value."""
+    n = vocab.specs[modality].n_codes
+    out = np.full((len(self.lengths), vocab.grid, vocab.grid, n), -1, np.int32)
+    for r in range(len(self.lengths)):
+      grid = self.parse(vocab, r).codes.get((modality, slot))
+      if grid is not None:
+        out[r] = grid
+    return out
+
+
+def _as_key(key) -> jax.Array:
+  if isinstance(key, (int, np.integer)):
+    return jax.random.key(int(key))
+  key = jnp.asarray(key) if not isinstance(key, jax.Array) else key
+  if jnp.issubdtype(key.dtype, jax.dtypes.prng_key):
+    if key.shape != ():
+      raise ValueError(f"key must be a single PRNG key, got shape {key.shape}")
+    return key
+  if key.dtype == jnp.uint32 and key.shape == (2,):
+    return jax.random.wrap_key_data(key)
+  raise TypeError(f"key must be an int seed or a jax PRNG key, got {key.dtype} {key.shape}")
+
+
+class Sampler:
+  """Compiled prefill + decode for one Psi; reusable across calls, prompts and settings.
+
+  mesh/rules: run under the training mesh and logical-axis rules (parameters are placed with
+  the training shardings; rows are split over the batch axes when they divide evenly,
+  otherwise replicated). length_bucket: prefill and cache lengths are rounded up to a
+  multiple of it; step_bucket: the number of values per row likewise (the loop runs only
+  the real number of steps). prefill_chunk: evidence is prefilled in pieces of this many
+  tokens (peak attention memory O(chunk * cache length)).
+  """
+
+  def __init__(self, graphdef, params, *, mesh: Mesh | None = None, rules=sharding_lib.RULES,
+               length_bucket: int = 128, step_bucket: int = 64, prefill_chunk: int = 512):
+    self.graphdef = graphdef
+    model = nnx.merge(graphdef, params)
+    if not isinstance(model, Psi):
+      raise TypeError(f"Sampler needs a Psi graph, got {type(model).__name__}")
+    self.cfg = model.cfg
+    self.mesh, self.rules = mesh, tuple(rules)
+    self.length_bucket, self.step_bucket = int(length_bucket), int(step_bucket)
+    self.prefill_chunk = int(prefill_chunk)
+    if min(self.length_bucket, self.step_bucket, self.prefill_chunk) < 1:
+      raise ValueError("length_bucket, step_bucket and prefill_chunk must be >= 1")
+    if mesh is not None:
+      abstract = nnx.state(nnx.eval_shape(lambda: Psi(self.cfg, rngs=nnx.Rngs(0))), nnx.Param)
+      specs = sharding_lib.param_specs(abstract, mesh, self.rules)
+      params = jax.device_put(params, sharding_lib.to_shardings(specs, mesh))
+    self.params = params
+    self._prefill = jax.jit(self._prefill_impl, static_argnames=("cache_len", "num_samples"))
+    self._decode = jax.jit(self._decode_impl, static_argnames=("k_cap", "value_width", "return_logits"),
+                           donate_argnums=(1,))
+
+  @classmethod
+  def from_model(cls, model: Psi, **kw) -> "Sampler":
+    graphdef, _ = nnx.split(model)
+    return cls(graphdef, nnx.to_pure_dict(nnx.state(model, nnx.Param)), **kw)
+
+  @classmethod
+  def from_train_state(cls, setup, state, **kw) -> "Sampler":
+    """From p3sim_jax.train's TrainSetup and a (restored) train state: same mesh and rules."""
+    kw.setdefault("mesh", setup.mesh)
+    kw.setdefault("rules", setup.rules)
+    return cls(setup.graphdef, state["params"], **kw)
+
+  # ---- compiled halves ----------------------------------------------------------------------
+  def _rules_for(self, rows: int):
+    if self.mesh is None:
+      return None
+    shards = self.mesh.shape["data"] * self.mesh.shape["fsdp"]
+    if rows % shards == 0:
+      return self.rules
+    return tuple(("batch", None) if name == "batch" else (name, t) for name, t in self.rules)
+
+  def _ctx(self, rows: int):
+    rules = self._rules_for(rows)
+    if rules is None:
+      import contextlib
+      return contextlib.nullcontext()
+    return logical.axis_rules(self.mesh, rules)
+
+  def _prefill_impl(self, params, arrays, *, cache_len, num_samples):
+    model = nnx.merge(self.graphdef, params)
+    b = arrays.prefill_tokens.shape[0]
+    with self._ctx(b if num_samples == 1 else b * num_samples):
+      return decode_lib.prefill(model, arrays, cache_len=cache_len, chunk=self.prefill_chunk,
+                                num_samples=num_samples)
+
+  def _decode_impl(self, params, state, arrays, keys, settings, *, k_cap, value_width, return_logits):
+    model = nnx.merge(self.graphdef, params)
+    with self._ctx(keys.shape[0]):
+      return decode_lib.decode(model, state, arrays, keys, settings, k_cap=k_cap,
+                               value_width=value_width, return_logits=return_logits)
+
+  # ---- public API ---------------------------------------------------------------------------
+  def sample(self, prompts: Prompt | Sequence[Prompt], key, settings: filters.SamplingSettings = filters.PAPER,
+             *, num_samples: int = 1, return_logits: bool = False) -> SampleResult:
+    """Draw every queried value of every prompt, num_samples times each.
+
+    prompts: one Prompt or a list (B); rows = B * num_samples, prompt-major. key: int seed
+    or PRNG key; row r draws with fold_in(key, r), so a row's samples do not depend on
+    how many rows share the call. settings: scalars or per-row arrays of length R.
+    """
+    if isinstance(prompts, Prompt):
+      prompts = [prompts]
+    num_samples = int(num_samples)
+    if num_samples < 1:
+      raise ValueError(f"num_samples must be >= 1, got {num_samples}")
+    cfg = self.cfg
+    bucket = self.length_bucket
+    a, layout, width = plan.build(prompts, vocab_size=cfg.vocab_size, num_token_types=cfg.num_token_types,
+                                  length_bucket=bucket, step_bucket=self.step_bucket)
+    n = a.prefill_tokens.shape[1]
+    if n > self.prefill_chunk and n % self.prefill_chunk:
+      grow = plan.round_up(n, self.prefill_chunk) - n
+      a = a._replace(prefill_tokens=np.pad(a.prefill_tokens, ((0, 0), (0, grow))),
+                     prefill_positions=np.pad(a.prefill_positions, ((0, 0), (0, grow), (0, 0))),
+                     prefill_modality=np.pad(a.prefill_modality, ((0, 0), (0, grow))))
+    cache_len = plan.cache_length(a, bucket)
+    b = len(prompts)
+    rows = b * num_samples
+    st = filters.settings_arrays(settings, rows)
+    k_cap = filters.candidate_cap(st, width)
+    steps = a if num_samples == 1 else a._replace(**{
+        f: np.repeat(getattr(a, f), num_samples, axis=0)
+        for f in ("step_tokens", "step_positions", "step_modality", "step_count", "value_lo", "value_hi",
+                  "num_values")})
+    base = _as_key(key)
+    keys = jax.vmap(lambda i: jax.random.fold_in(base, i))(jnp.arange(rows))
+
+    t0 = time.perf_counter()
+    state = self._prefill(self.params, a, cache_len=cache_len, num_samples=num_samples)
+    jax.block_until_ready(state)
+    t1 = time.perf_counter()
+    out, state = self._decode(self.params, state, steps, keys, st, k_cap=k_cap, value_width=width,
+                              return_logits=return_logits)
+    out = jax.device_get(out)
+    t2 = time.perf_counter()
+    del state
+
+    prompt_of_row = np.repeat(np.arange(b), num_samples).astype(np.int32)
+    counts = steps.num_values.astype(np.int32)
+    m = int(counts.max()) if counts.size else 0
+    values = np.asarray(out.values)[:, :m]
+    lo = np.full_like(values, -1)
+    for r, p in enumerate(prompt_of_row):
+      lo[r, : counts[r]] = layout.value_lo[p]
+    codes = np.where(values >= 0, values - lo, -1).astype(np.int32)
+    tokens, lengths = plan.assemble(layout, values, prompt_of_row)
+    total = int(counts.sum())
+    logging.info("sampled %d values in %d rows: prefill %.3fs (%d tokens), decode %.3fs (%.1f values/s)",
+                 total, rows, t1 - t0, int(a.prefill_count.sum()), t2 - t1, total / max(t2 - t1, 1e-9))
+    return SampleResult(
+        tokens=tokens, lengths=lengths, values=values, codes=codes,
+        logprobs=np.asarray(out.logprobs)[:, :m], num_values=counts, prompt_index=prompt_of_row,
+        sample_index=np.tile(np.arange(num_samples), b).astype(np.int32), prefill_s=t1 - t0, decode_s=t2 - t1,
+        logits=None if out.logits is None else np.asarray(out.logits)[:, :m],
+        logit_starts=None if out.starts is None else np.asarray(out.starts)[:, :m])
