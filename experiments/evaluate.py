@@ -24,7 +24,7 @@ from experiments import cli
 _CONFIG = cli.define_config("evaluate")
 flags.DEFINE_enum("benchmark", None, ["seva", "3deditbench", "synthetic"], "Benchmark format.")
 flags.DEFINE_string("data", None, "Benchmark folder.")
-flags.DEFINE_string("predictor", None, "Predictor to run (copy_source, warp_holes, warp_filled, module:factory).")
+flags.DEFINE_string("predictor", None, "Predictor to run (copy_source, warp_holes, warp_filled, warp_bgfill, module:factory).")
 flags.DEFINE_string("predictions", None, "Folder of predicted images to score instead of running a predictor.")
 flags.DEFINE_string("out", None, "Output folder.")
 flags.DEFINE_integer("views", None, "SEVA: number of input views (train_test_split_N.json).")

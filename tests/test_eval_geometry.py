@@ -78,6 +78,20 @@ def test_warp_zbuffer_keeps_the_nearer_surface():
     assert res.holes[:, :4].all() and not res.holes[:, 4:].any()
 
 
+def test_background_fill_copies_the_farther_side():
+    img = np.zeros((16, 20, 3), np.float32)
+    img[:, :10] = [1, 0, 0]  # near, depth 1
+    img[:, 10:] = [0, 0, 1]  # far, depth 4
+    depth = np.where(np.arange(20) < 10, 1.0, 4.0)[None].repeat(16, 0).astype(np.float32)
+    # Camera moves right: near content moves 4 px left, far 1 px: a 3-px gap opens at the edge.
+    res = forward_warp(img, depth, K, np.eye(4)[None], _translate(0.4), fill="background")
+    assert res.holes[:, 6:9].all() and res.holes.sum() == 16 * (3 + 1)
+    assert np.allclose(res.rgb[:, 6:9], [0, 0, 1])  # revealed background, not the near object
+    assert np.allclose(res.rgb[:, 19], [0, 0, 1])  # border hole: the only side there is
+    near = forward_warp(img, depth, K, np.eye(4)[None], _translate(0.4), fill="nearest")
+    assert np.allclose(near.rgb[:, 6], [1, 0, 0])  # nearest-fill smears the occluder instead
+
+
 def test_warp_moves_only_the_labelled_object():
     r = np.random.RandomState(2)
     img = r.uniform(0, 1, (16, 20, 3)).astype(np.float32)

@@ -4,8 +4,10 @@ Every source pixel with depth is lifted to 3D, moved by its object's world-frame
 projected into the target camera and splatted onto its four neighbouring pixels with
 bilinear weights. A soft z-buffer keeps, per target pixel, only contributions within
 `z_tol` (relative) of the nearest confident surface, so occluded surfaces never bleed
-through. Pixels that receive too little weight are holes: left empty, or filled from the
-nearest non-hole pixel.
+through. Pixels that receive too little weight are holes: left empty, filled from the
+nearest non-hole pixel ("nearest"), or filled along the row from whichever side's nearest
+non-hole pixel is farther away ("background": what a camera or object move reveals is,
+almost always, the surface behind the occluder).
 """
 from __future__ import annotations
 
@@ -13,6 +15,26 @@ import dataclasses
 
 import numpy as np
 from scipy import ndimage
+
+
+FILLS = ("none", "nearest", "background")
+
+
+def _background_source(holes: np.ndarray, depth: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+    """For every pixel, (row, col) of the pixel to copy: itself if not a hole, else the
+    deeper of the nearest non-hole pixels to its left and right in the same row; rows with
+    no non-hole pixel on either side fall back to the nearest non-hole pixel overall."""
+    H, W = holes.shape
+    cols = np.broadcast_to(np.arange(W), (H, W))
+    left = np.maximum.accumulate(np.where(holes, -1, cols), axis=1)
+    right = np.minimum.accumulate(np.where(holes, W, cols)[:, ::-1], axis=1)[:, ::-1]
+    rows = np.broadcast_to(np.arange(H)[:, None], (H, W))
+    dl = np.where(left >= 0, depth[rows, np.clip(left, 0, W - 1)], -np.inf)
+    dr = np.where(right < W, depth[rows, np.clip(right, 0, W - 1)], -np.inf)
+    src = np.where(dl >= dr, left, right)
+    none = (left < 0) & (right >= W)
+    ri, ci = ndimage.distance_transform_edt(holes, return_indices=True)[1]
+    return np.where(none, ri, rows), np.where(none, ci, np.clip(src, 0, W - 1))
 
 
 @dataclasses.dataclass
@@ -41,10 +63,11 @@ def forward_warp(rgb: np.ndarray, depth: np.ndarray, K: np.ndarray, source_poses
     rgb (V, H, W, 3), depth (V, H, W) z-depth (0 / non-finite = unknown), K (3, 3),
     source_poses (V, 4, 4) and target_pose (4, 4) world-from-camera. `seg` (H, W) labels of
     view 0 select each pixel's motion from `motions` ({label: 4x4 world SE(3)}); labels with
-    unknown motion (absent from the dict) are treated as static. fill: "none" | "nearest".
+    unknown motion (absent from the dict) are treated as static. fill: "none" | "nearest" |
+    "background".
     """
-    if fill not in ("none", "nearest"):
-        raise ValueError(f"forward_warp: fill must be 'none' or 'nearest', got {fill!r}")
+    if fill not in FILLS:
+        raise ValueError(f"forward_warp: fill must be one of {FILLS}, got {fill!r}")
     rgb, depth = np.asarray(rgb), np.asarray(depth)
     if rgb.ndim == 3:
         rgb, depth = rgb[None], depth[None]
@@ -114,8 +137,9 @@ def forward_warp(rgb: np.ndarray, depth: np.ndarray, K: np.ndarray, source_poses
         lab_out[holes] = 0
         lab_out = lab_out.reshape(Ho, Wo)
     out, dep, holes = out.reshape(Ho, Wo, 3), dep.reshape(Ho, Wo), holes.reshape(Ho, Wo)
-    if fill == "nearest" and holes.any() and not holes.all():
-        _, (ri, ci) = ndimage.distance_transform_edt(holes, return_indices=True)
+    if fill != "none" and holes.any() and not holes.all():
+        ri, ci = (_background_source(holes, dep) if fill == "background"
+                  else ndimage.distance_transform_edt(holes, return_indices=True)[1])
         out = out[ri, ci]
         if lab_out is not None:
             lab_out = lab_out[ri, ci]

@@ -35,7 +35,8 @@ class CopySource:
 
 
 class ForwardWarp:
-    """Depth-based forward warping with z-buffered splatting; holes left black or filled.
+    """Depth-based forward warping with z-buffered splatting; holes left black, filled from
+    the nearest pixel, or filled from the background side of each hole (`forward_warp`).
 
     Needs source depth (the benchmark's, a depth file beside the item, or exact synthetic
     depth); an item without depth is an error for this predictor (reported, not skipped).
@@ -43,7 +44,7 @@ class ForwardWarp:
 
     def __init__(self, fill: str = "none", z_tol: float = 0.03):
         self.fill, self.z_tol = fill, z_tol
-        self.name = "warp_filled" if fill != "none" else "warp_holes"
+        self.name = {"none": "warp_holes", "nearest": "warp_filled", "background": "warp_bgfill"}[fill]
 
     def predict(self, inputs: PredictorInput) -> Prediction:
         if inputs.source_depth is None:
@@ -58,6 +59,7 @@ _REGISTRY: dict[str, Callable[..., Predictor]] = {
     "copy_source": CopySource,
     "warp_holes": lambda **kw: ForwardWarp(fill="none", **kw),
     "warp_filled": lambda **kw: ForwardWarp(fill="nearest", **kw),
+    "warp_bgfill": lambda **kw: ForwardWarp(fill="background", **kw),
 }
 
 
