@@ -105,6 +105,11 @@ class GlobalBatchIterator(Iterator[dict]):
         self.batch_sharding = batch_sharding
         self.worker_count, self.buffer, self.threads = int(d.worker_count), int(d.worker_buffer_size), int(d.read_threads)
         self.examples, self.builder = example_dataset(config, length=self.length, store=store, with_index=with_index)
+        try:
+            batch_sharding.shard_shape((self.global_batch, self.length))
+        except ValueError as e:
+            raise ValueError(f"global batch {self.global_batch} does not split over the batch sharding "
+                             f"{batch_sharding.spec} of mesh {dict(batch_sharding.mesh.shape)}: {e}") from e
         self.rows = process_rows(batch_sharding, self.global_batch, self.length)
         if not self.rows:
             raise ValueError("this process holds no rows of the batch sharding")

@@ -103,9 +103,12 @@ def _plan_mismatch(a: dict, b: dict) -> list[str]:
         if a.get(k) != b.get(k):
             diffs.append(f"{k}: store has {a.get(k)!r}, this run wants {b.get(k)!r}")
     if a.get("clip_names") != b.get("clip_names"):
-        na, nb = len(a.get("clip_names", [])), len(b.get("clip_names", []))
-        diffs.append(f"clip list: store was planned for {na} clips, this run lists {nb} (or other names); "
-                     f"write a new store for a different clip set")
+        sa, sb = set(a.get("clip_names", [])), set(b.get("clip_names", []))
+        missing, extra = sorted(sa - sb), sorted(sb - sa)
+        diffs.append(f"clip list: store was planned for {len(sa)} clips, this run lists {len(sb)}"
+                     + (f"; missing clips {missing[:5]}{' ...' if len(missing) > 5 else ''}" if missing else "")
+                     + (f"; new clips {extra[:5]}{' ...' if len(extra) > 5 else ''}" if extra else "")
+                     + " (restore the missing clips, or write a new store for a different clip set)")
     return diffs
 
 

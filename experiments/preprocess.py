@@ -2,7 +2,7 @@
 
     python -m experiments.preprocess --clips runs/quickstart/clips --out runs/quickstart/store \
         [--config experiments/configs/data_cpu.py] [--codec rgb=DIR --codec depth=DIR --codec flow=DIR] \
-        [--shard i/n | --jax_distributed] [--skip_bad] [--max_frames T]
+        [--shard i/n | --jax-distributed] [--skip-bad] [--max-frames T] [--sequence-figure PNG]
 
 --codec MODALITY=DIR loads a trained codec (p3sim_jax.tokenizer.load_codec); MODALITY=reference
 uses the training-free reference codec (the default for every modality not given);
@@ -20,15 +20,17 @@ from tqdm import tqdm
 from experiments import cli
 
 CONFIG = cli.define_config("data_cpu")
-flags.DEFINE_string("clips", None, "directory of clips (data_pipeline.clip_format)", required=True)
-flags.DEFINE_string("out", None, "token store path or URL (default: config.data.store)")
-flags.DEFINE_multi_string("codec", [], "MODALITY=DIR | MODALITY=reference | MODALITY=none")
-flags.DEFINE_string("shard", None, "i/n: this process writes clips i, i+n, ... (default: JAX process index)")
-flags.DEFINE_bool("jax_distributed", False, "call jax.distributed.initialize() and shard by process")
-flags.DEFINE_bool("skip_bad", False, "log and count unreadable clips instead of stopping")
-flags.DEFINE_integer("max_frames", None, "frames kept per clip (default: the longest clip)")
-flags.DEFINE_integer("batch", 16, "frames per codec call")
-FLAGS = flags.FLAGS
+CLIPS = flags.DEFINE_string("clips", None, "directory of clips (data_pipeline.clip_format)", required=True)
+OUT = flags.DEFINE_string("out", None, "token store path or URL (default: config.data.store)")
+CODEC = flags.DEFINE_multi_string("codec", [], "MODALITY=DIR | MODALITY=reference | MODALITY=none")
+SHARD = flags.DEFINE_string("shard", None, "i/n: this process writes clips i, i+n, ... (default: 0/1)")
+JAX_DISTRIBUTED = flags.DEFINE_bool("jax-distributed", False,
+                                    "call jax.distributed.initialize() and shard by JAX process index")
+SKIP_BAD = flags.DEFINE_bool("skip-bad", False, "log and count unreadable clips instead of stopping")
+MAX_FRAMES = flags.DEFINE_integer("max-frames", None, "frames kept per clip (default: the longest clip)")
+BATCH = flags.DEFINE_integer("batch", 16, "frames per codec call")
+FIGURE = flags.DEFINE_string("sequence-figure", None, "when the index is written, draw 8 training sequences "
+                             "of the config's length from the store into this PNG")
 
 
 def build_codecs(seq_cfg, specs: list[str]) -> dict:
@@ -59,22 +61,34 @@ def main(argv):
     logging.basicConfig(level=logging.INFO, format="%(levelname)s %(name)s: %(message)s")
     from data_pipeline.preprocess import preprocess
     config = CONFIG.value
-    if FLAGS.shard:
-        i, n = (int(x) for x in FLAGS.shard.split("/"))
-    elif FLAGS.jax_distributed:
+    if SHARD.value:
+        try:
+            i, n = (int(x) for x in SHARD.value.split("/"))
+        except ValueError:
+            raise ValueError(f"--shard {SHARD.value!r}: expected i/n, e.g. 0/4") from None
+    elif JAX_DISTRIBUTED.value:
         import jax
         jax.distributed.initialize()
         i, n = jax.process_index(), jax.process_count()
     else:
         i, n = 0, 1
-    codecs = build_codecs(config.sequence, FLAGS.codec)
+    codecs = build_codecs(config.sequence, CODEC.value)
     logging.info("codecs: %s", {m: c.identity for m, c in codecs.items()})
-    summary = preprocess(FLAGS.clips, FLAGS.out or config.data.store, codecs, config.sequence, shard=(i, n),
-                         skip_bad=FLAGS.skip_bad, max_frames=FLAGS.max_frames, batch=FLAGS.batch, progress=tqdm)
+    summary = preprocess(CLIPS.value, OUT.value or config.data.store, codecs, config.sequence, shard=(i, n),
+                         skip_bad=SKIP_BAD.value, max_frames=MAX_FRAMES.value, batch=BATCH.value, progress=tqdm)
     d = summary.as_dict()
     print(f"preprocess shard {i}/{n}: wrote {d['written']} clips ({d['frames']} frames, "
           f"{d['frames_per_s']:.1f} frames/s), skipped {d['skipped_complete']} complete, {d['bad_count']} bad; "
           f"index {'written' if d['index_written'] else 'pending other shards'}")
+    if FIGURE.value and summary.index_written:
+        from data_pipeline.sequence_figure import write_sequence_figure
+        from data_pipeline.sequence_recipe import SequenceRecipe
+        from data_pipeline.token_store import TokenStore
+        from data_pipeline.training_sequences import SequenceBuilder
+        builder = SequenceBuilder(TokenStore(OUT.value or config.data.store), SequenceRecipe.from_config(config),
+                                  config.data.seed)
+        d["sequence_figure"] = write_sequence_figure(FIGURE.value, builder)
+        print(f"wrote {FIGURE.value}")
     print(json.dumps(d))
 
 

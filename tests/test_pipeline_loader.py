@@ -46,6 +46,13 @@ def test_global_batch_content_and_sharding(config, mesh):
     assert not np.array_equal(np.asarray(b0["tokens"]), np.asarray(b1["tokens"]))
 
 
+def test_batch_must_split_over_the_sharding(config, mesh):
+    bad = config.copy_and_resolve_references()
+    bad.data.global_batch = 6
+    with pytest.raises(ValueError, match="global batch 6 does not split"):
+        make_train_loader(bad, mesh)
+
+
 def test_rows_follow_the_sharding(mesh):
     sh = NamedSharding(mesh, P("data"))
     assert process_rows(sh, 8, 16) == list(range(8))          # one process holds every row
