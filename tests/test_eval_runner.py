@@ -43,7 +43,8 @@ def test_copy_source_scores_by_hand_and_counts_failures(editbench, scorer, tmp_p
     out = str(tmp_path / "out")
     agg = evaluate(editbench, out, scorer, predictor=make_predictor("copy_source"), grid_items=2)
     assert agg["items"] == 3 and agg["failed"] == 1 and agg["failed_items"] == ["item_broken"]
-    assert {"psnr", "ssim", "lpips", "edit_adherence"} <= set(agg)
+    assert {"psnr", "ssim", "lpips", "edit_adherence", "median"} <= set(agg)
+    assert agg["edit_adherence"] is None and "sam" in agg["edit_adherence_note"]  # no SAM here
     item = editbench.load("item_0")
     mse = np.mean((item.inputs.source_rgb[0].astype(np.float64) - item.target_rgb) ** 2)
     rec = {r["name"]: r for r in _lines(os.path.join(out, "items.jsonl"))}

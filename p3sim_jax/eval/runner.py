@@ -87,6 +87,10 @@ def aggregate(records: list[dict], failures: dict[str, str], run: dict) -> dict:
             groups[r["group"]].append(r)
     if groups:
         agg["by_group"] = {g: dict(items=len(rs), **_mean_metrics(rs)) for g, rs in sorted(groups.items())}
+    if "edit_adherence" in agg and agg["edit_adherence"] is None and records:
+        agg["edit_adherence_note"] = (
+            "no item had both masks: the 'gt' mask source needs exact target labels (synthetic) and "
+            "predicted labels (Prediction.seg); for 3DEditBench use --config.mask_source=sam:/path/to/sam.pth")
     agg["items"] = len(records)
     agg["failed"] = len(failures)
     agg["failed_items"] = sorted(failures)
