@@ -115,3 +115,15 @@ def test_cli_synthetic_benchmark_end_to_end(tmp_path, scorer):
     nvs_copy, nvs_warp = copy["by_group"]["nvs"], warp["by_group"]["nvs"]
     assert nvs_warp["covisible_psnr"] > nvs_copy["covisible_psnr"]
     assert "edit_adherence" not in nvs_warp  # no edited object in pure camera motion
+
+
+def test_editbench_edit_adherence_with_a_sam_stand_in(editbench, scorer, tmp_path):
+    from p3sim_jax.eval.edit_adherence import SamMasks
+    from test_metrics_edit_adherence import FakeSam
+
+    # Prompts in the prediction: the source object points (copy-source leaves the object there).
+    sam = SamMasks(predictor_factory=FakeSam, track_points=lambda item, pred: item.source_points)
+    agg = evaluate(editbench, str(tmp_path / "o"), Scorer(scorer.lpips, sam), predictor=make_predictor("copy_source"),
+                   grid_items=0)
+    # Discs of radius 2 centred 2.5 px apart (5 px at 64 -> 32): a small, non-zero overlap.
+    assert agg["edit_adherence"] is not None and 0.0 < agg["edit_adherence"] < 0.3
