@@ -59,11 +59,14 @@ class Summary:
 def fit_clip(clip: clip_format.Clip, size: int) -> dict[str, np.ndarray | None]:
     """Centre-crop to a square and resize to size x size: rgb bilinear, depth/flow nearest.
 
-    Flow vectors are scaled with the image and zeroed where flow_valid is False.
+    Flow vectors are scaled with the image and zeroed where flow_valid is False; non-finite
+    depth (no measurement) becomes 0.
     """
     from skimage.transform import resize   # only when a clip is not already at size
 
     rgb, depth, flow, valid = clip.rgb, clip.depth, clip.flow, clip.flow_valid
+    if depth is not None:          # clip format: 0 or non-finite = no measurement; codecs take 0
+        depth = np.where(np.isfinite(depth), depth, 0.0).astype(np.float32)
     if flow is not None and valid is not None:
         flow = np.where(valid[..., None], flow, 0.0).astype(np.float32)
     h, w = rgb.shape[1:3]

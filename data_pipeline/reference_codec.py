@@ -27,8 +27,9 @@ class ReferenceCodec:
         self.levels = int(np.floor(codebook_size ** (1.0 / self.channels) + 1e-9))  # per channel
         if self.levels < 2:
             raise ValueError(f"codebook_size {codebook_size} too small for {self.channels} channels")
-        self.identity = f"reference-v1-{modality}-p{patch}-c{n_codes}-K{codebook_size}"
+        self.identity = f"reference-v2-{modality}-p{patch}-c{n_codes}-K{codebook_size}"
         self._radix = self.levels ** np.arange(self.channels)
+        self.res_levels = self.levels - (self.levels % 2 == 0)   # odd: a zero residual is exact
 
     # -- value maps ---------------------------------------------------------------------
     def _to_unit(self, x: np.ndarray) -> np.ndarray:
@@ -47,13 +48,13 @@ class ReferenceCodec:
             return np.where(u > 0.5 / self.levels, 1.0 / np.maximum(u, 1e-6) - 1.0, 0.0)
         return 16.0 * np.arctanh(np.clip(2.0 * u - 1.0, -0.999, 0.999))
 
-    def _quantize(self, u: np.ndarray, lo: float, hi: float) -> np.ndarray:
-        q = np.clip(np.round((u - lo) / (hi - lo) * (self.levels - 1)), 0, self.levels - 1).astype(np.int64)
+    def _quantize(self, u: np.ndarray, lo: float, hi: float, levels: int) -> np.ndarray:
+        q = np.clip(np.round((u - lo) / (hi - lo) * (levels - 1)), 0, levels - 1).astype(np.int64)
         return (q * self._radix).sum(-1)
 
-    def _dequantize(self, code: np.ndarray, lo: float, hi: float) -> np.ndarray:
+    def _dequantize(self, code: np.ndarray, lo: float, hi: float, levels: int) -> np.ndarray:
         q = (code[..., None] // self._radix) % self.levels
-        return lo + q / (self.levels - 1) * (hi - lo)
+        return lo + q / (levels - 1) * (hi - lo)
 
     # -- protocol -------------------------------------------------------------------------
     def _check(self, x: np.ndarray) -> np.ndarray:
@@ -74,19 +75,20 @@ class ReferenceCodec:
         bands = u.mean(axis=(3, 5))                      # (b, Hp, n, Wp, c)
         bands = bands.transpose(0, 1, 3, 2, 4)           # (b, Hp, Wp, n, c)
         mean = bands.mean(axis=3)
-        codes = [self._quantize(mean, 0.0, 1.0)]
+        codes = [self._quantize(mean, 0.0, 1.0, self.levels)]
         for j in range(n - 1):
-            codes.append(self._quantize(bands[..., j, :] - mean, -0.5, 0.5))
+            codes.append(self._quantize(bands[..., j, :] - mean, -0.5, 0.5, self.res_levels))
         return np.stack(codes, -1).astype(np.int32)
 
     def _bands(self, codes: np.ndarray, coarse: bool) -> np.ndarray:
         codes = np.asarray(codes, np.int64)
         if codes.ndim != 4 or codes.shape[-1] != self.n_codes:
             raise ValueError(f"{self.modality} codec: codes must be (B, Hp, Wp, {self.n_codes}), got {codes.shape}")
-        mean = self._dequantize(codes[..., 0], 0.0, 1.0)
+        mean = self._dequantize(codes[..., 0], 0.0, 1.0, self.levels)
         if coarse or self.n_codes == 1:
             return np.repeat(mean[..., None, :], self.n_codes, axis=3)
-        res = np.stack([self._dequantize(codes[..., j], -0.5, 0.5) for j in range(1, self.n_codes)], axis=3)
+        res = np.stack([self._dequantize(codes[..., j], -0.5, 0.5, self.res_levels)
+                        for j in range(1, self.n_codes)], axis=3)
         last = -res.sum(axis=3, keepdims=True)
         return mean[..., None, :] + np.concatenate([res, last], axis=3)
 

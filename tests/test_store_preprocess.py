@@ -101,3 +101,24 @@ def test_fit_clip_resizes_and_scales_flow():
     out = fit_clip(clip, 32)
     assert out["rgb"].shape == (2, 32, 32, 3) and out["depth"].shape == (2, 32, 32)
     np.testing.assert_allclose(out["flow"], 3.0 * 32 / 48)
+
+
+def test_reference_codec_protocol():
+    from data_pipeline.reference_codec import ReferenceCodec
+    rng = np.random.default_rng(0)
+    for m, c, n in [("rgb", 3, 4), ("depth", 1, 2), ("flow", 2, 2)]:
+        codec = ReferenceCodec(m, n, 1000)
+        x = rng.random((2, 32, 48, c)).astype(np.float32) * (1 if m == "rgb" else 5)
+        codes = codec.encode(x)
+        assert codes.shape == (2, 2, 3, n) and codes.dtype == np.int32
+        assert codes.min() >= 0 and codes.max() < 1000
+        np.testing.assert_array_equal(codec.encode(codec.decode(codes)), codes)   # a fixed point
+        flat = np.full((1, 16, 16, c), 0.5, np.float32)
+        # constant patches come back within half a quantisation step (in the codec's [0, 1] space)
+        np.testing.assert_allclose(codec._to_unit(codec.decode(codec.encode(flat))), codec._to_unit(flat),
+                                   atol=0.5 / (codec.levels - 1) + 1e-4)
+        assert codec.decode_coarse(codes).shape == x.shape
+    with pytest.raises(ValueError, match="multiples of 16"):
+        ReferenceCodec("rgb", 4, 1000).encode(np.zeros((1, 20, 16, 3), np.float32))
+    with pytest.raises(ValueError, match="non-finite"):
+        ReferenceCodec("rgb", 4, 1000).encode(np.full((1, 16, 16, 3), np.nan, np.float32))
