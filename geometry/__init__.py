@@ -4,5 +4,6 @@
 """
 from geometry.conditioning import Conditioning
 from geometry.geometrizer import GeometrizerConfig, geometrize
+from geometry.memory import MemoryConfig, MemorySnapshot, SceneMemory
 
-__all__ = ["Conditioning", "GeometrizerConfig", "geometrize"]
+__all__ = ["Conditioning", "GeometrizerConfig", "geometrize", "MemoryConfig", "MemorySnapshot", "SceneMemory"]

@@ -76,8 +76,10 @@ class GroundTruth:
 
     @classmethod
     def build(cls, meshes_src, meshes_tgt, K, pose, target_pose, shape, motions=None, true_motions=None,
-              visibility_tol: float = 1e-3) -> "GroundTruth":
-        """`true_motions`: {label: SE(3)} how each object really moved (default: `motions`)."""
+              visibility_tol: float = 1e-3, other_source_poses=()) -> "GroundTruth":
+        """`true_motions`: {label: SE(3)} how each object really moved (default: `motions`).
+        `other_source_poses`: more cameras of the (static) source scene; covisible then means
+        seen by any source camera (the memory's ground truth)."""
         K, pose, target_pose = (np.asarray(a, np.float64) for a in (K, pose, target_pose))
         true_motions = motions if true_motions is None else true_motions
         src, tgt = MeshScene(meshes_src), MeshScene(meshes_tgt)
@@ -119,20 +121,22 @@ class GroundTruth:
             m = candidates & (labt == label)
             back[m] = _apply(np.linalg.inv(motion(int(label))), tgt_pts[m])
         idx = np.nonzero(candidates)[0]
-        if len(idx):
+        for src_pose in (pose,) + tuple(np.asarray(p, np.float64) for p in other_source_poses):
+            if not len(idx):
+                break
             p = back[idx]
-            cam = (p - pose[:3, 3]) @ pose[:3, :3]
+            cam = (p - src_pose[:3, 3]) @ src_pose[:3, :3]
             in_front = cam[:, 2] > 0
             with np.errstate(divide="ignore", invalid="ignore"):
                 u = K[0, 0] * cam[:, 0] / cam[:, 2] + K[0, 2]
                 v = K[1, 1] * cam[:, 1] / cam[:, 2] + K[1, 2]
             inside = in_front & (u >= -0.5) & (u < w - 0.5) & (v >= -0.5) & (v < h - 0.5)
-            ray_d = p - pose[:3, 3]
+            ray_d = p - src_pose[:3, 3]
             dist = np.linalg.norm(ray_d, axis=1)
             ray_d /= np.maximum(dist, 1e-12)[:, None]
-            ts, ls = src.first_hit(np.broadcast_to(pose[:3, 3], ray_d.shape).copy(), ray_d)
+            ts, ls = src.first_hit(np.broadcast_to(src_pose[:3, 3], ray_d.shape).copy(), ray_d)
             seen = np.abs(ts - dist) <= visibility_tol * dist + 1e-6
-            covisible[idx] = inside & seen & (ls == labt[idx])
+            covisible[idx] |= inside & seen & (ls == labt[idx])
 
         z_src = np.where(hit, t, 0.0)  # dirs have camera z = 1, so t is z-depth
         z_tgt = np.where(hit_t, tt, 0.0)

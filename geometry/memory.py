@@ -27,7 +27,6 @@ from geometry.conditioning import BACKGROUND, Conditioning, ObjectGeometry, moti
     reproject_flow
 from geometry.geometrizer import GeometrizerConfig, object_extent
 from geometry.occupancy import VoxelVolume
-from geometry.render import NO_HIT, RenderItem, render_first_hit
 from geometry.surface import surface_meshes
 
 log = logging.getLogger(__name__)
@@ -208,20 +207,26 @@ class SceneMemory:
         for label in labels:
             if label in self._objects:
                 continue
+            # The object only ever claims the slab behind its pixels in the frame that first
+            # sees it (later views carve it), so its grid spans that slab and nothing more.
             pts = points[valid & (seg == label)]
             extent = object_extent(pts, cfg.geometrizer())
-            centre = 0.5 * (pts.min(0) + pts.max(0))
-            half = 0.5 * float(np.ptp(pts, axis=0).max()) + extent + 2 * cfg.epsilon
-            self._objects[label] = _Object(label, VoxelVolume(centre - half, centre + half, res, claim_all=False), extent)
+            rays = pts - pose[:3, 3]
+            z = rays @ pose[:3, 2]
+            back = pose[:3, 3] + rays * ((z + cfg.epsilon + extent) / z)[:, None]
+            corners = np.concatenate([pts, back])
+            lo, hi = corners.min(0), corners.max(0)
+            pad = cfg.epsilon + (cfg.truncation_voxels + 2) * float((hi - lo).max()) / res
+            volume = VoxelVolume(lo - pad, hi + pad, res, claim_all=False)
+            self._objects[label] = _Object(label, volume, extent)
 
     def _fuse_surfaces(self, depth, valid, seg, K, pose, frame) -> None:
         cfg = self.config
-        shape = depth.shape
         if cfg.policy in ("refine", "preserve") and frame > 0:
-            stored_label, stored_depth = self._render_surfaces(K, pose, shape)
-            seen = valid & (stored_label == seg) & (np.abs(stored_depth - depth) <= cfg.reobserved_tol * depth + cfg.epsilon)
+            stored = self._splat_stored(K, pose, depth.shape, seg)
+            seen = valid & (np.abs(stored - depth) <= cfg.reobserved_tol * depth + cfg.epsilon)
             if cfg.policy == "refine":
-                depth = np.where(seen, 0.5 * (depth + stored_depth), depth).astype(np.float32)
+                depth = np.where(seen, 0.5 * (depth + stored), depth).astype(np.float32)
         points = backproject(depth, K, pose)
         new = surface_meshes(points, valid, seg, pose[:3, 3], cfg.max_angle_deg)
         for label, mesh in new.items():
@@ -234,39 +239,52 @@ class SceneMemory:
             else:  # overwrite / refine: drop stored triangles this frame sees again
                 covered = np.zeros(depth.size, bool)
                 covered[mesh.pixels] = True
+                covered = covered.reshape(depth.shape) & (seg == label) & valid
                 for frag in obj.fragments:
-                    frag.faces = frag.faces[~self._reobserved(frag, covered, depth, valid, seg == label, K, pose)]
+                    frag.faces = frag.faces[~self._reobserved(frag, covered, depth, K, pose)]
             obj.fragments = [f for f in obj.fragments if len(f.faces)]
             if len(faces):
                 obj.fragments.append(_Fragment(mesh.vertices, faces, frame))
 
-    def _reobserved(self, frag, covered, depth, valid, same_label, K, pose) -> np.ndarray:
-        """(F,) faces whose centroid projects onto a pixel that sees the same surface now."""
+    def _reobserved(self, frag, covered, depth, K, pose) -> np.ndarray:
+        """(F,) stored faces whose centroid lies on this frame's surface of the same label:
+        it projects between four covered pixels and its depth matches their bilinear depth."""
         if len(frag.faces) == 0:
             return np.zeros(0, bool)
         h, w = depth.shape
         centroid = frag.vertices[frag.faces].mean(1)
         uv, z = project(world_to_camera(centroid, pose), K)
-        col, row = np.rint(uv[:, 0]), np.rint(uv[:, 1])
-        inside = (z > 0) & (col >= 0) & (col < w) & (row >= 0) & (row < h)
-        flat = np.where(inside, row * w + col, 0).astype(np.int64)
-        d = depth.ravel()[flat]
-        ok = inside & covered[flat] & valid.ravel()[flat] & same_label.ravel()[flat]
+        ok = (z > 0) & (uv[:, 0] >= 0) & (uv[:, 0] <= w - 1) & (uv[:, 1] >= 0) & (uv[:, 1] <= h - 1)
+        u, v = np.where(ok, uv[:, 0], 0), np.where(ok, uv[:, 1], 0)
+        c0, r0 = np.minimum(np.floor(u).astype(np.int64), w - 2), np.minimum(np.floor(v).astype(np.int64), h - 2)
+        fu, fv = u - c0, v - r0
+        d = np.zeros(len(z))
+        all_covered = ok.copy()
+        for dr, dc, wt in ((0, 0, (1 - fu) * (1 - fv)), (0, 1, fu * (1 - fv)), (1, 0, (1 - fu) * fv), (1, 1, fu * fv)):
+            all_covered &= covered[r0 + dr, c0 + dc] | (wt == 0)
+            d += wt * depth[r0 + dr, c0 + dc]
+        # At the surface's border not all four are covered: fall back to the nearest pixel.
+        rn, cn = np.rint(v).astype(np.int64), np.rint(u).astype(np.int64)
+        d = np.where(all_covered, d, depth[rn, cn])
+        ok &= all_covered | covered[rn, cn]
         return ok & (np.abs(z - d) <= self.config.reobserved_tol * d + self.config.epsilon)
 
-    def _render_surfaces(self, K, pose, shape):
-        items, labels = [], []
-        for i, (label, obj) in enumerate(sorted(self._objects.items())):
+    def _splat_stored(self, K, pose, shape, seg) -> np.ndarray:
+        """(H, W) nearest stored surface depth of the pixel's own label (inf where none),
+        from the stored vertices splatted to their nearest pixel."""
+        h, w = shape
+        out = np.full(h * w, np.inf)
+        for label, obj in self._objects.items():
             verts, faces = obj.surface()
-            items.append(RenderItem(verts, faces, i))
-            labels.append(label)
-        depth = np.zeros(shape, np.float32)
-        label = np.full(shape, -1, np.int64)
-        if not any(len(it.faces) for it in items):
-            return label, depth
-        code, depth = render_first_hit(items, K, pose, shape, znear=1e-3, zfar=1e3)
-        label[code != NO_HIT] = np.asarray(labels)[code[code != NO_HIT]]
-        return label, depth
+            if len(faces) == 0:
+                continue
+            uv, z = project(world_to_camera(verts[np.unique(faces)], pose), K)
+            col, row = np.rint(uv[:, 0]), np.rint(uv[:, 1])
+            ok = (z > 0) & (col >= 0) & (col < w) & (row >= 0) & (row < h)
+            flat = (row[ok] * w + col[ok]).astype(np.int64)
+            mine = seg.ravel()[flat] == label
+            np.minimum.at(out, flat[mine], z[ok][mine])
+        return out.reshape(h, w)
 
     # ----------------------------------------------------------------- output
     def _geometry(self) -> list[ObjectGeometry]:
@@ -329,3 +347,19 @@ class SceneMemory:
                 geom.label, (transform_points(back, geom.surface[0]), geom.surface[1]),
                 (transform_points(back, geom.undersurface[0]), geom.undersurface[1]))
         return MemorySnapshot(int(t), self._poses[t], self._Ks[t], objects)
+
+    # ---------------------------------------------------------------- export
+    def export(self, directory, fmt: str = "ply"):
+        """Per-object surface / undersurface meshes (PLY files or one GLB) and scene_points.ply."""
+        from geometry.export import export_memory
+        return export_memory(self, directory, fmt)
+
+    def render_picture(self, pose=None, K=None, shape=None) -> np.ndarray:
+        """(H, W, 3) float32 picture of the memory (default: from the last camera)."""
+        from geometry.export import render_memory_picture
+        if self._last is None:
+            raise ValueError("the memory is empty: integrate a frame first")
+        pose = self._last["pose"] if pose is None else validation.check_se3("pose", pose)
+        K = self._last["K"] if K is None else validation.check_intrinsics(K)
+        shape = self._last["depth"].shape if shape is None else tuple(shape)
+        return render_memory_picture(self._geometry(), K, pose, shape)
