@@ -61,9 +61,11 @@ def compile_phase(config, setup, seq_len: int, micro: int) -> dict:
   logging.info("seq_len %d: lowered in %.1fs; compiling for %d %s devices (minutes)...",
                seq_len, t1 - t0, n, setup.mesh.devices.flat[0].device_kind)
   analytic = flops_lib.flops_per_step(setup.model_cfg, gb, seq_len)
+  analytic_palm = flops_lib.flops_per_step(setup.model_cfg, gb, seq_len, causal=False)
   peak = float(config.plan.peak_flops_per_device)
   res = {"seq_len": seq_len, "microbatches": micro, "global_batch": gb,
-         "tokens_per_step": gb * seq_len, "analytic_model_flops_per_step": analytic}
+         "tokens_per_step": gb * seq_len, "analytic_model_flops_per_step": analytic,
+         "analytic_model_flops_per_step_palm": analytic_palm}
   try:
     compiled = lowered.compile()
   except Exception as e:  # CompileTimeHbmOom and friends: report what it wanted

@@ -35,9 +35,9 @@ def test_param_count_matches_module(model_and_batch):
   assert other.param_count() == sum(x.size for x in jax.tree.leaves(nnx.state(abstract, nnx.Param)))
 
 
-def test_logits_are_fp32_and_finite(model_and_batch):
+def test_logits_are_fp32_and_finite(model_and_batch, forward):
   model, b = model_and_batch
-  out = nnx.jit(lambda m, b: m(b["tokens"], b["positions"], b["modality"]))(model, b)
+  out = forward(nnx.state(model, nnx.Param), b["tokens"], b["positions"], b["modality"])
   assert out.dtype == jnp.float32 and out.shape == (*b["tokens"].shape, model.cfg.vocab_size)
   assert np.isfinite(np.asarray(out)).all()
 
@@ -70,18 +70,25 @@ def test_kv_cache_prefill_then_decode_matches_full_forward(model_and_batch):
   np.testing.assert_allclose(np.concatenate(steps, axis=1), np.asarray(full), atol=1e-4, rtol=0)
 
 
-@pytest.mark.parametrize("variant", [dict(attention="chunked", attention_chunk=8),
-                                     dict(scan_layers=False), dict(remat="save_projections")])
-def test_variants_compute_the_same_function(model_and_batch, variant):
-  model, b = model_and_batch
-  params = nnx.state(model, nnx.Param)
-  other = nnx.merge(nnx.graphdef(nnx.eval_shape(lambda: Psi(micro_cfg(**variant), rngs=nnx.Rngs(1)))),
-                    params)
-
+def _loss_and_grads(model, b):
   def loss(m):
     return m(b["tokens"], b["positions"], b["modality"]).mean()
-  ref_l, ref_g = nnx.jit(nnx.value_and_grad(loss))(model)
-  l, g = nnx.jit(nnx.value_and_grad(loss))(other)
+  return nnx.jit(nnx.value_and_grad(loss))(model)
+
+
+@pytest.fixture(scope="module")
+def reference_grads(model_and_batch):
+  return _loss_and_grads(*model_and_batch)
+
+
+@pytest.mark.parametrize("variant", [dict(attention="chunked", attention_chunk=8),
+                                     dict(scan_layers=False), dict(remat="save_projections")])
+def test_variants_compute_the_same_function(model_and_batch, reference_grads, variant):
+  model, b = model_and_batch
+  params = nnx.state(model, nnx.Param)
+  graph = nnx.graphdef(nnx.eval_shape(lambda: Psi(micro_cfg(**variant), rngs=nnx.Rngs(1))))
+  ref_l, ref_g = reference_grads
+  l, g = _loss_and_grads(nnx.merge(graph, params), b)
   np.testing.assert_allclose(l, ref_l, rtol=1e-5)
   for a, c in zip(jax.tree.leaves(ref_g), jax.tree.leaves(g)):
     np.testing.assert_allclose(np.asarray(c), np.asarray(a), atol=1e-6, rtol=1e-4)

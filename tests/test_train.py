@@ -103,8 +103,8 @@ def test_synthetic_batches_supervise_values_after_the_first_frame_only():
 
 def test_configs_that_cannot_shard_fail_with_the_numbers():
   mesh = _mesh(2, 2, 2)
-  with pytest.raises(sharding_lib.ShardingConfigError, match=r"12 sequences.*= 4 batch shards"):
-    sharding_lib.check_batch(24, 2, mesh)
+  with pytest.raises(sharding_lib.ShardingConfigError, match=r"10 sequences.*= 4 batch shards"):
+    sharding_lib.check_batch(20, 2, mesh)
   with pytest.raises(sharding_lib.ShardingConfigError, match="not divisible by microbatches=5"):
     sharding_lib.check_batch(24, 5, mesh)
   with pytest.raises(sharding_lib.ShardingConfigError, match="16 slots but there are 8 devices"):
@@ -124,4 +124,5 @@ def test_flops_formula_counts_matmul_weights():
       + (2 * cfg.num_layers + 1) * cfg.d_model
   assert flops.matmul_params(cfg) == cfg.param_count() - embed_and_norms
   l = 32
-  assert flops.flops_per_token(cfg, l) == 6 * flops.matmul_params(cfg) + 12 * 2 * 4 * 8 * l
+  assert flops.flops_per_token(cfg, l) == 6 * flops.matmul_params(cfg) + 6 * 2 * 4 * 8 * l
+  assert flops.flops_per_token(cfg, l, causal=False) == 6 * flops.matmul_params(cfg) + 12 * 2 * 4 * 8 * l

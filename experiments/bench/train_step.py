@@ -88,9 +88,11 @@ def time_step(config, repeats: int) -> dict:
   cfg = setup.model_cfg
   gb, length = int(config.data.global_batch), int(config.sequence.length)
   fl = flops_lib.flops_per_step(cfg, gb, length)
+  fl_palm = flops_lib.flops_per_step(cfg, gb, length, causal=False)
   med = statistics.median(times)
   return {"params": cfg.param_count(), "global_batch": gb, "seq_len": length,
           "tokens_per_step": gb * length, "model_flops_per_step": fl,
+          "model_flops_per_step_palm": fl_palm, "model_flops_per_s_palm": fl_palm / med,
           "step_s_median": med, "step_s_all": [round(x, 4) for x in times],
           "first_step_s": first, "model_flops_per_s": fl / med, "tokens_per_s": gb * length / med,
           "remat": cfg.remat, "attention": cfg.attention, "loss": float(m["loss"]),
@@ -160,6 +162,7 @@ def main(argv):
          "peak_matmul_shape": peak["shape"],
          **{k: v for k, v in run.items() if not k.startswith("_")}}
   out["mfu_vs_matmul_peak"] = run["model_flops_per_s"] / peak["flops_per_s"]
+  out["mfu_vs_matmul_peak_palm_formula"] = run["model_flops_per_s_palm"] / peak["flops_per_s"]
   if PROFILE.value:
     out["profile"] = profile_step(run)
     logging.info("profile: %s", json.dumps(out["profile"]))

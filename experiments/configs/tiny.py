@@ -36,7 +36,7 @@ def get_config() -> ConfigDict:
   c.mesh = ConfigDict(dict(data=1, fsdp=-1, tensor=1))
   c.train = ConfigDict(dict(
       steps=150,                 # stop after this step (a later run can continue)
-      microbatches=1, final_microbatches=2, z_loss=1e-4, ce_chunk=256, log_every=10,
+      microbatches=1, final_microbatches=0, z_loss=1e-4, ce_chunk=256, log_every=10,
       peak_flops_per_device=0.0))  # 0: MFU not logged (unknown peak on CPU)
   c.schedule = ConfigDict(dict(
       peak_lr=3e-3, init_lr=0.0, final_lr=0.0, total_steps=150, warmup_steps=10,

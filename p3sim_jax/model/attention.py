@@ -2,8 +2,9 @@
 
 Kernels (PsiConfig.attention):
 - "xla":     jax.nn.dot_product_attention (bf16 in, fp32 logits and softmax).
-- "chunked": queries in blocks of `attention_chunk`, each block rematerialised in the
-             backward pass; peak memory O(chunk * L) instead of O(L^2). Same maths as "xla".
+- "chunked": queries in blocks of `attention_chunk`, each attending only to its causal key
+             prefix: skips the masked half of the square (CPU/GPU without a fused
+             kernel), live logits O(chunk * L). Same maths as "xla".
 - "splash":  the Pallas TPU splash kernel (block-sparse causal, never materialises L x L),
              run per shard under shard_map; on a non-TPU backend it runs in Pallas interpret
              mode, which is slow but lets tests check it against "xla".
@@ -37,22 +38,25 @@ def _xla_attention(q, k, v, mask=None):
 
 
 def _chunked_attention(q, k, v, chunk: int):
-  """Causal attention, queries in blocks; each block's L-wide logits recomputed in backward."""
+  """Causal attention in query blocks that skip fully masked key blocks.
+
+  Query block i attends only to keys [0, (i + 1) * chunk) (a static prefix, so the loop is
+  unrolled at trace time), which skips the (n - 1) / 2n of the L x L square above the
+  diagonal and keeps the live logits at (chunk x prefix) per block instead of L x L.
+  Same maths as "xla" (fp32 logits and softmax)."""
   b, length, h, hd = q.shape
-  if length % chunk:
+  if length % chunk or length <= chunk:
     return _xla_attention(q, k, v)
   n = length // chunk
-  key_pos = jnp.arange(length)
-
-  @jax.checkpoint
-  def block(i, qi):
+  outs = []
+  for i in range(n):
+    stop = (i + 1) * chunk
+    qi = q[:, i * chunk:stop]
     q_pos = i * chunk + jnp.arange(chunk)
-    mask = (key_pos[None, :] <= q_pos[:, None])[None, None]          # (1, 1, chunk, L)
-    return jax.nn.dot_product_attention(qi, k, v, mask=mask, implementation="xla")
-
-  qb = q.reshape(b, n, chunk, h, hd).swapaxes(0, 1)                   # (n, B, chunk, H, hd)
-  out = jax.lax.map(lambda args: block(*args), (jnp.arange(n), qb))
-  return out.swapaxes(0, 1).reshape(b, length, h, hd)
+    mask = (jnp.arange(stop)[None, :] <= q_pos[:, None])[None, None]    # (1, 1, chunk, stop)
+    outs.append(jax.nn.dot_product_attention(qi, k[:, :stop], v[:, :stop], mask=mask,
+                                             implementation="xla"))
+  return jnp.concatenate(outs, axis=1)
 
 
 @functools.lru_cache(maxsize=16)

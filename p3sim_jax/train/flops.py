@@ -1,13 +1,14 @@
-"""Model FLOPs per token (the MFU numerator), PaLM appendix B convention:
+"""Model FLOPs per token (the MFU numerator):
 
-    flops/token = 6 * N_matmul + 12 * n_layers * n_heads * head_dim * seq_len
+    flops/token = 6 * N_matmul + 6 * n_layers * n_heads * head_dim * seq_len     (causal)
 
 N_matmul counts every weight used in a matmul (attention q/k/v/o, MLP, output head; not the
-embedding lookups, norms or the 4 -> d coordinate projection). The factor 6 is forward (2)
-plus backward (4). The attention term is QK^T and AV (2 * 2 * L * H * hd per token forward,
-x3 for forward+backward) over the full L x L square, as in PaLM (a causal kernel skips
-about half of it; we do not discount that, so MFU figures are comparable to PaLM/MaxText).
-Rematerialisation is not counted: these are model FLOPs, not hardware FLOPs.
+embedding lookups, norms or the 4 -> d coordinate projection); 6 = forward (2) + backward (4).
+Attention's QK^T and AV cost 2 * 2 * L * H * hd per token forward over the full L x L
+square, x3 for forward + backward = 12 * n_layers * H * hd * L (PaLM, appendix B); a causal
+model needs only the lower triangle, half of that, which is what we count by default
+(`causal=False` gives PaLM's figure; the 7B plan and the bench report both). Remat
+recomputation is not counted: these are model FLOPs, not hardware FLOPs.
 """
 from __future__ import annotations
 
@@ -21,9 +22,10 @@ def matmul_params(cfg: PsiConfig) -> int:
   return cfg.num_layers * (attn + mlp) + d * cfg.vocab_size
 
 
-def flops_per_token(cfg: PsiConfig, seq_len: int) -> float:
-  return 6.0 * matmul_params(cfg) + 12.0 * cfg.num_layers * cfg.num_heads * cfg.head_dim * seq_len
+def flops_per_token(cfg: PsiConfig, seq_len: int, causal: bool = True) -> float:
+  attn = (6.0 if causal else 12.0) * cfg.num_layers * cfg.num_heads * cfg.head_dim * seq_len
+  return 6.0 * matmul_params(cfg) + attn
 
 
-def flops_per_step(cfg: PsiConfig, global_batch: int, seq_len: int) -> float:
-  return flops_per_token(cfg, seq_len) * global_batch * seq_len
+def flops_per_step(cfg: PsiConfig, global_batch: int, seq_len: int, causal: bool = True) -> float:
+  return flops_per_token(cfg, seq_len, causal) * global_batch * seq_len

@@ -74,7 +74,7 @@ def make_train_step(setup: TrainSetup, train_cfg, sched_cfg):
 
       denom = jnp.maximum(sums["weight"], 1.0)
       grads = jax.tree.map(lambda g: g / denom, grads)
-      grad_norm = optax.global_norm(grads)
+      grad_norm = optax.tree.norm(grads)
       updates, opt_state = setup.optimizer.update(grads, state["opt_state"], params)
       new_params = optax.apply_updates(params, updates)
       new_state = {"step": state["step"] + 1, "params": new_params, "opt_state": opt_state}
@@ -82,7 +82,7 @@ def make_train_step(setup: TrainSetup, train_cfg, sched_cfg):
           "loss": sums["nll"] / denom,
           "z_loss": sums["z"] / denom,
           "grad_norm": grad_norm,
-          "param_norm": optax.global_norm(new_params),
+          "param_norm": optax.tree.norm(new_params),
           "lr": lr_fn(state["step"]),
           "supervised_tokens": sums["weight"],
           "per_type_loss": sums["per_type_nll"] / jnp.maximum(sums["per_type_weight"], 1e-9),

@@ -1,0 +1,56 @@
+"""What runs on a pod, with 2 processes on loopback standing in for hosts: each process
+owns 4 of the 8 CPU devices, loads only its rows of the global batch, and both train the
+same FSDP-sharded model through experiments.pretrain; the run matches a single-process
+run on 8 devices step for step."""
+import json
+import os
+import subprocess
+import sys
+
+import socket
+
+ROOT = os.path.dirname(os.path.dirname(os.path.abspath(__file__)))
+OVERRIDES = ["--config.data.source=synthetic_tokens", "--config.train.steps=2",
+             "--config.train.log_every=1", "--config.sequence.length=32",
+             "--config.data.final_seq_len=0", "--config.data.synthetic.grid=2",
+             "--config.data.synthetic.codebook=16", "--config.model.d_model=32",
+             "--config.model.num_layers=1", "--config.model.mlp_dim=64",
+             "--config.model.head_dim=8", "--config.model.compute_dtype=float32",
+             "--config.train.microbatches=1", "--config.checkpoint.async_save=False"]
+
+
+def _env(devices):
+  env = dict(os.environ)
+  env["XLA_FLAGS"] = f"--xla_force_host_platform_device_count={devices}"
+  env["JAX_PLATFORMS"] = "cpu"
+  env["PYTHONPATH"] = ROOT
+  return env
+
+
+def _cmd(workdir, *extra):
+  return [sys.executable, "-m", "experiments.pretrain", "--config=experiments/configs/tiny.py",
+          f"--workdir={workdir}", "--cpu_devices=0", *OVERRIDES, *extra]
+
+
+def test_two_processes_on_loopback_match_one_process(tmp_path):
+  with socket.socket() as sock:                    # a free port for the coordinator
+    sock.bind(("localhost", 0))
+    port = sock.getsockname()[1]
+  multi, single = str(tmp_path / "multi"), str(tmp_path / "single")
+  procs = [subprocess.Popen(
+      _cmd(multi, "--distributed", f"--coordinator_address=localhost:{port}",
+           "--num_processes=2", f"--process_id={i}"),
+      cwd=ROOT, env=_env(4), stdout=subprocess.PIPE, stderr=subprocess.STDOUT, text=True)
+      for i in range(2)]
+  one = subprocess.run(_cmd(single), cwd=ROOT, env=_env(8), capture_output=True, text=True,
+                       timeout=300)
+  outs = [p.communicate(timeout=300)[0] for p in procs]
+  for p, out in zip(procs, outs):
+    assert p.returncode == 0, out[-3000:]
+  assert one.returncode == 0, one.stderr[-3000:]
+  rows = lambda d: [json.loads(l) for l in open(os.path.join(d, "metrics.jsonl"))]
+  a, b = rows(multi), rows(single)
+  assert [r["step"] for r in a] == [1, 2]
+  for ra, rb in zip(a, b):
+    assert abs(ra["loss"] - rb["loss"]) <= 1e-5 * abs(rb["loss"]), (ra, rb)
+  assert os.path.isdir(os.path.join(multi, "checkpoints", "2"))
