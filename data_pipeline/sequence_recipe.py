@@ -7,9 +7,9 @@ from the modes the clip supports (it has the modalities and enough frames) and t
 fill the sequence length exactly (decided once per (mode, frames) by the allocator; the
 others are skipped with a warning, so one config serves 4096 and 8192).
 
-Layout of one sequence, frame slot by slot: [flow into t] [depth t] rgb t [depth t]:
+Layout of one sequence, frame slot by slot: [flow into t] [depth t] [rgb t] [depth t]:
 flow sits between the RGB frames it connects, depth goes before or after its frame's RGB
-(a coin per frame). Inside a segment the kept patches come in a random permutation.
+(a coin per frame). A mode may be any non-empty subset of rgb, depth, flow. Inside a segment the kept patches come in a random permutation.
 The store holds flow between consecutive clip frames only, so a mode with flow uses gap 1
 for every pair (its regime is "adjacent" whatever was drawn).
 """
@@ -77,8 +77,8 @@ def _pair(v, what) -> tuple[float, float]:
 def _modalities(v) -> tuple[str, ...]:
     mods = tuple(m.strip() for m in (v.split(",") if isinstance(v, str) else v) if m.strip())
     bad = [m for m in mods if m not in MODALITIES]
-    if bad or "rgb" not in mods:
-        raise ValueError(f"mode modalities {mods}: must include rgb and only {MODALITIES}")
+    if bad or not mods:
+        raise ValueError(f"mode modalities {mods}: a non-empty subset of {MODALITIES}")
     return tuple(m for m in MODALITIES if m in mods)
 
 
@@ -200,7 +200,8 @@ class SequenceRecipe:
                 order.append(("flow", t))
             if ("depth", t) in alloc and depth_first[t]:
                 order.append(("depth", t))
-            order.append(("rgb", t))
+            if ("rgb", t) in alloc:
+                order.append(("rgb", t))
             if ("depth", t) in alloc and not depth_first[t]:
                 order.append(("depth", t))
         order_counts = [alloc[k] for k in order]

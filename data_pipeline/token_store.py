@@ -217,6 +217,8 @@ class TokenStore:
     def __getstate__(self):
         d = dict(self.__dict__)
         d["_arrays"] = None          # tensorstore handles are reopened in each worker
+        # Workers need the arrays above, not the index's per-clip lists (large for big stores).
+        d["index"] = {k: v for k, v in self.index.items() if k not in ("clip_names", "clips")}
         return d
 
     def check_compatible(self, vocab) -> None:

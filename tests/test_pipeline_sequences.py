@@ -80,6 +80,24 @@ def test_layout_rules():
     assert depth_before > 10 and depth_after > 10
 
 
+def test_modes_without_rgb():
+    c = cs.get_config()
+    for name in c.data.modes:
+        c.data.modes[name].prob = 0.0
+    c.data.modes.rgb_depth_flow.update(prob=1.0, modalities="depth,flow", frames=(4,))
+    c.sequence = cs.sequence_config(image_size=64, length=120)
+    r = SequenceRecipe.from_config(c)
+    rng = np.random.default_rng(1)
+    for _ in range(20):
+        p = r.plan(rng, 8, ALL)
+        assert {m for m, _ in p.segments} == {"depth", "flow"}
+        assert sum(int(k) * 3 for k in p.counts) == 120
+        depth_pos = {t: i for i, (m, t) in enumerate(p.segments) if m == "depth"}
+        for i, (m, t) in enumerate(p.segments):
+            if m == "flow":          # between the frames it connects
+                assert depth_pos[t - 1] < i < depth_pos[t]
+
+
 def test_regimes_and_missing_modalities():
     c = cs.get_config()
     c.data.modes.rgb_depth_flow.prob = 0.0
