@@ -39,8 +39,8 @@ def build_prompt(vocab: Vocabulary, evidence: Sequence[Segment], queries: Sequen
     """
     ev = serialize_blocks(vocab, *_flatten(vocab, evidence, need_codes=True))
     ev = ev._replace(loss_weights=np.zeros_like(ev.loss_weights))
-    m, s, p, _, sup = _flatten(vocab, [q.__class__(q.modality, q.slot, None, q.order, q.keep, False) for q in queries],
-                               need_codes=False)
+    pointers_only = [Segment(q.modality, q.slot, None, q.order, q.keep, supervised=False) for q in queries]
+    m, s, p, _, sup = _flatten(vocab, pointers_only, need_codes=False)
     q = serialize_blocks(vocab, m, s, p, np.zeros((m.shape[0], vocab.max_codes), np.int64), sup)
     is_value = q.modality % 2 == 0
     code = q.positions[:, 3] - vocab.np_channel_base[(q.modality - 1) // 2] - 1
