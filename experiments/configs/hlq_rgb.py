@@ -1,0 +1,61 @@
+"""HLQ RGB tokenizer: 4 codes per 16x16 patch, l1 + LPIPS perceptual + coarse l1 (1e-2).
+
+  python -m experiments.train_tokenizer --config experiments/configs/hlq_rgb.py
+  python -m experiments.train_tokenizer --config experiments/configs/hlq_rgb.py:quick
+
+`base_config(modality)` is shared by hlq_depth.py and hlq_flow.py. Variants:
+  (none)  the default CPU run (~30 min on this 2-core machine when it is not shared)
+  quick   a few minutes: a smaller net, fewer clips and steps (the README's quickstart)
+"""
+from ml_collections import ConfigDict
+
+N_CODES = {"rgb": 4, "depth": 2, "flow": 2}
+
+
+def base_config(modality: str, variant: str | None = None) -> ConfigDict:
+  c = ConfigDict()
+  c.workdir = f"runs/hlq_{modality}"
+  c.codec_dir = ""                    # "" = <workdir>/codec
+  c.seed = 0
+
+  c.model = ConfigDict(dict(
+      modality=modality, patch=16, n_codes=N_CODES[modality], levels=(8, 8, 8, 5, 5, 5),
+      encoder_widths=(32, 64, 128), encoder_blocks=(1, 1, 0), encoder_hidden=256,
+      decoder_grid_width=192, decoder_grid_blocks=1, decoder_widths=(128, 64),
+      coarse_cells=2, coarse_hidden=128, disparity_scale=0.6, min_disparity=1e-3,
+      flow_scale=0.125, compute_dtype="bfloat16"))
+
+  c.loss = ConfigDict(dict(
+      recon="l2" if modality == "flow" else "l1", coarse_weight=1e-2,
+      perceptual_weight=0.1 if modality == "rgb" else 0.0,
+      perceptual_network="lpips_alexnet", perceptual_checkpoint=""))
+
+  c.data = ConfigDict(dict(
+      clips_dir="",                   # "" = generate synthetic clips (cached in cache_dir)
+      heldout_fraction=0.125,         # with clips_dir: seeded split of the listed clips
+      size=128, frames=8,
+      train_clips=48, train_seed=0,   # synthetic: seeds [train_seed, train_seed + n)
+      heldout_clips=6, heldout_seed=1_000_000,
+      cache_dir="runs/synthetic_cache", flip=True))
+
+  c.train = ConfigDict(dict(
+      steps=1500, batch_size=16, lr=2e-3, warmup=100, weight_decay=0.0, grad_clip=1.0,
+      log_every=50, eval_every=500, checkpoint_every=500, eval_batch_size=16,
+      max_minutes=0.0,                # > 0: stop early (and still export) after this long
+      image_frames=4))                # held-out frames in the reconstruction image
+
+  if variant == "quick":
+    c.workdir = f"runs/hlq_{modality}_quick"
+    c.model.encoder_widths, c.model.encoder_blocks = (32, 64, 96), (1, 1, 0)
+    c.model.decoder_grid_width, c.model.decoder_widths = 128, (64, 32)
+    c.data.train_clips, c.data.heldout_clips = 12, 2
+    c.train.steps, c.train.batch_size, c.train.warmup = 200, 8, 20
+    c.train.eval_every = c.train.checkpoint_every = 100
+    c.loss.perceptual_weight = 0.0
+  elif variant not in (None, ""):
+    raise ValueError(f"unknown variant {variant!r} (use nothing or 'quick')")
+  return c
+
+
+def get_config(variant: str | None = None) -> ConfigDict:
+  return base_config("rgb", variant)

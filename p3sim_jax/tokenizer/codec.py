@@ -1,0 +1,224 @@
+"""Codec: the validated integer-code interface to a trained HLQ, and its directory format.
+
+A codec directory holds
+  codec.json   {"format": "p3sim-hlq-codec", "version": 1, "config": HLQConfig fields,
+                "identity": ..., "meta": {...free-form: training step, metrics...}}
+  params.npz   float32 parameters, keys are '/'-joined NNX state paths
+It is written to a temporary sibling and renamed into place, so a directory named like a
+codec is complete. `codec.identity` = modality, shape facts and a hash of the config and
+the weights: equal identities mean equal codes for equal inputs.
+"""
+from __future__ import annotations
+
+import hashlib
+import json
+import os
+import shutil
+import tempfile
+
+import jax
+import jax.numpy as jnp
+import numpy as np
+from flax import nnx
+
+from p3sim_jax.tokenizer.config import HLQConfig
+from p3sim_jax.tokenizer.hlq import HLQ
+from p3sim_jax.tokenizer.modality import from_model, to_model
+
+FORMAT = "p3sim-hlq-codec"
+VERSION = 1
+
+
+class CodecError(ValueError):
+  """A codec directory or an input that does not fit the codec."""
+
+
+def _flat_params(params: nnx.State) -> dict[str, np.ndarray]:
+  flat = nnx.to_flat_state(params)
+  return {"/".join(str(k) for k in path): np.asarray(v.get_value() if hasattr(v, "get_value")
+                                                    else v.value)
+          for path, v in flat}
+
+
+def weights_hash(cfg: HLQConfig, params: nnx.State) -> str:
+  h = hashlib.sha256(cfg.to_json().encode())
+  for k, v in sorted(_flat_params(params).items()):
+    h.update(k.encode())
+    h.update(np.ascontiguousarray(v, np.float32).tobytes())
+  return h.hexdigest()
+
+
+def make_identity(cfg: HLQConfig, params: nnx.State) -> str:
+  levels = "-".join(str(l) for l in cfg.levels)
+  return (f"hlq-{cfg.modality}-p{cfg.patch}-c{cfg.n_codes}-L{levels}-"
+          f"{weights_hash(cfg, params)[:16]}")
+
+
+class Codec:
+  """encode: (B, H, W, C) float32 -> int32 (B, H/P, W/P, n_codes); decode: the inverse map."""
+
+  def __init__(self, cfg: HLQConfig, params: nnx.State, meta: dict | None = None):
+    self.config = cfg
+    self.meta = dict(meta or {})
+    model = HLQ(cfg, rngs=nnx.Rngs(0))
+    self._graphdef, template = nnx.split(model)
+    _check_same_structure(template, params, "codec parameters")
+    self._params = params
+    self.identity = make_identity(cfg, params)
+    graphdef = self._graphdef
+
+    def enc(p, x):
+      return nnx.merge(graphdef, p).encode_indexes(to_model(cfg, x))
+
+    def dec(p, idx):
+      return from_model(cfg, nnx.merge(graphdef, p).decode_indexes(idx))
+
+    def dec_coarse(p, idx):
+      size = (idx.shape[1] * cfg.patch, idx.shape[2] * cfg.patch)
+      return from_model(cfg, nnx.merge(graphdef, p).coarse_from_indexes(idx, size))
+
+    self._encode, self._decode, self._decode_coarse = jax.jit(enc), jax.jit(dec), jax.jit(dec_coarse)
+
+  modality = property(lambda self: self.config.modality)
+  patch = property(lambda self: self.config.patch)
+  n_codes = property(lambda self: self.config.n_codes)
+  channels = property(lambda self: self.config.channels)
+  codebook_size = property(lambda self: int(np.prod(self.config.levels)))
+  params = property(lambda self: self._params)
+
+  def encode(self, x) -> jax.Array:
+    """(B, H, W, C) float32 in user units -> int32 codes (B, H/P, W/P, n_codes)."""
+    return self._encode(self._params, self.validate_input(x))
+
+  def decode(self, codes) -> jax.Array:
+    """int codes (B, h, w, n_codes) -> (B, h*P, w*P, C) float32 in user units."""
+    return self._decode(self._params, self.validate_codes(codes))
+
+  def decode_coarse(self, codes) -> jax.Array:
+    """Reconstruction from the coarse code alone, upsampled to (B, h*P, w*P, C)."""
+    return self._decode_coarse(self._params, self.validate_codes(codes))
+
+  def validate_input(self, x) -> jax.Array:
+    name = f"{self.modality} codec encode"
+    shape = getattr(x, "shape", None)
+    if shape is None or len(shape) != 4:
+      raise CodecError(f"{name}: expected (B, H, W, {self.channels}), got shape {shape}")
+    b, h, w, c = shape
+    if c != self.channels:
+      raise CodecError(f"{name}: expected {self.channels} channel(s), got {c} (shape {shape})")
+    if h % self.patch or w % self.patch or h == 0 or w == 0:
+      raise CodecError(f"{name}: H and W must be positive multiples of the patch "
+                       f"{self.patch}, got {h}x{w}")
+    if not jnp.issubdtype(x.dtype, jnp.floating):
+      raise CodecError(f"{name}: expected float input, got {x.dtype}")
+    x = jnp.asarray(x, jnp.float32)
+    if self.modality == "depth":   # 0 and +inf mean "no measurement"; NaN is an error
+      bad = bool(jnp.any(jnp.isnan(x) | (x == -jnp.inf)))
+      hint = " (use 0 for 'no measurement')"
+    else:
+      bad, hint = not bool(jnp.all(jnp.isfinite(x))), ""
+    if bad:
+      raise CodecError(f"{name}: input contains NaN or infinite values{hint}")
+    return x
+
+  def validate_codes(self, codes) -> jax.Array:
+    shape = getattr(codes, "shape", None)
+    if shape is None or len(shape) != 4 or shape[-1] != self.n_codes:
+      raise CodecError(f"{self.modality} codec decode: expected (B, h, w, {self.n_codes}) codes, "
+                       f"got shape {shape}")
+    if not jnp.issubdtype(codes.dtype, jnp.integer):
+      raise CodecError(f"{self.modality} codec decode: codes must be integers, got {codes.dtype}")
+    lo, hi = int(jnp.min(codes)), int(jnp.max(codes))
+    if lo < 0 or hi >= self.codebook_size:
+      raise CodecError(f"{self.modality} codec decode: codes must lie in [0, {self.codebook_size})"
+                       f", got range [{lo}, {hi}]")
+    return jnp.asarray(codes, jnp.int32)
+
+  def __repr__(self):
+    return f"Codec({self.identity})"
+
+
+def _check_same_structure(template: nnx.State, params: nnx.State, what: str):
+  want = {k: v.shape for k, v in _flat_params(template).items()}
+  got = {k: v.shape for k, v in _flat_params(params).items()}
+  missing, extra = sorted(set(want) - set(got)), sorted(set(got) - set(want))
+  wrong = sorted(k for k in set(want) & set(got) if want[k] != got[k])
+  if missing or extra or wrong:
+    parts = []
+    if missing:
+      parts.append(f"missing {missing[:3]}")
+    if extra:
+      parts.append(f"unexpected {extra[:3]}")
+    if wrong:
+      parts.append("shape mismatch " + ", ".join(f"{k}: config wants {want[k]}, got {got[k]}"
+                                                for k in wrong[:3]))
+    raise CodecError(f"{what} do not fit the config: " + "; ".join(parts))
+
+
+def save_codec(path: str, cfg: HLQConfig, params: nnx.State, meta: dict | None = None) -> str:
+  """Write a codec directory atomically; returns its identity."""
+  path = os.path.abspath(path)
+  parent = os.path.dirname(path)
+  os.makedirs(parent, exist_ok=True)
+  identity = make_identity(cfg, params)
+  tmp = tempfile.mkdtemp(prefix=f".{os.path.basename(path)}.", dir=parent)
+  try:
+    np.savez(os.path.join(tmp, "params.npz"), **_flat_params(params))
+    with open(os.path.join(tmp, "codec.json"), "w") as f:
+      json.dump({"format": FORMAT, "version": VERSION, "config": cfg.to_dict(),
+                 "identity": identity, "meta": meta or {}}, f, indent=1, sort_keys=True)
+    if os.path.exists(path):
+      shutil.rmtree(path)
+    os.rename(tmp, path)
+  except BaseException:
+    shutil.rmtree(tmp, ignore_errors=True)
+    raise
+  return identity
+
+
+def load_codec(path: str, expect: HLQConfig | None = None) -> Codec:
+  """Load a codec directory. With `expect`, a different config is an error naming the fields."""
+  meta_path = os.path.join(path, "codec.json")
+  if not os.path.exists(meta_path):
+    raise CodecError(f"{path!r} is not a codec directory (no codec.json)")
+  with open(meta_path) as f:
+    info = json.load(f)
+  if info.get("format") != FORMAT or info.get("version") != VERSION:
+    raise CodecError(f"{path!r}: format {info.get('format')} v{info.get('version')}, "
+                     f"expected {FORMAT} v{VERSION}")
+  try:
+    cfg = HLQConfig.from_dict(info["config"])
+  except (TypeError, ValueError) as e:
+    raise CodecError(f"{path!r}: bad config: {e}") from e
+  if expect is not None and cfg != expect:
+    diffs = ", ".join(f"{k}: checkpoint {a!r} vs expected {b!r}" for k, (a, b) in cfg.diff(expect).items())
+    raise CodecError(f"codec {path!r} was trained with another config: {diffs}")
+  template = nnx.state(HLQ(cfg, rngs=nnx.Rngs(0)))
+  with np.load(os.path.join(path, "params.npz")) as f:
+    arrays = {k: f[k] for k in f.files}
+  params = _unflatten_like(template, arrays, path)
+  codec = Codec(cfg, params, info.get("meta"))
+  if info.get("identity") and info["identity"] != codec.identity:
+    raise CodecError(f"{path!r}: weights do not match the recorded identity "
+                     f"{info['identity']} (got {codec.identity}); the directory is corrupt")
+  return codec
+
+
+def _unflatten_like(template: nnx.State, arrays: dict[str, np.ndarray], where: str) -> nnx.State:
+  flat = nnx.to_flat_state(template)
+  want = {"/".join(str(k) for k in p): v for p, v in flat}
+  missing = sorted(set(want) - set(arrays))
+  extra = sorted(set(arrays) - set(want))
+  wrong = sorted(k for k in set(want) & set(arrays) if tuple(want[k].shape) != arrays[k].shape)
+  if missing or extra or wrong:
+    msg = []
+    if missing:
+      msg.append(f"missing {missing[:3]}")
+    if extra:
+      msg.append(f"unexpected {extra[:3]}")
+    if wrong:
+      msg.append("shape mismatch " + ", ".join(
+          f"{k}: config wants {tuple(want[k].shape)}, file has {arrays[k].shape}" for k in wrong[:3]))
+    raise CodecError(f"{where}: parameters do not fit the config: " + "; ".join(msg))
+  leaves = [jnp.asarray(arrays["/".join(str(k) for k in p)]) for p, _ in flat]
+  return nnx.from_flat_state([(p, v.replace(leaf)) for (p, v), leaf in zip(flat, leaves)])

@@ -1,0 +1,139 @@
+"""HLQ training pieces: optimizer, data-parallel train step, evaluation, batch sampling.
+
+Functional NNX: the model is split once into (graphdef, params); the jitted step merges
+them, so params and optimizer state are plain pytrees that orbax saves directly.
+Data parallelism: a 1-D mesh over all devices, axis "data"; the batch is sharded on its
+leading axis, parameters and optimizer state are replicated, XLA inserts the gradient
+all-reduce.
+"""
+from __future__ import annotations
+
+from typing import Callable
+
+import jax
+import jax.numpy as jnp
+import numpy as np
+import optax
+from flax import nnx
+from jax.sharding import Mesh, NamedSharding, PartitionSpec as P
+
+from p3sim_jax.tokenizer.config import HLQConfig
+from p3sim_jax.tokenizer.hlq import HLQ
+from p3sim_jax.tokenizer.losses import LossConfig, abs_rel, end_point_error, hlq_loss, psnr
+from p3sim_jax.tokenizer.modality import from_model, to_model
+
+
+def data_mesh(devices=None) -> Mesh:
+  devices = np.asarray(devices if devices is not None else jax.devices())
+  return Mesh(devices.reshape(-1), ("data",))
+
+
+def make_optimizer(lr: float, steps: int, warmup: int, weight_decay: float = 0.0,
+                   clip: float = 1.0, final_lr_fraction: float = 0.05):
+  """AdamW with linear warmup and cosine decay; returns (tx, schedule)."""
+  schedule = optax.warmup_cosine_decay_schedule(
+      0.0, lr, max(1, warmup), max(steps, warmup + 1), end_value=lr * final_lr_fraction)
+  tx = optax.chain(optax.clip_by_global_norm(clip),
+                   optax.adamw(schedule, b1=0.9, b2=0.99, weight_decay=weight_decay))
+  return tx, schedule
+
+
+def init_model(cfg: HLQConfig, seed: int):
+  """-> (graphdef, params): the HLQ split into its static graph and its parameters."""
+  return nnx.split(HLQ(cfg, rngs=nnx.Rngs(seed)))
+
+
+def make_train_step(cfg: HLQConfig, loss_cfg: LossConfig, graphdef, tx, mesh: Mesh,
+                    distance_fn: Callable | None = None):
+  """-> step(params, opt_state, batch, perceptual_params) -> (params, opt_state, metrics).
+
+  batch = {"x": (B, H, W, C) user units, "mask": (B, H, W, 1) float}; B % devices == 0.
+  """
+  replicated = NamedSharding(mesh, P())
+  sharded = NamedSharding(mesh, P("data"))
+
+  def loss_fn(params, batch, perceptual_params):
+    model = nnx.merge(graphdef, params)
+    x_model = to_model(cfg, batch["x"])
+    out = model(x_model)
+    perceptual = (perceptual_params, distance_fn) if distance_fn is not None else None
+    return hlq_loss(cfg, loss_cfg, out, x_model, batch["mask"], perceptual)
+
+  def step(params, opt_state, batch, perceptual_params):
+    (_, terms), grads = jax.value_and_grad(loss_fn, has_aux=True)(params, batch, perceptual_params)
+    updates, opt_state = tx.update(grads, opt_state, params)
+    params = optax.apply_updates(params, updates)
+    terms["grad_norm"] = optax.global_norm(grads)
+    return params, opt_state, terms
+
+  return jax.jit(step, in_shardings=(replicated, replicated, sharded, replicated),
+                 out_shardings=(replicated, replicated, replicated), donate_argnums=(0, 1))
+
+
+def make_eval_fn(cfg: HLQConfig, graphdef):
+  """-> fn(params, x, mask) -> per-image metrics and reconstructions, via integer codes."""
+
+  def evaluate(params, x, mask):
+    model = nnx.merge(graphdef, params)
+    idx = model.encode_indexes(to_model(cfg, x))
+    rec = from_model(cfg, model.decode_indexes(idx))
+    coarse = from_model(cfg, model.coarse_from_indexes(idx, x.shape[1:3]))
+    idx_again = model.encode_indexes(to_model(cfg, rec))
+    out = {"recon": rec, "coarse": coarse, "codes": idx,
+           "code_stable": jnp.mean((idx_again == idx).astype(jnp.float32), axis=(1, 2, 3)),
+           "patch_stable": jnp.mean(jnp.all(idx_again == idx, -1).astype(jnp.float32), (1, 2))}
+    if cfg.modality == "rgb":
+      out["psnr"], out["coarse_psnr"] = psnr(rec, x), psnr(coarse, x)
+    elif cfg.modality == "depth":
+      out["abs_rel"], out["coarse_abs_rel"] = abs_rel(rec, x), abs_rel(coarse, x)
+      disp = lambda z: (cfg.disparity_scale / jnp.where(z > 0, z, jnp.inf))
+      out["disparity_psnr"] = psnr(jnp.clip(disp(rec), 0, 1), jnp.clip(disp(x), 0, 1))
+    else:
+      out["epe"], out["coarse_epe"] = end_point_error(rec, x, mask), end_point_error(coarse, x, mask)
+    return out
+
+  return jax.jit(evaluate)
+
+
+SCALARS = ("psnr", "coarse_psnr", "abs_rel", "coarse_abs_rel", "disparity_psnr", "epe",
+           "coarse_epe", "code_stable", "patch_stable")
+
+
+def evaluate_split(eval_fn, params, x: np.ndarray, mask: np.ndarray, batch_size: int):
+  """Means over a whole split of every per-image scalar metric; plus the first batch's images."""
+  sums, n, first = {}, 0, None
+  for i in range(0, len(x), batch_size):
+    out = eval_fn(params, jnp.asarray(x[i:i + batch_size]), jnp.asarray(mask[i:i + batch_size]))
+    if first is None:
+      first = {k: np.asarray(out[k]) for k in ("recon", "coarse")}
+    for k in SCALARS:
+      if k in out:
+        sums[k] = sums.get(k, 0.0) + float(jnp.sum(out[k]))
+    n += out["code_stable"].shape[0]
+  return {k: v / n for k, v in sums.items()}, first
+
+
+class FrameSampler:
+  """Random training batches from in-memory frames, with random horizontal flips."""
+
+  def __init__(self, modality: str, x: np.ndarray, mask: np.ndarray, seed: int, flip: bool = True):
+    if len(x) == 0:
+      raise ValueError("no training frames")
+    self.modality, self.x, self.mask, self.flip = modality, x, mask, flip
+    self.rng = np.random.default_rng(seed)
+
+  def state(self) -> dict:
+    return self.rng.bit_generator.state
+
+  def restore(self, state: dict) -> None:
+    self.rng.bit_generator.state = state
+
+  def sample(self, batch_size: int) -> dict[str, np.ndarray]:
+    idx = self.rng.integers(0, len(self.x), batch_size)
+    x, mask = self.x[idx].copy(), self.mask[idx].copy()
+    if self.flip:
+      flip = self.rng.random(batch_size) < 0.5
+      x[flip], mask[flip] = x[flip][:, :, ::-1], mask[flip][:, :, ::-1]
+      if self.modality == "flow":
+        x[flip, ..., 0] *= -1.0                  # mirrored columns: dx changes sign
+    return {"x": x, "mask": mask}
