@@ -4,7 +4,8 @@
 
 Builds a store of random codes at 256 px (16x16 patches, rgb 4 / depth 2 / flow 2 codes,
 codebook 64000), then times SequenceBuilder (plan + tensorstore read + serialise) in this
-one process for 4096 and 8192 tokens. "Per core" = sequences per CPU-second of this
+one process for 4096 and 8192 tokens, then the whole grain loader with worker processes
+(wall clock, bounded by the cores this machine has free). "Per core" = sequences per CPU-second of this
 process (all its threads, tensorstore's I/O threads included), which other processes on
 shared cores do not distort; wall-clock rates are printed beside it. Goal: >= 500
 sequences/s per core at 4096. Last
@@ -30,6 +31,8 @@ flags.DEFINE_integer("frames", 8, "frames per clip")
 flags.DEFINE_integer("examples", 400, "sequences per timing run")
 flags.DEFINE_integer("repeats", 3, "timing runs per length (median reported)")
 flags.DEFINE_string("workdir", None, "where to build the store (default: a temporary directory)")
+flags.DEFINE_integer("loader_workers", 2, "grain workers for the end-to-end loader figure (-1: skip it)")
+flags.DEFINE_integer("loader_batches", 20, "global batches timed for the loader figure")
 FLAGS = flags.FLAGS
 
 
@@ -74,6 +77,34 @@ def time_builder(config, store, length: int, examples: int, repeats: int) -> dic
             "wall_seq_per_s": statistics.median(wall), "plan_us": statistics.median(plan_us)}
 
 
+def time_loader(config, path: str, workers: int, batches: int) -> dict:
+    """Whole loader (grain workers + global jax.Array assembly), wall clock, after start-up."""
+    # Batches still in flight when the loader closes leave shared-memory segments that
+    # multiprocessing's resource tracker unlinks at exit, with a warning printed after our
+    # JSON line; the tracker process inherits this filter.
+    os.environ.setdefault("PYTHONWARNINGS", "ignore:resource_tracker:UserWarning")
+    import jax
+    from jax.sharding import Mesh
+    from data_pipeline.loader import make_train_loader
+    c = config.copy_and_resolve_references()
+    c.data.store, c.data.worker_count, c.data.global_batch = path, workers, 32
+    mesh = Mesh(np.array(jax.devices()[:1]).reshape(1, 1, 1), ("data", "fsdp", "tensor"))
+    loader = make_train_loader(c, mesh)
+    try:
+        t0 = time.perf_counter()
+        next(loader)
+        startup = time.perf_counter() - t0
+        for _ in range(3):
+            next(loader)
+        t0 = time.perf_counter()
+        for _ in range(batches):
+            jax.block_until_ready(next(loader))
+        rate = batches * 32 / (time.perf_counter() - t0)
+    finally:
+        loader.close()
+    return {"loader_seq_per_s_4096": round(rate, 1), "loader_workers": workers, "loader_startup_s": round(startup, 1)}
+
+
 def main(argv):
     del argv
     from data_pipeline.token_store import TokenStore
@@ -105,6 +136,11 @@ def main(argv):
     r = time_builder(config, TokenStore(path, cache_bytes=0), 4096, FLAGS.examples, FLAGS.repeats)
     print(f"4096 tokens, no tensorstore cache: {r['seq_per_s']:.0f} sequences per CPU-second")
     result["seq_per_s_per_core_4096_no_cache"] = round(r["seq_per_s"], 1)
+    if FLAGS.loader_workers >= 0:
+        r = time_loader(config, path, FLAGS.loader_workers, FLAGS.loader_batches)
+        print(f"loader, {r['loader_workers']} grain workers, global batch 32: {r['loader_seq_per_s_4096']:.0f} "
+              f"sequences/s wall (start-up {r['loader_startup_s']} s)")
+        result.update(r)
     result["load_average_1min"] = round(os.getloadavg()[0], 2)
     result["goal_seq_per_s_per_core_4096"] = 500
     result["meets_goal"] = result["seq_per_s_per_core_4096"] >= 500
@@ -113,5 +149,5 @@ def main(argv):
     print(json.dumps(result))
 
 
-if __name__ == "__main__":
+if __name__ == "__main__":   # the guard matters: grain workers are spawned
     cli.run(main)
