@@ -1,19 +1,25 @@
 """Pinhole camera maths in OpenCV axes (x right, y down, z forward); poses are world-from-camera."""
 from __future__ import annotations
 
+import functools
+
 import numpy as np
 
 # World-from-camera in OpenGL axes = world-from-camera in OpenCV axes @ this.
 OPENCV_TO_OPENGL = np.diag([1.0, -1.0, -1.0, 1.0])
 
 
-def pixel_rays(shape: tuple[int, int], K: np.ndarray) -> np.ndarray:
-    """(H, W, 3) camera-frame rays with z = 1 through pixel centres (x=col, y=row)."""
-    h, w = shape
+@functools.lru_cache(maxsize=16)
+def _pixel_rays(h: int, w: int, fx: float, fy: float, cx: float, cy: float) -> np.ndarray:
     cols, rows = np.meshgrid(np.arange(w, dtype=np.float64), np.arange(h, dtype=np.float64))
-    x = (cols - K[0, 2]) / K[0, 0]
-    y = (rows - K[1, 2]) / K[1, 1]
-    return np.stack([x, y, np.ones_like(x)], axis=-1)
+    rays = np.stack([(cols - cx) / fx, (rows - cy) / fy, np.ones_like(cols)], axis=-1)
+    rays.flags.writeable = False
+    return rays
+
+
+def pixel_rays(shape: tuple[int, int], K: np.ndarray) -> np.ndarray:
+    """(H, W, 3) camera-frame rays with z = 1 through pixel centres (x=col, y=row); read-only."""
+    return _pixel_rays(int(shape[0]), int(shape[1]), float(K[0, 0]), float(K[1, 1]), float(K[0, 2]), float(K[1, 2]))
 
 
 def backproject(depth: np.ndarray, K: np.ndarray, pose: np.ndarray) -> np.ndarray:

@@ -77,12 +77,21 @@ def render_sparse_depth(objects: list[ObjectGeometry], motions, K: np.ndarray, t
         kind = HIT_SURFACE if transform is not None else HIT_UNKNOWN_SURFACE
         transform = np.eye(4) if transform is None else transform
         labels.append(obj.label)
+        identity = np.array_equal(transform, np.eye(4))
         parts = [(obj.surface, kind), (obj.undersurface, HIT_UNDERSURFACE)]
         if obj.opaque_back is not None:
-            parts.append(((obj.opaque_back[0], obj.opaque_back[1][:, [0, 2, 1]]), HIT_BEHIND_SURFACE))
+            verts, faces = obj.opaque_back
+            # Only the faces the target camera sees from behind can be hit (the rest would
+            # be culled): select them here rather than rasterise the whole height field twice.
+            moved = verts if identity else transform_points(transform, verts)
+            v0 = moved[faces[:, 0]]
+            n = np.cross(moved[faces[:, 1]] - v0, moved[faces[:, 2]] - v0)
+            behind = np.einsum("ij,ij->i", n, target_pose[:3, 3] - v0) < 0
+            parts.append(((verts, faces[behind][:, [0, 2, 1]]), HIT_BEHIND_SURFACE))
         for (verts, faces), k in parts:
             if len(faces):
-                items.append(RenderItem(transform_points(transform, verts), faces, (k << _KIND_SHIFT) | index))
+                moved = verts if identity else transform_points(transform, verts)
+                items.append(RenderItem(moved, faces, (k << _KIND_SHIFT) | index))
     depth = np.zeros(shape, np.float32)
     kind = np.full(shape, HIT_NOTHING, np.int8)
     label = np.full(shape, -1, np.int64)

@@ -49,8 +49,10 @@ def _grid_mesh(mask: np.ndarray, cam_points: np.ndarray) -> tuple[np.ndarray, np
     tris = tris[keep]
     if len(tris) == 0:
         return tris, edges
-    # All triangles of one depth map share one image-space winding, hence one facing.
-    v0, v1, v2 = (cam_points[tris[:, i]] for i in range(3))
+    # All triangles of one depth map share one image-space winding, hence one facing (with
+    # OpenCV axes and fx, fy > 0 the grid's winding faces the camera): a vote of a sample.
+    sample = tris[:: max(1, len(tris) // 257)]
+    v0, v1, v2 = (cam_points[sample[:, i]] for i in range(3))
     dot = np.einsum("ij,ij->i", np.cross(v1 - v0, v2 - v0), -v0)
     if np.sum(dot > 0) < np.sum(dot < 0):
         tris, edges = tris[:, [0, 2, 1]], edges[:, ::-1]
@@ -67,7 +69,7 @@ def background_undersurface(depth: np.ndarray, valid: np.ndarray, K: np.ndarray,
     if return_height_field:
         empty = empty + (np.zeros(0, bool),)
     n = valid.size
-    cam = pixel_rays(valid.shape, K).reshape(-1, 3) * (depth.astype(np.float64).ravel() + epsilon)[:, None]
+    cam = pixel_rays(valid.shape, K).reshape(-1, 3) * (depth.ravel() + np.float32(epsilon))[:, None]
     tris, edges = _grid_mesh(valid, cam)  # the height field is seen from free space: face the camera
     if len(tris) == 0:
         return empty

@@ -56,7 +56,7 @@ def frame_geometry(depth: np.ndarray, valid: np.ndarray, seg: np.ndarray, K: np.
                    motions, cfg: GeometrizerConfig) -> list[ObjectGeometry]:
     """Every label's (surface, undersurface) in world coordinates, from one validated frame."""
     builder = frustum_mesh if cfg.undersurface == "mesh" else frustum_volume
-    points = backproject(depth, K, pose)
+    points = backproject(depth, K, pose).astype(np.float32)  # rendered as float32 anyway
     surfaces = surface_meshes(points, valid, seg, pose[:3, 3], cfg.max_angle_deg)
     labels = sorted(set(np.unique(seg[valid]).tolist()) | {BACKGROUND})
     background_motion = motion_of(BACKGROUND, motions)

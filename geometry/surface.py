@@ -41,7 +41,10 @@ def grid_triangles(shape: tuple[int, int]) -> np.ndarray:
 
 
 def compact(vertices: np.ndarray, faces: np.ndarray) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
-    """(used vertices, faces re-indexed, indices of the used vertices) without sorting."""
+    """(used vertices, faces re-indexed, indices of the used vertices)."""
+    if faces.size * 16 < len(vertices):  # few faces: sorting them beats a pass over all vertices
+        index, inverse = np.unique(faces, return_inverse=True)
+        return vertices[index], inverse.reshape(faces.shape).astype(np.int32), index
     used = np.zeros(len(vertices), bool)
     used[faces] = True
     remap = np.cumsum(used, dtype=np.int64) - 1
@@ -49,29 +52,45 @@ def compact(vertices: np.ndarray, faces: np.ndarray) -> tuple[np.ndarray, np.nda
     return vertices[index], remap[faces].astype(np.int32), index
 
 
+def _cell_triangle_keep(points, valid, seg, camera_centre, cos_min):
+    """Per cell, ((keep T1, flip T1), (keep T2, flip T2)) as (H-1, W-1) bool arrays.
+
+    Works on shifted views of the pixel grid, one coordinate at a time (no gathers, no
+    reductions over a length-3 axis, both slow in NumPy): T1 = (a, c, b), T2 = (b, c, d)."""
+    px, py, pz = (points[..., i] - camera_centre[i] for i in range(3))  # camera at the origin
+    corner = {"a": (slice(None, -1), slice(None, -1)), "b": (slice(None, -1), slice(1, None)),
+              "c": (slice(1, None), slice(None, -1)), "d": (slice(1, None), slice(1, None))}
+    out = []
+    for names in (("a", "c", "b"), ("b", "c", "d")):
+        s0, s1, s2 = (corner[n] for n in names)
+        ok = valid[s0] & valid[s1] & valid[s2] & (seg[s0] == seg[s1]) & (seg[s0] == seg[s2])
+        ax, ay, az = px[s0], py[s0], pz[s0]
+        e1x, e1y, e1z = px[s1] - ax, py[s1] - ay, pz[s1] - az
+        e2x, e2y, e2z = px[s2] - ax, py[s2] - ay, pz[s2] - az
+        nx, ny, nz = e1y * e2z - e1z * e2y, e1z * e2x - e1x * e2z, e1x * e2y - e1y * e2x
+        cx, cy, cz = ax + (e1x + e2x) / 3, ay + (e1y + e2y) / 3, az + (e1z + e2z) / 3  # centroid
+        dot = -(nx * cx + ny * cy + nz * cz)  # normal . (camera - centroid)
+        norm2 = (nx * nx + ny * ny + nz * nz) * (cx * cx + cy * cy + cz * cz)
+        # |cos| > cos_min  <=>  dot^2 > cos_min^2 |n|^2 |to_cam|^2 (no sqrt, no division)
+        good = ok & (dot * dot > (cos_min * cos_min) * norm2) & (norm2 > 0)
+        out.append((good, dot < 0))
+    return out
+
+
 def surface_meshes(points: np.ndarray, valid: np.ndarray, seg: np.ndarray, camera_centre: np.ndarray,
                    max_angle_deg: float = 80.0) -> dict[int, SurfaceMesh]:
     """{label: SurfaceMesh} from (H, W, 3) world points, (H, W) validity and (H, W) labels."""
-    shape = valid.shape
-    tris = grid_triangles(shape)
-    flat_valid, flat_seg = valid.ravel(), seg.ravel()
-    keep = flat_valid[tris].all(1)
-    lab = flat_seg[tris]
-    keep &= (lab[:, 0] == lab[:, 1]) & (lab[:, 0] == lab[:, 2])
+    h, w = valid.shape
+    valid = valid & np.isfinite(points[..., 0]) & np.isfinite(points[..., 1]) & np.isfinite(points[..., 2])
+    (k1, f1), (k2, f2) = _cell_triangle_keep(points, valid, seg, np.asarray(camera_centre, points.dtype),
+                                             np.cos(np.deg2rad(max_angle_deg)))
+    tris = grid_triangles((h, w))
+    keep = np.concatenate([k1.ravel(), k2.ravel()])
+    flip = np.concatenate([f1.ravel(), f2.ravel()])[keep]
     tris = tris[keep]
+    tris = np.where(flip[:, None], tris[:, [0, 2, 1]], tris)
     pts = points.reshape(-1, 3)
-    v0 = pts[tris[:, 0]]
-    e1, e2 = (pts[tris[:, 1]] - v0).T, (pts[tris[:, 2]] - v0).T
-    normal = np.stack([e1[1] * e2[2] - e1[2] * e2[1], e1[2] * e2[0] - e1[0] * e2[2], e1[0] * e2[1] - e1[1] * e2[0]])
-    to_cam = (camera_centre[:, None] - v0.T) - (e1 + e2) / 3.0  # camera minus centroid
-    dot = (normal * to_cam).sum(0)
-    norm = np.sqrt((normal * normal).sum(0) * (to_cam * to_cam).sum(0))
-    with np.errstate(invalid="ignore", divide="ignore"):
-        cos = np.abs(dot) / norm
-    good = np.isfinite(cos) & (cos > np.cos(np.deg2rad(max_angle_deg)))
-    flip = dot < 0
-    tris = np.where(flip[:, None], tris[:, [0, 2, 1]], tris)[good]
-    labels_of_tris = flat_seg[tris[:, 0]]
+    labels_of_tris = seg.ravel()[tris[:, 0]]
     out = {}
     for label in np.unique(labels_of_tris):
         verts, faces, index = compact(pts, tris[labels_of_tris == label])

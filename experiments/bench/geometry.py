@@ -1,0 +1,166 @@
+"""Speed (and, with --accuracy, ground-truth figures) of Gamma and mu on the synthetic world.
+
+    python -m experiments.bench.geometry [--sizes 256,512] [--repeats 7] [--accuracy]
+
+Speed: `geometrize` with 3 moving objects, camera and objects moving (the costliest case:
+every object gets its own hidden slab), and `SceneMemory.integrate` (128^3 grid per object)
+over an orbiting clip with object motion: the first frame (builds the grids) and the median
+of the later ones. Wall and CPU (process) seconds are both reported, with the load average:
+on a shared machine wall time includes waiting for a core.
+
+Accuracy (--accuracy): issue #3's four cases at --accuracy_size against ray-cast truth,
+medians over --seeds scenes.
+
+Last stdout line: one JSON object with keys
+  geometrize_s_<size>, geometrize_cpu_s_<size>       median seconds per call
+  geometrize_breakdown_s_<size>                       {surfaces, undersurfaces, render, flow}
+  integrate_first_s_<size>, integrate_s_<size>, integrate_cpu_s_<size>   (later frames: median)
+  memory_geometrize_s_<size>                          Gamma from the memory (marching cubes incl.)
+  load_average                                        1-minute load when the run ended
+  accuracy_<case> (with --accuracy)                   medians of geometry.groundtruth.evaluate
+"""
+from __future__ import annotations
+
+import json
+import os
+import time
+
+import numpy as np
+from absl import app, flags
+
+from data_pipeline.synthetic import SyntheticConfig, sample_scene
+from geometry import SceneMemory, geometrize
+from geometry import groundtruth as G
+from geometry.camera import backproject
+from geometry.conditioning import render_sparse_depth, reproject_flow
+from geometry.geometrizer import GeometrizerConfig, frame_geometry
+from geometry.surface import surface_meshes
+
+_SIZES = flags.DEFINE_list("sizes", ["256", "512"], "Resolutions.")
+_REPEATS = flags.DEFINE_integer("repeats", 7, "Timed calls per figure (after a warm-up).")
+_FRAMES = flags.DEFINE_integer("frames", 6, "Frames integrated into the memory.")
+_RESOLUTION = flags.DEFINE_integer("resolution", 128, "SceneMemory grid resolution per object.")
+_ACCURACY = flags.DEFINE_bool("accuracy", False, "Also measure the ground-truth figures.")
+_ACC_SIZE = flags.DEFINE_integer("accuracy_size", 256, "Resolution of the ground-truth figures.")
+_SEEDS = flags.DEFINE_integer("seeds", 6, "Scenes for the ground-truth figures.")
+
+
+def _timed(fn, repeats):
+    wall, cpu = [], []
+    for _ in range(repeats):
+        w0, c0 = time.perf_counter(), time.process_time()
+        fn()
+        wall.append(time.perf_counter() - w0)
+        cpu.append(time.process_time() - c0)
+    return float(np.median(wall)), float(np.median(cpu))
+
+
+def _scene(size, frames):
+    """A 3-object scene where every object moves and the camera orbits."""
+    cfg = SyntheticConfig(size=size, frames=frames, min_objects=3, max_objects=3, static_object_prob=0.0,
+                          trajectory_probs=(0.0, 0.0, 0.0, 1.0, 0.0))
+    return sample_scene(11, cfg)
+
+
+def _frame(scene, t):
+    world = scene.world_meshes(t)
+    P = scene.camera_poses[t]
+    gt = G.GroundTruth.build(world, world, scene.K, P, P, (scene.config.size,) * 2)
+    return gt.source_depth, np.maximum(gt.source_seg, 0).astype(np.int32), P
+
+
+def _motions(scene, t0, t1):
+    out = {0: np.eye(4)}
+    for label, a, b in zip(scene.labels, scene.object_poses(t0), scene.object_poses(t1)):
+        out[int(label)] = b @ np.linalg.inv(a)
+    return out
+
+
+def bench_size(size: int, repeats: int) -> dict:
+    scene = _scene(size, _FRAMES.value)
+    frames = [_frame(scene, t) for t in range(_FRAMES.value)]
+    depth, seg, pose = frames[0]
+    target, motions = scene.camera_poses[2], _motions(scene, 0, 2)
+    K = scene.K
+    call = lambda: geometrize(depth, K, pose, target, seg, motions)
+    call()  # warm-up: GL context, shaders
+    wall, cpu = _timed(call, repeats)
+    cfg, valid = GeometrizerConfig(), depth > 0
+    parts = {
+        "surfaces": lambda: surface_meshes(backproject(depth, K, pose), valid, seg, pose[:3, 3]),
+        "surfaces+undersurfaces": lambda: frame_geometry(depth, valid, seg, K, pose, motions, cfg),
+    }
+    objs = frame_geometry(depth, valid, seg, K, pose, motions, cfg)
+    parts["render"] = lambda: render_sparse_depth(objs, motions, K, target, depth.shape)
+    parts["flow"] = lambda: reproject_flow(depth, valid, seg, K, pose, target, motions)
+    breakdown = {k: _timed(f, repeats)[0] for k, f in parts.items()}
+    breakdown["undersurfaces"] = breakdown.pop("surfaces+undersurfaces") - breakdown["surfaces"]
+    n_faces = sum(len(o.surface[1]) + len(o.undersurface[1]) for o in objs)
+    print(f"{size}x{size} geometrize (3 moving objects + camera): {wall:.3f} s wall, {cpu:.3f} s CPU "
+          f"(median of {repeats}); {n_faces} triangles; "
+          + ", ".join(f"{k} {v * 1e3:.0f} ms" for k, v in breakdown.items()), flush=True)
+
+    memory = SceneMemory(resolution=_RESOLUTION.value)
+    first, later, later_cpu = None, [], []
+    for t, (d, s, P) in enumerate(frames):
+        w0, c0 = time.perf_counter(), time.process_time()
+        memory.integrate(d, K, P, s, None if t == 0 else _motions(scene, t - 1, t))
+        w, c = time.perf_counter() - w0, time.process_time() - c0
+        if t == 0:
+            first = w
+        else:
+            later.append(w)
+            later_cpu.append(c)
+    grids = {l: memory.hidden_volume(l).shape for l in memory.labels}
+    mem_geo = _timed(lambda: (memory.hidden_volume(0)._mesh, memory.geometrize(scene.camera_poses[-1]),
+                              [setattr(memory.hidden_volume(l), "_mesh", None) for l in memory.labels]), 3)[0]
+    print(f"{size}x{size} SceneMemory.integrate ({len(grids)} grids, longest side {_RESOLUTION.value}): first frame "
+          f"{first:.3f} s, later frames {np.median(later):.3f} s wall, {np.median(later_cpu):.3f} s CPU "
+          f"(median of {len(later)}); memory.geometrize {mem_geo:.3f} s (marching cubes included)", flush=True)
+    return {f"geometrize_s_{size}": round(wall, 4), f"geometrize_cpu_s_{size}": round(cpu, 4),
+            f"geometrize_breakdown_s_{size}": {k: round(v, 4) for k, v in breakdown.items()},
+            f"integrate_first_s_{size}": round(first, 4), f"integrate_s_{size}": round(float(np.median(later)), 4),
+            f"integrate_cpu_s_{size}": round(float(np.median(later_cpu)), 4),
+            f"memory_geometrize_s_{size}": round(mem_geo, 4)}
+
+
+def accuracy(size: int, seeds: int) -> dict:
+    rows = {case: [] for case in G.CASES}
+    for seed in range(seeds):
+        scene = sample_scene(seed, SyntheticConfig(size=size, frames=5))
+        for case in G.CASES:
+            s = G.scenario(scene, case, 0, 4)
+            cond = geometrize(s.depth, s.K, s.pose, s.target_pose, s.seg, s.motions)
+            r = G.evaluate(cond, s.gt)
+            with np.errstate(divide="ignore", invalid="ignore"):
+                rel = np.abs(cond.depth - s.gt.target_depth) / s.gt.target_depth
+            ok = cond.depth_valid & s.gt.covisible
+            r["depth_rel_err_p99_on_true_positives"] = float(np.percentile(rel[ok], 99)) if ok.any() else 0.0
+            rows[case].append(r)
+    out = {}
+    for case, rs in rows.items():
+        med = {k: float(np.median([r[k] for r in rs])) for k in rs[0]}
+        med["precision_min"] = float(min(r["precision"] for r in rs))
+        med["recall_min"] = float(min(r["recall"] for r in rs))
+        med["flow_max_err_px_max"] = float(max(r["flow_max_err_px"] for r in rs))
+        out[f"accuracy_{case}"] = {k: round(v, 5) for k, v in med.items()}
+        print(f"{size}x{size} {case:8s} precision {med['precision']:.4f} (min {med['precision_min']:.4f}) "
+              f"recall {med['recall']:.4f} (min {med['recall_min']:.4f}) depth rel err median "
+              f"{med['depth_rel_err_median']:.2e} p99 {med['depth_rel_err_p99']:.2e} "
+              f"flow max err {med['flow_max_err_px_max']:.2e} px coverage {med['flow_coverage']:.4f}", flush=True)
+    return out
+
+
+def main(argv):
+    del argv
+    result = {}
+    for size in map(int, _SIZES.value):
+        result.update(bench_size(size, _REPEATS.value))
+    if _ACCURACY.value:
+        result.update(accuracy(_ACC_SIZE.value, _SEEDS.value))
+    result["load_average"] = round(os.getloadavg()[0], 2)
+    print(json.dumps(result))
+
+
+if __name__ == "__main__":
+    app.run(main)
