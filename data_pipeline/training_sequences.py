@@ -26,13 +26,21 @@ class SequenceBuilder:
         store.check_compatible(recipe.vocab)
         self.store, self.recipe, self.seed, self.with_index = store, recipe, int(seed), with_index
         self.vocab = recipe.vocab
-        self._has = [{m: bool(store.has[m][i]) for m in store.modalities} for i in range(len(store))]
-        self.usable_clips = np.flatnonzero([recipe.usable(int(store.frames[i]), self._has[i]).any()
-                                            for i in range(len(store))])
+        # Per clip: which modalities it has, as a bitmask (3M clips must not cost 3M dicts).
+        mods = list(store.modalities)
+        self._mask = np.zeros(len(store), np.int64)
+        for b, m in enumerate(mods):
+            self._mask |= store.has[m].astype(np.int64) << b
+        self._has_of_mask = {int(k): {m: bool(k >> b & 1) for b, m in enumerate(mods)} for k in np.unique(self._mask)}
+        key = store.frames * (1 << len(mods)) + self._mask
+        uniq, inverse = np.unique(key, return_inverse=True)
+        ok = np.array([recipe.usable(int(k >> len(mods)), self._has_of_mask[int(k & ((1 << len(mods)) - 1))]).any()
+                       for k in uniq], bool)
+        self.usable_clips = np.flatnonzero(ok[inverse.ravel()]) if len(store) else np.zeros(0, np.int64)
 
     def plan(self, epoch: int, index_in_epoch: int, clip: int) -> Plan:
         rng = example_rng(self.seed, epoch, index_in_epoch)
-        return self.recipe.plan(rng, int(self.store.frames[clip]), self._has[clip])
+        return self.recipe.plan(rng, int(self.store.frames[clip]), self._has_of_mask[int(self._mask[clip])])
 
     def build(self, plan: Plan, clip: int) -> dict[str, np.ndarray]:
         v = self.vocab

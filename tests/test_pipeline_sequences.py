@@ -160,3 +160,23 @@ def test_deterministic_in_seed_epoch_index(builder):
     assert not np.array_equal(builder(17 + n, 2)["tokens"], a["tokens"])    # next epoch, same clip
     # Keys are distinct per (seed, epoch, index).
     assert example_rng(0, 1, 0).random() != example_rng(0, 0, 1).random()
+
+
+def test_clips_missing_modalities(tmp_path):
+    from data_pipeline.clip_format import save_clip
+    from data_pipeline.preprocess import preprocess
+    from data_pipeline.testing import fake_clip, reference_codecs, write_fake_clips
+    write_fake_clips(str(tmp_path / "clips"), 2)
+    save_clip(fake_clip(7, flow=False), str(tmp_path / "clips" / "clip_rgbd"))
+    save_clip(fake_clip(8, depth=False, flow=False), str(tmp_path / "clips" / "clip_rgb"))
+    c = tiny_config(str(tmp_path / "store"))
+    preprocess(str(tmp_path / "clips"), str(tmp_path / "store"), reference_codecs(c.sequence), c.sequence)
+    store = TokenStore(str(tmp_path / "store"))
+    b = SequenceBuilder(store, SequenceRecipe.from_config(c), seed=0)
+    names = [store.names[i] for i in b.usable_clips]
+    assert names == ["clip_000", "clip_001", "clip_rgbd"]     # rgb alone fills no mode exactly
+    rgbd = int(b.usable_clips[2])
+    for i in range(20):
+        plan = b.plan(0, i, rgbd)
+        assert "flow" not in {m for m, _ in plan.segments}
+        assert b.build(plan, rgbd)["tokens"].shape == (256,)
