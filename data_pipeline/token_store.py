@@ -73,6 +73,18 @@ class _Kv:
             return None
         return json.loads(r.value.decode())
 
+    def read_json_many(self, keys: Sequence[str], chunk: int = 4096) -> list[Any]:
+        """Concurrent reads (a store's millions of completion markers on gs:// in minutes, not hours)."""
+        out = []
+        for i in range(0, len(keys), chunk):
+            futures = [self.kv.read(k) for k in keys[i:i + chunk]]
+            for k, f in zip(keys[i:i + chunk], futures):
+                r = f.result()
+                if r.state != "value":
+                    raise StoreError(f"{self.url}{k} vanished while reading the completion markers")
+                out.append(json.loads(r.value.decode()))
+        return out
+
     def write_json(self, key: str, obj: Any) -> None:
         self.kv.write(key, json.dumps(obj, sort_keys=True).encode()).result()
 
@@ -171,7 +183,7 @@ class StoreWriter:
         bad = {os.path.basename(k) for k in self.kv.list("bad/")} - {os.path.basename(k) for k in done}
         if len(done) + len(bad) < len(self.plan["clip_names"]):
             return False
-        records = [self.kv.read_json(k) for k in done]
+        records = self.kv.read_json_many(done)
         records.sort(key=lambda r: r["row"])
         write_index(self.kv, self.plan, records, bad=sorted(self.plan["clip_names"][int(b.split(".")[0])] for b in bad))
         return True
