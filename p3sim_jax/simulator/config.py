@@ -1,0 +1,70 @@
+"""SimulatorConfig: how a step turns Gamma's conditioning into a prompt and samples it."""
+from __future__ import annotations
+
+import dataclasses
+from typing import Any, Mapping
+
+from geometry import GeometrizerConfig, MemoryConfig
+
+CONDITIONING = ("memory", "frame")
+
+
+@dataclasses.dataclass(frozen=True)
+class SimulatorConfig:
+  # Sampling (supplementary "Inference settings": temperature 1.0, top-p 0.9, top-k 1000).
+  temperature: float = 1.0
+  top_k: int = 1000
+  top_p: float = 0.9
+  greedy: bool = False
+  # Pathway (main text, "Flexible inference pathways"): D_1 ~ Psi(I_0, D_0, F, D_1^sparse)
+  # for the depth patches Gamma could not supply, then I_1 ~ Psi(I_0, D_0, F, D_1).
+  use_flow: bool = True          # prompt F_{0->1} (valid patches); False: depth-only pathway
+  use_sparse_depth: bool = True  # prompt D_1^sparse (valid patches)
+  sample_depth: bool = True      # query the missing D_1 patches before I_1 (else I_1 sees sparse D_1 only)
+  # Multi-step (supplementary, scene description): I_0 stays in slot 0, the latest frame
+  # (I_{t-1}, D_{t-1}) in slot 1, the target in slot 2: D_2 ~ Psi(I_0, I_1, D_1, F_12, D_2^sparse).
+  # Needs max_frames >= 3; otherwise (or False) the latest frame is the only context.
+  anchor_first_frame: bool = True
+  # Where Gamma's exact sparse depth is valid, the output depth keeps it instead of its
+  # codec reconstruction (the memory then fuses exact geometry there).
+  paste_evidence_depth: bool = True
+  # "memory": Gamma from the persistent scene memory (every frame so far); "frame": from
+  # the latest frame alone (geometry.geometrize).
+  conditioning: str = "memory"
+  geometrizer: GeometrizerConfig = GeometrizerConfig()
+  memory: MemoryConfig = MemoryConfig(resolution=96)
+  # Sampler shape buckets (compiled shapes are reused across prompts of similar size).
+  length_bucket: int = 128
+  step_bucket: int = 64
+  prefill_chunk: int = 512
+
+  def __post_init__(self):
+    if self.conditioning not in CONDITIONING:
+      raise ValueError(f"conditioning must be one of {CONDITIONING}, got {self.conditioning!r}")
+    if not (self.use_flow or self.use_sparse_depth):
+      raise ValueError("a step needs some geometric evidence: use_flow or use_sparse_depth")
+    if not 0 < self.top_p <= 1:
+      raise ValueError(f"top_p must be in (0, 1], got {self.top_p}")
+
+  def sampling(self):
+    from p3sim_jax.sampling import SamplingSettings
+    return SamplingSettings(temperature=self.temperature, top_k=self.top_k, top_p=self.top_p, greedy=self.greedy)
+
+  @classmethod
+  def from_config(cls, c: Mapping[str, Any] | None) -> "SimulatorConfig":
+    """From a ConfigDict / dict; `geometrizer` and `memory` may be sub-dicts. Unknown keys are errors."""
+    if c is None:
+      return cls()
+    d = dict(c.to_dict() if hasattr(c, "to_dict") else c)
+    names = {f.name for f in dataclasses.fields(cls)}
+    unknown = sorted(set(d) - names)
+    if unknown:
+      raise ValueError(f"unknown simulator config keys {unknown}; known: {sorted(names)}")
+    if isinstance(d.get("geometrizer"), Mapping) or hasattr(d.get("geometrizer"), "to_dict"):
+      d["geometrizer"] = GeometrizerConfig(**dict(d["geometrizer"]))
+    if isinstance(d.get("memory"), Mapping) or hasattr(d.get("memory"), "to_dict"):
+      m = dict(d["memory"])
+      if m.get("bounds") is not None:
+        m["bounds"] = tuple(tuple(b) for b in m["bounds"])
+      d["memory"] = MemoryConfig(**m)
+    return cls(**d)

@@ -1,0 +1,70 @@
+"""Multi-step rollouts: every predicted frame is fused into the persistent scene memory, so
+the next step's Gamma sees every frame so far (main text, "Persistent Scene Memory Module").
+
+    run = simulator.start(first_frame)            # integrates frame 0 (observed depth)
+    out = run.step(target_pose_1, motions_0to1, key=1)
+    out = run.step(target_pose_2, motions_1to2, key=2)
+    run.memory.frames                             # 3; run.frames[-1] is the latest prediction
+
+Step t uses I_0 in slot 0, the latest frame (I_{t-1}, D_{t-1}) in slot 1 and predicts slot 2
+(supplementary: D_2 ~ Psi(I_0, I_1, D_1, F_12, D_2^sparse), "I_1 is continually replaced by
+the frame closest to the current target"); the first step is the plain two-slot pathway.
+`motions` are always previous frame -> target, as in SceneMemory.integrate.
+"""
+from __future__ import annotations
+
+import jax
+
+from geometry import SceneMemory
+from geometry import validation
+from p3sim_jax.simulator.frame import Frame, check_frame, check_motions
+
+
+class Rollout:
+
+  def __init__(self, simulator, first: Frame):
+    self.simulator = simulator
+    cfg = simulator.config
+    first = check_frame(first.rgb, first.depth, first.K, first.pose, first.seg, size=simulator.image_size,
+                        name="first frame")
+    self.memory = SceneMemory(cfg.memory)
+    self.memory.integrate(first.depth, first.K, first.pose, first.seg, None)
+    self.frames: list[Frame] = [first]
+    self.results = []
+
+  @property
+  def uses_anchor(self) -> bool:
+    return (self.simulator.config.anchor_first_frame and len(self.frames) > 1
+            and self.simulator.vocab.max_frames >= 3)
+
+  def step(self, target_pose, motions=None, *, key=0, num_samples: int = 1, keep: int = 0):
+    """Predict the next frame, integrate sample `keep` into the memory, return the StepResult."""
+    sim = self.simulator
+    target_pose = validation.check_se3("target_pose", target_pose)
+    motions = check_motions(motions)
+    if not 0 <= keep < num_samples:
+      raise ValueError(f"keep must index one of the {num_samples} samples, got {keep}")
+    latest = self.frames[-1]
+    cond = None
+    if sim.config.conditioning == "memory":
+      cond = self.memory.geometrize(target_pose, motions)
+    anchor = self.frames[0].rgb if self.uses_anchor else None
+    out = sim.step(latest, target_pose, motions, key=key, num_samples=num_samples, anchor_rgb=anchor,
+                   conditioning=cond)
+    frame = Frame(out.rgb[keep], out.depth[keep], latest.K, target_pose, out.seg)
+    self.memory.integrate(frame.depth, frame.K, frame.pose, frame.seg, motions)
+    self.frames.append(frame)
+    self.results.append(out)
+    return out
+
+  def run(self, target_poses, motions_per_step, *, key=0, num_samples: int = 1, progress=None):
+    """Steps over (T, 4, 4) poses and T motions (each previous -> target); key folded per step."""
+    base = jax.random.key(key) if isinstance(key, int) else key
+    if len(target_poses) != len(motions_per_step):
+      raise ValueError(f"{len(target_poses)} target poses but {len(motions_per_step)} motions")
+    outs = []
+    for i, (pose, motions) in enumerate(zip(target_poses, motions_per_step)):
+      outs.append(self.step(pose, motions, key=jax.random.fold_in(base, i), num_samples=num_samples))
+      if progress is not None:
+        progress(i, outs[-1])
+    return outs
