@@ -169,7 +169,7 @@ class SceneMemory:
                 if obj.volume.active_fraction == 1.0:  # created by this frame: claim its slab
                     mask = valid & (seg == label)
                 obj.extent = max(obj.extent, extent)
-            obj.volume.carve(depth, valid, K, pose, cfg.epsilon, cfg.truncation_voxels * obj.volume.voxel, near,
+            obj.volume.carve(depth, valid, seg, K, pose, cfg.epsilon, cfg.truncation_voxels * obj.volume.voxel, near,
                              mask, obj.extent)
         self._fuse_surfaces(depth, valid, seg, K, pose, frame)
         self._poses.append(pose)

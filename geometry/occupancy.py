@@ -56,8 +56,36 @@ class VoxelVolume:
             self._active, self._active_centres = idx, centres
         return self._active_centres, self._active
 
-    def carve(self, depth: np.ndarray, valid: np.ndarray, K: np.ndarray, pose: np.ndarray, epsilon: float,
-              truncation: float, near: float = 0.0, claim_mask: np.ndarray | None = None,
+    @staticmethod
+    def _sample_depth(depth, valid, seg, u, v):
+        """(depth, validity, nearest flat pixel) at sub-pixel (u, v).
+
+        Bilinear where the four neighbours are valid and share a label (a grazing floor
+        sampled at the nearest pixel is off by far more than epsilon), else the smallest
+        valid neighbour (conservative: carves less) across depth edges."""
+        h, w = depth.shape
+        c0 = np.clip(np.floor(u), 0, w - 2).astype(np.int32)
+        r0 = np.clip(np.floor(v), 0, h - 2).astype(np.int32)
+        fu = np.clip(u - c0, 0, 1)
+        fv = np.clip(v - r0, 0, 1)
+        i00 = r0 * np.int32(w) + c0
+        idx = (i00, i00 + 1, i00 + w, i00 + w + 1)
+        dflat, vflat, sflat = depth.ravel(), valid.ravel(), seg.ravel()
+        ds = [dflat[i] for i in idx]
+        vs = [vflat[i] for i in idx]
+        s00 = sflat[i00]
+        smooth = vs[0] & vs[1] & vs[2] & vs[3] & (sflat[idx[1]] == s00) & (sflat[idx[2]] == s00) & (sflat[idx[3]] == s00)
+        bilinear = (ds[0] * (1 - fu) + ds[1] * fu) * (1 - fv) + (ds[2] * (1 - fu) + ds[3] * fu) * fv
+        inf = np.float32(np.inf)
+        smallest = np.minimum(np.minimum(np.where(vs[0], ds[0], inf), np.where(vs[1], ds[1], inf)),
+                              np.minimum(np.where(vs[2], ds[2], inf), np.where(vs[3], ds[3], inf)))
+        d = np.where(smooth, bilinear, smallest)
+        ok = np.isfinite(d)
+        nearest = np.clip(np.rint(v), 0, h - 1).astype(np.int32) * np.int32(w) + np.clip(np.rint(u), 0, w - 1).astype(np.int32)
+        return np.where(ok, d, np.float32(0)).astype(np.float32), ok, nearest
+
+    def carve(self, depth: np.ndarray, valid: np.ndarray, seg: np.ndarray, K: np.ndarray, pose: np.ndarray,
+              epsilon: float, truncation: float, near: float = 0.0, claim_mask: np.ndarray | None = None,
               extent: float = 0.0) -> None:
         """Raise `free` by one view. For an object, `claim_mask` (its pixels, given in the view
         that creates the volume) claims the slab behind them as its possible hidden space."""
@@ -75,11 +103,8 @@ class VoxelVolume:
         v = (cx * r[1, 0] + cy * r[1, 1] + cz * r[1, 2] + t[1]) * inv_z * np.float32(K[1, 1]) + np.float32(K[1, 2])
         margin = np.float32(self.voxel * K[0, 0]) * inv_z + np.float32(0.5)
         inside = in_front & (u > -margin) & (u < (w - 1) + margin) & (v > -margin) & (v < (h - 1) + margin)
-        np.clip(np.rint(v, out=v), 0, h - 1, out=v)
-        np.clip(np.rint(u, out=u), 0, w - 1, out=u)
-        flat = v.astype(np.int32) * np.int32(w) + u.astype(np.int32)
-        d = depth.ravel()[flat]
-        ok = inside & valid.ravel()[flat]
+        d, ok, flat = self._sample_depth(depth, valid, seg, u, v)
+        ok &= inside
         inv_t = np.float32(1.0 / truncation)
         free = (d + np.float32(epsilon) - z) * inv_t
         np.clip(free, -1, 1, out=free)
