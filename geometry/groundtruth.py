@@ -259,24 +259,35 @@ def scenario(scene, case: str, t0: int = 0, t1: int = 3) -> Scenario:
                     given, gt)
 
 
-def surface_distance(meshes: list[tuple[int, trimesh.Trimesh]], points: np.ndarray, max_edge: float = 0.05,
-                     k: int = 8) -> np.ndarray:
-    """(N,) distance of each point to the nearest true surface (exact within the k nearest
-    triangles of a remesh to `max_edge`; no rtree needed)."""
-    from scipy.spatial import cKDTree
+class SurfaceDistance:
+    """Distance of points to the nearest true surface, exact within the k nearest triangles
+    of a remesh to `max_edge` (no rtree needed). Build once per world, call many times."""
 
-    tris = []
-    for _, mesh in meshes:
-        v, f = trimesh.remesh.subdivide_to_size(mesh.vertices, mesh.faces, max_edge=max_edge)
-        tris.append(np.asarray(v)[np.asarray(f)])
-    tris = np.concatenate(tris)
-    tree = cKDTree(tris.mean(1))
-    _, idx = tree.query(points, k=k)
-    best = np.full(len(points), np.inf)
-    for j in range(k):
-        closest = trimesh.triangles.closest_point(tris[idx[:, j]], points)
-        best = np.minimum(best, np.linalg.norm(closest - points, axis=1))
-    return best
+    def __init__(self, meshes: list[tuple[int, trimesh.Trimesh]], max_edge: float = 0.05, k: int = 8):
+        from scipy.spatial import cKDTree
+
+        tris = []
+        for _, mesh in meshes:
+            v, f = trimesh.remesh.subdivide_to_size(mesh.vertices, mesh.faces, max_edge=max_edge)
+            tris.append(np.asarray(v)[np.asarray(f)])
+        self.triangles = np.concatenate(tris)
+        self.tree = cKDTree(self.triangles.mean(1))
+        self.k = min(k, len(self.triangles))
+
+    def __call__(self, points: np.ndarray) -> np.ndarray:
+        points = np.asarray(points, np.float64).reshape(-1, 3)
+        _, idx = self.tree.query(points, k=self.k)
+        idx = idx.reshape(len(points), -1)
+        best = np.full(len(points), np.inf)
+        for j in range(idx.shape[1]):
+            closest = trimesh.triangles.closest_point(self.triangles[idx[:, j]], points)
+            best = np.minimum(best, np.linalg.norm(closest - points, axis=1))
+        return best
+
+
+def surface_distance(meshes, points, max_edge: float = 0.05, k: int = 8) -> np.ndarray:
+    """(N,) distance of each point to the nearest true surface (see SurfaceDistance)."""
+    return SurfaceDistance(meshes, max_edge, k)(points)
 
 
 def surface_samples(meshes: list[tuple[int, trimesh.Trimesh]], spacing: float = 0.02, seed: int = 0):

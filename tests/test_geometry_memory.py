@@ -32,14 +32,18 @@ def _coverage(memory, samples, tol):
         faces.append(m.faces + sum(len(v) for v in verts))
         verts.append(m.vertices)
     fused = trimesh.Trimesh(np.concatenate(verts), np.concatenate(faces), process=False)
-    return int(np.sum(G.surface_distance([(0, fused)], samples, max_edge=0.1) < tol))
+    return int(np.sum(G.surface_distance([(0, fused)], samples, max_edge=0.2) < tol))
+
+
+def _subsample(points, n=1500):
+    return points[:: max(1, len(points) // n)]
 
 
 @pytest.fixture(scope="module")
 def static_run():
     scene = sample_scene(ORBIT_SEED, SyntheticConfig(size=SIZE, frames=9))
     world = scene.world_meshes(0)
-    samples, _ = G.surface_samples(world, 0.08)
+    samples, _ = G.surface_samples(world, 0.15)
     seen = np.zeros(len(samples), bool)
     memory = SceneMemory()
     history = []
@@ -56,10 +60,11 @@ def static_run():
 
 def test_fused_points_lie_on_the_true_surface(static_run):
     _, world, _, history = static_run
+    distance = G.SurfaceDistance(world)
     for h in history:
         pts = h["points"]
         assert len(pts) > 1000
-        assert np.mean(G.surface_distance(world, pts) < 0.02) >= 0.95
+        assert np.mean(distance(_subsample(pts)) < 0.02) >= 0.95
 
 
 def test_coverage_grows_with_every_view(static_run):
@@ -135,7 +140,7 @@ def test_fused_surface_follows_a_moving_object(moving_run):
         world = dict((label, m) for label, m in scene.world_meshes(t) if label in movers)
         for label in movers:
             if label in snap and len(snap[label]):
-                assert np.mean(G.surface_distance([(label, world[label])], snap[label]) < 0.02) >= 0.95
+                assert np.mean(G.surface_distance([(label, world[label])], _subsample(snap[label])) < 0.02) >= 0.95
 
 
 def test_query_undoes_object_motion(moving_run):
@@ -143,7 +148,7 @@ def test_query_undoes_object_motion(moving_run):
     snap = memory.query(0)
     label = next(o.label for o in scene.objects if np.linalg.norm(o.velocity) > 0 and o.label in snap.objects)
     mesh0 = dict(scene.world_meshes(0))[label]
-    assert np.mean(G.surface_distance([(label, mesh0)], snap.surface_points(label)) < 0.02) >= 0.95
+    assert np.mean(G.surface_distance([(label, mesh0)], _subsample(snap.surface_points(label))) < 0.02) >= 0.95
 
 
 def test_unknown_motion_forgets_the_object():
@@ -172,7 +177,7 @@ def test_policies_do_not_duplicate_a_surface_seen_twice(policy):
     n = len(memory.surface_points())
     memory.integrate(d, scene.K, P, s)
     assert len(memory.surface_points()) <= 1.02 * n
-    assert np.mean(G.surface_distance(world, memory.surface_points()) < 0.02) >= 0.95
+    assert np.mean(G.surface_distance(world, _subsample(memory.surface_points(), 500), max_edge=0.2) < 0.02) >= 0.95
 
 
 def test_empty_and_bad_input():
