@@ -1,0 +1,191 @@
+"""Sampling speed of Psi on this machine: decode throughput, prefill, and the KV cache's gain.
+
+    python -m experiments.bench.sampling [--config experiments/configs/small.py] [--repeats 3]
+
+Model: the config's `model` block (small.py: d_model 512, 8 layers, ~31M parameters), random
+weights (speed does not depend on them), vocab_size / num_token_types taken from the
+vocabulary used. Vocabularies: the paper's layout (16 px patches; RGB 4 codes, depth 2,
+flow 2) with the CPU codebook of data_cpu.py (1000 ids per modality); 128 px for 1024-token
+sequences, 256 px for 4096 (2 RGB frames + depth + flow = 4096 exactly).
+
+Figures (medians over --repeats runs after a compile run):
+- tokens_per_s: drawn value tokens per second of the decode loop, paper settings
+  (temperature 1, top-k 1000, top-p 0.9), one NVS-like prompt at 128 px: evidence I0, D0,
+  F01 and 30% of D1; query the rest of D1 then all of I1. The pointers the sampler writes
+  are not counted (sequence_tokens_per_s counts them). values_per_s_8_samples: 8 futures of
+  that prompt in one call.
+- prefill_tokens_per_s: prefilling a 4096-token evidence (256 px, one prompt).
+- cache_speedup_L (L = 1024, 4096): seconds per drawn value when recomputing the whole prefix
+  with the model's uncached forward pass (what decoding without a cache does) divided by
+  seconds per drawn value of the cached decode loop, both at a prefix of ~L tokens. The
+  uncached side is timed on --uncached-steps forward passes of the full L-token prefix
+  (running it for every token would take hours here); the cached side decodes the last
+  RGB patches of the sequence (--query-patches, ~100 values) after prefilling the rest.
+The last stdout line is one JSON object with these figures.
+"""
+from __future__ import annotations
+
+import json
+import logging
+import time
+
+import jax
+import jax.numpy as jnp
+import numpy as np
+from absl import app, flags
+
+from experiments import cli
+from p3sim_jax.model import PsiConfig, init_psi
+from p3sim_jax.sampling import PAPER, Sampler
+from p3sim_jax.sequence import Segment, Vocabulary, build_prompt
+
+_CONFIG = cli.define_config("small")
+_REPEATS = flags.DEFINE_integer("repeats", 3, "Timed runs per figure (after one compile run).")
+_UNCACHED_STEPS = flags.DEFINE_integer("uncached_steps", 3, "Uncached full-prefix forward passes timed per length.")
+_QUERY_PATCHES = flags.DEFINE_integer("query_patches", 24, "RGB patches decoded for the cache speedup.")
+_CODEBOOK = flags.DEFINE_integer("codebook", 1000, "Value ids per modality (data_cpu.py: 1000; the paper: 64000).")
+
+log = logging.getLogger("bench.sampling")
+
+
+def vocabulary(image_size: int, codebook: int) -> Vocabulary:
+  return Vocabulary(image_size=image_size, patch_size=16, max_frames=4, vocab_multiple=128,
+                    modalities={"rgb": (4, codebook), "depth": (2, codebook), "flow": (2, codebook)})
+
+
+def random_codes(vocab: Vocabulary, rng, modality: str) -> np.ndarray:
+  spec = vocab.specs[modality]
+  return rng.integers(0, spec.codebook_size, (vocab.num_patches, spec.n_codes))
+
+
+def nvs_prompt(vocab: Vocabulary, rng, sparse_fraction: float = 0.3):
+  p = vocab.num_patches
+  keep = np.zeros(p, bool)
+  keep[rng.choice(p, int(sparse_fraction * p), replace=False)] = True
+  evidence = [Segment("rgb", 0, random_codes(vocab, rng, "rgb"), order=rng.permutation(p)),
+              Segment("depth", 0, random_codes(vocab, rng, "depth"), order=rng.permutation(p)),
+              Segment("flow", 1, random_codes(vocab, rng, "flow"), order=rng.permutation(p)),
+              Segment("depth", 1, random_codes(vocab, rng, "depth"), order=rng.permutation(p), keep=keep)]
+  queries = [Segment("depth", 1, order=rng.permutation(p), keep=~keep),
+             Segment("rgb", 1, order=rng.permutation(p))]
+  return build_prompt(vocab, evidence, queries)
+
+
+def long_prompt(vocab: Vocabulary, rng, query_patches: int):
+  """I0, D0, F01, I1 (= 4096 tokens at 256 px, 1024 at 128 px); the last query_patches RGB
+  patches of I1 are queried, the rest is evidence."""
+  p = vocab.num_patches
+  order = rng.permutation(p)
+  keep = np.zeros(p, bool)
+  keep[order[:-query_patches]] = True
+  evidence = [Segment("rgb", 0, random_codes(vocab, rng, "rgb"), order=rng.permutation(p)),
+              Segment("depth", 0, random_codes(vocab, rng, "depth"), order=rng.permutation(p)),
+              Segment("flow", 1, random_codes(vocab, rng, "flow"), order=rng.permutation(p)),
+              Segment("rgb", 1, random_codes(vocab, rng, "rgb"), order=order, keep=keep)]
+  return build_prompt(vocab, evidence, [Segment("rgb", 1, order=order, keep=~keep)])
+
+
+def model_for(config, vocab: Vocabulary):
+  d = dict(config.model.to_dict(), vocab_size=vocab.vocab_size, num_token_types=vocab.num_token_types)
+  cfg = PsiConfig.from_config(d)
+  log.info("model: d_model %d, %d layers, %.1fM parameters, vocab %d", cfg.d_model, cfg.num_layers,
+           cfg.param_count() / 1e6, cfg.vocab_size)
+  return init_psi(cfg, seed=0)
+
+
+def median_runs(fn, repeats: int, label: str):
+  fn()                                                   # compile
+  runs = []
+  for i in range(repeats):
+    runs.append(fn())
+    log.info("%s: run %d/%d %s", label, i + 1, repeats, runs[-1])
+  return {k: float(np.median([r[k] for r in runs])) for k in runs[0]}
+
+
+def time_sampling(sampler: Sampler, prompt, num_samples: int, repeats: int, label: str):
+  drawn = int((prompt.query.tokens == -1).sum())
+  written = len(prompt.query.tokens)
+
+  def run():
+    res = sampler.sample([prompt], int(time.time_ns() % 2**31), PAPER, num_samples=num_samples)
+    return {"prefill_s": res.prefill_s, "decode_s": res.decode_s}
+
+  med = median_runs(run, repeats, label)
+  med.update(values=drawn * num_samples, written=written * num_samples,
+             prefill_tokens=len(prompt.evidence.tokens))
+  return med
+
+
+def time_uncached(model, prompt, steps: int, label: str):
+  """Seconds per full forward over the whole prompt (evidence + query plan), logits of the last token."""
+  toks = np.concatenate([prompt.evidence.tokens, np.where(prompt.query.tokens < 0, prompt.query.value_lo,
+                                                          prompt.query.tokens)])[None]
+  pos = np.concatenate([prompt.evidence.positions, prompt.query.positions])[None]
+  mod = np.concatenate([prompt.evidence.modality, prompt.query.modality])[None]
+
+  @jax.jit
+  def next_logits(tokens, positions, modality):
+    h, _ = model.hidden(tokens, positions, modality)
+    return model.logits(h[:, -1:])
+
+  jax.block_until_ready(next_logits(toks, pos, mod))
+  times = []
+  for i in range(steps):
+    t0 = time.perf_counter()
+    jax.block_until_ready(next_logits(toks, pos, mod))
+    times.append(time.perf_counter() - t0)
+    log.info("%s: uncached forward %d/%d over %d tokens: %.3fs", label, i + 1, steps, toks.shape[1], times[-1])
+  return float(np.median(times)), int(toks.shape[1])
+
+
+def main(argv):
+  del argv
+  config = _CONFIG.value
+  repeats = _REPEATS.value
+  rng = np.random.default_rng(0)
+  result = {"device": jax.devices()[0].device_kind, "backend": jax.default_backend()}
+
+  # ---- decode throughput at 128 px (the CPU data config) ---------------------------------------
+  vocab128 = vocabulary(128, _CODEBOOK.value)
+  model128 = model_for(config, vocab128)
+  sampler128 = Sampler.from_model(model128)
+  nvs = nvs_prompt(vocab128, rng)
+  one = time_sampling(sampler128, nvs, 1, repeats, "nvs 128px, 1 sample")
+  eight = time_sampling(sampler128, nvs, 8, repeats, "nvs 128px, 8 samples")
+  result.update(
+      tokens_per_s=round(one["values"] / one["decode_s"], 1),
+      sequence_tokens_per_s=round(one["written"] / one["decode_s"], 1),
+      values_per_s_8_samples=round(eight["values"] / eight["decode_s"], 1),
+      nvs_prompt={"evidence_tokens": one["prefill_tokens"], "values": int(one["values"]),
+                  "decode_s": round(one["decode_s"], 3), "decode_s_8_samples": round(eight["decode_s"], 3),
+                  "prefill_s": round(one["prefill_s"], 3)})
+  print(f"128 px NVS prompt ({one['prefill_tokens']} evidence tokens, {one['values']} values): "
+        f"{result['tokens_per_s']} values/s (1 sample), {result['values_per_s_8_samples']} values/s (8 samples)")
+
+  # ---- cache speedup at 1024 (128 px) and 4096 (256 px); prefill at 4096 -------------------------
+  vocab256 = vocabulary(256, _CODEBOOK.value)
+  model256 = model_for(config, vocab256)
+  sampler256 = Sampler.from_model(model256)
+  for length, vocab, model, sampler in ((1024, vocab128, model128, sampler128),
+                                        (4096, vocab256, model256, sampler256)):
+    prompt = long_prompt(vocab, rng, _QUERY_PATCHES.value)
+    cached = time_sampling(sampler, prompt, 1, repeats, f"{length}: cached")
+    cached_per_value = cached["decode_s"] / cached["values"]
+    uncached_per_value, n = time_uncached(model, prompt, _UNCACHED_STEPS.value, f"{length}")
+    speedup = uncached_per_value / cached_per_value
+    result[f"cache_speedup_{length}"] = round(speedup, 1)
+    result[f"cached_ms_per_value_{length}"] = round(1e3 * cached_per_value, 2)
+    result[f"uncached_ms_per_value_{length}"] = round(1e3 * uncached_per_value, 1)
+    result[f"prefill_tokens_per_s_{length}"] = round(cached["prefill_tokens"] / cached["prefill_s"], 1)
+    print(f"{length} tokens: cached {1e3 * cached_per_value:.2f} ms/value ({cached['values']} values after a "
+          f"{cached['prefill_tokens']}-token prefill), uncached {1e3 * uncached_per_value:.1f} ms/value "
+          f"(median of {_UNCACHED_STEPS.value} full forward passes over {n} tokens): speedup {speedup:.1f}x")
+  result["prefill_tokens_per_s"] = result["prefill_tokens_per_s_4096"]
+  result["note"] = (f"uncached = median of {_UNCACHED_STEPS.value} full forward passes over the whole ~L-token "
+                    "sequence (not every token of it); cached = the decode loop's seconds per drawn value at "
+                    "the same prefix length; medians of %d runs; random weights" % repeats)
+  print(json.dumps(result))
+
+
+if __name__ == "__main__":
+  cli.run(main)
