@@ -32,7 +32,9 @@ def micro_config(**train) -> ConfigDict:
   c.data.update(dict(source="synthetic_tokens", global_batch=8, final_seq_len=0,
                      final_seq_len_steps=0))
   c.data.synthetic.update(dict(grid=2, codebook=16))
-  c.train.update({**dict(steps=6, microbatches=1, log_every=1, ce_chunk=16), **train})
+  # one CE chunk and no remat keep compiles short (both paths are tested in test_model/test_train)
+  c.model.remat = "none"
+  c.train.update({**dict(steps=6, microbatches=1, log_every=1, ce_chunk=32), **train})
   c.schedule.update(total_steps=10, warmup_steps=2, decay_steps=4)
   c.checkpoint.update(every=100, keep=2)
   return c

@@ -32,7 +32,24 @@ def _cmd(workdir, *extra):
           f"--workdir={workdir}", "--cpu_devices=0", *OVERRIDES, *extra]
 
 
+def _same_config_in_process():
+  """The config the subprocesses build from tiny.py + OVERRIDES, for the 1-process run."""
+  from experiments.configs import tiny
+  c = tiny.get_config()
+  for o in OVERRIDES:
+    key, value = o[len("--config."):].split("=")
+    node = c
+    *parents, leaf = key.split(".")
+    for p in parents:
+      node = node[p]
+    node[leaf] = type(node[leaf])(value) if not isinstance(node[leaf], bool) else value == "True"
+  return c
+
+
 def test_two_processes_on_loopback_match_one_process(tmp_path):
+  from experiments.pretrain import make_source
+  from p3sim_jax.train import sharding as sharding_lib
+  from p3sim_jax.train.loop import train
   with socket.socket() as sock:                    # a free port for the coordinator
     sock.bind(("localhost", 0))
     port = sock.getsockname()[1]
@@ -42,15 +59,15 @@ def test_two_processes_on_loopback_match_one_process(tmp_path):
            "--num_processes=2", f"--process_id={i}"),
       cwd=ROOT, env=_env(4), stdout=subprocess.PIPE, stderr=subprocess.STDOUT, text=True)
       for i in range(2)]
-  one = subprocess.run(_cmd(single), cwd=ROOT, env=_env(8), capture_output=True, text=True,
-                       timeout=300)
-  outs = [p.communicate(timeout=300)[0] for p in procs]
+  config = _same_config_in_process()              # meanwhile: one process, 8 devices
+  mesh = sharding_lib.make_mesh(config.mesh)
+  train(config, single, make_source(config, mesh), mesh=mesh)
+  outs = [p.communicate(timeout=600)[0] for p in procs]
   for p, out in zip(procs, outs):
     assert p.returncode == 0, out[-3000:]
-  assert one.returncode == 0, one.stderr[-3000:]
   rows = lambda d: [json.loads(l) for l in open(os.path.join(d, "metrics.jsonl"))]
   a, b = rows(multi), rows(single)
-  assert [r["step"] for r in a] == [1, 2]
+  assert [r["step"] for r in a] == [1, 2] == [r["step"] for r in b]
   for ra, rb in zip(a, b):
     assert abs(ra["loss"] - rb["loss"]) <= 1e-5 * abs(rb["loss"]), (ra, rb)
   assert os.path.isdir(os.path.join(multi, "checkpoints", "2"))

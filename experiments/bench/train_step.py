@@ -99,18 +99,43 @@ def time_step(config, repeats: int) -> dict:
           "_state": state, "_step": step, "_batch": batch}
 
 
-_CATEGORIES = (
-    ("matmul (dot/conv)", r"dot|convolution|gemm|matmul|einsum"),
-    ("softmax/exp/reductions", r"reduce|exp|logistic|softmax|log"),
-    ("gather/scatter (embeddings, CE target)", r"gather|scatter|dynamic-slice|dynamic-update"),
-    ("copies/transposes/layout", r"copy|transpose|bitcast|reshape|concatenate|slice|pad|broadcast"),
-    ("elementwise fusions", r"fusion|add|multiply|subtract|divide|select|convert|compare|maximum|rsqrt"),
-)
+def hlo_categories(hlo_text: str) -> dict[str, str]:
+  """Instruction name -> category, from the compiled HLO: a fusion is classified by the ops
+  in the computation it calls (a dot with batch dims is attention's QK^T / PV)."""
+  bodies: dict[str, str] = {}
+  for m in re.finditer(r"^%?([\w.\-]+) [^\n]*\{\n(.*?)\n\}", hlo_text, re.S | re.M):
+    bodies[m.group(1)] = m.group(2)
+
+  def classify(text: str) -> str:
+    if " dot(" in text:
+      return "matmul: attention (batched)" if "lhs_batch_dims" in text else "matmul: dense"
+    if " custom-call(" in text and "matmul" in text.lower():
+      return "matmul: dense"
+    if " exponential(" in text or " log(" in text:
+      return "softmax / logsumexp (exp)"
+    if " reduce(" in text:
+      return "reductions"
+    if " gather(" in text or " scatter(" in text or "dynamic-update-slice(" in text:
+      return "gather / scatter"
+    if " transpose(" in text or " copy(" in text:
+      return "copies / transposes"
+    return "elementwise"
+
+  out = {}
+  for line in hlo_text.splitlines():
+    m = re.match(r"\s*(?:ROOT )?%?([\w.\-]+) = (.*)", line)
+    if not m:
+      continue
+    name, rest = m.groups()
+    called = re.search(r"calls=%?([\w.\-]+)", rest)
+    out[name] = classify(bodies.get(called.group(1), "") if called else " " + rest)
+  return out
 
 
 def profile_step(run: dict) -> dict:
-  """Trace one step; sum event durations by HLO op name and category (CPU thunk events)."""
+  """Trace one step; sum each XLA op's event time and group by HLO category."""
   step, state, batch = run["_step"], run["_state"], run["_batch"]
+  cats_of = hlo_categories(step.lower(state, batch).compile().as_text())
   with tempfile.TemporaryDirectory() as d:
     jax.profiler.start_trace(d)
     state, m = step(state, batch)
@@ -123,29 +148,17 @@ def profile_step(run: dict) -> dict:
   by_op: dict[str, float] = collections.Counter()
   for plane in data.planes:
     for line in plane.lines:
-      if "XLA Ops" not in line.name and "Thunk" not in line.name and "thunk" not in line.name.lower():
-        continue
       for ev in line.events:
-        by_op[ev.name] += ev.duration_ns / 1e9
-  if not by_op:                          # fall back: every event on host-thread lines
-    for plane in data.planes:
-      for line in plane.lines:
-        for ev in line.events:
+        if ev.name in cats_of:                 # XLA ops only (not executor / python spans)
           by_op[ev.name] += ev.duration_ns / 1e9
   total = sum(by_op.values()) or 1.0
   cats: dict[str, float] = collections.Counter()
-  for name, s in by_op.items():
-    base = name.split(".")[0].lower()
-    for cat, pat in _CATEGORIES:
-      if re.search(pat, base):
-        cats[cat] += s
-        break
-    else:
-      cats["other"] += s
-  top = sorted(by_op.items(), key=lambda kv: -kv[1])[:12]
-  return {"total_op_s": total,
+  for name, sec in by_op.items():
+    cats[cats_of[name]] += sec
+  top = sorted(by_op.items(), key=lambda kv: -kv[1])[:10]
+  return {"op_seconds_summed_over_threads": round(total, 3),
           "by_category": {k: round(v / total, 3) for k, v in sorted(cats.items(), key=lambda kv: -kv[1])},
-          "top_ops": [[n, round(s, 4)] for n, s in top]}
+          "top_ops": [[n, cats_of[n], round(sec, 3)] for n, sec in top]}
 
 
 def main(argv):

@@ -36,12 +36,14 @@ def base_config(modality: str, variant: str | None = None) -> ConfigDict:
       size=128, frames=8,
       train_clips=48, train_seed=0,   # synthetic: seeds [train_seed, train_seed + n)
       heldout_clips=6, heldout_seed=1_000_000,
-      cache_dir="runs/synthetic_cache", flip=True))
+      cache_dir="runs/synthetic_cache", flip=True,
+      crop=64))                       # train on random 64x64 crops (0 = full frames); eval full
 
   c.train = ConfigDict(dict(
-      steps=1500, batch_size=16, lr=2e-3, warmup=100, weight_decay=0.0, grad_clip=1.0,
+      steps=4000, batch_size=16, lr=2e-3, warmup=100, weight_decay=0.0, grad_clip=1.0,
       log_every=50, eval_every=500, checkpoint_every=500, eval_batch_size=16,
-      max_minutes=0.0,                # > 0: stop early (and still export) after this long
+      max_minutes=30.0,               # > 0: also bound the run by wall time: the lr schedule
+                                      # follows max(step/steps, time/max_minutes); stop at 1
       image_frames=4))                # held-out frames in the reconstruction image
 
   if variant == "quick":
@@ -51,6 +53,7 @@ def base_config(modality: str, variant: str | None = None) -> ConfigDict:
     c.data.train_clips, c.data.heldout_clips = 12, 2
     c.train.steps, c.train.batch_size, c.train.warmup = 200, 8, 20
     c.train.eval_every = c.train.checkpoint_every = 100
+    c.train.max_minutes = 10.0
     c.loss.perceptual_weight = 0.0
   elif variant not in (None, ""):
     raise ValueError(f"unknown variant {variant!r} (use nothing or 'quick')")

@@ -8,7 +8,7 @@ Kernels (PsiConfig.attention):
 - "splash":  the Pallas TPU splash kernel (block-sparse causal, never materialises L x L),
              run per shard under shard_map; on a non-TPU backend it runs in Pallas interpret
              mode, which is slow but lets tests check it against "xla".
-- "auto":    splash on TPU, xla elsewhere.
+- "auto":    splash on TPU, chunked elsewhere (xla when L <= attention_chunk).
 
 KV cache (for the sampler): pass `cache=(k, v)` of shape (B, S_max, kv_heads, head_dim) and
 `cache_index` (int32 scalar, tokens already written). The new keys/values are written at
@@ -118,7 +118,7 @@ class Attention(nnx.Module):
   def kernel_name(self) -> str:
     impl = self.cfg.attention
     if impl == "auto":
-      impl = "splash" if target_platform() == "tpu" else "xla"
+      impl = "splash" if target_platform() == "tpu" else "chunked"
     return impl
 
   def __call__(self, x, angles, cache=None, cache_index=None):

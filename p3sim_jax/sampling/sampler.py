@@ -64,6 +64,18 @@ class SampleResult:
     return out
 
 
+def _cast_matrices(params, dtype):
+  """Blocks' and head's weights -> dtype (they are only ever used cast to it); embeddings,
+  norms and biases stay as they are (they enter fp32 sums before any cast)."""
+  def cast(path, x):
+    names = [getattr(k, "key", None) for k in path]
+    matrix = names[0] == "head" or (names[0] == "blocks" and names[1] in ("attn", "mlp"))
+    if matrix and jnp.issubdtype(x.dtype, jnp.floating):
+      return jax.jit(lambda a: a.astype(dtype))(x)     # keeps a sharded leaf's sharding
+    return x
+  return jax.tree_util.tree_map_with_path(cast, params)
+
+
 def _as_key(key) -> jax.Array:
   if isinstance(key, (int, np.integer)):
     return jax.random.key(int(key))
@@ -85,11 +97,14 @@ class Sampler:
   otherwise replicated). length_bucket: prefill and cache lengths are rounded up to a
   multiple of it; step_bucket: the number of values per row likewise (the loop runs only
   the real number of steps). prefill_chunk: evidence is prefilled in pieces of this many
-  tokens (peak attention memory O(chunk * cache length)).
+  tokens (peak attention memory O(chunk * cache length)). cast_params: store the block and
+  head matrices in the compute dtype (every use casts them to it anyway, so the numbers are
+  the same; a decode step then reads half the bytes and converts nothing).
   """
 
   def __init__(self, graphdef, params, *, mesh: Mesh | None = None, rules=sharding_lib.RULES,
-               length_bucket: int = 128, step_bucket: int = 64, prefill_chunk: int = 512):
+               length_bucket: int = 128, step_bucket: int = 64, prefill_chunk: int = 512,
+               cast_params: bool = True):
     self.graphdef = graphdef
     model = nnx.merge(graphdef, params)
     if not isinstance(model, Psi):
@@ -104,6 +119,8 @@ class Sampler:
       abstract = nnx.state(nnx.eval_shape(lambda: Psi(self.cfg, rngs=nnx.Rngs(0))), nnx.Param)
       specs = sharding_lib.param_specs(abstract, mesh, self.rules)
       params = jax.device_put(params, sharding_lib.to_shardings(specs, mesh))
+    if cast_params:
+      params = _cast_matrices(params, self.cfg.dtype)
     self.params = params
     self._prefill = jax.jit(self._prefill_impl, static_argnames=("cache_len", "num_samples"))
     self._decode = jax.jit(self._decode_impl, static_argnames=("k_cap", "value_width", "return_logits"),

@@ -64,7 +64,10 @@ class SimulatorConfig:
       d["geometrizer"] = GeometrizerConfig(**dict(d["geometrizer"]))
     if isinstance(d.get("memory"), Mapping) or hasattr(d.get("memory"), "to_dict"):
       m = dict(d["memory"])
-      if m.get("bounds") is not None:
-        m["bounds"] = tuple(tuple(b) for b in m["bounds"])
+      b = m.get("bounds")
+      if isinstance(b, Mapping) or hasattr(b, "to_dict"):   # config files: {"lo": xyz, "hi": xyz}
+        b = (tuple(b["lo"]), tuple(b["hi"]))
+        b = None if not any(b[0]) and not any(b[1]) else b   # all zeros: from the first frame
+      m["bounds"] = None if b is None else tuple(tuple(v) for v in b)
       d["memory"] = MemoryConfig(**m)
     return cls(**d)

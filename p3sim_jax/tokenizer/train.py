@@ -28,14 +28,20 @@ def data_mesh(devices=None) -> Mesh:
   return Mesh(devices.reshape(-1), ("data",))
 
 
-def make_optimizer(lr: float, steps: int, warmup: int, weight_decay: float = 0.0,
-                   clip: float = 1.0, final_lr_fraction: float = 0.05):
-  """AdamW with linear warmup and cosine decay; returns (tx, schedule)."""
-  schedule = optax.warmup_cosine_decay_schedule(
-      0.0, lr, max(1, warmup), max(steps, warmup + 1), end_value=lr * final_lr_fraction)
-  tx = optax.chain(optax.clip_by_global_norm(clip),
-                   optax.adamw(schedule, b1=0.9, b2=0.99, weight_decay=weight_decay))
-  return tx, schedule
+def make_optimizer(b1: float = 0.9, b2: float = 0.99, clip: float = 1.0):
+  """Clipped Adam without a learning rate: the step scales by the lr it is given, so the
+  host can follow a schedule over *progress* (steps or wall time, whichever is further)."""
+  return optax.chain(optax.clip_by_global_norm(clip), optax.scale_by_adam(b1=b1, b2=b2))
+
+
+def learning_rate(progress: float, step: int, peak: float, warmup: int,
+                  final_fraction: float = 0.05) -> float:
+  """Linear warmup over `warmup` steps, then cosine from peak to final_fraction * peak
+  as progress goes 0 -> 1."""
+  warm = min(1.0, (step + 1) / max(1, warmup))
+  p = min(max(progress, 0.0), 1.0)
+  cos = final_fraction + (1 - final_fraction) * 0.5 * (1 + np.cos(np.pi * p))
+  return float(peak * warm * cos)
 
 
 def init_model(cfg: HLQConfig, seed: int):
@@ -44,8 +50,8 @@ def init_model(cfg: HLQConfig, seed: int):
 
 
 def make_train_step(cfg: HLQConfig, loss_cfg: LossConfig, graphdef, tx, mesh: Mesh,
-                    distance_fn: Callable | None = None):
-  """-> step(params, opt_state, batch, perceptual_params) -> (params, opt_state, metrics).
+                    distance_fn: Callable | None = None, weight_decay: float = 0.0):
+  """-> step(params, opt_state, batch, perceptual_params, lr) -> (params, opt_state, metrics).
 
   batch = {"x": (B, H, W, C) user units, "mask": (B, H, W, 1) float}; B % devices == 0.
   """
@@ -59,14 +65,14 @@ def make_train_step(cfg: HLQConfig, loss_cfg: LossConfig, graphdef, tx, mesh: Me
     perceptual = (perceptual_params, distance_fn) if distance_fn is not None else None
     return hlq_loss(cfg, loss_cfg, out, x_model, batch["mask"], perceptual)
 
-  def step(params, opt_state, batch, perceptual_params):
+  def step(params, opt_state, batch, perceptual_params, lr):
     (_, terms), grads = jax.value_and_grad(loss_fn, has_aux=True)(params, batch, perceptual_params)
     updates, opt_state = tx.update(grads, opt_state, params)
-    params = optax.apply_updates(params, updates)
+    params = jax.tree.map(lambda p, u: p - lr * (u + weight_decay * p), params, updates)
     terms["grad_norm"] = optax.global_norm(grads)
     return params, opt_state, terms
 
-  return jax.jit(step, in_shardings=(replicated, replicated, sharded, replicated),
+  return jax.jit(step, in_shardings=(replicated, replicated, sharded, replicated, replicated),
                  out_shardings=(replicated, replicated, replicated), donate_argnums=(0, 1))
 
 
@@ -116,10 +122,13 @@ def evaluate_split(eval_fn, params, x: np.ndarray, mask: np.ndarray, batch_size:
 class FrameSampler:
   """Random training batches from in-memory frames, with random horizontal flips."""
 
-  def __init__(self, modality: str, x: np.ndarray, mask: np.ndarray, seed: int, flip: bool = True):
+  def __init__(self, modality: str, x: np.ndarray, mask: np.ndarray, seed: int, flip: bool = True,
+               crop: int = 0):
     if len(x) == 0:
       raise ValueError("no training frames")
-    self.modality, self.x, self.mask, self.flip = modality, x, mask, flip
+    if crop and (crop > min(x.shape[1:3])):
+      raise ValueError(f"crop {crop} is larger than the frames {x.shape[1:3]}")
+    self.modality, self.x, self.mask, self.flip, self.crop = modality, x, mask, flip, crop
     self.rng = np.random.default_rng(seed)
 
   def state(self) -> dict:
@@ -130,7 +139,13 @@ class FrameSampler:
 
   def sample(self, batch_size: int) -> dict[str, np.ndarray]:
     idx = self.rng.integers(0, len(self.x), batch_size)
-    x, mask = self.x[idx].copy(), self.mask[idx].copy()
+    if self.crop:   # random crops (any offset): cheaper steps, more varied patch contents
+      c, (h, w) = self.crop, self.x.shape[1:3]
+      i0, j0 = self.rng.integers(0, h - c + 1, batch_size), self.rng.integers(0, w - c + 1, batch_size)
+      x = np.stack([self.x[k, i:i + c, j:j + c] for k, i, j in zip(idx, i0, j0)])
+      mask = np.stack([self.mask[k, i:i + c, j:j + c] for k, i, j in zip(idx, i0, j0)])
+    else:
+      x, mask = self.x[idx].copy(), self.mask[idx].copy()
     if self.flip:
       flip = self.rng.random(batch_size) < 0.5
       x[flip], mask[flip] = x[flip][:, :, ::-1], mask[flip][:, :, ::-1]
