@@ -112,3 +112,21 @@ def test_marching_cubes_reference_agrees_with_closed_form_mesh(toy):
                    config=GeometrizerConfig(undersurface="marching_cubes"))
     assert np.mean(a.depth_valid == b.depth_valid) > 0.98
     assert np.mean(a.hit_kind == b.hit_kind) > 0.98
+
+
+def test_moved_object_carries_its_own_hidden_back():
+    # Turn the box 180 degrees and slide it towards the camera: its unseen back now faces the
+    # camera. Its hidden slab must hide what lies behind it (the literal paper would drag the
+    # whole scene's hidden volume along; no slab at all would show the floor through it).
+    size = 64
+    world, K = G.toy_world(), G.intrinsics(size)
+    pose = G.look_at([0.3, -4.0, 2.0], [0.0, 0.3, 0.4])
+    src = G.GroundTruth.build(world, world, K, pose, pose, (size, size))
+    turn = tf.translation_matrix([-0.8, -0.6, 0]) @ tf.rotation_matrix(np.pi, [0, 0, 1], [1.1, 0.8, 0.35])
+    motions = {0: np.eye(4), 1: np.eye(4), 2: turn, 3: np.eye(4)}
+    gt = G.GroundTruth.build(world, G.moved(world, motions), K, pose, pose, (size, size), motions=motions)
+    c = geometrize(src.source_depth, K, pose, pose, np.maximum(src.source_seg, 0), motions)
+    unseen_back = (gt.target_seg == 2) & ~gt.covisible
+    assert unseen_back.sum() >= 30
+    assert c.depth_valid[unseen_back].mean() <= 0.2
+    assert G.evaluate(c, gt)["precision"] >= 0.99
