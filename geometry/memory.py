@@ -26,7 +26,7 @@ from geometry.camera import backproject, project, transform_points, world_to_cam
 from geometry.conditioning import BACKGROUND, Conditioning, ObjectGeometry, motion_of, render_sparse_depth, \
     reproject_flow
 from geometry.geometrizer import GeometrizerConfig, object_extent
-from geometry.occupancy import VoxelVolume
+from geometry.occupancy import DepthFrame, VoxelVolume
 from geometry.surface import surface_meshes
 
 log = logging.getLogger(__name__)
@@ -162,6 +162,7 @@ class SceneMemory:
             log.warning("first frame has no valid depth: the memory stays empty until a frame has some")
         self._create_volumes(labels, points, valid, seg, pose)
         near = float(depth[valid].min()) if np.any(valid) else 0.0
+        prepared = DepthFrame(depth, valid, seg)
         for label, obj in self._objects.items():
             mask = None
             if label != BACKGROUND and label in labels:
@@ -169,7 +170,7 @@ class SceneMemory:
                 if obj.volume.active_fraction == 1.0:  # created by this frame: claim its slab
                     mask = valid & (seg == label)
                 obj.extent = max(obj.extent, extent)
-            obj.volume.carve(depth, valid, seg, K, pose, cfg.epsilon, cfg.truncation_voxels * obj.volume.voxel, near,
+            obj.volume.carve(prepared, K, pose, cfg.epsilon, cfg.truncation_voxels * obj.volume.voxel, near,
                              mask, obj.extent)
         self._fuse_surfaces(depth, valid, seg, K, pose, frame)
         self._poses.append(pose)

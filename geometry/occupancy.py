@@ -56,40 +56,11 @@ class VoxelVolume:
             self._active, self._active_centres = idx, centres
         return self._active_centres, self._active
 
-    @staticmethod
-    def _sample_depth(depth, valid, seg, u, v):
-        """(depth, validity, nearest flat pixel) at sub-pixel (u, v).
-
-        Bilinear where the four neighbours are valid and share a label (a grazing floor
-        sampled at the nearest pixel is off by far more than epsilon), else the smallest
-        valid neighbour (conservative: carves less) across depth edges."""
-        h, w = depth.shape
-        c0 = np.clip(np.floor(u), 0, w - 2).astype(np.int32)
-        r0 = np.clip(np.floor(v), 0, h - 2).astype(np.int32)
-        fu = np.clip(u - c0, 0, 1)
-        fv = np.clip(v - r0, 0, 1)
-        i00 = r0 * np.int32(w) + c0
-        idx = (i00, i00 + 1, i00 + w, i00 + w + 1)
-        dflat, vflat, sflat = depth.ravel(), valid.ravel(), seg.ravel()
-        ds = [dflat[i] for i in idx]
-        vs = [vflat[i] for i in idx]
-        s00 = sflat[i00]
-        smooth = vs[0] & vs[1] & vs[2] & vs[3] & (sflat[idx[1]] == s00) & (sflat[idx[2]] == s00) & (sflat[idx[3]] == s00)
-        bilinear = (ds[0] * (1 - fu) + ds[1] * fu) * (1 - fv) + (ds[2] * (1 - fu) + ds[3] * fu) * fv
-        inf = np.float32(np.inf)
-        smallest = np.minimum(np.minimum(np.where(vs[0], ds[0], inf), np.where(vs[1], ds[1], inf)),
-                              np.minimum(np.where(vs[2], ds[2], inf), np.where(vs[3], ds[3], inf)))
-        d = np.where(smooth, bilinear, smallest)
-        ok = np.isfinite(d)
-        nearest = np.clip(np.rint(v), 0, h - 1).astype(np.int32) * np.int32(w) + np.clip(np.rint(u), 0, w - 1).astype(np.int32)
-        return np.where(ok, d, np.float32(0)).astype(np.float32), ok, nearest
-
-    def carve(self, depth: np.ndarray, valid: np.ndarray, seg: np.ndarray, K: np.ndarray, pose: np.ndarray,
-              epsilon: float, truncation: float, near: float = 0.0, claim_mask: np.ndarray | None = None,
-              extent: float = 0.0) -> None:
+    def carve(self, frame: "DepthFrame", K: np.ndarray, pose: np.ndarray, epsilon: float, truncation: float,
+              near: float = 0.0, claim_mask: np.ndarray | None = None, extent: float = 0.0) -> None:
         """Raise `free` by one view. For an object, `claim_mask` (its pixels, given in the view
         that creates the volume) claims the slab behind them as its possible hidden space."""
-        h, w = depth.shape
+        h, w = frame.shape
         centres, idx = self._active_voxels()
         if idx.size == 0:
             return
@@ -103,25 +74,27 @@ class VoxelVolume:
         v = (cx * r[1, 0] + cy * r[1, 1] + cz * r[1, 2] + t[1]) * inv_z * np.float32(K[1, 1]) + np.float32(K[1, 2])
         margin = np.float32(self.voxel * K[0, 0]) * inv_z + np.float32(0.5)
         inside = in_front & (u > -margin) & (u < (w - 1) + margin) & (v > -margin) & (v < (h - 1) + margin)
-        d, ok, flat = self._sample_depth(depth, valid, seg, u, v)
-        ok &= inside
-        inv_t = np.float32(1.0 / truncation)
-        free = (d + np.float32(epsilon) - z) * inv_t
-        np.clip(free, -1, 1, out=free)
-        free[~ok] = -1
-        if near > 0:
-            free[inside & (z < np.float32(near))] = 1
+        sel = np.flatnonzero(inside)  # voxels outside this frustum learn nothing from it
         flat_free = self.free.reshape(-1)
-        new_free = np.maximum(flat_free[idx], free)
-        flat_free[idx] = new_free
-        keep = new_free < 1
-        if claim_mask is not None and not self.claim_all:
-            mine = ok & claim_mask.ravel()[flat]
-            start = d[mine] + np.float32(epsilon)
-            slab = np.minimum(z[mine] - start, start + np.float32(extent) - z[mine]) * inv_t
-            flat_claim = self.claim.reshape(-1)
-            sel = idx[mine]
-            flat_claim[sel] = np.maximum(flat_claim[sel], np.clip(slab, -1, 1))
+        if sel.size:
+            zs = z[sel]
+            d, ok, nearest = frame.sample(u[sel], v[sel])
+            inv_t = np.float32(1.0 / truncation)
+            free = (d + np.float32(epsilon) - zs) * inv_t
+            np.clip(free, -1, 1, out=free)
+            free[~ok] = -1
+            if near > 0:
+                free[zs < np.float32(near)] = 1
+            gi = idx[sel]
+            flat_free[gi] = np.maximum(flat_free[gi], free)
+            if claim_mask is not None and not self.claim_all:
+                mine = ok & claim_mask.ravel()[nearest]
+                start = d[mine] + np.float32(epsilon)
+                slab = np.minimum(zs[mine] - start, start + np.float32(extent) - zs[mine]) * inv_t
+                flat_claim = self.claim.reshape(-1)
+                gm = gi[mine]
+                flat_claim[gm] = np.maximum(flat_claim[gm], np.clip(slab, -1, 1))
+        keep = flat_free[idx] < 1
         if not self.claim_all:
             keep &= self.claim.reshape(-1)[idx] > -1
         self._active, self._active_centres = idx[keep], centres[:, keep]
@@ -149,3 +122,41 @@ class VoxelVolume:
             self._mesh = free_space_boundary(field, origin=origin, spacing=self.voxel)  # grid frame
         verts, faces = self._mesh
         return transform_points(self.world_from_grid, verts), faces
+
+
+class DepthFrame:
+    """One depth map prepared for sampling at many sub-pixel points (shared by all volumes).
+
+    Bilinear where the four neighbouring pixels are valid and share a label (a grazing floor
+    sampled at the nearest pixel is off by far more than epsilon), else the smallest valid
+    neighbour across depth edges (conservative: carves less)."""
+
+    def __init__(self, depth: np.ndarray, valid: np.ndarray, seg: np.ndarray):
+        self.shape = depth.shape
+        d = np.where(valid, depth, np.float32(np.inf)).astype(np.float32)
+        a, b, c, e = d[:-1, :-1], d[:-1, 1:], d[1:, :-1], d[1:, 1:]
+        s0 = seg[:-1, :-1]
+        self.smooth = (np.isfinite(a) & np.isfinite(b) & np.isfinite(c) & np.isfinite(e) & (seg[:-1, 1:] == s0)
+                       & (seg[1:, :-1] == s0) & (seg[1:, 1:] == s0)).ravel()
+        self.smallest = np.minimum(np.minimum(a, b), np.minimum(c, e)).ravel()
+        self.depth = np.where(valid, depth, np.float32(0)).astype(np.float32)
+
+    def sample(self, u: np.ndarray, v: np.ndarray):
+        """(depth (N,) float32, valid (N,), nearest flat pixel (N,)) at pixel coordinates (u, v)."""
+        h, w = self.shape
+        c0 = np.clip(np.floor(u), 0, w - 2).astype(np.int32)
+        r0 = np.clip(np.floor(v), 0, h - 2).astype(np.int32)
+        fu = np.clip(u - c0, 0, 1)
+        fv = np.clip(v - r0, 0, 1)
+        cell = r0 * np.int32(w - 1) + c0
+        smooth = self.smooth[cell]
+        d = self.smallest[cell]
+        i00 = (r0 * np.int32(w) + c0)[smooth]
+        fu, fv, flat = fu[smooth], fv[smooth], self.depth.ravel()
+        d[smooth] = ((flat[i00] * (1 - fu) + flat[i00 + 1] * fu) * (1 - fv)
+                     + (flat[i00 + w] * (1 - fu) + flat[i00 + w + 1] * fu) * fv)
+        ok = np.isfinite(d)
+        d[~ok] = 0
+        nearest = (np.clip(np.rint(v), 0, h - 1).astype(np.int32) * np.int32(w)
+                   + np.clip(np.rint(u), 0, w - 1).astype(np.int32))
+        return d, ok, nearest
