@@ -1,0 +1,195 @@
+"""Multi-step rollout of the P3Sim simulator on a synthetic clip (or any clip directory).
+
+    python -m experiments.rollout --config experiments/configs/rollout.py --workdir runs/tiny \
+        [--config.clip.case=object] [--config.codecs.rgb=runs/hlq_rgb/codec] [--out DIR]
+
+Loads Psi from the pretraining workdir (latest checkpoint) and the codecs, then predicts
+clip frames stride, 2*stride, ... from frame 0, with the clip's ground-truth cameras and
+object motions as the requested 3D changes; every prediction is fused into the scene
+memory, so each step's conditioning comes from all frames so far. Writes to --out:
+  rollout.png    one row per step: source | Gamma's sparse depth | flow | prediction |
+                 predicted depth | ground truth
+  metrics.json   per-step PSNR (and the forward-warp baseline's), evidence patch counts, timings
+The last stdout line is metrics.json's summary as one JSON object.
+
+This module also registers the evaluation predictor "p3sim" (p3sim_jax.eval.predictors):
+    python -m experiments.evaluate --benchmark synthetic --data runs/eval/synthetic_data \
+        --predictor experiments.rollout:p3sim_predictor --out runs/eval/synthetic_p3sim
+reads the rollout config from $P3SIM_CONFIG (default: configs/rollout.py) and the pretraining
+workdir from $P3SIM_WORKDIR (default: the config's workdir).
+"""
+from __future__ import annotations
+
+import json
+import logging
+import os
+import time
+
+from absl import flags
+
+from experiments import cli
+
+CONFIG = None   # flags are defined only when run as a program: importing this module (the
+                # evaluation runner does, for the predictor) must not clash with its --config
+
+
+def _define_flags():
+  global CONFIG
+  CONFIG = cli.define_config("rollout")
+  flags.DEFINE_string("workdir", None, "Pretraining workdir (overrides config.workdir).")
+  flags.DEFINE_string("out", None, "Output folder (overrides config.out).")
+
+
+log = logging.getLogger("rollout")
+
+
+def build_simulator(config):
+  """Simulator from a rollout config: Psi from config.workdir, codecs from config.codecs."""
+  from data_pipeline.reference_codec import ReferenceCodec
+  from p3sim_jax.sequence import Vocabulary
+  from p3sim_jax.simulator import Simulator, SimulatorConfig
+  from p3sim_jax.simulator.loading import load_codecs, load_psi
+
+  sim_cfg = SimulatorConfig.from_config(config.simulator)
+  vocab = Vocabulary.from_config(config.pretrain.sequence)
+  codecs = load_codecs(dict(config.codecs), config.pretrain.sequence, make_reference=ReferenceCodec)
+  model, step = load_psi(config.pretrain, config.workdir, config.step or None)
+  return Simulator.from_model(model, vocab, codecs, sim_cfg), step
+
+
+def load_rollout_clip(config):
+  from data_pipeline.clip_format import load_clip
+  from data_pipeline.synthetic import SyntheticConfig, generate_clip
+  from p3sim_jax.eval.synthetic import CASE_OVERRIDES, heldout_seed
+
+  c = config.clip
+  if c.path:
+    return load_clip(c.path), os.path.basename(os.path.normpath(c.path))
+  if c.case not in CASE_OVERRIDES:
+    raise ValueError(f"clip.case must be one of {sorted(CASE_OVERRIDES)}, got {c.case!r}")
+  size = int(config.pretrain.sequence.image_size)
+  frames = max(int(c.frames), 1 + int(config.rollout.steps) * int(config.rollout.stride))
+  seed = heldout_seed(c.case, int(c.index))
+  log.info("generating held-out synthetic clip (%s, seed %d, %d px, %d frames)", c.case, seed, size, frames)
+  clip = generate_clip(seed, SyntheticConfig(size=size, frames=frames, **CASE_OVERRIDES[c.case]))
+  return clip, f"{c.case}_{int(c.index):03d}"
+
+
+def _motions(clip, t0: int, t1: int):
+  return None if clip.object_poses is None else clip.motions(t0, t1)
+
+
+def rollout(config, out_dir: str) -> dict:
+  import numpy as np
+
+  from p3sim_jax.eval.forward_warp import forward_warp
+  from p3sim_jax.eval.image_metrics import psnr
+  from p3sim_jax.simulator import check_frame
+  from p3sim_jax.simulator.figures import rollout_strip
+
+  t_start = time.time()
+  sim, ckpt_step = build_simulator(config)
+  clip, clip_name = load_rollout_clip(config)
+  if clip.depth is None:
+    raise ValueError(f"clip {clip_name} has no depth; the simulator needs frame 0's depth")
+  stride, steps = int(config.rollout.stride), int(config.rollout.steps)
+  targets = [stride * (i + 1) for i in range(steps) if stride * (i + 1) < clip.rgb.shape[0]]
+  if not targets:
+    raise ValueError(f"clip {clip_name} has {clip.rgb.shape[0]} frames: nothing to predict with stride {stride}")
+  seg0 = None if clip.seg is None else clip.seg[0]
+  first = check_frame(clip.rgb[0], clip.depth[0], clip.K, clip.poses[0], seg0, size=sim.image_size,
+                      name=f"clip {clip_name} frame 0")
+  run = sim.start(first)
+  os.makedirs(out_dir, exist_ok=True)
+  rows, records, prev = [], [], 0
+  import jax
+  base = jax.random.key(int(config.rollout.seed))
+  for i, t in enumerate(targets):
+    t0 = time.time()
+    motions = _motions(clip, prev, t)
+    source = run.frames[-1]
+    out = run.step(clip.poses[t], motions, key=jax.random.fold_in(base, i), num_samples=int(config.rollout.samples))
+    gt = clip.rgb[t]
+    # Baseline: forward-warping the observed frame 0 straight to frame t.
+    warp = forward_warp(clip.rgb[0][None], clip.depth[0][None], clip.K, clip.poses[0][None], clip.poses[t],
+                        seg=seg0, motions=_motions(clip, 0, t), fill="background")
+    rec = dict(step=i + 1, frame=t, psnr=float(psnr(out.rgb[0], gt)),
+               psnr_samples=[float(psnr(x, gt)) for x in out.rgb],
+               psnr_warp_bgfill_from_frame0=float(psnr(warp.rgb, gt)),
+               depth_abs_rel=(float(np.median(np.abs(out.depth[0] - clip.depth[t])[clip.depth[t] > 0]
+                                              / clip.depth[t][clip.depth[t] > 0]))
+                              if clip.depth is not None else None),
+               evidence=dict(out.prompt.counts), layout=vars(out.prompt.layout).copy(),
+               memory_frames=run.memory.frames, seconds=time.time() - t0,
+               timings={k: round(v, 3) for k, v in out.timings.items()})
+    records.append(rec)
+    log.info("step %d/%d (frame %d): PSNR %.2f dB (warp from frame 0: %.2f dB), %d/%d depth patches from Gamma, "
+             "%.1f s, ETA %.0f s", i + 1, len(targets), t, rec["psnr"], rec["psnr_warp_bgfill_from_frame0"],
+             out.prompt.counts["depth_sparse"], sim.vocab.num_patches, rec["seconds"],
+             rec["seconds"] * (len(targets) - i - 1))
+    c = out.conditioning
+    rows.append(dict(source=source.rgb, sparse_depth=c.depth, sparse_valid=c.depth_valid, flow=c.flow,
+                     flow_valid=c.flow_valid, prediction=out.rgb[0], pred_depth=out.depth[0], target=gt,
+                     label=f"step {i + 1}: frame {prev} -> {t}   PSNR {rec['psnr']:.2f} dB"))
+    prev = t
+  png = rollout_strip(rows, os.path.join(out_dir, "rollout.png"))
+  summary = dict(clip=clip_name, workdir=os.path.abspath(config.workdir), checkpoint_step=ckpt_step,
+                 codecs={m: getattr(c, "identity", repr(c)) for m, c in sim.codecs.items()},
+                 steps=len(records), psnr=[r["psnr"] for r in records],
+                 psnr_median=float(np.median([r["psnr"] for r in records])),
+                 psnr_warp_bgfill_from_frame0=[r["psnr_warp_bgfill_from_frame0"] for r in records],
+                 png=png, seconds=time.time() - t_start)
+  with open(os.path.join(out_dir, "metrics.json"), "w") as f:
+    json.dump(dict(summary=summary, steps=records), f, indent=1, default=str)
+  return summary
+
+
+def load_config_file(path: str):
+  import importlib.util
+  spec = importlib.util.spec_from_file_location("p3sim_rollout_config", path)
+  module = importlib.util.module_from_spec(spec)
+  spec.loader.exec_module(module)
+  return module.get_config()
+
+
+def p3sim_predictor(config=None, workdir: str | None = None, **unused):
+  """Evaluation predictor factory ("p3sim"): a rollout config (ConfigDict, a path, or
+  $P3SIM_CONFIG / configs/rollout.py) and a pretraining workdir ($P3SIM_WORKDIR)."""
+  from p3sim_jax.simulator.predictor import SimulatorPredictor
+  if unused:
+    raise TypeError(f"p3sim_predictor: unexpected arguments {sorted(unused)}")
+  if config is None or isinstance(config, str):
+    config = load_config_file(config or os.environ.get("P3SIM_CONFIG") or cli.config_path("rollout"))
+  workdir = workdir or os.environ.get("P3SIM_WORKDIR")
+  if workdir:
+    config = config.copy_and_resolve_references()
+    with config.unlocked():
+      config.workdir = workdir
+  sim, step = build_simulator(config)
+  log.info("p3sim predictor: Psi step %d from %s", step, config.workdir)
+  return SimulatorPredictor(sim, seed=int(config.predictor.seed))
+
+
+def _register():
+  from p3sim_jax.eval import predictors
+  predictors.register("p3sim", p3sim_predictor)
+
+
+_register()
+
+
+def main(argv) -> None:
+  del argv
+  logging.basicConfig(level=logging.INFO, format="%(asctime)s %(name)s: %(message)s")
+  config = CONFIG.value
+  with config.unlocked():
+    cli.set_if_given(config, "workdir", flags.FLAGS.workdir)
+    cli.set_if_given(config, "out", flags.FLAGS.out)
+  out = config.out or os.path.join(config.workdir, f"rollout_{config.clip.case}_{int(config.clip.index):03d}")
+  summary = rollout(config, out)
+  print(json.dumps(summary, sort_keys=True))
+
+
+if __name__ == "__main__":
+  _define_flags()
+  cli.run(main)

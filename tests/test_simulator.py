@@ -1,0 +1,210 @@
+"""The simulator on a tiny untrained Psi and randomly initialised HLQ codecs at 64 px.
+
+Checks: the prompt holds exactly the evidence Gamma marks valid (patch counts and the
+parsed evidence itself, codes equal to the codec's), every query pointer is answered by a
+value in its code position's range, same key -> same prediction, different samples
+differ, the rollout memory grows and switches to the anchored 3-slot layout, target
+labels follow Gamma's first hits, the evaluation predictor (with resampling), checkpoint
+loading, and clear ValueErrors for bad inputs.
+"""
+import jax
+import numpy as np
+import pytest
+from flax import nnx
+
+from data_pipeline.synthetic import SyntheticConfig, generate_clip
+from geometry import MemoryConfig
+from geometry.conditioning import HIT_SURFACE
+from p3sim_jax.eval.items import PredictorInput
+from p3sim_jax.eval.synthetic import CASE_OVERRIDES
+from p3sim_jax.model import PsiConfig, init_psi
+from p3sim_jax.sequence import Vocabulary, parse
+from p3sim_jax.simulator import Simulator, SimulatorConfig, check_frame
+from p3sim_jax.simulator.predictor import SimulatorPredictor
+from p3sim_jax.tokenizer import HLQ, Codec, HLQConfig
+
+SIZE, CODEBOOK = 64, 16
+VOCAB = Vocabulary(image_size=SIZE, patch_size=16, max_frames=3, vocab_multiple=8,
+                   modalities={"rgb": (4, CODEBOOK), "depth": (2, CODEBOOK), "flow": (2, CODEBOOK)})
+P = VOCAB.num_patches
+SMALL_HLQ = dict(levels=(4, 4), encoder_widths=(8, 8, 8), encoder_blocks=(0, 0, 0), encoder_hidden=16,
+                 decoder_grid_width=16, decoder_grid_blocks=0, decoder_widths=(8, 8), coarse_hidden=8,
+                 compute_dtype="float32")
+
+
+def random_codec(modality: str, n_codes: int, seed: int) -> Codec:
+  cfg = HLQConfig(modality=modality, n_codes=n_codes, **SMALL_HLQ)
+  params = jax.jit(lambda: nnx.state(HLQ(cfg, rngs=nnx.Rngs(seed))))()
+  return Codec(cfg, params)
+
+
+@pytest.fixture(scope="module")
+def codecs():
+  return {"rgb": random_codec("rgb", 4, 1), "depth": random_codec("depth", 2, 2), "flow": random_codec("flow", 2, 3)}
+
+
+@pytest.fixture(scope="module")
+def sim(codecs):
+  psi = init_psi(PsiConfig(vocab_size=VOCAB.vocab_size, num_token_types=VOCAB.num_token_types, d_model=32,
+                           num_layers=1, num_heads=2, head_dim=16, mlp_dim=64, attention="xla", remat="none",
+                           compute_dtype="float32"), seed=0)
+  cfg = SimulatorConfig(memory=MemoryConfig(resolution=32))
+  # Buckets large enough that every prompt here (at most 384 tokens, 96 values) compiles to one shape.
+  return Simulator.from_model(psi, VOCAB, codecs, cfg, length_bucket=512, step_bucket=128, prefill_chunk=512)
+
+
+@pytest.fixture(scope="module")
+def clip():
+  return generate_clip(7, SyntheticConfig(size=SIZE, frames=3, **CASE_OVERRIDES["joint"]))
+
+
+@pytest.fixture(scope="module")
+def first(clip):
+  return check_frame(clip.rgb[0], clip.depth[0], clip.K, clip.poses[0], clip.seg[0])
+
+
+@pytest.fixture(scope="module")
+def step1(sim, clip, first):
+  return sim.step(first, clip.poses[1], clip.motions(0, 1), key=3, num_samples=2)
+
+
+def test_prompt_holds_exactly_the_evidence_gamma_marks_valid(step1, codecs):
+  cond, sp = step1.conditioning, step1.prompt
+  depth_valid, flow_valid = cond.patch_valid(16, "depth"), cond.patch_valid(16, "flow")
+  assert 0 < depth_valid.sum() < P and flow_valid.sum() > 0      # a partial-evidence case
+  c = sp.counts
+  assert (c["rgb_context"], c["depth_context"], c["rgb_anchor"]) == (P, P, 0)
+  assert c["flow"] == flow_valid.sum() and c["depth_sparse"] == depth_valid.sum()
+  assert c["depth_query"] == P - depth_valid.sum() and c["rgb_query"] == P
+  ev = parse(VOCAB, sp.prompt.evidence.tokens)
+  np.testing.assert_array_equal(ev.present[("depth", 1)], depth_valid)
+  np.testing.assert_array_equal(ev.present[("flow", 1)], flow_valid)
+  assert ev.present[("rgb", 0)].all() and ev.present[("depth", 0)].all() and ("rgb", 1) not in ev.present
+  want = np.asarray(codecs["depth"].encode(cond.depth[None, ..., None]))[0]
+  np.testing.assert_array_equal(ev.codes[("depth", 1)][depth_valid], want[depth_valid])
+  want = np.asarray(codecs["flow"].encode(cond.flow[None]))[0]
+  np.testing.assert_array_equal(ev.codes[("flow", 1)][flow_valid], want[flow_valid])
+  # Queries: the missing depth patches first, then every RGB patch; the evidence depth is never re-queried.
+  q = sp.prompt.query
+  ptr = q.tokens[q.tokens >= 0]
+  n_depth = int(c["depth_query"])
+  assert np.all(VOCAB.np_modality_of_id[ptr[:n_depth]] == VOCAB.modality_index["depth"])
+  assert np.all(VOCAB.np_modality_of_id[ptr[n_depth:]] == VOCAB.modality_index["rgb"])
+  queried = (ptr[:n_depth] - VOCAB.pointer_id("depth", 1, 0))
+  assert not depth_valid.ravel()[queried].any()
+
+
+def test_every_query_is_answered_in_its_range(step1):
+  s, q = step1.samples, step1.prompt.prompt.query
+  drawn = q.tokens == -1
+  assert np.all(s.num_values == drawn.sum()) and drawn.sum() == 4 * P + 2 * step1.prompt.counts["depth_query"]
+  lo, hi = q.value_lo[drawn], q.value_hi[drawn]
+  assert np.all((s.values >= lo) & (s.values < hi))
+  assert step1.rgb_codes.shape == (2, 4, 4, 4) and np.all((step1.rgb_codes >= 0) & (step1.rgb_codes < CODEBOOK))
+  assert np.all((step1.depth_codes >= 0) & (step1.depth_codes < CODEBOOK))   # evidence + sampled = every patch
+  assert step1.rgb.shape == (2, SIZE, SIZE, 3) and step1.rgb.min() >= 0 and step1.rgb.max() <= 1
+  assert step1.depth.shape == (2, SIZE, SIZE) and np.all(np.isfinite(step1.depth))
+  # Gamma's exact depth is kept where it is valid.
+  cond = step1.conditioning
+  np.testing.assert_array_equal(step1.depth[:, cond.depth_valid], np.broadcast_to(cond.depth[cond.depth_valid],
+                                                                                  (2, cond.depth_valid.sum())))
+
+
+def test_samples_differ_and_keys_reproduce(sim, clip, first, step1):
+  assert not np.array_equal(step1.rgb_codes[0], step1.rgb_codes[1])
+  again = sim.step(first, clip.poses[1], clip.motions(0, 1), key=3, num_samples=2)
+  np.testing.assert_array_equal(again.rgb_codes, step1.rgb_codes)
+  np.testing.assert_array_equal(again.prompt.prompt.evidence.tokens, step1.prompt.prompt.evidence.tokens)
+  np.testing.assert_array_equal(again.rgb, step1.rgb)
+  other = sim.step(first, clip.poses[1], clip.motions(0, 1), key=4, num_samples=1)
+  assert not np.array_equal(other.prompt.prompt.evidence.tokens, step1.prompt.prompt.evidence.tokens)
+
+
+def test_target_labels_follow_gammas_first_hits(step1, clip):
+  cond, seg = step1.conditioning, step1.seg
+  assert seg.dtype == np.int32 and seg.shape == (SIZE, SIZE)
+  hit = cond.hit_kind == HIT_SURFACE
+  np.testing.assert_array_equal(seg[hit], cond.hit_label[hit])
+  assert np.mean(seg == clip.seg[1]) > 0.8      # labels of the true target frame, mostly
+
+
+def test_rollout_memory_grows_and_anchors_the_first_frame(sim, clip, first):
+  run = sim.start(first)
+  assert run.memory.frames == 1
+  a = run.step(clip.poses[1], clip.motions(0, 1), key=0)
+  assert run.memory.frames == 2 and a.prompt.layout.target == 1 and a.prompt.counts["rgb_anchor"] == 0
+  b = run.step(clip.poses[2], clip.motions(1, 2), key=1)
+  assert run.memory.frames == 3 and len(run.frames) == 3
+  assert (b.prompt.layout.anchor, b.prompt.layout.context, b.prompt.layout.target) == (0, 1, 2)
+  assert b.prompt.counts["rgb_anchor"] == P
+  ev = parse(VOCAB, b.prompt.prompt.evidence.tokens)
+  assert set(ev.present) >= {("rgb", 0), ("rgb", 1), ("depth", 1)} and ("depth", 0) not in ev.present
+  # The anchor is the observed first frame's code grid, the context the latest prediction's.
+  np.testing.assert_array_equal(ev.codes[("rgb", 0)], np.asarray(sim.codecs["rgb"].encode(first.rgb[None]))[0])
+  np.testing.assert_array_equal(ev.codes[("rgb", 1)], np.asarray(sim.codecs["rgb"].encode(a.rgb[:1]))[0])
+
+
+def test_predictor_resamples_and_answers(sim, clip):
+  big = 2 * SIZE
+  rgb = np.repeat(np.repeat(clip.rgb[0], 2, 0), 2, 1)
+  depth = np.repeat(np.repeat(clip.depth[0], 2, 0), 2, 1)
+  seg = np.repeat(np.repeat(clip.seg[0], 2, 0), 2, 1).astype(np.int32)
+  K = clip.K.copy()
+  K[:2] *= 2
+  K[:2, 2] += 0.5
+  inp = PredictorInput("case/a", rgb[None], clip.poses[:1], K, clip.poses[1], depth[None], seg, clip.motions(0, 1))
+  pred = SimulatorPredictor(sim).predict(inp)
+  assert pred.rgb.shape == (big, big, 3) and pred.depth.shape == (big, big) and pred.seg.shape == (big, big)
+  assert pred.rgb.min() >= 0 and pred.rgb.max() <= 1 and pred.seg.dtype == np.int32
+  again = SimulatorPredictor(sim).predict(inp)
+  np.testing.assert_array_equal(again.rgb, pred.rgb)     # the key comes from the item's name
+
+
+def test_bad_inputs_give_clear_errors(sim, clip, first, codecs):
+  bad = clip.motions(0, 1)
+  label = next(iter(bad))
+  bad[label] = bad[label] @ np.diag([1.0, 1.0, -1.0, 1.0])
+  with pytest.raises(ValueError, match="SE\\(3\\)"):
+    sim.step(first, clip.poses[1], bad)
+  with pytest.raises(ValueError, match="target_pose"):
+    sim.step(first, clip.poses[1] * 2.0, None)
+  with pytest.raises(ValueError, match="64x64"):
+    sim.frame(clip.rgb[0][:32, :32], clip.depth[0][:32, :32], clip.K, clip.poses[0])
+  with pytest.raises(ValueError, match="depth must be"):
+    sim.frame(clip.rgb[0], clip.depth[0][:32], clip.K, clip.poses[0])
+  with pytest.raises(ValueError, match="NaN"):
+    sim.frame(clip.rgb[0], np.full((SIZE, SIZE), np.nan, np.float32), clip.K, clip.poses[0])
+  with pytest.raises(ValueError, match=r"\[0, 1\]"):
+    sim.frame(clip.rgb[0] * 255, clip.depth[0], clip.K, clip.poses[0])
+  with pytest.raises(ValueError, match="Frame"):
+    sim.step(clip.rgb[0], clip.poses[1])
+  with pytest.raises(ValueError, match="does not fit the vocabulary"):
+    Simulator(sim.sampler, VOCAB, {**codecs, "rgb": codecs["depth"]})
+  with pytest.raises(ValueError, match="flow codec"):
+    Simulator(sim.sampler, VOCAB, {"rgb": codecs["rgb"], "depth": codecs["depth"]})
+
+
+def test_load_psi_from_a_pretraining_checkpoint(tmp_path):
+  from _psi_helpers import micro_config
+  from p3sim_jax.simulator.loading import load_psi
+  from p3sim_jax.train import sharding as sharding_lib
+  from p3sim_jax.train.checkpoint import Checkpointer
+  from p3sim_jax.train.state import build
+
+  config = micro_config()
+  mesh = sharding_lib.make_mesh(config.mesh)
+  state = build(config, mesh).init_state(5)
+
+  class Source:
+    def get_state(self):
+      return {"next_step": 0}
+
+  ckpt = Checkpointer(str(tmp_path / "checkpoints"), keep=1, every=1, async_save=False)
+  ckpt.save(3, state, Source(), force=True)
+  ckpt.close()
+  model, step = load_psi(config, str(tmp_path))
+  assert step == 3
+  got = nnx.to_pure_dict(nnx.state(model, nnx.Param))
+  jax.tree.map(lambda a, b: np.testing.assert_array_equal(np.asarray(a), np.asarray(b)), got, state["params"])
+  with pytest.raises(FileNotFoundError, match="no checkpoints"):
+    load_psi(config, str(tmp_path / "nowhere"))
