@@ -130,3 +130,10 @@ def test_moved_object_carries_its_own_hidden_back():
     assert unseen_back.sum() >= 30
     assert c.depth_valid[unseen_back].mean() <= 0.2
     assert G.evaluate(c, gt)["precision"] >= 0.99
+
+
+def test_geometry_never_imports_jax():
+    import subprocess
+    import sys
+    code = "import sys, geometry, geometry.groundtruth, geometry.export; assert 'jax' not in sys.modules"
+    subprocess.run([sys.executable, "-c", code], check=True)
