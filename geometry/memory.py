@@ -25,7 +25,7 @@ from geometry import validation
 from geometry.camera import backproject, project, transform_points, world_to_camera
 from geometry.conditioning import BACKGROUND, Conditioning, ObjectGeometry, motion_of, render_sparse_depth, \
     reproject_flow
-from geometry.geometrizer import GeometrizerConfig, object_extent
+from geometry.geometrizer import GeometrizerConfig, frame_geometry, object_extent
 from geometry.occupancy import DepthFrame, VoxelVolume
 from geometry.surface import surface_meshes
 
@@ -47,6 +47,8 @@ class MemoryConfig:
     truncation_voxels: float = 2.0  # signed-distance band of the occupancy fields
     policy: str = "overwrite"
     reobserved_tol: float = 0.02  # relative depth agreement for "this pixel sees a stored surface"
+    # geometrize: also accept what the last frame's exact geometry makes valid (see there).
+    exact_last_frame: bool = True
 
     def __post_init__(self):
         validation.check_positive("epsilon", self.epsilon)
@@ -303,6 +305,15 @@ class SceneMemory:
         shape = self._last["depth"].shape if shape is None else tuple(int(s) for s in shape)
         sparse, sparse_valid, kind, label = render_sparse_depth(self._geometry(), motions, K, target_pose, shape)
         last = self._last
+        if self.config.exact_last_frame and np.any(last["valid"]):
+            # The last frame's exact (frustum-aligned) hidden space contains the memory's true
+            # hidden space, so its valid pixels are valid for the memory too; the grids then
+            # add what earlier frames saw, without their voxel error at the last frame's edges.
+            exact = frame_geometry(last["depth"], last["valid"], last["seg"], last["K"], last["pose"], motions,
+                                   self.config.geometrizer())
+            d1, v1, k1, l1 = render_sparse_depth(exact, motions, K, target_pose, shape)
+            sparse, sparse_valid = np.where(v1, d1, sparse), v1 | sparse_valid
+            kind, label = np.where(v1, k1, kind), np.where(v1, l1, label)
         if shape == last["depth"].shape:
             flow, flow_valid = reproject_flow(last["depth"], last["valid"], last["seg"], last["K"], last["pose"],
                                               target_pose, motions)

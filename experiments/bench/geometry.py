@@ -16,8 +16,10 @@ Last stdout line: one JSON object with keys
   geometrize_breakdown_s_<size>                       {surfaces, undersurfaces, render, flow}
   integrate_first_s_<size>, integrate_s_<size>, integrate_cpu_s_<size>   (later frames: median)
   memory_geometrize_s_<size>                          Gamma from the memory (marching cubes incl.)
+  memory_grids_<size>                                 the grids' shapes (background first)
   load_average                                        1-minute load when the run ended
   accuracy_<case> (with --accuracy)                   medians of geometry.groundtruth.evaluate
+  accuracy_static_memory / _last_frame_only           Gamma from mu (3 views) vs from the last view
 """
 from __future__ import annotations
 
@@ -112,8 +114,9 @@ def bench_size(size: int, repeats: int) -> dict:
             later.append(w)
             later_cpu.append(c)
     grids = {l: memory.hidden_volume(l).shape for l in memory.labels}
-    mem_geo = _timed(lambda: (memory.hidden_volume(0)._mesh, memory.geometrize(scene.camera_poses[-1]),
-                              [setattr(memory.hidden_volume(l), "_mesh", None) for l in memory.labels]), 3)[0]
+    w0 = time.perf_counter()
+    memory.geometrize(scene.camera_poses[-1])  # first call after integrate: marching cubes on every grid
+    mem_geo = time.perf_counter() - w0
     print(f"{size}x{size} SceneMemory.integrate ({len(grids)} grids, longest side {_RESOLUTION.value}): first frame "
           f"{first:.3f} s, later frames {np.median(later):.3f} s wall, {np.median(later_cpu):.3f} s CPU "
           f"(median of {len(later)}); memory.geometrize {mem_geo:.3f} s (marching cubes included)", flush=True)
@@ -121,7 +124,7 @@ def bench_size(size: int, repeats: int) -> dict:
             f"geometrize_breakdown_s_{size}": {k: round(v, 4) for k, v in breakdown.items()},
             f"integrate_first_s_{size}": round(first, 4), f"integrate_s_{size}": round(float(np.median(later)), 4),
             f"integrate_cpu_s_{size}": round(float(np.median(later_cpu)), 4),
-            f"memory_geometrize_s_{size}": round(mem_geo, 4)}
+            f"memory_geometrize_s_{size}": round(mem_geo, 4), f"memory_grids_{size}": [list(g) for g in grids.values()]}
 
 
 def accuracy(size: int, seeds: int) -> dict:
@@ -143,11 +146,39 @@ def accuracy(size: int, seeds: int) -> dict:
         med["precision_min"] = float(min(r["precision"] for r in rs))
         med["recall_min"] = float(min(r["recall"] for r in rs))
         med["flow_max_err_px_max"] = float(max(r["flow_max_err_px"] for r in rs))
-        out[f"accuracy_{case}"] = {k: round(v, 5) for k, v in med.items()}
+        out[f"accuracy_{case}"] = {k: float(f"{v:.4g}") for k, v in med.items()}
         print(f"{size}x{size} {case:8s} precision {med['precision']:.4f} (min {med['precision_min']:.4f}) "
               f"recall {med['recall']:.4f} (min {med['recall_min']:.4f}) depth rel err median "
               f"{med['depth_rel_err_median']:.2e} p99 {med['depth_rel_err_p99']:.2e} "
               f"flow max err {med['flow_max_err_px_max']:.2e} px coverage {med['flow_coverage']:.4f}", flush=True)
+    return out
+
+
+def memory_accuracy(size: int, seeds: int) -> dict:
+    """Gamma from the memory of frames 0, 2, 4 (static scene) for target frame 3, against
+    truth where covisible means seen by any of those frames; and the single last frame."""
+    rows = {"memory": [], "last_frame_only": []}
+    for seed in range(seeds):
+        scene = sample_scene(seed, SyntheticConfig(size=size, frames=5))
+        world = scene.world_meshes(0)
+        views = [scene.camera_poses[t] for t in (0, 2, 4)]
+        memory, last = SceneMemory(), None
+        for P in views:
+            gt = G.GroundTruth.build(world, world, scene.K, P, P, (size, size))
+            memory.integrate(gt.source_depth, scene.K, P, np.maximum(gt.source_seg, 0))
+            last = gt
+        target = scene.camera_poses[3]
+        truth = G.GroundTruth.build(world, world, scene.K, views[-1], target, (size, size), other_source_poses=views)
+        rows["memory"].append(G.evaluate(memory.geometrize(target), truth))
+        single = geometrize(last.source_depth, scene.K, views[-1], target, np.maximum(last.source_seg, 0))
+        rows["last_frame_only"].append(G.evaluate(single, truth))
+    out = {}
+    for name, rs in rows.items():
+        med = {k: float(f"{float(np.median([r[k] for r in rs])):.4g}") for k in ("precision", "recall", "depth_rel_err_median", "depth_rel_err_p99")}
+        med["precision_min"] = float(f"{min(r['precision'] for r in rs):.4g}")
+        out[f"accuracy_static_{name}"] = med
+        print(f"{size}x{size} static NVS from frames 0,2,4 ({name}): precision {med['precision']:.4f} "
+              f"(min {med['precision_min']:.4f}) recall {med['recall']:.4f}", flush=True)
     return out
 
 
@@ -158,6 +189,7 @@ def main(argv):
         result.update(bench_size(size, _REPEATS.value))
     if _ACCURACY.value:
         result.update(accuracy(_ACC_SIZE.value, _SEEDS.value))
+        result.update(memory_accuracy(_ACC_SIZE.value, _SEEDS.value))
     result["load_average"] = round(os.getloadavg()[0], 2)
     print(json.dumps(result))
 
