@@ -70,9 +70,24 @@ def _train_cfg_for(config, micro: int):
   return t
 
 
+# In-process reuse: a second train() with the same config and mesh (a notebook, a test that
+# stops and resumes) reuses the built setup and the compiled steps instead of recompiling.
+_COMPILED: dict[tuple, tuple[TrainSetup, dict]] = {}
+
+
+def _setup_and_steps(config, mesh) -> tuple[TrainSetup, dict]:
+  key = (config.to_json_best_effort(sort_keys=True), mesh.axis_names, mesh.devices.shape,
+         tuple(d.id for d in mesh.devices.flat))
+  if key not in _COMPILED:
+    if len(_COMPILED) >= 2:
+      _COMPILED.pop(next(iter(_COMPILED)))
+    _COMPILED[key] = (build(config, mesh), {})
+  return _COMPILED[key]
+
+
 def train(config, workdir: str, source, *, mesh=None) -> dict:
   mesh = mesh or sharding_lib.make_mesh(config.mesh)
-  setup: TrainSetup = build(config, mesh)
+  setup, step_fns = _setup_and_steps(config, mesh)
   cfg = setup.model_cfg
   gb = int(config.data.global_batch)
   for phase_len in {config.sequence.length, config.data.final_seq_len or config.sequence.length}:
@@ -91,30 +106,34 @@ def train(config, workdir: str, source, *, mesh=None) -> dict:
     state = ckpt.restore(start, setup.abstract_state(), source)
     logging.info("resumed from step %d (%s)", start, ckpt.directory)
   else:
-    state = setup.init_state(config.seed)
+    if "init" not in step_fns:
+      step_fns["init"] = jax.jit(setup._init_fn, out_shardings=setup.state_shardings)
+    state = step_fns["init"](jax.random.key(int(config.seed)))
   steps = int(config.train.steps)
   writer = MetricsWriter(workdir, total_steps=steps, start_step=start, enabled=primary)
   watch = PreemptionWatch()
-  step_fns: dict[tuple[int, int], object] = {}
   peak = float(config.train.get("peak_flops_per_device", 0.0))
   names = list(getattr(source, "type_names", [f"type{i}" for i in range(cfg.num_token_types)]))
   t_last, s_last, preempted, summary = None, start, False, {}
   log_every = max(int(config.train.log_every), 1)
 
+  checked: set[int] = set()
   for step in range(start, steps):
+    t_step = time.time()
     seq_len = seq_len_for(config, step)
     micro = microbatches_for(config, seq_len)
     batch = source.next_batch(seq_len)
-    if (seq_len, micro) not in step_fns:
+    if seq_len not in checked:                            # first batch of each length
       check_batch_values(batch, cfg, gb, seq_len)
+      checked.add(seq_len)
+    if (seq_len, micro) not in step_fns:
       logging.info("compiling train step for seq_len=%d, microbatches=%d", seq_len, micro)
       step_fns[(seq_len, micro)] = jit_train_step(setup, _train_cfg_for(config, micro), config.schedule)
-      t_compile = time.time()
     state, metrics = step_fns[(seq_len, micro)](state, batch)
     s = step + 1
     if t_last is None:                                    # first step: includes compilation
       jax.block_until_ready(metrics)
-      summary["first_step_s"] = time.time() - t_compile
+      summary["first_step_s"] = time.time() - t_step
       t_last, s_last = time.time(), s
     if s % log_every == 0 or s == steps:
       m = jax.device_get(metrics)
