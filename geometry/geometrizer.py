@@ -34,11 +34,17 @@ class GeometrizerConfig:
     # "mesh": the closed-form level set (frustum_mesh.py, default, fast); "marching_cubes":
     # marching cubes on the frustum-aligned occupancy volume (frustum_volume.py, reference).
     undersurface: str = "mesh"
+    # Hidden space an object carries when it moves: "slab" (the space behind its own pixels,
+    # DESIGN.md section 5) or "copy" (the paper read literally: the whole scene's hidden
+    # volume; a moved object then hides much of the visible scene; kept for comparison).
+    object_hidden: str = "slab"
 
     def __post_init__(self):
         validation.check_positive("epsilon", self.epsilon)
         validation.check_positive("extent_scale", self.extent_scale)
         validation.check_positive("min_extent", self.min_extent)
+        if self.object_hidden not in ("slab", "copy"):
+            raise ValueError(f"object_hidden must be 'slab' or 'copy', got {self.object_hidden!r}")
         if self.undersurface not in ("mesh", "marching_cubes"):
             raise ValueError(f"undersurface must be 'mesh' or 'marching_cubes', got {self.undersurface!r}")
         if not 0 < self.max_angle_deg < 90:
@@ -77,6 +83,8 @@ def frame_geometry(depth: np.ndarray, valid: np.ndarray, seg: np.ndarray, K: np.
             motion = np.eye(4) if motion is None else motion
             if np.allclose(motion, background_motion, atol=1e-9):
                 under = empty  # moves with the background: its slab is inside the background's volume
+            elif cfg.object_hidden == "copy":
+                under = out[0].undersurface  # the background's (labels are sorted, 0 first)
             else:
                 mask = valid & (seg == label)
                 extent = object_extent(points[mask], cfg)

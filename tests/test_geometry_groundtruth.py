@@ -51,3 +51,17 @@ def test_ground_truth_is_not_trivial(results):
     obj = [r for r, _, _ in results["object"]]
     assert all(r["covisible_fraction"] > 0.3 for r in static + obj)
     assert any(r["covisible_fraction"] < 0.999 for r in obj)
+
+
+def test_per_object_slabs_beat_the_literal_copy_of_the_hidden_volume():
+    # The paper read literally gives every object the whole scene's undersurface; once an
+    # object moves it drags that volume in front of the visible scene (DESIGN.md section 5).
+    from geometry import GeometrizerConfig
+
+    s = G.scenario(sample_scene(0, SyntheticConfig(size=SIZE, frames=T1 + 1)), "object", 0, T1)
+    recall = {}
+    for mode in ("slab", "copy"):
+        cond = geometrize(s.depth, s.K, s.pose, s.target_pose, s.seg, s.motions,
+                          config=GeometrizerConfig(object_hidden=mode))
+        recall[mode] = G.evaluate(cond, s.gt)["recall"]
+    assert recall["slab"] > recall["copy"] + 0.2, recall
