@@ -10,10 +10,12 @@ sequences, 256 px for 4096 (2 RGB frames + depth + flow = 4096 exactly).
 
 Figures (medians over --repeats runs after a compile run):
 - tokens_per_s: drawn value tokens per second of the decode loop, paper settings
-  (temperature 1, top-k 1000, top-p 0.9), one NVS-like prompt at 128 px: evidence I0, D0,
-  F01 and 30% of D1; query the rest of D1 then all of I1. The pointers the sampler writes
-  are not counted (sequence_tokens_per_s counts them). values_per_s_8_samples: 8 futures of
-  that prompt in one call.
+  (temperature 1, top-k 1000, top-p 0.9), in the model's compute dtype (bf16), one prompt
+  of the paper's first pathway step at 128 px, D1 ~ Psi(I0, D0, F01, D1_sparse): evidence
+  I0, D0, F01 and 30% of D1's patches, query the other 70% of D1 in random order. The
+  pointers the sampler writes are not counted (sequence_tokens_per_s counts them).
+  values_per_s_8_samples: 8 futures of that prompt in one call. tokens_per_s_fp32: the
+  same with the sampler's compute_dtype="float32" (faster on CPU, see Sampler).
 - prefill_tokens_per_s: prefilling a 4096-token evidence (256 px, one prompt).
 - cache_speedup_L (L = 1024, 4096): seconds per drawn value when recomputing the whole prefix
   with the model's uncached forward pass (what decoding without a cache does) divided by
@@ -40,8 +42,8 @@ from p3sim_jax.sampling import PAPER, Sampler
 from p3sim_jax.sequence import Segment, Vocabulary, build_prompt
 
 _CONFIG = cli.define_config("small")
-_REPEATS = flags.DEFINE_integer("repeats", 3, "Timed runs per figure (after one compile run).")
-_UNCACHED_STEPS = flags.DEFINE_integer("uncached_steps", 3, "Uncached full-prefix forward passes timed per length.")
+_REPEATS = flags.DEFINE_integer("repeats", 2, "Timed runs per figure (after one compile run).")
+_UNCACHED_STEPS = flags.DEFINE_integer("uncached_steps", 2, "Uncached full-prefix forward passes timed per length.")
 _QUERY_PATCHES = flags.DEFINE_integer("query_patches", 24, "RGB patches decoded for the cache speedup.")
 _CODEBOOK = flags.DEFINE_integer("codebook", 1000, "Value ids per modality (data_cpu.py: 1000; the paper: 64000).")
 
@@ -66,9 +68,7 @@ def nvs_prompt(vocab: Vocabulary, rng, sparse_fraction: float = 0.3):
               Segment("depth", 0, random_codes(vocab, rng, "depth"), order=rng.permutation(p)),
               Segment("flow", 1, random_codes(vocab, rng, "flow"), order=rng.permutation(p)),
               Segment("depth", 1, random_codes(vocab, rng, "depth"), order=rng.permutation(p), keep=keep)]
-  queries = [Segment("depth", 1, order=rng.permutation(p), keep=~keep),
-             Segment("rgb", 1, order=rng.permutation(p))]
-  return build_prompt(vocab, evidence, queries)
+  return build_prompt(vocab, evidence, [Segment("depth", 1, order=rng.permutation(p), keep=~keep)])
 
 
 def long_prompt(vocab: Vocabulary, rng, query_patches: int):
@@ -150,17 +150,21 @@ def main(argv):
   model128 = model_for(config, vocab128)
   sampler128 = Sampler.from_model(model128)
   nvs = nvs_prompt(vocab128, rng)
-  one = time_sampling(sampler128, nvs, 1, repeats, "nvs 128px, 1 sample")
-  eight = time_sampling(sampler128, nvs, 8, repeats, "nvs 128px, 8 samples")
+  one = time_sampling(sampler128, nvs, 1, repeats, "D1 step 128px, 1 sample")
+  eight = time_sampling(sampler128, nvs, 8, repeats, "D1 step 128px, 8 samples")
+  fp32 = time_sampling(Sampler.from_model(model128, compute_dtype="float32"), nvs, 1, repeats,
+                       "D1 step 128px, 1 sample, fp32 compute")
   result.update(
       tokens_per_s=round(one["values"] / one["decode_s"], 1),
+      tokens_per_s_fp32=round(fp32["values"] / fp32["decode_s"], 1),
       sequence_tokens_per_s=round(one["written"] / one["decode_s"], 1),
       values_per_s_8_samples=round(eight["values"] / eight["decode_s"], 1),
-      nvs_prompt={"evidence_tokens": one["prefill_tokens"], "values": int(one["values"]),
+      d1_step_prompt={"evidence_tokens": one["prefill_tokens"], "values": int(one["values"]),
                   "decode_s": round(one["decode_s"], 3), "decode_s_8_samples": round(eight["decode_s"], 3),
                   "prefill_s": round(one["prefill_s"], 3)})
-  print(f"128 px NVS prompt ({one['prefill_tokens']} evidence tokens, {one['values']} values): "
-        f"{result['tokens_per_s']} values/s (1 sample), {result['values_per_s_8_samples']} values/s (8 samples)")
+  print(f"128 px D1 step ({one['prefill_tokens']} evidence tokens, {one['values']} values): "
+        f"{result['tokens_per_s']} values/s (1 sample), {result['values_per_s_8_samples']} values/s (8 samples), "
+        f"{result['tokens_per_s_fp32']} values/s (1 sample, fp32 compute)")
 
   # ---- cache speedup at 1024 (128 px) and 4096 (256 px); prefill at 4096 -------------------------
   vocab256 = vocabulary(256, _CODEBOOK.value)

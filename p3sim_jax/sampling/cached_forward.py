@@ -4,18 +4,23 @@
 The sampler needs one per row: prompts of different lengths are right-padded, and a
 decode step feeds 1 or 2 tokens depending on the row (a sampled value, plus the next
 pointer when a new patch starts). So this module runs the model's own sub-modules (embed,
-norms, MLP, head, rotary) on Psi's parameters and re-states only the cached attention:
+norms, MLP, head, rotary, projections) on Psi's parameters and re-states only attention:
 
-  row b's W new tokens sit at absolute indices write_index[b] + [0, W); their keys and
-  values are written there, then each query attends to the row's keys at indices <= its own.
+  row b's W new tokens sit at absolute indices write_index[b] + [0, W). Each query attends
+  to the cached keys at indices < write_index[b] and causally to the W new keys; one
+  softmax over both. The new keys/values of every layer come out of the layer scan and
+  are written into the cache once, after it.
 
-Keys past a row's real end hold stale or padding entries; causality hides them and the
-next write overwrites them. The cache layout is Psi.init_cache's: (k, v), each
-(num_layers, batch, max_len, kv_heads, head_dim) in the compute dtype. The maths is the
-model's (tests compare against a full forward pass); the layer loop carries the whole
-cache and updates it in place, so a decode step costs no cache copy.
+Keeping the cache read-only inside the layer loop and laid out (layers, batch, kv_heads,
+length, head_dim) makes a decode step two batched matmuls over each layer's cache with no
+copy, transpose or cast of it (the model's layout, (layers, batch, length, kv_heads,
+head_dim), costs a transposed fp32 copy of the cache per layer and step on CPU). Keys past
+a row's real end hold stale or padding entries; the mask hides them and a later write
+overwrites them. The maths is the model's (tests compare against a full forward pass).
 """
 from __future__ import annotations
+
+import math
 
 import jax
 import jax.numpy as jnp
@@ -27,18 +32,67 @@ from p3sim_jax.model.logical import constrain
 from p3sim_jax.model.rotary import apply_rotary, rotary_angles
 
 ACT = ("batch", "length", "act_embed")
-CACHE = ("layers", "batch", "length", "act_kv_heads", None)
+CACHE = ("layers", "batch", "act_kv_heads", "length", None)
+
+
+def init_cache(model: Psi, batch: int, max_len: int):
+  """Empty cache (k, v), each (num_layers, batch, kv_heads, max_len, head_dim), compute dtype."""
+  cfg = model.cfg
+  shape = (cfg.num_layers, batch, cfg.kv_heads, max_len, cfg.head_dim)
+  return constrain_cache((jnp.zeros(shape, cfg.dtype), jnp.zeros(shape, cfg.dtype)))
 
 
 def constrain_cache(cache):
   return tuple(constrain(c, CACHE) for c in cache)
 
 
-def _attend(q, keys, values, q_index):
-  """q (B, W, H, hd); keys/values (B, S, KV, hd); q_index (B, W) absolute query indices."""
-  s = keys.shape[1]
-  mask = (jnp.arange(s)[None, None, :] <= q_index[:, :, None])[:, None]     # (B, 1, W, S)
-  return jax.nn.dot_product_attention(q, keys, values, mask=mask, implementation="xla")
+def _attend(q, k_new, v_new, k_cache, v_cache, write_index):
+  """q (B, W, H, hd); k_new/v_new (B, W, KV, hd); k_cache/v_cache (B, KV, S, hd).
+
+  Softmax in fp32 over [cached keys < write_index[b]] + [new keys <= the query]; the
+  probabilities are cast to the value dtype for the second matmul, and bf16 products use the
+  BF16_BF16_F32 dot algorithm, both as jax.nn's xla dot_product_attention does (XLA:CPU has
+  no batched bf16 x bf16 -> f32 dot otherwise). Returns (B, W, H, hd) in q's dtype.
+  """
+  b, w, h, hd = q.shape
+  kv = k_new.shape[2]
+  qg = q.reshape(b, w, kv, h // kv, hd)
+  scale = 1.0 / math.sqrt(hd)
+  precision = jax.lax.DotAlgorithmPreset.BF16_BF16_F32 if q.dtype == jnp.bfloat16 else None
+  if precision is not None and jax.default_backend() == "cpu":
+    # XLA:CPU runs some of these batched bf16 dots (inside loops) with a kernel that has no
+    # bf16 x bf16 -> f32 form; the same numbers come from f32 operands (bf16 products are
+    # exact in f32), which is also what the preset lowers to there.
+    def dot(spec, x, y):
+      return jnp.einsum(spec, x.astype(jnp.float32), y.astype(jnp.float32))
+  else:
+    def dot(spec, x, y):
+      return jnp.einsum(spec, x, y, precision=precision, preferred_element_type=jnp.float32)
+  s_cache = dot("bwkrd,bksd->bkrws", qg, k_cache) * scale
+  s_new = dot("bwkrd,bvkd->bkrwv", qg, k_new) * scale
+  seen = jnp.arange(k_cache.shape[2])[None, :] < write_index[:, None]             # (B, S)
+  s_cache = jnp.where(seen[:, None, None, None, :], s_cache, -jnp.inf)
+  causal = jnp.arange(w)[None, :] <= jnp.arange(w)[:, None]                         # (W, W)
+  s_new = jnp.where(causal, s_new, -jnp.inf)
+  m = jnp.maximum(s_cache.max(-1, keepdims=True), s_new.max(-1, keepdims=True))
+  p_cache, p_new = jnp.exp(s_cache - m), jnp.exp(s_new - m)
+  denom = p_cache.sum(-1, keepdims=True) + p_new.sum(-1, keepdims=True)
+  dt = v_new.dtype
+  out = dot("bkrws,bksd->bwkrd", (p_cache / denom).astype(dt), v_cache)
+  out += dot("bkrwv,bvkd->bwkrd", (p_new / denom).astype(dt), v_new)
+  return out.reshape(b, w, h, hd).astype(q.dtype)
+
+
+def write(cache, k_new, v_new, write_index):
+  """k_new/v_new (L, B, W, KV, hd) into the cache at row b's indices write_index[b] + [0, W)."""
+  _, b, w, _, _ = k_new.shape
+  rows = jnp.arange(b)[:, None]
+  idx = write_index[:, None] + jnp.arange(w, dtype=jnp.int32)[None, :]              # (B, W)
+  ck, cv = cache
+  # advanced indices (rows, idx) around a slice: the update is laid out (B, W, L, KV, hd)
+  ck = ck.at[:, rows, :, idx].set(k_new.transpose(1, 2, 0, 3, 4).astype(ck.dtype), mode="drop")
+  cv = cv.at[:, rows, :, idx].set(v_new.transpose(1, 2, 0, 3, 4).astype(cv.dtype), mode="drop")
+  return constrain_cache((ck, cv))
 
 
 def forward(model: Psi, tokens, positions, modality, cache, write_index):
@@ -49,17 +103,13 @@ def forward(model: Psi, tokens, positions, modality, cache, write_index):
   """
   cfg = model.cfg
   dt = cfg.dtype
-  b, w = tokens.shape
   write_index = jnp.asarray(write_index, jnp.int32)
-  q_index = write_index[:, None] + jnp.arange(w, dtype=jnp.int32)[None, :]
-  rows = jnp.arange(b)[:, None]
   x = model.embed(tokens, positions, modality)
   angles = rotary_angles(positions, cfg.sections, cfg.rope_theta)
   graph, stacked = nnx.split(model.blocks)
 
-  def layer(carry, xs):
-    x, ck, cv = carry
-    state, i = xs
+  def layer(x, xs):
+    state, ck, cv = xs
     blk = nnx.merge(graph, state)
     attn = blk.attn
     h = blk.attn_norm(x)
@@ -69,18 +119,14 @@ def forward(model: Psi, tokens, positions, modality, cache, write_index):
     q = constrain(apply_rotary(q, angles), ("batch", "length", "act_heads", None))
     k = constrain(apply_rotary(k, angles), ("batch", "length", "act_kv_heads", None))
     v = constrain(v, ("batch", "length", "act_kv_heads", None))
-    ck = ck.at[i, rows, q_index].set(k.astype(ck.dtype), mode="drop")
-    cv = cv.at[i, rows, q_index].set(v.astype(cv.dtype), mode="drop")
-    ck, cv = constrain_cache((ck, cv))
-    out = _attend(q, ck[i].astype(dt), cv[i].astype(dt), q_index)
-    out = constrain(out.astype(dt), ("batch", "length", "act_heads", None))
+    out = _attend(q, k, v, ck.astype(dt), cv.astype(dt), write_index)
+    out = constrain(out, ("batch", "length", "act_heads", None))
     x = constrain(x + project(out, attn.wo[...], "blhk,hkd->bld", dt, "out_proj"), ACT)
     x = constrain(x + blk.mlp(blk.mlp_norm(x)), ACT)
-    return (x, ck, cv), None
+    return x, (k, v)
 
-  ck, cv = cache
-  (x, ck, cv), _ = jax.lax.scan(layer, (x, ck, cv), (stacked, jnp.arange(cfg.num_layers)))
-  return model.final_norm(x), (ck, cv)
+  x, (k_new, v_new) = jax.lax.scan(layer, x, (stacked, *cache))
+  return model.final_norm(x), write(cache, k_new, v_new, write_index)
 
 
 def range_logits(model: Psi, h, lo, hi, width: int):

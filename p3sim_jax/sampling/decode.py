@@ -22,7 +22,7 @@ from p3sim_jax.sequence import PAD_ID
 
 
 class DecodeState(NamedTuple):
-  cache: tuple          # (k, v), each (num_layers, R, max_len, kv_heads, head_dim)
+  cache: tuple          # (k, v), each (num_layers, R, kv_heads, max_len, head_dim)
   length: jax.Array     # int32 (R,) tokens written per row
   hidden: jax.Array     # (R, d_model) final-normed hidden state of each row's last token
 
@@ -44,7 +44,7 @@ def _last_hidden(h, count):
 def prefill(model: Psi, a: DecodeArrays, *, cache_len: int, chunk: int, num_samples: int) -> DecodeState:
   """Write every row's prefill tokens into a fresh cache; repeat it for num_samples draws."""
   b, n = a.prefill_tokens.shape
-  cache = cached_forward.constrain_cache(model.init_cache(b, cache_len))
+  cache = cached_forward.init_cache(model, b, cache_len)
   count = jnp.asarray(a.prefill_count, jnp.int32)
   if n <= chunk:
     h, cache = cached_forward.forward(model, a.prefill_tokens, a.prefill_positions, a.prefill_modality,

@@ -97,19 +97,26 @@ class Sampler:
   otherwise replicated). length_bucket: prefill and cache lengths are rounded up to a
   multiple of it; step_bucket: the number of values per row likewise (the loop runs only
   the real number of steps). prefill_chunk: evidence is prefilled in pieces of this many
-  tokens (peak attention memory O(chunk * cache length)). cast_params: store the block and
-  head matrices in the compute dtype (every use casts them to it anyway, so the numbers are
-  the same; a decode step then reads half the bytes and converts nothing).
+  tokens (peak attention memory O(chunk * cache length)).
+  compute_dtype: run the sampler in another compute dtype than the model's config (e.g.
+  "float32": on CPU a decode step is memory-bound matrix-vector work and fp32 is ~1.7x
+  faster than bf16 there, and more exact). cast_params: store the block and head matrices
+  in the compute dtype (every use casts them to it anyway, so the numbers are the same and
+  a step reads half the bytes); None = on accelerators only (XLA:CPU's bf16 matrix-vector
+  products are slower than converting fp32 weights on the fly).
   """
 
   def __init__(self, graphdef, params, *, mesh: Mesh | None = None, rules=sharding_lib.RULES,
                length_bucket: int = 128, step_bucket: int = 64, prefill_chunk: int = 512,
-               cast_params: bool = True):
-    self.graphdef = graphdef
+               compute_dtype: str | None = None, cast_params: bool | None = None):
     model = nnx.merge(graphdef, params)
     if not isinstance(model, Psi):
       raise TypeError(f"Sampler needs a Psi graph, got {type(model).__name__}")
     self.cfg = model.cfg
+    if compute_dtype is not None and jnp.dtype(compute_dtype) != self.cfg.dtype:
+      self.cfg = dataclasses.replace(self.cfg, compute_dtype=str(jnp.dtype(compute_dtype)))
+      graphdef = nnx.split(nnx.eval_shape(lambda: Psi(self.cfg, rngs=nnx.Rngs(0))))[0]
+    self.graphdef = graphdef
     self.mesh, self.rules = mesh, tuple(rules)
     self.length_bucket, self.step_bucket = int(length_bucket), int(step_bucket)
     self.prefill_chunk = int(prefill_chunk)
@@ -119,6 +126,8 @@ class Sampler:
       abstract = nnx.state(nnx.eval_shape(lambda: Psi(self.cfg, rngs=nnx.Rngs(0))), nnx.Param)
       specs = sharding_lib.param_specs(abstract, mesh, self.rules)
       params = jax.device_put(params, sharding_lib.to_shardings(specs, mesh))
+    if cast_params is None:
+      cast_params = jax.default_backend() != "cpu"
     if cast_params:
       params = _cast_matrices(params, self.cfg.dtype)
     self.params = params
