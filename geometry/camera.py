@@ -29,10 +29,10 @@ def backproject(depth: np.ndarray, K: np.ndarray, pose: np.ndarray) -> np.ndarra
 
 
 def rotate(points: np.ndarray, rotation: np.ndarray) -> np.ndarray:
-    """(..., 3) points times rotation^T. Written out: a (N, 3) @ (3, 3) BLAS call is ~5x
-    slower than this when the cores are busy (thread start-up per call)."""
-    r = np.asarray(rotation, points.dtype if points.dtype in (np.float32, np.float64) else np.float64)
-    return points[..., 0:1] * r[:, 0] + points[..., 1:2] * r[:, 1] + points[..., 2:3] * r[:, 2]
+    """(..., 3) points times rotation^T. einsum, not `@`: a (N, 3) @ (3, 3) BLAS call costs
+    2-5x more here (thread start-up per call on busy cores)."""
+    dtype = points.dtype if points.dtype in (np.float32, np.float64) else np.float64
+    return np.einsum("...j,kj->...k", points, np.asarray(rotation, dtype))
 
 
 def transform_points(transform: np.ndarray, points: np.ndarray) -> np.ndarray:
