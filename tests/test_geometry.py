@@ -144,3 +144,16 @@ def test_geometry_never_imports_jax():
                 [node.module or ""] if isinstance(node, ast.ImportFrom) else []
             for name in names:
                 assert name.split(".")[0] not in ("jax", "jaxlib", "flax", "p3sim_jax", "data_pipeline"), (path, name)
+
+
+def test_non_square_image_and_off_centre_principal_point():
+    world, shape = G.toy_world(), (40, 72)
+    K = np.array([[50.0, 0, 37.3], [0, 55.0, 20.1], [0, 0, 1]])
+    pose, target = G.look_at([0.3, -4, 2], [0, 0.3, 0.4]), G.look_at([0.8, -3.7, 2.2], [0, 0.3, 0.4])
+    src = G.GroundTruth.build(world, world, K, pose, pose, shape)
+    seg = np.maximum(src.source_seg, 0)
+    same = geometrize(src.source_depth, K, pose, pose, seg)
+    rel = np.abs(same.depth - src.source_depth)[same.depth_valid] / src.source_depth[same.depth_valid]
+    assert same.depth.shape == shape and same.depth_valid.mean() > 0.85 and rel.max() < 1e-4
+    r = G.evaluate(geometrize(src.source_depth, K, pose, target, seg), G.GroundTruth.build(world, world, K, pose, target, shape))
+    assert r["precision"] >= 0.99 and r["recall"] >= 0.9 and r["flow_max_err_px"] < 1e-3
