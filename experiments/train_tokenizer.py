@@ -122,7 +122,8 @@ def train(config) -> dict:
   from p3sim_jax.tokenizer import LossConfig, save_codec
   from p3sim_jax.tokenizer.perceptual import load_feature_network
   from p3sim_jax.tokenizer.train import (FrameSampler, data_mesh, evaluate_split, init_model,
-                                         make_eval_fn, make_optimizer, make_train_step)
+                                         learning_rate, make_eval_fn, make_optimizer,
+                                         make_train_step)
   from p3sim_jax.tokenizer.visualize import save_curves, save_reconstruction_grid
 
   cfg, loss_cfg, t = hlq_config(config), LossConfig(**config.loss.to_dict()), config.train
@@ -137,9 +138,10 @@ def train(config) -> dict:
   if t.batch_size % n_dev:
     raise ValueError(f"train.batch_size {t.batch_size} must be a multiple of the {n_dev} devices")
   data = load_splits(config)
-  sampler = FrameSampler(cfg.modality, *data["train"], seed=config.seed, flip=config.data.flip)
+  sampler = FrameSampler(cfg.modality, *data["train"], seed=config.seed, flip=config.data.flip,
+                         crop=config.data.crop)
   graphdef, params = init_model(cfg, config.seed)
-  tx, schedule = make_optimizer(t.lr, t.steps, t.warmup, t.weight_decay, t.grad_clip)
+  tx = make_optimizer(clip=t.grad_clip)
   opt_state = tx.init(params)
   replicated = jax.sharding.NamedSharding(mesh, jax.sharding.PartitionSpec())
   params, opt_state = jax.device_put((params, opt_state), replicated)  # one compile, not two
@@ -148,25 +150,35 @@ def train(config) -> dict:
     perceptual_params, distance = load_feature_network(loss_cfg.perceptual_network,
                                                        loss_cfg.perceptual_checkpoint)
     perceptual_params = jax.device_put(perceptual_params, replicated)
-  step_fn = make_train_step(cfg, loss_cfg, graphdef, tx, mesh, distance)
+  step_fn = make_train_step(cfg, loss_cfg, graphdef, tx, mesh, distance, t.weight_decay)
   eval_fn = make_eval_fn(cfg, graphdef)
 
+  t0 = time.time()
   manager = ocp.CheckpointManager(os.path.join(workdir, "checkpoints"),
                                   options=ocp.CheckpointManagerOptions(max_to_keep=1, create=True))
-  start = 0
+  start, elapsed_before = 0, 0.0
   if manager.latest_step() is not None:
     start = manager.latest_step()
     abstract = jax.tree.map(ocp.utils.to_shape_dtype_struct, {"params": params, "opt": opt_state})
     restored = manager.restore(start, args=ocp.args.Composite(
         state=ocp.args.StandardRestore(abstract), sampler=ocp.args.JsonRestore()))
     params, opt_state = jax.device_put((restored.state["params"], restored.state["opt"]), replicated)
-    sampler.restore(restored.sampler)
+    sampler.restore(restored.sampler["rng"])
+    elapsed_before = restored.sampler["train_seconds"]
     logging.info("resumed from step %d", start)
 
   def save(step):
     manager.save(step, args=ocp.args.Composite(
         state=ocp.args.StandardSave({"params": params, "opt": opt_state}),
-        sampler=ocp.args.JsonSave(sampler.state())), force=True)
+        sampler=ocp.args.JsonSave({"rng": sampler.state(), "train_seconds": elapsed()})), force=True)
+
+  def elapsed():
+    return elapsed_before + time.time() - t0
+
+  def progress(step):
+    """Fraction of the run done: by steps, or by wall time when max_minutes bounds it."""
+    p = step / t.steps
+    return max(p, elapsed() / (60 * t.max_minutes)) if t.max_minutes else p
 
   metrics_path = os.path.join(workdir, "metrics.jsonl")
   history = []
@@ -187,12 +199,13 @@ def train(config) -> dict:
                  time.time() - te)
     return scalars
 
-  t0, acc, steps_done = time.time(), {}, 0
+  acc, steps_done = {}, 0
   stopped_early = False
   bar = tqdm(range(start, t.steps), initial=start, total=t.steps, desc=f"hlq {cfg.modality}")
   for step in bar:
     batch = sampler.sample(t.batch_size)
-    params, opt_state, terms = step_fn(params, opt_state, batch, perceptual_params)
+    lr = learning_rate(progress(step), step, t.lr, t.warmup)
+    params, opt_state, terms = step_fn(params, opt_state, batch, perceptual_params, np.float32(lr))
     steps_done += 1
     for k, v in terms.items():
       acc[k] = acc.get(k, 0.0) + v
@@ -201,7 +214,8 @@ def train(config) -> dict:
       n = max(1, (done - start) % t.log_every or t.log_every)
       rec = {k: float(v) / n for k, v in acc.items()}
       rate = steps_done / (time.time() - t0)
-      log({"split": "train", "step": done, "lr": float(schedule(done)), "steps_per_s": rate, **rec})
+      log({"split": "train", "step": done, "lr": lr, "progress": progress(done),
+           "seconds": elapsed(), "steps_per_s": rate, **rec})
       bar.set_postfix(loss=f"{rec['loss/total']:.4f}", rate=f"{rate:.2f}/s")
       logging.info("step %d loss %.5f recon %.5f (%.2f steps/s, ETA %.0fs)", done, rec["loss/total"],
                    rec["loss/recon"], rate, (t.steps - done) / rate)
@@ -210,12 +224,13 @@ def train(config) -> dict:
       save(done)
     if done % t.eval_every == 0 and done != t.steps:
       run_eval(done)
-    if t.max_minutes and time.time() - t0 > 60 * t.max_minutes:
-      logging.warning("stopping at step %d: train.max_minutes=%s reached", done, t.max_minutes)
+    if t.max_minutes and elapsed() > 60 * t.max_minutes:
+      logging.warning("stopping at step %d of %d: train.max_minutes=%s reached (the lr schedule "
+                      "followed wall time)", done, t.steps, t.max_minutes)
       stopped_early = True
       break
   final_step = start + steps_done
-  train_seconds = time.time() - t0
+  train_seconds = elapsed()
   if steps_done and manager.latest_step() != final_step:
     save(final_step)
   manager.wait_until_finished()

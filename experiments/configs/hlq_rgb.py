@@ -28,7 +28,8 @@ def base_config(modality: str, variant: str | None = None) -> ConfigDict:
   c.loss = ConfigDict(dict(
       recon="l2" if modality == "flow" else "l1", coarse_weight=1e-2,
       perceptual_weight=0.1 if modality == "rgb" else 0.0,
-      perceptual_network="lpips_alexnet", perceptual_checkpoint=""))
+      perceptual_network="lpips_alexnet", perceptual_checkpoint="",
+      relative_weight=1.0 if modality == "depth" else 0.0, relative_floor=0.02))
 
   c.data = ConfigDict(dict(
       clips_dir="",                   # "" = generate synthetic clips (cached in cache_dir)

@@ -10,6 +10,7 @@ the weights: equal identities mean equal codes for equal inputs.
 """
 from __future__ import annotations
 
+import functools
 import hashlib
 import json
 import os
@@ -29,6 +30,11 @@ FORMAT = "p3sim-hlq-codec"
 VERSION = 1
 
 
+def abstract_model(cfg: HLQConfig) -> HLQ:
+  """The model's structure with shape-only parameters (no compute)."""
+  return nnx.eval_shape(lambda: HLQ(cfg, rngs=nnx.Rngs(0)))
+
+
 class CodecError(ValueError):
   """A codec directory or an input that does not fit the codec."""
 
@@ -38,6 +44,11 @@ def _flat_params(params: nnx.State) -> dict[str, np.ndarray]:
   return {"/".join(str(k) for k in path): np.asarray(v.get_value() if hasattr(v, "get_value")
                                                     else v.value)
           for path, v in flat}
+
+
+def _flat_shapes(state: nnx.State) -> dict[str, tuple]:
+  return {"/".join(str(k) for k in path): tuple(getattr(v, "get_value", lambda: v.value)().shape)
+          for path, v in nnx.to_flat_state(state)}
 
 
 def weights_hash(cfg: HLQConfig, params: nnx.State) -> str:
@@ -54,30 +65,34 @@ def make_identity(cfg: HLQConfig, params: nnx.State) -> str:
           f"{weights_hash(cfg, params)[:16]}")
 
 
+@functools.lru_cache(maxsize=16)
+def _compiled(cfg: HLQConfig):
+  """(graphdef, encode, decode, decode_coarse) jitted once per config, shared by codecs."""
+  graphdef, _ = nnx.split(abstract_model(cfg))
+
+  def enc(p, x):
+    return nnx.merge(graphdef, p).encode_indexes(to_model(cfg, x))
+
+  def dec(p, idx):
+    return from_model(cfg, nnx.merge(graphdef, p).decode_indexes(idx))
+
+  def dec_coarse(p, idx):
+    size = (idx.shape[1] * cfg.patch, idx.shape[2] * cfg.patch)
+    return from_model(cfg, nnx.merge(graphdef, p).coarse_from_indexes(idx, size))
+
+  return graphdef, jax.jit(enc), jax.jit(dec), jax.jit(dec_coarse)
+
+
 class Codec:
   """encode: (B, H, W, C) float32 -> int32 (B, H/P, W/P, n_codes); decode: the inverse map."""
 
   def __init__(self, cfg: HLQConfig, params: nnx.State, meta: dict | None = None):
     self.config = cfg
     self.meta = dict(meta or {})
-    model = HLQ(cfg, rngs=nnx.Rngs(0))
-    self._graphdef, template = nnx.split(model)
-    _check_same_structure(template, params, "codec parameters")
+    self._graphdef, self._encode, self._decode, self._decode_coarse = _compiled(cfg)
+    _check_same_structure(nnx.state(abstract_model(cfg)), params, "codec parameters")
     self._params = params
     self.identity = make_identity(cfg, params)
-    graphdef = self._graphdef
-
-    def enc(p, x):
-      return nnx.merge(graphdef, p).encode_indexes(to_model(cfg, x))
-
-    def dec(p, idx):
-      return from_model(cfg, nnx.merge(graphdef, p).decode_indexes(idx))
-
-    def dec_coarse(p, idx):
-      size = (idx.shape[1] * cfg.patch, idx.shape[2] * cfg.patch)
-      return from_model(cfg, nnx.merge(graphdef, p).coarse_from_indexes(idx, size))
-
-    self._encode, self._decode, self._decode_coarse = jax.jit(enc), jax.jit(dec), jax.jit(dec_coarse)
 
   modality = property(lambda self: self.config.modality)
   patch = property(lambda self: self.config.patch)
@@ -139,8 +154,7 @@ class Codec:
 
 
 def _check_same_structure(template: nnx.State, params: nnx.State, what: str):
-  want = {k: v.shape for k, v in _flat_params(template).items()}
-  got = {k: v.shape for k, v in _flat_params(params).items()}
+  want, got = _flat_shapes(template), _flat_shapes(params)
   missing, extra = sorted(set(want) - set(got)), sorted(set(got) - set(want))
   wrong = sorted(k for k in set(want) & set(got) if want[k] != got[k])
   if missing or extra or wrong:
@@ -193,7 +207,7 @@ def load_codec(path: str, expect: HLQConfig | None = None) -> Codec:
   if expect is not None and cfg != expect:
     diffs = ", ".join(f"{k}: checkpoint {a!r} vs expected {b!r}" for k, (a, b) in cfg.diff(expect).items())
     raise CodecError(f"codec {path!r} was trained with another config: {diffs}")
-  template = nnx.state(HLQ(cfg, rngs=nnx.Rngs(0)))
+  template = nnx.state(abstract_model(cfg))
   with np.load(os.path.join(path, "params.npz")) as f:
     arrays = {k: f[k] for k in f.files}
   params = _unflatten_like(template, arrays, path)

@@ -8,6 +8,7 @@ all-reduce.
 """
 from __future__ import annotations
 
+import functools
 from typing import Callable
 
 import jax
@@ -45,8 +46,16 @@ def learning_rate(progress: float, step: int, peak: float, warmup: int,
 
 
 def init_model(cfg: HLQConfig, seed: int):
-  """-> (graphdef, params): the HLQ split into its static graph and its parameters."""
-  return nnx.split(HLQ(cfg, rngs=nnx.Rngs(seed)))
+  """-> (graphdef, params): the HLQ split into its static graph and its parameters.
+
+  Initialised inside one jit (eager init runs hundreds of tiny ops, slow on a busy CPU)."""
+  graphdef, _ = nnx.split(nnx.eval_shape(lambda: HLQ(cfg, rngs=nnx.Rngs(0))))
+  return graphdef, _jitted_init(cfg)(jax.random.key(seed))
+
+
+@functools.lru_cache(maxsize=16)
+def _jitted_init(cfg: HLQConfig):
+  return jax.jit(lambda key: nnx.state(HLQ(cfg, rngs=nnx.Rngs(key))))
 
 
 def make_train_step(cfg: HLQConfig, loss_cfg: LossConfig, graphdef, tx, mesh: Mesh,
