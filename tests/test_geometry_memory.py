@@ -8,7 +8,8 @@ from geometry import MemoryConfig, SceneMemory
 from geometry import groundtruth as G
 
 SIZE = 64
-ORBIT_SEED = 7  # an orbiting camera with several objects
+ORBIT_SEED = 7
+ORBIT = (0.0, 0.0, 0.0, 1.0, 0.0)  # trajectory_probs: always an orbiting camera
 
 
 def _frame(world, scene, t):
@@ -41,7 +42,7 @@ def _subsample(points, n=1500):
 
 @pytest.fixture(scope="module")
 def static_run():
-    scene = sample_scene(ORBIT_SEED, SyntheticConfig(size=SIZE, frames=9))
+    scene = sample_scene(ORBIT_SEED, SyntheticConfig(size=SIZE, frames=9, trajectory_probs=ORBIT))
     world = scene.world_meshes(0)
     samples, _ = G.surface_samples(world, 0.15)
     seen = np.zeros(len(samples), bool)
