@@ -99,9 +99,9 @@ def render_sparse_depth(objects: list[ObjectGeometry], motions, K: np.ndarray, t
         return depth, np.zeros(shape, bool), kind, label
     # The depth buffer is 24-bit: its error grows like z^2 / znear, so znear is set as far
     # out as the nearest *surface* allows (half its distance), not at some tiny constant.
-    far = max(max(float(np.abs(camera_z(it.vertices, target_pose)).max()) for it in items), 1e-3)
-    z_surf = [camera_z(it.vertices, target_pose) for it in items
-              if (it.code >> _KIND_SHIFT) in (HIT_SURFACE, HIT_UNKNOWN_SURFACE)]
+    z_items = [camera_z(it.vertices, target_pose) for it in items]
+    far = max(max(float(np.abs(z).max()) for z in z_items), 1e-3)
+    z_surf = [z for it, z in zip(items, z_items) if (it.code >> _KIND_SHIFT) in (HIT_SURFACE, HIT_UNKNOWN_SURFACE)]
     z_surf = np.concatenate(z_surf) if z_surf else np.zeros(0)
     z_surf = z_surf[z_surf > 0]
     near = 0.5 * float(z_surf.min()) if z_surf.size else far * 1e-3
@@ -115,10 +115,11 @@ def render_sparse_depth(objects: list[ObjectGeometry], motions, K: np.ndarray, t
 
 
 def reproject_flow(depth: np.ndarray, valid: np.ndarray, seg: np.ndarray, K: np.ndarray, pose: np.ndarray,
-                   target_pose: np.ndarray, motions) -> tuple[np.ndarray, np.ndarray]:
-    """Flow on the source grid: back-project, move by the pixel's own object, re-project."""
+                   target_pose: np.ndarray, motions, points: np.ndarray | None = None) -> tuple[np.ndarray, np.ndarray]:
+    """Flow on the source grid: back-project, move by the pixel's own object, re-project.
+    `points`: the float64 back-projection of `depth`, if the caller already has it."""
     shape = depth.shape
-    points = backproject(depth, K, pose)
+    points = backproject(depth, K, pose) if points is None else points
     known = np.zeros(shape, bool)
     moved = points.copy()
     for label in np.unique(seg[valid]):

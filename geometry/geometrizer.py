@@ -59,10 +59,12 @@ def object_extent(points: np.ndarray, cfg: GeometrizerConfig) -> float:
 
 
 def frame_geometry(depth: np.ndarray, valid: np.ndarray, seg: np.ndarray, K: np.ndarray, pose: np.ndarray,
-                   motions, cfg: GeometrizerConfig) -> list[ObjectGeometry]:
-    """Every label's (surface, undersurface) in world coordinates, from one validated frame."""
+                   motions, cfg: GeometrizerConfig, points: np.ndarray | None = None) -> list[ObjectGeometry]:
+    """Every label's (surface, undersurface) in world coordinates, from one validated frame.
+    `points`: the back-projection of `depth`, if the caller already has it."""
     builder = frustum_mesh if cfg.undersurface == "mesh" else frustum_volume
-    points = backproject(depth, K, pose).astype(np.float32)  # rendered as float32 anyway
+    points = backproject(depth, K, pose) if points is None else points
+    points = points.astype(np.float32)  # rendered as float32 anyway
     surfaces = surface_meshes(points, valid, seg, pose[:3, 3], cfg.max_angle_deg)
     labels = sorted(set(np.unique(seg[valid]).tolist()) | {BACKGROUND})
     background_motion = motion_of(BACKGROUND, motions)
@@ -109,7 +111,8 @@ def geometrize(depth, K, pose, target_pose, seg=None, motions=None,
     target_pose = validation.check_se3("target_pose", target_pose)
     seg = validation.check_seg(seg, depth.shape)
     motions = validation.check_motions(motions)
-    objects = frame_geometry(depth, valid, seg, K, pose, motions, cfg)
+    points = backproject(depth, K, pose)
+    objects = frame_geometry(depth, valid, seg, K, pose, motions, cfg, points)
     sparse, sparse_valid, kind, label = render_sparse_depth(objects, motions, K, target_pose, depth.shape)
-    flow, flow_valid = reproject_flow(depth, valid, seg, K, pose, target_pose, motions)
+    flow, flow_valid = reproject_flow(depth, valid, seg, K, pose, target_pose, motions, points)
     return Conditioning(flow, flow_valid, sparse, sparse_valid, kind, label)

@@ -9,7 +9,8 @@ of the later ones. Wall and CPU (process) seconds are both reported, with the lo
 on a shared machine wall time includes waiting for a core.
 
 Accuracy (--accuracy): issue #3's four cases at --accuracy_size against ray-cast truth,
-medians over --seeds scenes.
+medians over --seeds scenes (needs the dev extra's embreex). Speed inputs come from the
+synthetic world's renderer (depth and labels as a pipeline would pass them).
 
 Last stdout line: one JSON object with keys
   geometrize_s_<size>, geometrize_cpu_s_<size>       median seconds per call
@@ -31,6 +32,7 @@ import numpy as np
 from absl import app, flags
 
 from data_pipeline.synthetic import SyntheticConfig, sample_scene
+from data_pipeline.synthetic.render import SceneRenderer
 from geometry import SceneMemory, geometrize
 from geometry import groundtruth as G
 from geometry.camera import backproject
@@ -64,11 +66,14 @@ def _scene(size, frames):
     return sample_scene(11, cfg)
 
 
-def _frame(scene, t):
-    world = scene.world_meshes(t)
-    P = scene.camera_poses[t]
-    gt = G.GroundTruth.build(world, world, scene.K, P, P, (scene.config.size,) * 2)
-    return gt.source_depth, np.maximum(gt.source_seg, 0).astype(np.int32), P
+def _frames(scene):
+    """(depth, seg, pose) of every frame, from the synthetic world's own renderer."""
+    renderer = SceneRenderer(scene)
+    out = []
+    for t in range(scene.config.frames):
+        _, depth, seg = renderer.render(t)
+        out.append((depth, seg.astype(np.int32), scene.camera_poses[t]))
+    return out
 
 
 def _motions(scene, t0, t1):
@@ -80,7 +85,7 @@ def _motions(scene, t0, t1):
 
 def bench_size(size: int, repeats: int) -> dict:
     scene = _scene(size, _FRAMES.value)
-    frames = [_frame(scene, t) for t in range(_FRAMES.value)]
+    frames = _frames(scene)
     depth, seg, pose = frames[0]
     target, motions = scene.camera_poses[2], _motions(scene, 0, 2)
     K = scene.K
