@@ -23,6 +23,7 @@ $(VENV)/.installed: setup.py constraints.txt scripts/system_deps.sh
 # Each stage skips what its workdir already holds, so a second run is quick.
 quickstart: setup
 	$(PY) -m experiments.make_synthetic --out $(WORKDIR)/clips --clips 16 --contact-sheet $(WORKDIR)/contact_sheet.png
+	$(PY) -m experiments.geometry_demo --out $(WORKDIR)/geometry_demo.png
 	$(PY) -m experiments.preprocess --clips $(WORKDIR)/clips --out $(WORKDIR)/store --sequence-figure $(WORKDIR)/sequences.png
 	$(PY) -m experiments.evaluate --benchmark synthetic --data $(WORKDIR)/eval_data --predictor warp_bgfill --out $(WORKDIR)/eval_warp_bgfill
 
