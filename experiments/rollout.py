@@ -79,6 +79,22 @@ def _motions(clip, t0: int, t1: int):
   return None if clip.object_poses is None else clip.motions(t0, t1)
 
 
+def teacher_forced(sim, out, rgb, depth, rng) -> dict:
+  """NLL per queried value (nats) of the ground-truth answer and of a patch-shuffled one."""
+  import numpy as np
+  from flax import nnx
+  from p3sim_jax.simulator.diagnostics import answer_nll
+
+  model = nnx.merge(sim.sampler.graphdef, sim.sampler.params)
+  codes = {"rgb": np.asarray(sim.codecs["rgb"].encode(rgb[None]))[0],
+           "depth": np.asarray(sim.codecs["depth"].encode(depth[None, ..., None]))[0]}
+  g = sim.vocab.grid
+  perm = rng.permutation(g * g)
+  shuffled = {m: c.reshape(g * g, -1)[perm].reshape(c.shape) for m, c in codes.items()}
+  return {"ground_truth": answer_nll(model, sim.vocab, out.prompt, codes),
+          "shuffled_patches": answer_nll(model, sim.vocab, out.prompt, shuffled)}
+
+
 def rollout(config, out_dir: str) -> dict:
   import numpy as np
 
@@ -113,8 +129,12 @@ def rollout(config, out_dir: str) -> dict:
     # Baseline: forward-warping the observed frame 0 straight to frame t.
     warp = forward_warp(clip.rgb[0][None], clip.depth[0][None], clip.K, clip.poses[0][None], clip.poses[t],
                         seg=seg0, motions=_motions(clip, 0, t), fill="background")
+    nll = teacher_forced(sim, out, gt, clip.depth[t], np.random.default_rng(i))
+    ceiling = np.asarray(sim.codecs["rgb"].decode(sim.codecs["rgb"].encode(gt[None])))[0]
     rec = dict(step=i + 1, frame=t, psnr=float(psnr(out.rgb[0], gt)),
                psnr_samples=[float(psnr(x, gt)) for x in out.rgb],
+               psnr_rgb_codec_ceiling=float(psnr(ceiling, gt)),   # the ground truth through the codec
+               nll=nll,
                psnr_warp_bgfill_from_frame0=float(psnr(warp.rgb, gt)),
                depth_abs_rel=(float(np.median(np.abs(out.depth[0] - clip.depth[t])[clip.depth[t] > 0]
                                               / clip.depth[t][clip.depth[t] > 0]))
@@ -123,8 +143,10 @@ def rollout(config, out_dir: str) -> dict:
                memory_frames=run.memory.frames, seconds=time.time() - t0,
                timings={k: round(v, 3) for k, v in out.timings.items()})
     records.append(rec)
-    log.info("step %d/%d (frame %d): PSNR %.2f dB (warp from frame 0: %.2f dB), %d/%d depth patches from Gamma, "
-             "%.1f s, ETA %.0f s", i + 1, len(targets), t, rec["psnr"], rec["psnr_warp_bgfill_from_frame0"],
+    log.info("step %d/%d (frame %d): PSNR %.2f dB (warp from frame 0: %.2f dB, codec ceiling %.2f dB), "
+             "NLL/value of the truth %.3f (shuffled %.3f), %d/%d depth patches from Gamma, %.1f s, ETA %.0f s",
+             i + 1, len(targets), t, rec["psnr"], rec["psnr_warp_bgfill_from_frame0"], rec["psnr_rgb_codec_ceiling"],
+             nll["ground_truth"]["all"], nll["shuffled_patches"]["all"],
              out.prompt.counts["depth_sparse"], sim.vocab.num_patches, rec["seconds"],
              rec["seconds"] * (len(targets) - i - 1))
     c = out.conditioning
@@ -138,6 +160,9 @@ def rollout(config, out_dir: str) -> dict:
                  steps=len(records), psnr=[r["psnr"] for r in records],
                  psnr_median=float(np.median([r["psnr"] for r in records])),
                  psnr_warp_bgfill_from_frame0=[r["psnr_warp_bgfill_from_frame0"] for r in records],
+                 psnr_rgb_codec_ceiling=[r["psnr_rgb_codec_ceiling"] for r in records],
+                 nll_ground_truth=[r["nll"]["ground_truth"]["all"] for r in records],
+                 nll_shuffled=[r["nll"]["shuffled_patches"]["all"] for r in records],
                  png=png, seconds=time.time() - t_start)
   with open(os.path.join(out_dir, "metrics.json"), "w") as f:
     json.dump(dict(summary=summary, steps=records), f, indent=1, default=str)
@@ -178,9 +203,18 @@ def _register():
 _register()
 
 
+class _QuietLibraries(logging.Filter):
+  """Keep INFO from our code; orbax logs a dozen INFO lines per checkpoint restore."""
+
+  def filter(self, record):
+    return record.levelno >= logging.WARNING or "/orbax/" not in record.pathname
+
+
 def main(argv) -> None:
   del argv
-  logging.basicConfig(level=logging.INFO, format="%(asctime)s %(name)s: %(message)s")
+  logging.getLogger().setLevel(logging.INFO)
+  for h in logging.getLogger().handlers:
+    h.addFilter(_QuietLibraries())
   config = CONFIG.value
   with config.unlocked():
     cli.set_if_given(config, "workdir", flags.FLAGS.workdir)

@@ -192,7 +192,7 @@ def test_load_psi_from_a_pretraining_checkpoint(tmp_path):
   from p3sim_jax.train.state import build
 
   config = micro_config()
-  mesh = sharding_lib.make_mesh(config.mesh)
+  mesh = sharding_lib.make_mesh(config.mesh, devices=jax.devices()[:1])   # one device: cheap to compile
   state = build(config, mesh).init_state(5)
 
   class Source:
@@ -208,3 +208,16 @@ def test_load_psi_from_a_pretraining_checkpoint(tmp_path):
   jax.tree.map(lambda a, b: np.testing.assert_array_equal(np.asarray(a), np.asarray(b)), got, state["params"])
   with pytest.raises(FileNotFoundError, match="no checkpoints"):
     load_psi(config, str(tmp_path / "nowhere"))
+
+
+def test_teacher_forced_answer_matches_the_sampled_sequence(sim, step1):
+  from p3sim_jax.simulator.diagnostics import answer_nll, fill_answers
+  codes = {"rgb": step1.rgb_codes[0], "depth": step1.depth_codes[0]}
+  filled = fill_answers(VOCAB, step1.prompt, codes)
+  s = step1.samples
+  full = s.tokens[0, : s.lengths[0]]
+  np.testing.assert_array_equal(np.concatenate([step1.prompt.prompt.evidence.tokens, filled]), full)
+  model = nnx.merge(sim.sampler.graphdef, sim.sampler.params)
+  nll = answer_nll(model, VOCAB, step1.prompt, codes)
+  # The drawn values' log-probabilities (unfiltered model) give the same mean NLL.
+  np.testing.assert_allclose(nll["all"], -s.logprobs[0, : s.num_values[0]].mean(), rtol=1e-3)
