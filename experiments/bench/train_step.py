@@ -3,9 +3,10 @@
     python -m experiments.bench.train_step [--config experiments/configs/small.py] [--profile]
 
 Runs on one CPU device (all cores; no simulated devices). Measures, in the same process:
-  peak      median FLOP/s of a large bf16 x bf16 -> fp32 matmul (the best of a few shapes),
+  peak      median FLOP/s of a large bf16 x bf16 -> fp32 matmul (the best of a few shapes);
+            every timed step is also bracketed by peak samples (mfu_vs_bracketing_peak_median),
   step      median wall time of the jitted train step (after warm-up) for the config and
-            for tiny.py, with model FLOPs from p3sim_jax.train.flops (PaLM formula),
+            for tiny.py, with model FLOPs from p3sim_jax.train.flops (causal; PaLM's beside it),
 and with --profile a breakdown of the step's device time by HLO op category from a
 jax.profiler trace. The last line printed is one JSON object; `mfu_vs_matmul_peak` is the
 config's model FLOP/s over the peak.
@@ -13,8 +14,10 @@ config's model FLOP/s over the peak.
 from __future__ import annotations
 
 import collections
+import functools
 import json
 import logging
+import math
 import os
 import re
 import statistics
@@ -34,22 +37,32 @@ PROFILE = flags.DEFINE_bool("profile", True, "Trace one step and break its time 
 TINY = flags.DEFINE_bool("tiny", True, "Also time experiments/configs/tiny.py.")
 
 
+@functools.lru_cache(maxsize=None)
+def _matmul(shape):
+  m, k, n = shape
+  a, b = jnp.ones((m, k), jnp.bfloat16), jnp.ones((k, n), jnp.bfloat16)
+  f = jax.jit(lambda a, b: jnp.dot(a, b, preferred_element_type=jnp.float32))
+  f(a, b).block_until_ready()
+  return f, a, b
+
+
+def peak_once(shape, iters: int = 3) -> float:
+  """FLOP/s of `iters` back-to-back matmuls of `shape` (one sample)."""
+  f, a, b = _matmul(shape)
+  t = time.perf_counter()
+  for _ in range(iters):
+    out = f(a, b)
+  out.block_until_ready()
+  return 2.0 * iters * math.prod(shape) / (time.perf_counter() - t)
+
+
 def matmul_peak(repeats: int = 5) -> dict:
   """Best median FLOP/s over a few square/rectangular bf16 matmuls with fp32 accumulation."""
   best = {"flops_per_s": 0.0}
-  for m, k, n in ((2048, 2048, 2048), (4096, 2048, 2048), (2048, 4096, 1024)):
-    a = jnp.ones((m, k), jnp.bfloat16)
-    b = jnp.ones((k, n), jnp.bfloat16)
-    f = jax.jit(lambda a, b: jnp.dot(a, b, preferred_element_type=jnp.float32))
-    f(a, b).block_until_ready()
-    times = []
-    for _ in range(repeats):
-      t = time.perf_counter()
-      f(a, b).block_until_ready()
-      times.append(time.perf_counter() - t)
-    fl = 2.0 * m * k * n / statistics.median(times)
+  for shape in ((2048, 2048, 2048), (4096, 2048, 2048), (2048, 4096, 1024)):
+    fl = statistics.median([peak_once(shape, 1) for _ in range(repeats)])
     if fl > best["flops_per_s"]:
-      best = {"flops_per_s": fl, "shape": [m, k, n]}
+      best = {"flops_per_s": fl, "shape": list(shape)}
   return best
 
 
@@ -72,19 +85,23 @@ def _setup(config):
   return setup, state, batch, step
 
 
-def time_step(config, repeats: int) -> dict:
+def time_step(config, repeats: int, peak_shape) -> dict:
+  """Median step time; each timed step is bracketed by matmul-peak samples, so the ratio
+  is taken against the peak the machine gave at that moment (this host is shared)."""
   from p3sim_jax.train import flops as flops_lib
   setup, state, batch, step = _setup(config)
   t = time.perf_counter()
   state, m = step(state, batch)
   jax.block_until_ready(m)
   first = time.perf_counter() - t
-  times = []
+  times, peaks = [], []
   for _ in range(repeats):
+    before = peak_once(peak_shape)
     t = time.perf_counter()
     state, m = step(state, batch)
     jax.block_until_ready(m)
     times.append(time.perf_counter() - t)
+    peaks.append(0.5 * (before + peak_once(peak_shape)))
   cfg = setup.model_cfg
   gb, length = int(config.data.global_batch), int(config.sequence.length)
   fl = flops_lib.flops_per_step(cfg, gb, length)
@@ -96,6 +113,8 @@ def time_step(config, repeats: int) -> dict:
           "step_s_median": med, "step_s_all": [round(x, 4) for x in times],
           "first_step_s": first, "model_flops_per_s": fl / med, "tokens_per_s": gb * length / med,
           "remat": cfg.remat, "attention": cfg.attention, "loss": float(m["loss"]),
+          "bracketing_peak_flops_per_s": [round(p / 1e9, 1) * 1e9 for p in peaks],
+          "mfu_vs_bracketing_peak_median": statistics.median(fl / t / p for t, p in zip(times, peaks)),
           "_state": state, "_step": step, "_batch": batch}
 
 
@@ -168,7 +187,7 @@ def main(argv):
   logging.info("devices: %s", jax.devices())
   peak = matmul_peak()
   logging.info("bf16->fp32 matmul peak: %.1f GFLOP/s %s", peak["flops_per_s"] / 1e9, peak["shape"])
-  run = time_step(config, REPEATS.value)
+  run = time_step(config, REPEATS.value, peak["shape"])
   logging.info("step %.3fs (median of %d), %.1f GFLOP/s", run["step_s_median"], REPEATS.value,
                run["model_flops_per_s"] / 1e9)
   out = {"config": "small", "peak_matmul_flops_per_s": peak["flops_per_s"],
@@ -181,7 +200,7 @@ def main(argv):
     logging.info("profile: %s", json.dumps(out["profile"]))
   if TINY.value:
     from experiments.configs import tiny
-    t = time_step(tiny.get_config(), REPEATS.value)
+    t = time_step(tiny.get_config(), REPEATS.value, peak["shape"])
     out["tiny"] = {k: v for k, v in t.items() if not k.startswith("_")}
     out["tiny"]["mfu_vs_matmul_peak"] = t["model_flops_per_s"] / peak["flops_per_s"]
   peak2 = matmul_peak()                     # the machine is shared: bracket the run
