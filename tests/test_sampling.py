@@ -287,9 +287,14 @@ def test_decode_under_the_training_mesh_matches_one_device(trained, greedy32, pr
   valid = greedy32.values >= 0
   np.testing.assert_array_equal(a.values, greedy32.values)
   np.testing.assert_allclose(a.logits[valid], greedy32.logits[valid], atol=1e-4)
-  # rows that do not divide the 8 batch shards are replicated instead
-  rules = dict(sharded._rules_for(3))
-  assert rules["batch"] is None and dict(sharded._rules_for(8))["batch"] == ("data", "fsdp")
+  # S = 8 futures of one prompt: the prefill's single row is replicated (1 does not divide the
+  # 8 batch shards), its cache repeated, and the 8 rows decode split over the devices
+  assert dict(sharded._rules_for(1))["batch"] is None
+  assert dict(sharded._rules_for(8))["batch"] == ("data", "fsdp")
+  futures = sharded.sample(prompts[:1], 9, PAPER, num_samples=8)
+  q = prompts[0].query
+  assert np.all(futures.values >= q.value_lo[q.tokens == -1]) and np.all(futures.values < q.value_hi[q.tokens == -1])
+  assert len({tuple(v) for v in futures.values}) == 8
 
 
 def test_bad_prompts_are_rejected(sampler32, prompts):

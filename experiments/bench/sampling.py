@@ -29,6 +29,7 @@ from __future__ import annotations
 
 import json
 import logging
+import os
 import time
 
 import jax
@@ -107,8 +108,9 @@ def time_sampling(sampler: Sampler, prompt, num_samples: int, repeats: int, labe
   written = len(prompt.query.tokens)
 
   def run():
+    c0 = time.process_time()
     res = sampler.sample([prompt], int(time.time_ns() % 2**31), PAPER, num_samples=num_samples)
-    return {"prefill_s": res.prefill_s, "decode_s": res.decode_s}
+    return {"prefill_s": res.prefill_s, "decode_s": res.decode_s, "cpu_s": time.process_time() - c0}
 
   med = median_runs(run, repeats, label)
   med.update(values=drawn * num_samples, written=written * num_samples,
@@ -143,7 +145,8 @@ def main(argv):
   config = _CONFIG.value
   repeats = _REPEATS.value
   rng = np.random.default_rng(0)
-  result = {"device": jax.devices()[0].device_kind, "backend": jax.default_backend()}
+  result = {"device": jax.devices()[0].device_kind, "backend": jax.default_backend(),
+            "cpu_count": os.cpu_count(), "load_avg_1min_start": round(os.getloadavg()[0], 1)}
 
   # ---- decode throughput at 128 px (the CPU data config) ---------------------------------------
   vocab128 = vocabulary(128, _CODEBOOK.value)
@@ -160,6 +163,7 @@ def main(argv):
       sequence_tokens_per_s=round(one["written"] / one["decode_s"], 1),
       values_per_s_8_samples=round(eight["values"] / eight["decode_s"], 1),
       d1_step_prompt={"evidence_tokens": one["prefill_tokens"], "values": int(one["values"]),
+                      "process_cpu_s_per_call": round(one["cpu_s"], 2),
                   "decode_s": round(one["decode_s"], 3), "decode_s_8_samples": round(eight["decode_s"], 3),
                   "prefill_s": round(one["prefill_s"], 3)})
   print(f"128 px D1 step ({one['prefill_tokens']} evidence tokens, {one['values']} values): "
@@ -185,6 +189,7 @@ def main(argv):
           f"{cached['prefill_tokens']}-token prefill), uncached {1e3 * uncached_per_value:.1f} ms/value "
           f"(median of {_UNCACHED_STEPS.value} full forward passes over {n} tokens): speedup {speedup:.1f}x")
   result["prefill_tokens_per_s"] = result["prefill_tokens_per_s_4096"]
+  result["load_avg_1min_end"] = round(os.getloadavg()[0], 1)   # other processes share this CPU
   result["note"] = (f"uncached = median of {_UNCACHED_STEPS.value} full forward passes over the whole ~L-token "
                     "sequence (not every token of it); cached = the decode loop's seconds per drawn value at "
                     "the same prefix length; medians of %d runs; random weights" % repeats)

@@ -41,8 +41,8 @@ def _last_hidden(h, count):
   return jnp.take_along_axis(h, idx[:, None, None], axis=1)[:, 0]
 
 
-def prefill(model: Psi, a: DecodeArrays, *, cache_len: int, chunk: int, num_samples: int) -> DecodeState:
-  """Write every row's prefill tokens into a fresh cache; repeat it for num_samples draws."""
+def prefill(model: Psi, a: DecodeArrays, *, cache_len: int, chunk: int) -> DecodeState:
+  """Write every row's prefill tokens into a fresh cache."""
   b, n = a.prefill_tokens.shape
   cache = cached_forward.init_cache(model, b, cache_len)
   count = jnp.asarray(a.prefill_count, jnp.int32)
@@ -67,17 +67,26 @@ def prefill(model: Psi, a: DecodeArrays, *, cache_len: int, chunk: int, num_samp
 
     last0 = jnp.zeros((b, model.cfg.d_model), model.cfg.dtype)
     (cache, last), _ = jax.lax.scan(body, (cache, last0), (jnp.arange(n // chunk), *pieces))
-  if num_samples > 1:
-    cache = tuple(jnp.repeat(c, num_samples, axis=1) for c in cache)
-    last, count = jnp.repeat(last, num_samples, axis=0), jnp.repeat(count, num_samples, axis=0)
-  cache = cached_forward.constrain_cache(cache)
-  return DecodeState(cache, count, constrain(last, ("batch", "act_embed")))
+  return DecodeState(cached_forward.constrain_cache(cache), count, constrain(last, ("batch", "act_embed")))
+
+
+def repeat_rows(state: DecodeState, num_samples: int) -> DecodeState:
+  """Each row's state num_samples times (prompt-major): S futures share one prefill."""
+  if num_samples == 1:
+    return state
+  cache = cached_forward.constrain_cache(tuple(jnp.repeat(c, num_samples, axis=1) for c in state.cache))
+  return DecodeState(cache, jnp.repeat(state.length, num_samples, axis=0),
+                     constrain(jnp.repeat(state.hidden, num_samples, axis=0), ("batch", "act_embed")))
 
 
 def decode(model: Psi, state: DecodeState, a: DecodeArrays, keys: jax.Array,
            settings: filters.SamplingSettings, *, k_cap: int, value_width: int,
-           return_logits: bool) -> tuple[DecodeOutput, DecodeState]:
-  """Draw every row's values in plan order. `a` holds the step fields for all R rows."""
+           return_logits: bool, progress=None) -> tuple[DecodeOutput, DecodeState]:
+  """Draw every row's values in plan order. `a` holds the step fields for all R rows.
+
+  progress: optional (every, host_fn): host_fn(j, total) is called every `every` steps
+  (a host callback; the loop does not wait for it).
+  """
   r, m, _ = a.step_tokens.shape
   num_values = jnp.asarray(a.num_values, jnp.int32)
   fold = jax.vmap(jax.random.fold_in, in_axes=(0, None))
@@ -98,6 +107,10 @@ def decode(model: Psi, state: DecodeState, a: DecodeArrays, keys: jax.Array,
       logits_buf = jax.lax.dynamic_update_index_in_dim(logits_buf, logits, j, axis=1)
       starts_buf = jax.lax.dynamic_update_index_in_dim(starts_buf, start.astype(jnp.int32), j, axis=1)
 
+    if progress is not None:
+      every, host_fn = progress
+      jax.lax.cond(j % every == 0, lambda: jax.debug.callback(host_fn, j, total), lambda: None)
+
     tok = jax.lax.dynamic_index_in_dim(a.step_tokens, j, axis=1, keepdims=False)
     pos = jax.lax.dynamic_index_in_dim(a.step_positions, j, axis=1, keepdims=False)
     mod = jax.lax.dynamic_index_in_dim(a.step_modality, j, axis=1, keepdims=False)
@@ -112,6 +125,6 @@ def decode(model: Psi, state: DecodeState, a: DecodeArrays, keys: jax.Array,
   logits_buf = jnp.zeros((r, m, value_width), jnp.float32) if return_logits else None
   starts_buf = jnp.zeros((r, m), jnp.int32) if return_logits else None
   carry = (state.cache, state.length, state.hidden, values, logprobs, logits_buf, starts_buf)
-  cache, length, h, values, logprobs, logits_buf, starts_buf = jax.lax.fori_loop(
-      0, jnp.max(num_values), body, carry)
+  total = jnp.max(num_values)
+  cache, length, h, values, logprobs, logits_buf, starts_buf = jax.lax.fori_loop(0, total, body, carry)
   return DecodeOutput(values, logprobs, logits_buf, starts_buf), DecodeState(cache, length, h)

@@ -13,6 +13,7 @@ the values are then drawn by one compiled loop over a KV cache. Shapes are bucke
 """
 from __future__ import annotations
 
+import contextlib
 import dataclasses
 import logging
 import time
@@ -76,6 +77,24 @@ def _cast_matrices(params, dtype):
   return jax.tree_util.tree_map_with_path(cast, params)
 
 
+class _Progress:
+  """Host side of the decode loop's progress callback: one log line per step reached (the
+  callback may fire once per device under a mesh), with the rate and an ETA."""
+
+  def start(self, rows: int):
+    self.t0, self.rows, self.last = time.perf_counter(), rows, -1
+
+  def __call__(self, j, total):
+    j, total = int(j), int(total)
+    if j <= self.last or j == 0:
+      return
+    self.last = j
+    dt = time.perf_counter() - self.t0
+    rate = j / max(dt, 1e-9)
+    logging.info("decode step %d/%d (%d rows): %.1f steps/s, ETA %.0fs", j, total, self.rows, rate,
+                 (total - j) / rate)
+
+
 def _as_key(key) -> jax.Array:
   if isinstance(key, (int, np.integer)):
     return jax.random.key(int(key))
@@ -97,7 +116,8 @@ class Sampler:
   otherwise replicated). length_bucket: prefill and cache lengths are rounded up to a
   multiple of it; step_bucket: the number of values per row likewise (the loop runs only
   the real number of steps). prefill_chunk: evidence is prefilled in pieces of this many
-  tokens (peak attention memory O(chunk * cache length)).
+  tokens (peak attention memory O(chunk * cache length)). progress_every: log a line with the
+  rate and ETA every this many decode steps (0: only the summary line after each call).
   compute_dtype: run the sampler in another compute dtype than the model's config (e.g.
   "float32": on CPU a decode step is memory-bound matrix-vector work and fp32 is ~1.7x
   faster than bf16 there, and more exact). cast_params: store the block and head matrices
@@ -108,7 +128,8 @@ class Sampler:
 
   def __init__(self, graphdef, params, *, mesh: Mesh | None = None, rules=sharding_lib.RULES,
                length_bucket: int = 128, step_bucket: int = 64, prefill_chunk: int = 512,
-               compute_dtype: str | None = None, cast_params: bool | None = None):
+               compute_dtype: str | None = None, cast_params: bool | None = None,
+               progress_every: int = 256):
     model = nnx.merge(graphdef, params)
     if not isinstance(model, Psi):
       raise TypeError(f"Sampler needs a Psi graph, got {type(model).__name__}")
@@ -120,6 +141,8 @@ class Sampler:
     self.mesh, self.rules = mesh, tuple(rules)
     self.length_bucket, self.step_bucket = int(length_bucket), int(step_bucket)
     self.prefill_chunk = int(prefill_chunk)
+    self.progress_every = int(progress_every)
+    self._progress = _Progress()
     if min(self.length_bucket, self.step_bucket, self.prefill_chunk) < 1:
       raise ValueError("length_bucket, step_bucket and prefill_chunk must be >= 1")
     if mesh is not None:
@@ -131,7 +154,7 @@ class Sampler:
     if cast_params:
       params = _cast_matrices(params, self.cfg.dtype)
     self.params = params
-    self._prefill = jax.jit(self._prefill_impl, static_argnames=("cache_len", "num_samples"))
+    self._prefill = jax.jit(self._prefill_impl, static_argnames=("cache_len", "chunk", "num_samples"))
     self._decode = jax.jit(self._decode_impl, static_argnames=("k_cap", "value_width", "return_logits"),
                            donate_argnums=(1,))
 
@@ -159,22 +182,23 @@ class Sampler:
   def _ctx(self, rows: int):
     rules = self._rules_for(rows)
     if rules is None:
-      import contextlib
       return contextlib.nullcontext()
     return logical.axis_rules(self.mesh, rules)
 
-  def _prefill_impl(self, params, arrays, *, cache_len, num_samples):
+  def _prefill_impl(self, params, arrays, *, cache_len, chunk, num_samples):
     model = nnx.merge(self.graphdef, params)
     b = arrays.prefill_tokens.shape[0]
-    with self._ctx(b if num_samples == 1 else b * num_samples):
-      return decode_lib.prefill(model, arrays, cache_len=cache_len, chunk=self.prefill_chunk,
-                                num_samples=num_samples)
+    with self._ctx(b):                  # the prompts' rows (may not split over the mesh) ...
+      state = decode_lib.prefill(model, arrays, cache_len=cache_len, chunk=chunk)
+    with self._ctx(b * num_samples):    # ... then all R rows (usually do)
+      return decode_lib.repeat_rows(state, num_samples)
 
   def _decode_impl(self, params, state, arrays, keys, settings, *, k_cap, value_width, return_logits):
     model = nnx.merge(self.graphdef, params)
+    progress = (self.progress_every, self._progress) if self.progress_every > 0 else None
     with self._ctx(keys.shape[0]):
       return decode_lib.decode(model, state, arrays, keys, settings, k_cap=k_cap,
-                               value_width=value_width, return_logits=return_logits)
+                               value_width=value_width, return_logits=return_logits, progress=progress)
 
   # ---- public API ---------------------------------------------------------------------------
   def sample(self, prompts: Prompt | Sequence[Prompt], key, settings: filters.SamplingSettings = filters.PAPER,
@@ -195,8 +219,12 @@ class Sampler:
     a, layout, width = plan.build(prompts, vocab_size=cfg.vocab_size, num_token_types=cfg.num_token_types,
                                   length_bucket=bucket, step_bucket=self.step_bucket)
     n = a.prefill_tokens.shape[1]
-    if n > self.prefill_chunk and n % self.prefill_chunk:
-      grow = plan.round_up(n, self.prefill_chunk) - n
+    # chunks of at most prefill_chunk tokens, as equal as the bucket allows (768 -> 2 x 384,
+    # not 2 x 512 with a padded quarter)
+    pieces = -(-n // self.prefill_chunk)
+    chunk = plan.round_up(-(-n // pieces), bucket) if pieces > 1 else n
+    grow = pieces * chunk - n
+    if grow:
       a = a._replace(prefill_tokens=np.pad(a.prefill_tokens, ((0, 0), (0, grow))),
                      prefill_positions=np.pad(a.prefill_positions, ((0, 0), (0, grow), (0, 0))),
                      prefill_modality=np.pad(a.prefill_modality, ((0, 0), (0, grow))))
@@ -213,9 +241,10 @@ class Sampler:
     keys = jax.vmap(lambda i: jax.random.fold_in(base, i))(jnp.arange(rows))
 
     t0 = time.perf_counter()
-    state = self._prefill(self.params, a, cache_len=cache_len, num_samples=num_samples)
+    state = self._prefill(self.params, a, cache_len=cache_len, chunk=chunk, num_samples=num_samples)
     jax.block_until_ready(state)
     t1 = time.perf_counter()
+    self._progress.start(rows)
     out, state = self._decode(self.params, state, steps, keys, st, k_cap=k_cap, value_width=width,
                               return_logits=return_logits)
     out = jax.device_get(out)
