@@ -7,7 +7,7 @@ from flax import nnx
 
 from p3sim_jax.model import Psi, PsiConfig, init_psi
 from p3sim_jax.model.rotary import apply_rotary, rotary_angles
-from tests._psi_helpers import micro_batch, micro_cfg
+from _psi_helpers import micro_batch, micro_cfg
 
 
 @pytest.fixture(scope="module")

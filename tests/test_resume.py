@@ -12,7 +12,7 @@ from p3sim_jax.train import sharding as sharding_lib
 from p3sim_jax.train.checkpoint import Checkpointer
 from p3sim_jax.train.loop import train
 from p3sim_jax.train.state import build
-from tests._psi_helpers import micro_config
+from _psi_helpers import micro_config
 
 
 class _SigtermAt:

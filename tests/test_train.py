@@ -10,7 +10,7 @@ from p3sim_jax.train.loss import chunked_cross_entropy, reference_cross_entropy,
 from p3sim_jax.train.state import build
 from p3sim_jax.train.step import jit_train_step, make_loss_fn
 from p3sim_jax.train.synthetic_tokens import SyntheticTokenSource
-from tests._psi_helpers import micro_batch, micro_config
+from _psi_helpers import micro_batch, micro_config
 
 
 def _mesh(data, fsdp, tensor):
