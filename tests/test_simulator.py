@@ -1,4 +1,5 @@
-"""The simulator on a tiny untrained Psi and randomly initialised HLQ codecs at 64 px.
+"""The simulator on a tiny untrained Psi and randomly initialised HLQ codecs at 64 px
+(flow: the reference codec).
 
 Checks: the prompt holds exactly the evidence Gamma marks valid (patch counts and the
 parsed evidence itself, codes equal to the codec's), every query pointer is answered by a
@@ -40,7 +41,11 @@ def random_codec(modality: str, n_codes: int, seed: int) -> Codec:
 
 @pytest.fixture(scope="module")
 def codecs():
-  return {"rgb": random_codec("rgb", 4, 1), "depth": random_codec("depth", 2, 2), "flow": random_codec("flow", 2, 3)}
+  # HLQ (random weights) for rgb and depth; flow through the training-free reference codec,
+  # which also checks that any object with the codec protocol works.
+  from data_pipeline.reference_codec import ReferenceCodec
+  return {"rgb": random_codec("rgb", 4, 1), "depth": random_codec("depth", 2, 2),
+          "flow": ReferenceCodec("flow", 2, CODEBOOK, 16)}
 
 
 @pytest.fixture(scope="module")
@@ -218,6 +223,8 @@ def test_teacher_forced_answer_matches_the_sampled_sequence(sim, step1):
   full = s.tokens[0, : s.lengths[0]]
   np.testing.assert_array_equal(np.concatenate([step1.prompt.prompt.evidence.tokens, filled]), full)
   model = nnx.merge(sim.sampler.graphdef, sim.sampler.params)
-  nll = answer_nll(model, VOCAB, step1.prompt, codes)
-  # The drawn values' log-probabilities (unfiltered model) give the same mean NLL.
+  nll = answer_nll(model, VOCAB, step1.prompt, codes, normalize="vocab")
+  # The sampler's log-probabilities of the values it drew (cached decoding) give the same mean NLL.
   np.testing.assert_allclose(nll["all"], -s.logprobs[0, : s.num_values[0]].mean(), rtol=1e-3)
+  in_range = answer_nll(model, VOCAB, step1.prompt, codes)
+  assert in_range["all"] < nll["all"] and set(in_range) == {"all", "rgb", "depth"}

@@ -33,8 +33,15 @@ def fill_answers(vocab: Vocabulary, sp: StepPrompt, codes: dict[str, np.ndarray]
   return tokens
 
 
-def answer_nll(model, vocab: Vocabulary, sp: StepPrompt, codes: dict[str, np.ndarray]) -> dict:
-  """{"all", "depth", "rgb"}: mean NLL (nats) per queried value of the given answer."""
+def answer_nll(model, vocab: Vocabulary, sp: StepPrompt, codes: dict[str, np.ndarray], *,
+               normalize: str = "range") -> dict:
+  """{"all", "depth", "rgb"}: mean NLL (nats) per queried value of the given answer.
+
+  normalize: "range" (over the value's own id range, as the sampler draws) or "vocab"
+  (over the whole vocabulary, as the training loss and SampleResult.logprobs).
+  """
+  if normalize not in ("range", "vocab"):
+    raise ValueError(f"normalize must be 'range' or 'vocab', got {normalize!r}")
   ev, q = sp.prompt.evidence, sp.prompt.query
   tokens = np.concatenate([ev.tokens, fill_answers(vocab, sp, codes)]).astype(np.int32)
   positions = np.concatenate([ev.positions, q.positions]).astype(np.int32)
@@ -46,9 +53,10 @@ def answer_nll(model, vocab: Vocabulary, sp: StepPrompt, codes: dict[str, np.nda
   out, per = {}, []
   for k, i in enumerate(at):
     lo, hi = q.value_lo[drawn[k]], q.value_hi[drawn[k]]
-    row = logits[i - 1, lo:hi].astype(np.float64)
+    row = logits[i - 1] if normalize == "vocab" else logits[i - 1, lo:hi]
+    row = row.astype(np.float64)
     top = row.max()
-    per.append(top + np.log(np.exp(row - top).sum()) - row[tokens[i] - lo])
+    per.append(top + np.log(np.exp(row - top).sum()) - row[tokens[i] - (0 if normalize == "vocab" else lo)])
   per = np.asarray(per)
   kinds = (q.modality[drawn] - 1) // 2
   out["all"] = float(per.mean()) if per.size else float("nan")
