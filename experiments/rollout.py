@@ -9,6 +9,7 @@ object motions as the requested 3D changes; every prediction is fused into the s
 memory, so each step's conditioning comes from all frames so far. Writes to --out:
   rollout.png    one row per step: source | Gamma's sparse depth | flow | prediction |
                  predicted depth | ground truth
+  samples_stepN.png  with --config.rollout.samples=S > 1: the S samples of step N and the truth
   metrics.json   per-step PSNR (and the forward-warp baseline's), evidence patch counts, timings
 The last stdout line is metrics.json's summary as one JSON object.
 
@@ -101,7 +102,7 @@ def rollout(config, out_dir: str) -> dict:
   from p3sim_jax.eval.forward_warp import forward_warp
   from p3sim_jax.eval.image_metrics import psnr
   from p3sim_jax.simulator import check_frame
-  from p3sim_jax.simulator.figures import rollout_strip
+  from p3sim_jax.simulator.figures import rollout_strip, sample_strip
 
   t_start = time.time()
   sim, ckpt_step = build_simulator(config)
@@ -153,6 +154,8 @@ def rollout(config, out_dir: str) -> dict:
     rows.append(dict(source=source.rgb, sparse_depth=c.depth, sparse_valid=c.depth_valid, flow=c.flow,
                      flow_valid=c.flow_valid, prediction=out.rgb[0], pred_depth=out.depth[0], target=gt,
                      label=f"step {i + 1}: frame {prev} -> {t}   PSNR {rec['psnr']:.2f} dB"))
+    if len(out.rgb) > 1:   # the distribution over futures of this step
+      sample_strip(out.rgb, gt, os.path.join(out_dir, f"samples_step{i + 1}.png"), rec["psnr_samples"])
     prev = t
   png = rollout_strip(rows, os.path.join(out_dir, "rollout.png"))
   summary = dict(clip=clip_name, workdir=os.path.abspath(config.workdir), checkpoint_step=ckpt_step,

@@ -228,3 +228,17 @@ def test_teacher_forced_answer_matches_the_sampled_sequence(sim, step1):
   np.testing.assert_allclose(nll["all"], -s.logprobs[0, : s.num_values[0]].mean(), rtol=1e-3)
   in_range = answer_nll(model, VOCAB, step1.prompt, codes)
   assert in_range["all"] < nll["all"] and set(in_range) == {"all", "rgb", "depth"}
+
+
+def test_config_blocks_parse_and_unknown_keys_fail():
+  from experiments.configs import rollout as rollout_config
+  c = rollout_config.get_config()
+  parsed = SimulatorConfig.from_config(c.simulator)
+  assert parsed == SimulatorConfig()                      # the config file's block is the defaults
+  with c.simulator.unlocked():
+    c.simulator.memory.bounds.hi = (1.0, 1.0, 1.0)
+  assert SimulatorConfig.from_config(c.simulator).memory.bounds == ((0.0, 0.0, 0.0), (1.0, 1.0, 1.0))
+  with pytest.raises(ValueError, match="unknown simulator config keys"):
+    SimulatorConfig.from_config({"temprature": 1.0})
+  with pytest.raises(ValueError, match="conditioning"):
+    SimulatorConfig(conditioning="oracle")

@@ -68,3 +68,22 @@ def rollout_strip(rows: list[dict], path: str, scale: int = 2) -> str:
       canvas.paste(img, (pad + c * (tw + pad), y + head - 2))
   canvas.save(path)
   return path
+
+
+def sample_strip(samples: np.ndarray, target: np.ndarray | None, path: str, psnrs=None, scale: int = 2) -> str:
+  """(S, H, W, 3) samples of one step (then the ground truth) side by side -> PNG."""
+  tiles = list(samples) + ([target] if target is not None else [])
+  names = [f"sample {k}" + (f" {psnrs[k]:.1f} dB" if psnrs is not None else "") for k in range(len(samples))]
+  names += ["ground truth"] if target is not None else []
+  h, w = tiles[0].shape[:2]
+  head, pad = 14, 2
+  canvas = Image.new("RGB", (len(tiles) * (w * scale + pad) + pad, head + h * scale + pad), "white")
+  draw = ImageDraw.Draw(canvas)
+  for c, (tile, name) in enumerate(zip(tiles, names)):
+    x = pad + c * (w * scale + pad)
+    draw.text((x + 2, 1), name, fill=(0, 0, 0))
+    img = Image.fromarray((np.clip(tile, 0, 1) * 255 + 0.5).astype(np.uint8)).resize((w * scale, h * scale),
+                                                                                     Image.NEAREST)
+    canvas.paste(img, (x, head))
+  canvas.save(path)
+  return path
