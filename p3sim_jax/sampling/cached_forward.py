@@ -35,11 +35,21 @@ ACT = ("batch", "length", "act_embed")
 CACHE = ("layers", "batch", "act_kv_heads", "length", None)
 
 
+def cache_dtype(compute_dtype):
+  """The compute dtype, except bf16 on CPU: there attention runs on f32 operands anyway (see
+  _attend), and bf16 keys/values stored as f32 (exactly) spare a cast copy of the cache per
+  layer and step."""
+  if jnp.dtype(compute_dtype) == jnp.bfloat16 and jax.default_backend() == "cpu":
+    return jnp.dtype(jnp.float32)
+  return jnp.dtype(compute_dtype)
+
+
 def init_cache(model: Psi, batch: int, max_len: int):
-  """Empty cache (k, v), each (num_layers, batch, kv_heads, max_len, head_dim), compute dtype."""
+  """Empty cache (k, v), each (num_layers, batch, kv_heads, max_len, head_dim)."""
   cfg = model.cfg
   shape = (cfg.num_layers, batch, cfg.kv_heads, max_len, cfg.head_dim)
-  return constrain_cache((jnp.zeros(shape, cfg.dtype), jnp.zeros(shape, cfg.dtype)))
+  dt = cache_dtype(cfg.dtype)
+  return constrain_cache((jnp.zeros(shape, dt), jnp.zeros(shape, dt)))
 
 
 def constrain_cache(cache):
@@ -59,15 +69,16 @@ def _attend(q, k_new, v_new, k_cache, v_cache, write_index):
   qg = q.reshape(b, w, kv, h // kv, hd)
   scale = 1.0 / math.sqrt(hd)
   precision = jax.lax.DotAlgorithmPreset.BF16_BF16_F32 if q.dtype == jnp.bfloat16 else None
-  if precision is not None and jax.default_backend() == "cpu":
+  if precision is not None and (k_cache.dtype == jnp.float32 or jax.default_backend() == "cpu"):
     # XLA:CPU runs some of these batched bf16 dots (inside loops) with a kernel that has no
     # bf16 x bf16 -> f32 form; the same numbers come from f32 operands (bf16 products are
-    # exact in f32), which is also what the preset lowers to there.
+    # exact in f32), which is also what the preset lowers to there. The CPU cache is f32
+    # already (cache_dtype), so only q and the W new keys/values are converted.
     def dot(spec, x, y):
       return jnp.einsum(spec, x.astype(jnp.float32), y.astype(jnp.float32))
   else:
     def dot(spec, x, y):
-      return jnp.einsum(spec, x, y, precision=precision, preferred_element_type=jnp.float32)
+      return jnp.einsum(spec, x, y.astype(x.dtype), precision=precision, preferred_element_type=jnp.float32)
   s_cache = dot("bwkrd,bksd->bkrws", qg, k_cache) * scale
   s_new = dot("bwkrd,bvkd->bkrwv", qg, k_new) * scale
   seen = jnp.arange(k_cache.shape[2])[None, :] < write_index[:, None]             # (B, S)
@@ -119,7 +130,7 @@ def forward(model: Psi, tokens, positions, modality, cache, write_index):
     q = constrain(apply_rotary(q, angles), ("batch", "length", "act_heads", None))
     k = constrain(apply_rotary(k, angles), ("batch", "length", "act_kv_heads", None))
     v = constrain(v, ("batch", "length", "act_kv_heads", None))
-    out = _attend(q, k, v, ck.astype(dt), cv.astype(dt), write_index)
+    out = _attend(q, k, v, ck, cv, write_index)
     out = constrain(out, ("batch", "length", "act_heads", None))
     x = constrain(x + project(out, attn.wo[...], "blhk,hkd->bld", dt, "out_proj"), ACT)
     x = constrain(x + blk.mlp(blk.mlp_norm(x)), ACT)
