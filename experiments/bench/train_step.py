@@ -48,7 +48,7 @@ def _matmul(shape):
 
 def peak_once(shape, iters: int = 3) -> float:
   """FLOP/s of `iters` back-to-back matmuls of `shape` (one sample)."""
-  f, a, b = _matmul(shape)
+  f, a, b = _matmul(tuple(shape))
   t = time.perf_counter()
   for _ in range(iters):
     out = f(a, b)
