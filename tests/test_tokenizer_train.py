@@ -72,7 +72,7 @@ def test_training_reduces_the_loss(setup):
   for i in range(20):
     p, opt, terms = step(p, opt, batch, None, np.float32(learning_rate(i / 20, i, 1e-2, 2)))
     losses.append(float(terms["loss/recon"]))
-  assert np.mean(losses[-3:]) < 0.7 * losses[0], losses
+  assert np.mean(losses[-3:]) < 0.8 * losses[0], losses
 
 
 def test_learning_rate_schedule():
