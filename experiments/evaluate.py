@@ -24,7 +24,7 @@ from experiments import cli
 _CONFIG = cli.define_config("evaluate")
 flags.DEFINE_enum("benchmark", None, ["seva", "3deditbench", "synthetic"], "Benchmark format.")
 flags.DEFINE_string("data", None, "Benchmark folder.")
-flags.DEFINE_string("predictor", None, "Predictor to run (copy_source, warp_holes, warp_filled, warp_bgfill, module:factory).")
+flags.DEFINE_string("predictor", None, "Predictor to run (copy_source, warp_holes, warp_filled, warp_bgfill, p3sim, module:factory).")
 flags.DEFINE_string("predictions", None, "Folder of predicted images to score instead of running a predictor.")
 flags.DEFINE_string("out", None, "Output folder.")
 flags.DEFINE_integer("views", None, "SEVA: number of input views (train_test_split_N.json).")
@@ -94,8 +94,13 @@ def main(argv) -> None:
         run_info.update(size=config.editbench_size)
     else:
         run_info.update(target_frames=list(config.synthetic.target_frames))
-    agg = evaluate(benchmark, config.out, scorer,
-                   predictor=make_predictor(config.predictor) if config.predictor else None,
+    predictor = None
+    if config.predictor == "p3sim":
+        from experiments.rollout import p3sim_predictor
+        predictor = p3sim_predictor(config=config.p3sim_config or None, workdir=config.p3sim_workdir or None)
+    elif config.predictor:
+        predictor = make_predictor(config.predictor)
+    agg = evaluate(benchmark, config.out, scorer, predictor=predictor,
                    predictions_dir=config.predictions or None, run_info=run_info,
                    limit=config.limit or None, grid_items=config.grid_items)
     print(json.dumps(agg, sort_keys=True))

@@ -7,7 +7,11 @@ def get_config() -> ConfigDict:
     c = ConfigDict()
     c.benchmark = "synthetic"  # seva | 3deditbench | synthetic
     c.data = ""  # benchmark folder (synthetic: generated here when empty, see c.synthetic)
-    c.predictor = ""  # copy_source | warp_holes | warp_filled | warp_bgfill | module.path:factory
+    c.predictor = ""  # copy_source | warp_holes | warp_filled | warp_bgfill | p3sim | module.path:factory
+    # --predictor p3sim: the simulator (Psi + Gamma + mu) from a pretraining workdir, built by
+    # a rollout config (default experiments/configs/rollout.py; its `pretrain` must match the run).
+    c.p3sim_workdir = ""
+    c.p3sim_config = ""
     c.predictions = ""  # or: a folder of predicted images in the benchmark's layout
     c.out = "runs/eval"
     c.views = 1  # SEVA: train_test_split_{views}.json (1 = single-view setting)
