@@ -106,11 +106,13 @@ def write(cache, k_new, v_new, write_index):
   return constrain_cache((ck, cv))
 
 
-def forward(model: Psi, tokens, positions, modality, cache, write_index):
+def forward(model: Psi, tokens, positions, modality, cache, write_index, *, fresh: bool = False):
   """tokens/modality (B, W), positions (B, W, 4), write_index (B,) int32.
 
   Returns final-normed hidden states (B, W, d_model) in the compute dtype and the cache
-  with the W new keys/values of every layer written.
+  with the W new keys/values of every layer written. fresh: nothing before these tokens
+  (write_index is 0 for every row): plain causal self-attention over the W tokens with
+  jax.nn's xla kernel (the model's own uncached attention), which skips the cache.
   """
   cfg = model.cfg
   dt = cfg.dtype
@@ -130,7 +132,10 @@ def forward(model: Psi, tokens, positions, modality, cache, write_index):
     q = constrain(apply_rotary(q, angles), ("batch", "length", "act_heads", None))
     k = constrain(apply_rotary(k, angles), ("batch", "length", "act_kv_heads", None))
     v = constrain(v, ("batch", "length", "act_kv_heads", None))
-    out = _attend(q, k, v, ck, cv, write_index)
+    if fresh:
+      out = jax.nn.dot_product_attention(q, k, v, is_causal=True, implementation="xla")
+    else:
+      out = _attend(q, k, v, ck, cv, write_index)
     out = constrain(out, ("batch", "length", "act_heads", None))
     x = constrain(x + project(out, attn.wo[...], "blhk,hkd->bld", dt, "out_proj"), ACT)
     x = constrain(x + blk.mlp(blk.mlp_norm(x)), ACT)

@@ -46,16 +46,15 @@ def prefill(model: Psi, a: DecodeArrays, *, cache_len: int, chunk: int) -> Decod
   b, n = a.prefill_tokens.shape
   cache = cached_forward.init_cache(model, b, cache_len)
   count = jnp.asarray(a.prefill_count, jnp.int32)
-  if n <= chunk:
-    h, cache = cached_forward.forward(model, a.prefill_tokens, a.prefill_positions, a.prefill_modality,
-                                      cache, jnp.zeros((b,), jnp.int32))
-    last = _last_hidden(h, count)
-  else:
-    if n % chunk:
-      raise ValueError(f"prefill length {n} must be a multiple of the chunk {chunk}")
-    pieces = [x.reshape(b, n // chunk, chunk, *x.shape[2:]).swapaxes(0, 1)
-              for x in (a.prefill_tokens, a.prefill_positions, a.prefill_modality)]
-
+  if n % chunk:
+    raise ValueError(f"prefill length {n} must be a multiple of the chunk {chunk}")
+  pieces = [x.reshape(b, n // chunk, chunk, *x.shape[2:]).swapaxes(0, 1)
+            for x in (a.prefill_tokens, a.prefill_positions, a.prefill_modality)]
+  # the first chunk sees an empty cache: the model's plain causal attention, no cache read
+  h, cache = cached_forward.forward(model, *(p[0] for p in pieces), cache, jnp.zeros((b,), jnp.int32),
+                                    fresh=True)
+  last = _last_hidden(h, jnp.clip(count, 0, chunk))
+  if n > chunk:
     def body(carry, xs):
       cache, last = carry
       i, tok, pos, mod = xs
@@ -65,8 +64,7 @@ def prefill(model: Psi, a: DecodeArrays, *, cache_len: int, chunk: int) -> Decod
       last = jnp.where(here[:, None], _last_hidden(h, local), last)
       return (cache, last), None
 
-    last0 = jnp.zeros((b, model.cfg.d_model), model.cfg.dtype)
-    (cache, last), _ = jax.lax.scan(body, (cache, last0), (jnp.arange(n // chunk), *pieces))
+    (cache, last), _ = jax.lax.scan(body, (cache, last), (jnp.arange(1, n // chunk), *(p[1:] for p in pieces)))
   return DecodeState(cached_forward.constrain_cache(cache), count, constrain(last, ("batch", "act_embed")))
 
 

@@ -86,6 +86,8 @@ def _check_prompt(i: int, p: Prompt, vocab_size: int, num_token_types: int):
     j = int(np.argmax((lo >= hi) | (lo < 0) | (hi > vocab_size)))
     raise ValueError(f"prompt {i}: sampled entry {j} has value range [{lo[j]}, {hi[j]}), which must be a "
                      f"non-empty range inside [0, {vocab_size})")
+  if len(ev.tokens) == 0 and (n == 0 or q.tokens[0] == SAMPLE):
+    raise ValueError(f"prompt {i}: the first token must be known (evidence or the first query pointer)")
   if np.any(q.tokens < SAMPLE):
     raise ValueError(f"prompt {i}: query tokens must be ids >= 0 or -1 (sample)")
 

@@ -115,8 +115,11 @@ class Sampler:
   the training shardings; rows are split over the batch axes when they divide evenly,
   otherwise replicated). length_bucket: prefill and cache lengths are rounded up to a
   multiple of it; step_bucket: the number of values per row likewise (the loop runs only
-  the real number of steps). prefill_chunk: evidence is prefilled in pieces of this many
-  tokens (peak attention memory O(chunk * cache length)). progress_every: log a line with the
+  the real number of steps). prefill_chunk: evidence up to this many tokens is prefilled by
+  one causal self-attention pass (the model's xla kernel, attention memory O(chunk^2) per
+  head); longer evidence in near-equal chunks, each after the first attending to the cache
+  (O(chunk * cache length)). The default covers the paper's 4096 tokens; lower it where
+  chunk^2 * heads fp32 logits do not fit (a 7B model at 8192 on a 16 GiB chip: 1024). progress_every: log a line with the
   rate and ETA every this many decode steps (0: only the summary line after each call).
   compute_dtype: run the sampler in another compute dtype than the model's config (e.g.
   "float32": on CPU a decode step is memory-bound matrix-vector work and fp32 is ~1.7x
@@ -127,7 +130,7 @@ class Sampler:
   """
 
   def __init__(self, graphdef, params, *, mesh: Mesh | None = None, rules=sharding_lib.RULES,
-               length_bucket: int = 128, step_bucket: int = 64, prefill_chunk: int = 512,
+               length_bucket: int = 128, step_bucket: int = 64, prefill_chunk: int = 4096,
                compute_dtype: str | None = None, cast_params: bool | None = None,
                progress_every: int = 256):
     model = nnx.merge(graphdef, params)
