@@ -96,8 +96,13 @@ def main(argv) -> None:
         run_info.update(target_frames=list(config.synthetic.target_frames))
     predictor = None
     if config.predictor == "p3sim":
-        from experiments.rollout import p3sim_predictor
-        predictor = p3sim_predictor(config=config.p3sim_config or None, workdir=config.p3sim_workdir or None)
+        from experiments.rollout import load_config_file, p3sim_predictor
+        sim_config = load_config_file(config.p3sim_config or cli.config_path("rollout"))
+        with sim_config.unlocked():
+            for modality, codec in config.p3sim_codecs.items():
+                if codec:
+                    sim_config.codecs[modality] = codec
+        predictor = p3sim_predictor(config=sim_config, workdir=config.p3sim_workdir or None)
     elif config.predictor:
         predictor = make_predictor(config.predictor)
     agg = evaluate(benchmark, config.out, scorer, predictor=predictor,

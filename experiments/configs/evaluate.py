@@ -12,6 +12,9 @@ def get_config() -> ConfigDict:
     # a rollout config (default experiments/configs/rollout.py; its `pretrain` must match the run).
     c.p3sim_workdir = ""
     c.p3sim_config = ""
+    # Codec per modality for the simulator ("" = the rollout config's): the directories that
+    # built the run's token store (experiments.train_tokenizer's WORKDIR/codec) or "reference".
+    c.p3sim_codecs = ConfigDict(dict(rgb="", depth="", flow=""))
     c.predictions = ""  # or: a folder of predicted images in the benchmark's layout
     c.out = "runs/eval"
     c.views = 1  # SEVA: train_test_split_{views}.json (1 = single-view setting)
