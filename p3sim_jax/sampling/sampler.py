@@ -122,8 +122,7 @@ class Sampler:
   chunk^2 * heads fp32 logits do not fit (a 7B model at 8192 on a 16 GiB chip: 1024). progress_every: log a line with the
   rate and ETA every this many decode steps (0: only the summary line after each call).
   compute_dtype: run the sampler in another compute dtype than the model's config (e.g.
-  "float32": on CPU a decode step is memory-bound matrix-vector work and fp32 is ~1.7x
-  faster than bf16 there, and more exact). cast_params: store the block and head matrices
+  "float32": more exact; on CPU, with its f32 cache, about as fast as bf16 in decoding). cast_params: store the block and head matrices
   in the compute dtype (every use casts them to it anyway, so the numbers are the same and
   a step reads half the bytes); None = on accelerators only (XLA:CPU's bf16 matrix-vector
   products are slower than converting fp32 weights on the fly).
