@@ -36,7 +36,7 @@ class SimulatorConfig:
   # Sampler shape buckets (compiled shapes are reused across prompts of similar size).
   length_bucket: int = 128
   step_bucket: int = 64
-  prefill_chunk: int = 512
+  prefill_chunk: int = 4096   # evidence prefilled in one pass up to this length (the sampler's default)
 
   def __post_init__(self):
     if self.conditioning not in CONDITIONING:
