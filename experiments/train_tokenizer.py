@@ -21,8 +21,12 @@ from absl import flags, logging
 
 from experiments import cli
 
-_CONFIG = cli.define_config("hlq_rgb")
-_WORKDIR = flags.DEFINE_string("workdir", None, "overrides config.workdir")
+_FLAGS = {}  # defined only when run as a program: tests import `train` beside other entry points
+
+
+def _define_flags():
+  _FLAGS["config"] = cli.define_config("hlq_rgb")
+  _FLAGS["workdir"] = flags.DEFINE_string("workdir", None, "overrides config.workdir")
 
 
 # --- data ------------------------------------------------------------------------------
@@ -264,10 +268,11 @@ def train(config) -> dict:
 
 def main(argv):
   del argv
-  config = _CONFIG.value
-  cli.set_if_given(config, "workdir", _WORKDIR.value)
+  config = _FLAGS["config"].value
+  cli.set_if_given(config, "workdir", _FLAGS["workdir"].value)
   train(config)
 
 
 if __name__ == "__main__":
+  _define_flags()
   cli.run(main)
