@@ -37,9 +37,9 @@ def get_config() -> ConfigDict:
   c.train = ConfigDict(dict(
       steps=150,                 # stop after this step (a later run can continue)
       microbatches=1, final_microbatches=0, z_loss=1e-4, ce_chunk=256, log_every=10,
-      # MFU denominator: this 2-core CPU's bf16->fp32 matmul peak (~900 GFLOP/s, measured
-      # by experiments.bench.train_step) shared by the 8 simulated devices. Set it for your
-      # machine; 0 turns MFU logging off.
+      # MFU denominator: a 2-core CPU's bf16->fp32 matmul peak (~900 GFLOP/s quoted for this
+      # machine; experiments.bench.train_step measures it in place, 500-900 seen) shared by
+      # the 8 simulated devices. Set it for your machine; 0 turns MFU logging off.
       peak_flops_per_device=900e9 / 8))
   c.schedule = ConfigDict(dict(
       peak_lr=3e-3, init_lr=0.0, final_lr=0.0, total_steps=150, warmup_steps=10,
