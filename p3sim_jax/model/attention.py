@@ -28,6 +28,7 @@ from jax.sharding import PartitionSpec as P
 from p3sim_jax.model import logical
 from p3sim_jax.model.config import PsiConfig
 from p3sim_jax.model.layers import param, project
+from p3sim_jax.model.logical import target_platform
 from p3sim_jax.model.rotary import apply_rotary
 
 
@@ -70,15 +71,6 @@ def _splash_kernel(num_heads: int, length: int, block: int, interpret: bool):
   mask = sm.MultiHeadMask([sm.CausalMask((length, length)) for _ in range(num_heads)])
   return sk.make_splash_mha(mask, block_sizes=sizes, head_shards=1, q_seq_shards=1,
                             interpret=interpret)
-
-
-def target_platform() -> str:
-  """The platform the program is built for: the active mesh's devices (which may be an
-  abstract TPU topology during ahead-of-time compilation on a CPU host), else the backend."""
-  ctx = logical.active()
-  if ctx is not None:
-    return ctx[0].devices.flat[0].platform
-  return jax.default_backend()
 
 
 def _splash_attention(q, k, v, block: int):

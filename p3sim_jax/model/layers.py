@@ -4,7 +4,8 @@ RMSNorm and the MLP.
 Precision: parameters are stored in param_dtype (fp32) and cast to the compute dtype (bf16)
 at use; every matmul accumulates and returns fp32 (`preferred_element_type`), which is how
 TPUs work and, on CPU, ~4x faster than a bf16-out matmul. The fp32 result is cast back to
-bf16 right away so no fp32 activation copies are stored.
+bf16 right away so no fp32 activation copies are stored. Projections go through
+matmul.dense, whose CPU backward keeps all three dots on the fast bf16 path.
 """
 from __future__ import annotations
 
@@ -18,6 +19,7 @@ from jax.ad_checkpoint import checkpoint_name
 
 from p3sim_jax.model.config import PsiConfig
 from p3sim_jax.model.logical import constrain
+from p3sim_jax.model.matmul import dense
 
 LAYERS = "layers"
 
@@ -37,9 +39,18 @@ def param(rngs: nnx.Rngs | None, shape: Sequence[int], names: Sequence[str], std
 
 
 def project(x: jax.Array, w: jax.Array, spec: str, dtype, name: str | None = None) -> jax.Array:
-  """einsum in the compute dtype with fp32 accumulation, result in the compute dtype."""
-  y = jnp.einsum(spec, x.astype(dtype), w.astype(dtype), preferred_element_type=jnp.float32)
-  y = y.astype(dtype)
+  """einsum `spec` in the compute dtype with fp32 accumulation, result in the compute dtype.
+
+  Projections contract x's trailing axes with w's leading ones ("bld,dhk->blhk"); those go
+  through matmul.dense (a fast backward on CPU). Any other spec is a plain einsum."""
+  lhs, out = spec.replace(" ", "").split("->")
+  xs, ws = lhs.split(",")
+  contract = sum(1 for a in xs if a in ws and a not in out)
+  if contract and xs[len(xs) - contract:] == ws[:contract] and out == xs[:len(xs) - contract] + ws[contract:]:
+    y = dense(x, w, contract, dtype)
+  else:
+    y = jnp.einsum(spec, x.astype(dtype), w.astype(dtype), preferred_element_type=jnp.float32)
+    y = y.astype(dtype)
   return checkpoint_name(y, name) if name else y
 
 
