@@ -41,7 +41,9 @@ def base_config(modality: str, variant: str | None = None) -> ConfigDict:
       crop=64))                       # train on random 64x64 crops (0 = full frames); eval full
 
   c.train = ConfigDict(dict(
-      steps=4000, batch_size=16, lr=2e-3, warmup=100, weight_decay=0.0, grad_clip=1.0,
+      # steps is a cap: on a 2-core CPU the 30-minute bound below ends the run first (the
+      # schedule decays on whichever fraction is larger, so a time-bound run still anneals).
+      steps=20000, batch_size=16, lr=2e-3, warmup=100, weight_decay=0.0, grad_clip=1.0,
       log_every=50, eval_every=500, checkpoint_every=500, eval_batch_size=16,
       max_minutes=30.0,               # > 0: also bound the run by wall time: the lr schedule
                                       # follows max(step/steps, time/max_minutes); stop at 1
