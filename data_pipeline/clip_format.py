@@ -13,11 +13,12 @@ from __future__ import annotations
 import dataclasses
 import json
 import os
-import shutil
-import tempfile
 from typing import Any
 
 import numpy as np
+
+from geometry.validation import se3_problem
+from p3sim_jax.atomic_dir import atomic_directory
 
 FORMAT_NAME = "p3sim-clip"
 FORMAT_VERSION = 1
@@ -86,20 +87,9 @@ _REQUIRED = ("rgb", "K", "poses")
 
 def check_se3(m: np.ndarray, what: str, atol: float = 1e-5) -> None:
     """Raise ClipFormatError unless every (..., 4, 4) matrix in `m` is a rigid transform."""
-    m = np.asarray(m, dtype=np.float64)
-    if m.shape[-2:] != (4, 4):
-        raise ClipFormatError(f"{what}: expected (..., 4, 4) matrices, got shape {m.shape}")
-    if not np.all(np.isfinite(m)):
-        raise ClipFormatError(f"{what}: contains non-finite values")
-    R = m[..., :3, :3]
-    err = np.abs(np.swapaxes(R, -1, -2) @ R - np.eye(3)).max(initial=0.0)
-    if err > atol:
-        raise ClipFormatError(f"{what}: rotation is not orthonormal (max |R^T R - I| = {err:.2e})")
-    det = np.linalg.det(R) if R.size else np.ones(1)
-    if np.any(det < 0):
-        raise ClipFormatError(f"{what}: rotation has determinant -1 (a reflection)")
-    if np.abs(m[..., 3, :] - np.array([0, 0, 0, 1.0])).max(initial=0.0) > atol:
-        raise ClipFormatError(f"{what}: last row is not [0, 0, 0, 1]")
+    problem = se3_problem(m, atol)
+    if problem:
+        raise ClipFormatError(f"{what}: {problem}")
 
 
 def _check_shape(name: str, arr: np.ndarray, dims: dict[str, int], clip: str) -> None:
@@ -154,10 +144,7 @@ def save_clip(clip: Clip, path: str) -> None:
     """Validate and write `clip` to directory `path` atomically (tmp sibling + rename)."""
     validate(clip)
     path = os.path.abspath(path)
-    parent = os.path.dirname(path)
-    os.makedirs(parent, exist_ok=True)
-    tmp = tempfile.mkdtemp(prefix=f".{os.path.basename(path)}.tmp-", dir=parent)
-    try:
+    with atomic_directory(path) as tmp:
         for field in _FIELDS:
             arr = getattr(clip, field)
             if arr is None:
@@ -170,12 +157,6 @@ def save_clip(clip: Clip, path: str) -> None:
         meta.setdefault("name", os.path.basename(path))
         with open(os.path.join(tmp, META_FILE), "w") as f:
             json.dump(meta, f, indent=1, sort_keys=True)
-        if os.path.exists(path):
-            shutil.rmtree(path)
-        os.rename(tmp, path)
-    except BaseException:
-        shutil.rmtree(tmp, ignore_errors=True)
-        raise
 
 
 def is_clip_dir(path: str) -> bool:

@@ -12,25 +12,40 @@ import numpy as np
 SE3_ATOL = 1e-4  # float32 poses composed a few times stay well inside this
 
 
+def se3_problem(m: np.ndarray, atol: float = SE3_ATOL) -> str | None:
+    """What keeps the (..., 4, 4) stack `m` from being rigid transforms, or None if nothing.
+
+    The one SE(3) test of the project: the clip loader, the evaluation's pose readers and the
+    geometry entry points all call it and raise their own error types with the message."""
+    m = np.asarray(m)
+    if m.shape[-2:] != (4, 4):
+        return f"expected (..., 4, 4) matrices, got shape {m.shape}"
+    if not (np.issubdtype(m.dtype, np.floating) or np.issubdtype(m.dtype, np.integer)):
+        return f"must be numeric, got dtype {m.dtype}"
+    m = m.astype(np.float64)
+    if not np.all(np.isfinite(m)):
+        return "contains non-finite values"
+    row = np.abs(m[..., 3, :] - np.array([0.0, 0.0, 0.0, 1.0])).max(initial=0.0)
+    if row > atol:
+        return f"not SE(3): last row is not [0, 0, 0, 1] (off by {row:.2e})"
+    r = m[..., :3, :3]
+    err = np.abs(np.swapaxes(r, -1, -2) @ r - np.eye(3)).max(initial=0.0)
+    if err > atol:
+        return f"not SE(3): rotation is not orthonormal (max |R^T R - I| = {err:.2e})"
+    if r.size and np.any(np.linalg.det(r) < 0):
+        return "not SE(3): rotation has determinant -1 (a reflection)"
+    return None
+
+
 def check_se3(name: str, transform) -> np.ndarray:
     """(4, 4) float64 rigid transform, or ValueError saying what is wrong with `name`."""
     t = np.asarray(transform)
     if t.shape != (4, 4):
         raise ValueError(f"{name} must be a (4, 4) SE(3) matrix, got shape {t.shape}")
-    if not np.issubdtype(t.dtype, np.floating) and not np.issubdtype(t.dtype, np.integer):
-        raise ValueError(f"{name} must be numeric, got dtype {t.dtype}")
-    t = t.astype(np.float64)
-    if not np.all(np.isfinite(t)):
-        raise ValueError(f"{name} has non-finite entries")
-    if not np.allclose(t[3], [0, 0, 0, 1], atol=SE3_ATOL):
-        raise ValueError(f"{name} is not SE(3): last row is {t[3]}, expected [0 0 0 1]")
-    r = t[:3, :3]
-    err = np.abs(r.T @ r - np.eye(3)).max()
-    if err > SE3_ATOL:
-        raise ValueError(f"{name} is not SE(3): rotation is not orthonormal (|R^T R - I| = {err:.2e})")
-    if np.linalg.det(r) < 0:
-        raise ValueError(f"{name} is not SE(3): rotation has det -1 (a reflection)")
-    return t
+    problem = se3_problem(t)
+    if problem:
+        raise ValueError(f"{name}: {problem}")
+    return t.astype(np.float64)
 
 
 def check_intrinsics(K) -> np.ndarray:

@@ -82,7 +82,7 @@ def _scaled(pose, s):
 
 
 @pytest.mark.parametrize("change, match", [
-    (dict(pose=lambda t: _scaled(t["pose"], 1.1)), "pose is not SE"),
+    (dict(pose=lambda t: _scaled(t["pose"], 1.1)), "pose: not SE"),
     (dict(target_pose=lambda t: _scaled(t["pose"], -1.0)), "target_pose"),
     (dict(pose=lambda t: t["pose"][:3]), r"pose must be a \(4, 4\)"),
     (dict(K=lambda t: np.diag([0.0, 1.0, 1.0])), "K is singular"),

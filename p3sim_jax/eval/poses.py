@@ -9,6 +9,8 @@ from __future__ import annotations
 
 import numpy as np
 
+from geometry.validation import se3_problem
+
 # Right-multiplying a camera-to-world matrix by this flips the camera's y and z axes.
 # It is its own inverse, so the same matrix converts in both directions.
 _FLIP_YZ = np.diag([1.0, -1.0, -1.0, 1.0])
@@ -20,20 +22,10 @@ class PoseError(ValueError):
 
 def check_se3(m: np.ndarray, what: str, atol: float = 1e-4) -> np.ndarray:
     """Return `m` as float64 (..., 4, 4) or raise PoseError naming `what`."""
-    m = np.asarray(m, dtype=np.float64)
-    if m.shape[-2:] != (4, 4):
-        raise PoseError(f"{what}: expected (..., 4, 4), got shape {m.shape}")
-    if not np.all(np.isfinite(m)):
-        raise PoseError(f"{what}: contains non-finite values")
-    R = m[..., :3, :3]
-    err = np.abs(np.swapaxes(R, -1, -2) @ R - np.eye(3)).max(initial=0.0)
-    if err > atol:
-        raise PoseError(f"{what}: rotation is not orthonormal (max |R^T R - I| = {err:.2e})")
-    if np.any(np.linalg.det(R) < 0):
-        raise PoseError(f"{what}: rotation has determinant -1 (a reflection)")
-    if np.abs(m[..., 3, :] - np.array([0.0, 0.0, 0.0, 1.0])).max(initial=0.0) > atol:
-        raise PoseError(f"{what}: last row is not [0, 0, 0, 1]")
-    return m
+    problem = se3_problem(m, atol)
+    if problem:
+        raise PoseError(f"{what}: {problem}")
+    return np.asarray(m, dtype=np.float64)
 
 
 def opengl_to_opencv(c2w_gl: np.ndarray, what: str = "pose") -> np.ndarray:

@@ -14,14 +14,13 @@ import functools
 import hashlib
 import json
 import os
-import shutil
-import tempfile
 
 import jax
 import jax.numpy as jnp
 import numpy as np
 from flax import nnx
 
+from p3sim_jax.atomic_dir import atomic_directory
 from p3sim_jax.tokenizer.config import HLQConfig
 from p3sim_jax.tokenizer.hlq import HLQ
 from p3sim_jax.tokenizer.modality import from_model, to_model
@@ -171,22 +170,12 @@ def _check_same_structure(template: nnx.State, params: nnx.State, what: str):
 
 def save_codec(path: str, cfg: HLQConfig, params: nnx.State, meta: dict | None = None) -> str:
   """Write a codec directory atomically; returns its identity."""
-  path = os.path.abspath(path)
-  parent = os.path.dirname(path)
-  os.makedirs(parent, exist_ok=True)
   identity = make_identity(cfg, params)
-  tmp = tempfile.mkdtemp(prefix=f".{os.path.basename(path)}.", dir=parent)
-  try:
+  with atomic_directory(path) as tmp:
     np.savez(os.path.join(tmp, "params.npz"), **_flat_params(params))
     with open(os.path.join(tmp, "codec.json"), "w") as f:
       json.dump({"format": FORMAT, "version": VERSION, "config": cfg.to_dict(),
                  "identity": identity, "meta": meta or {}}, f, indent=1, sort_keys=True)
-    if os.path.exists(path):
-      shutil.rmtree(path)
-    os.rename(tmp, path)
-  except BaseException:
-    shutil.rmtree(tmp, ignore_errors=True)
-    raise
   return identity
 
 
