@@ -6,6 +6,7 @@ import signal
 
 import jax
 import numpy as np
+import pytest
 
 from experiments.pretrain import make_source
 from p3sim_jax.train import sharding as sharding_lib
@@ -72,3 +73,12 @@ def test_interrupted_and_resumed_run_is_bit_identical(tmp_path):
     np.testing.assert_array_equal(x, y)
   assert os.path.exists(os.path.join(part, "loss_curve.png"))
   assert any(f.startswith("events") for f in os.listdir(os.path.join(part, "tensorboard")))
+
+  # the run's own config is in the workdir; resuming it with another model fails up front,
+  # naming the field, instead of as an orbax shape error
+  saved = json.load(open(os.path.join(part, "config.json")))
+  assert saved["model"]["d_model"] == config.model.d_model
+  other = micro_config()
+  other.model.d_model = 2 * config.model.d_model
+  with pytest.raises(ValueError, match="d_model: run"):
+    train(other, part, make_source(other, mesh), mesh=mesh)

@@ -5,10 +5,13 @@ Kernels (PsiConfig.attention):
 - "chunked": queries in blocks of `attention_chunk`, each attending only to its causal key
              prefix: skips the masked half of the square (CPU/GPU without a fused
              kernel), live logits O(chunk * L). Same maths as "xla".
+- "blockwise": the same blocks with a flash-style custom VJP (blockwise_attention.py):
+             recomputes probabilities in the backward pass instead of storing them, and
+             keeps every matmul in the canonical bf16 form XLA:CPU runs fastest.
 - "splash":  the Pallas TPU splash kernel (block-sparse causal, never materialises L x L),
              run per shard under shard_map; on a non-TPU backend it runs in Pallas interpret
              mode, which is slow but lets tests check it against "xla".
-- "auto":    splash on TPU, chunked elsewhere (xla when L <= attention_chunk).
+- "auto":    splash on TPU, blockwise on CPU, chunked elsewhere (xla when L <= attention_chunk).
 
 KV cache (for the sampler): pass `cache=(k, v)` of shape (B, S_max, kv_heads, head_dim) and
 `cache_index` (int32 scalar, tokens already written). The new keys/values are written at
@@ -26,6 +29,7 @@ from flax import nnx
 from jax.sharding import PartitionSpec as P
 
 from p3sim_jax.model import logical
+from p3sim_jax.model.blockwise_attention import blockwise_causal_attention
 from p3sim_jax.model.config import PsiConfig
 from p3sim_jax.model.layers import param, project
 from p3sim_jax.model.logical import target_platform
@@ -58,6 +62,16 @@ def _chunked_attention(q, k, v, chunk: int):
     outs.append(jax.nn.dot_product_attention(qi, k[:, :stop], v[:, :stop], mask=mask,
                                              implementation="xla"))
   return jnp.concatenate(outs, axis=1)
+
+
+def _blockwise_attention(q, k, v, chunk: int):
+  length = q.shape[1]
+  if length % chunk or length <= chunk:
+    return _xla_attention(q, k, v)
+  if k.shape[2] != q.shape[2]:                     # grouped-query: repeat kv heads
+    rep = q.shape[2] // k.shape[2]
+    k, v = jnp.repeat(k, rep, axis=2), jnp.repeat(v, rep, axis=2)
+  return blockwise_causal_attention(q, k, v, chunk)
 
 
 @functools.lru_cache(maxsize=16)
@@ -110,7 +124,7 @@ class Attention(nnx.Module):
   def kernel_name(self) -> str:
     impl = self.cfg.attention
     if impl == "auto":
-      impl = "splash" if target_platform() == "tpu" else "chunked"
+      impl = {"tpu": "splash", "cpu": "blockwise"}.get(target_platform(), "chunked")
     return impl
 
   def __call__(self, x, angles, cache=None, cache_index=None):
@@ -138,6 +152,8 @@ class Attention(nnx.Module):
         out = _splash_attention(q, k, v, cfg.splash_block)
       elif impl == "chunked":
         out = _chunked_attention(q, k, v, cfg.attention_chunk)
+      elif impl == "blockwise":
+        out = _blockwise_attention(q, k, v, cfg.attention_chunk)
       else:
         out = _xla_attention(q, k, v)
     out = logical.constrain(out.astype(dt), ("batch", "length", "act_heads", None))

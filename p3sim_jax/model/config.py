@@ -7,7 +7,7 @@ from typing import Literal
 import jax.numpy as jnp
 
 REMAT_POLICIES = ("full", "save_projections", "none")
-ATTENTION_IMPLS = ("auto", "xla", "splash", "chunked")
+ATTENTION_IMPLS = ("auto", "xla", "splash", "chunked", "blockwise")
 MLP_TYPES = ("swiglu", "gelu")
 
 
@@ -34,8 +34,8 @@ class PsiConfig:
   param_dtype: str = "float32"
   remat: Literal["full", "save_projections", "none"] = "full"
   scan_layers: bool = True
-  attention: Literal["auto", "xla", "splash", "chunked"] = "auto"
-  attention_chunk: int = 512            # query/key block for the "chunked" (flash-style) path
+  attention: Literal["auto", "xla", "splash", "chunked", "blockwise"] = "auto"
+  attention_chunk: int = 512            # query/key block of the "chunked" and "blockwise" paths
   splash_block: int = 512               # q/kv block of the TPU splash kernel
 
   def __post_init__(self):

@@ -33,6 +33,7 @@ def latest_step(workdir: str) -> int | None:
 def load_psi(pretrain_config, workdir: str, step: int | None = None, *, mesh=None):
   """(Psi with the checkpoint's parameters, step). step None/0: the latest in WORKDIR/checkpoints."""
   import orbax.checkpoint as ocp
+  from p3sim_jax.train import run_config
   from p3sim_jax.train import sharding as sharding_lib
   from p3sim_jax.train.state import build
 
@@ -41,6 +42,7 @@ def load_psi(pretrain_config, workdir: str, step: int | None = None, *, mesh=Non
   if "://" not in directory and not os.path.isdir(directory):
     raise FileNotFoundError(f"no checkpoints under {directory!r}: train first (python -m experiments.pretrain "
                             f"--workdir {workdir}) or point the config's workdir at a pretraining run")
+  run_config.check_same_model(workdir, pretrain_config.model, "the rollout's config.pretrain")
   # One device is enough at rollout time; orbax reshards the saved arrays onto it.
   mesh = mesh or sharding_lib.make_mesh(dict(data=1, fsdp=1, tensor=1), devices=jax.devices()[:1])
   setup = build(pretrain_config, mesh)

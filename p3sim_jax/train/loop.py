@@ -16,6 +16,7 @@ import jax
 import numpy as np
 
 from p3sim_jax.train import flops as flops_lib
+from p3sim_jax.train import run_config
 from p3sim_jax.train import schedule as schedule_lib
 from p3sim_jax.train import sharding as sharding_lib
 from p3sim_jax.train.checkpoint import Checkpointer
@@ -102,6 +103,10 @@ def train(config, workdir: str, source, *, mesh=None) -> dict:
   ckpt = Checkpointer(os.path.join(workdir, "checkpoints"), keep=config.checkpoint.keep,
                       every=config.checkpoint.every, async_save=config.checkpoint.async_save)
   start = ckpt.latest_step() or 0
+  if start:
+    run_config.check_same_model(workdir, config.model, "--config")
+  if primary:
+    run_config.save(workdir, config)
   if start:
     state = ckpt.restore(start, setup.abstract_state(), source)
     logging.info("resumed from step %d (%s)", start, ckpt.directory)

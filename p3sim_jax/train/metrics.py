@@ -1,5 +1,9 @@
 """Metrics: metrics.jsonl (one object per logged step), TensorBoard event files
-(tensorboardX), a progress log line with rate and ETA, and loss_curve.png at the end."""
+(tensorboardX), a progress log line with rate and ETA, and loss_curve.png at the end.
+
+The workdir may be local or a bucket (gs://...; etils.epath, which orbax already uses). Object
+stores cannot append, so metrics.jsonl is kept in memory and rewritten whole on a remote
+workdir (it is small: one line per logged step); a local one is appended to."""
 from __future__ import annotations
 
 import json
@@ -9,29 +13,33 @@ import os
 import time
 
 import numpy as np
+from etils import epath
+
+
+def is_remote(path: str) -> bool:
+  return "://" in str(path)
 
 
 class MetricsWriter:
   def __init__(self, workdir: str, *, total_steps: int, start_step: int = 0, enabled: bool = True):
     self.workdir, self.total, self.enabled = workdir, int(total_steps), enabled
-    self.path = os.path.join(workdir, "metrics.jsonl")
+    self.path = epath.Path(workdir) / "metrics.jsonl"
     self._t0, self._s0 = time.time(), start_step
     self._tb = None
+    self._lines: list[str] = []
     if enabled:
-      os.makedirs(workdir, exist_ok=True)
-      if start_step > 0:
-        self._truncate_after(start_step)
+      epath.Path(workdir).mkdir(parents=True, exist_ok=True)
+      self._lines = self._lines_up_to(start_step) if start_step > 0 else []
+      self.path.write_text("".join(self._lines))
       from tensorboardX import SummaryWriter
       self._tb = SummaryWriter(os.path.join(workdir, "tensorboard"))
 
-  def _truncate_after(self, step: int):
-    """On resume, drop lines logged after the checkpoint (they will be logged again)."""
-    if not os.path.exists(self.path):
-      return
-    with open(self.path) as f:
-      keep = [l for l in f if l.strip() and json.loads(l)["step"] <= step]
-    with open(self.path, "w") as f:
-      f.writelines(keep)
+  def _lines_up_to(self, step: int) -> list[str]:
+    """On resume, the lines logged up to the checkpoint (later ones will be logged again)."""
+    if not self.path.exists():
+      return []
+    return [l + "\n" for l in self.path.read_text().splitlines()
+            if l.strip() and json.loads(l)["step"] <= step]
 
   def write(self, step: int, scalars: dict) -> None:
     if not self.enabled:
@@ -39,8 +47,13 @@ class MetricsWriter:
     row = {"step": int(step)}
     row.update({k: (float(v) if isinstance(v, (int, float, np.floating, np.integer)) else v)
                 for k, v in scalars.items()})
-    with open(self.path, "a") as f:
-      f.write(json.dumps(row) + "\n")
+    line = json.dumps(row) + "\n"
+    self._lines.append(line)
+    if is_remote(self.workdir):
+      self.path.write_text("".join(self._lines))
+    else:
+      with open(self.path, "a") as f:
+        f.write(line)
     for k, v in row.items():
       if k != "step" and isinstance(v, float) and math.isfinite(v):
         self._tb.add_scalar(k, v, step)
@@ -57,7 +70,7 @@ class MetricsWriter:
       return None
     self._tb.flush()
     self._tb.close()
-    return plot_loss_curve(self.path, os.path.join(self.workdir, "loss_curve.png"))
+    return plot_loss_curve(str(self.path), str(epath.Path(self.workdir) / "loss_curve.png"))
 
 
 def _fmt_eta(s: float) -> str:
@@ -70,9 +83,10 @@ def plot_loss_curve(jsonl: str, png: str) -> str | None:
   import matplotlib
   matplotlib.use("Agg")
   import matplotlib.pyplot as plt
-  if not os.path.exists(jsonl):
+  jsonl, png_path = epath.Path(jsonl), epath.Path(png)
+  if not jsonl.exists():
     return None
-  rows = [json.loads(l) for l in open(jsonl) if l.strip()]
+  rows = [json.loads(l) for l in jsonl.read_text().splitlines() if l.strip()]
   if not rows:
     return None
   steps = [r["step"] for r in rows]
@@ -87,6 +101,7 @@ def plot_loss_curve(jsonl: str, png: str) -> str | None:
     ax2.set_xlabel("step"), ax2.set_ylabel("learning rate"), ax2.grid(alpha=0.3)
     ax2.set_title("WSD schedule")
   fig.tight_layout()
-  fig.savefig(png, dpi=110)
+  with png_path.open("wb") as f:
+    fig.savefig(f, format="png", dpi=110)
   plt.close(fig)
   return png
