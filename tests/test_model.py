@@ -6,7 +6,7 @@ import pytest
 from flax import nnx
 
 from p3sim_jax.model import Psi, PsiConfig, init_psi
-from p3sim_jax.model.rotary import apply_rotary, rotary_angles
+from p3sim_jax.model.rotary import apply_rotary, rotary_tables
 from _psi_helpers import micro_batch, micro_cfg
 
 
@@ -110,7 +110,7 @@ def test_rotary_scores_depend_only_on_coordinate_differences():
   k = jnp.asarray(rng.normal(size=(1, 6, 1, cfg.head_dim)), jnp.float32)
   pos = jnp.asarray(rng.integers(0, 8, size=(1, 6, 4)))
   def scores(p):
-    a = rotary_angles(p, cfg.sections, cfg.rope_theta)
+    a = rotary_tables(p, cfg.sections, cfg.rope_theta)
     return jnp.einsum("bqhd,bkhd->bqk", apply_rotary(q, a), apply_rotary(k, a))
   shifted = pos + jnp.asarray([3, -2, 1, 5])
   np.testing.assert_allclose(scores(shifted), scores(pos), atol=1e-4)

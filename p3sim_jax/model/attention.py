@@ -127,13 +127,13 @@ class Attention(nnx.Module):
       impl = {"tpu": "splash", "cpu": "blockwise"}.get(target_platform(), "chunked")
     return impl
 
-  def __call__(self, x, angles, cache=None, cache_index=None):
+  def __call__(self, x, rope, cache=None, cache_index=None):
     cfg, dt = self.cfg, self.cfg.dtype
     q = project(x, self.wq[...], "bld,dhk->blhk", dt, "q_proj")
     k = project(x, self.wk[...], "bld,dhk->blhk", dt, "k_proj")
     v = project(x, self.wv[...], "bld,dhk->blhk", dt, "v_proj")
-    q = logical.constrain(apply_rotary(q, angles), ("batch", "length", "act_heads", None))
-    k = logical.constrain(apply_rotary(k, angles), ("batch", "length", "act_kv_heads", None))
+    q = logical.constrain(apply_rotary(q, rope), ("batch", "length", "act_heads", None))
+    k = logical.constrain(apply_rotary(k, rope), ("batch", "length", "act_kv_heads", None))
     v = logical.constrain(v, ("batch", "length", "act_kv_heads", None))
 
     new_cache = None

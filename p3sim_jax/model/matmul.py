@@ -67,11 +67,13 @@ def _canonical_bwd(res, g):
 _canonical_matmul.defvjp(_canonical_fwd, _canonical_bwd)
 
 
-def dense(x: jax.Array, w: jax.Array, contract: int, dtype) -> jax.Array:
+def dense(x: jax.Array, w: jax.Array, contract: int, dtype, out_dtype=None) -> jax.Array:
   """Contract the last `contract` axes of x with the first `contract` axes of w.
 
-  x (*batch, *k) and w (*k, *n) -> (*batch, *n) in `dtype`, computed in `dtype` with fp32
-  accumulation. On CPU through the canonical-matmul VJP above; elsewhere a plain einsum."""
+  x (*batch, *k) and w (*k, *n) -> (*batch, *n) in `out_dtype` (default `dtype`), computed
+  in `dtype` with fp32 accumulation. On CPU through the canonical-matmul VJP above;
+  elsewhere a plain einsum."""
+  out_dtype = out_dtype or dtype
   k_shape, n_shape = w.shape[:contract], w.shape[contract:]
   if tuple(x.shape[x.ndim - contract:]) != tuple(k_shape):
     raise ValueError(f"dense: x {x.shape} does not end in w's contracted axes {k_shape}")
@@ -79,7 +81,7 @@ def dense(x: jax.Array, w: jax.Array, contract: int, dtype) -> jax.Array:
   if target_platform() != "cpu":
     y = jnp.tensordot(x.astype(dtype), w.astype(dtype), axes=contract,
                       preferred_element_type=jnp.float32)
-    return y.astype(dtype)
+    return y.astype(out_dtype)
   x2 = x.astype(dtype).reshape(math.prod(batch), math.prod(k_shape))
   y = _canonical_matmul(x2, w.reshape(math.prod(k_shape), math.prod(n_shape)))
-  return y.astype(dtype).reshape(*batch, *n_shape)
+  return y.astype(out_dtype).reshape(*batch, *n_shape)

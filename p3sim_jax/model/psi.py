@@ -21,7 +21,7 @@ from p3sim_jax.model.attention import Attention
 from p3sim_jax.model.config import PsiConfig
 from p3sim_jax.model.layers import MLP, RMSNorm, param, project
 from p3sim_jax.model.logical import constrain
-from p3sim_jax.model.rotary import rotary_angles
+from p3sim_jax.model.rotary import rotary_tables
 
 ACT = ("batch", "length", "act_embed")
 
@@ -44,8 +44,8 @@ class Block(nnx.Module):
     self.mlp_norm = RMSNorm(cfg.d_model, cfg, stack)
     self.mlp = MLP(cfg, rngs, stack)
 
-  def __call__(self, x, angles, cache=None, cache_index=None):
-    a, new_cache = self.attn(self.attn_norm(x), angles, cache, cache_index)
+  def __call__(self, x, rope, cache=None, cache_index=None):
+    a, new_cache = self.attn(self.attn_norm(x), rope, cache, cache_index)
     x = constrain(x + a, ACT)
     x = constrain(x + self.mlp(self.mlp_norm(x)), ACT)
     return x, new_cache
@@ -85,12 +85,12 @@ class Psi(nnx.Module):
     cfg = self.cfg
     _check_inputs(tokens, positions, modality, cfg)
     x = self.embed(tokens, positions, modality)
-    angles = rotary_angles(positions, cfg.sections, cfg.rope_theta)
+    rope = rotary_tables(positions, cfg.sections, cfg.rope_theta)
     graph, stacked = nnx.split(self.blocks)
 
     def body(x, layer):
       state, layer_cache = layer
-      y, new_cache = nnx.merge(graph, state)(x, angles, layer_cache, cache_index)
+      y, new_cache = nnx.merge(graph, state)(x, rope, layer_cache, cache_index)
       return y, new_cache
 
     if cfg.remat != "none":

@@ -13,8 +13,11 @@ import jax.numpy as jnp
 import numpy as np
 
 
-def rotary_angles(positions: jax.Array, sections: tuple[int, ...], theta: float) -> jax.Array:
-  """positions int (B, L, 4) -> angles float32 (B, L, head_dim // 2)."""
+def rotary_tables(positions: jax.Array, sections: tuple[int, ...], theta: float):
+  """positions int (B, L, 4) -> (cos, sin), each float32 (B, L, 1, head_dim // 2).
+
+  Computed once per forward pass and shared by every layer's queries and keys (computing
+  the angles inside apply_rotary had XLA re-evaluate cos/sin per head, layer and pass)."""
   freqs, axis_of_pair = [], []
   for axis, dim in enumerate(sections):
     half = dim // 2
@@ -22,15 +25,14 @@ def rotary_angles(positions: jax.Array, sections: tuple[int, ...], theta: float)
     axis_of_pair.append(np.full(half, axis))
   freqs = jnp.asarray(np.concatenate(freqs), jnp.float32)
   axis_of_pair = np.concatenate(axis_of_pair)
-  pos = positions.astype(jnp.float32)[..., axis_of_pair]           # (B, L, hd/2)
-  return pos * freqs
+  angles = positions.astype(jnp.float32)[..., axis_of_pair] * freqs   # (B, L, hd/2)
+  return jnp.cos(angles)[:, :, None, :], jnp.sin(angles)[:, :, None, :]
 
 
-def apply_rotary(x: jax.Array, angles: jax.Array) -> jax.Array:
-  """x (B, L, heads, hd); angles (B, L, hd/2). Rotation in fp32, result in x's dtype."""
+def apply_rotary(x: jax.Array, tables) -> jax.Array:
+  """x (B, L, heads, hd); tables from rotary_tables. Rotation in fp32, result in x's dtype."""
+  cos, sin = tables
   half = x.shape[-1] // 2
-  cos = jnp.cos(angles)[:, :, None, :]
-  sin = jnp.sin(angles)[:, :, None, :]
   xf = x.astype(jnp.float32)
   x1, x2 = xf[..., :half], xf[..., half:]
   return jnp.concatenate([x1 * cos - x2 * sin, x2 * cos + x1 * sin], axis=-1).astype(x.dtype)

@@ -29,7 +29,7 @@ from flax import nnx
 from p3sim_jax.model import Psi
 from p3sim_jax.model.layers import project
 from p3sim_jax.model.logical import constrain
-from p3sim_jax.model.rotary import apply_rotary, rotary_angles
+from p3sim_jax.model.rotary import apply_rotary, rotary_tables
 
 ACT = ("batch", "length", "act_embed")
 CACHE = ("layers", "batch", "act_kv_heads", "length", None)
@@ -118,7 +118,7 @@ def forward(model: Psi, tokens, positions, modality, cache, write_index, *, fres
   dt = cfg.dtype
   write_index = jnp.asarray(write_index, jnp.int32)
   x = model.embed(tokens, positions, modality)
-  angles = rotary_angles(positions, cfg.sections, cfg.rope_theta)
+  rope = rotary_tables(positions, cfg.sections, cfg.rope_theta)
   graph, stacked = nnx.split(model.blocks)
 
   def layer(x, xs):
@@ -129,8 +129,8 @@ def forward(model: Psi, tokens, positions, modality, cache, write_index, *, fres
     q = project(h, attn.wq[...], "bld,dhk->blhk", dt, "q_proj")
     k = project(h, attn.wk[...], "bld,dhk->blhk", dt, "k_proj")
     v = project(h, attn.wv[...], "bld,dhk->blhk", dt, "v_proj")
-    q = constrain(apply_rotary(q, angles), ("batch", "length", "act_heads", None))
-    k = constrain(apply_rotary(k, angles), ("batch", "length", "act_kv_heads", None))
+    q = constrain(apply_rotary(q, rope), ("batch", "length", "act_heads", None))
+    k = constrain(apply_rotary(k, rope), ("batch", "length", "act_kv_heads", None))
     v = constrain(v, ("batch", "length", "act_kv_heads", None))
     if fresh:
       out = jax.nn.dot_product_attention(q, k, v, is_causal=True, implementation="xla")

@@ -21,6 +21,7 @@ import jax
 import jax.numpy as jnp
 
 from p3sim_jax.model.logical import constrain
+from p3sim_jax.model.matmul import dense
 
 
 def shift_targets(batch):
@@ -38,11 +39,10 @@ def chunked_cross_entropy(h, head, targets, weights, types, num_types: int, chun
   if chunk <= 0 or length % chunk:
     chunk = length
   n = length // chunk
-  w_head = head.astype(h.dtype)
 
   @jax.checkpoint
   def piece(hc, tc, wc, mc):
-    logits = jnp.einsum("bld,dv->blv", hc, w_head, preferred_element_type=jnp.float32)
+    logits = dense(hc, head, 1, hc.dtype, out_dtype=jnp.float32)
     logits = constrain(logits, ("batch", "length", "act_vocab"))
     lse = jax.nn.logsumexp(logits, axis=-1)
     tgt = jnp.take_along_axis(logits, tc[..., None], axis=-1)[..., 0]
