@@ -64,13 +64,19 @@ def _chunked_attention(q, k, v, chunk: int):
   return jnp.concatenate(outs, axis=1)
 
 
+def _repeat_kv_heads(q, k, v):
+  """Grouped-query attention for kernels that want one key/value head per query head."""
+  if k.shape[2] == q.shape[2]:
+    return k, v
+  rep = q.shape[2] // k.shape[2]
+  return jnp.repeat(k, rep, axis=2), jnp.repeat(v, rep, axis=2)
+
+
 def _blockwise_attention(q, k, v, chunk: int):
   length = q.shape[1]
   if length % chunk or length <= chunk:
     return _xla_attention(q, k, v)
-  if k.shape[2] != q.shape[2]:                     # grouped-query: repeat kv heads
-    rep = q.shape[2] // k.shape[2]
-    k, v = jnp.repeat(k, rep, axis=2), jnp.repeat(v, rep, axis=2)
+  k, v = _repeat_kv_heads(q, k, v)
   return blockwise_causal_attention(q, k, v, chunk)
 
 
@@ -91,9 +97,7 @@ def _splash_attention(q, k, v, block: int):
   """Splash kernel per (batch shard, head shard), q pre-scaled (splash does not scale)."""
   interpret = target_platform() != "tpu"
   scale = 1.0 / math.sqrt(q.shape[-1])
-  if k.shape[2] != q.shape[2]:                     # grouped-query: repeat kv heads
-    rep = q.shape[2] // k.shape[2]
-    k, v = jnp.repeat(k, rep, axis=2), jnp.repeat(v, rep, axis=2)
+  k, v = _repeat_kv_heads(q, k, v)
 
   def local(q, k, v):                              # (b, L, h, hd) per shard
     kernel = _splash_kernel(q.shape[2], q.shape[1], block, interpret)

@@ -21,19 +21,11 @@ import math
 import jax
 import jax.numpy as jnp
 
+from p3sim_jax.model.matmul import materialized_transpose
+
 
 def _mm(a, b):
   return jnp.einsum("bhmk,bhkn->bhmn", a, b, preferred_element_type=jnp.float32)
-
-
-def _swap(x):
-  """(..., m, n) -> (..., n, m), materialised (a reshape keeps XLA from folding it)."""
-  *lead, m, n = x.shape
-  if m % 2:
-    return jnp.swapaxes(x, -1, -2)
-  x = x.reshape(*lead, m // 2, 2, n)
-  nd = x.ndim
-  return jnp.moveaxis(x, nd - 1, nd - 3).reshape(*lead, n, m)
 
 
 def _block_mask(i: int, chunk: int, stop: int):
@@ -88,8 +80,8 @@ def _bwd(chunk, res, g):
   n = length // chunk
   gh = jnp.swapaxes(g, 1, 2).astype(dt)                                  # (B, H, L, D)
   delta = jnp.sum(gh.astype(jnp.float32) * oh.astype(jnp.float32), axis=-1)   # (B, H, L)
-  vt = _swap(vh)                                                         # (B, H, D, L)
-  kh = _swap(kt)                                                         # (B, H, L, D)
+  vt = materialized_transpose(vh)  # (B, H, D, L)
+  kh = materialized_transpose(kt)  # (B, H, L, D)
   dk_blocks = [jnp.zeros((b, h, chunk, d), jnp.float32) for _ in range(n)]
   dv_blocks = [jnp.zeros((b, h, chunk, d), jnp.float32) for _ in range(n)]
   dq_blocks = []
@@ -99,11 +91,11 @@ def _bwd(chunk, res, g):
     qh_i, g_i = qh[:, :, rows], gh[:, :, rows]
     p = jnp.exp(_scores(qh_i, kt, i, chunk) - lse[:, :, rows, None])   # (B, H, c, stop) fp32
     pb = p.astype(dt)
-    dv = _mm(_swap(pb), g_i)                                              # (B, H, stop, D)
+    dv = _mm(materialized_transpose(pb), g_i)  # (B, H, stop, D)
     dp = _mm(g_i, vt[..., :stop])                                         # (B, H, c, stop)
     ds = (p * (dp - delta[:, :, rows, None])).astype(dt)
     dq_blocks.append(_mm(ds, kh[:, :, :stop]) * scale)
-    dk = _mm(_swap(ds), qh_i)                                             # (B, H, stop, D)
+    dk = _mm(materialized_transpose(ds), qh_i)  # (B, H, stop, D)
     for j in range(i + 1):
       blk = slice(j * chunk, (j + 1) * chunk)
       dk_blocks[j] = dk_blocks[j] + dk[:, :, blk]

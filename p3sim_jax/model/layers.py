@@ -41,16 +41,14 @@ def param(rngs: nnx.Rngs | None, shape: Sequence[int], names: Sequence[str], std
 def project(x: jax.Array, w: jax.Array, spec: str, dtype, name: str | None = None) -> jax.Array:
   """einsum `spec` in the compute dtype with fp32 accumulation, result in the compute dtype.
 
-  Projections contract x's trailing axes with w's leading ones ("bld,dhk->blhk"); those go
-  through matmul.dense (a fast backward on CPU). Any other spec is a plain einsum."""
+  `spec` contracts x's trailing axes with w's leading ones ("bld,dhk->blhk"), which is what
+  matmul.dense computes (with a fast backward on CPU); the spec says which axes those are."""
   lhs, out = spec.replace(" ", "").split("->")
   xs, ws = lhs.split(",")
   contract = sum(1 for a in xs if a in ws and a not in out)
-  if contract and xs[len(xs) - contract:] == ws[:contract] and out == xs[:len(xs) - contract] + ws[contract:]:
-    y = dense(x, w, contract, dtype)
-  else:
-    y = jnp.einsum(spec, x.astype(dtype), w.astype(dtype), preferred_element_type=jnp.float32)
-    y = y.astype(dtype)
+  if not contract or xs[len(xs) - contract:] != ws[:contract] or out != xs[:len(xs) - contract] + ws[contract:]:
+    raise ValueError(f"project: {spec!r} is not x's trailing axes contracted with w's leading ones")
+  y = dense(x, w, contract, dtype)
   return checkpoint_name(y, name) if name else y
 
 

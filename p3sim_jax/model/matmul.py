@@ -34,12 +34,14 @@ def _weight_transpose(w: jax.Array) -> jax.Array:
   return jnp.concatenate([w[: k // 2].T, w[k // 2:].T], axis=1)
 
 
-def _activation_transpose(x: jax.Array) -> jax.Array:
-  """(M, K) -> (K, M) through a reshape (same reason as above)."""
-  m, k = x.shape
+def materialized_transpose(x: jax.Array) -> jax.Array:
+  """(..., M, K) -> (..., K, M) through a reshape (same reason as above); batched, so
+  blockwise attention's backward uses it too."""
+  *lead, m, k = x.shape
   if m % 2:
-    return x.T
-  return x.reshape(m // 2, 2, k).transpose(2, 0, 1).reshape(k, m)
+    return jnp.swapaxes(x, -1, -2)
+  x = x.reshape(*lead, m // 2, 2, k)
+  return jnp.moveaxis(x, -1, -3).reshape(*lead, k, m)
 
 
 def _dot(a, b):
@@ -60,7 +62,7 @@ def _canonical_bwd(res, g):
   x2, w2 = res
   g = g.astype(x2.dtype)
   dx = _dot(g, _weight_transpose(w2.astype(x2.dtype))).astype(x2.dtype)
-  dw = _dot(_activation_transpose(x2), g).astype(w2.dtype)
+  dw = _dot(materialized_transpose(x2), g).astype(w2.dtype)
   return dx, dw
 
 

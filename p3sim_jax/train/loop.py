@@ -105,15 +105,14 @@ def train(config, workdir: str, source, *, mesh=None) -> dict:
   start = ckpt.latest_step() or 0
   if start:
     run_config.check_same_model(workdir, config.model, "--config")
-  if primary:
-    run_config.save(workdir, config)
-  if start:
     state = ckpt.restore(start, setup.abstract_state(), source)
     logging.info("resumed from step %d (%s)", start, ckpt.directory)
   else:
     if "init" not in step_fns:
       step_fns["init"] = jax.jit(setup._init_fn, out_shardings=setup.state_shardings)
     state = step_fns["init"](jax.random.key(int(config.seed)))
+  if primary:                      # after the check: it compares against the saved one
+    run_config.save(workdir, config)
   steps = int(config.train.steps)
   writer = MetricsWriter(workdir, total_steps=steps, start_step=start, enabled=primary)
   watch = PreemptionWatch()

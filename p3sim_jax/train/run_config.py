@@ -51,5 +51,5 @@ def save(workdir: str, config) -> None:
   """Write the whole config (model block first-class) to WORKDIR/config.json."""
   path = epath.Path(workdir)
   path.mkdir(parents=True, exist_ok=True)
-  full = json.loads(config.to_json_best_effort()) if hasattr(config, "to_json_best_effort") else dict(config)
+  full = json.loads(config.to_json_best_effort())
   (path / FILE).write_text(json.dumps({"model": _plain(config.model), "full": full}, indent=1))
