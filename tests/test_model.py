@@ -128,3 +128,23 @@ def test_invalid_inputs_and_configs_raise_clear_errors(model_and_batch):
     PsiConfig(**{**micro_cfg().__dict__, "rope_sections": (2, 2, 2, 4)})
   with pytest.raises(ValueError, match="num_kv_heads"):
     micro_cfg(num_kv_heads=3)
+
+
+def test_swiglu_custom_vjp_matches_autodiff_of_the_formula():
+  from p3sim_jax.model.layers import swiglu
+  k1, k2 = jax.random.split(jax.random.key(3))
+  h = (3.0 * jax.random.normal(k1, (2, 5, 2, 24), jnp.float32)).astype(jnp.bfloat16)
+  dy = jax.random.normal(k2, (2, 5, 24), jnp.float32).astype(jnp.bfloat16)
+
+  def formula(h):
+    hf = h.astype(jnp.float32)
+    return jax.nn.silu(hf[..., 0, :]) * hf[..., 1, :]
+
+  y, vjp = jax.vjp(swiglu, h)
+  (dh,) = vjp(dy)
+  y_ref, vjp_ref = jax.vjp(formula, h.astype(jnp.float32))
+  (dh_ref,) = vjp_ref(dy.astype(jnp.float32))
+  assert y.dtype == dh.dtype == jnp.bfloat16 and dh.shape == h.shape
+  # One bf16 rounding of the result on each side (relative 2^-8).
+  np.testing.assert_allclose(np.asarray(y, np.float32), y_ref, rtol=8e-3, atol=1e-2)
+  np.testing.assert_allclose(np.asarray(dh, np.float32), dh_ref, rtol=8e-3, atol=1e-2)

@@ -18,7 +18,10 @@ def get_config():
   c.data.global_batch = 8
   c.data.final_seq_len = 0
   c.data.final_seq_len_steps = 0
-  c.train.update(dict(steps=2000, microbatches=1, ce_chunk=512, log_every=20))
+  # 4 microbatches of 2 sequences: on CPU the per-microbatch working set (2048 tokens; the
+  # (2048, 3072) MLP activations, the attention blocks) stays in cache, which made the step
+  # ~1.35x faster here than one batch of 8 (experiments/bench/train_step.py).
+  c.train.update(dict(steps=2000, microbatches=4, ce_chunk=512, log_every=20))
   c.schedule.update(dict(peak_lr=1e-3, total_steps=2000, warmup_steps=100, decay_steps=400))
   c.checkpoint.update(dict(every=500))
   return c

@@ -1,17 +1,23 @@
-"""Causal attention in query blocks with a flash-style backward pass, for backends without a
+"""Causal attention in query blocks with a hand-written backward pass, for backends without a
 fused kernel (the CPU here; "splash" is the TPU path).
 
 Query block i (of `chunk` queries) attends to the key prefix [0, (i + 1) * chunk), so the
 masked half of the L x L square is skipped, as in attention.py's "chunked" path. What
-differs is the backward pass: autodiff of the chunked path keeps every block's fp32
-probabilities, transposes them in fp32 and pads each block's dk/dv back to full length; the
-custom VJP here keeps only the output and the log-sum-exp per query, recomputes each block's
-probabilities from them (FlashAttention's backward), accumulates dk/dv per key block, and
-puts every matmul in the canonical batched form (lhs (..., m, k), rhs (..., k, n), bf16 in,
-fp32 out) that XLA:CPU runs fastest (see matmul.py).
+differs is the layout and the backward pass, both chosen for XLA:CPU, where a batched
+bf16 x bf16 -> fp32 dot is fast only in canonical form (lhs (..., m, k), rhs (..., k, n);
+see matmul.py) and elementwise passes over (chunk x prefix) blocks are bound by memory:
 
-Same maths as jax.nn.dot_product_attention(is_causal=True): fp32 scores and softmax, bf16
-probabilities into the value matmul. q, k, v: (B, L, H, D) with kv heads already repeated.
+- Scores are computed transposed, S^T = K Q^T of shape (prefix, chunk): every dot of the
+  forward and backward pass is then canonical with operands that are only (L, head_dim)
+  transposes, never a transpose of a (chunk x prefix) block.
+- The forward pass keeps the unnormalised probabilities E^T = exp(S^T - max) in bf16 and
+  1 / rowsum; the backward pass reuses them instead of recomputing QK^T and the exp. That
+  is FlashAttention's memory/compute trade the other way round: O(L^2) bf16 per layer
+  (on CPU memory is plentiful, memory bandwidth is not).
+
+Same maths as jax.nn.dot_product_attention(is_causal=True): fp32 scores, fp32 max and
+normaliser, bf16 probabilities into the value matmul. q, k, v: (B, L, H, D), kv heads
+already repeated.
 """
 from __future__ import annotations
 
@@ -28,37 +34,47 @@ def _mm(a, b):
   return jnp.einsum("bhmk,bhkn->bhmn", a, b, preferred_element_type=jnp.float32)
 
 
-def _block_mask(i: int, chunk: int, stop: int):
-  q_pos = i * chunk + jnp.arange(chunk)
-  return jnp.arange(stop)[None, :] <= q_pos[:, None]           # (chunk, stop)
+def _heads_major(x):
+  """(B, L, H, D) -> (B, H, L, D)."""
+  return jnp.swapaxes(x, 1, 2)
 
 
-def _scores(qh_i, kt, i, chunk):
-  """fp32 masked scores of query block i against its key prefix: (B, H, chunk, stop)."""
+def _heads_major_t(x):
+  """(B, L, H, D) -> (B, H, D, L), materialised (a folded transpose would make the dot
+  that consumes it non-canonical)."""
+  return materialized_transpose(jnp.swapaxes(x, 1, 2))
+
+
+def _scaled(q):
+  """q / sqrt(D), scaled in fp32."""
+  return (q.astype(jnp.float32) * (1.0 / math.sqrt(q.shape[-1]))).astype(q.dtype)
+
+
+def _key_le_query(i: int, chunk: int):
+  """Causal mask of block i in the transposed layout: (prefix keys, chunk queries)."""
   stop = (i + 1) * chunk
-  s = _mm(qh_i, kt[..., :stop])
-  return jnp.where(_block_mask(i, chunk, stop), s, -jnp.inf)
+  q_pos = i * chunk + jnp.arange(chunk)
+  return jnp.arange(stop)[:, None] <= q_pos[None, :]
 
 
 def _forward(q, k, v, chunk):
-  b, length, h, d = q.shape
   dt = q.dtype
-  scale = 1.0 / math.sqrt(d)
-  qh = (jnp.swapaxes(q, 1, 2).astype(jnp.float32) * scale).astype(dt)    # (B, H, L, D)
-  kt = jnp.transpose(k, (0, 2, 3, 1))                                    # (B, H, D, L)
-  vh = jnp.swapaxes(v, 1, 2)                                             # (B, H, L, D)
-  outs, lses = [], []
-  for i in range(length // chunk):
-    s = _scores(qh[:, :, i * chunk:(i + 1) * chunk], kt, i, chunk)
-    m = jnp.max(s, axis=-1, keepdims=True)
-    p = jnp.exp(s - m)
-    l = jnp.sum(p, axis=-1, keepdims=True)
-    o = _mm(p.astype(dt), vh[:, :, :(i + 1) * chunk]) / l
-    outs.append(o.astype(dt))
-    lses.append((m + jnp.log(l))[..., 0])
-  oh = jnp.concatenate(outs, axis=2)                                     # (B, H, L, D)
-  lse = jnp.concatenate(lses, axis=2)                                    # (B, H, L) fp32
-  return jnp.swapaxes(oh, 1, 2), (qh, kt, vh, oh, lse)
+  kh = _heads_major(k)                                                   # (B, H, L, D)
+  qt = _heads_major_t(_scaled(q))                                        # (B, H, D, L)
+  vt = _heads_major_t(v)                                                 # (B, H, D, L)
+  outs, probs, inv_sums = [], [], []
+  for i in range(q.shape[1] // chunk):
+    stop, rows = (i + 1) * chunk, slice(i * chunk, (i + 1) * chunk)
+    st = _mm(kh[:, :, :stop], qt[..., rows])                             # (B, H, stop, c) fp32
+    mask = _key_le_query(i, chunk)
+    m = jnp.max(jnp.where(mask, st, -jnp.inf), axis=-2, keepdims=True)   # (B, H, 1, c)
+    e = jnp.where(mask, jnp.exp(st - m), 0.0).astype(dt)                 # unnormalised P^T
+    inv = 1.0 / jnp.sum(e.astype(jnp.float32), axis=-2, keepdims=True)  # (B, H, 1, c)
+    outs.append((_mm(vt[..., :stop], e) * inv).astype(dt))               # O^T block (B, H, D, c)
+    probs.append(e)
+    inv_sums.append(inv)
+  out = jnp.transpose(jnp.concatenate(outs, axis=-1), (0, 3, 1, 2))      # (B, L, H, D)
+  return out, (q, k, v, out, probs, inv_sums)
 
 
 @functools.partial(jax.custom_vjp, nondiff_argnums=(3,))
@@ -68,44 +84,45 @@ def blockwise_causal_attention(q, k, v, chunk: int):
 
 
 def _fwd(q, k, v, chunk):
-  out, res = _forward(q, k, v, chunk)
-  return out, res
+  return _forward(q, k, v, chunk)
 
 
 def _bwd(chunk, res, g):
-  qh, kt, vh, oh, lse = res
-  dt = qh.dtype
-  b, h, length, d = qh.shape
-  scale = 1.0 / math.sqrt(d)
-  n = length // chunk
-  gh = jnp.swapaxes(g, 1, 2).astype(dt)                                  # (B, H, L, D)
-  delta = jnp.sum(gh.astype(jnp.float32) * oh.astype(jnp.float32), axis=-1)   # (B, H, L)
-  vt = materialized_transpose(vh)  # (B, H, D, L)
-  kh = materialized_transpose(kt)  # (B, H, L, D)
-  dk_blocks = [jnp.zeros((b, h, chunk, d), jnp.float32) for _ in range(n)]
-  dv_blocks = [jnp.zeros((b, h, chunk, d), jnp.float32) for _ in range(n)]
+  """With P^T = E^T * inv (inv = 1 / rowsum, per query column):
+     dV = P^T dO,  dP^T = V dO^T,  dS^T = P^T * (dP^T - delta),  delta = rowsum(dO * O),
+     dK = dS^T (scale Q),  dQ^T = scale K^T dS^T."""
+  q, k, v, out, probs, inv_sums = res
+  dt = q.dtype
+  scale = 1.0 / math.sqrt(q.shape[-1])
+  g = g.astype(dt)
+  delta = jnp.sum(g.astype(jnp.float32) * out.astype(jnp.float32), axis=-1)   # (B, L, H)
+  delta = jnp.swapaxes(delta, 1, 2)[:, :, None, :]                             # (B, H, 1, L)
+  qh = _heads_major(_scaled(q))                                          # (B, H, L, D)
+  kt = _heads_major_t(k)                                                 # (B, H, D, L)
+  vh = _heads_major(v)                                                   # (B, H, L, D)
+  gh = _heads_major(g)                                                   # (B, H, L, D)
+  gt = _heads_major_t(g)                                                 # (B, H, D, L)
+  n = q.shape[1] // chunk
+  dk_blocks, dv_blocks = [None] * n, [None] * n
   dq_blocks = []
   for i in range(n):
-    rows = slice(i * chunk, (i + 1) * chunk)
-    stop = (i + 1) * chunk
-    qh_i, g_i = qh[:, :, rows], gh[:, :, rows]
-    p = jnp.exp(_scores(qh_i, kt, i, chunk) - lse[:, :, rows, None])   # (B, H, c, stop) fp32
-    pb = p.astype(dt)
-    dv = _mm(materialized_transpose(pb), g_i)  # (B, H, stop, D)
-    dp = _mm(g_i, vt[..., :stop])                                         # (B, H, c, stop)
-    ds = (p * (dp - delta[:, :, rows, None])).astype(dt)
-    dq_blocks.append(_mm(ds, kh[:, :, :stop]) * scale)
-    dk = _mm(materialized_transpose(ds), qh_i)  # (B, H, stop, D)
+    stop, rows = (i + 1) * chunk, slice(i * chunk, (i + 1) * chunk)
+    e, inv = probs[i], inv_sums[i]                                       # (B,H,stop,c), (B,H,1,c)
+    g_scaled = (gh[:, :, rows] * jnp.swapaxes(inv, -1, -2)).astype(dt)   # dO rows / rowsum
+    dv = _mm(e, g_scaled)                                                # (B, H, stop, D)
+    dpt = _mm(vh[:, :, :stop], gt[..., rows])                            # (B, H, stop, c)
+    dst = (e.astype(jnp.float32) * inv * (dpt - delta[..., rows])).astype(dt)
+    dk = _mm(dst, qh[:, :, rows])                                        # (B, H, stop, D)
+    dq_blocks.append(_mm(kt[..., :stop], dst))                           # dQ^T block (B,H,D,c)
     for j in range(i + 1):
       blk = slice(j * chunk, (j + 1) * chunk)
-      dk_blocks[j] = dk_blocks[j] + dk[:, :, blk]
-      dv_blocks[j] = dv_blocks[j] + dv[:, :, blk]
-  # qh was pre-scaled: d(q) = scale * d(qh); dk from the scaled q already carries the scale.
-  dq = jnp.concatenate(dq_blocks, axis=2)
-  dk = jnp.concatenate(dk_blocks, axis=2)
-  dv = jnp.concatenate(dv_blocks, axis=2)
-  to_blhd = lambda x: jnp.swapaxes(x, 1, 2).astype(dt)
-  return to_blhd(dq), to_blhd(dk), to_blhd(dv)
+      dk_blocks[j] = dk[:, :, blk] if dk_blocks[j] is None else dk_blocks[j] + dk[:, :, blk]
+      dv_blocks[j] = dv[:, :, blk] if dv_blocks[j] is None else dv_blocks[j] + dv[:, :, blk]
+  dq = jnp.transpose(jnp.concatenate(dq_blocks, axis=-1) * scale, (0, 3, 1, 2))
+  # dK from the pre-scaled Q already carries the scale.
+  dk = _heads_major(jnp.concatenate(dk_blocks, axis=2))
+  dv = _heads_major(jnp.concatenate(dv_blocks, axis=2))
+  return dq.astype(dt), dk.astype(dt), dv.astype(dt)
 
 
 blockwise_causal_attention.defvjp(_fwd, _bwd)

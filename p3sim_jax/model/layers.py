@@ -64,6 +64,33 @@ class RMSNorm(nnx.Module):
     return (xf * inv * self.scale[...].astype(jnp.float32)).astype(self.dtype)
 
 
+@jax.custom_vjp
+def swiglu(h: jax.Array) -> jax.Array:
+  """silu(gate) * up for h (..., 2, F) = (gate, up) in the compute dtype; fp32 inside.
+
+  The custom VJP saves only h and recomputes the sigmoid in the backward pass; autodiff
+  would keep fp32 sigmoid and silu activations (2 x 4 bytes per hidden unit against h's 2)
+  and read them back, and the MLP's elementwise passes are bound by memory on CPU."""
+  gate, up = h[..., 0, :].astype(jnp.float32), h[..., 1, :].astype(jnp.float32)
+  return (jax.nn.silu(gate) * up).astype(h.dtype)
+
+
+def _swiglu_fwd(h):
+  return swiglu(h), h
+
+
+def _swiglu_bwd(h, dy):
+  gate, up = h[..., 0, :].astype(jnp.float32), h[..., 1, :].astype(jnp.float32)
+  dy = dy.astype(jnp.float32)
+  sig = jax.nn.sigmoid(gate)
+  silu = gate * sig
+  d_gate = dy * up * sig * (1.0 + gate * (1.0 - sig))
+  return (jnp.stack([d_gate, dy * silu], axis=-2).astype(h.dtype),)
+
+
+swiglu.defvjp(_swiglu_fwd, _swiglu_bwd)
+
+
 class MLP(nnx.Module):
   """SwiGLU (gate and up fused into one (embed, 2, mlp) weight) or GELU."""
 
@@ -82,7 +109,7 @@ class MLP(nnx.Module):
     if self.gated:
       h = project(x, self.wi[...], "bld,dgf->blgf", self.dtype, "mlp_in")
       h = constrain(h, ("batch", "length", None, "act_mlp"))
-      h = (jax.nn.silu(h[:, :, 0].astype(jnp.float32)) * h[:, :, 1]).astype(self.dtype)
+      h = swiglu(h)
     else:
       h = project(x, self.wi[...], "bld,df->blf", self.dtype, "mlp_in")
       h = jax.nn.gelu(h.astype(jnp.float32)).astype(self.dtype)

@@ -62,8 +62,14 @@ def _canonical_bwd(res, g):
   x2, w2 = res
   g = g.astype(x2.dtype)
   dx = _dot(g, _weight_transpose(w2.astype(x2.dtype))).astype(x2.dtype)
-  dw = _dot(materialized_transpose(x2), g).astype(w2.dtype)
-  return dx, dw
+  k, n = w2.shape
+  if n < k:
+    # Transpose the narrower of the two (M, .) activations: dw^T = g^T x is (N, K), and
+    # turning that weight-sized result around costs far less than transposing x.
+    dw = _weight_transpose(_dot(materialized_transpose(g), x2))
+  else:
+    dw = _dot(materialized_transpose(x2), g)
+  return dx, dw.astype(w2.dtype)
 
 
 _canonical_matmul.defvjp(_canonical_fwd, _canonical_bwd)

@@ -80,12 +80,19 @@ class Psi(nnx.Module):
     dt = dtype or cfg.dtype
     return jnp.zeros(shape, dt), jnp.zeros(shape, dt)
 
-  def hidden(self, tokens, positions, modality, cache=None, cache_index=None):
-    """Final-normed hidden states (B, L, d_model) in the compute dtype, and the new cache."""
+  def rotary(self, positions):
+    """The rotary (cos, sin) tables for `positions` (B, L, 4), shared by all layers."""
+    return rotary_tables(positions, self.cfg.sections, self.cfg.rope_theta)
+
+  def hidden(self, tokens, positions, modality, cache=None, cache_index=None, rope=None):
+    """Final-normed hidden states (B, L, d_model) in the compute dtype, and the new cache.
+
+    `rope`: the tables from `rotary(positions)`, when the caller has computed them already
+    (the train step does so once per step, outside its microbatch loop)."""
     cfg = self.cfg
     _check_inputs(tokens, positions, modality, cfg)
     x = self.embed(tokens, positions, modality)
-    rope = rotary_tables(positions, cfg.sections, cfg.rope_theta)
+    rope = self.rotary(positions) if rope is None else rope
     graph, stacked = nnx.split(self.blocks)
 
     def body(x, layer):

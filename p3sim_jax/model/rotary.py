@@ -16,8 +16,7 @@ import numpy as np
 def rotary_tables(positions: jax.Array, sections: tuple[int, ...], theta: float):
   """positions int (B, L, 4) -> (cos, sin), each float32 (B, L, 1, head_dim // 2).
 
-  Computed once per forward pass and shared by every layer's queries and keys (computing
-  the angles inside apply_rotary had XLA re-evaluate cos/sin per head, layer and pass)."""
+  Computed once per forward pass and shared by every layer's queries and keys."""
   freqs, axis_of_pair = [], []
   for axis, dim in enumerate(sections):
     half = dim // 2

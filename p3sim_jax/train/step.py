@@ -12,6 +12,7 @@ from flax import nnx
 from jax.sharding import NamedSharding, PartitionSpec as P
 
 from p3sim_jax.model import logical
+from p3sim_jax.model.rotary import rotary_tables
 from p3sim_jax.train import schedule as schedule_lib
 from p3sim_jax.train import sharding as sharding_lib
 from p3sim_jax.train.loss import chunked_cross_entropy, shift_targets
@@ -32,7 +33,7 @@ def make_loss_fn(setup: TrainSetup, z_loss: float, ce_chunk: int):
 
   def loss_fn(params, mb):
     model = nnx.merge(setup.graphdef, params)
-    h, _ = model.hidden(mb["tokens"], mb["positions"], mb["modality"])
+    h, _ = model.hidden(mb["tokens"], mb["positions"], mb["modality"], rope=mb.get("rope"))
     sums = chunked_cross_entropy(h, model.head[...], mb["targets"], mb["weights"], mb["types"],
                                  cfg.num_token_types, ce_chunk)
     return sums["nll"] + z_loss * sums["z"], sums
@@ -47,14 +48,18 @@ def make_train_step(setup: TrainSetup, train_cfg, sched_cfg):
   grad_fn = jax.grad(loss_fn, has_aux=True)
   lr_fn = schedule_lib.from_config(sched_cfg)
   param_shardings = setup.state_shardings["params"]
+  cfg = setup.model_cfg
 
   def train_step(state, batch):
     with logical.axis_rules(setup.mesh, setup.rules):
       params = state["params"]
       targets, weights, types = shift_targets(batch)
+      # Rotary tables once per step, outside the microbatch loop: computed inside it, XLA:CPU
+      # fuses cos/sin into every layer's rotation (once per head, forward and backward).
+      rope = rotary_tables(batch["positions"], cfg.sections, cfg.rope_theta)
       data = {"tokens": batch["tokens"], "positions": batch["positions"],
               "modality": batch["modality"], "targets": targets, "weights": weights,
-              "types": types}
+              "types": types, "rope": rope}
       if m == 1:
         grads, sums = grad_fn(params, data)
       else:
