@@ -19,6 +19,8 @@ from typing import Callable
 from absl import app, flags
 from ml_collections import ConfigDict, config_flags
 
+from experiments import cpu_runtime
+
 CONFIG_DIR = os.path.join(os.path.dirname(os.path.abspath(__file__)), "configs")
 
 
@@ -70,4 +72,5 @@ def _exit_unknown_field(error: Exception, argv: list[str]):
 
 
 def run(main: Callable[[list[str]], None]) -> None:
+    cpu_runtime.configure()   # host-memory settings for CPU runs (may re-execute the process)
     app.run(main, flags_parser=_parse_flags)

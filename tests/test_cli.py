@@ -5,6 +5,7 @@ import subprocess
 import sys
 
 import numpy as np
+import pytest
 
 ROOT = os.path.dirname(os.path.dirname(os.path.abspath(__file__)))
 
@@ -39,3 +40,24 @@ def test_unknown_field_and_wrong_type_fail_clearly(tmp_path):
     assert r.returncode != 0 and "unknown config field 'bogus'" in r.stderr
     r = _run("--out", str(tmp_path), "--config.world.size=abc")
     assert r.returncode != 0 and "config.world.size" in r.stderr
+
+
+@pytest.mark.parametrize("env,applied", [
+    ({"JAX_PLATFORMS": "cpu"}, True),
+    ({"JAX_PLATFORMS": "tpu"}, False),
+    ({"JAX_PLATFORMS": "cpu", "P3SIM_CPU_RUNTIME": "0"}, False),
+])
+def test_cpu_runtime_reexecutes_with_malloc_tunables_only_for_host_runs(env, applied):
+    from experiments import cpu_runtime
+    code = ("import os, sys; from experiments import cpu_runtime; cpu_runtime.configure(); "
+            "print(os.environ.get('GLIBC_TUNABLES'), os.environ.get('XLA_FLAGS'), sys.argv[1:])")
+    clean = {k: v for k, v in os.environ.items()
+             if k not in ("GLIBC_TUNABLES", "XLA_FLAGS", "P3SIM_CPU_RUNTIME_APPLIED")}
+    r = subprocess.run([sys.executable, "-c", code, "arg1"], env={**clean, **env}, cwd=ROOT,
+                       capture_output=True, text=True, timeout=120)
+    assert r.returncode == 0, r.stderr
+    if applied:
+        assert all(t in r.stdout for t in cpu_runtime.TUNABLES)
+        assert "['arg1']" in r.stdout                      # the re-executed program kept its argv
+    else:
+        assert r.stdout.startswith("None None")

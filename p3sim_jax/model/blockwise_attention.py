@@ -35,8 +35,14 @@ def _mm(a, b):
 
 
 def _heads_major(x):
-  """(B, L, H, D) -> (B, H, L, D)."""
-  return jnp.swapaxes(x, 1, 2)
+  """(B, L, H, D) -> (B, H, L, D), materialised: a plain swapaxes feeding a dot is folded
+  into the dot's dimension numbers, which XLA:CPU then runs upcast to fp32. Going through
+  (B, L/2, 2, H, D) keeps it a copy (the same trick as matmul.materialized_transpose)."""
+  b, length, h, d = x.shape
+  if length % 2:
+    return jnp.swapaxes(x, 1, 2)
+  x = x.reshape(b, length // 2, 2, h, d)
+  return jnp.transpose(x, (0, 3, 1, 2, 4)).reshape(b, h, length, d)
 
 
 def _heads_major_t(x):
@@ -50,11 +56,14 @@ def _scaled(q):
   return (q.astype(jnp.float32) * (1.0 / math.sqrt(q.shape[-1]))).astype(q.dtype)
 
 
-def _key_le_query(i: int, chunk: int):
-  """Causal mask of block i in the transposed layout: (prefix keys, chunk queries)."""
+def _causal_bias(i: int, chunk: int):
+  """Block i's causal mask as an additive bias in the transposed layout, (prefix keys,
+  chunk queries): 0 where key <= query, -inf above. An add (unlike a select) is fused into
+  XLA:CPU's max/exp kernel, and exp(-inf) = 0 masks the probabilities with no second pass.
+  Every query sees at least itself, so its max stays finite."""
   stop = (i + 1) * chunk
   q_pos = i * chunk + jnp.arange(chunk)
-  return jnp.arange(stop)[:, None] <= q_pos[None, :]
+  return jnp.where(jnp.arange(stop)[:, None] <= q_pos[None, :], 0.0, -jnp.inf)
 
 
 def _forward(q, k, v, chunk):
@@ -65,11 +74,11 @@ def _forward(q, k, v, chunk):
   outs, probs, inv_sums = [], [], []
   for i in range(q.shape[1] // chunk):
     stop, rows = (i + 1) * chunk, slice(i * chunk, (i + 1) * chunk)
-    st = _mm(kh[:, :, :stop], qt[..., rows])                             # (B, H, stop, c) fp32
-    mask = _key_le_query(i, chunk)
-    m = jnp.max(jnp.where(mask, st, -jnp.inf), axis=-2, keepdims=True)   # (B, H, 1, c)
-    e = jnp.where(mask, jnp.exp(st - m), 0.0).astype(dt)                 # unnormalised P^T
-    inv = 1.0 / jnp.sum(e.astype(jnp.float32), axis=-2, keepdims=True)  # (B, H, 1, c)
+    st = _mm(kh[:, :, :stop], qt[..., rows]) + _causal_bias(i, chunk)   # (B, H, stop, c) fp32
+    m = jnp.max(st, axis=-2, keepdims=True)                              # (B, H, 1, c)
+    e32 = jnp.exp(st - m)                                                # unnormalised P^T
+    inv = 1.0 / jnp.sum(e32, axis=-2, keepdims=True)                     # (B, H, 1, c)
+    e = e32.astype(dt)
     outs.append((_mm(vt[..., :stop], e) * inv).astype(dt))               # O^T block (B, H, D, c)
     probs.append(e)
     inv_sums.append(inv)
