@@ -127,6 +127,8 @@ def hlo_categories(hlo_text: str) -> dict[str, str]:
 
   def classify(text: str) -> str:
     if " dot(" in text:
+      if " exponential(" in text:            # YNNPACK fuses attention's max/exp/sum into its dots
+        return "matmul + softmax: attention (fused)"
       return "matmul: attention (batched)" if "lhs_batch_dims" in text else "matmul: dense"
     if " custom-call(" in text and "matmul" in text.lower():
       return "matmul: dense"
