@@ -94,6 +94,23 @@ def test_variants_compute_the_same_function(model_and_batch, reference_grads, va
     np.testing.assert_allclose(np.asarray(c), np.asarray(a), atol=1e-6, rtol=1e-4)
 
 
+def test_cpu_fused_qkv_projection_equals_three_projections(model_and_batch, reference_grads,
+                                                            monkeypatch):
+  """On CPU q, k, v come from one concatenated projection; the separate projections that
+  other backends use give the same loss and gradients (the reference here ran fused)."""
+  import p3sim_jax.model.attention as attention
+  real = attention.target_platform
+  monkeypatch.setattr(attention, "target_platform", lambda: "not-cpu" if real() == "cpu" else real())
+  model, b = model_and_batch
+  params = nnx.state(model, nnx.Param)
+  graph = nnx.graphdef(nnx.eval_shape(lambda: Psi(micro_cfg(), rngs=nnx.Rngs(1))))
+  ref_l, ref_g = reference_grads
+  l, g = _loss_and_grads(nnx.merge(graph, params), b)
+  np.testing.assert_allclose(l, ref_l, rtol=1e-5)
+  for a, c in zip(jax.tree.leaves(ref_g), jax.tree.leaves(g)):
+    np.testing.assert_allclose(np.asarray(c), np.asarray(a), atol=1e-6, rtol=1e-4)
+
+
 def test_splash_kernel_matches_xla_in_interpret_mode():
   from p3sim_jax.model.attention import _splash_attention, _xla_attention
   k1, k2, k3 = jax.random.split(jax.random.key(0), 3)

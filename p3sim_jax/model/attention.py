@@ -133,9 +133,17 @@ class Attention(nnx.Module):
 
   def __call__(self, x, rope, cache=None, cache_index=None):
     cfg, dt = self.cfg, self.cfg.dtype
-    q = project(x, self.wq[...], "bld,dhk->blhk", dt, "q_proj")
-    k = project(x, self.wk[...], "bld,dhk->blhk", dt, "k_proj")
-    v = project(x, self.wv[...], "bld,dhk->blhk", dt, "v_proj")
+    if target_platform() == "cpu":
+      # One (embed, H + 2 KV, head_dim) projection instead of three: on CPU one wide dot (and
+      # one backward dot for dx instead of three plus two adds) is faster; the parameters
+      # stay three arrays, so checkpoints and shardings are the same on every backend.
+      w = jnp.concatenate([self.wq[...], self.wk[...], self.wv[...]], axis=1)
+      qkv = project(x, w, "bld,dhk->blhk", dt, "qkv_proj")
+      q, k, v = jnp.split(qkv, [cfg.num_heads, cfg.num_heads + cfg.kv_heads], axis=2)
+    else:
+      q = project(x, self.wq[...], "bld,dhk->blhk", dt, "q_proj")
+      k = project(x, self.wk[...], "bld,dhk->blhk", dt, "k_proj")
+      v = project(x, self.wv[...], "bld,dhk->blhk", dt, "v_proj")
     q = logical.constrain(apply_rotary(q, rope), ("batch", "length", "act_heads", None))
     k = logical.constrain(apply_rotary(k, rope), ("batch", "length", "act_kv_heads", None))
     v = logical.constrain(v, ("batch", "length", "act_kv_heads", None))

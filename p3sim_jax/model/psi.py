@@ -31,7 +31,7 @@ def remat_policy(name: str):
     return jax.checkpoint_policies.nothing_saveable
   if name == "save_projections":
     return jax.checkpoint_policies.save_only_these_names(
-        "q_proj", "k_proj", "v_proj", "out_proj", "mlp_in", "mlp_out")
+        "q_proj", "k_proj", "v_proj", "qkv_proj", "out_proj", "mlp_in", "mlp_out")
   raise ValueError(f"unknown remat policy {name!r}")
 
 
