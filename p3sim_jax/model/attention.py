@@ -5,9 +5,9 @@ Kernels (PsiConfig.attention):
 - "chunked": queries in blocks of `attention_chunk`, each attending only to its causal key
              prefix: skips the masked half of the square (CPU/GPU without a fused
              kernel), live logits O(chunk * L). Same maths as "xla".
-- "blockwise": the same blocks with a flash-style custom VJP (blockwise_attention.py):
-             recomputes probabilities in the backward pass instead of storing them, and
-             keeps every matmul in the canonical bf16 form XLA:CPU runs fastest.
+- "blockwise": the same blocks with a custom VJP (blockwise_attention.py): scores
+             computed transposed, bf16 probabilities kept for the backward pass, and
+             every matmul in the canonical bf16 form XLA:CPU runs fastest.
 - "splash":  the Pallas TPU splash kernel (block-sparse causal, never materialises L x L),
              run per shard under shard_map; on a non-TPU backend it runs in Pallas interpret
              mode, which is slow but lets tests check it against "xla".
@@ -131,7 +131,9 @@ class Attention(nnx.Module):
       impl = {"tpu": "splash", "cpu": "blockwise"}.get(target_platform(), "chunked")
     return impl
 
-  def __call__(self, x, rope, cache=None, cache_index=None):
+  def qkv(self, x, rope):
+    """Rotated, sharding-constrained q (B, L, H, hd) and k, v (B, L, KV, hd); the sampler's
+    cached forward pass uses it too."""
     cfg, dt = self.cfg, self.cfg.dtype
     if target_platform() == "cpu":
       # One (embed, H + 2 KV, head_dim) projection instead of three: on CPU one wide dot (and
@@ -147,7 +149,11 @@ class Attention(nnx.Module):
     q = logical.constrain(apply_rotary(q, rope), ("batch", "length", "act_heads", None))
     k = logical.constrain(apply_rotary(k, rope), ("batch", "length", "act_kv_heads", None))
     v = logical.constrain(v, ("batch", "length", "act_kv_heads", None))
+    return q, k, v
 
+  def __call__(self, x, rope, cache=None, cache_index=None):
+    cfg, dt = self.cfg, self.cfg.dtype
+    q, k, v = self.qkv(x, rope)
     new_cache = None
     if cache is not None:
       ck, cv = cache

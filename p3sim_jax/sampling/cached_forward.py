@@ -29,7 +29,7 @@ from flax import nnx
 from p3sim_jax.model import Psi
 from p3sim_jax.model.layers import project
 from p3sim_jax.model.logical import constrain
-from p3sim_jax.model.rotary import apply_rotary, rotary_tables
+from p3sim_jax.model.rotary import rotary_tables
 
 ACT = ("batch", "length", "act_embed")
 CACHE = ("layers", "batch", "act_kv_heads", "length", None)
@@ -125,13 +125,7 @@ def forward(model: Psi, tokens, positions, modality, cache, write_index, *, fres
     state, ck, cv = xs
     blk = nnx.merge(graph, state)
     attn = blk.attn
-    h = blk.attn_norm(x)
-    q = project(h, attn.wq[...], "bld,dhk->blhk", dt, "q_proj")
-    k = project(h, attn.wk[...], "bld,dhk->blhk", dt, "k_proj")
-    v = project(h, attn.wv[...], "bld,dhk->blhk", dt, "v_proj")
-    q = constrain(apply_rotary(q, rope), ("batch", "length", "act_heads", None))
-    k = constrain(apply_rotary(k, rope), ("batch", "length", "act_kv_heads", None))
-    v = constrain(v, ("batch", "length", "act_kv_heads", None))
+    q, k, v = attn.qkv(blk.attn_norm(x), rope)
     if fresh:
       out = jax.nn.dot_product_attention(q, k, v, is_causal=True, implementation="xla")
     else:
