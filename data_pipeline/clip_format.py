@@ -8,6 +8,7 @@ cameras, world-from-camera poses, z-depth, forward flow t -> t+1 as (dx, dy).
 Writes are atomic: a clip is written to a hidden sibling directory and renamed into
 place, so a directory that looks like a clip is always a complete clip.
 """
+
 from __future__ import annotations
 
 import dataclasses
@@ -26,182 +27,193 @@ META_FILE = "meta.json"
 
 
 class ClipFormatError(ValueError):
-    """A clip on disk (or in memory) that does not follow the format. Names clip and field."""
+  """A clip on disk (or in memory) that does not follow the format. Names clip and field."""
 
 
 @dataclasses.dataclass
 class Clip:
-    """One clip in memory. Optional fields are None when the clip lacks them."""
+  """One clip in memory. Optional fields are None when the clip lacks them."""
 
-    rgb: np.ndarray  # (T, H, W, 3) float32 in [0, 1]
-    K: np.ndarray  # (3, 3) float64, pixels
-    poses: np.ndarray  # (T, 4, 4) float64, world-from-camera
-    depth: np.ndarray | None = None  # (T, H, W) float32 z-depth, 0 = no measurement
-    seg: np.ndarray | None = None  # (T, H, W) int32, 0 = background
-    flow: np.ndarray | None = None  # (T-1, H, W, 2) float32, t -> t+1
-    flow_valid: np.ndarray | None = None  # (T-1, H, W) bool
-    object_poses: np.ndarray | None = None  # (T, N, 4, 4) float64, world-from-object
-    object_labels: np.ndarray | None = None  # (N,) int32
-    meta: dict[str, Any] = dataclasses.field(default_factory=dict)
+  rgb: np.ndarray  # (T, H, W, 3) float32 in [0, 1]
+  K: np.ndarray  # (3, 3) float64, pixels
+  poses: np.ndarray  # (T, 4, 4) float64, world-from-camera
+  depth: np.ndarray | None = None  # (T, H, W) float32 z-depth, 0 = no measurement
+  seg: np.ndarray | None = None  # (T, H, W) int32, 0 = background
+  flow: np.ndarray | None = None  # (T-1, H, W, 2) float32, t -> t+1
+  flow_valid: np.ndarray | None = None  # (T-1, H, W) bool
+  object_poses: np.ndarray | None = None  # (T, N, 4, 4) float64, world-from-object
+  object_labels: np.ndarray | None = None  # (N,) int32
+  meta: dict[str, Any] = dataclasses.field(default_factory=dict)
 
-    @property
-    def num_frames(self) -> int:
-        return self.rgb.shape[0]
+  @property
+  def num_frames(self) -> int:
+    return self.rgb.shape[0]
 
-    @property
-    def size(self) -> tuple[int, int]:
-        return self.rgb.shape[1], self.rgb.shape[2]
+  @property
+  def size(self) -> tuple[int, int]:
+    return self.rgb.shape[1], self.rgb.shape[2]
 
-    @property
-    def name(self) -> str:
-        return str(self.meta.get("name", "<unnamed clip>"))
+  @property
+  def name(self) -> str:
+    return str(self.meta.get("name", "<unnamed clip>"))
 
-    def motions(self, t0: int, t1: int) -> dict[int, np.ndarray] | None:
-        """{label: world-frame SE(3) moving that object from frame t0 to frame t1}.
+  def motions(self, t0: int, t1: int) -> dict[int, np.ndarray] | None:
+    """{label: world-frame SE(3) moving that object from frame t0 to frame t1}.
 
-        The background (label 0) is static by construction and maps to identity.
-        None when the clip carries no object poses (motion unknown).
-        """
-        if self.object_poses is None:
-            return None
-        out = {0: np.eye(4)}
-        for i, label in enumerate(self.object_labels):
-            out[int(label)] = self.object_poses[t1, i] @ np.linalg.inv(self.object_poses[t0, i])
-        return out
+    The background (label 0) is static by construction and maps to identity.
+    None when the clip carries no object poses (motion unknown).
+    """
+    if self.object_poses is None:
+      return None
+    out = {0: np.eye(4)}
+    for i, label in enumerate(self.object_labels):
+      out[int(label)] = self.object_poses[t1, i] @ np.linalg.inv(self.object_poses[t0, i])
+    return out
 
 
 # name -> (dtype on disk, shape template). Letters are bound consistently across fields.
 _FIELDS: dict[str, tuple[np.dtype, tuple]] = {
-    "rgb": (np.dtype(np.uint8), ("T", "H", "W", 3)),
-    "K": (np.dtype(np.float64), (3, 3)),
-    "poses": (np.dtype(np.float64), ("T", 4, 4)),
-    "depth": (np.dtype(np.float32), ("T", "H", "W")),
-    "seg": (np.dtype(np.int32), ("T", "H", "W")),
-    "flow": (np.dtype(np.float32), ("T-1", "H", "W", 2)),
-    "flow_valid": (np.dtype(np.bool_), ("T-1", "H", "W")),
-    "object_poses": (np.dtype(np.float64), ("T", "N", 4, 4)),
-    "object_labels": (np.dtype(np.int32), ("N",)),
+  "rgb": (np.dtype(np.uint8), ("T", "H", "W", 3)),
+  "K": (np.dtype(np.float64), (3, 3)),
+  "poses": (np.dtype(np.float64), ("T", 4, 4)),
+  "depth": (np.dtype(np.float32), ("T", "H", "W")),
+  "seg": (np.dtype(np.int32), ("T", "H", "W")),
+  "flow": (np.dtype(np.float32), ("T-1", "H", "W", 2)),
+  "flow_valid": (np.dtype(np.bool_), ("T-1", "H", "W")),
+  "object_poses": (np.dtype(np.float64), ("T", "N", 4, 4)),
+  "object_labels": (np.dtype(np.int32), ("N",)),
 }
 _REQUIRED = ("rgb", "K", "poses")
 
 
 def check_se3(m: np.ndarray, what: str, atol: float = 1e-5) -> None:
-    """Raise ClipFormatError unless every (..., 4, 4) matrix in `m` is a rigid transform."""
-    problem = se3_problem(m, atol)
-    if problem:
-        raise ClipFormatError(f"{what}: {problem}")
+  """Raise ClipFormatError unless every (..., 4, 4) matrix in `m` is a rigid transform."""
+  problem = se3_problem(m, atol)
+  if problem:
+    raise ClipFormatError(f"{what}: {problem}")
 
 
 def _check_shape(name: str, arr: np.ndarray, dims: dict[str, int], clip: str) -> None:
-    template = _FIELDS[name][1]
-    if arr.ndim != len(template):
-        raise ClipFormatError(f"clip {clip!r}, field {name!r}: expected {len(template)} dims "
-                              f"{template}, got shape {arr.shape}")
-    for axis, (want, got) in enumerate(zip(template, arr.shape)):
-        if isinstance(want, int):
-            ok = want == got
-        elif want == "T-1":
-            ok = got == dims["T"] - 1
-        else:
-            ok = dims.setdefault(want, got) == got
-        if not ok:
-            raise ClipFormatError(f"clip {clip!r}, field {name!r}: axis {axis} should be {want} "
-                                  f"(bound to {dims}), got shape {arr.shape}")
+  template = _FIELDS[name][1]
+  if arr.ndim != len(template):
+    raise ClipFormatError(
+      f"clip {clip!r}, field {name!r}: expected {len(template)} dims {template}, got shape {arr.shape}"
+    )
+  for axis, (want, got) in enumerate(zip(template, arr.shape)):
+    if isinstance(want, int):
+      ok = want == got
+    elif want == "T-1":
+      ok = got == dims["T"] - 1
+    else:
+      ok = dims.setdefault(want, got) == got
+    if not ok:
+      raise ClipFormatError(
+        f"clip {clip!r}, field {name!r}: axis {axis} should be {want} (bound to {dims}), got shape {arr.shape}"
+      )
 
 
 def validate(clip: Clip) -> None:
-    """Check shapes, dtypes, finiteness and SE(3) of an in-memory clip (float rgb)."""
-    name = clip.name
-    if clip.rgb.dtype != np.float32:
-        raise ClipFormatError(f"clip {name!r}, field 'rgb': expected float32 in [0, 1], got {clip.rgb.dtype}")
-    dims: dict[str, int] = {}
-    for field in _FIELDS:
-        arr = getattr(clip, field)
-        if arr is None:
-            if field in _REQUIRED:
-                raise ClipFormatError(f"clip {name!r}: required field {field!r} is missing")
-            continue
-        _check_shape(field, arr, dims, name)
-        if field != "rgb" and arr.dtype != _FIELDS[field][0]:
-            raise ClipFormatError(f"clip {name!r}, field {field!r}: expected dtype "
-                                  f"{_FIELDS[field][0]}, got {arr.dtype}")
-    if not np.all(np.isfinite(clip.rgb)) or clip.rgb.min() < 0 or clip.rgb.max() > 1:
-        raise ClipFormatError(f"clip {name!r}, field 'rgb': values must be finite and in [0, 1]")
-    if not np.all(np.isfinite(clip.K)) or abs(np.linalg.det(clip.K)) < 1e-12 or np.any(clip.K[2] != [0, 0, 1]):
-        raise ClipFormatError(f"clip {name!r}, field 'K': must be finite, invertible, last row [0, 0, 1]")
-    for field in ("poses", "object_poses"):
-        if getattr(clip, field) is not None:
-            check_se3(getattr(clip, field), f"clip {name!r}, field {field!r}")
-    if clip.flow is not None and not np.all(np.isfinite(clip.flow[clip.flow_valid] if clip.flow_valid is not None else clip.flow)):
-        raise ClipFormatError(f"clip {name!r}, field 'flow': non-finite values where flow is valid")
-    if (clip.flow is None) != (clip.flow_valid is None):
-        raise ClipFormatError(f"clip {name!r}: 'flow' and 'flow_valid' must come together")
-    if (clip.object_poses is None) != (clip.object_labels is None):
-        raise ClipFormatError(f"clip {name!r}: 'object_poses' and 'object_labels' must come together")
+  """Check shapes, dtypes, finiteness and SE(3) of an in-memory clip (float rgb)."""
+  name = clip.name
+  if clip.rgb.dtype != np.float32:
+    raise ClipFormatError(f"clip {name!r}, field 'rgb': expected float32 in [0, 1], got {clip.rgb.dtype}")
+  dims: dict[str, int] = {}
+  for field in _FIELDS:
+    arr = getattr(clip, field)
+    if arr is None:
+      if field in _REQUIRED:
+        raise ClipFormatError(f"clip {name!r}: required field {field!r} is missing")
+      continue
+    _check_shape(field, arr, dims, name)
+    if field != "rgb" and arr.dtype != _FIELDS[field][0]:
+      raise ClipFormatError(f"clip {name!r}, field {field!r}: expected dtype {_FIELDS[field][0]}, got {arr.dtype}")
+  if not np.all(np.isfinite(clip.rgb)) or clip.rgb.min() < 0 or clip.rgb.max() > 1:
+    raise ClipFormatError(f"clip {name!r}, field 'rgb': values must be finite and in [0, 1]")
+  if not np.all(np.isfinite(clip.K)) or abs(np.linalg.det(clip.K)) < 1e-12 or np.any(clip.K[2] != [0, 0, 1]):
+    raise ClipFormatError(f"clip {name!r}, field 'K': must be finite, invertible, last row [0, 0, 1]")
+  for field in ("poses", "object_poses"):
+    if getattr(clip, field) is not None:
+      check_se3(getattr(clip, field), f"clip {name!r}, field {field!r}")
+  if clip.flow is not None and not np.all(
+    np.isfinite(clip.flow[clip.flow_valid] if clip.flow_valid is not None else clip.flow)
+  ):
+    raise ClipFormatError(f"clip {name!r}, field 'flow': non-finite values where flow is valid")
+  if (clip.flow is None) != (clip.flow_valid is None):
+    raise ClipFormatError(f"clip {name!r}: 'flow' and 'flow_valid' must come together")
+  if (clip.object_poses is None) != (clip.object_labels is None):
+    raise ClipFormatError(f"clip {name!r}: 'object_poses' and 'object_labels' must come together")
 
 
 def save_clip(clip: Clip, path: str) -> None:
-    """Validate and write `clip` to directory `path` atomically (tmp sibling + rename)."""
-    validate(clip)
-    path = os.path.abspath(path)
-    with atomic_directory(path) as tmp:
-        for field in _FIELDS:
-            arr = getattr(clip, field)
-            if arr is None:
-                continue
-            if field == "rgb":
-                arr = np.round(arr * 255.0).astype(np.uint8)
-            np.save(os.path.join(tmp, f"{field}.npy"), arr)
-        meta = dict(clip.meta, format=FORMAT_NAME, version=FORMAT_VERSION,
-                    frames=clip.num_frames, height=clip.size[0], width=clip.size[1])
-        meta.setdefault("name", os.path.basename(path))
-        with open(os.path.join(tmp, META_FILE), "w") as f:
-            json.dump(meta, f, indent=1, sort_keys=True)
+  """Validate and write `clip` to directory `path` atomically (tmp sibling + rename)."""
+  validate(clip)
+  path = os.path.abspath(path)
+  with atomic_directory(path) as tmp:
+    for field in _FIELDS:
+      arr = getattr(clip, field)
+      if arr is None:
+        continue
+      if field == "rgb":
+        arr = np.round(arr * 255.0).astype(np.uint8)
+      np.save(os.path.join(tmp, f"{field}.npy"), arr)
+    meta = dict(
+      clip.meta,
+      format=FORMAT_NAME,
+      version=FORMAT_VERSION,
+      frames=clip.num_frames,
+      height=clip.size[0],
+      width=clip.size[1],
+    )
+    meta.setdefault("name", os.path.basename(path))
+    with open(os.path.join(tmp, META_FILE), "w") as f:
+      json.dump(meta, f, indent=1, sort_keys=True)
 
 
 def is_clip_dir(path: str) -> bool:
-    return os.path.isfile(os.path.join(path, META_FILE)) and not os.path.basename(path).startswith(".")
+  return os.path.isfile(os.path.join(path, META_FILE)) and not os.path.basename(path).startswith(".")
 
 
 def list_clips(root: str) -> list[str]:
-    """Sorted clip directories under `root` (hidden, in-progress directories excluded)."""
-    if not os.path.isdir(root):
-        raise ClipFormatError(f"clip root {root!r} is not a directory")
-    return sorted(os.path.join(root, d) for d in os.listdir(root) if is_clip_dir(os.path.join(root, d)))
+  """Sorted clip directories under `root` (hidden, in-progress directories excluded)."""
+  if not os.path.isdir(root):
+    raise ClipFormatError(f"clip root {root!r} is not a directory")
+  return sorted(os.path.join(root, d) for d in os.listdir(root) if is_clip_dir(os.path.join(root, d)))
 
 
 def load_clip(path: str, fields: tuple[str, ...] | None = None) -> Clip:
-    """Read and validate the clip at `path`. `fields` limits which optional arrays are read."""
-    name = os.path.basename(os.path.normpath(path))
-    meta_path = os.path.join(path, META_FILE)
-    if not os.path.isfile(meta_path):
-        raise ClipFormatError(f"clip {name!r}: missing {META_FILE} in {path!r}")
+  """Read and validate the clip at `path`. `fields` limits which optional arrays are read."""
+  name = os.path.basename(os.path.normpath(path))
+  meta_path = os.path.join(path, META_FILE)
+  if not os.path.isfile(meta_path):
+    raise ClipFormatError(f"clip {name!r}: missing {META_FILE} in {path!r}")
+  try:
+    with open(meta_path) as f:
+      meta = json.load(f)
+  except (OSError, json.JSONDecodeError) as e:
+    raise ClipFormatError(f"clip {name!r}: corrupt {META_FILE}: {e}") from e
+  if meta.get("format") != FORMAT_NAME or meta.get("version") != FORMAT_VERSION:
+    raise ClipFormatError(
+      f"clip {name!r}: not a {FORMAT_NAME} v{FORMAT_VERSION} clip "
+      f"(format={meta.get('format')!r}, version={meta.get('version')!r})"
+    )
+  meta["name"] = name
+  arrays: dict[str, np.ndarray] = {}
+  for field, (dtype, _) in _FIELDS.items():
+    file = os.path.join(path, f"{field}.npy")
+    if fields is not None and field not in fields and field not in _REQUIRED:
+      continue
+    if not os.path.exists(file):
+      if field in _REQUIRED:
+        raise ClipFormatError(f"clip {name!r}: required field {field!r} is missing ({file})")
+      continue
     try:
-        with open(meta_path) as f:
-            meta = json.load(f)
-    except (OSError, json.JSONDecodeError) as e:
-        raise ClipFormatError(f"clip {name!r}: corrupt {META_FILE}: {e}") from e
-    if meta.get("format") != FORMAT_NAME or meta.get("version") != FORMAT_VERSION:
-        raise ClipFormatError(f"clip {name!r}: not a {FORMAT_NAME} v{FORMAT_VERSION} clip "
-                              f"(format={meta.get('format')!r}, version={meta.get('version')!r})")
-    meta["name"] = name
-    arrays: dict[str, np.ndarray] = {}
-    for field, (dtype, _) in _FIELDS.items():
-        file = os.path.join(path, f"{field}.npy")
-        if fields is not None and field not in fields and field not in _REQUIRED:
-            continue
-        if not os.path.exists(file):
-            if field in _REQUIRED:
-                raise ClipFormatError(f"clip {name!r}: required field {field!r} is missing ({file})")
-            continue
-        try:
-            arr = np.load(file, allow_pickle=False)
-        except Exception as e:  # truncated or garbage file
-            raise ClipFormatError(f"clip {name!r}, field {field!r}: cannot read {file}: {e}") from e
-        if arr.dtype != dtype:
-            raise ClipFormatError(f"clip {name!r}, field {field!r}: expected dtype {dtype}, got {arr.dtype}")
-        arrays[field] = arr
-    arrays["rgb"] = arrays["rgb"].astype(np.float32) / 255.0
-    clip = Clip(meta=meta, **arrays)
-    validate(clip)
-    return clip
+      arr = np.load(file, allow_pickle=False)
+    except Exception as e:  # truncated or garbage file
+      raise ClipFormatError(f"clip {name!r}, field {field!r}: cannot read {file}: {e}") from e
+    if arr.dtype != dtype:
+      raise ClipFormatError(f"clip {name!r}, field {field!r}: expected dtype {dtype}, got {arr.dtype}")
+    arrays[field] = arr
+  arrays["rgb"] = arrays["rgb"].astype(np.float32) / 255.0
+  clip = Clip(meta=meta, **arrays)
+  validate(clip)
+  return clip

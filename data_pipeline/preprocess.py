@@ -6,6 +6,7 @@ complete writes the index. A clip that cannot be read stops the run with its nam
 unless skip_bad, which logs it, counts it, marks it bad in the store and moves on (the
 index then leaves it out; a later run retries it).
 """
+
 from __future__ import annotations
 
 import dataclasses
@@ -24,157 +25,184 @@ log = logging.getLogger(__name__)
 
 
 class Codec(Protocol):
-    modality: str
-    patch: int
-    n_codes: int
-    codebook_size: int
-    identity: str
+  modality: str
+  patch: int
+  n_codes: int
+  codebook_size: int
+  identity: str
 
-    def encode(self, x): ...
+  def encode(self, x): ...
 
 
 class BadClipError(RuntimeError):
-    """A clip that cannot be preprocessed; the message names it."""
+  """A clip that cannot be preprocessed; the message names it."""
 
 
 @dataclasses.dataclass
 class Summary:
-    planned: int = 0          # clips in the whole store
-    assigned: int = 0         # clips of this shard
-    skipped_complete: int = 0
-    written: int = 0
-    bad: list[str] = dataclasses.field(default_factory=list)
-    truncated: int = 0        # clips longer than max_frames (their first max_frames kept)
-    frames: int = 0
-    seconds: float = 0.0
-    index_written: bool = False
+  planned: int = 0  # clips in the whole store
+  assigned: int = 0  # clips of this shard
+  skipped_complete: int = 0
+  written: int = 0
+  bad: list[str] = dataclasses.field(default_factory=list)
+  truncated: int = 0  # clips longer than max_frames (their first max_frames kept)
+  frames: int = 0
+  seconds: float = 0.0
+  index_written: bool = False
 
-    def as_dict(self):
-        d = dataclasses.asdict(self)
-        d["bad_count"] = len(self.bad)
-        d["frames_per_s"] = self.frames / self.seconds if self.seconds else 0.0
-        return d
+  def as_dict(self):
+    d = dataclasses.asdict(self)
+    d["bad_count"] = len(self.bad)
+    d["frames_per_s"] = self.frames / self.seconds if self.seconds else 0.0
+    return d
 
 
 def fit_clip(clip: clip_format.Clip, size: int) -> dict[str, np.ndarray | None]:
-    """Centre-crop to a square and resize to size x size: rgb bilinear, depth/flow nearest.
+  """Centre-crop to a square and resize to size x size: rgb bilinear, depth/flow nearest.
 
-    Flow vectors are scaled with the image and zeroed where flow_valid is False; non-finite
-    depth (no measurement) becomes 0.
-    """
-    from skimage.transform import resize   # only when a clip is not already at size
+  Flow vectors are scaled with the image and zeroed where flow_valid is False; non-finite
+  depth (no measurement) becomes 0.
+  """
+  from skimage.transform import resize  # only when a clip is not already at size
 
-    rgb, depth, flow, valid = clip.rgb, clip.depth, clip.flow, clip.flow_valid
-    if depth is not None:          # clip format: 0 or non-finite = no measurement; codecs take 0
-        depth = np.where(np.isfinite(depth), depth, 0.0).astype(np.float32)
-    if flow is not None and valid is not None:
-        flow = np.where(valid[..., None], flow, 0.0).astype(np.float32)
-    h, w = rgb.shape[1:3]
-    if (h, w) == (size, size):
-        return {"rgb": rgb, "depth": depth, "flow": flow}
-    s = min(h, w)
-    top, left = (h - s) // 2, (w - s) // 2
-    crop = lambda a: None if a is None else a[:, top:top + s, left:left + s]
-    rgb, depth, flow = crop(rgb), crop(depth), crop(flow)
-    scale = size / s
-    out = {"rgb": resize(rgb, (rgb.shape[0], size, size, 3), order=1, anti_aliasing=scale < 1).astype(np.float32)}
-    out["depth"] = None if depth is None else resize(depth, (depth.shape[0], size, size), order=0,
-                                                     anti_aliasing=False, preserve_range=True).astype(np.float32)
-    out["flow"] = None if flow is None else (resize(flow, (flow.shape[0], size, size, 2), order=0,
-                                                    anti_aliasing=False, preserve_range=True) * scale).astype(np.float32)
-    return out
+  rgb, depth, flow, valid = clip.rgb, clip.depth, clip.flow, clip.flow_valid
+  if depth is not None:  # clip format: 0 or non-finite = no measurement; codecs take 0
+    depth = np.where(np.isfinite(depth), depth, 0.0).astype(np.float32)
+  if flow is not None and valid is not None:
+    flow = np.where(valid[..., None], flow, 0.0).astype(np.float32)
+  h, w = rgb.shape[1:3]
+  if (h, w) == (size, size):
+    return {"rgb": rgb, "depth": depth, "flow": flow}
+  s = min(h, w)
+  top, left = (h - s) // 2, (w - s) // 2
+  crop = lambda a: None if a is None else a[:, top : top + s, left : left + s]
+  rgb, depth, flow = crop(rgb), crop(depth), crop(flow)
+  scale = size / s
+  out = {"rgb": resize(rgb, (rgb.shape[0], size, size, 3), order=1, anti_aliasing=scale < 1).astype(np.float32)}
+  out["depth"] = (
+    None
+    if depth is None
+    else resize(depth, (depth.shape[0], size, size), order=0, anti_aliasing=False, preserve_range=True).astype(
+      np.float32
+    )
+  )
+  out["flow"] = (
+    None
+    if flow is None
+    else (
+      resize(flow, (flow.shape[0], size, size, 2), order=0, anti_aliasing=False, preserve_range=True) * scale
+    ).astype(np.float32)
+  )
+  return out
 
 
 def encode_frames(codec: Codec, x: np.ndarray, batch: int) -> np.ndarray:
-    if x.ndim == 3:
-        x = x[..., None]
-    out = [np.asarray(codec.encode(x[i:i + batch])) for i in range(0, x.shape[0], batch)]
-    return np.concatenate(out, 0) if out else np.zeros((0,), np.int32)
+  if x.ndim == 3:
+    x = x[..., None]
+  out = [np.asarray(codec.encode(x[i : i + batch])) for i in range(0, x.shape[0], batch)]
+  return np.concatenate(out, 0) if out else np.zeros((0,), np.int32)
 
 
 def check_codecs(codecs: Mapping[str, Codec], seq_cfg) -> None:
-    problems = []
-    if "rgb" not in codecs:
-        problems.append("an rgb codec is required")
-    for m, c in codecs.items():
-        want = seq_cfg.modalities[m]
-        if c.modality != m:
-            problems.append(f"codec given for {m} encodes {c.modality}")
-        if (c.n_codes, c.codebook_size) != (want.n_codes, want.codebook_size):
-            problems.append(f"{m} codec has {c.n_codes} codes x {c.codebook_size}, the sequence config wants "
-                            f"{want.n_codes} x {want.codebook_size}")
-        if c.patch != seq_cfg.patch_size:
-            problems.append(f"{m} codec patch {c.patch} != sequence patch_size {seq_cfg.patch_size}")
-    if problems:
-        raise ValueError("codecs do not fit the sequence config: " + "; ".join(problems))
+  problems = []
+  if "rgb" not in codecs:
+    problems.append("an rgb codec is required")
+  for m, c in codecs.items():
+    want = seq_cfg.modalities[m]
+    if c.modality != m:
+      problems.append(f"codec given for {m} encodes {c.modality}")
+    if (c.n_codes, c.codebook_size) != (want.n_codes, want.codebook_size):
+      problems.append(
+        f"{m} codec has {c.n_codes} codes x {c.codebook_size}, the sequence config wants "
+        f"{want.n_codes} x {want.codebook_size}"
+      )
+    if c.patch != seq_cfg.patch_size:
+      problems.append(f"{m} codec patch {c.patch} != sequence patch_size {seq_cfg.patch_size}")
+  if problems:
+    raise ValueError("codecs do not fit the sequence config: " + "; ".join(problems))
 
 
 def _max_frames(paths: list[str]) -> int:
-    t = 0
-    for p in paths:
-        try:
-            with open(os.path.join(p, clip_format.META_FILE)) as f:
-                t = max(t, int(json.load(f)["frames"]))
-        except (OSError, ValueError, KeyError) as e:
-            raise BadClipError(f"clip {os.path.basename(p)!r}: unreadable {clip_format.META_FILE}: {e}") from e
-    return t
+  t = 0
+  for p in paths:
+    try:
+      with open(os.path.join(p, clip_format.META_FILE)) as f:
+        t = max(t, int(json.load(f)["frames"]))
+    except (OSError, ValueError, KeyError) as e:
+      raise BadClipError(f"clip {os.path.basename(p)!r}: unreadable {clip_format.META_FILE}: {e}") from e
+  return t
 
 
-def preprocess(clips_dir: str, out: str, codecs: Mapping[str, Codec], seq_cfg, *, shard: tuple[int, int] = (0, 1),
-               skip_bad: bool = False, max_frames: int | None = None, batch: int = 16,
-               progress: Callable | None = None) -> Summary:
-    check_codecs(codecs, seq_cfg)
-    i, n = shard
-    if not 0 <= i < n:
-        raise ValueError(f"shard {i}/{n}: need 0 <= i < n")
-    paths = clip_format.list_clips(clips_dir)
-    if not paths:
-        raise BadClipError(f"no clips under {clips_dir}")
-    names = [os.path.basename(p) for p in paths]
-    if max_frames is None:
-        max_frames = _max_frames(paths)
-    plan = make_plan(image_size=seq_cfg.image_size, patch_size=seq_cfg.patch_size, max_frames=max_frames,
-                     clip_names=names, modalities={m: {"n_codes": c.n_codes, "codebook_size": c.codebook_size,
-                                                       "codec": c.identity} for m, c in codecs.items()})
-    writer = StoreWriter(out, plan)
-    done = writer.completed_rows()
-    mine = list(range(i, len(paths), n))
-    summary = Summary(planned=len(paths), assigned=len(mine))
-    todo = [r for r in mine if r not in done]
-    summary.skipped_complete = len(mine) - len(todo)
-    t0 = time.perf_counter()
-    bar = progress(total=len(todo), desc=f"preprocess shard {i}/{n}", unit="clip") if progress else None
-    for r in todo:
-        name = names[r]
-        try:
-            clip = clip_format.load_clip(paths[r])
-        except Exception as e:   # a corrupt or vanished clip: its name, then stop or count
-            if not skip_bad:
-                raise BadClipError(f"clip {name!r} ({paths[r]}): {e}") from e
-            log.warning("skipping bad clip %s: %s", name, e)
-            writer.mark_bad(name, str(e))
-            summary.bad.append(name)
-            if bar:
-                bar.update(1)
-            continue
-        arrays = fit_clip(clip, seq_cfg.image_size)
-        t = arrays["rgb"].shape[0]
-        if t > max_frames:
-            summary.truncated += 1
-            t = max_frames
-        codes = {"rgb": encode_frames(codecs["rgb"], arrays["rgb"][:t], batch)}
-        if "depth" in codecs and arrays["depth"] is not None:
-            codes["depth"] = encode_frames(codecs["depth"], arrays["depth"][:t], batch)
-        if "flow" in codecs and arrays["flow"] is not None and t > 1:
-            codes["flow"] = encode_frames(codecs["flow"], arrays["flow"][:t - 1], batch)
-        writer.write_clip(name, codes)
-        summary.written += 1
-        summary.frames += t
-        if bar:
-            bar.update(1)
-            bar.set_postfix(frames_per_s=f"{summary.frames / (time.perf_counter() - t0):.1f}")
+def preprocess(
+  clips_dir: str,
+  out: str,
+  codecs: Mapping[str, Codec],
+  seq_cfg,
+  *,
+  shard: tuple[int, int] = (0, 1),
+  skip_bad: bool = False,
+  max_frames: int | None = None,
+  batch: int = 16,
+  progress: Callable | None = None,
+) -> Summary:
+  check_codecs(codecs, seq_cfg)
+  i, n = shard
+  if not 0 <= i < n:
+    raise ValueError(f"shard {i}/{n}: need 0 <= i < n")
+  paths = clip_format.list_clips(clips_dir)
+  if not paths:
+    raise BadClipError(f"no clips under {clips_dir}")
+  names = [os.path.basename(p) for p in paths]
+  if max_frames is None:
+    max_frames = _max_frames(paths)
+  plan = make_plan(
+    image_size=seq_cfg.image_size,
+    patch_size=seq_cfg.patch_size,
+    max_frames=max_frames,
+    clip_names=names,
+    modalities={
+      m: {"n_codes": c.n_codes, "codebook_size": c.codebook_size, "codec": c.identity} for m, c in codecs.items()
+    },
+  )
+  writer = StoreWriter(out, plan)
+  done = writer.completed_rows()
+  mine = list(range(i, len(paths), n))
+  summary = Summary(planned=len(paths), assigned=len(mine))
+  todo = [r for r in mine if r not in done]
+  summary.skipped_complete = len(mine) - len(todo)
+  t0 = time.perf_counter()
+  bar = progress(total=len(todo), desc=f"preprocess shard {i}/{n}", unit="clip") if progress else None
+  for r in todo:
+    name = names[r]
+    try:
+      clip = clip_format.load_clip(paths[r])
+    except Exception as e:  # a corrupt or vanished clip: its name, then stop or count
+      if not skip_bad:
+        raise BadClipError(f"clip {name!r} ({paths[r]}): {e}") from e
+      log.warning("skipping bad clip %s: %s", name, e)
+      writer.mark_bad(name, str(e))
+      summary.bad.append(name)
+      if bar:
+        bar.update(1)
+      continue
+    arrays = fit_clip(clip, seq_cfg.image_size)
+    t = arrays["rgb"].shape[0]
+    if t > max_frames:
+      summary.truncated += 1
+      t = max_frames
+    codes = {"rgb": encode_frames(codecs["rgb"], arrays["rgb"][:t], batch)}
+    if "depth" in codecs and arrays["depth"] is not None:
+      codes["depth"] = encode_frames(codecs["depth"], arrays["depth"][:t], batch)
+    if "flow" in codecs and arrays["flow"] is not None and t > 1:
+      codes["flow"] = encode_frames(codecs["flow"], arrays["flow"][: t - 1], batch)
+    writer.write_clip(name, codes)
+    summary.written += 1
+    summary.frames += t
     if bar:
-        bar.close()
-    summary.seconds = time.perf_counter() - t0
-    summary.index_written = writer.finalize()
-    return summary
+      bar.update(1)
+      bar.set_postfix(frames_per_s=f"{summary.frames / (time.perf_counter() - t0):.1f}")
+  if bar:
+    bar.close()
+  summary.seconds = time.perf_counter() - t0
+  summary.index_written = writer.finalize()
+  return summary

@@ -16,6 +16,7 @@ Layout under STORE (a local path or any tensorstore kvstore URL, e.g. gs://bucke
 
 Codes are stored as uint16 when the codebook fits (else int32).
 """
+
 from __future__ import annotations
 
 import json
@@ -30,260 +31,292 @@ VERSION = 1
 
 
 class StoreError(ValueError):
-    """A store that is missing, incomplete, or built for another configuration."""
+  """A store that is missing, incomplete, or built for another configuration."""
 
 
 def store_url(path: str) -> str:
-    """A kvstore URL (with trailing slash) for a local path or an existing URL."""
-    if "://" in path:
-        return path.rstrip("/") + "/"
-    return "file://" + os.path.abspath(path).rstrip("/") + "/"
+  """A kvstore URL (with trailing slash) for a local path or an existing URL."""
+  if "://" in path:
+    return path.rstrip("/") + "/"
+  return "file://" + os.path.abspath(path).rstrip("/") + "/"
 
 
 def code_dtype(codebook_size: int) -> str:
-    return "uint16" if codebook_size <= 1 << 16 else "int32"
+  return "uint16" if codebook_size <= 1 << 16 else "int32"
 
 
 def _array_spec(url: str, modality: str, shape: Sequence[int] | None = None, dtype: str | None = None) -> dict:
-    spec: dict[str, Any] = {"driver": "zarr3", "kvstore": f"{url}codes/{modality}/"}
-    if shape is not None:
-        n, t, hp, wp, c = shape
-        spec["metadata"] = {
-            "shape": list(shape), "data_type": dtype, "fill_value": 0,
-            "chunk_grid": {"name": "regular", "configuration": {"chunk_shape": [1, t, hp, wp, c]}},
-            "codecs": [{"name": "sharding_indexed", "configuration": {
-                "chunk_shape": [1, 1, hp, wp, c],
-                "codecs": [{"name": "bytes", "configuration": {"endian": "little"}}],
-                "index_codecs": [{"name": "bytes", "configuration": {"endian": "little"}}, {"name": "crc32c"}]}}],
-            "dimension_names": ["clip", "frame", "row", "col", "code"],
+  spec: dict[str, Any] = {"driver": "zarr3", "kvstore": f"{url}codes/{modality}/"}
+  if shape is not None:
+    n, t, hp, wp, c = shape
+    spec["metadata"] = {
+      "shape": list(shape),
+      "data_type": dtype,
+      "fill_value": 0,
+      "chunk_grid": {"name": "regular", "configuration": {"chunk_shape": [1, t, hp, wp, c]}},
+      "codecs": [
+        {
+          "name": "sharding_indexed",
+          "configuration": {
+            "chunk_shape": [1, 1, hp, wp, c],
+            "codecs": [{"name": "bytes", "configuration": {"endian": "little"}}],
+            "index_codecs": [{"name": "bytes", "configuration": {"endian": "little"}}, {"name": "crc32c"}],
+          },
         }
-    return spec
+      ],
+      "dimension_names": ["clip", "frame", "row", "col", "code"],
+    }
+  return spec
 
 
 class _Kv:
-    """JSON documents in the store's kvstore (works for file:// and gs:// alike)."""
+  """JSON documents in the store's kvstore (works for file:// and gs:// alike)."""
 
-    def __init__(self, url: str):
-        self.url = url
-        self.kv = ts.KvStore.open(url).result()
+  def __init__(self, url: str):
+    self.url = url
+    self.kv = ts.KvStore.open(url).result()
 
-    def read_json(self, key: str) -> Any | None:
-        r = self.kv.read(key).result()
+  def read_json(self, key: str) -> Any | None:
+    r = self.kv.read(key).result()
+    if r.state != "value":
+      return None
+    return json.loads(r.value.decode())
+
+  def read_json_many(self, keys: Sequence[str], chunk: int = 4096) -> list[Any]:
+    """Concurrent reads (a store's millions of completion markers on gs:// in minutes, not hours)."""
+    out = []
+    for i in range(0, len(keys), chunk):
+      futures = [self.kv.read(k) for k in keys[i : i + chunk]]
+      for k, f in zip(keys[i : i + chunk], futures):
+        r = f.result()
         if r.state != "value":
-            return None
-        return json.loads(r.value.decode())
+          raise StoreError(f"{self.url}{k} vanished while reading the completion markers")
+        out.append(json.loads(r.value.decode()))
+    return out
 
-    def read_json_many(self, keys: Sequence[str], chunk: int = 4096) -> list[Any]:
-        """Concurrent reads (a store's millions of completion markers on gs:// in minutes, not hours)."""
-        out = []
-        for i in range(0, len(keys), chunk):
-            futures = [self.kv.read(k) for k in keys[i:i + chunk]]
-            for k, f in zip(keys[i:i + chunk], futures):
-                r = f.result()
-                if r.state != "value":
-                    raise StoreError(f"{self.url}{k} vanished while reading the completion markers")
-                out.append(json.loads(r.value.decode()))
-        return out
+  def write_json(self, key: str, obj: Any) -> None:
+    self.kv.write(key, json.dumps(obj, sort_keys=True).encode()).result()
 
-    def write_json(self, key: str, obj: Any) -> None:
-        self.kv.write(key, json.dumps(obj, sort_keys=True).encode()).result()
+  def delete(self, key: str) -> None:
+    self.kv.delete_range(ts.KvStore.KeyRange(key, key + "\0")).result()
 
-    def delete(self, key: str) -> None:
-        self.kv.delete_range(ts.KvStore.KeyRange(key, key + "\0")).result()
-
-    def list(self, prefix: str) -> list[str]:
-        keys = self.kv.list(ts.KvStore.KeyRange(prefix, prefix[:-1] + chr(ord(prefix[-1]) + 1))).result()
-        return sorted(k.decode() for k in keys)
+  def list(self, prefix: str) -> list[str]:
+    keys = self.kv.list(ts.KvStore.KeyRange(prefix, prefix[:-1] + chr(ord(prefix[-1]) + 1))).result()
+    return sorted(k.decode() for k in keys)
 
 
-def make_plan(*, image_size: int, patch_size: int, max_frames: int, clip_names: Sequence[str],
-              modalities: Mapping[str, Mapping[str, Any]]) -> dict:
-    """modalities: {m: {"n_codes", "codebook_size", "codec"}} for every modality stored."""
-    return {
-        "format": FORMAT, "version": VERSION, "image_size": int(image_size), "patch_size": int(patch_size),
-        "grid": int(image_size // patch_size), "max_frames": int(max_frames),
-        "modalities": {m: {"n_codes": int(v["n_codes"]), "codebook_size": int(v["codebook_size"]),
-                           "codec": str(v["codec"]), "dtype": code_dtype(int(v["codebook_size"]))}
-                       for m, v in modalities.items()},
-        "clip_names": list(clip_names),
-    }
+def make_plan(
+  *,
+  image_size: int,
+  patch_size: int,
+  max_frames: int,
+  clip_names: Sequence[str],
+  modalities: Mapping[str, Mapping[str, Any]],
+) -> dict:
+  """modalities: {m: {"n_codes", "codebook_size", "codec"}} for every modality stored."""
+  return {
+    "format": FORMAT,
+    "version": VERSION,
+    "image_size": int(image_size),
+    "patch_size": int(patch_size),
+    "grid": int(image_size // patch_size),
+    "max_frames": int(max_frames),
+    "modalities": {
+      m: {
+        "n_codes": int(v["n_codes"]),
+        "codebook_size": int(v["codebook_size"]),
+        "codec": str(v["codec"]),
+        "dtype": code_dtype(int(v["codebook_size"])),
+      }
+      for m, v in modalities.items()
+    },
+    "clip_names": list(clip_names),
+  }
 
 
 def _plan_mismatch(a: dict, b: dict) -> list[str]:
-    diffs = []
-    for k in ("format", "version", "image_size", "patch_size", "max_frames", "modalities"):
-        if a.get(k) != b.get(k):
-            diffs.append(f"{k}: store has {a.get(k)!r}, this run wants {b.get(k)!r}")
-    if a.get("clip_names") != b.get("clip_names"):
-        sa, sb = set(a.get("clip_names", [])), set(b.get("clip_names", []))
-        missing, extra = sorted(sa - sb), sorted(sb - sa)
-        diffs.append(f"clip list: store was planned for {len(sa)} clips, this run lists {len(sb)}"
-                     + (f"; missing clips {missing[:5]}{' ...' if len(missing) > 5 else ''}" if missing else "")
-                     + (f"; new clips {extra[:5]}{' ...' if len(extra) > 5 else ''}" if extra else "")
-                     + " (restore the missing clips, or write a new store for a different clip set)")
-    return diffs
+  diffs = []
+  for k in ("format", "version", "image_size", "patch_size", "max_frames", "modalities"):
+    if a.get(k) != b.get(k):
+      diffs.append(f"{k}: store has {a.get(k)!r}, this run wants {b.get(k)!r}")
+  if a.get("clip_names") != b.get("clip_names"):
+    sa, sb = set(a.get("clip_names", [])), set(b.get("clip_names", []))
+    missing, extra = sorted(sa - sb), sorted(sb - sa)
+    diffs.append(
+      f"clip list: store was planned for {len(sa)} clips, this run lists {len(sb)}"
+      + (f"; missing clips {missing[:5]}{' ...' if len(missing) > 5 else ''}" if missing else "")
+      + (f"; new clips {extra[:5]}{' ...' if len(extra) > 5 else ''}" if extra else "")
+      + " (restore the missing clips, or write a new store for a different clip set)"
+    )
+  return diffs
 
 
 class StoreWriter:
-    """Creates (or reopens, after checking it matches) a store and writes clips into it."""
+  """Creates (or reopens, after checking it matches) a store and writes clips into it."""
 
-    def __init__(self, path: str, plan: dict):
-        self.url = store_url(path)
-        self.kv = _Kv(self.url)
-        existing = self.kv.read_json("plan.json")
-        if existing is None:
-            self.kv.write_json("plan.json", plan)     # same content from every process: a benign race
-        else:
-            diffs = _plan_mismatch(existing, plan)
-            if diffs:
-                raise StoreError(f"store {path} does not match this run: " + "; ".join(diffs))
-        self.plan = plan
-        self.rows = {name: i for i, name in enumerate(plan["clip_names"])}
-        n, t, g = len(plan["clip_names"]), plan["max_frames"], plan["grid"]
-        self.arrays = {}
-        for m, spec in plan["modalities"].items():
-            frames = t - 1 if m == "flow" else t
-            self.arrays[m] = ts.open(_array_spec(self.url, m, (n, frames, g, g, spec["n_codes"]), spec["dtype"]),
-                                     create=True, open=True).result()
+  def __init__(self, path: str, plan: dict):
+    self.url = store_url(path)
+    self.kv = _Kv(self.url)
+    existing = self.kv.read_json("plan.json")
+    if existing is None:
+      self.kv.write_json("plan.json", plan)  # same content from every process: a benign race
+    else:
+      diffs = _plan_mismatch(existing, plan)
+      if diffs:
+        raise StoreError(f"store {path} does not match this run: " + "; ".join(diffs))
+    self.plan = plan
+    self.rows = {name: i for i, name in enumerate(plan["clip_names"])}
+    n, t, g = len(plan["clip_names"]), plan["max_frames"], plan["grid"]
+    self.arrays = {}
+    for m, spec in plan["modalities"].items():
+      frames = t - 1 if m == "flow" else t
+      self.arrays[m] = ts.open(
+        _array_spec(self.url, m, (n, frames, g, g, spec["n_codes"]), spec["dtype"]), create=True, open=True
+      ).result()
 
-    def completed_rows(self) -> set[int]:
-        return {int(os.path.basename(k).split(".")[0]) for k in self.kv.list("complete/")}
+  def completed_rows(self) -> set[int]:
+    return {int(os.path.basename(k).split(".")[0]) for k in self.kv.list("complete/")}
 
-    def write_clip(self, name: str, codes: Mapping[str, np.ndarray]) -> None:
-        """codes: {modality: (frames, Hp, Wp, n_codes) int}; rgb required. Marks the clip complete last."""
-        row = self.rows[name]
-        if "rgb" not in codes:
-            raise StoreError(f"clip {name!r}: rgb codes are required")
-        frames = int(codes["rgb"].shape[0])
-        futures = []
-        for m, c in codes.items():
-            spec = self.plan["modalities"][m]
-            want_t = frames - 1 if m == "flow" else frames
-            g = self.plan["grid"]
-            if c.shape != (want_t, g, g, spec["n_codes"]):
-                raise StoreError(f"clip {name!r}: {m} codes have shape {c.shape}, expected {(want_t, g, g, spec['n_codes'])}")
-            if c.size and (c.min() < 0 or c.max() >= spec["codebook_size"]):
-                raise StoreError(f"clip {name!r}: {m} codes outside [0, {spec['codebook_size']})")
-            if want_t:
-                futures.append(self.arrays[m][row, :want_t].write(c.astype(spec["dtype"])))
-        for f in futures:
-            f.result()
-        self.kv.write_json(f"complete/{row:09d}.json",
-                           {"name": name, "row": row, "frames": frames, "modalities": sorted(codes)})
-        self.kv.delete(f"bad/{row:09d}.json")
+  def write_clip(self, name: str, codes: Mapping[str, np.ndarray]) -> None:
+    """codes: {modality: (frames, Hp, Wp, n_codes) int}; rgb required. Marks the clip complete last."""
+    row = self.rows[name]
+    if "rgb" not in codes:
+      raise StoreError(f"clip {name!r}: rgb codes are required")
+    frames = int(codes["rgb"].shape[0])
+    futures = []
+    for m, c in codes.items():
+      spec = self.plan["modalities"][m]
+      want_t = frames - 1 if m == "flow" else frames
+      g = self.plan["grid"]
+      if c.shape != (want_t, g, g, spec["n_codes"]):
+        raise StoreError(f"clip {name!r}: {m} codes have shape {c.shape}, expected {(want_t, g, g, spec['n_codes'])}")
+      if c.size and (c.min() < 0 or c.max() >= spec["codebook_size"]):
+        raise StoreError(f"clip {name!r}: {m} codes outside [0, {spec['codebook_size']})")
+      if want_t:
+        futures.append(self.arrays[m][row, :want_t].write(c.astype(spec["dtype"])))
+    for f in futures:
+      f.result()
+    self.kv.write_json(
+      f"complete/{row:09d}.json", {"name": name, "row": row, "frames": frames, "modalities": sorted(codes)}
+    )
+    self.kv.delete(f"bad/{row:09d}.json")
 
-    def mark_bad(self, name: str, reason: str) -> None:
-        """Record a clip skipped as unreadable (--skip-bad): the index then leaves it out."""
-        row = self.rows[name]
-        self.kv.write_json(f"bad/{row:09d}.json", {"name": name, "row": row, "reason": reason})
+  def mark_bad(self, name: str, reason: str) -> None:
+    """Record a clip skipped as unreadable (--skip-bad): the index then leaves it out."""
+    row = self.rows[name]
+    self.kv.write_json(f"bad/{row:09d}.json", {"name": name, "row": row, "reason": reason})
 
-    def finalize(self) -> bool:
-        """Write index.json once every planned clip is complete or marked bad; True if it exists now."""
-        done = self.kv.list("complete/")
-        bad = {os.path.basename(k) for k in self.kv.list("bad/")} - {os.path.basename(k) for k in done}
-        if len(done) + len(bad) < len(self.plan["clip_names"]):
-            return False
-        records = self.kv.read_json_many(done)
-        records.sort(key=lambda r: r["row"])
-        write_index(self.kv, self.plan, records, bad=sorted(self.plan["clip_names"][int(b.split(".")[0])] for b in bad))
-        return True
+  def finalize(self) -> bool:
+    """Write index.json once every planned clip is complete or marked bad; True if it exists now."""
+    done = self.kv.list("complete/")
+    bad = {os.path.basename(k) for k in self.kv.list("bad/")} - {os.path.basename(k) for k in done}
+    if len(done) + len(bad) < len(self.plan["clip_names"]):
+      return False
+    records = self.kv.read_json_many(done)
+    records.sort(key=lambda r: r["row"])
+    write_index(self.kv, self.plan, records, bad=sorted(self.plan["clip_names"][int(b.split(".")[0])] for b in bad))
+    return True
 
 
 def write_index(kv: _Kv, plan: dict, records: Sequence[dict], bad: Sequence[str] = ()) -> None:
-    mods = list(plan["modalities"])
-    index = dict(plan, bad_clips=list(bad))
-    index["clips"] = {
-        "row": [r["row"] for r in records],
-        "frames": [r["frames"] for r in records],
-        **{f"has_{m}": [int(m in r["modalities"]) for r in records] for m in mods},
-    }
-    kv.write_json("index.json", index)
+  mods = list(plan["modalities"])
+  index = dict(plan, bad_clips=list(bad))
+  index["clips"] = {
+    "row": [r["row"] for r in records],
+    "frames": [r["frames"] for r in records],
+    **{f"has_{m}": [int(m in r["modalities"]) for r in records] for m in mods},
+  }
+  kv.write_json("index.json", index)
 
 
 class TokenStore:
-    """Read side. Cheap to construct and to pickle; arrays open lazily in each process."""
+  """Read side. Cheap to construct and to pickle; arrays open lazily in each process."""
 
-    def __init__(self, path: str, cache_bytes: int = 32 << 20):
-        self.path = path
-        self.url = store_url(path)
-        self.cache_bytes = int(cache_bytes)   # tensorstore cache (keeps shard indexes); 0 disables
-        index = _Kv(self.url).read_json("index.json")
-        if index is None:
-            raise StoreError(f"{path}: no index.json (not a token store, or preprocessing has not finished "
-                             f"every clip; rerun experiments.preprocess)")
-        if index.get("format") != FORMAT or index.get("version") != VERSION:
-            raise StoreError(f"{path}: not a {FORMAT} v{VERSION} store")
-        self.index = index
-        self.image_size, self.patch_size, self.grid = index["image_size"], index["patch_size"], index["grid"]
-        self.modalities = dict(index["modalities"])
-        clips = index["clips"]
-        self.rows = np.asarray(clips["row"], np.int64)
-        self.frames = np.asarray(clips["frames"], np.int64)
-        self.has = {m: np.asarray(clips[f"has_{m}"], bool) for m in self.modalities}
-        self.names = [index["clip_names"][r] for r in self.rows]
-        self._arrays = None
+  def __init__(self, path: str, cache_bytes: int = 32 << 20):
+    self.path = path
+    self.url = store_url(path)
+    self.cache_bytes = int(cache_bytes)  # tensorstore cache (keeps shard indexes); 0 disables
+    index = _Kv(self.url).read_json("index.json")
+    if index is None:
+      raise StoreError(
+        f"{path}: no index.json (not a token store, or preprocessing has not finished "
+        f"every clip; rerun experiments.preprocess)"
+      )
+    if index.get("format") != FORMAT or index.get("version") != VERSION:
+      raise StoreError(f"{path}: not a {FORMAT} v{VERSION} store")
+    self.index = index
+    self.image_size, self.patch_size, self.grid = index["image_size"], index["patch_size"], index["grid"]
+    self.modalities = dict(index["modalities"])
+    clips = index["clips"]
+    self.rows = np.asarray(clips["row"], np.int64)
+    self.frames = np.asarray(clips["frames"], np.int64)
+    self.has = {m: np.asarray(clips[f"has_{m}"], bool) for m in self.modalities}
+    self.names = [index["clip_names"][r] for r in self.rows]
+    self._arrays = None
 
-    def __len__(self) -> int:
-        return len(self.rows)
+  def __len__(self) -> int:
+    return len(self.rows)
 
-    def __getstate__(self):
-        d = dict(self.__dict__)
-        d["_arrays"] = None          # tensorstore handles are reopened in each worker
-        # Workers need the arrays above, not the index's per-clip lists (large for big stores).
-        d["index"] = {k: v for k, v in self.index.items() if k not in ("clip_names", "clips")}
-        return d
+  def __getstate__(self):
+    d = dict(self.__dict__)
+    d["_arrays"] = None  # tensorstore handles are reopened in each worker
+    # Workers need the arrays above, not the index's per-clip lists (large for big stores).
+    d["index"] = {k: v for k, v in self.index.items() if k not in ("clip_names", "clips")}
+    return d
 
-    def check_compatible(self, vocab) -> None:
-        """Fail clearly if this store's codes do not fit the sequence vocabulary."""
-        problems = []
-        if (self.image_size, self.patch_size) != (vocab.image_size, vocab.patch_size):
-            problems.append(f"store is {self.image_size}px/{self.patch_size}, sequence config "
-                            f"{vocab.image_size}px/{vocab.patch_size}")
-        for m, spec in vocab.specs.items():
-            s = self.modalities.get(m)
-            if s is None:
-                continue
-            if (s["n_codes"], s["codebook_size"]) != (spec.n_codes, spec.codebook_size):
-                problems.append(f"{m}: store has {s['n_codes']} codes x {s['codebook_size']}, sequence config "
-                                f"{spec.n_codes} x {spec.codebook_size}")
-        if "rgb" not in self.modalities:
-            problems.append("store has no rgb codes")
-        if problems:
-            raise StoreError(f"token store {self.path} does not fit the sequence config: " + "; ".join(problems))
+  def check_compatible(self, vocab) -> None:
+    """Fail clearly if this store's codes do not fit the sequence vocabulary."""
+    problems = []
+    if (self.image_size, self.patch_size) != (vocab.image_size, vocab.patch_size):
+      problems.append(
+        f"store is {self.image_size}px/{self.patch_size}, sequence config {vocab.image_size}px/{vocab.patch_size}"
+      )
+    for m, spec in vocab.specs.items():
+      s = self.modalities.get(m)
+      if s is None:
+        continue
+      if (s["n_codes"], s["codebook_size"]) != (spec.n_codes, spec.codebook_size):
+        problems.append(
+          f"{m}: store has {s['n_codes']} codes x {s['codebook_size']}, sequence config "
+          f"{spec.n_codes} x {spec.codebook_size}"
+        )
+    if "rgb" not in self.modalities:
+      problems.append("store has no rgb codes")
+    if problems:
+      raise StoreError(f"token store {self.path} does not fit the sequence config: " + "; ".join(problems))
 
-    def _open(self):
-        if self._arrays is None:
-            ctx = ts.Context({"cache_pool": {"total_bytes_limit": self.cache_bytes}})
-            self._arrays = {m: ts.open(_array_spec(self.url, m), open=True, context=ctx).result()
-                            for m in self.modalities}
-        return self._arrays
+  def _open(self):
+    if self._arrays is None:
+      ctx = ts.Context({"cache_pool": {"total_bytes_limit": self.cache_bytes}})
+      self._arrays = {m: ts.open(_array_spec(self.url, m), open=True, context=ctx).result() for m in self.modalities}
+    return self._arrays
 
-    def read(self, requests: Iterable[tuple[str, int, Sequence[int]]]) -> list[np.ndarray]:
-        """[(modality, clip i, frame indices)] -> [(len(frames), Hp, Wp, n_codes)], read concurrently.
+  def read(self, requests: Iterable[tuple[str, int, Sequence[int]]]) -> list[np.ndarray]:
+    """[(modality, clip i, frame indices)] -> [(len(frames), Hp, Wp, n_codes)], read concurrently.
 
-        `i` is the clip's position in this store (0..len-1), frames are clip frame indices.
-        """
-        requests = list(requests)
-        arrays = self._open()
-        futures = []
-        for m, i, frames in requests:
-            frames = [int(f) for f in frames]
-            if not frames:
-                futures.append(None)
-                continue
-            row = int(self.rows[i])
-            lo, hi = min(frames), max(frames) + 1
-            # A contiguous span reads faster than an index array (one request, chunks in
-            # order) unless it would fetch many frames that are not needed.
-            if hi - lo <= 2 * len(frames) + 4:
-                futures.append((arrays[m][row, lo:hi].read(), [f - lo for f in frames]))
-            else:
-                futures.append((arrays[m][row][frames].read(), None))
-        out = []
-        for (m, _, _), f in zip(requests, futures):
-            if f is None:
-                out.append(np.zeros((0, self.grid, self.grid, self.modalities[m]["n_codes"]), np.int64))
-                continue
-            data = f[0].result()
-            out.append(data if f[1] is None else data[f[1]])
-        return out
+    `i` is the clip's position in this store (0..len-1), frames are clip frame indices.
+    """
+    requests = list(requests)
+    arrays = self._open()
+    futures = []
+    for m, i, frames in requests:
+      frames = [int(f) for f in frames]
+      if not frames:
+        futures.append(None)
+        continue
+      row = int(self.rows[i])
+      lo, hi = min(frames), max(frames) + 1
+      # A contiguous span reads faster than an index array (one request, chunks in
+      # order) unless it would fetch many frames that are not needed.
+      if hi - lo <= 2 * len(frames) + 4:
+        futures.append((arrays[m][row, lo:hi].read(), [f - lo for f in frames]))
+      else:
+        futures.append((arrays[m][row][frames].read(), None))
+    out = []
+    for (m, _, _), f in zip(requests, futures):
+      if f is None:
+        out.append(np.zeros((0, self.grid, self.grid, self.modalities[m]["n_codes"]), np.int64))
+        continue
+      data = f[0].result()
+      out.append(data if f[1] is None else data[f[1]])
+    return out

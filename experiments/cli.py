@@ -10,6 +10,7 @@ with a message naming the field. `run(main)` parses flags and calls
 `main(config)` after applying `post_overrides` (for entry points that keep a few
 short flags such as --out for convenience).
 """
+
 from __future__ import annotations
 
 import os
@@ -25,52 +26,53 @@ CONFIG_DIR = os.path.join(os.path.dirname(os.path.abspath(__file__)), "configs")
 
 
 def config_path(name: str) -> str:
-    """Absolute path of experiments/configs/NAME.py, so defaults work from any cwd."""
-    return os.path.join(CONFIG_DIR, f"{name}.py")
+  """Absolute path of experiments/configs/NAME.py, so defaults work from any cwd."""
+  return os.path.join(CONFIG_DIR, f"{name}.py")
 
 
 def define_config(default: str, name: str = "config") -> flags.FlagHolder:
-    """Declare `--config` (a path to a config file) with `--config.a.b=v` overrides."""
-    try:  # config_flags already applies the command line's overrides here
-        return config_flags.DEFINE_config_file(
-            name, config_path(default), f"Python config file (default: configs/{default}.py).",
-            lock_config=True)
-    except (KeyError, AttributeError) as e:
-        _exit_unknown_field(e, sys.argv)
+  """Declare `--config` (a path to a config file) with `--config.a.b=v` overrides."""
+  try:  # config_flags already applies the command line's overrides here
+    return config_flags.DEFINE_config_file(
+      name, config_path(default), f"Python config file (default: configs/{default}.py).", lock_config=True
+    )
+  except (KeyError, AttributeError) as e:
+    _exit_unknown_field(e, sys.argv)
 
 
 def set_if_given(config: ConfigDict, dotted: str, value) -> None:
-    """Apply a convenience flag (e.g. --out) onto the config when the user gave it."""
-    if value is None:
-        return
-    node = config
-    *parents, leaf = dotted.split(".")
-    for p in parents:
-        node = node[p]
-    if leaf not in node:
-        raise KeyError(f"config has no field {dotted!r}")
-    node[leaf] = type(node[leaf])(value) if node[leaf] is not None else value
+  """Apply a convenience flag (e.g. --out) onto the config when the user gave it."""
+  if value is None:
+    return
+  node = config
+  *parents, leaf = dotted.split(".")
+  for p in parents:
+    node = node[p]
+  if leaf not in node:
+    raise KeyError(f"config has no field {dotted!r}")
+  node[leaf] = type(node[leaf])(value) if node[leaf] is not None else value
 
 
 def _parse_flags(argv: list[str]) -> list[str]:
-    """absl's parser, with a clear message for `--config.x=v` naming a field that does not exist.
+  """absl's parser, with a clear message for `--config.x=v` naming a field that does not exist.
 
-    (config_flags raises a bare KeyError/AttributeError there; wrong types already give
-    a flags error naming the field.)
-    """
-    try:
-        return flags.FLAGS(argv)
-    except (KeyError, AttributeError) as e:
-        _exit_unknown_field(e, argv)
+  (config_flags raises a bare KeyError/AttributeError there; wrong types already give
+  a flags error naming the field.)
+  """
+  try:
+    return flags.FLAGS(argv)
+  except (KeyError, AttributeError) as e:
+    _exit_unknown_field(e, argv)
 
 
 def _exit_unknown_field(error: Exception, argv: list[str]):
-    key = str(error).strip("\"'")
-    bad = [a for a in argv[1:] if a.startswith("--") and key in a.split("=")[0].split(".")]
-    raise SystemExit(f"error: unknown config field {key!r} in {' '.join(bad) or argv[1:]}; "
-                     "see the config file for the fields it defines") from None
+  key = str(error).strip("\"'")
+  bad = [a for a in argv[1:] if a.startswith("--") and key in a.split("=")[0].split(".")]
+  raise SystemExit(
+    f"error: unknown config field {key!r} in {' '.join(bad) or argv[1:]}; see the config file for the fields it defines"
+  ) from None
 
 
 def run(main: Callable[[list[str]], None]) -> None:
-    cpu_runtime.configure()   # host-memory settings for CPU runs (may re-execute the process)
-    app.run(main, flags_parser=_parse_flags)
+  cpu_runtime.configure()  # host-memory settings for CPU runs (may re-execute the process)
+  app.run(main, flags_parser=_parse_flags)

@@ -20,14 +20,14 @@ the last bits can differ from a run without the flag; runs with it are reproduci
 are skipped on TPU/GPU hosts and when P3SIM_CPU_RUNTIME=0; a setting the user already gave
 is left alone.
 """
+
 from __future__ import annotations
 
 import glob
 import os
 import sys
 
-TUNABLES = ("glibc.malloc.hugetlb=1", "glibc.malloc.mmap_max=0",
-            "glibc.malloc.trim_threshold=1099511627776")
+TUNABLES = ("glibc.malloc.hugetlb=1", "glibc.malloc.mmap_max=0", "glibc.malloc.trim_threshold=1099511627776")
 VECTOR_FLAG = "--xla_cpu_prefer_vector_width"
 _REEXECUTED = "P3SIM_CPU_RUNTIME_APPLIED"
 

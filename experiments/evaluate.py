@@ -10,6 +10,7 @@
 Resumable (re-running with the same --out skips scored items); the last stdout line is the
 aggregate as one JSON object.
 """
+
 from __future__ import annotations
 
 import json
@@ -24,7 +25,9 @@ from experiments import cli
 _CONFIG = cli.define_config("evaluate")
 flags.DEFINE_enum("benchmark", None, ["seva", "3deditbench", "synthetic"], "Benchmark format.")
 flags.DEFINE_string("data", None, "Benchmark folder.")
-flags.DEFINE_string("predictor", None, "Predictor to run (copy_source, warp_holes, warp_filled, warp_bgfill, p3sim, module:factory).")
+flags.DEFINE_string(
+  "predictor", None, "Predictor to run (copy_source, warp_holes, warp_filled, warp_bgfill, p3sim, module:factory)."
+)
 flags.DEFINE_string("predictions", None, "Folder of predicted images to score instead of running a predictor.")
 flags.DEFINE_string("out", None, "Output folder.")
 flags.DEFINE_integer("views", None, "SEVA: number of input views (train_test_split_N.json).")
@@ -33,83 +36,103 @@ log = logging.getLogger("evaluate")
 
 
 def ensure_synthetic_benchmark(root: str, cfg) -> None:
-    """Generate the held-out synthetic clips that are not there yet (deterministic seeds)."""
-    from data_pipeline.clip_format import is_clip_dir, save_clip
-    from data_pipeline.synthetic import SyntheticConfig, generate_clip
-    from p3sim_jax.eval.synthetic import CASE_OVERRIDES, CASES, heldout_seed
+  """Generate the held-out synthetic clips that are not there yet (deterministic seeds)."""
+  from data_pipeline.clip_format import is_clip_dir, save_clip
+  from data_pipeline.synthetic import SyntheticConfig, generate_clip
+  from p3sim_jax.eval.synthetic import CASE_OVERRIDES, CASES, heldout_seed
 
-    todo = [(case, i) for case in CASES for i in range(cfg.clips_per_case)
-            if not is_clip_dir(os.path.join(root, case, f"clip_{i:03d}"))]
-    t0 = time.time()
-    for k, (case, i) in enumerate(todo):
-        clip = generate_clip(heldout_seed(case, i), SyntheticConfig(size=cfg.size, frames=cfg.frames, **CASE_OVERRIDES[case]))
-        save_clip(clip, os.path.join(root, case, f"clip_{i:03d}"))
-        rate = (k + 1) / (time.time() - t0)
-        log.info("synthetic benchmark: clip %d/%d (%s) %.2f clips/s, ETA %.0f s",
-                 k + 1, len(todo), case, rate, (len(todo) - k - 1) / rate)
+  todo = [
+    (case, i)
+    for case in CASES
+    for i in range(cfg.clips_per_case)
+    if not is_clip_dir(os.path.join(root, case, f"clip_{i:03d}"))
+  ]
+  t0 = time.time()
+  for k, (case, i) in enumerate(todo):
+    clip = generate_clip(
+      heldout_seed(case, i), SyntheticConfig(size=cfg.size, frames=cfg.frames, **CASE_OVERRIDES[case])
+    )
+    save_clip(clip, os.path.join(root, case, f"clip_{i:03d}"))
+    rate = (k + 1) / (time.time() - t0)
+    log.info(
+      "synthetic benchmark: clip %d/%d (%s) %.2f clips/s, ETA %.0f s",
+      k + 1,
+      len(todo),
+      case,
+      rate,
+      (len(todo) - k - 1) / rate,
+    )
 
 
 def build_benchmark(config):
-    from p3sim_jax.eval.editbench import EditBenchBenchmark
-    from p3sim_jax.eval.seva import SevaBenchmark
-    from p3sim_jax.eval.synthetic import SyntheticBenchmark
+  from p3sim_jax.eval.editbench import EditBenchBenchmark
+  from p3sim_jax.eval.seva import SevaBenchmark
+  from p3sim_jax.eval.synthetic import SyntheticBenchmark
 
-    if config.benchmark == "seva":
-        return SevaBenchmark(config.data, views=config.views, size=config.seva_size)
-    if config.benchmark == "3deditbench":
-        return EditBenchBenchmark(config.data, size=config.editbench_size)
-    if config.benchmark == "synthetic":
-        from data_pipeline.clip_format import load_clip
+  if config.benchmark == "seva":
+    return SevaBenchmark(config.data, views=config.views, size=config.seva_size)
+  if config.benchmark == "3deditbench":
+    return EditBenchBenchmark(config.data, size=config.editbench_size)
+  if config.benchmark == "synthetic":
+    from data_pipeline.clip_format import load_clip
 
-        if config.synthetic.generate_if_missing:
-            ensure_synthetic_benchmark(config.data, config.synthetic)
-        return SyntheticBenchmark(config.data, load_clip, target_frames=tuple(config.synthetic.target_frames))
-    raise ValueError(f"unknown benchmark {config.benchmark!r}")
+    if config.synthetic.generate_if_missing:
+      ensure_synthetic_benchmark(config.data, config.synthetic)
+    return SyntheticBenchmark(config.data, load_clip, target_frames=tuple(config.synthetic.target_frames))
+  raise ValueError(f"unknown benchmark {config.benchmark!r}")
 
 
 def main(argv) -> None:
-    del argv
-    logging.basicConfig(level=logging.INFO, format="%(asctime)s %(name)s: %(message)s")
-    config = _CONFIG.value
-    with config.unlocked():
-        for field in ("benchmark", "data", "predictor", "predictions", "out", "views"):
-            cli.set_if_given(config, field, getattr(flags.FLAGS, field))
-    if not config.data:
-        raise SystemExit("--data is required")
-    if bool(config.predictor) == bool(config.predictions):
-        raise SystemExit("give exactly one of --predictor NAME and --predictions DIR")
+  del argv
+  logging.basicConfig(level=logging.INFO, format="%(asctime)s %(name)s: %(message)s")
+  config = _CONFIG.value
+  with config.unlocked():
+    for field in ("benchmark", "data", "predictor", "predictions", "out", "views"):
+      cli.set_if_given(config, field, getattr(flags.FLAGS, field))
+  if not config.data:
+    raise SystemExit("--data is required")
+  if bool(config.predictor) == bool(config.predictions):
+    raise SystemExit("give exactly one of --predictor NAME and --predictions DIR")
 
-    from p3sim_jax.eval.edit_adherence import make_mask_source
-    from p3sim_jax.eval.lpips import LPIPS
-    from p3sim_jax.eval.predictors import make_predictor
-    from p3sim_jax.eval.runner import evaluate
-    from p3sim_jax.eval.scoring import Scorer
+  from p3sim_jax.eval.edit_adherence import make_mask_source
+  from p3sim_jax.eval.lpips import LPIPS
+  from p3sim_jax.eval.predictors import make_predictor
+  from p3sim_jax.eval.runner import evaluate
+  from p3sim_jax.eval.scoring import Scorer
 
-    benchmark = build_benchmark(config)
-    scorer = Scorer(LPIPS(config.lpips_weights or None), make_mask_source(config.mask_source))
-    run_info = {"data": os.path.abspath(config.data), "mask_source": config.mask_source}
-    if config.benchmark == "seva":
-        run_info.update(views=config.views, size=config.seva_size)
-    elif config.benchmark == "3deditbench":
-        run_info.update(size=config.editbench_size)
-    else:
-        run_info.update(target_frames=list(config.synthetic.target_frames))
-    predictor = None
-    if config.predictor == "p3sim":
-        from experiments.rollout import load_config_file, p3sim_predictor
-        sim_config = load_config_file(config.p3sim_config or cli.config_path("rollout"))
-        with sim_config.unlocked():
-            for modality, codec in config.p3sim_codecs.items():
-                if codec:
-                    sim_config.codecs[modality] = codec
-        predictor = p3sim_predictor(config=sim_config, workdir=config.p3sim_workdir or None)
-    elif config.predictor:
-        predictor = make_predictor(config.predictor)
-    agg = evaluate(benchmark, config.out, scorer, predictor=predictor,
-                   predictions_dir=config.predictions or None, run_info=run_info,
-                   limit=config.limit or None, grid_items=config.grid_items)
-    print(json.dumps(agg, sort_keys=True))
+  benchmark = build_benchmark(config)
+  scorer = Scorer(LPIPS(config.lpips_weights or None), make_mask_source(config.mask_source))
+  run_info = {"data": os.path.abspath(config.data), "mask_source": config.mask_source}
+  if config.benchmark == "seva":
+    run_info.update(views=config.views, size=config.seva_size)
+  elif config.benchmark == "3deditbench":
+    run_info.update(size=config.editbench_size)
+  else:
+    run_info.update(target_frames=list(config.synthetic.target_frames))
+  predictor = None
+  if config.predictor == "p3sim":
+    from experiments.rollout import load_config_file, p3sim_predictor
+
+    sim_config = load_config_file(config.p3sim_config or cli.config_path("rollout"))
+    with sim_config.unlocked():
+      for modality, codec in config.p3sim_codecs.items():
+        if codec:
+          sim_config.codecs[modality] = codec
+    predictor = p3sim_predictor(config=sim_config, workdir=config.p3sim_workdir or None)
+  elif config.predictor:
+    predictor = make_predictor(config.predictor)
+  agg = evaluate(
+    benchmark,
+    config.out,
+    scorer,
+    predictor=predictor,
+    predictions_dir=config.predictions or None,
+    run_info=run_info,
+    limit=config.limit or None,
+    grid_items=config.grid_items,
+  )
+  print(json.dumps(agg, sort_keys=True))
 
 
 if __name__ == "__main__":
-    cli.run(main)
+  cli.run(main)

@@ -10,6 +10,7 @@ jax.make_array_from_process_local_data. The workdir and the token store live on 
 After a preemption, run the same command again: it resumes from the latest checkpoint.
 The CPU tests run exactly this program with 2 processes on loopback standing in for hosts.
 """
+
 from __future__ import annotations
 
 import shlex
@@ -19,8 +20,9 @@ from absl import flags
 
 from experiments import cli
 
-CONFIG = flags.DEFINE_string("config", "experiments/configs/p3sim_7b_v5e256.py",
-                             "Config file, relative to the checkout on the hosts.")
+CONFIG = flags.DEFINE_string(
+  "config", "experiments/configs/p3sim_7b_v5e256.py", "Config file, relative to the checkout on the hosts."
+)
 TPU = flags.DEFINE_string("tpu", "p3sim-v5e-256", "TPU VM (pod slice) name.")
 ZONE = flags.DEFINE_string("zone", "us-west4-a", "Zone of the TPU.")
 PROJECT = flags.DEFINE_string("project", None, "GCP project (default: gcloud's).")
@@ -32,8 +34,15 @@ RUN = flags.DEFINE_bool("run", False, "Run the command instead of printing it.")
 
 
 def pretrain_command() -> str:
-  args = ["python", "-m", "experiments.pretrain", f"--config={CONFIG.value}",
-          f"--workdir={WORKDIR.value}", "--distributed", "--cpu_devices=0"]
+  args = [
+    "python",
+    "-m",
+    "experiments.pretrain",
+    f"--config={CONFIG.value}",
+    f"--workdir={WORKDIR.value}",
+    "--distributed",
+    "--cpu_devices=0",
+  ]
   if STORE.value:
     args.append(f"--config.data.store={STORE.value}")
   args += OVERRIDES.value
@@ -42,8 +51,17 @@ def pretrain_command() -> str:
 
 
 def gcloud_command() -> list[str]:
-  cmd = ["gcloud", "compute", "tpus", "tpu-vm", "ssh", TPU.value, f"--zone={ZONE.value}",
-         "--worker=all", f"--command={pretrain_command()}"]
+  cmd = [
+    "gcloud",
+    "compute",
+    "tpus",
+    "tpu-vm",
+    "ssh",
+    TPU.value,
+    f"--zone={ZONE.value}",
+    "--worker=all",
+    f"--command={pretrain_command()}",
+  ]
   if PROJECT.value:
     cmd.insert(5, f"--project={PROJECT.value}")
   return cmd

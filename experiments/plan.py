@@ -14,11 +14,12 @@ printed is one JSON object with both phases and the headline numbers:
   beside it), per_device_bytes (arguments, outputs, temporaries, total), fits_hbm, and
   the step time projected at plan.projected_mfu.
 """
+
 from __future__ import annotations
 
 import os
 
-os.environ.setdefault("TPU_WORKER_HOSTNAMES", "localhost")   # quiets libtpu's host lookup
+os.environ.setdefault("TPU_WORKER_HOSTNAMES", "localhost")  # quiets libtpu's host lookup
 os.environ.setdefault("TPU_ACCELERATOR_TYPE", "v5litepod-256")
 
 import json  # noqa: E402
@@ -52,20 +53,31 @@ def compile_phase(config, setup, seq_len: int, micro: int) -> dict:
   from p3sim_jax.train import flops as flops_lib
   from p3sim_jax.train.loop import _train_cfg_for
   from p3sim_jax.train.step import abstract_batch, jit_train_step
+
   gb = int(config.data.global_batch)
   n = setup.mesh.size
   step = jit_train_step(setup, _train_cfg_for(config, micro), config.schedule)
   t0 = time.time()
   lowered = step.lower(setup.abstract_state(), abstract_batch(setup, gb, seq_len))
   t1 = time.time()
-  logging.info("seq_len %d: lowered in %.1fs; compiling for %d %s devices (minutes)...",
-               seq_len, t1 - t0, n, setup.mesh.devices.flat[0].device_kind)
+  logging.info(
+    "seq_len %d: lowered in %.1fs; compiling for %d %s devices (minutes)...",
+    seq_len,
+    t1 - t0,
+    n,
+    setup.mesh.devices.flat[0].device_kind,
+  )
   analytic = flops_lib.flops_per_step(setup.model_cfg, gb, seq_len)
   analytic_palm = flops_lib.flops_per_step(setup.model_cfg, gb, seq_len, causal=False)
   peak = float(config.plan.peak_flops_per_device)
-  res = {"seq_len": seq_len, "microbatches": micro, "global_batch": gb,
-         "tokens_per_step": gb * seq_len, "analytic_model_flops_per_step": analytic,
-         "analytic_model_flops_per_step_palm": analytic_palm}
+  res = {
+    "seq_len": seq_len,
+    "microbatches": micro,
+    "global_batch": gb,
+    "tokens_per_step": gb * seq_len,
+    "analytic_model_flops_per_step": analytic,
+    "analytic_model_flops_per_step_palm": analytic_palm,
+  }
   try:
     compiled = lowered.compile()
   except Exception as e:  # CompileTimeHbmOom and friends: report what it wanted
@@ -74,8 +86,7 @@ def compile_phase(config, setup, seq_len: int, micro: int) -> dict:
     return res
   res["compile_s"] = round(time.time() - t1, 1)
   mem = compiled.memory_analysis()
-  b = {k: int(getattr(mem, f"{k}_size_in_bytes", 0)) for k in
-       ("argument", "output", "alias", "temp", "generated_code")}
+  b = {k: int(getattr(mem, f"{k}_size_in_bytes", 0)) for k in ("argument", "output", "alias", "temp", "generated_code")}
   total = b["argument"] + b["output"] - b["alias"] + b["temp"] + b["generated_code"]
   cost = compiled.cost_analysis()
   cost = cost[0] if isinstance(cost, (list, tuple)) else cost
@@ -83,15 +94,25 @@ def compile_phase(config, setup, seq_len: int, micro: int) -> dict:
   hbm = int(config.plan.hbm_bytes)
   mfu = float(config.plan.projected_mfu)
   res.update(
-      compiled=True,
-      per_device_bytes=dict(arguments=b["argument"], outputs=b["output"], aliased=b["alias"],
-                            temporaries=b["temp"], code=b["generated_code"], total=total),
-      per_device_gib=round(total / 2**30, 3), hbm_bytes=hbm, fits_hbm=total <= hbm,
-      compiler_flops_per_step=dev_flops * n, compiler_flops_per_device=dev_flops,
-      compiler_bytes_accessed_per_device=float(cost.get("bytes accessed", 0.0)) if cost else 0.0,
-      projected_mfu=mfu,
-      projected_step_s=analytic / (n * peak * mfu),
-      projected_tokens_per_s=gb * seq_len / (analytic / (n * peak * mfu)))
+    compiled=True,
+    per_device_bytes=dict(
+      arguments=b["argument"],
+      outputs=b["output"],
+      aliased=b["alias"],
+      temporaries=b["temp"],
+      code=b["generated_code"],
+      total=total,
+    ),
+    per_device_gib=round(total / 2**30, 3),
+    hbm_bytes=hbm,
+    fits_hbm=total <= hbm,
+    compiler_flops_per_step=dev_flops * n,
+    compiler_flops_per_device=dev_flops,
+    compiler_bytes_accessed_per_device=float(cost.get("bytes accessed", 0.0)) if cost else 0.0,
+    projected_mfu=mfu,
+    projected_step_s=analytic / (n * peak * mfu),
+    projected_tokens_per_s=gb * seq_len / (analytic / (n * peak * mfu)),
+  )
   if DUMP.value:
     os.makedirs(DUMP.value, exist_ok=True)
     with open(os.path.join(DUMP.value, f"train_step_{seq_len}.hlo.txt"), "w") as f:
@@ -108,12 +129,14 @@ def main(argv):
   from p3sim_jax.train import sharding as sharding_lib
   from p3sim_jax.train.loop import microbatches_for
   from p3sim_jax.train.state import build
+
   topo_name = TOPOLOGY.value or config.plan.topology
   t0 = time.time()
   topo = topologies.get_topology_desc(topology_name=topo_name, platform="tpu")
   devices = list(topo.devices)
-  logging.info("topology %s: %d devices (%s) in %.1fs", topo_name, len(devices),
-               devices[0].device_kind, time.time() - t0)
+  logging.info(
+    "topology %s: %d devices (%s) in %.1fs", topo_name, len(devices), devices[0].device_kind, time.time() - t0
+  )
   mesh = sharding_lib.make_mesh(config.mesh, devices)
   setup = build(config, mesh)
   gb = int(config.data.global_batch)
@@ -132,16 +155,21 @@ def main(argv):
   cfg = setup.model_cfg
   first = phases[0]
   summary = {
-      "topology": topo_name, "devices": len(devices), "device_kind": devices[0].device_kind,
-      "mesh": dict(mesh.shape), "params": cfg.param_count(),
-      "params_non_embedding": cfg.param_count(include_embeddings=False),
-      "flops_per_step": first.get("compiler_flops_per_step"),
-      "analytic_flops_per_step": first["analytic_model_flops_per_step"],
-      "per_device_bytes": first.get("per_device_bytes"),
-      "fits_hbm": all(p.get("fits_hbm") for p in phases),
-      "projected_step_s": first.get("projected_step_s"), "projected_mfu": first.get("projected_mfu"),
-      "remat": cfg.remat, "attention": "splash (TPU)" if cfg.attention == "auto" else cfg.attention,
-      "phases": phases,
+    "topology": topo_name,
+    "devices": len(devices),
+    "device_kind": devices[0].device_kind,
+    "mesh": dict(mesh.shape),
+    "params": cfg.param_count(),
+    "params_non_embedding": cfg.param_count(include_embeddings=False),
+    "flops_per_step": first.get("compiler_flops_per_step"),
+    "analytic_flops_per_step": first["analytic_model_flops_per_step"],
+    "per_device_bytes": first.get("per_device_bytes"),
+    "fits_hbm": all(p.get("fits_hbm") for p in phases),
+    "projected_step_s": first.get("projected_step_s"),
+    "projected_mfu": first.get("projected_mfu"),
+    "remat": cfg.remat,
+    "attention": "splash (TPU)" if cfg.attention == "auto" else cfg.attention,
+    "phases": phases,
   }
   print(json.dumps(summary))
 

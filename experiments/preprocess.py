@@ -9,6 +9,7 @@ uses the training-free reference codec (the default for every modality not given
 MODALITY=none leaves the modality out. --out may be a local path or a kvstore URL (gs://...).
 Prints a summary JSON as the last line.
 """
+
 from __future__ import annotations
 
 import json
@@ -24,73 +25,94 @@ CLIPS = flags.DEFINE_string("clips", None, "directory of clips (data_pipeline.cl
 OUT = flags.DEFINE_string("out", None, "token store path or URL (default: config.data.store)")
 CODEC = flags.DEFINE_multi_string("codec", [], "MODALITY=DIR | MODALITY=reference | MODALITY=none")
 SHARD = flags.DEFINE_string("shard", None, "i/n: this process writes clips i, i+n, ... (default: 0/1)")
-JAX_DISTRIBUTED = flags.DEFINE_bool("jax-distributed", False,
-                                    "call jax.distributed.initialize() and shard by JAX process index")
+JAX_DISTRIBUTED = flags.DEFINE_bool(
+  "jax-distributed", False, "call jax.distributed.initialize() and shard by JAX process index"
+)
 SKIP_BAD = flags.DEFINE_bool("skip-bad", False, "log and count unreadable clips instead of stopping")
 MAX_FRAMES = flags.DEFINE_integer("max-frames", None, "frames kept per clip (default: the longest clip)")
 BATCH = flags.DEFINE_integer("batch", 16, "frames per codec call")
-FIGURE = flags.DEFINE_string("sequence-figure", None, "when the index is written, draw 8 training sequences "
-                             "of the config's length from the store into this PNG")
+FIGURE = flags.DEFINE_string(
+  "sequence-figure",
+  None,
+  "when the index is written, draw 8 training sequences of the config's length from the store into this PNG",
+)
 
 
 def build_codecs(seq_cfg, specs: list[str]) -> dict:
-    from data_pipeline.reference_codec import ReferenceCodec
-    choice = {m: "reference" for m in seq_cfg.modalities}
-    for s in specs:
-        if "=" not in s:
-            raise ValueError(f"--codec {s!r}: expected MODALITY=DIR|reference|none")
-        m, v = s.split("=", 1)
-        if m not in seq_cfg.modalities:
-            raise ValueError(f"--codec {s!r}: unknown modality {m!r} (config has {sorted(seq_cfg.modalities)})")
-        choice[m] = v
-    codecs = {}
-    for m, v in choice.items():
-        if v == "none":
-            continue
-        if v == "reference":
-            spec = seq_cfg.modalities[m]
-            codecs[m] = ReferenceCodec(m, spec.n_codes, spec.codebook_size, seq_cfg.patch_size)
-        else:
-            from p3sim_jax.tokenizer import load_codec
-            codecs[m] = load_codec(v)
-    return codecs
+  from data_pipeline.reference_codec import ReferenceCodec
+
+  choice = {m: "reference" for m in seq_cfg.modalities}
+  for s in specs:
+    if "=" not in s:
+      raise ValueError(f"--codec {s!r}: expected MODALITY=DIR|reference|none")
+    m, v = s.split("=", 1)
+    if m not in seq_cfg.modalities:
+      raise ValueError(f"--codec {s!r}: unknown modality {m!r} (config has {sorted(seq_cfg.modalities)})")
+    choice[m] = v
+  codecs = {}
+  for m, v in choice.items():
+    if v == "none":
+      continue
+    if v == "reference":
+      spec = seq_cfg.modalities[m]
+      codecs[m] = ReferenceCodec(m, spec.n_codes, spec.codebook_size, seq_cfg.patch_size)
+    else:
+      from p3sim_jax.tokenizer import load_codec
+
+      codecs[m] = load_codec(v)
+  return codecs
 
 
 def main(argv):
-    del argv
-    logging.basicConfig(level=logging.INFO, format="%(levelname)s %(name)s: %(message)s")
-    from data_pipeline.preprocess import preprocess
-    config = CONFIG.value
-    if SHARD.value:
-        try:
-            i, n = (int(x) for x in SHARD.value.split("/"))
-        except ValueError:
-            raise ValueError(f"--shard {SHARD.value!r}: expected i/n, e.g. 0/4") from None
-    elif JAX_DISTRIBUTED.value:
-        import jax
-        jax.distributed.initialize()
-        i, n = jax.process_index(), jax.process_count()
-    else:
-        i, n = 0, 1
-    codecs = build_codecs(config.sequence, CODEC.value)
-    logging.info("codecs: %s", {m: c.identity for m, c in codecs.items()})
-    summary = preprocess(CLIPS.value, OUT.value or config.data.store, codecs, config.sequence, shard=(i, n),
-                         skip_bad=SKIP_BAD.value, max_frames=MAX_FRAMES.value, batch=BATCH.value, progress=tqdm)
-    d = summary.as_dict()
-    print(f"preprocess shard {i}/{n}: wrote {d['written']} clips ({d['frames']} frames, "
-          f"{d['frames_per_s']:.1f} frames/s), skipped {d['skipped_complete']} complete, {d['bad_count']} bad; "
-          f"index {'written' if d['index_written'] else 'pending other shards'}")
-    if FIGURE.value and summary.index_written:
-        from data_pipeline.sequence_figure import write_sequence_figure
-        from data_pipeline.sequence_recipe import SequenceRecipe
-        from data_pipeline.token_store import TokenStore
-        from data_pipeline.training_sequences import SequenceBuilder
-        builder = SequenceBuilder(TokenStore(OUT.value or config.data.store), SequenceRecipe.from_config(config),
-                                  config.data.seed)
-        d["sequence_figure"] = write_sequence_figure(FIGURE.value, builder)
-        print(f"wrote {FIGURE.value}")
-    print(json.dumps(d))
+  del argv
+  logging.basicConfig(level=logging.INFO, format="%(levelname)s %(name)s: %(message)s")
+  from data_pipeline.preprocess import preprocess
+
+  config = CONFIG.value
+  if SHARD.value:
+    try:
+      i, n = (int(x) for x in SHARD.value.split("/"))
+    except ValueError:
+      raise ValueError(f"--shard {SHARD.value!r}: expected i/n, e.g. 0/4") from None
+  elif JAX_DISTRIBUTED.value:
+    import jax
+
+    jax.distributed.initialize()
+    i, n = jax.process_index(), jax.process_count()
+  else:
+    i, n = 0, 1
+  codecs = build_codecs(config.sequence, CODEC.value)
+  logging.info("codecs: %s", {m: c.identity for m, c in codecs.items()})
+  summary = preprocess(
+    CLIPS.value,
+    OUT.value or config.data.store,
+    codecs,
+    config.sequence,
+    shard=(i, n),
+    skip_bad=SKIP_BAD.value,
+    max_frames=MAX_FRAMES.value,
+    batch=BATCH.value,
+    progress=tqdm,
+  )
+  d = summary.as_dict()
+  print(
+    f"preprocess shard {i}/{n}: wrote {d['written']} clips ({d['frames']} frames, "
+    f"{d['frames_per_s']:.1f} frames/s), skipped {d['skipped_complete']} complete, {d['bad_count']} bad; "
+    f"index {'written' if d['index_written'] else 'pending other shards'}"
+  )
+  if FIGURE.value and summary.index_written:
+    from data_pipeline.sequence_figure import write_sequence_figure
+    from data_pipeline.sequence_recipe import SequenceRecipe
+    from data_pipeline.token_store import TokenStore
+    from data_pipeline.training_sequences import SequenceBuilder
+
+    builder = SequenceBuilder(
+      TokenStore(OUT.value or config.data.store), SequenceRecipe.from_config(config), config.data.seed
+    )
+    d["sequence_figure"] = write_sequence_figure(FIGURE.value, builder)
+    print(f"wrote {FIGURE.value}")
+  print(json.dumps(d))
 
 
 if __name__ == "__main__":
-    cli.run(main)
+  cli.run(main)

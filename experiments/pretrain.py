@@ -11,6 +11,7 @@ as on a pod runs here. Multi-host: pass --distributed (TPU pods: every host runs
 command and jax.distributed.initialize() finds the others; elsewhere also give
 --coordinator_address, --num_processes and --process_id, e.g. 2 processes on loopback).
 """
+
 from __future__ import annotations
 
 import os
@@ -24,8 +25,7 @@ def _preset_cpu_devices(argv) -> None:
     if a.startswith("--cpu_devices="):
       n = a.split("=", 1)[1]
   if "xla_force_host_platform_device_count" not in os.environ.get("XLA_FLAGS", "") and int(n) > 0:
-    os.environ["XLA_FLAGS"] = (os.environ.get("XLA_FLAGS", "")
-                               + f" --xla_force_host_platform_device_count={n}").strip()
+    os.environ["XLA_FLAGS"] = (os.environ.get("XLA_FLAGS", "") + f" --xla_force_host_platform_device_count={n}").strip()
 
 
 _preset_cpu_devices(sys.argv)
@@ -50,27 +50,35 @@ PID = flags.DEFINE_integer("process_id", None, "This process's index (non-TPU)."
 def make_source(config, mesh):
   """The data source named by config.data.source."""
   from p3sim_jax.train import sharding as sharding_lib
+
   d = config.data
   sharding = sharding_lib.batch_sharding(mesh)
   if d.source == "synthetic_tokens":
     from p3sim_jax.train.synthetic_tokens import SyntheticTokenSource
+
     s = d.synthetic
-    return SyntheticTokenSource(seed=d.seed, global_batch=d.global_batch, grid=s.grid,
-                                frames=s.frames, codebook=s.codebook, sharding=sharding)
+    return SyntheticTokenSource(
+      seed=d.seed, global_batch=d.global_batch, grid=s.grid, frames=s.frames, codebook=s.codebook, sharding=sharding
+    )
   if d.source == "pipeline":
     from data_pipeline.loader import make_train_loader
     from p3sim_jax.sequence import Vocabulary
     from p3sim_jax.train.curriculum_source import CurriculumSource
+
     store = str(d.store)
     if "://" not in store and not os.path.exists(store):
       raise FileNotFoundError(
-          f"token store {store!r} not found: build it (make quickstart, or "
-          f"python -m experiments.preprocess --clips DIR --out {store}) or train on the "
-          f"stand-in with --config.data.source=synthetic_tokens")
+        f"token store {store!r} not found: build it (make quickstart, or "
+        f"python -m experiments.preprocess --clips DIR --out {store}) or train on the "
+        f"stand-in with --config.data.source=synthetic_tokens"
+      )
     vocab = Vocabulary.from_config(config.sequence)
-    return CurriculumSource(lambda length: make_train_loader(config, mesh, sharding, length=length),
-                            vocab_size=vocab.vocab_size, num_token_types=vocab.num_token_types,
-                            type_names=vocab.token_type_names)
+    return CurriculumSource(
+      lambda length: make_train_loader(config, mesh, sharding, length=length),
+      vocab_size=vocab.vocab_size,
+      num_token_types=vocab.num_token_types,
+      type_names=vocab.token_type_names,
+    )
   raise ValueError(f"unknown data.source {d.source!r} (known: 'pipeline', 'synthetic_tokens')")
 
 
@@ -89,12 +97,12 @@ def main(argv):
   if DISTRIBUTED.value:
     kwargs = {}
     if COORD.value:
-      kwargs = dict(coordinator_address=COORD.value, num_processes=NPROC.value,
-                    process_id=PID.value)
+      kwargs = dict(coordinator_address=COORD.value, num_processes=NPROC.value, process_id=PID.value)
     jax.distributed.initialize(**kwargs)
   config = CONFIG.value
   from p3sim_jax.train import sharding as sharding_lib
   from p3sim_jax.train.loop import train
+
   mesh = sharding_lib.make_mesh(config.mesh)
   source = make_source(config, mesh)
   summary = train(config, WORKDIR.value, source, mesh=mesh)

@@ -19,6 +19,7 @@ This module also registers the evaluation predictor "p3sim" (p3sim_jax.eval.pred
 reads the rollout config from $P3SIM_CONFIG (default: configs/rollout.py) and the pretraining
 workdir from $P3SIM_WORKDIR (default: the config's workdir).
 """
+
 from __future__ import annotations
 
 import json
@@ -30,8 +31,8 @@ from absl import flags
 
 from experiments import cli
 
-CONFIG = None   # flags are defined only when run as a program: importing this module (the
-                # evaluation runner does, for the predictor) must not clash with its --config
+CONFIG = None  # flags are defined only when run as a program: importing this module (the
+# evaluation runner does, for the predictor) must not clash with its --config
 
 
 def _define_flags():
@@ -87,13 +88,17 @@ def teacher_forced(sim, out, rgb, depth, rng) -> dict:
   from p3sim_jax.simulator.diagnostics import answer_nll
 
   model = nnx.merge(sim.sampler.graphdef, sim.sampler.params)
-  codes = {"rgb": np.asarray(sim.codecs["rgb"].encode(rgb[None]))[0],
-           "depth": np.asarray(sim.codecs["depth"].encode(depth[None, ..., None]))[0]}
+  codes = {
+    "rgb": np.asarray(sim.codecs["rgb"].encode(rgb[None]))[0],
+    "depth": np.asarray(sim.codecs["depth"].encode(depth[None, ..., None]))[0],
+  }
   g = sim.vocab.grid
   perm = rng.permutation(g * g)
   shuffled = {m: c.reshape(g * g, -1)[perm].reshape(c.shape) for m, c in codes.items()}
-  return {"ground_truth": answer_nll(model, sim.vocab, out.prompt, codes),
-          "shuffled_patches": answer_nll(model, sim.vocab, out.prompt, shuffled)}
+  return {
+    "ground_truth": answer_nll(model, sim.vocab, out.prompt, codes),
+    "shuffled_patches": answer_nll(model, sim.vocab, out.prompt, shuffled),
+  }
 
 
 def rollout(config, out_dir: str) -> dict:
@@ -114,12 +119,14 @@ def rollout(config, out_dir: str) -> dict:
   if not targets:
     raise ValueError(f"clip {clip_name} has {clip.rgb.shape[0]} frames: nothing to predict with stride {stride}")
   seg0 = None if clip.seg is None else clip.seg[0]
-  first = check_frame(clip.rgb[0], clip.depth[0], clip.K, clip.poses[0], seg0, size=sim.image_size,
-                      name=f"clip {clip_name} frame 0")
+  first = check_frame(
+    clip.rgb[0], clip.depth[0], clip.K, clip.poses[0], seg0, size=sim.image_size, name=f"clip {clip_name} frame 0"
+  )
   run = sim.start(first)
   os.makedirs(out_dir, exist_ok=True)
   rows, records, prev = [], [], 0
   import jax
+
   base = jax.random.key(int(config.rollout.seed))
   for i, t in enumerate(targets):
     t0 = time.time()
@@ -128,45 +135,87 @@ def rollout(config, out_dir: str) -> dict:
     out = run.step(clip.poses[t], motions, key=jax.random.fold_in(base, i), num_samples=int(config.rollout.samples))
     gt = clip.rgb[t]
     # Baseline: forward-warping the observed frame 0 straight to frame t.
-    warp = forward_warp(clip.rgb[0][None], clip.depth[0][None], clip.K, clip.poses[0][None], clip.poses[t],
-                        seg=seg0, motions=_motions(clip, 0, t), fill="background")
+    warp = forward_warp(
+      clip.rgb[0][None],
+      clip.depth[0][None],
+      clip.K,
+      clip.poses[0][None],
+      clip.poses[t],
+      seg=seg0,
+      motions=_motions(clip, 0, t),
+      fill="background",
+    )
     nll = teacher_forced(sim, out, gt, clip.depth[t], np.random.default_rng(i))
     ceiling = np.asarray(sim.codecs["rgb"].decode(sim.codecs["rgb"].encode(gt[None])))[0]
-    rec = dict(step=i + 1, frame=t, psnr=float(psnr(out.rgb[0], gt)),
-               psnr_samples=[float(psnr(x, gt)) for x in out.rgb],
-               psnr_rgb_codec_ceiling=float(psnr(ceiling, gt)),   # the ground truth through the codec
-               nll=nll,
-               psnr_warp_bgfill_from_frame0=float(psnr(warp.rgb, gt)),
-               depth_abs_rel=(float(np.median(np.abs(out.depth[0] - clip.depth[t])[clip.depth[t] > 0]
-                                              / clip.depth[t][clip.depth[t] > 0]))
-                              if clip.depth is not None else None),
-               evidence=dict(out.prompt.counts), layout=vars(out.prompt.layout).copy(),
-               memory_frames=run.memory.frames, seconds=time.time() - t0,
-               timings={k: round(v, 3) for k, v in out.timings.items()})
+    rec = dict(
+      step=i + 1,
+      frame=t,
+      psnr=float(psnr(out.rgb[0], gt)),
+      psnr_samples=[float(psnr(x, gt)) for x in out.rgb],
+      psnr_rgb_codec_ceiling=float(psnr(ceiling, gt)),  # the ground truth through the codec
+      nll=nll,
+      psnr_warp_bgfill_from_frame0=float(psnr(warp.rgb, gt)),
+      depth_abs_rel=(
+        float(np.median(np.abs(out.depth[0] - clip.depth[t])[clip.depth[t] > 0] / clip.depth[t][clip.depth[t] > 0]))
+        if clip.depth is not None
+        else None
+      ),
+      evidence=dict(out.prompt.counts),
+      layout=vars(out.prompt.layout).copy(),
+      memory_frames=run.memory.frames,
+      seconds=time.time() - t0,
+      timings={k: round(v, 3) for k, v in out.timings.items()},
+    )
     records.append(rec)
-    log.info("step %d/%d (frame %d): PSNR %.2f dB (warp from frame 0: %.2f dB, codec ceiling %.2f dB), "
-             "NLL/value of the truth %.3f (shuffled %.3f), %d/%d depth patches from Gamma, %.1f s, ETA %.0f s",
-             i + 1, len(targets), t, rec["psnr"], rec["psnr_warp_bgfill_from_frame0"], rec["psnr_rgb_codec_ceiling"],
-             nll["ground_truth"]["all"], nll["shuffled_patches"]["all"],
-             out.prompt.counts["depth_sparse"], sim.vocab.num_patches, rec["seconds"],
-             rec["seconds"] * (len(targets) - i - 1))
+    log.info(
+      "step %d/%d (frame %d): PSNR %.2f dB (warp from frame 0: %.2f dB, codec ceiling %.2f dB), "
+      "NLL/value of the truth %.3f (shuffled %.3f), %d/%d depth patches from Gamma, %.1f s, ETA %.0f s",
+      i + 1,
+      len(targets),
+      t,
+      rec["psnr"],
+      rec["psnr_warp_bgfill_from_frame0"],
+      rec["psnr_rgb_codec_ceiling"],
+      nll["ground_truth"]["all"],
+      nll["shuffled_patches"]["all"],
+      out.prompt.counts["depth_sparse"],
+      sim.vocab.num_patches,
+      rec["seconds"],
+      rec["seconds"] * (len(targets) - i - 1),
+    )
     c = out.conditioning
-    rows.append(dict(source=source.rgb, sparse_depth=c.depth, sparse_valid=c.depth_valid, flow=c.flow,
-                     flow_valid=c.flow_valid, prediction=out.rgb[0], pred_depth=out.depth[0], target=gt,
-                     label=f"step {i + 1}: frame {prev} -> {t}   PSNR {rec['psnr']:.2f} dB"))
-    if len(out.rgb) > 1:   # the distribution over futures of this step
+    rows.append(
+      dict(
+        source=source.rgb,
+        sparse_depth=c.depth,
+        sparse_valid=c.depth_valid,
+        flow=c.flow,
+        flow_valid=c.flow_valid,
+        prediction=out.rgb[0],
+        pred_depth=out.depth[0],
+        target=gt,
+        label=f"step {i + 1}: frame {prev} -> {t}   PSNR {rec['psnr']:.2f} dB",
+      )
+    )
+    if len(out.rgb) > 1:  # the distribution over futures of this step
       sample_strip(out.rgb, gt, os.path.join(out_dir, f"samples_step{i + 1}.png"), rec["psnr_samples"])
     prev = t
   png = rollout_strip(rows, os.path.join(out_dir, "rollout.png"))
-  summary = dict(clip=clip_name, workdir=os.path.abspath(config.workdir), checkpoint_step=ckpt_step,
-                 codecs={m: getattr(c, "identity", repr(c)) for m, c in sim.codecs.items()},
-                 steps=len(records), psnr=[r["psnr"] for r in records],
-                 psnr_median=float(np.median([r["psnr"] for r in records])),
-                 psnr_warp_bgfill_from_frame0=[r["psnr_warp_bgfill_from_frame0"] for r in records],
-                 psnr_rgb_codec_ceiling=[r["psnr_rgb_codec_ceiling"] for r in records],
-                 nll_ground_truth=[r["nll"]["ground_truth"]["all"] for r in records],
-                 nll_shuffled=[r["nll"]["shuffled_patches"]["all"] for r in records],
-                 png=png, seconds=time.time() - t_start)
+  summary = dict(
+    clip=clip_name,
+    workdir=os.path.abspath(config.workdir),
+    checkpoint_step=ckpt_step,
+    codecs={m: getattr(c, "identity", repr(c)) for m, c in sim.codecs.items()},
+    steps=len(records),
+    psnr=[r["psnr"] for r in records],
+    psnr_median=float(np.median([r["psnr"] for r in records])),
+    psnr_warp_bgfill_from_frame0=[r["psnr_warp_bgfill_from_frame0"] for r in records],
+    psnr_rgb_codec_ceiling=[r["psnr_rgb_codec_ceiling"] for r in records],
+    nll_ground_truth=[r["nll"]["ground_truth"]["all"] for r in records],
+    nll_shuffled=[r["nll"]["shuffled_patches"]["all"] for r in records],
+    png=png,
+    seconds=time.time() - t_start,
+  )
   with open(os.path.join(out_dir, "metrics.json"), "w") as f:
     json.dump(dict(summary=summary, steps=records), f, indent=1, default=str)
   return summary
@@ -174,6 +223,7 @@ def rollout(config, out_dir: str) -> dict:
 
 def load_config_file(path: str):
   import importlib.util
+
   spec = importlib.util.spec_from_file_location("p3sim_rollout_config", path)
   module = importlib.util.module_from_spec(spec)
   spec.loader.exec_module(module)
@@ -184,6 +234,7 @@ def p3sim_predictor(config=None, workdir: str | None = None, **unused):
   """Evaluation predictor factory ("p3sim"): a rollout config (ConfigDict, a path, or
   $P3SIM_CONFIG / configs/rollout.py) and a pretraining workdir ($P3SIM_WORKDIR)."""
   from p3sim_jax.simulator.predictor import SimulatorPredictor
+
   if unused:
     raise TypeError(f"p3sim_predictor: unexpected arguments {sorted(unused)}")
   if config is None or isinstance(config, str):
@@ -200,6 +251,7 @@ def p3sim_predictor(config=None, workdir: str | None = None, **unused):
 
 def _register():
   from p3sim_jax.eval import predictors
+
   predictors.register("p3sim", p3sim_predictor)
 
 

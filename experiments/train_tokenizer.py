@@ -11,6 +11,7 @@ permutation. Data-parallel over all devices (axis "data"). Writes to the workdir
   codec: load_codec(path)), reconstructions.png (held-out input / full / coarse only),
   curves.png, summary.json.
 """
+
 from __future__ import annotations
 
 import json
@@ -32,6 +33,7 @@ def _define_flags():
 # --- data ------------------------------------------------------------------------------
 def _frames(clip, modality: str):
   import numpy as np
+
   if modality == "rgb":
     x = clip.rgb.astype(np.float32)
     return x, np.ones(x.shape[:3] + (1,), np.float32)
@@ -39,7 +41,7 @@ def _frames(clip, modality: str):
     if clip.depth is None:
       return None
     x = clip.depth.astype(np.float32)[..., None]
-    x = np.where(np.isfinite(x), x, 0.0)        # non-finite = no measurement = 0
+    x = np.where(np.isfinite(x), x, 0.0)  # non-finite = no measurement = 0
     return x, np.ones(x.shape[:3] + (1,), np.float32)
   if clip.flow is None:
     return None
@@ -52,6 +54,7 @@ def _frames(clip, modality: str):
 def _synthetic_clip(seed: int, dcfg):
   from data_pipeline.clip_format import is_clip_dir, load_clip, save_clip
   from data_pipeline.synthetic import SyntheticConfig, generate_clip
+
   path = os.path.join(dcfg.cache_dir, f"s{dcfg.size}_t{dcfg.frames}", f"synthetic_{seed:07d}")
   if dcfg.cache_dir and is_clip_dir(path):
     return load_clip(path)
@@ -66,6 +69,7 @@ def load_splits(config):
   import numpy as np
   from tqdm import tqdm
   from data_pipeline.clip_format import list_clips, load_clip
+
   d, modality = config.data, config.model.modality
   if d.clips_dir:
     paths = list_clips(d.clips_dir)
@@ -73,14 +77,15 @@ def load_splits(config):
       raise ValueError(f"need >= 2 clips in {d.clips_dir!r} (a train and a held-out split)")
     order = np.random.default_rng(config.seed).permutation(len(paths))
     n_held = min(len(paths) - 1, max(1, int(round(d.heldout_fraction * len(paths)))))
-    sources = {"heldout": [paths[i] for i in order[:n_held]],
-               "train": [paths[i] for i in order[n_held:]]}
+    sources = {"heldout": [paths[i] for i in order[:n_held]], "train": [paths[i] for i in order[n_held:]]}
     get = load_clip
   else:
     if d.heldout_seed < d.train_seed + d.train_clips and d.train_seed < d.heldout_seed + d.heldout_clips:
       raise ValueError("train and held-out synthetic seed ranges overlap")
-    sources = {"train": list(range(d.train_seed, d.train_seed + d.train_clips)),
-               "heldout": list(range(d.heldout_seed, d.heldout_seed + d.heldout_clips))}
+    sources = {
+      "train": list(range(d.train_seed, d.train_seed + d.train_clips)),
+      "heldout": list(range(d.heldout_seed, d.heldout_seed + d.heldout_clips)),
+    }
     get = lambda s: _synthetic_clip(s, d)
   out = {}
   for split, items in sources.items():
@@ -99,12 +104,15 @@ def load_splits(config):
 # --- training --------------------------------------------------------------------------
 def hlq_config(config):
   from p3sim_jax.tokenizer import HLQConfig
-  return HLQConfig.from_dict({k: tuple(v) if isinstance(v, (list, tuple)) else v
-                              for k, v in config.model.to_dict().items()})
+
+  return HLQConfig.from_dict(
+    {k: tuple(v) if isinstance(v, (list, tuple)) else v for k, v in config.model.to_dict().items()}
+  )
 
 
 def _check_resume_config(workdir: str, cfg) -> None:
   from p3sim_jax.tokenizer import HLQConfig
+
   path = os.path.join(workdir, "config.json")
   if not os.path.exists(path):
     return
@@ -112,8 +120,9 @@ def _check_resume_config(workdir: str, cfg) -> None:
     saved = HLQConfig.from_dict(json.load(f)["model"])
   if saved != cfg:
     diffs = ", ".join(f"{k}: checkpoint {a!r} vs config {b!r}" for k, (a, b) in saved.diff(cfg).items())
-    raise ValueError(f"workdir {workdir!r} holds a checkpoint of another model config ({diffs}); "
-                     "use a fresh --config.workdir")
+    raise ValueError(
+      f"workdir {workdir!r} holds a checkpoint of another model config ({diffs}); use a fresh --config.workdir"
+    )
 
 
 def train(config) -> dict:
@@ -125,9 +134,16 @@ def train(config) -> dict:
   from tqdm import tqdm
   from p3sim_jax.tokenizer import LossConfig, save_codec
   from p3sim_jax.tokenizer.perceptual import load_feature_network
-  from p3sim_jax.tokenizer.train import (FrameSampler, data_mesh, evaluate_split, init_model,
-                                         learning_rate, make_eval_fn, make_optimizer,
-                                         make_train_step)
+  from p3sim_jax.tokenizer.train import (
+    FrameSampler,
+    data_mesh,
+    evaluate_split,
+    init_model,
+    learning_rate,
+    make_eval_fn,
+    make_optimizer,
+    make_train_step,
+  )
   from p3sim_jax.tokenizer.visualize import save_curves, save_reconstruction_grid
 
   cfg, loss_cfg, t = hlq_config(config), LossConfig(**config.loss.to_dict()), config.train
@@ -142,8 +158,7 @@ def train(config) -> dict:
   if t.batch_size % n_dev:
     raise ValueError(f"train.batch_size {t.batch_size} must be a multiple of the {n_dev} devices")
   data = load_splits(config)
-  sampler = FrameSampler(cfg.modality, *data["train"], seed=config.seed, flip=config.data.flip,
-                         crop=config.data.crop)
+  sampler = FrameSampler(cfg.modality, *data["train"], seed=config.seed, flip=config.data.flip, crop=config.data.crop)
   graphdef, params = init_model(cfg, config.seed)
   tx = make_optimizer(clip=t.grad_clip)
   opt_state = tx.init(params)
@@ -151,30 +166,36 @@ def train(config) -> dict:
   params, opt_state = jax.device_put((params, opt_state), replicated)  # one compile, not two
   perceptual_params, distance = (None, None)
   if loss_cfg.perceptual_weight > 0:
-    perceptual_params, distance = load_feature_network(loss_cfg.perceptual_network,
-                                                       loss_cfg.perceptual_checkpoint)
+    perceptual_params, distance = load_feature_network(loss_cfg.perceptual_network, loss_cfg.perceptual_checkpoint)
     perceptual_params = jax.device_put(perceptual_params, replicated)
   step_fn = make_train_step(cfg, loss_cfg, graphdef, tx, mesh, distance, t.weight_decay)
   eval_fn = make_eval_fn(cfg, graphdef)
 
   t0 = time.time()
-  manager = ocp.CheckpointManager(os.path.join(workdir, "checkpoints"),
-                                  options=ocp.CheckpointManagerOptions(max_to_keep=1, create=True))
+  manager = ocp.CheckpointManager(
+    os.path.join(workdir, "checkpoints"), options=ocp.CheckpointManagerOptions(max_to_keep=1, create=True)
+  )
   start, elapsed_before = 0, 0.0
   if manager.latest_step() is not None:
     start = manager.latest_step()
     abstract = jax.tree.map(ocp.utils.to_shape_dtype_struct, {"params": params, "opt": opt_state})
-    restored = manager.restore(start, args=ocp.args.Composite(
-        state=ocp.args.StandardRestore(abstract), sampler=ocp.args.JsonRestore()))
+    restored = manager.restore(
+      start, args=ocp.args.Composite(state=ocp.args.StandardRestore(abstract), sampler=ocp.args.JsonRestore())
+    )
     params, opt_state = jax.device_put((restored.state["params"], restored.state["opt"]), replicated)
     sampler.restore(restored.sampler["rng"])
     elapsed_before = restored.sampler["train_seconds"]
     logging.info("resumed from step %d", start)
 
   def save(step):
-    manager.save(step, args=ocp.args.Composite(
+    manager.save(
+      step,
+      args=ocp.args.Composite(
         state=ocp.args.StandardSave({"params": params, "opt": opt_state}),
-        sampler=ocp.args.JsonSave({"rng": sampler.state(), "train_seconds": elapsed()})), force=True)
+        sampler=ocp.args.JsonSave({"rng": sampler.state(), "train_seconds": elapsed()}),
+      ),
+      force=True,
+    )
 
   def elapsed():
     return elapsed_before + time.time() - t0
@@ -199,8 +220,7 @@ def train(config) -> dict:
     te = time.time()
     scalars, _ = evaluate_split(eval_fn, params, *data["heldout"], t.eval_batch_size)
     log({"split": "heldout", "step": step, **scalars})
-    logging.info("step %d held-out %s (%.1fs)", step, {k: round(v, 4) for k, v in scalars.items()},
-                 time.time() - te)
+    logging.info("step %d held-out %s (%.1fs)", step, {k: round(v, 4) for k, v in scalars.items()}, time.time() - te)
     return scalars
 
   acc, steps_done = {}, 0
@@ -218,19 +238,38 @@ def train(config) -> dict:
       n = max(1, (done - start) % t.log_every or t.log_every)
       rec = {k: float(v) / n for k, v in acc.items()}
       rate = steps_done / (time.time() - t0)
-      log({"split": "train", "step": done, "lr": lr, "progress": progress(done),
-           "seconds": elapsed(), "steps_per_s": rate, **rec})
+      log(
+        {
+          "split": "train",
+          "step": done,
+          "lr": lr,
+          "progress": progress(done),
+          "seconds": elapsed(),
+          "steps_per_s": rate,
+          **rec,
+        }
+      )
       bar.set_postfix(loss=f"{rec['loss/total']:.4f}", rate=f"{rate:.2f}/s")
-      logging.info("step %d loss %.5f recon %.5f (%.2f steps/s, ETA %.0fs)", done, rec["loss/total"],
-                   rec["loss/recon"], rate, (t.steps - done) / rate)
+      logging.info(
+        "step %d loss %.5f recon %.5f (%.2f steps/s, ETA %.0fs)",
+        done,
+        rec["loss/total"],
+        rec["loss/recon"],
+        rate,
+        (t.steps - done) / rate,
+      )
       acc = {}
     if done % t.checkpoint_every == 0:
       save(done)
     if done % t.eval_every == 0 and done != t.steps:
       run_eval(done)
     if t.max_minutes and elapsed() > 60 * t.max_minutes:
-      logging.warning("stopping at step %d of %d: train.max_minutes=%s reached (the lr schedule "
-                      "followed wall time)", done, t.steps, t.max_minutes)
+      logging.warning(
+        "stopping at step %d of %d: train.max_minutes=%s reached (the lr schedule followed wall time)",
+        done,
+        t.steps,
+        t.max_minutes,
+      )
       stopped_early = True
       break
   final_step = start + steps_done
@@ -241,24 +280,30 @@ def train(config) -> dict:
   scalars = run_eval(final_step)
 
   codec_dir = config.codec_dir or os.path.join(workdir, "codec")
-  identity = save_codec(codec_dir, cfg, params, meta={
-      "step": final_step, "heldout": scalars, "workdir": workdir})
+  identity = save_codec(codec_dir, cfg, params, meta={"step": final_step, "heldout": scalars, "workdir": workdir})
 
-  _, first = evaluate_split(eval_fn, params, *[a[:t.image_frames] for a in data["heldout"]],
-                            t.image_frames)
-  x = data["heldout"][0][:t.image_frames]
+  _, first = evaluate_split(eval_fn, params, *[a[: t.image_frames] for a in data["heldout"]], t.image_frames)
+  x = data["heldout"][0][: t.image_frames]
   metric = {"rgb": "psnr", "depth": "abs_rel", "flow": "epe"}[cfg.modality]
   save_reconstruction_grid(
-      os.path.join(workdir, "reconstructions.png"), cfg.modality,
-      {"input": x, "full": first["recon"], "coarse only": first["coarse"]},
-      title=f"HLQ {cfg.modality}, step {final_step}: held-out {metric} {scalars[metric]:.4g} "
-            f"(coarse only {scalars['coarse_' + metric]:.4g})")
-  save_curves(os.path.join(workdir, "curves.png"), history,
-              keys_eval=(metric, "coarse_" + metric))
-  summary = {"modality": cfg.modality, "step": final_step, "train_seconds": train_seconds,
-             "stopped_early": stopped_early, "codec_dir": os.path.abspath(codec_dir),
-             "identity": identity, "heldout": scalars,
-             "train_frames": int(len(data["train"][0])), "heldout_frames": int(len(data["heldout"][0]))}
+    os.path.join(workdir, "reconstructions.png"),
+    cfg.modality,
+    {"input": x, "full": first["recon"], "coarse only": first["coarse"]},
+    title=f"HLQ {cfg.modality}, step {final_step}: held-out {metric} {scalars[metric]:.4g} "
+    f"(coarse only {scalars['coarse_' + metric]:.4g})",
+  )
+  save_curves(os.path.join(workdir, "curves.png"), history, keys_eval=(metric, "coarse_" + metric))
+  summary = {
+    "modality": cfg.modality,
+    "step": final_step,
+    "train_seconds": train_seconds,
+    "stopped_early": stopped_early,
+    "codec_dir": os.path.abspath(codec_dir),
+    "identity": identity,
+    "heldout": scalars,
+    "train_frames": int(len(data["train"][0])),
+    "heldout_frames": int(len(data["heldout"][0])),
+  }
   with open(os.path.join(workdir, "summary.json"), "w") as f:
     json.dump(summary, f, indent=1)
   logging.info("summary %s", summary)

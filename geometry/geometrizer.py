@@ -9,6 +9,7 @@ from the target camera with back faces culled: depth is valid where the first hi
 surface of an object of known motion. Flow moves each back-projected source point by its
 own object's motion and re-projects it. See DESIGN.md sections 3 and 5.
 """
+
 from __future__ import annotations
 
 import dataclasses
@@ -17,102 +18,117 @@ import numpy as np
 
 from geometry import validation
 from geometry.camera import backproject
-from geometry.conditioning import BACKGROUND, Conditioning, ObjectGeometry, motion_of, render_sparse_depth, \
-    reproject_flow
+from geometry.conditioning import (
+  BACKGROUND,
+  Conditioning,
+  ObjectGeometry,
+  motion_of,
+  render_sparse_depth,
+  reproject_flow,
+)
 from geometry import frustum_mesh, frustum_volume
 from geometry.surface import surface_meshes
 
 
 @dataclasses.dataclass(frozen=True)
 class GeometrizerConfig:
-    epsilon: float = 0.03  # carve to depth + epsilon: the undersurface lies this far behind
-    max_angle_deg: float = 80.0  # keep surface triangles facing the camera within this angle
-    # An object's hidden slab is extent_scale x the largest side of its visible points'
-    # bounding box deep (at least min_extent): deep enough to hold its unseen back.
-    extent_scale: float = 1.5
-    min_extent: float = 0.1
-    # "mesh": the closed-form level set (frustum_mesh.py, default, fast); "marching_cubes":
-    # marching cubes on the frustum-aligned occupancy volume (frustum_volume.py, reference).
-    undersurface: str = "mesh"
-    # Hidden space an object carries when it moves: "slab" (the space behind its own pixels,
-    # DESIGN.md section 5) or "copy" (the paper read literally: the whole scene's hidden
-    # volume; a moved object then hides much of the visible scene; kept for comparison).
-    object_hidden: str = "slab"
+  epsilon: float = 0.03  # carve to depth + epsilon: the undersurface lies this far behind
+  max_angle_deg: float = 80.0  # keep surface triangles facing the camera within this angle
+  # An object's hidden slab is extent_scale x the largest side of its visible points'
+  # bounding box deep (at least min_extent): deep enough to hold its unseen back.
+  extent_scale: float = 1.5
+  min_extent: float = 0.1
+  # "mesh": the closed-form level set (frustum_mesh.py, default, fast); "marching_cubes":
+  # marching cubes on the frustum-aligned occupancy volume (frustum_volume.py, reference).
+  undersurface: str = "mesh"
+  # Hidden space an object carries when it moves: "slab" (the space behind its own pixels,
+  # DESIGN.md section 5) or "copy" (the paper read literally: the whole scene's hidden
+  # volume; a moved object then hides much of the visible scene; kept for comparison).
+  object_hidden: str = "slab"
 
-    def __post_init__(self):
-        validation.check_positive("epsilon", self.epsilon)
-        validation.check_positive("extent_scale", self.extent_scale)
-        validation.check_positive("min_extent", self.min_extent)
-        if self.object_hidden not in ("slab", "copy"):
-            raise ValueError(f"object_hidden must be 'slab' or 'copy', got {self.object_hidden!r}")
-        if self.undersurface not in ("mesh", "marching_cubes"):
-            raise ValueError(f"undersurface must be 'mesh' or 'marching_cubes', got {self.undersurface!r}")
-        if not 0 < self.max_angle_deg < 90:
-            raise ValueError(f"max_angle_deg must be in (0, 90), got {self.max_angle_deg}")
+  def __post_init__(self):
+    validation.check_positive("epsilon", self.epsilon)
+    validation.check_positive("extent_scale", self.extent_scale)
+    validation.check_positive("min_extent", self.min_extent)
+    if self.object_hidden not in ("slab", "copy"):
+      raise ValueError(f"object_hidden must be 'slab' or 'copy', got {self.object_hidden!r}")
+    if self.undersurface not in ("mesh", "marching_cubes"):
+      raise ValueError(f"undersurface must be 'mesh' or 'marching_cubes', got {self.undersurface!r}")
+    if not 0 < self.max_angle_deg < 90:
+      raise ValueError(f"max_angle_deg must be in (0, 90), got {self.max_angle_deg}")
 
 
 def object_extent(points: np.ndarray, cfg: GeometrizerConfig) -> float:
-    """Plausible depth of an object from its visible (N, 3) points."""
-    if len(points) == 0:
-        return cfg.min_extent
-    return max(cfg.min_extent, cfg.extent_scale * float(np.ptp(points, axis=0).max()))
+  """Plausible depth of an object from its visible (N, 3) points."""
+  if len(points) == 0:
+    return cfg.min_extent
+  return max(cfg.min_extent, cfg.extent_scale * float(np.ptp(points, axis=0).max()))
 
 
-def frame_geometry(depth: np.ndarray, valid: np.ndarray, seg: np.ndarray, K: np.ndarray, pose: np.ndarray,
-                   motions, cfg: GeometrizerConfig, points: np.ndarray | None = None) -> list[ObjectGeometry]:
-    """Every label's (surface, undersurface) in world coordinates, from one validated frame.
-    `points`: the back-projection of `depth`, if the caller already has it."""
-    builder = frustum_mesh if cfg.undersurface == "mesh" else frustum_volume
-    points = backproject(depth, K, pose) if points is None else points
-    points = points.astype(np.float32)  # rendered as float32 anyway
-    surfaces = surface_meshes(points, valid, seg, pose[:3, 3], cfg.max_angle_deg)
-    labels = sorted(set(np.unique(seg[valid]).tolist()) | {BACKGROUND})
-    background_motion = motion_of(BACKGROUND, motions)
-    background_motion = np.eye(4) if background_motion is None else background_motion
-    empty = (np.zeros((0, 3)), np.zeros((0, 3), np.int32))
-    out = []
-    for label in labels:
-        s = surfaces.get(label)
-        surface = (s.vertices, s.faces) if s is not None else empty
-        opaque_back = None
-        if label == BACKGROUND and builder is frustum_mesh:
-            verts, faces, height = frustum_mesh.background_undersurface(depth, valid, K, pose, cfg.epsilon, True)
-            under, opaque_back = (verts, faces), (verts, faces[height])
-        elif label == BACKGROUND:
-            under = builder.background_undersurface(depth, valid, K, pose, cfg.epsilon)
-        else:
-            motion = motion_of(label, motions)
-            motion = np.eye(4) if motion is None else motion
-            if np.allclose(motion, background_motion, atol=1e-9):
-                under = empty  # moves with the background: its slab is inside the background's volume
-            elif cfg.object_hidden == "copy":
-                under = out[0].undersurface  # the background's (labels are sorted, 0 first)
-            else:
-                mask = valid & (seg == label)
-                extent = object_extent(points[mask], cfg)
-                under = builder.object_undersurface(depth, mask, K, pose, cfg.epsilon, extent)
-        out.append(ObjectGeometry(label, surface, under, opaque_back))
-    return out
+def frame_geometry(
+  depth: np.ndarray,
+  valid: np.ndarray,
+  seg: np.ndarray,
+  K: np.ndarray,
+  pose: np.ndarray,
+  motions,
+  cfg: GeometrizerConfig,
+  points: np.ndarray | None = None,
+) -> list[ObjectGeometry]:
+  """Every label's (surface, undersurface) in world coordinates, from one validated frame.
+  `points`: the back-projection of `depth`, if the caller already has it."""
+  builder = frustum_mesh if cfg.undersurface == "mesh" else frustum_volume
+  points = backproject(depth, K, pose) if points is None else points
+  points = points.astype(np.float32)  # rendered as float32 anyway
+  surfaces = surface_meshes(points, valid, seg, pose[:3, 3], cfg.max_angle_deg)
+  labels = sorted(set(np.unique(seg[valid]).tolist()) | {BACKGROUND})
+  background_motion = motion_of(BACKGROUND, motions)
+  background_motion = np.eye(4) if background_motion is None else background_motion
+  empty = (np.zeros((0, 3)), np.zeros((0, 3), np.int32))
+  out = []
+  for label in labels:
+    s = surfaces.get(label)
+    surface = (s.vertices, s.faces) if s is not None else empty
+    opaque_back = None
+    if label == BACKGROUND and builder is frustum_mesh:
+      verts, faces, height = frustum_mesh.background_undersurface(depth, valid, K, pose, cfg.epsilon, True)
+      under, opaque_back = (verts, faces), (verts, faces[height])
+    elif label == BACKGROUND:
+      under = builder.background_undersurface(depth, valid, K, pose, cfg.epsilon)
+    else:
+      motion = motion_of(label, motions)
+      motion = np.eye(4) if motion is None else motion
+      if np.allclose(motion, background_motion, atol=1e-9):
+        under = empty  # moves with the background: its slab is inside the background's volume
+      elif cfg.object_hidden == "copy":
+        under = out[0].undersurface  # the background's (labels are sorted, 0 first)
+      else:
+        mask = valid & (seg == label)
+        extent = object_extent(points[mask], cfg)
+        under = builder.object_undersurface(depth, mask, K, pose, cfg.epsilon, extent)
+    out.append(ObjectGeometry(label, surface, under, opaque_back))
+  return out
 
 
-def geometrize(depth, K, pose, target_pose, seg=None, motions=None,
-               config: GeometrizerConfig | None = None) -> Conditioning:
-    """Gamma(D, K, P_src, P_tgt, {T_o}) -> Conditioning (flow, flow_valid, depth, depth_valid).
+def geometrize(
+  depth, K, pose, target_pose, seg=None, motions=None, config: GeometrizerConfig | None = None
+) -> Conditioning:
+  """Gamma(D, K, P_src, P_tgt, {T_o}) -> Conditioning (flow, flow_valid, depth, depth_valid).
 
-    depth: (H, W) float z-depth, 0 or non-finite = no measurement. K: (3, 3). pose,
-    target_pose: (4, 4) world-from-camera (OpenCV axes). seg: (H, W) int labels (None = all 0).
-    motions: None (static) or {label: (4, 4) world-frame SE(3) source -> target}; a label
-    missing from it has unknown motion (no flow, no depth where it is hit first).
-    """
-    cfg = config or GeometrizerConfig()
-    depth, valid = validation.check_depth(depth)
-    K = validation.check_intrinsics(K)
-    pose = validation.check_se3("pose", pose)
-    target_pose = validation.check_se3("target_pose", target_pose)
-    seg = validation.check_seg(seg, depth.shape)
-    motions = validation.check_motions(motions)
-    points = backproject(depth, K, pose)
-    objects = frame_geometry(depth, valid, seg, K, pose, motions, cfg, points)
-    sparse, sparse_valid, kind, label = render_sparse_depth(objects, motions, K, target_pose, depth.shape)
-    flow, flow_valid = reproject_flow(depth, valid, seg, K, pose, target_pose, motions, points)
-    return Conditioning(flow, flow_valid, sparse, sparse_valid, kind, label)
+  depth: (H, W) float z-depth, 0 or non-finite = no measurement. K: (3, 3). pose,
+  target_pose: (4, 4) world-from-camera (OpenCV axes). seg: (H, W) int labels (None = all 0).
+  motions: None (static) or {label: (4, 4) world-frame SE(3) source -> target}; a label
+  missing from it has unknown motion (no flow, no depth where it is hit first).
+  """
+  cfg = config or GeometrizerConfig()
+  depth, valid = validation.check_depth(depth)
+  K = validation.check_intrinsics(K)
+  pose = validation.check_se3("pose", pose)
+  target_pose = validation.check_se3("target_pose", target_pose)
+  seg = validation.check_seg(seg, depth.shape)
+  motions = validation.check_motions(motions)
+  points = backproject(depth, K, pose)
+  objects = frame_geometry(depth, valid, seg, K, pose, motions, cfg, points)
+  sparse, sparse_valid, kind, label = render_sparse_depth(objects, motions, K, target_pose, depth.shape)
+  flow, flow_valid = reproject_flow(depth, valid, seg, K, pose, target_pose, motions, points)
+  return Conditioning(flow, flow_valid, sparse, sparse_valid, kind, label)

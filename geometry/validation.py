@@ -3,6 +3,7 @@
 Geometry is called at rollout time on model outputs; a silently wrong pose or a depth map
 of the wrong shape would give silently wrong conditioning, so every entry point checks.
 """
+
 from __future__ import annotations
 
 from typing import Mapping
@@ -13,101 +14,101 @@ SE3_ATOL = 1e-4  # float32 poses composed a few times stay well inside this
 
 
 def se3_problem(m: np.ndarray, atol: float = SE3_ATOL) -> str | None:
-    """What keeps the (..., 4, 4) stack `m` from being rigid transforms, or None if nothing.
+  """What keeps the (..., 4, 4) stack `m` from being rigid transforms, or None if nothing.
 
-    The one SE(3) test of the project: the clip loader, the evaluation's pose readers and the
-    geometry entry points all call it and raise their own error types with the message."""
-    m = np.asarray(m)
-    if m.shape[-2:] != (4, 4):
-        return f"expected (..., 4, 4) matrices, got shape {m.shape}"
-    if not (np.issubdtype(m.dtype, np.floating) or np.issubdtype(m.dtype, np.integer)):
-        return f"must be numeric, got dtype {m.dtype}"
-    m = m.astype(np.float64)
-    if not np.all(np.isfinite(m)):
-        return "contains non-finite values"
-    row = np.abs(m[..., 3, :] - np.array([0.0, 0.0, 0.0, 1.0])).max(initial=0.0)
-    if row > atol:
-        return f"not SE(3): last row is not [0, 0, 0, 1] (off by {row:.2e})"
-    r = m[..., :3, :3]
-    err = np.abs(np.swapaxes(r, -1, -2) @ r - np.eye(3)).max(initial=0.0)
-    if err > atol:
-        return f"not SE(3): rotation is not orthonormal (max |R^T R - I| = {err:.2e})"
-    if r.size and np.any(np.linalg.det(r) < 0):
-        return "not SE(3): rotation has determinant -1 (a reflection)"
-    return None
+  The one SE(3) test of the project: the clip loader, the evaluation's pose readers and the
+  geometry entry points all call it and raise their own error types with the message."""
+  m = np.asarray(m)
+  if m.shape[-2:] != (4, 4):
+    return f"expected (..., 4, 4) matrices, got shape {m.shape}"
+  if not (np.issubdtype(m.dtype, np.floating) or np.issubdtype(m.dtype, np.integer)):
+    return f"must be numeric, got dtype {m.dtype}"
+  m = m.astype(np.float64)
+  if not np.all(np.isfinite(m)):
+    return "contains non-finite values"
+  row = np.abs(m[..., 3, :] - np.array([0.0, 0.0, 0.0, 1.0])).max(initial=0.0)
+  if row > atol:
+    return f"not SE(3): last row is not [0, 0, 0, 1] (off by {row:.2e})"
+  r = m[..., :3, :3]
+  err = np.abs(np.swapaxes(r, -1, -2) @ r - np.eye(3)).max(initial=0.0)
+  if err > atol:
+    return f"not SE(3): rotation is not orthonormal (max |R^T R - I| = {err:.2e})"
+  if r.size and np.any(np.linalg.det(r) < 0):
+    return "not SE(3): rotation has determinant -1 (a reflection)"
+  return None
 
 
 def check_se3(name: str, transform) -> np.ndarray:
-    """(4, 4) float64 rigid transform, or ValueError saying what is wrong with `name`."""
-    t = np.asarray(transform)
-    if t.shape != (4, 4):
-        raise ValueError(f"{name} must be a (4, 4) SE(3) matrix, got shape {t.shape}")
-    problem = se3_problem(t)
-    if problem:
-        raise ValueError(f"{name}: {problem}")
-    return t.astype(np.float64)
+  """(4, 4) float64 rigid transform, or ValueError saying what is wrong with `name`."""
+  t = np.asarray(transform)
+  if t.shape != (4, 4):
+    raise ValueError(f"{name} must be a (4, 4) SE(3) matrix, got shape {t.shape}")
+  problem = se3_problem(t)
+  if problem:
+    raise ValueError(f"{name}: {problem}")
+  return t.astype(np.float64)
 
 
 def check_intrinsics(K) -> np.ndarray:
-    """(3, 3) float64 pinhole intrinsics without skew (the renderer has none)."""
-    k = np.asarray(K)
-    if k.shape != (3, 3):
-        raise ValueError(f"K must be (3, 3), got shape {k.shape}")
-    k = k.astype(np.float64)
-    if not np.all(np.isfinite(k)):
-        raise ValueError("K has non-finite entries")
-    if not (k[0, 0] > 0 and k[1, 1] > 0):
-        raise ValueError(f"K is singular or flipped: focal lengths fx={k[0, 0]}, fy={k[1, 1]} must be > 0")
-    if not np.allclose(k[2], [0, 0, 1]) or k[1, 0] != 0 or k[0, 1] != 0:
-        raise ValueError(f"K must be [[fx, 0, cx], [0, fy, cy], [0, 0, 1]] (no skew), got {k.tolist()}")
-    return k
+  """(3, 3) float64 pinhole intrinsics without skew (the renderer has none)."""
+  k = np.asarray(K)
+  if k.shape != (3, 3):
+    raise ValueError(f"K must be (3, 3), got shape {k.shape}")
+  k = k.astype(np.float64)
+  if not np.all(np.isfinite(k)):
+    raise ValueError("K has non-finite entries")
+  if not (k[0, 0] > 0 and k[1, 1] > 0):
+    raise ValueError(f"K is singular or flipped: focal lengths fx={k[0, 0]}, fy={k[1, 1]} must be > 0")
+  if not np.allclose(k[2], [0, 0, 1]) or k[1, 0] != 0 or k[0, 1] != 0:
+    raise ValueError(f"K must be [[fx, 0, cx], [0, fy, cy], [0, 0, 1]] (no skew), got {k.tolist()}")
+  return k
 
 
 def check_depth(depth, name: str = "depth") -> tuple[np.ndarray, np.ndarray]:
-    """(float32 depth with invalid entries set to 0, bool validity) for an (H, W) z-depth map."""
-    d = np.asarray(depth)
-    if d.ndim != 2:
-        raise ValueError(f"{name} must be (H, W), got shape {d.shape}")
-    if d.shape[0] < 2 or d.shape[1] < 2:
-        raise ValueError(f"{name} must be at least 2x2, got {d.shape}")
-    if not np.issubdtype(d.dtype, np.floating):
-        raise ValueError(f"{name} must be a float array (z-depth), got dtype {d.dtype}")
-    d = d.astype(np.float32, copy=False)
-    finite = np.isfinite(d)
-    if np.any(d[finite] < 0):
-        raise ValueError(f"{name} has negative values (min {d[finite].min()}); use 0 or NaN for no measurement")
-    valid = finite & (d > 0)
-    return np.where(valid, d, np.float32(0)), valid
+  """(float32 depth with invalid entries set to 0, bool validity) for an (H, W) z-depth map."""
+  d = np.asarray(depth)
+  if d.ndim != 2:
+    raise ValueError(f"{name} must be (H, W), got shape {d.shape}")
+  if d.shape[0] < 2 or d.shape[1] < 2:
+    raise ValueError(f"{name} must be at least 2x2, got {d.shape}")
+  if not np.issubdtype(d.dtype, np.floating):
+    raise ValueError(f"{name} must be a float array (z-depth), got dtype {d.dtype}")
+  d = d.astype(np.float32, copy=False)
+  finite = np.isfinite(d)
+  if np.any(d[finite] < 0):
+    raise ValueError(f"{name} has negative values (min {d[finite].min()}); use 0 or NaN for no measurement")
+  valid = finite & (d > 0)
+  return np.where(valid, d, np.float32(0)), valid
 
 
 def check_seg(seg, shape: tuple[int, int]) -> np.ndarray:
-    """(H, W) int64 labels; None means one label 0 everywhere."""
-    if seg is None:
-        return np.zeros(shape, dtype=np.int64)
-    s = np.asarray(seg)
-    if s.shape != tuple(shape):
-        raise ValueError(f"seg must have the depth's shape {tuple(shape)}, got {s.shape}")
-    if not np.issubdtype(s.dtype, np.integer) or s.dtype == np.bool_:
-        raise ValueError(f"seg must hold integer labels, got dtype {s.dtype}")
-    return s.astype(np.int64, copy=False)
+  """(H, W) int64 labels; None means one label 0 everywhere."""
+  if seg is None:
+    return np.zeros(shape, dtype=np.int64)
+  s = np.asarray(seg)
+  if s.shape != tuple(shape):
+    raise ValueError(f"seg must have the depth's shape {tuple(shape)}, got {s.shape}")
+  if not np.issubdtype(s.dtype, np.integer) or s.dtype == np.bool_:
+    raise ValueError(f"seg must hold integer labels, got dtype {s.dtype}")
+  return s.astype(np.int64, copy=False)
 
 
 def check_motions(motions, name: str = "motions") -> dict[int, np.ndarray] | None:
-    """{int label: (4, 4) SE(3)} or None (a static scene)."""
-    if motions is None:
-        return None
-    if not isinstance(motions, Mapping):
-        raise ValueError(f"{name} must be None or a dict {{label: (4, 4) SE(3)}}, got {type(motions).__name__}")
-    out = {}
-    for label, transform in motions.items():
-        if isinstance(label, (bool, np.bool_)) or not isinstance(label, (int, np.integer)):
-            raise ValueError(f"{name} keys must be integer labels, got {label!r}")
-        out[int(label)] = check_se3(f"{name}[{int(label)}]", transform)
-    return out
+  """{int label: (4, 4) SE(3)} or None (a static scene)."""
+  if motions is None:
+    return None
+  if not isinstance(motions, Mapping):
+    raise ValueError(f"{name} must be None or a dict {{label: (4, 4) SE(3)}}, got {type(motions).__name__}")
+  out = {}
+  for label, transform in motions.items():
+    if isinstance(label, (bool, np.bool_)) or not isinstance(label, (int, np.integer)):
+      raise ValueError(f"{name} keys must be integer labels, got {label!r}")
+    out[int(label)] = check_se3(f"{name}[{int(label)}]", transform)
+  return out
 
 
 def check_positive(name: str, value: float) -> float:
-    v = float(value)
-    if not np.isfinite(v) or v <= 0:
-        raise ValueError(f"{name} must be a positive finite number, got {value}")
-    return v
+  v = float(value)
+  if not np.isfinite(v) or v <= 0:
+    raise ValueError(f"{name} must be a positive finite number, got {value}")
+  return v

@@ -7,6 +7,7 @@ a half-written one (clips, codecs; orbax handles checkpoints itself).
 The files go into a hidden sibling; on success it is renamed into place (an existing
 directory is first moved aside and removed after), on any exception it is deleted.
 """
+
 from __future__ import annotations
 
 import contextlib

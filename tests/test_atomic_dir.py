@@ -1,4 +1,5 @@
 """atomic_directory: readers see the old directory or the whole new one, never a part."""
+
 import os
 
 import pytest
@@ -16,10 +17,10 @@ def test_replaces_an_existing_directory_and_leaves_no_siblings(tmp_path):
   with atomic_directory(str(target)) as tmp:
     _write(os.path.join(tmp, "a.txt"), "old")
   with atomic_directory(str(target)) as tmp:
-    assert not os.path.exists(os.path.join(tmp, "a.txt"))     # starts empty
+    assert not os.path.exists(os.path.join(tmp, "a.txt"))  # starts empty
     _write(os.path.join(tmp, "b.txt"), "new")
   assert sorted(os.listdir(target)) == ["b.txt"]
-  assert os.listdir(tmp_path) == ["out"]                      # no tmp/old leftovers
+  assert os.listdir(tmp_path) == ["out"]  # no tmp/old leftovers
 
 
 def test_a_failure_keeps_the_old_directory_and_removes_the_partial_one(tmp_path):

@@ -1,5 +1,6 @@
 """Blockwise causal attention (flash-style custom VJP): same function and gradients as
 causal softmax attention, to the accuracy of the bf16 XLA path it replaces on CPU."""
+
 import jax
 import jax.numpy as jnp
 import numpy as np

@@ -1,5 +1,6 @@
 """The runner: predictor and predictions-folder modes, resumption, failures by name,
 resolution mismatches, and the CLI end to end on the synthetic benchmark."""
+
 import json
 import os
 import subprocess
@@ -21,109 +22,131 @@ REPO = os.path.dirname(os.path.dirname(os.path.abspath(__file__)))
 
 @pytest.fixture(scope="module")
 def scorer():
-    return Scorer(LPIPS())
+  return Scorer(LPIPS())
 
 
 @pytest.fixture()
 def editbench(tmp_path):
-    root = tmp_path / "eb"
-    root.mkdir()
-    for i in range(3):
-        write_editbench_item(str(root), f"item_{i}", seed=i, depth=(i != 1))
-    (root / "item_broken.hdf5").write_bytes(b"\x00" * 64)
-    return EditBenchBenchmark(str(root), size=32)
+  root = tmp_path / "eb"
+  root.mkdir()
+  for i in range(3):
+    write_editbench_item(str(root), f"item_{i}", seed=i, depth=(i != 1))
+  (root / "item_broken.hdf5").write_bytes(b"\x00" * 64)
+  return EditBenchBenchmark(str(root), size=32)
 
 
 def _lines(path):
-    with open(path) as f:
-        return [json.loads(l) for l in f if l.strip()]
+  with open(path) as f:
+    return [json.loads(l) for l in f if l.strip()]
 
 
 def test_copy_source_scores_by_hand_and_counts_failures(editbench, scorer, tmp_path):
-    out = str(tmp_path / "out")
-    agg = evaluate(editbench, out, scorer, predictor=make_predictor("copy_source"), grid_items=2)
-    assert agg["items"] == 3 and agg["failed"] == 1 and agg["failed_items"] == ["item_broken"]
-    assert {"psnr", "ssim", "lpips", "edit_adherence", "median"} <= set(agg)
-    assert agg["edit_adherence"] is None and "sam" in agg["edit_adherence_note"]  # no SAM here
-    item = editbench.load("item_0")
-    mse = np.mean((item.inputs.source_rgb[0].astype(np.float64) - item.target_rgb) ** 2)
-    rec = {r["name"]: r for r in _lines(os.path.join(out, "items.jsonl"))}
-    assert rec["item_0"]["metrics"]["psnr"] == pytest.approx(10 * np.log10(1 / mse), abs=1e-3)
-    assert "item_broken" in open(os.path.join(out, "failures.jsonl")).read()
-    assert os.path.getsize(os.path.join(out, "grid.png")) > 1000
-    assert os.path.exists(os.path.join(out, "predictions", "item_2.png"))
+  out = str(tmp_path / "out")
+  agg = evaluate(editbench, out, scorer, predictor=make_predictor("copy_source"), grid_items=2)
+  assert agg["items"] == 3 and agg["failed"] == 1 and agg["failed_items"] == ["item_broken"]
+  assert {"psnr", "ssim", "lpips", "edit_adherence", "median"} <= set(agg)
+  assert agg["edit_adherence"] is None and "sam" in agg["edit_adherence_note"]  # no SAM here
+  item = editbench.load("item_0")
+  mse = np.mean((item.inputs.source_rgb[0].astype(np.float64) - item.target_rgb) ** 2)
+  rec = {r["name"]: r for r in _lines(os.path.join(out, "items.jsonl"))}
+  assert rec["item_0"]["metrics"]["psnr"] == pytest.approx(10 * np.log10(1 / mse), abs=1e-3)
+  assert "item_broken" in open(os.path.join(out, "failures.jsonl")).read()
+  assert os.path.getsize(os.path.join(out, "grid.png")) > 1000
+  assert os.path.exists(os.path.join(out, "predictions", "item_2.png"))
 
 
 def test_resume_skips_scored_items_and_refuses_a_different_run(editbench, scorer, tmp_path):
-    out = str(tmp_path / "out")
-    evaluate(editbench, out, scorer, predictor=make_predictor("copy_source"), limit=2, grid_items=0)
-    assert len(_lines(os.path.join(out, "items.jsonl"))) == 2
-    agg = evaluate(editbench, out, scorer, predictor=make_predictor("copy_source"), grid_items=0)
-    names = [r["name"] for r in _lines(os.path.join(out, "items.jsonl"))]
-    assert sorted(names) == ["item_0", "item_1", "item_2"]  # nothing scored twice
-    assert agg["items"] == 3
-    with pytest.raises(ValueError, match="different run"):
-        evaluate(editbench, out, scorer, predictor=make_predictor("warp_holes"))
+  out = str(tmp_path / "out")
+  evaluate(editbench, out, scorer, predictor=make_predictor("copy_source"), limit=2, grid_items=0)
+  assert len(_lines(os.path.join(out, "items.jsonl"))) == 2
+  agg = evaluate(editbench, out, scorer, predictor=make_predictor("copy_source"), grid_items=0)
+  names = [r["name"] for r in _lines(os.path.join(out, "items.jsonl"))]
+  assert sorted(names) == ["item_0", "item_1", "item_2"]  # nothing scored twice
+  assert agg["items"] == 3
+  with pytest.raises(ValueError, match="different run"):
+    evaluate(editbench, out, scorer, predictor=make_predictor("warp_holes"))
 
 
 def test_predictions_folder_mode_matches_predictor_mode(editbench, scorer, tmp_path):
-    a = evaluate(editbench, str(tmp_path / "a"), scorer, predictor=make_predictor("warp_filled"), grid_items=0)
-    # item_1 has no depth beside it: the warp baseline fails on it, by name.
-    assert "item_1" in a["failed_items"] and a["items"] == 2
-    b = evaluate(editbench, str(tmp_path / "b"), scorer, predictions_dir=str(tmp_path / "a" / "predictions"), grid_items=0)
-    assert sorted(b["failed_items"]) == ["item_1", "item_broken"]  # missing prediction + corrupt item
-    for k in ("psnr", "ssim", "lpips"):
-        assert b[k] == pytest.approx(a[k], abs=1e-6)
+  a = evaluate(editbench, str(tmp_path / "a"), scorer, predictor=make_predictor("warp_filled"), grid_items=0)
+  # item_1 has no depth beside it: the warp baseline fails on it, by name.
+  assert "item_1" in a["failed_items"] and a["items"] == 2
+  b = evaluate(
+    editbench, str(tmp_path / "b"), scorer, predictions_dir=str(tmp_path / "a" / "predictions"), grid_items=0
+  )
+  assert sorted(b["failed_items"]) == ["item_1", "item_broken"]  # missing prediction + corrupt item
+  for k in ("psnr", "ssim", "lpips"):
+    assert b[k] == pytest.approx(a[k], abs=1e-6)
 
 
 def test_wrong_resolution_prediction_is_an_error(tmp_path, scorer):
-    write_seva_scene(str(tmp_path / "seva"), "sceneA")
-    bench = SevaBenchmark(str(tmp_path / "seva"), size=32)
-    pred_dir = tmp_path / "preds" / "sceneA"
-    pred_dir.mkdir(parents=True)
-    from PIL import Image
+  write_seva_scene(str(tmp_path / "seva"), "sceneA")
+  bench = SevaBenchmark(str(tmp_path / "seva"), size=32)
+  pred_dir = tmp_path / "preds" / "sceneA"
+  pred_dir.mkdir(parents=True)
+  from PIL import Image
 
-    Image.fromarray(np.zeros((40, 40, 3), np.uint8)).save(pred_dir / "frame_001.png")
-    Image.fromarray(np.zeros((32, 32, 3), np.uint8)).save(pred_dir / "frame_002.png")
-    agg = evaluate(bench, str(tmp_path / "out"), scorer, predictions_dir=str(tmp_path / "preds"), grid_items=0)
-    assert agg["items"] == 1 and agg["failed_items"] == ["sceneA/frame_001.png"]
-    err = _lines(str(tmp_path / "out" / "failures.jsonl"))[0]["error"]
-    assert "never resized" in err and "40x40" in err
+  Image.fromarray(np.zeros((40, 40, 3), np.uint8)).save(pred_dir / "frame_001.png")
+  Image.fromarray(np.zeros((32, 32, 3), np.uint8)).save(pred_dir / "frame_002.png")
+  agg = evaluate(bench, str(tmp_path / "out"), scorer, predictions_dir=str(tmp_path / "preds"), grid_items=0)
+  assert agg["items"] == 1 and agg["failed_items"] == ["sceneA/frame_001.png"]
+  err = _lines(str(tmp_path / "out" / "failures.jsonl"))[0]["error"]
+  assert "never resized" in err and "40x40" in err
 
 
 def test_cli_synthetic_benchmark_end_to_end(tmp_path, scorer):
-    """Generates a tiny held-out synthetic benchmark and runs the warp baseline through the
-    CLI; then copy-source in-process on the same clips: warping must beat copying on
-    covisible pixels of the novel-view cases."""
-    from data_pipeline.clip_format import load_clip
-    from p3sim_jax.eval.synthetic import SyntheticBenchmark
+  """Generates a tiny held-out synthetic benchmark and runs the warp baseline through the
+  CLI; then copy-source in-process on the same clips: warping must beat copying on
+  covisible pixels of the novel-view cases."""
+  from data_pipeline.clip_format import load_clip
+  from p3sim_jax.eval.synthetic import SyntheticBenchmark
 
-    data = str(tmp_path / "syn")
-    cmd = [sys.executable, "-m", "experiments.evaluate", "--benchmark", "synthetic", "--data", data,
-           "--predictor", "warp_filled", "--out", str(tmp_path / "warp"), "--config.synthetic.clips_per_case=1",
-           "--config.synthetic.size=32", "--config.synthetic.frames=4", "--config.grid_items=1"]
-    p = subprocess.run(cmd, cwd=REPO, capture_output=True, text=True, timeout=300)
-    assert p.returncode == 0, p.stderr[-3000:]
-    warp = json.loads(p.stdout.strip().splitlines()[-1])
-    copy = evaluate(SyntheticBenchmark(data, load_clip, target_frames=(-1,)), str(tmp_path / "copy"), scorer,
-                    predictor=make_predictor("copy_source"), grid_items=0)
-    assert os.path.exists(tmp_path / "warp" / "grid.png")
-    for agg in (warp, copy):
-        assert agg["items"] == 3 and agg["failed"] == 0  # target frames 3 and -1 coincide at 4 frames
-        assert set(agg["by_group"]) == {"nvs", "object", "joint"}
-        assert {"covisible_psnr", "disoccluded_psnr", "edit_adherence"} <= set(agg)
-    nvs_copy, nvs_warp = copy["by_group"]["nvs"], warp["by_group"]["nvs"]
-    assert nvs_warp["covisible_psnr"] > nvs_copy["covisible_psnr"]
-    assert "edit_adherence" not in nvs_warp  # no edited object in pure camera motion
+  data = str(tmp_path / "syn")
+  cmd = [
+    sys.executable,
+    "-m",
+    "experiments.evaluate",
+    "--benchmark",
+    "synthetic",
+    "--data",
+    data,
+    "--predictor",
+    "warp_filled",
+    "--out",
+    str(tmp_path / "warp"),
+    "--config.synthetic.clips_per_case=1",
+    "--config.synthetic.size=32",
+    "--config.synthetic.frames=4",
+    "--config.grid_items=1",
+  ]
+  p = subprocess.run(cmd, cwd=REPO, capture_output=True, text=True, timeout=300)
+  assert p.returncode == 0, p.stderr[-3000:]
+  warp = json.loads(p.stdout.strip().splitlines()[-1])
+  copy = evaluate(
+    SyntheticBenchmark(data, load_clip, target_frames=(-1,)),
+    str(tmp_path / "copy"),
+    scorer,
+    predictor=make_predictor("copy_source"),
+    grid_items=0,
+  )
+  assert os.path.exists(tmp_path / "warp" / "grid.png")
+  for agg in (warp, copy):
+    assert agg["items"] == 3 and agg["failed"] == 0  # target frames 3 and -1 coincide at 4 frames
+    assert set(agg["by_group"]) == {"nvs", "object", "joint"}
+    assert {"covisible_psnr", "disoccluded_psnr", "edit_adherence"} <= set(agg)
+  nvs_copy, nvs_warp = copy["by_group"]["nvs"], warp["by_group"]["nvs"]
+  assert nvs_warp["covisible_psnr"] > nvs_copy["covisible_psnr"]
+  assert "edit_adherence" not in nvs_warp  # no edited object in pure camera motion
 
 
 def test_editbench_edit_adherence_with_a_sam_stand_in(editbench, scorer, tmp_path):
-    from p3sim_jax.eval.edit_adherence import SamMasks
-    from test_metrics_edit_adherence import FakeSam
+  from p3sim_jax.eval.edit_adherence import SamMasks
+  from test_metrics_edit_adherence import FakeSam
 
-    # Prompts in the prediction: the source object points (copy-source leaves the object there).
-    sam = SamMasks(predictor_factory=FakeSam, track_points=lambda item, pred: item.source_points)
-    agg = evaluate(editbench, str(tmp_path / "o"), Scorer(scorer.lpips, sam), predictor=make_predictor("copy_source"),
-                   grid_items=0)
-    # Discs of radius 2 centred 2.5 px apart (5 px at 64 -> 32): a small, non-zero overlap.
-    assert agg["edit_adherence"] is not None and 0.0 < agg["edit_adherence"] < 0.3
+  # Prompts in the prediction: the source object points (copy-source leaves the object there).
+  sam = SamMasks(predictor_factory=FakeSam, track_points=lambda item, pred: item.source_points)
+  agg = evaluate(
+    editbench, str(tmp_path / "o"), Scorer(scorer.lpips, sam), predictor=make_predictor("copy_source"), grid_items=0
+  )
+  # Discs of radius 2 centred 2.5 px apart (5 px at 64 -> 32): a small, non-zero overlap.
+  assert agg["edit_adherence"] is not None and 0.0 < agg["edit_adherence"] < 0.3

@@ -1,4 +1,5 @@
 """FSQ: the published bound/rounding math, the mixed-radix index map, the gradient."""
+
 import jax
 import jax.numpy as jnp
 import numpy as np
@@ -28,7 +29,7 @@ def test_rounded_bound_takes_exactly_L_values(L):
   fsq = FSQ([L])
   z = jnp.linspace(-20, 20, 20001)[:, None]
   values = np.unique(np.round(np.asarray(fsq.bound(z))))
-  want = np.arange(-(L // 2), L - L // 2)          # even: -L/2..L/2-1 (half-step shift); odd: symmetric
+  want = np.arange(-(L // 2), L - L // 2)  # even: -L/2..L/2-1 (half-step shift); odd: symmetric
   np.testing.assert_array_equal(values, want)
   q = np.unique(np.asarray(fsq.quantize(z)))
   np.testing.assert_allclose(q, want / (L // 2), atol=1e-7)
@@ -41,7 +42,7 @@ def test_index_bijection_over_whole_codebook():
   codes = fsq.indexes_to_codes(idx)
   assert codes.shape == (120, 4)
   np.testing.assert_array_equal(np.asarray(fsq.codes_to_indexes(codes)), np.arange(120))
-  assert len({tuple(c) for c in np.asarray(codes).tolist()}) == 120   # all distinct
+  assert len({tuple(c) for c in np.asarray(codes).tolist()}) == 120  # all distinct
 
 
 def test_mixed_radix_is_first_dimension_fastest():
@@ -59,7 +60,7 @@ def test_mixed_radix_is_first_dimension_fastest():
 
 def test_quantize_is_on_grid_and_multi_codebook_shapes():
   fsq = FSQ([8, 5, 5])
-  z = jax.random.normal(jax.random.PRNGKey(0), (2, 3, 4, 3)) * 2   # (..., n_codes=4, d=3)
+  z = jax.random.normal(jax.random.PRNGKey(0), (2, 3, 4, 3)) * 2  # (..., n_codes=4, d=3)
   q = fsq.quantize(z)
   idx = fsq.codes_to_indexes(q)
   assert idx.shape == (2, 3, 4) and idx.dtype == jnp.int32
@@ -73,7 +74,7 @@ def test_straight_through_gradient_is_the_bound_gradient():
   g_q = jax.grad(lambda z: jnp.sum(fsq.quantize(z) * jnp.array([1.0, 2.0])))(z)
   g_b = jax.grad(lambda z: jnp.sum(fsq.bound(z) / jnp.array([4.0, 2.0]) * jnp.array([1.0, 2.0])))(z)
   np.testing.assert_allclose(np.asarray(g_q), np.asarray(g_b), rtol=1e-6)
-  assert float(jnp.abs(g_q).min()) > 0          # rounding does not kill the gradient
+  assert float(jnp.abs(g_q).min()) > 0  # rounding does not kill the gradient
 
 
 def test_bad_inputs():

@@ -1,4 +1,5 @@
 """mu (geometry.SceneMemory) against ray-cast ground truth on the synthetic world."""
+
 import numpy as np
 import pytest
 import trimesh
@@ -13,187 +14,194 @@ ORBIT = (0.0, 0.0, 0.0, 1.0, 0.0)  # trajectory_probs: always an orbiting camera
 
 
 def _frame(world, scene, t):
-    P = scene.camera_poses[t]
-    gt = G.GroundTruth.build(world, world, scene.K, P, P, (SIZE, SIZE))
-    return gt.source_depth, np.maximum(gt.source_seg, 0).astype(np.int32), P
+  P = scene.camera_poses[t]
+  gt = G.GroundTruth.build(world, world, scene.K, P, P, (SIZE, SIZE))
+  return gt.source_depth, np.maximum(gt.source_seg, 0).astype(np.int32), P
 
 
 def _motions(scene, t0, t1):
-    out = {0: np.eye(4)}
-    for label, a, b in zip(scene.labels, scene.object_poses(t0), scene.object_poses(t1)):
-        out[int(label)] = b @ np.linalg.inv(a)
-    return out
+  out = {0: np.eye(4)}
+  for label, a, b in zip(scene.labels, scene.object_poses(t0), scene.object_poses(t1)):
+    out[int(label)] = b @ np.linalg.inv(a)
+  return out
 
 
 def _coverage(memory, samples, tol):
-    """Number of true surface samples within tol of the fused surface mesh."""
-    verts, faces = [], []
-    for label in memory.labels:
-        m = memory.surface_mesh(label)
-        faces.append(m.faces + sum(len(v) for v in verts))
-        verts.append(m.vertices)
-    fused = trimesh.Trimesh(np.concatenate(verts), np.concatenate(faces), process=False)
-    return int(np.sum(G.surface_distance([(0, fused)], samples, max_edge=0.2) < tol))
+  """Number of true surface samples within tol of the fused surface mesh."""
+  verts, faces = [], []
+  for label in memory.labels:
+    m = memory.surface_mesh(label)
+    faces.append(m.faces + sum(len(v) for v in verts))
+    verts.append(m.vertices)
+  fused = trimesh.Trimesh(np.concatenate(verts), np.concatenate(faces), process=False)
+  return int(np.sum(G.surface_distance([(0, fused)], samples, max_edge=0.2) < tol))
 
 
 def _subsample(points, n=1500):
-    return points[:: max(1, len(points) // n)]
+  return points[:: max(1, len(points) // n)]
 
 
 @pytest.fixture(scope="module")
 def static_run():
-    scene = sample_scene(ORBIT_SEED, SyntheticConfig(size=SIZE, frames=9, trajectory_probs=ORBIT))
-    world = scene.world_meshes(0)
-    samples, _ = G.surface_samples(world, 0.15)
-    seen = np.zeros(len(samples), bool)
-    memory = SceneMemory()
-    history = []
-    for t in (0, 4, 8):
-        depth, seg, P = _frame(world, scene, t)
-        before = memory.hidden_volume(0).free.copy() if memory.frames else None
-        memory.integrate(depth, scene.K, P, seg)
-        seen |= G.visible_from(world, samples, scene.K, P, (SIZE, SIZE))
-        history.append(dict(before=before, after=memory.hidden_volume(0).free.copy(),
-                            covered=_coverage(memory, samples[seen], 0.02), seen=int(seen.sum()),
-                            points=memory.surface_points()))
-    return scene, world, memory, history
+  scene = sample_scene(ORBIT_SEED, SyntheticConfig(size=SIZE, frames=9, trajectory_probs=ORBIT))
+  world = scene.world_meshes(0)
+  samples, _ = G.surface_samples(world, 0.15)
+  seen = np.zeros(len(samples), bool)
+  memory = SceneMemory()
+  history = []
+  for t in (0, 4, 8):
+    depth, seg, P = _frame(world, scene, t)
+    before = memory.hidden_volume(0).free.copy() if memory.frames else None
+    memory.integrate(depth, scene.K, P, seg)
+    seen |= G.visible_from(world, samples, scene.K, P, (SIZE, SIZE))
+    history.append(
+      dict(
+        before=before,
+        after=memory.hidden_volume(0).free.copy(),
+        covered=_coverage(memory, samples[seen], 0.02),
+        seen=int(seen.sum()),
+        points=memory.surface_points(),
+      )
+    )
+  return scene, world, memory, history
 
 
 def test_fused_points_lie_on_the_true_surface(static_run):
-    _, world, _, history = static_run
-    distance = G.SurfaceDistance(world)
-    for h in history:
-        pts = h["points"]
-        assert len(pts) > 1000
-        assert np.mean(distance(_subsample(pts)) < 0.02) >= 0.95
+  _, world, _, history = static_run
+  distance = G.SurfaceDistance(world)
+  for h in history:
+    pts = h["points"]
+    assert len(pts) > 1000
+    assert np.mean(distance(_subsample(pts)) < 0.02) >= 0.95
 
 
 def test_coverage_grows_with_every_view(static_run):
-    _, _, _, history = static_run
-    covered = [h["covered"] for h in history]
-    assert all(b > a for a, b in zip(covered, covered[1:])), covered
-    # Most of what any view saw is in memory; the rest is grazing surfaces and label borders.
-    assert covered[-1] >= 0.7 * history[-1]["seen"]
+  _, _, _, history = static_run
+  covered = [h["covered"] for h in history]
+  assert all(b > a for a, b in zip(covered, covered[1:])), covered
+  # Most of what any view saw is in memory; the rest is grazing surfaces and label borders.
+  assert covered[-1] >= 0.7 * history[-1]["seen"]
 
 
 def test_carving_is_monotone(static_run):
-    _, _, _, history = static_run
-    for h in history[1:]:
-        assert np.all(h["after"] >= h["before"])
-        assert np.sum(h["after"] > h["before"]) > 0  # and new views do carve
+  _, _, _, history = static_run
+  for h in history[1:]:
+    assert np.all(h["after"] >= h["before"])
+    assert np.sum(h["after"] > h["before"]) > 0  # and new views do carve
 
 
 def test_memory_geometrize_matches_ground_truth(static_run):
-    scene, world, memory, _ = static_run
-    target = scene.camera_poses[6]
-    views = [scene.camera_poses[t] for t in (0, 4)]
-    gt = G.GroundTruth.build(world, world, scene.K, scene.camera_poses[8], target, (SIZE, SIZE),
-                             other_source_poses=views)  # covisible: seen by any integrated view
-    r = G.evaluate(memory.geometrize(target), gt)
-    assert r["precision"] >= 0.97 and r["recall"] >= 0.65
-    # Every frame counts: the last frame alone covers less of the target view.
-    single = SceneMemory()
-    depth, seg, P = _frame(world, scene, 8)
-    single.integrate(depth, scene.K, P, seg)
-    assert G.evaluate(single.geometrize(target), gt)["recall"] < r["recall"] - 0.03
-    assert r["flow_max_err_px"] <= 0.05 and r["flow_coverage"] >= 0.99
+  scene, world, memory, _ = static_run
+  target = scene.camera_poses[6]
+  views = [scene.camera_poses[t] for t in (0, 4)]
+  gt = G.GroundTruth.build(
+    world, world, scene.K, scene.camera_poses[8], target, (SIZE, SIZE), other_source_poses=views
+  )  # covisible: seen by any integrated view
+  r = G.evaluate(memory.geometrize(target), gt)
+  assert r["precision"] >= 0.97 and r["recall"] >= 0.65
+  # Every frame counts: the last frame alone covers less of the target view.
+  single = SceneMemory()
+  depth, seg, P = _frame(world, scene, 8)
+  single.integrate(depth, scene.K, P, seg)
+  assert G.evaluate(single.geometrize(target), gt)["recall"] < r["recall"] - 0.03
+  assert r["flow_max_err_px"] <= 0.05 and r["flow_coverage"] >= 0.99
 
 
 def test_query_returns_earlier_frames_and_rejects_bad_t(static_run):
-    _, _, memory, _ = static_run
-    snap = memory.query(0)
-    np.testing.assert_allclose(np.sort(snap.surface_points(), 0), np.sort(memory.surface_points(), 0))
-    with pytest.raises(ValueError, match="t must be"):
-        memory.query(memory.frames)
+  _, _, memory, _ = static_run
+  snap = memory.query(0)
+  np.testing.assert_allclose(np.sort(snap.surface_points(), 0), np.sort(memory.surface_points(), 0))
+  with pytest.raises(ValueError, match="t must be"):
+    memory.query(memory.frames)
 
 
 def test_export_and_picture(static_run, tmp_path):
-    _, _, memory, _ = static_run
-    paths = memory.export(tmp_path)
-    names = {p.name for p in paths}
-    assert "scene_points.ply" in names and "surface_0.ply" in names and "undersurface_0.ply" in names
-    loaded = trimesh.load(tmp_path / "surface_0.ply")
-    assert len(loaded.faces) == len(memory.surface_mesh(0).faces)
-    assert memory.export(tmp_path / "glb", fmt="glb")[0].name == "scene.glb"
-    picture = memory.render_picture()
-    assert picture.shape == (SIZE, SIZE, 3) and picture.dtype == np.float32 and picture.max() > 0.3
+  _, _, memory, _ = static_run
+  paths = memory.export(tmp_path)
+  names = {p.name for p in paths}
+  assert "scene_points.ply" in names and "surface_0.ply" in names and "undersurface_0.ply" in names
+  loaded = trimesh.load(tmp_path / "surface_0.ply")
+  assert len(loaded.faces) == len(memory.surface_mesh(0).faces)
+  assert memory.export(tmp_path / "glb", fmt="glb")[0].name == "scene.glb"
+  picture = memory.render_picture()
+  assert picture.shape == (SIZE, SIZE, 3) and picture.dtype == np.float32 and picture.max() > 0.3
 
 
 @pytest.fixture(scope="module")
 def moving_run():
-    cfg = SyntheticConfig(size=SIZE, frames=4, static_object_prob=0.0, tumble_prob=0.0)
-    scene = sample_scene(3, cfg)
-    memory = SceneMemory()
-    snaps = []
-    for t in range(4):
-        world = scene.world_meshes(t)
-        depth, seg, P = _frame(world, scene, t)
-        memory.integrate(depth, scene.K, P, seg, None if t == 0 else _motions(scene, t - 1, t))
-        snaps.append({label: memory.surface_points(label) for label in memory.labels})
-    return scene, memory, snaps
+  cfg = SyntheticConfig(size=SIZE, frames=4, static_object_prob=0.0, tumble_prob=0.0)
+  scene = sample_scene(3, cfg)
+  memory = SceneMemory()
+  snaps = []
+  for t in range(4):
+    world = scene.world_meshes(t)
+    depth, seg, P = _frame(world, scene, t)
+    memory.integrate(depth, scene.K, P, seg, None if t == 0 else _motions(scene, t - 1, t))
+    snaps.append({label: memory.surface_points(label) for label in memory.labels})
+  return scene, memory, snaps
 
 
 def test_fused_surface_follows_a_moving_object(moving_run):
-    scene, memory, snaps = moving_run
-    movers = [o.label for o in scene.objects if np.linalg.norm(o.velocity) > 0 and o.label in memory.labels]
-    assert movers
-    for t, snap in enumerate(snaps):
-        world = dict((label, m) for label, m in scene.world_meshes(t) if label in movers)
-        for label in movers:
-            if label in snap and len(snap[label]):
-                assert np.mean(G.surface_distance([(label, world[label])], _subsample(snap[label])) < 0.02) >= 0.95
+  scene, memory, snaps = moving_run
+  movers = [o.label for o in scene.objects if np.linalg.norm(o.velocity) > 0 and o.label in memory.labels]
+  assert movers
+  for t, snap in enumerate(snaps):
+    world = dict((label, m) for label, m in scene.world_meshes(t) if label in movers)
+    for label in movers:
+      if label in snap and len(snap[label]):
+        assert np.mean(G.surface_distance([(label, world[label])], _subsample(snap[label])) < 0.02) >= 0.95
 
 
 def test_query_undoes_object_motion(moving_run):
-    scene, memory, _ = moving_run
-    snap = memory.query(0)
-    label = next(o.label for o in scene.objects if np.linalg.norm(o.velocity) > 0 and o.label in snap.objects)
-    mesh0 = dict(scene.world_meshes(0))[label]
-    assert np.mean(G.surface_distance([(label, mesh0)], _subsample(snap.surface_points(label))) < 0.02) >= 0.95
+  scene, memory, _ = moving_run
+  snap = memory.query(0)
+  label = next(o.label for o in scene.objects if np.linalg.norm(o.velocity) > 0 and o.label in snap.objects)
+  mesh0 = dict(scene.world_meshes(0))[label]
+  assert np.mean(G.surface_distance([(label, mesh0)], _subsample(snap.surface_points(label))) < 0.02) >= 0.95
 
 
 def test_unknown_motion_forgets_the_object():
-    scene = sample_scene(ORBIT_SEED, SyntheticConfig(size=SIZE, frames=3))
-    world = scene.world_meshes(0)
-    memory = SceneMemory(resolution=32)
-    d0, s0, P0 = _frame(world, scene, 0)
-    memory.integrate(d0, scene.K, P0, s0)
-    label = int(scene.labels[0])
-    n_before = len(memory.surface_mesh(label).faces)
-    d1, s1, P1 = _frame(world, scene, 2)
-    motions = {k: np.eye(4) for k in memory.labels if k != label}
-    memory.integrate(d1, scene.K, P1, s1, motions)
-    assert memory.query(0).objects.get(label) is None  # where it was at t=0 is unknown now
-    if label in memory.labels:
-        assert len(memory.surface_mesh(label).faces) <= n_before * 1.5
+  scene = sample_scene(ORBIT_SEED, SyntheticConfig(size=SIZE, frames=3))
+  world = scene.world_meshes(0)
+  memory = SceneMemory(resolution=32)
+  d0, s0, P0 = _frame(world, scene, 0)
+  memory.integrate(d0, scene.K, P0, s0)
+  label = int(scene.labels[0])
+  n_before = len(memory.surface_mesh(label).faces)
+  d1, s1, P1 = _frame(world, scene, 2)
+  motions = {k: np.eye(4) for k in memory.labels if k != label}
+  memory.integrate(d1, scene.K, P1, s1, motions)
+  assert memory.query(0).objects.get(label) is None  # where it was at t=0 is unknown now
+  if label in memory.labels:
+    assert len(memory.surface_mesh(label).faces) <= n_before * 1.5
 
 
 @pytest.mark.parametrize("policy", ["overwrite", "refine", "preserve"])
 def test_policies_do_not_duplicate_a_surface_seen_twice(policy):
-    scene = sample_scene(ORBIT_SEED, SyntheticConfig(size=SIZE, frames=2))
-    world = scene.world_meshes(0)
-    d, s, P = _frame(world, scene, 0)
-    memory = SceneMemory(resolution=32, policy=policy)
-    memory.integrate(d, scene.K, P, s)
-    n = len(memory.surface_points())
-    memory.integrate(d, scene.K, P, s)
-    assert len(memory.surface_points()) <= 1.02 * n
-    assert np.mean(G.surface_distance(world, _subsample(memory.surface_points(), 500), max_edge=0.2) < 0.02) >= 0.95
+  scene = sample_scene(ORBIT_SEED, SyntheticConfig(size=SIZE, frames=2))
+  world = scene.world_meshes(0)
+  d, s, P = _frame(world, scene, 0)
+  memory = SceneMemory(resolution=32, policy=policy)
+  memory.integrate(d, scene.K, P, s)
+  n = len(memory.surface_points())
+  memory.integrate(d, scene.K, P, s)
+  assert len(memory.surface_points()) <= 1.02 * n
+  assert np.mean(G.surface_distance(world, _subsample(memory.surface_points(), 500), max_edge=0.2) < 0.02) >= 0.95
 
 
 def test_empty_and_bad_input():
-    memory = SceneMemory(resolution=16)
-    K = G.intrinsics(SIZE)
-    with pytest.raises(ValueError, match="empty"):
-        memory.geometrize(np.eye(4))
-    memory.integrate(np.zeros((SIZE, SIZE), np.float32), K, np.eye(4))
-    c = memory.geometrize(np.eye(4))
-    assert not c.depth_valid.any() and not c.flow_valid.any()
-    with pytest.raises(ValueError, match="pose"):
-        memory.integrate(np.ones((SIZE, SIZE), np.float32), K, np.diag([1.0, 1, -1, 1]))
-    with pytest.raises(ValueError, match="differs"):
-        memory.integrate(np.ones((8, 8), np.float32), K, np.eye(4))
-    with pytest.raises(ValueError, match="policy"):
-        MemoryConfig(policy="merge")
-    with pytest.raises(ValueError, match="label"):
-        memory.surface_points(99)
+  memory = SceneMemory(resolution=16)
+  K = G.intrinsics(SIZE)
+  with pytest.raises(ValueError, match="empty"):
+    memory.geometrize(np.eye(4))
+  memory.integrate(np.zeros((SIZE, SIZE), np.float32), K, np.eye(4))
+  c = memory.geometrize(np.eye(4))
+  assert not c.depth_valid.any() and not c.flow_valid.any()
+  with pytest.raises(ValueError, match="pose"):
+    memory.integrate(np.ones((SIZE, SIZE), np.float32), K, np.diag([1.0, 1, -1, 1]))
+  with pytest.raises(ValueError, match="differs"):
+    memory.integrate(np.ones((8, 8), np.float32), K, np.eye(4))
+  with pytest.raises(ValueError, match="policy"):
+    MemoryConfig(policy="merge")
+  with pytest.raises(ValueError, match="label"):
+    memory.surface_points(99)

@@ -1,4 +1,5 @@
 """matmul.dense: the CPU canonical-matmul VJP computes the same projection and gradients."""
+
 import jax
 import jax.numpy as jnp
 import numpy as np
@@ -16,11 +17,14 @@ def _inputs(x_shape, w_shape, y_shape, seed=0):
   return x, w, cot
 
 
-@pytest.mark.parametrize("spec,x_shape,w_shape,y_shape", [
+@pytest.mark.parametrize(
+  "spec,x_shape,w_shape,y_shape",
+  [
     ("bld,dhk->blhk", (2, 6, 16), (16, 3, 8), (2, 6, 3, 8)),
     ("blhk,hkd->bld", (2, 6, 3, 8), (3, 8, 16), (2, 6, 16)),
-    ("blf,fd->bld", (3, 5, 12), (12, 7), (3, 5, 7)),          # odd sizes: plain-transpose path
-])
+    ("blf,fd->bld", (3, 5, 12), (12, 7), (3, 5, 7)),  # odd sizes: plain-transpose path
+  ],
+)
 def test_dense_forward_and_gradients_match_float64(spec, x_shape, w_shape, y_shape):
   x, w, cot = _inputs(x_shape, w_shape, y_shape)
   y, vjp = jax.vjp(lambda x, w: project(x, w, spec, jnp.bfloat16), x, w)
@@ -28,7 +32,7 @@ def test_dense_forward_and_gradients_match_float64(spec, x_shape, w_shape, y_sha
   assert y.dtype == jnp.bfloat16 and dx.dtype == jnp.bfloat16 and dw.dtype == jnp.float32
 
   xf = np.asarray(x, np.float64)
-  wf = np.asarray(w.astype(jnp.bfloat16), np.float64)       # the operand is cast to bf16
+  wf = np.asarray(w.astype(jnp.bfloat16), np.float64)  # the operand is cast to bf16
   cf = np.asarray(cot, np.float64)
   y_ref = np.einsum(spec, xf, wf)
   lhs, out = spec.split("->")
@@ -49,9 +53,14 @@ def test_dense_matches_plain_einsum_under_jit_and_grad():
     return lambda x, w: (proj(x, w).astype(jnp.float32) * c).sum()
 
   ours = jax.jit(jax.grad(loss(lambda x, w: dense(x, w, 1, jnp.bfloat16)), (0, 1)))(x, w)
-  plain = jax.grad(loss(lambda x, w: jnp.einsum(
-      "bld,dgf->blgf", x, w.astype(jnp.bfloat16),
-      preferred_element_type=jnp.float32).astype(jnp.bfloat16)), (0, 1))(x, w)
+  plain = jax.grad(
+    loss(
+      lambda x, w: jnp.einsum("bld,dgf->blgf", x, w.astype(jnp.bfloat16), preferred_element_type=jnp.float32).astype(
+        jnp.bfloat16
+      )
+    ),
+    (0, 1),
+  )(x, w)
   np.testing.assert_array_equal(np.asarray(ours[0]), np.asarray(plain[0]))
   np.testing.assert_allclose(np.asarray(ours[1]), np.asarray(plain[1]), rtol=2e-2, atol=0.1)
 

@@ -1,5 +1,6 @@
 """MetricsWriter: one JSON line per logged step, truncation on resume, and the rewrite-whole-
 file path used for object stores (gs://), exercised here on a local directory."""
+
 import json
 
 import pytest

@@ -1,4 +1,5 @@
 """Psi: parameter count, causality, KV-cache decoding, kernel and layout equivalences."""
+
 import jax
 import jax.numpy as jnp
 import numpy as np
@@ -23,6 +24,7 @@ def forward():
   def f(params, tokens, positions, modality):
     graph = nnx.graphdef(nnx.eval_shape(lambda: Psi(micro_cfg(), rngs=nnx.Rngs(0))))
     return nnx.merge(graph, params)(tokens, positions, modality)
+
   return f
 
 
@@ -48,7 +50,7 @@ def test_causality_later_tokens_never_change_earlier_logits(model_and_batch, for
   j = 17
   base = forward(params, b["tokens"], b["positions"], b["modality"])
   tok = b["tokens"].at[:, j].set((b["tokens"][:, j] + 5) % model.cfg.vocab_size)
-  pos = b["positions"].at[:, j + 1:].add(1)
+  pos = b["positions"].at[:, j + 1 :].add(1)
   mod = b["modality"].at[:, j:].set(0)
   changed = forward(params, tok, pos, mod)
   np.testing.assert_array_equal(np.asarray(base[:, :j]), np.asarray(changed[:, :j]))
@@ -64,8 +66,8 @@ def test_kv_cache_prefill_then_decode_matches_full_forward(model_and_batch):
   p = 20
   logits, cache = step(model, tok[:, :p], pos[:, :p], mod[:, :p], cache, 0)
   steps = [logits]
-  for i in range(p, tok.shape[1]):                       # one compiled decode step, reused
-    lg, cache = step(model, tok[:, i:i + 1], pos[:, i:i + 1], mod[:, i:i + 1], cache, i)
+  for i in range(p, tok.shape[1]):  # one compiled decode step, reused
+    lg, cache = step(model, tok[:, i : i + 1], pos[:, i : i + 1], mod[:, i : i + 1], cache, i)
     steps.append(lg)
   np.testing.assert_allclose(np.concatenate(steps, axis=1), np.asarray(full), atol=1e-4, rtol=0)
 
@@ -73,6 +75,7 @@ def test_kv_cache_prefill_then_decode_matches_full_forward(model_and_batch):
 def _loss_and_grads(model, b):
   def loss(m):
     return m(b["tokens"], b["positions"], b["modality"]).mean()
+
   return nnx.jit(nnx.value_and_grad(loss))(model)
 
 
@@ -81,8 +84,9 @@ def reference_grads(model_and_batch):
   return _loss_and_grads(*model_and_batch)
 
 
-@pytest.mark.parametrize("variant", [dict(attention="chunked", attention_chunk=8),
-                                     dict(scan_layers=False), dict(remat="save_projections")])
+@pytest.mark.parametrize(
+  "variant", [dict(attention="chunked", attention_chunk=8), dict(scan_layers=False), dict(remat="save_projections")]
+)
 def test_variants_compute_the_same_function(model_and_batch, reference_grads, variant):
   model, b = model_and_batch
   params = nnx.state(model, nnx.Param)
@@ -94,11 +98,11 @@ def test_variants_compute_the_same_function(model_and_batch, reference_grads, va
     np.testing.assert_allclose(np.asarray(c), np.asarray(a), atol=1e-6, rtol=1e-4)
 
 
-def test_cpu_fused_qkv_projection_equals_three_projections(model_and_batch, reference_grads,
-                                                            monkeypatch):
+def test_cpu_fused_qkv_projection_equals_three_projections(model_and_batch, reference_grads, monkeypatch):
   """On CPU q, k, v come from one concatenated projection; the separate projections that
   other backends use give the same loss and gradients (the reference here ran fused)."""
   import p3sim_jax.model.attention as attention
+
   real = attention.target_platform
   monkeypatch.setattr(attention, "target_platform", lambda: "not-cpu" if real() == "cpu" else real())
   model, b = model_and_batch
@@ -113,6 +117,7 @@ def test_cpu_fused_qkv_projection_equals_three_projections(model_and_batch, refe
 
 def test_splash_kernel_matches_xla_in_interpret_mode():
   from p3sim_jax.model.attention import _splash_attention, _xla_attention
+
   k1, k2, k3 = jax.random.split(jax.random.key(0), 3)
   q, k, v = (jax.random.normal(kk, (1, 256, 2, 64), jnp.float32) for kk in (k1, k2, k3))
   ref = _xla_attention(q, k, v)
@@ -126,12 +131,14 @@ def test_rotary_scores_depend_only_on_coordinate_differences():
   q = jnp.asarray(rng.normal(size=(1, 6, 1, cfg.head_dim)), jnp.float32)
   k = jnp.asarray(rng.normal(size=(1, 6, 1, cfg.head_dim)), jnp.float32)
   pos = jnp.asarray(rng.integers(0, 8, size=(1, 6, 4)))
+
   def scores(p):
     a = rotary_tables(p, cfg.sections, cfg.rope_theta)
     return jnp.einsum("bqhd,bkhd->bqk", apply_rotary(q, a), apply_rotary(k, a))
+
   shifted = pos + jnp.asarray([3, -2, 1, 5])
   np.testing.assert_allclose(scores(shifted), scores(pos), atol=1e-4)
-  moved = pos.at[0, 2, 1].add(1)                     # one token moves along y only
+  moved = pos.at[0, 2, 1].add(1)  # one token moves along y only
   assert np.abs(np.asarray(scores(moved) - scores(pos))).max() > 1e-3
 
 
@@ -149,6 +156,7 @@ def test_invalid_inputs_and_configs_raise_clear_errors(model_and_batch):
 
 def test_swiglu_custom_vjp_matches_autodiff_of_the_formula():
   from p3sim_jax.model.layers import swiglu
+
   k1, k2 = jax.random.split(jax.random.key(3))
   h = (3.0 * jax.random.normal(k1, (2, 5, 2, 24), jnp.float32)).astype(jnp.bfloat16)
   dy = jax.random.normal(k2, (2, 5, 24), jnp.float32).astype(jnp.bfloat16)

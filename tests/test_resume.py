@@ -1,5 +1,6 @@
 """Bit-exact resume: a run preempted (SIGTERM) after step 3 and resumed to step 6 logs the
 same steps 4-6, and ends with the same parameters, as one uninterrupted 6-step run."""
+
 import json
 import os
 import signal

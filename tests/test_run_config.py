@@ -1,4 +1,5 @@
 """WORKDIR/config.json round trip and the model-mismatch check (no training)."""
+
 import pytest
 from ml_collections import ConfigDict
 

@@ -6,6 +6,7 @@ argmax consistency, same key -> same draws, values always inside the queried cod
 position's id range, per-row keys, batched prompts of different lengths, known values
 inside a query plan, top_k=1 == greedy, and the decode loop under the training mesh.
 """
+
 import jax
 import jax.numpy as jnp
 import numpy as np
@@ -21,12 +22,24 @@ from p3sim_jax.train import sharding as sharding_lib
 from p3sim_jax.train.loss import reference_cross_entropy, shift_targets
 from p3sim_jax.train.state import build
 
-VOCAB = Vocabulary(image_size=64, patch_size=16, max_frames=2, modalities={"rgb": (4, 16), "depth": (2, 16)},
-                   vocab_multiple=8)
-P = VOCAB.num_patches                    # 16 patches (4 x 4)
-MODEL = dict(vocab_size=VOCAB.vocab_size, num_token_types=VOCAB.num_token_types, d_model=32, num_layers=2,
-             num_heads=4, num_kv_heads=2, head_dim=8, mlp_dim=64, rope_theta=100.0, attention="xla",
-             remat="none", coord_scale=(4.0, 4.0, 2.0, 8.0))
+VOCAB = Vocabulary(
+  image_size=64, patch_size=16, max_frames=2, modalities={"rgb": (4, 16), "depth": (2, 16)}, vocab_multiple=8
+)
+P = VOCAB.num_patches  # 16 patches (4 x 4)
+MODEL = dict(
+  vocab_size=VOCAB.vocab_size,
+  num_token_types=VOCAB.num_token_types,
+  d_model=32,
+  num_layers=2,
+  num_heads=4,
+  num_kv_heads=2,
+  head_dim=8,
+  mlp_dim=64,
+  rope_theta=100.0,
+  attention="xla",
+  remat="none",
+  coord_scale=(4.0, 4.0, 2.0, 8.0),
+)
 BUCKETS = dict(length_bucket=32, step_bucket=32, prefill_chunk=64)
 
 
@@ -40,9 +53,13 @@ def scene(rng):
 
 def training_sequence(rng):
   rgb0, d0, rgb1, d1 = scene(rng)
-  segs = [Segment("rgb", 0, rgb0, order=rng.permutation(P)), Segment("depth", 0, d0, order=rng.permutation(P)),
-          Segment("depth", 1, d1, order=rng.permutation(P)), Segment("rgb", 1, rgb1, order=rng.permutation(P))]
-  return serialize(VOCAB, segs)                       # 80 + 48 + 48 + 80 = 256 tokens
+  segs = [
+    Segment("rgb", 0, rgb0, order=rng.permutation(P)),
+    Segment("depth", 0, d0, order=rng.permutation(P)),
+    Segment("depth", 1, d1, order=rng.permutation(P)),
+    Segment("rgb", 1, rgb1, order=rng.permutation(P)),
+  ]
+  return serialize(VOCAB, segs)  # 80 + 48 + 48 + 80 = 256 tokens
 
 
 def nvs_prompt(rng, sparse: int, query_rgb: int):
@@ -52,10 +69,15 @@ def nvs_prompt(rng, sparse: int, query_rgb: int):
   keep[rng.choice(P, sparse, replace=False)] = True
   rgb_keep = np.zeros(P, bool)
   rgb_keep[rng.choice(P, query_rgb, replace=False)] = True
-  evidence = [Segment("rgb", 0, rgb0, order=rng.permutation(P)), Segment("depth", 0, d0),
-              Segment("depth", 1, d1, order=rng.permutation(P), keep=keep)]
-  queries = [Segment("depth", 1, order=rng.permutation(P), keep=~keep),
-             Segment("rgb", 1, order=rng.permutation(P), keep=rgb_keep)]
+  evidence = [
+    Segment("rgb", 0, rgb0, order=rng.permutation(P)),
+    Segment("depth", 0, d0),
+    Segment("depth", 1, d1, order=rng.permutation(P), keep=keep),
+  ]
+  queries = [
+    Segment("depth", 1, order=rng.permutation(P), keep=~keep),
+    Segment("rgb", 1, order=rng.permutation(P), keep=rgb_keep),
+  ]
   return build_prompt(VOCAB, evidence, queries)
 
 
@@ -91,6 +113,7 @@ def trained():
       logits = nnx.merge(gdef, p)(batch["tokens"], batch["positions"], batch["modality"])
       targets, weights, _ = shift_targets(batch)
       return reference_cross_entropy(logits, targets, weights)
+
     value, grads = jax.value_and_grad(loss)(params)
     updates, opt_state = opt.update(grads, opt_state, params)
     return optax.apply_updates(params, updates), opt_state, value
@@ -120,7 +143,7 @@ def full_forward_logits(gdef, params, prompts, result):
   if gdef not in _FORWARD:
     _FORWARD[gdef] = jax.jit(lambda p, t, x, m: nnx.merge(gdef, p)(t, x, m))
   rows = len(result.lengths)
-  length = 32 * -(-int(result.lengths.max()) // 32)       # few distinct shapes to compile
+  length = 32 * -(-int(result.lengths.max()) // 32)  # few distinct shapes to compile
   tok = np.zeros((rows, length), np.int32)
   pos = np.zeros((rows, length, 4), np.int32)
   mod = np.zeros((rows, length), np.int32)
@@ -138,7 +161,7 @@ def full_forward_logits(gdef, params, prompts, result):
   for r in range(rows):
     for j, i in enumerate(drawn_at[r]):
       s = result.logit_starts[r, j]
-      ref[r, j] = logits[r, i - 1, s:s + width]
+      ref[r, j] = logits[r, i - 1, s : s + width]
   ref[~np.isfinite(result.logits)] = -np.inf
   return ref
 
@@ -200,17 +223,17 @@ def test_cached_logits_equal_full_forward_fp32(paper32, trained, prompts):
 
 def test_cached_logits_equal_full_forward_bf16(trained, prompts):
   """bf16 compute (the training dtype): the cache holds bf16 keys/values like the model's own."""
-  res = Sampler(GRAPH16, trained["params"], **BUCKETS).sample(prompts, 3, PAPER, num_samples=4,
-                                                                return_logits=True)
+  res = Sampler(GRAPH16, trained["params"], **BUCKETS).sample(prompts, 3, PAPER, num_samples=4, return_logits=True)
   ref = full_forward_logits(GRAPH16, trained["params"], prompts, res)
   fin = np.isfinite(ref) & (res.values >= 0)[..., None]
-  assert np.abs(ref[fin]).max() > 1.0            # trained logits are far from zero
+  assert np.abs(ref[fin]).max() > 1.0  # trained logits are far from zero
   np.testing.assert_allclose(res.logits[fin], ref[fin], atol=5e-2, rtol=0)
 
 
 def test_values_lie_in_the_queried_code_positions_range(sampler32, prompts):
-  res = sampler32.sample(prompts, 1, SamplingSettings(temperature=2.0, top_k=0, top_p=1.0), num_samples=4,
-                         return_logits=True)
+  res = sampler32.sample(
+    prompts, 1, SamplingSettings(temperature=2.0, top_k=0, top_p=1.0), num_samples=4, return_logits=True
+  )
   for r in range(len(res.lengths)):
     q = prompts[res.prompt_index[r]].query
     drawn = q.tokens == -1
@@ -224,7 +247,7 @@ def test_values_lie_in_the_queried_code_positions_range(sampler32, prompts):
   ev = prompts[0].evidence
   assert np.array_equal(res.tokens[0, : len(ev.tokens)], ev.tokens)
   ptr = prompts[0].query.tokens >= 0
-  assert np.array_equal(res.tokens[0, len(ev.tokens): res.lengths[0]][ptr], prompts[0].query.tokens[ptr])
+  assert np.array_equal(res.tokens[0, len(ev.tokens) : res.lengths[0]][ptr], prompts[0].query.tokens[ptr])
 
 
 def test_greedy_is_deterministic_and_is_the_argmax(greedy32, sampler32, trained, prompts):
@@ -235,8 +258,9 @@ def test_greedy_is_deterministic_and_is_the_argmax(greedy32, sampler32, trained,
   valid = a.values >= 0
   np.testing.assert_array_equal((ref.argmax(-1) + a.logit_starts)[valid], a.values[valid])
   # top_k = 1 through the sampling path is greedy too
-  c = sampler32.sample(prompts, 7, SamplingSettings(temperature=1.0, top_k=1, top_p=0.9), num_samples=4,
-                       return_logits=True)
+  c = sampler32.sample(
+    prompts, 7, SamplingSettings(temperature=1.0, top_k=1, top_p=0.9), num_samples=4, return_logits=True
+  )
   np.testing.assert_array_equal(a.values, c.values)
 
 
@@ -247,13 +271,14 @@ def test_same_key_same_samples_and_rows_use_their_own_keys(paper32, sampler32, p
   np.testing.assert_array_equal(a.values, b.values)
   np.testing.assert_array_equal(a.tokens, b.tokens)
   assert not np.array_equal(a.values, c.values)
-  assert not np.array_equal(a.values[0], a.values[1])      # samples of one prompt differ
+  assert not np.array_equal(a.values[0], a.values[1])  # samples of one prompt differ
   # row r draws with fold_in(key, r) whatever the other rows hold: change the second prompt's
   # evidence codes (same lengths) and the first prompt's rows do not move
   ev = prompts[1].evidence
   is_value = ev.tokens >= VOCAB.pointer_range[1]
-  other = prompts[1]._replace(evidence=ev._replace(tokens=np.where(is_value, ev.tokens + 1 - 2 * (
-      ev.tokens % 2), ev.tokens).astype(np.int32)))
+  other = prompts[1]._replace(
+    evidence=ev._replace(tokens=np.where(is_value, ev.tokens + 1 - 2 * (ev.tokens % 2), ev.tokens).astype(np.int32))
+  )
   d = sampler32.sample([prompts[0], other], 5, PAPER, num_samples=4, return_logits=True)
   np.testing.assert_array_equal(d.values[:4], a.values[:4])
   assert not np.array_equal(d.values[4:], a.values[4:])
@@ -275,12 +300,19 @@ def test_decode_under_the_training_mesh_matches_one_device(trained, greedy32, pr
   batch axes, every activation constrained by the training rules."""
   mesh = sharding_lib.make_mesh(ConfigDict(dict(data=1, fsdp=-1, tensor=1)))
   sharded = Sampler(GRAPH32, trained["params"], mesh=mesh, **BUCKETS)
-  c = ConfigDict(dict(model=ConfigDict(dict(MODEL)), optimizer=ConfigDict(dict(
-      b1=0.9, b2=0.95, eps=1e-8, weight_decay=0.1, grad_clip=1.0)), schedule=ConfigDict(dict(
-      peak_lr=1e-3, init_lr=0.0, final_lr=0.0, total_steps=10, warmup_steps=1, decay_steps=1, decay="linear"))))
+  c = ConfigDict(
+    dict(
+      model=ConfigDict(dict(MODEL)),
+      optimizer=ConfigDict(dict(b1=0.9, b2=0.95, eps=1e-8, weight_decay=0.1, grad_clip=1.0)),
+      schedule=ConfigDict(
+        dict(peak_lr=1e-3, init_lr=0.0, final_lr=0.0, total_steps=10, warmup_steps=1, decay_steps=1, decay="linear")
+      ),
+    )
+  )
   train_shardings = build(c, mesh).state_shardings["params"]
-  for got, want in zip(jax.tree.leaves(jax.tree.map(lambda a: a.sharding, sharded.params)),
-                       jax.tree.leaves(train_shardings)):
+  for got, want in zip(
+    jax.tree.leaves(jax.tree.map(lambda a: a.sharding, sharded.params)), jax.tree.leaves(train_shardings)
+  ):
     assert got == want
   assert not sharded.params["token_embed"].sharding.is_fully_replicated
   a = sharded.sample(prompts, 0, GREEDY, num_samples=4, return_logits=True)

@@ -1,4 +1,5 @@
 """Sampling filters on known distributions: exactly the right ids survive, draws stay inside."""
+
 import jax
 import jax.numpy as jnp
 import numpy as np
@@ -8,8 +9,8 @@ from p3sim_jax.sampling import filters
 from p3sim_jax.sampling.filters import SamplingSettings
 
 # ids 0..5 with probabilities chosen away from every top-p boundary used below
-PROBS = np.array([0.05, 0.30, 0.10, 0.40, 0.15, 0.0], np.float64)   # id 5: outside the range (-inf)
-ORDER = [3, 1, 4, 2, 0]                                                # ids by decreasing probability
+PROBS = np.array([0.05, 0.30, 0.10, 0.40, 0.15, 0.0], np.float64)  # id 5: outside the range (-inf)
+ORDER = [3, 1, 4, 2, 0]  # ids by decreasing probability
 
 # jitted once per shape: eager dispatch would compile every primitive for every shape
 filter_logits = jax.jit(filters.filter_logits)
@@ -67,8 +68,9 @@ def test_greedy_and_zero_temperature_keep_only_the_argmax():
 
 
 def test_per_row_settings_in_one_call():
-  st = SamplingSettings(temperature=[1.0, 1.0, 1.0], top_k=[1, 0, 3], top_p=[1.0, 0.8, 1.0],
-                        greedy=[False, False, False])
+  st = SamplingSettings(
+    temperature=[1.0, 1.0, 1.0], top_k=[1, 0, 3], top_p=[1.0, 0.8, 1.0], greedy=[False, False, False]
+  )
   kept, _ = _kept(st, _logits(3))
   assert kept == [{3}, {3, 1, 4}, {3, 1, 4}]
 
@@ -77,10 +79,15 @@ def test_candidate_path_equals_full_reference_on_random_logits():
   rng = np.random.default_rng(0)
   rows, v = 6, 300
   logits = rng.normal(size=(rows, v)).astype(np.float32) * 3
-  logits[:, 250:] = -np.inf                       # ids outside the value range
-  st = filters.settings_arrays(SamplingSettings(
-      temperature=rng.uniform(0.3, 2.0, rows), top_k=np.array([0, 1, 7, 50, 300, 33]),
-      top_p=np.array([0.9, 1.0, 0.5, 0.95, 0.3, 1.0])), rows)
+  logits[:, 250:] = -np.inf  # ids outside the value range
+  st = filters.settings_arrays(
+    SamplingSettings(
+      temperature=rng.uniform(0.3, 2.0, rows),
+      top_k=np.array([0, 1, 7, 50, 300, 33]),
+      top_p=np.array([0.9, 1.0, 0.5, 0.95, 0.3, 1.0]),
+    ),
+    rows,
+  )
   ref = np.asarray(filter_logits(jnp.asarray(logits), st))
   cap = filters.candidate_cap(st, v)
   cand, ids = filter_candidates(jnp.asarray(logits), st, cap)

@@ -1,4 +1,5 @@
 """WSD learning rate and sequence-length curriculum at chosen steps."""
+
 import numpy as np
 import pytest
 
@@ -13,10 +14,9 @@ def test_wsd_linear_values_at_chosen_steps():
 
 
 def test_wsd_cosine_and_final_value():
-  lr = wsd(peak=1.0, total_steps=100, warmup_steps=0, decay_steps=50, final_value=0.1,
-           decay="cosine")
+  lr = wsd(peak=1.0, total_steps=100, warmup_steps=0, decay_steps=50, final_value=0.1, decay="cosine")
   np.testing.assert_allclose(float(lr(0)), 1.0)
-  np.testing.assert_allclose(float(lr(75)), 0.1 + 0.9 * 0.5, rtol=1e-5)   # half-way
+  np.testing.assert_allclose(float(lr(75)), 0.1 + 0.9 * 0.5, rtol=1e-5)  # half-way
   np.testing.assert_allclose(float(lr(100)), 0.1, rtol=1e-5)
 
 

@@ -8,6 +8,7 @@ differ, the rollout memory grows and switches to the anchored 3-slot layout, tar
 labels follow Gamma's first hits, the evaluation predictor (with resampling), checkpoint
 loading, and clear ValueErrors for bad inputs.
 """
+
 import jax
 import numpy as np
 import pytest
@@ -25,12 +26,25 @@ from p3sim_jax.simulator.predictor import SimulatorPredictor
 from p3sim_jax.tokenizer import HLQ, Codec, HLQConfig
 
 SIZE, CODEBOOK = 64, 16
-VOCAB = Vocabulary(image_size=SIZE, patch_size=16, max_frames=3, vocab_multiple=8,
-                   modalities={"rgb": (4, CODEBOOK), "depth": (2, CODEBOOK), "flow": (2, CODEBOOK)})
+VOCAB = Vocabulary(
+  image_size=SIZE,
+  patch_size=16,
+  max_frames=3,
+  vocab_multiple=8,
+  modalities={"rgb": (4, CODEBOOK), "depth": (2, CODEBOOK), "flow": (2, CODEBOOK)},
+)
 P = VOCAB.num_patches
-SMALL_HLQ = dict(levels=(4, 4), encoder_widths=(8, 8, 8), encoder_blocks=(0, 0, 0), encoder_hidden=16,
-                 decoder_grid_width=16, decoder_grid_blocks=0, decoder_widths=(8, 8), coarse_hidden=8,
-                 compute_dtype="float32")
+SMALL_HLQ = dict(
+  levels=(4, 4),
+  encoder_widths=(8, 8, 8),
+  encoder_blocks=(0, 0, 0),
+  encoder_hidden=16,
+  decoder_grid_width=16,
+  decoder_grid_blocks=0,
+  decoder_widths=(8, 8),
+  coarse_hidden=8,
+  compute_dtype="float32",
+)
 
 
 def random_codec(modality: str, n_codes: int, seed: int) -> Codec:
@@ -44,15 +58,31 @@ def codecs():
   # HLQ (random weights) for rgb and depth; flow through the training-free reference codec,
   # which also checks that any object with the codec protocol works.
   from data_pipeline.reference_codec import ReferenceCodec
-  return {"rgb": random_codec("rgb", 4, 1), "depth": random_codec("depth", 2, 2),
-          "flow": ReferenceCodec("flow", 2, CODEBOOK, 16)}
+
+  return {
+    "rgb": random_codec("rgb", 4, 1),
+    "depth": random_codec("depth", 2, 2),
+    "flow": ReferenceCodec("flow", 2, CODEBOOK, 16),
+  }
 
 
 @pytest.fixture(scope="module")
 def sim(codecs):
-  psi = init_psi(PsiConfig(vocab_size=VOCAB.vocab_size, num_token_types=VOCAB.num_token_types, d_model=32,
-                           num_layers=1, num_heads=2, head_dim=16, mlp_dim=64, attention="xla", remat="none",
-                           compute_dtype="float32"), seed=0)
+  psi = init_psi(
+    PsiConfig(
+      vocab_size=VOCAB.vocab_size,
+      num_token_types=VOCAB.num_token_types,
+      d_model=32,
+      num_layers=1,
+      num_heads=2,
+      head_dim=16,
+      mlp_dim=64,
+      attention="xla",
+      remat="none",
+      compute_dtype="float32",
+    ),
+    seed=0,
+  )
   cfg = SimulatorConfig(memory=MemoryConfig(resolution=32))
   # Buckets large enough that every prompt here (at most 384 tokens, 96 values) compiles to one shape.
   return Simulator.from_model(psi, VOCAB, codecs, cfg, length_bucket=512, step_bucket=128, prefill_chunk=512)
@@ -76,7 +106,7 @@ def step1(sim, clip, first):
 def test_prompt_holds_exactly_the_evidence_gamma_marks_valid(step1, codecs):
   cond, sp = step1.conditioning, step1.prompt
   depth_valid, flow_valid = cond.patch_valid(16, "depth"), cond.patch_valid(16, "flow")
-  assert 0 < depth_valid.sum() < P and flow_valid.sum() > 0      # a partial-evidence case
+  assert 0 < depth_valid.sum() < P and flow_valid.sum() > 0  # a partial-evidence case
   c = sp.counts
   assert (c["rgb_context"], c["depth_context"], c["rgb_anchor"]) == (P, P, 0)
   assert c["flow"] == flow_valid.sum() and c["depth_sparse"] == depth_valid.sum()
@@ -95,7 +125,7 @@ def test_prompt_holds_exactly_the_evidence_gamma_marks_valid(step1, codecs):
   n_depth = int(c["depth_query"])
   assert np.all(VOCAB.np_modality_of_id[ptr[:n_depth]] == VOCAB.modality_index["depth"])
   assert np.all(VOCAB.np_modality_of_id[ptr[n_depth:]] == VOCAB.modality_index["rgb"])
-  queried = (ptr[:n_depth] - VOCAB.pointer_id("depth", 1, 0))
+  queried = ptr[:n_depth] - VOCAB.pointer_id("depth", 1, 0)
   assert not depth_valid.ravel()[queried].any()
 
 
@@ -106,13 +136,14 @@ def test_every_query_is_answered_in_its_range(step1):
   lo, hi = q.value_lo[drawn], q.value_hi[drawn]
   assert np.all((s.values >= lo) & (s.values < hi))
   assert step1.rgb_codes.shape == (2, 4, 4, 4) and np.all((step1.rgb_codes >= 0) & (step1.rgb_codes < CODEBOOK))
-  assert np.all((step1.depth_codes >= 0) & (step1.depth_codes < CODEBOOK))   # evidence + sampled = every patch
+  assert np.all((step1.depth_codes >= 0) & (step1.depth_codes < CODEBOOK))  # evidence + sampled = every patch
   assert step1.rgb.shape == (2, SIZE, SIZE, 3) and step1.rgb.min() >= 0 and step1.rgb.max() <= 1
   assert step1.depth.shape == (2, SIZE, SIZE) and np.all(np.isfinite(step1.depth))
   # Gamma's exact depth is kept where it is valid.
   cond = step1.conditioning
-  np.testing.assert_array_equal(step1.depth[:, cond.depth_valid], np.broadcast_to(cond.depth[cond.depth_valid],
-                                                                                  (2, cond.depth_valid.sum())))
+  np.testing.assert_array_equal(
+    step1.depth[:, cond.depth_valid], np.broadcast_to(cond.depth[cond.depth_valid], (2, cond.depth_valid.sum()))
+  )
 
 
 def test_samples_differ_and_keys_reproduce(sim, clip, first, step1):
@@ -130,7 +161,7 @@ def test_target_labels_follow_gammas_first_hits(step1, clip):
   assert seg.dtype == np.int32 and seg.shape == (SIZE, SIZE)
   hit = cond.hit_kind == HIT_SURFACE
   np.testing.assert_array_equal(seg[hit], cond.hit_label[hit])
-  assert np.mean(seg == clip.seg[1]) > 0.8      # labels of the true target frame, mostly
+  assert np.mean(seg == clip.seg[1]) > 0.8  # labels of the true target frame, mostly
 
 
 def test_rollout_memory_grows_and_anchors_the_first_frame(sim, clip, first):
@@ -162,7 +193,7 @@ def test_predictor_resamples_and_answers(sim, clip):
   assert pred.rgb.shape == (big, big, 3) and pred.depth.shape == (big, big) and pred.seg.shape == (big, big)
   assert pred.rgb.min() >= 0 and pred.rgb.max() <= 1 and pred.seg.dtype == np.int32
   again = SimulatorPredictor(sim).predict(inp)
-  np.testing.assert_array_equal(again.rgb, pred.rgb)     # the key comes from the item's name
+  np.testing.assert_array_equal(again.rgb, pred.rgb)  # the key comes from the item's name
 
 
 def test_bad_inputs_give_clear_errors(sim, clip, first, codecs):
@@ -197,7 +228,7 @@ def test_load_psi_from_a_pretraining_checkpoint(tmp_path):
   from p3sim_jax.train.state import build
 
   config = micro_config()
-  mesh = sharding_lib.make_mesh(config.mesh, devices=jax.devices()[:1])   # one device: cheap to compile
+  mesh = sharding_lib.make_mesh(config.mesh, devices=jax.devices()[:1])  # one device: cheap to compile
   state = build(config, mesh).init_state(5)
 
   class Source:
@@ -217,6 +248,7 @@ def test_load_psi_from_a_pretraining_checkpoint(tmp_path):
 
 def test_teacher_forced_answer_matches_the_sampled_sequence(sim, step1):
   from p3sim_jax.simulator.diagnostics import answer_nll, fill_answers
+
   codes = {"rgb": step1.rgb_codes[0], "depth": step1.depth_codes[0]}
   filled = fill_answers(VOCAB, step1.prompt, codes)
   s = step1.samples
@@ -232,9 +264,10 @@ def test_teacher_forced_answer_matches_the_sampled_sequence(sim, step1):
 
 def test_config_blocks_parse_and_unknown_keys_fail():
   from experiments.configs import rollout as rollout_config
+
   c = rollout_config.get_config()
   parsed = SimulatorConfig.from_config(c.simulator)
-  assert parsed == SimulatorConfig()                      # the config file's block is the defaults
+  assert parsed == SimulatorConfig()  # the config file's block is the defaults
   with c.simulator.unlocked():
     c.simulator.memory.bounds.hi = (1.0, 1.0, 1.0)
   assert SimulatorConfig.from_config(c.simulator).memory.bounds == ((0.0, 0.0, 0.0), (1.0, 1.0, 1.0))

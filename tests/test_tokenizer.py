@@ -1,4 +1,5 @@
 """HLQ: wavelet, exact patch locality, non-local decoder, codec API, bad input, save/load."""
+
 import dataclasses
 import json
 import os
@@ -9,14 +10,19 @@ import numpy as np
 import pytest
 from flax import nnx
 
-from p3sim_jax.tokenizer import (Codec, CodecError, HLQ, HLQConfig, haar_dwt, haar_idwt,
-                                 load_codec, save_codec)
+from p3sim_jax.tokenizer import Codec, CodecError, HLQ, HLQConfig, haar_dwt, haar_idwt, load_codec, save_codec
 from p3sim_jax.tokenizer.modality import from_model, to_model
 from p3sim_jax.tokenizer.codec import abstract_model
 
-TINY = dict(encoder_widths=(8, 16, 16), encoder_blocks=(1, 1, 0), encoder_hidden=16,
-            decoder_grid_width=16, decoder_widths=(8, 8), coarse_hidden=8,
-            compute_dtype="float32")
+TINY = dict(
+  encoder_widths=(8, 16, 16),
+  encoder_blocks=(1, 1, 0),
+  encoder_hidden=16,
+  decoder_grid_width=16,
+  decoder_widths=(8, 8),
+  coarse_hidden=8,
+  compute_dtype="float32",
+)
 
 
 def tiny(modality="rgb", **kw):
@@ -53,7 +59,7 @@ def test_haar_is_exactly_invertible_orthonormal_and_local():
   y = jax.jit(haar_dwt)(x)
   assert y.shape == (2, 16, 24, 12)
   np.testing.assert_allclose(np.asarray(jax.jit(haar_idwt)(y)), np.asarray(x), atol=1e-6)
-  np.testing.assert_allclose(float(jnp.sum(y ** 2)), float(jnp.sum(x ** 2)), rtol=1e-5)
+  np.testing.assert_allclose(float(jnp.sum(y**2)), float(jnp.sum(x**2)), rtol=1e-5)
   # A constant image has energy only in LL (= 2 * value), the detail bands are 0.
   c = haar_dwt(jnp.full((1, 4, 4, 1), 0.5))
   np.testing.assert_allclose(np.asarray(c[..., 0]), 1.0)
@@ -77,7 +83,7 @@ def test_codec_shapes_and_ranges(rgb_codec, image):
 def test_encoder_is_exactly_patch_local(rgb_codec, image):
   base = np.asarray(rgb_codec.encode(image))
   edited = image.copy()
-  edited[0, 16:32, 32:48] = 1.0 - edited[0, 16:32, 32:48]     # patch (row 1, col 2)
+  edited[0, 16:32, 32:48] = 1.0 - edited[0, 16:32, 32:48]  # patch (row 1, col 2)
   edited[0, 17, 40] = 0.0
   after = np.asarray(rgb_codec.encode(edited))
   changed = np.any(after != base, axis=-1)[0]
@@ -130,7 +136,7 @@ def test_depth_units_and_missing_values():
   np.testing.assert_allclose(np.asarray(from_model(cfg, to_model(cfg, z))).ravel(), [1, 3, 0, 0], rtol=1e-5)
   codec = Codec(cfg, numpy_params(cfg))
   x = np.full((1, 16, 16, 1), 2.0, np.float32)
-  x[0, 0, 0], x[0, 0, 1] = 0.0, np.inf                  # no measurement: accepted
+  x[0, 0, 0], x[0, 0, 1] = 0.0, np.inf  # no measurement: accepted
   assert codec.encode(x).shape == (1, 1, 1, 2)
   x[0, 0, 2] = np.nan
   with pytest.raises(CodecError, match="use 0 for 'no measurement'"):
@@ -138,8 +144,7 @@ def test_depth_units_and_missing_values():
   f = jnp.asarray(np.random.default_rng(0).normal(0, 5, (1, 16, 32, 2)), jnp.float32)
   fcfg = tiny("flow")
   np.testing.assert_allclose(np.asarray(from_model(fcfg, to_model(fcfg, f))), np.asarray(f), rtol=1e-5)
-  np.testing.assert_allclose(np.asarray(to_model(fcfg, f))[..., 0], np.asarray(f)[..., 0] / (0.125 * 32),
-                             rtol=1e-6)
+  np.testing.assert_allclose(np.asarray(to_model(fcfg, f))[..., 0], np.asarray(f)[..., 0] / (0.125 * 32), rtol=1e-6)
 
 
 def test_save_load_identity_and_mismatch(tmp_path, rgb_codec, image):
@@ -149,7 +154,7 @@ def test_save_load_identity_and_mismatch(tmp_path, rgb_codec, image):
   loaded = load_codec(path)
   assert loaded.identity == ident and loaded.meta == {"note": "test"}
   np.testing.assert_array_equal(np.asarray(loaded.encode(image)), np.asarray(rgb_codec.encode(image)))
-  assert sorted(os.listdir(tmp_path)) == ["codec"]                  # no temp dirs left
+  assert sorted(os.listdir(tmp_path)) == ["codec"]  # no temp dirs left
   other = dataclasses.replace(rgb_codec.config, n_codes=2)
   with pytest.raises(CodecError, match="n_codes: checkpoint 4 vs expected 2"):
     load_codec(path, expect=other)

@@ -1,4 +1,5 @@
 """Train step: sharded == single device, microbatching, loss weights, config checks."""
+
 import jax
 import jax.numpy as jnp
 import numpy as np
@@ -27,16 +28,19 @@ def single():
 
 def _loss_and_grads(setup, params, batch):
   from p3sim_jax.model import logical
+
   loss_fn = make_loss_fn(setup, z_loss=0.0, ce_chunk=16)
   t, w, ty = shift_targets(batch)
-  data = dict(tokens=batch["tokens"], positions=batch["positions"], modality=batch["modality"],
-              targets=t, weights=w, types=ty)
+  data = dict(
+    tokens=batch["tokens"], positions=batch["positions"], modality=batch["modality"], targets=t, weights=w, types=ty
+  )
 
   @jax.jit
   def f(params, data):
     with logical.axis_rules(setup.mesh, setup.rules):
       (_, sums), g = jax.value_and_grad(loss_fn, has_aux=True)(params, data)
     return sums["nll"] / sums["weight"], jax.tree.map(lambda x: x / sums["weight"], g)
+
   return f(params, data)
 
 
@@ -80,14 +84,15 @@ def test_zero_weight_targets_contribute_nothing():
   weights = jnp.asarray(rng.random((b, length)) < 0.5, jnp.float32)
   types = jnp.zeros((b, length), jnp.int32)
   f = lambda h, t: chunked_cross_entropy(h, head, t, weights, types, 1, chunk=4)["nll"]
-  other = jnp.where(weights > 0, targets, (targets + 7) % v)       # change unsupervised targets
+  other = jnp.where(weights > 0, targets, (targets + 7) % v)  # change unsupervised targets
   assert float(f(h, other)) == float(f(h, targets))
   grad_h = jax.grad(f)(h, targets)
   assert np.all(np.asarray(grad_h)[np.asarray(weights) == 0] == 0)
   assert np.abs(np.asarray(grad_h)[np.asarray(weights) > 0]).max() > 0
   logits = jnp.einsum("bld,dv->blv", h, head)
-  np.testing.assert_allclose(float(f(h, targets)) / float(weights.sum()),
-                             float(reference_cross_entropy(logits, targets, weights)), rtol=1e-5)
+  np.testing.assert_allclose(
+    float(f(h, targets)) / float(weights.sum()), float(reference_cross_entropy(logits, targets, weights)), rtol=1e-5
+  )
 
 
 def test_synthetic_batches_supervise_values_after_the_first_frame_only():
@@ -119,9 +124,11 @@ def test_configs_that_cannot_shard_fail_with_the_numbers():
 def test_flops_formula_counts_matmul_weights():
   from p3sim_jax.model import PsiConfig
   from p3sim_jax.train import flops
+
   cfg = PsiConfig.from_config(micro_config().model)
-  embed_and_norms = (cfg.vocab_size + cfg.num_token_types + 4 + 1) * cfg.d_model \
-      + (2 * cfg.num_layers + 1) * cfg.d_model
+  embed_and_norms = (cfg.vocab_size + cfg.num_token_types + 4 + 1) * cfg.d_model + (
+    2 * cfg.num_layers + 1
+  ) * cfg.d_model
   assert flops.matmul_params(cfg) == cfg.param_count() - embed_and_norms
   l = 32
   assert flops.flops_per_token(cfg, l) == 6 * flops.matmul_params(cfg) + 6 * 2 * 4 * 8 * l

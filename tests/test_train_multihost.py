@@ -2,6 +2,7 @@
 owns 4 of the 8 CPU devices, loads only its rows of the global batch, and both train the
 same FSDP-sharded model through experiments.pretrain; the run matches a single-process
 run on 8 devices step for step."""
+
 import json
 import os
 import subprocess
@@ -10,13 +11,22 @@ import sys
 import socket
 
 ROOT = os.path.dirname(os.path.dirname(os.path.abspath(__file__)))
-OVERRIDES = ["--config.data.source=synthetic_tokens", "--config.train.steps=2",
-             "--config.train.log_every=1", "--config.sequence.length=32",
-             "--config.data.final_seq_len=0", "--config.data.synthetic.grid=2",
-             "--config.data.synthetic.codebook=16", "--config.model.d_model=32",
-             "--config.model.num_layers=1", "--config.model.mlp_dim=64",
-             "--config.model.head_dim=8", "--config.model.compute_dtype=float32",
-             "--config.train.microbatches=1", "--config.checkpoint.async_save=False"]
+OVERRIDES = [
+  "--config.data.source=synthetic_tokens",
+  "--config.train.steps=2",
+  "--config.train.log_every=1",
+  "--config.sequence.length=32",
+  "--config.data.final_seq_len=0",
+  "--config.data.synthetic.grid=2",
+  "--config.data.synthetic.codebook=16",
+  "--config.model.d_model=32",
+  "--config.model.num_layers=1",
+  "--config.model.mlp_dim=64",
+  "--config.model.head_dim=8",
+  "--config.model.compute_dtype=float32",
+  "--config.train.microbatches=1",
+  "--config.checkpoint.async_save=False",
+]
 
 
 def _env(devices):
@@ -28,16 +38,25 @@ def _env(devices):
 
 
 def _cmd(workdir, *extra):
-  return [sys.executable, "-m", "experiments.pretrain", "--config=experiments/configs/tiny.py",
-          f"--workdir={workdir}", "--cpu_devices=0", *OVERRIDES, *extra]
+  return [
+    sys.executable,
+    "-m",
+    "experiments.pretrain",
+    "--config=experiments/configs/tiny.py",
+    f"--workdir={workdir}",
+    "--cpu_devices=0",
+    *OVERRIDES,
+    *extra,
+  ]
 
 
 def _same_config_in_process():
   """The config the subprocesses build from tiny.py + OVERRIDES, for the 1-process run."""
   from experiments.configs import tiny
+
   c = tiny.get_config()
   for o in OVERRIDES:
-    key, value = o[len("--config."):].split("=")
+    key, value = o[len("--config.") :].split("=")
     node = c
     *parents, leaf = key.split(".")
     for p in parents:
@@ -50,16 +69,23 @@ def test_two_processes_on_loopback_match_one_process(tmp_path):
   from experiments.pretrain import make_source
   from p3sim_jax.train import sharding as sharding_lib
   from p3sim_jax.train.loop import train
-  with socket.socket() as sock:                    # a free port for the coordinator
+
+  with socket.socket() as sock:  # a free port for the coordinator
     sock.bind(("localhost", 0))
     port = sock.getsockname()[1]
   multi, single = str(tmp_path / "multi"), str(tmp_path / "single")
-  procs = [subprocess.Popen(
-      _cmd(multi, "--distributed", f"--coordinator_address=localhost:{port}",
-           "--num_processes=2", f"--process_id={i}"),
-      cwd=ROOT, env=_env(4), stdout=subprocess.PIPE, stderr=subprocess.STDOUT, text=True)
-      for i in range(2)]
-  config = _same_config_in_process()              # meanwhile: one process, 8 devices
+  procs = [
+    subprocess.Popen(
+      _cmd(multi, "--distributed", f"--coordinator_address=localhost:{port}", "--num_processes=2", f"--process_id={i}"),
+      cwd=ROOT,
+      env=_env(4),
+      stdout=subprocess.PIPE,
+      stderr=subprocess.STDOUT,
+      text=True,
+    )
+    for i in range(2)
+  ]
+  config = _same_config_in_process()  # meanwhile: one process, 8 devices
   mesh = sharding_lib.make_mesh(config.mesh)
   train(config, single, make_source(config, mesh), mesh=mesh)
   outs = [p.communicate(timeout=600)[0] for p in procs]

@@ -1,4 +1,5 @@
 """The synthetic world: procedural multi-object scenes with exact depth, flow, labels, poses."""
+
 from data_pipeline.synthetic.config import TRAJECTORIES, SyntheticConfig
 from data_pipeline.synthetic.generate import generate_clip
 from data_pipeline.synthetic.scene import SyntheticScene, sample_scene

@@ -1,4 +1,5 @@
 """Parameters of the synthetic world (all ranges are sampled per clip from the seed)."""
+
 from __future__ import annotations
 
 import dataclasses
@@ -8,26 +9,26 @@ TRAJECTORIES = ("static", "pan", "dolly", "orbit", "mixed")
 
 @dataclasses.dataclass(frozen=True)
 class SyntheticConfig:
-    size: int = 128  # square resolution, 64-512
-    frames: int = 8
-    min_objects: int = 2
-    max_objects: int = 8
-    fov_deg: tuple[float, float] = (50.0, 70.0)
-    # Probability of each camera trajectory, in TRAJECTORIES order.
-    trajectory_probs: tuple[float, ...] = (0.1, 0.2, 0.2, 0.3, 0.2)
-    static_object_prob: float = 0.3  # each object is static with this probability
-    tumble_prob: float = 0.25  # a moving object also rotates about a random axis
-    max_speed: float = 0.1  # object translation per frame, scene units
-    max_spin_deg: float = 8.0  # object rotation per frame
-    znear: float = 0.05
-    zfar: float = 50.0
+  size: int = 128  # square resolution, 64-512
+  frames: int = 8
+  min_objects: int = 2
+  max_objects: int = 8
+  fov_deg: tuple[float, float] = (50.0, 70.0)
+  # Probability of each camera trajectory, in TRAJECTORIES order.
+  trajectory_probs: tuple[float, ...] = (0.1, 0.2, 0.2, 0.3, 0.2)
+  static_object_prob: float = 0.3  # each object is static with this probability
+  tumble_prob: float = 0.25  # a moving object also rotates about a random axis
+  max_speed: float = 0.1  # object translation per frame, scene units
+  max_spin_deg: float = 8.0  # object rotation per frame
+  znear: float = 0.05
+  zfar: float = 50.0
 
-    def __post_init__(self):
-        if not 16 <= self.size <= 1024:
-            raise ValueError(f"size must be in [16, 1024], got {self.size}")
-        if self.frames < 2:
-            raise ValueError(f"frames must be >= 2 (flow needs two), got {self.frames}")
-        if not 1 <= self.min_objects <= self.max_objects:
-            raise ValueError(f"need 1 <= min_objects <= max_objects, got {self.min_objects}, {self.max_objects}")
-        if len(self.trajectory_probs) != len(TRAJECTORIES) or abs(sum(self.trajectory_probs) - 1) > 1e-6:
-            raise ValueError(f"trajectory_probs must be {len(TRAJECTORIES)} probabilities summing to 1")
+  def __post_init__(self):
+    if not 16 <= self.size <= 1024:
+      raise ValueError(f"size must be in [16, 1024], got {self.size}")
+    if self.frames < 2:
+      raise ValueError(f"frames must be >= 2 (flow needs two), got {self.frames}")
+    if not 1 <= self.min_objects <= self.max_objects:
+      raise ValueError(f"need 1 <= min_objects <= max_objects, got {self.min_objects}, {self.max_objects}")
+    if len(self.trajectory_probs) != len(TRAJECTORIES) or abs(sum(self.trajectory_probs) - 1) > 1e-6:
+      raise ValueError(f"trajectory_probs must be {len(TRAJECTORIES)} probabilities summing to 1")

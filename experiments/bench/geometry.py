@@ -22,6 +22,7 @@ Last stdout line: one JSON object with keys
   accuracy_<case> (with --accuracy)                   medians of geometry.groundtruth.evaluate
   accuracy_static_memory / _last_frame_only           Gamma from mu (3 views) vs from the last view
 """
+
 from __future__ import annotations
 
 import json
@@ -50,154 +51,179 @@ _SEEDS = flags.DEFINE_integer("seeds", 6, "Scenes for the ground-truth figures."
 
 
 def _timed(fn, repeats):
-    wall, cpu = [], []
-    for _ in range(repeats):
-        w0, c0 = time.perf_counter(), time.process_time()
-        fn()
-        wall.append(time.perf_counter() - w0)
-        cpu.append(time.process_time() - c0)
-    return float(np.median(wall)), float(np.median(cpu))
+  wall, cpu = [], []
+  for _ in range(repeats):
+    w0, c0 = time.perf_counter(), time.process_time()
+    fn()
+    wall.append(time.perf_counter() - w0)
+    cpu.append(time.process_time() - c0)
+  return float(np.median(wall)), float(np.median(cpu))
 
 
 def _scene(size, frames):
-    """A 3-object scene where every object moves and the camera orbits."""
-    cfg = SyntheticConfig(size=size, frames=frames, min_objects=3, max_objects=3, static_object_prob=0.0,
-                          trajectory_probs=(0.0, 0.0, 0.0, 1.0, 0.0))
-    return sample_scene(11, cfg)
+  """A 3-object scene where every object moves and the camera orbits."""
+  cfg = SyntheticConfig(
+    size=size,
+    frames=frames,
+    min_objects=3,
+    max_objects=3,
+    static_object_prob=0.0,
+    trajectory_probs=(0.0, 0.0, 0.0, 1.0, 0.0),
+  )
+  return sample_scene(11, cfg)
 
 
 def _frames(scene):
-    """(depth, seg, pose) of every frame, from the synthetic world's own renderer."""
-    renderer = SceneRenderer(scene)
-    out = []
-    for t in range(scene.config.frames):
-        _, depth, seg = renderer.render(t)
-        out.append((depth, seg.astype(np.int32), scene.camera_poses[t]))
-    return out
+  """(depth, seg, pose) of every frame, from the synthetic world's own renderer."""
+  renderer = SceneRenderer(scene)
+  out = []
+  for t in range(scene.config.frames):
+    _, depth, seg = renderer.render(t)
+    out.append((depth, seg.astype(np.int32), scene.camera_poses[t]))
+  return out
 
 
 def _motions(scene, t0, t1):
-    out = {0: np.eye(4)}
-    for label, a, b in zip(scene.labels, scene.object_poses(t0), scene.object_poses(t1)):
-        out[int(label)] = b @ np.linalg.inv(a)
-    return out
+  out = {0: np.eye(4)}
+  for label, a, b in zip(scene.labels, scene.object_poses(t0), scene.object_poses(t1)):
+    out[int(label)] = b @ np.linalg.inv(a)
+  return out
 
 
 def bench_size(size: int, repeats: int) -> dict:
-    scene = _scene(size, _FRAMES.value)
-    frames = _frames(scene)
-    depth, seg, pose = frames[0]
-    target, motions = scene.camera_poses[2], _motions(scene, 0, 2)
-    K = scene.K
-    call = lambda: geometrize(depth, K, pose, target, seg, motions)
-    call()  # warm-up: GL context, shaders
-    wall, cpu = _timed(call, repeats)
-    cfg, valid = GeometrizerConfig(), depth > 0
-    parts = {
-        "surfaces": lambda: surface_meshes(backproject(depth, K, pose), valid, seg, pose[:3, 3]),
-        "surfaces+undersurfaces": lambda: frame_geometry(depth, valid, seg, K, pose, motions, cfg),
-    }
-    objs = frame_geometry(depth, valid, seg, K, pose, motions, cfg)
-    parts["render"] = lambda: render_sparse_depth(objs, motions, K, target, depth.shape)
-    parts["flow"] = lambda: reproject_flow(depth, valid, seg, K, pose, target, motions)
-    breakdown = {k: _timed(f, repeats)[0] for k, f in parts.items()}
-    breakdown["undersurfaces"] = breakdown.pop("surfaces+undersurfaces") - breakdown["surfaces"]
-    n_faces = sum(len(o.surface[1]) + len(o.undersurface[1]) for o in objs)
-    print(f"{size}x{size} geometrize (3 moving objects + camera): {wall:.3f} s wall, {cpu:.3f} s CPU "
-          f"(median of {repeats}); {n_faces} triangles; "
-          + ", ".join(f"{k} {v * 1e3:.0f} ms" for k, v in breakdown.items()), flush=True)
+  scene = _scene(size, _FRAMES.value)
+  frames = _frames(scene)
+  depth, seg, pose = frames[0]
+  target, motions = scene.camera_poses[2], _motions(scene, 0, 2)
+  K = scene.K
+  call = lambda: geometrize(depth, K, pose, target, seg, motions)
+  call()  # warm-up: GL context, shaders
+  wall, cpu = _timed(call, repeats)
+  cfg, valid = GeometrizerConfig(), depth > 0
+  parts = {
+    "surfaces": lambda: surface_meshes(backproject(depth, K, pose), valid, seg, pose[:3, 3]),
+    "surfaces+undersurfaces": lambda: frame_geometry(depth, valid, seg, K, pose, motions, cfg),
+  }
+  objs = frame_geometry(depth, valid, seg, K, pose, motions, cfg)
+  parts["render"] = lambda: render_sparse_depth(objs, motions, K, target, depth.shape)
+  parts["flow"] = lambda: reproject_flow(depth, valid, seg, K, pose, target, motions)
+  breakdown = {k: _timed(f, repeats)[0] for k, f in parts.items()}
+  breakdown["undersurfaces"] = breakdown.pop("surfaces+undersurfaces") - breakdown["surfaces"]
+  n_faces = sum(len(o.surface[1]) + len(o.undersurface[1]) for o in objs)
+  print(
+    f"{size}x{size} geometrize (3 moving objects + camera): {wall:.3f} s wall, {cpu:.3f} s CPU "
+    f"(median of {repeats}); {n_faces} triangles; " + ", ".join(f"{k} {v * 1e3:.0f} ms" for k, v in breakdown.items()),
+    flush=True,
+  )
 
-    memory = SceneMemory(resolution=_RESOLUTION.value)
-    first, later, later_cpu = None, [], []
-    for t, (d, s, P) in enumerate(frames):
-        w0, c0 = time.perf_counter(), time.process_time()
-        memory.integrate(d, K, P, s, None if t == 0 else _motions(scene, t - 1, t))
-        w, c = time.perf_counter() - w0, time.process_time() - c0
-        if t == 0:
-            first = w
-        else:
-            later.append(w)
-            later_cpu.append(c)
-    grids = {l: memory.hidden_volume(l).shape for l in memory.labels}
-    w0 = time.perf_counter()
-    memory.geometrize(scene.camera_poses[-1])  # first call after integrate: marching cubes on every grid
-    mem_geo = time.perf_counter() - w0
-    print(f"{size}x{size} SceneMemory.integrate ({len(grids)} grids, longest side {_RESOLUTION.value}): first frame "
-          f"{first:.3f} s, later frames {np.median(later):.3f} s wall, {np.median(later_cpu):.3f} s CPU "
-          f"(median of {len(later)}); memory.geometrize {mem_geo:.3f} s (marching cubes included)", flush=True)
-    return {f"geometrize_s_{size}": round(wall, 4), f"geometrize_cpu_s_{size}": round(cpu, 4),
-            f"geometrize_breakdown_s_{size}": {k: round(v, 4) for k, v in breakdown.items()},
-            f"integrate_first_s_{size}": round(first, 4), f"integrate_s_{size}": round(float(np.median(later)), 4),
-            f"integrate_cpu_s_{size}": round(float(np.median(later_cpu)), 4),
-            f"memory_geometrize_s_{size}": round(mem_geo, 4), f"memory_grids_{size}": [list(g) for g in grids.values()]}
+  memory = SceneMemory(resolution=_RESOLUTION.value)
+  first, later, later_cpu = None, [], []
+  for t, (d, s, P) in enumerate(frames):
+    w0, c0 = time.perf_counter(), time.process_time()
+    memory.integrate(d, K, P, s, None if t == 0 else _motions(scene, t - 1, t))
+    w, c = time.perf_counter() - w0, time.process_time() - c0
+    if t == 0:
+      first = w
+    else:
+      later.append(w)
+      later_cpu.append(c)
+  grids = {l: memory.hidden_volume(l).shape for l in memory.labels}
+  w0 = time.perf_counter()
+  memory.geometrize(scene.camera_poses[-1])  # first call after integrate: marching cubes on every grid
+  mem_geo = time.perf_counter() - w0
+  print(
+    f"{size}x{size} SceneMemory.integrate ({len(grids)} grids, longest side {_RESOLUTION.value}): first frame "
+    f"{first:.3f} s, later frames {np.median(later):.3f} s wall, {np.median(later_cpu):.3f} s CPU "
+    f"(median of {len(later)}); memory.geometrize {mem_geo:.3f} s (marching cubes included)",
+    flush=True,
+  )
+  return {
+    f"geometrize_s_{size}": round(wall, 4),
+    f"geometrize_cpu_s_{size}": round(cpu, 4),
+    f"geometrize_breakdown_s_{size}": {k: round(v, 4) for k, v in breakdown.items()},
+    f"integrate_first_s_{size}": round(first, 4),
+    f"integrate_s_{size}": round(float(np.median(later)), 4),
+    f"integrate_cpu_s_{size}": round(float(np.median(later_cpu)), 4),
+    f"memory_geometrize_s_{size}": round(mem_geo, 4),
+    f"memory_grids_{size}": [list(g) for g in grids.values()],
+  }
 
 
 def accuracy(size: int, seeds: int) -> dict:
-    rows = {case: [] for case in G.CASES}
-    for seed in range(seeds):
-        scene = sample_scene(seed, SyntheticConfig(size=size, frames=5))
-        for case in G.CASES:
-            s = G.scenario(scene, case, 0, 4)
-            cond = geometrize(s.depth, s.K, s.pose, s.target_pose, s.seg, s.motions)
-            r = G.evaluate(cond, s.gt)
-            with np.errstate(divide="ignore", invalid="ignore"):
-                rel = np.abs(cond.depth - s.gt.target_depth) / s.gt.target_depth
-            ok = cond.depth_valid & s.gt.covisible
-            r["depth_rel_err_p99_on_true_positives"] = float(np.percentile(rel[ok], 99)) if ok.any() else 0.0
-            rows[case].append(r)
-    out = {}
-    for case, rs in rows.items():
-        med = {k: float(np.median([r[k] for r in rs])) for k in rs[0]}
-        med["precision_min"] = float(min(r["precision"] for r in rs))
-        med["recall_min"] = float(min(r["recall"] for r in rs))
-        med["flow_max_err_px_max"] = float(max(r["flow_max_err_px"] for r in rs))
-        out[f"accuracy_{case}"] = {k: float(f"{v:.4g}") for k, v in med.items()}
-        print(f"{size}x{size} {case:8s} precision {med['precision']:.4f} (min {med['precision_min']:.4f}) "
-              f"recall {med['recall']:.4f} (min {med['recall_min']:.4f}) depth rel err median "
-              f"{med['depth_rel_err_median']:.2e} p99 {med['depth_rel_err_p99']:.2e} "
-              f"flow max err {med['flow_max_err_px_max']:.2e} px coverage {med['flow_coverage']:.4f}", flush=True)
-    return out
+  rows = {case: [] for case in G.CASES}
+  for seed in range(seeds):
+    scene = sample_scene(seed, SyntheticConfig(size=size, frames=5))
+    for case in G.CASES:
+      s = G.scenario(scene, case, 0, 4)
+      cond = geometrize(s.depth, s.K, s.pose, s.target_pose, s.seg, s.motions)
+      r = G.evaluate(cond, s.gt)
+      with np.errstate(divide="ignore", invalid="ignore"):
+        rel = np.abs(cond.depth - s.gt.target_depth) / s.gt.target_depth
+      ok = cond.depth_valid & s.gt.covisible
+      r["depth_rel_err_p99_on_true_positives"] = float(np.percentile(rel[ok], 99)) if ok.any() else 0.0
+      rows[case].append(r)
+  out = {}
+  for case, rs in rows.items():
+    med = {k: float(np.median([r[k] for r in rs])) for k in rs[0]}
+    med["precision_min"] = float(min(r["precision"] for r in rs))
+    med["recall_min"] = float(min(r["recall"] for r in rs))
+    med["flow_max_err_px_max"] = float(max(r["flow_max_err_px"] for r in rs))
+    out[f"accuracy_{case}"] = {k: float(f"{v:.4g}") for k, v in med.items()}
+    print(
+      f"{size}x{size} {case:8s} precision {med['precision']:.4f} (min {med['precision_min']:.4f}) "
+      f"recall {med['recall']:.4f} (min {med['recall_min']:.4f}) depth rel err median "
+      f"{med['depth_rel_err_median']:.2e} p99 {med['depth_rel_err_p99']:.2e} "
+      f"flow max err {med['flow_max_err_px_max']:.2e} px coverage {med['flow_coverage']:.4f}",
+      flush=True,
+    )
+  return out
 
 
 def memory_accuracy(size: int, seeds: int) -> dict:
-    """Gamma from the memory of frames 0, 2, 4 (static scene) for target frame 3, against
-    truth where covisible means seen by any of those frames; and the single last frame."""
-    rows = {"memory": [], "last_frame_only": []}
-    for seed in range(seeds):
-        scene = sample_scene(seed, SyntheticConfig(size=size, frames=5))
-        world = scene.world_meshes(0)
-        views = [scene.camera_poses[t] for t in (0, 2, 4)]
-        memory, last = SceneMemory(), None
-        for P in views:
-            gt = G.GroundTruth.build(world, world, scene.K, P, P, (size, size))
-            memory.integrate(gt.source_depth, scene.K, P, np.maximum(gt.source_seg, 0))
-            last = gt
-        target = scene.camera_poses[3]
-        truth = G.GroundTruth.build(world, world, scene.K, views[-1], target, (size, size), other_source_poses=views)
-        rows["memory"].append(G.evaluate(memory.geometrize(target), truth))
-        single = geometrize(last.source_depth, scene.K, views[-1], target, np.maximum(last.source_seg, 0))
-        rows["last_frame_only"].append(G.evaluate(single, truth))
-    out = {}
-    for name, rs in rows.items():
-        med = {k: float(f"{float(np.median([r[k] for r in rs])):.4g}") for k in ("precision", "recall", "depth_rel_err_median", "depth_rel_err_p99")}
-        med["precision_min"] = float(f"{min(r['precision'] for r in rs):.4g}")
-        out[f"accuracy_static_{name}"] = med
-        print(f"{size}x{size} static NVS from frames 0,2,4 ({name}): precision {med['precision']:.4f} "
-              f"(min {med['precision_min']:.4f}) recall {med['recall']:.4f}", flush=True)
-    return out
+  """Gamma from the memory of frames 0, 2, 4 (static scene) for target frame 3, against
+  truth where covisible means seen by any of those frames; and the single last frame."""
+  rows = {"memory": [], "last_frame_only": []}
+  for seed in range(seeds):
+    scene = sample_scene(seed, SyntheticConfig(size=size, frames=5))
+    world = scene.world_meshes(0)
+    views = [scene.camera_poses[t] for t in (0, 2, 4)]
+    memory, last = SceneMemory(), None
+    for P in views:
+      gt = G.GroundTruth.build(world, world, scene.K, P, P, (size, size))
+      memory.integrate(gt.source_depth, scene.K, P, np.maximum(gt.source_seg, 0))
+      last = gt
+    target = scene.camera_poses[3]
+    truth = G.GroundTruth.build(world, world, scene.K, views[-1], target, (size, size), other_source_poses=views)
+    rows["memory"].append(G.evaluate(memory.geometrize(target), truth))
+    single = geometrize(last.source_depth, scene.K, views[-1], target, np.maximum(last.source_seg, 0))
+    rows["last_frame_only"].append(G.evaluate(single, truth))
+  out = {}
+  for name, rs in rows.items():
+    med = {
+      k: float(f"{float(np.median([r[k] for r in rs])):.4g}")
+      for k in ("precision", "recall", "depth_rel_err_median", "depth_rel_err_p99")
+    }
+    med["precision_min"] = float(f"{min(r['precision'] for r in rs):.4g}")
+    out[f"accuracy_static_{name}"] = med
+    print(
+      f"{size}x{size} static NVS from frames 0,2,4 ({name}): precision {med['precision']:.4f} "
+      f"(min {med['precision_min']:.4f}) recall {med['recall']:.4f}",
+      flush=True,
+    )
+  return out
 
 
 def main(argv):
-    del argv
-    result = {}
-    for size in map(int, _SIZES.value):
-        result.update(bench_size(size, _REPEATS.value))
-    if _ACCURACY.value:
-        result.update(accuracy(_ACC_SIZE.value, _SEEDS.value))
-        result.update(memory_accuracy(_ACC_SIZE.value, _SEEDS.value))
-    result["load_average"] = round(os.getloadavg()[0], 2)
-    print(json.dumps(result))
+  del argv
+  result = {}
+  for size in map(int, _SIZES.value):
+    result.update(bench_size(size, _REPEATS.value))
+  if _ACCURACY.value:
+    result.update(accuracy(_ACC_SIZE.value, _SEEDS.value))
+    result.update(memory_accuracy(_ACC_SIZE.value, _SEEDS.value))
+  result["load_average"] = round(os.getloadavg()[0], 2)
+  print(json.dumps(result))
 
 
 if __name__ == "__main__":
-    app.run(main)
+  app.run(main)

@@ -25,6 +25,7 @@ Figures (medians over --repeats runs after a compile run):
   RGB patches of the sequence (--query-patches, ~100 values) after prefilling the rest.
 The last stdout line is one JSON object with these figures.
 """
+
 from __future__ import annotations
 
 import json
@@ -52,8 +53,13 @@ log = logging.getLogger("bench.sampling")
 
 
 def vocabulary(image_size: int, codebook: int) -> Vocabulary:
-  return Vocabulary(image_size=image_size, patch_size=16, max_frames=4, vocab_multiple=128,
-                    modalities={"rgb": (4, codebook), "depth": (2, codebook), "flow": (2, codebook)})
+  return Vocabulary(
+    image_size=image_size,
+    patch_size=16,
+    max_frames=4,
+    vocab_multiple=128,
+    modalities={"rgb": (4, codebook), "depth": (2, codebook), "flow": (2, codebook)},
+  )
 
 
 def random_codes(vocab: Vocabulary, rng, modality: str) -> np.ndarray:
@@ -65,10 +71,12 @@ def nvs_prompt(vocab: Vocabulary, rng, sparse_fraction: float = 0.3):
   p = vocab.num_patches
   keep = np.zeros(p, bool)
   keep[rng.choice(p, int(sparse_fraction * p), replace=False)] = True
-  evidence = [Segment("rgb", 0, random_codes(vocab, rng, "rgb"), order=rng.permutation(p)),
-              Segment("depth", 0, random_codes(vocab, rng, "depth"), order=rng.permutation(p)),
-              Segment("flow", 1, random_codes(vocab, rng, "flow"), order=rng.permutation(p)),
-              Segment("depth", 1, random_codes(vocab, rng, "depth"), order=rng.permutation(p), keep=keep)]
+  evidence = [
+    Segment("rgb", 0, random_codes(vocab, rng, "rgb"), order=rng.permutation(p)),
+    Segment("depth", 0, random_codes(vocab, rng, "depth"), order=rng.permutation(p)),
+    Segment("flow", 1, random_codes(vocab, rng, "flow"), order=rng.permutation(p)),
+    Segment("depth", 1, random_codes(vocab, rng, "depth"), order=rng.permutation(p), keep=keep),
+  ]
   return build_prompt(vocab, evidence, [Segment("depth", 1, order=rng.permutation(p), keep=~keep)])
 
 
@@ -79,23 +87,30 @@ def long_prompt(vocab: Vocabulary, rng, query_patches: int):
   order = rng.permutation(p)
   keep = np.zeros(p, bool)
   keep[order[:-query_patches]] = True
-  evidence = [Segment("rgb", 0, random_codes(vocab, rng, "rgb"), order=rng.permutation(p)),
-              Segment("depth", 0, random_codes(vocab, rng, "depth"), order=rng.permutation(p)),
-              Segment("flow", 1, random_codes(vocab, rng, "flow"), order=rng.permutation(p)),
-              Segment("rgb", 1, random_codes(vocab, rng, "rgb"), order=order, keep=keep)]
+  evidence = [
+    Segment("rgb", 0, random_codes(vocab, rng, "rgb"), order=rng.permutation(p)),
+    Segment("depth", 0, random_codes(vocab, rng, "depth"), order=rng.permutation(p)),
+    Segment("flow", 1, random_codes(vocab, rng, "flow"), order=rng.permutation(p)),
+    Segment("rgb", 1, random_codes(vocab, rng, "rgb"), order=order, keep=keep),
+  ]
   return build_prompt(vocab, evidence, [Segment("rgb", 1, order=order, keep=~keep)])
 
 
 def model_for(config, vocab: Vocabulary):
   d = dict(config.model.to_dict(), vocab_size=vocab.vocab_size, num_token_types=vocab.num_token_types)
   cfg = PsiConfig.from_config(d)
-  log.info("model: d_model %d, %d layers, %.1fM parameters, vocab %d", cfg.d_model, cfg.num_layers,
-           cfg.param_count() / 1e6, cfg.vocab_size)
+  log.info(
+    "model: d_model %d, %d layers, %.1fM parameters, vocab %d",
+    cfg.d_model,
+    cfg.num_layers,
+    cfg.param_count() / 1e6,
+    cfg.vocab_size,
+  )
   return init_psi(cfg, seed=0)
 
 
 def median_runs(fn, repeats: int, label: str):
-  fn()                                                   # compile
+  fn()  # compile
   runs = []
   for i in range(repeats):
     runs.append(fn())
@@ -113,15 +128,15 @@ def time_sampling(sampler: Sampler, prompt, num_samples: int, repeats: int, labe
     return {"prefill_s": res.prefill_s, "decode_s": res.decode_s, "cpu_s": time.process_time() - c0}
 
   med = median_runs(run, repeats, label)
-  med.update(values=drawn * num_samples, written=written * num_samples,
-             prefill_tokens=len(prompt.evidence.tokens))
+  med.update(values=drawn * num_samples, written=written * num_samples, prefill_tokens=len(prompt.evidence.tokens))
   return med
 
 
 def time_uncached(model, prompt, steps: int, label: str):
   """Seconds per full forward over the whole prompt (evidence + query plan), logits of the last token."""
-  toks = np.concatenate([prompt.evidence.tokens, np.where(prompt.query.tokens < 0, prompt.query.value_lo,
-                                                          prompt.query.tokens)])[None]
+  toks = np.concatenate(
+    [prompt.evidence.tokens, np.where(prompt.query.tokens < 0, prompt.query.value_lo, prompt.query.tokens)]
+  )[None]
   pos = np.concatenate([prompt.evidence.positions, prompt.query.positions])[None]
   mod = np.concatenate([prompt.evidence.modality, prompt.query.modality])[None]
 
@@ -145,8 +160,12 @@ def main(argv):
   config = _CONFIG.value
   repeats = _REPEATS.value
   rng = np.random.default_rng(0)
-  result = {"device": jax.devices()[0].device_kind, "backend": jax.default_backend(),
-            "cpu_count": os.cpu_count(), "load_avg_1min_start": round(os.getloadavg()[0], 1)}
+  result = {
+    "device": jax.devices()[0].device_kind,
+    "backend": jax.default_backend(),
+    "cpu_count": os.cpu_count(),
+    "load_avg_1min_start": round(os.getloadavg()[0], 1),
+  }
 
   # ---- decode throughput at 128 px (the CPU data config) ---------------------------------------
   vocab128 = vocabulary(128, _CODEBOOK.value)
@@ -155,27 +174,34 @@ def main(argv):
   nvs = nvs_prompt(vocab128, rng)
   one = time_sampling(sampler128, nvs, 1, repeats, "D1 step 128px, 1 sample")
   eight = time_sampling(sampler128, nvs, 8, repeats, "D1 step 128px, 8 samples")
-  fp32 = time_sampling(Sampler.from_model(model128, compute_dtype="float32"), nvs, 1, repeats,
-                       "D1 step 128px, 1 sample, fp32 compute")
+  fp32 = time_sampling(
+    Sampler.from_model(model128, compute_dtype="float32"), nvs, 1, repeats, "D1 step 128px, 1 sample, fp32 compute"
+  )
   result.update(
-      tokens_per_s=round(one["values"] / one["decode_s"], 1),
-      tokens_per_s_fp32=round(fp32["values"] / fp32["decode_s"], 1),
-      sequence_tokens_per_s=round(one["written"] / one["decode_s"], 1),
-      values_per_s_8_samples=round(eight["values"] / eight["decode_s"], 1),
-      d1_step_prompt={"evidence_tokens": one["prefill_tokens"], "values": int(one["values"]),
-                      "process_cpu_s_per_call": round(one["cpu_s"], 2),
-                  "decode_s": round(one["decode_s"], 3), "decode_s_8_samples": round(eight["decode_s"], 3),
-                  "prefill_s": round(one["prefill_s"], 3)})
-  print(f"128 px D1 step ({one['prefill_tokens']} evidence tokens, {one['values']} values): "
-        f"{result['tokens_per_s']} values/s (1 sample), {result['values_per_s_8_samples']} values/s (8 samples), "
-        f"{result['tokens_per_s_fp32']} values/s (1 sample, fp32 compute)")
+    tokens_per_s=round(one["values"] / one["decode_s"], 1),
+    tokens_per_s_fp32=round(fp32["values"] / fp32["decode_s"], 1),
+    sequence_tokens_per_s=round(one["written"] / one["decode_s"], 1),
+    values_per_s_8_samples=round(eight["values"] / eight["decode_s"], 1),
+    d1_step_prompt={
+      "evidence_tokens": one["prefill_tokens"],
+      "values": int(one["values"]),
+      "process_cpu_s_per_call": round(one["cpu_s"], 2),
+      "decode_s": round(one["decode_s"], 3),
+      "decode_s_8_samples": round(eight["decode_s"], 3),
+      "prefill_s": round(one["prefill_s"], 3),
+    },
+  )
+  print(
+    f"128 px D1 step ({one['prefill_tokens']} evidence tokens, {one['values']} values): "
+    f"{result['tokens_per_s']} values/s (1 sample), {result['values_per_s_8_samples']} values/s (8 samples), "
+    f"{result['tokens_per_s_fp32']} values/s (1 sample, fp32 compute)"
+  )
 
   # ---- cache speedup at 1024 (128 px) and 4096 (256 px); prefill at 4096 -------------------------
   vocab256 = vocabulary(256, _CODEBOOK.value)
   model256 = model_for(config, vocab256)
   sampler256 = Sampler.from_model(model256)
-  for length, vocab, model, sampler in ((1024, vocab128, model128, sampler128),
-                                        (4096, vocab256, model256, sampler256)):
+  for length, vocab, model, sampler in ((1024, vocab128, model128, sampler128), (4096, vocab256, model256, sampler256)):
     prompt = long_prompt(vocab, rng, _QUERY_PATCHES.value)
     cached = time_sampling(sampler, prompt, 1, repeats, f"{length}: cached")
     cached_per_value = cached["decode_s"] / cached["values"]
@@ -185,14 +211,18 @@ def main(argv):
     result[f"cached_ms_per_value_{length}"] = round(1e3 * cached_per_value, 2)
     result[f"uncached_ms_per_value_{length}"] = round(1e3 * uncached_per_value, 1)
     result[f"prefill_tokens_per_s_{length}"] = round(cached["prefill_tokens"] / cached["prefill_s"], 1)
-    print(f"{length} tokens: cached {1e3 * cached_per_value:.2f} ms/value ({cached['values']} values after a "
-          f"{cached['prefill_tokens']}-token prefill), uncached {1e3 * uncached_per_value:.1f} ms/value "
-          f"(median of {_UNCACHED_STEPS.value} full forward passes over {n} tokens): speedup {speedup:.1f}x")
+    print(
+      f"{length} tokens: cached {1e3 * cached_per_value:.2f} ms/value ({cached['values']} values after a "
+      f"{cached['prefill_tokens']}-token prefill), uncached {1e3 * uncached_per_value:.1f} ms/value "
+      f"(median of {_UNCACHED_STEPS.value} full forward passes over {n} tokens): speedup {speedup:.1f}x"
+    )
   result["prefill_tokens_per_s"] = result["prefill_tokens_per_s_4096"]
-  result["load_avg_1min_end"] = round(os.getloadavg()[0], 1)   # other processes share this CPU
-  result["note"] = (f"uncached = median of {_UNCACHED_STEPS.value} full forward passes over the whole ~L-token "
-                    "sequence (not every token of it); cached = the decode loop's seconds per drawn value at "
-                    "the same prefix length; medians of %d runs; random weights" % repeats)
+  result["load_avg_1min_end"] = round(os.getloadavg()[0], 1)  # other processes share this CPU
+  result["note"] = (
+    f"uncached = median of {_UNCACHED_STEPS.value} full forward passes over the whole ~L-token "
+    "sequence (not every token of it); cached = the decode loop's seconds per drawn value at "
+    "the same prefix length; medians of %d runs; random weights" % repeats
+  )
   print(json.dumps(result))
 
 

@@ -7,6 +7,7 @@ Run it pinned to one core for the per-core figure:
 (LP_NUM_THREADS caps llvmpipe's rasteriser threads.) Medians over clips; the last
 stdout line is one JSON object {"frames_per_s_<size>": ..., "breakdown_<size>": {...}}.
 """
+
 from __future__ import annotations
 
 import json
@@ -26,38 +27,48 @@ _FRAMES = flags.DEFINE_integer("frames", 8, "Frames per clip.")
 
 
 def _time_clip(seed: int, cfg: SyntheticConfig) -> dict[str, float]:
-    t0 = time.perf_counter()
-    scene = sample_scene(seed, cfg)
-    t1 = time.perf_counter()
-    renderer = SceneRenderer(scene)
-    t2 = time.perf_counter()
-    frames = [renderer.render(t) for t in range(cfg.frames)]
-    t3 = time.perf_counter()
-    for t in range(cfg.frames - 1):
-        motions = {0: np.eye(4)}
-        for o in scene.objects:
-            motions[o.label] = o.pose(t + 1) @ np.linalg.inv(o.pose(t))
-        forward_flow(frames[t][1], frames[t][2], frames[t + 1][1], frames[t + 1][2], scene.K,
-                     scene.camera_poses[t], scene.camera_poses[t + 1], motions)
-    t4 = time.perf_counter()
-    return {"scene": t1 - t0, "gl_setup": t2 - t1, "render": t3 - t2, "flow": t4 - t3, "total": t4 - t0}
+  t0 = time.perf_counter()
+  scene = sample_scene(seed, cfg)
+  t1 = time.perf_counter()
+  renderer = SceneRenderer(scene)
+  t2 = time.perf_counter()
+  frames = [renderer.render(t) for t in range(cfg.frames)]
+  t3 = time.perf_counter()
+  for t in range(cfg.frames - 1):
+    motions = {0: np.eye(4)}
+    for o in scene.objects:
+      motions[o.label] = o.pose(t + 1) @ np.linalg.inv(o.pose(t))
+    forward_flow(
+      frames[t][1],
+      frames[t][2],
+      frames[t + 1][1],
+      frames[t + 1][2],
+      scene.K,
+      scene.camera_poses[t],
+      scene.camera_poses[t + 1],
+      motions,
+    )
+  t4 = time.perf_counter()
+  return {"scene": t1 - t0, "gl_setup": t2 - t1, "render": t3 - t2, "flow": t4 - t3, "total": t4 - t0}
 
 
 def main(argv):
-    del argv
-    result = {}
-    for size in map(int, _SIZES.value):
-        cfg = SyntheticConfig(size=size, frames=_FRAMES.value)
-        _time_clip(0, cfg)  # warm-up: GL context and shader compilation
-        runs = [_time_clip(seed, cfg) for seed in range(1, _CLIPS.value + 1)]
-        med = {k: float(np.median([r[k] for r in runs])) for k in runs[0]}
-        fps = cfg.frames / med["total"]
-        print(f"{size}x{size}: {fps:.1f} frames/s (median of {len(runs)} clips of {cfg.frames} frames); "
-              + ", ".join(f"{k} {1e3 * v / cfg.frames:.1f} ms/frame" for k, v in med.items() if k != "total"))
-        result[f"frames_per_s_{size}"] = round(fps, 2)
-        result[f"breakdown_ms_per_frame_{size}"] = {k: round(1e3 * v / cfg.frames, 2) for k, v in med.items()}
-    print(json.dumps(result))
+  del argv
+  result = {}
+  for size in map(int, _SIZES.value):
+    cfg = SyntheticConfig(size=size, frames=_FRAMES.value)
+    _time_clip(0, cfg)  # warm-up: GL context and shader compilation
+    runs = [_time_clip(seed, cfg) for seed in range(1, _CLIPS.value + 1)]
+    med = {k: float(np.median([r[k] for r in runs])) for k in runs[0]}
+    fps = cfg.frames / med["total"]
+    print(
+      f"{size}x{size}: {fps:.1f} frames/s (median of {len(runs)} clips of {cfg.frames} frames); "
+      + ", ".join(f"{k} {1e3 * v / cfg.frames:.1f} ms/frame" for k, v in med.items() if k != "total")
+    )
+    result[f"frames_per_s_{size}"] = round(fps, 2)
+    result[f"breakdown_ms_per_frame_{size}"] = {k: round(1e3 * v / cfg.frames, 2) for k, v in med.items()}
+  print(json.dumps(result))
 
 
 if __name__ == "__main__":
-    app.run(main)
+  app.run(main)

@@ -6,6 +6,7 @@
 Prints one line per direction and a JSON summary. Also reports how often
 encode(decode(c)) == c on the benchmark frames (random for a random init).
 """
+
 from __future__ import annotations
 
 import json
@@ -25,7 +26,8 @@ _REPEATS = flags.DEFINE_integer("repeats", 5, "timed calls per direction (after 
 def _time(fn, *args, repeats: int):
   import jax
   import numpy as np
-  jax.block_until_ready(fn(*args))             # compile + warm-up
+
+  jax.block_until_ready(fn(*args))  # compile + warm-up
   times = []
   for _ in range(repeats):
     t = time.perf_counter()
@@ -39,25 +41,33 @@ def main(argv):
   import jax
   import numpy as np
   from p3sim_jax.tokenizer import Codec, load_codec
+
   if _CODEC.value:
     codec = load_codec(_CODEC.value)
   else:
     from experiments.train_tokenizer import hlq_config
     from p3sim_jax.tokenizer.train import init_model
+
     cfg = hlq_config(_CONFIG.value)
     codec = Codec(cfg, init_model(cfg, 0)[1])
   b, s = _BATCH.value, _SIZE.value
   rng = np.random.default_rng(0)
   scale = {"rgb": 1.0, "depth": 5.0, "flow": 4.0}[codec.modality]
-  x = (rng.random((b, s, s, codec.channels)) * scale + (0.5 if codec.modality == "depth" else 0))
+  x = rng.random((b, s, s, codec.channels)) * scale + (0.5 if codec.modality == "depth" else 0)
   x = x.astype(np.float32)
   codes = codec.encode(x)
   t_enc = _time(codec.encode, x, repeats=_REPEATS.value)
   t_dec = _time(codec.decode, codes, repeats=_REPEATS.value)
   stable = float(np.mean(np.asarray(codec.encode(codec.decode(codes))) == np.asarray(codes)))
-  out = {"codec": codec.identity, "device": str(jax.devices()[0].platform), "batch": b,
-         "size": s, "encode_fps": b / t_enc, "decode_fps": b / t_dec,
-         "encode_decode_code_stable": stable}
+  out = {
+    "codec": codec.identity,
+    "device": str(jax.devices()[0].platform),
+    "batch": b,
+    "size": s,
+    "encode_fps": b / t_enc,
+    "decode_fps": b / t_dec,
+    "encode_decode_code_stable": stable,
+  }
   print(f"encode: {b / t_enc:8.1f} frames/s  ({s}x{s}, batch {b}, median of {_REPEATS.value})")
   print(f"decode: {b / t_dec:8.1f} frames/s")
   print(json.dumps(out))

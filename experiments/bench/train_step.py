@@ -11,6 +11,7 @@ and with --profile a breakdown of the step's device time by HLO op category from
 jax.profiler trace. The last line printed is one JSON object; `mfu_vs_matmul_peak` is the
 config's model FLOP/s over the peak.
 """
+
 from __future__ import annotations
 
 import collections
@@ -71,13 +72,20 @@ def _setup(config):
   from p3sim_jax.train.state import build
   from p3sim_jax.train.step import jit_train_step
   from p3sim_jax.train.synthetic_tokens import SyntheticTokenSource
+
   with config.unlocked():
     config.mesh.update(dict(data=1, fsdp=1, tensor=1))
   mesh = sharding_lib.make_mesh(config.mesh, jax.devices()[:1])
   setup = build(config, mesh)
   state = setup.init_state(0)
-  src = SyntheticTokenSource(seed=0, global_batch=config.data.global_batch, grid=8, frames=4,
-                             codebook=64, sharding=sharding_lib.batch_sharding(mesh))
+  src = SyntheticTokenSource(
+    seed=0,
+    global_batch=config.data.global_batch,
+    grid=8,
+    frames=4,
+    codebook=64,
+    sharding=sharding_lib.batch_sharding(mesh),
+  )
   if src.vocab_size > setup.model_cfg.vocab_size:
     raise ValueError("bench source vocabulary exceeds the model's")
   batch = src.next_batch(int(config.sequence.length))
@@ -89,6 +97,7 @@ def time_step(config, repeats: int, peak_shape) -> dict:
   """Median step time; each timed step is bracketed by matmul-peak samples, so the ratio
   is taken against the peak the machine gave at that moment (this host is shared)."""
   from p3sim_jax.train import flops as flops_lib
+
   setup, state, batch, step = _setup(config)
   t = time.perf_counter()
   state, m = step(state, batch)
@@ -107,15 +116,28 @@ def time_step(config, repeats: int, peak_shape) -> dict:
   fl = flops_lib.flops_per_step(cfg, gb, length)
   fl_palm = flops_lib.flops_per_step(cfg, gb, length, causal=False)
   med = statistics.median(times)
-  return {"params": cfg.param_count(), "global_batch": gb, "seq_len": length,
-          "tokens_per_step": gb * length, "model_flops_per_step": fl,
-          "model_flops_per_step_palm": fl_palm, "model_flops_per_s_palm": fl_palm / med,
-          "step_s_median": med, "step_s_all": [round(x, 4) for x in times],
-          "first_step_s": first, "model_flops_per_s": fl / med, "tokens_per_s": gb * length / med,
-          "remat": cfg.remat, "attention": cfg.attention, "loss": float(m["loss"]),
-          "bracketing_peak_flops_per_s": [round(p / 1e9, 1) * 1e9 for p in peaks],
-          "mfu_vs_bracketing_peak_median": statistics.median(fl / t / p for t, p in zip(times, peaks)),
-          "_state": state, "_step": step, "_batch": batch}
+  return {
+    "params": cfg.param_count(),
+    "global_batch": gb,
+    "seq_len": length,
+    "tokens_per_step": gb * length,
+    "model_flops_per_step": fl,
+    "model_flops_per_step_palm": fl_palm,
+    "model_flops_per_s_palm": fl_palm / med,
+    "step_s_median": med,
+    "step_s_all": [round(x, 4) for x in times],
+    "first_step_s": first,
+    "model_flops_per_s": fl / med,
+    "tokens_per_s": gb * length / med,
+    "remat": cfg.remat,
+    "attention": cfg.attention,
+    "loss": float(m["loss"]),
+    "bracketing_peak_flops_per_s": [round(p / 1e9, 1) * 1e9 for p in peaks],
+    "mfu_vs_bracketing_peak_median": statistics.median(fl / t / p for t, p in zip(times, peaks)),
+    "_state": state,
+    "_step": step,
+    "_batch": batch,
+  }
 
 
 def hlo_categories(hlo_text: str) -> dict[str, str]:
@@ -127,7 +149,7 @@ def hlo_categories(hlo_text: str) -> dict[str, str]:
 
   def classify(text: str) -> str:
     if " dot(" in text:
-      if " exponential(" in text:            # YNNPACK fuses attention's max/exp/sum into its dots
+      if " exponential(" in text:  # YNNPACK fuses attention's max/exp/sum into its dots
         return "matmul + softmax: attention (fused)"
       return "matmul: attention (batched)" if "lhs_batch_dims" in text else "matmul: dense"
     if " custom-call(" in text and "matmul" in text.lower():
@@ -170,16 +192,18 @@ def profile_step(run: dict) -> dict:
   for plane in data.planes:
     for line in plane.lines:
       for ev in line.events:
-        if ev.name in cats_of:                 # XLA ops only (not executor / python spans)
+        if ev.name in cats_of:  # XLA ops only (not executor / python spans)
           by_op[ev.name] += ev.duration_ns / 1e9
   total = sum(by_op.values()) or 1.0
   cats: dict[str, float] = collections.Counter()
   for name, sec in by_op.items():
     cats[cats_of[name]] += sec
   top = sorted(by_op.items(), key=lambda kv: -kv[1])[:10]
-  return {"op_seconds_summed_over_threads": round(total, 3),
-          "by_category": {k: round(v / total, 3) for k, v in sorted(cats.items(), key=lambda kv: -kv[1])},
-          "top_ops": [[n, cats_of[n], round(sec, 3)] for n, sec in top]}
+  return {
+    "op_seconds_summed_over_threads": round(total, 3),
+    "by_category": {k: round(v / total, 3) for k, v in sorted(cats.items(), key=lambda kv: -kv[1])},
+    "top_ops": [[n, cats_of[n], round(sec, 3)] for n, sec in top],
+  }
 
 
 def main(argv):
@@ -190,11 +214,15 @@ def main(argv):
   peak = matmul_peak()
   logging.info("bf16->fp32 matmul peak: %.1f GFLOP/s %s", peak["flops_per_s"] / 1e9, peak["shape"])
   run = time_step(config, REPEATS.value, peak["shape"])
-  logging.info("step %.3fs (median of %d), %.1f GFLOP/s", run["step_s_median"], REPEATS.value,
-               run["model_flops_per_s"] / 1e9)
-  out = {"config": "small", "peak_matmul_flops_per_s": peak["flops_per_s"],
-         "peak_matmul_shape": peak["shape"],
-         **{k: v for k, v in run.items() if not k.startswith("_")}}
+  logging.info(
+    "step %.3fs (median of %d), %.1f GFLOP/s", run["step_s_median"], REPEATS.value, run["model_flops_per_s"] / 1e9
+  )
+  out = {
+    "config": "small",
+    "peak_matmul_flops_per_s": peak["flops_per_s"],
+    "peak_matmul_shape": peak["shape"],
+    **{k: v for k, v in run.items() if not k.startswith("_")},
+  }
   out["mfu_vs_matmul_peak"] = run["model_flops_per_s"] / peak["flops_per_s"]
   out["mfu_vs_matmul_peak_palm_formula"] = run["model_flops_per_s_palm"] / peak["flops_per_s"]
   if PROFILE.value:
@@ -202,10 +230,11 @@ def main(argv):
     logging.info("profile: %s", json.dumps(out["profile"]))
   if TINY.value:
     from experiments.configs import tiny
+
     t = time_step(tiny.get_config(), REPEATS.value, peak["shape"])
     out["tiny"] = {k: v for k, v in t.items() if not k.startswith("_")}
     out["tiny"]["mfu_vs_matmul_peak"] = t["model_flops_per_s"] / peak["flops_per_s"]
-  peak2 = matmul_peak()                     # the machine is shared: bracket the run
+  peak2 = matmul_peak()  # the machine is shared: bracket the run
   out["peak_matmul_flops_per_s_after"] = peak2["flops_per_s"]
   print(json.dumps(out))
 

@@ -7,6 +7,7 @@
   (none)  the default CPU run (~30 min on this 2-core machine when it is not shared)
   quick   a few minutes: a smaller net, fewer clips and steps (the README's quickstart)
 """
+
 from ml_collections import ConfigDict
 
 N_CODES = {"rgb": 4, "depth": 2, "flow": 2}
@@ -15,39 +16,77 @@ N_CODES = {"rgb": 4, "depth": 2, "flow": 2}
 def base_config(modality: str, variant: str | None = None) -> ConfigDict:
   c = ConfigDict()
   c.workdir = f"runs/hlq_{modality}"
-  c.codec_dir = ""                    # "" = <workdir>/codec
+  c.codec_dir = ""  # "" = <workdir>/codec
   c.seed = 0
 
-  c.model = ConfigDict(dict(
-      modality=modality, patch=16, n_codes=N_CODES[modality], levels=(8, 8, 8, 5, 5, 5),
-      encoder_widths=(32, 64, 128), encoder_blocks=(1, 1, 0), encoder_hidden=256,
-      decoder_grid_width=192, decoder_grid_blocks=1, decoder_widths=(128, 64),
-      coarse_cells=2, coarse_hidden=128, disparity_scale=0.6, min_disparity=1e-3,
-      flow_scale=0.125, compute_dtype="bfloat16"))
+  c.model = ConfigDict(
+    dict(
+      modality=modality,
+      patch=16,
+      n_codes=N_CODES[modality],
+      levels=(8, 8, 8, 5, 5, 5),
+      encoder_widths=(32, 64, 128),
+      encoder_blocks=(1, 1, 0),
+      encoder_hidden=256,
+      decoder_grid_width=192,
+      decoder_grid_blocks=1,
+      decoder_widths=(128, 64),
+      coarse_cells=2,
+      coarse_hidden=128,
+      disparity_scale=0.6,
+      min_disparity=1e-3,
+      flow_scale=0.125,
+      compute_dtype="bfloat16",
+    )
+  )
 
-  c.loss = ConfigDict(dict(
-      recon="l2" if modality == "flow" else "l1", coarse_weight=1e-2,
+  c.loss = ConfigDict(
+    dict(
+      recon="l2" if modality == "flow" else "l1",
+      coarse_weight=1e-2,
       perceptual_weight=0.1 if modality == "rgb" else 0.0,
-      perceptual_network="lpips_alexnet", perceptual_checkpoint="",
-      relative_weight=1.0 if modality == "depth" else 0.0, relative_floor=0.02))
+      perceptual_network="lpips_alexnet",
+      perceptual_checkpoint="",
+      relative_weight=1.0 if modality == "depth" else 0.0,
+      relative_floor=0.02,
+    )
+  )
 
-  c.data = ConfigDict(dict(
-      clips_dir="",                   # "" = generate synthetic clips (cached in cache_dir)
-      heldout_fraction=0.125,         # with clips_dir: seeded split of the listed clips
-      size=128, frames=8,
-      train_clips=48, train_seed=0,   # synthetic: seeds [train_seed, train_seed + n)
-      heldout_clips=6, heldout_seed=1_000_000,
-      cache_dir="runs/synthetic_cache", flip=True,
-      crop=64))                       # train on random 64x64 crops (0 = full frames); eval full
+  c.data = ConfigDict(
+    dict(
+      clips_dir="",  # "" = generate synthetic clips (cached in cache_dir)
+      heldout_fraction=0.125,  # with clips_dir: seeded split of the listed clips
+      size=128,
+      frames=8,
+      train_clips=48,
+      train_seed=0,  # synthetic: seeds [train_seed, train_seed + n)
+      heldout_clips=6,
+      heldout_seed=1_000_000,
+      cache_dir="runs/synthetic_cache",
+      flip=True,
+      crop=64,
+    )
+  )  # train on random 64x64 crops (0 = full frames); eval full
 
-  c.train = ConfigDict(dict(
+  c.train = ConfigDict(
+    dict(
       # steps is a cap: on a 2-core CPU the 30-minute bound below ends the run first (the
       # schedule decays on whichever fraction is larger, so a time-bound run still anneals).
-      steps=20000, batch_size=16, lr=2e-3, warmup=100, weight_decay=0.0, grad_clip=1.0,
-      log_every=50, eval_every=500, checkpoint_every=500, eval_batch_size=16,
-      max_minutes=30.0,               # > 0: also bound the run by wall time: the lr schedule
-                                      # follows max(step/steps, time/max_minutes); stop at 1
-      image_frames=4))                # held-out frames in the reconstruction image
+      steps=20000,
+      batch_size=16,
+      lr=2e-3,
+      warmup=100,
+      weight_decay=0.0,
+      grad_clip=1.0,
+      log_every=50,
+      eval_every=500,
+      checkpoint_every=500,
+      eval_batch_size=16,
+      max_minutes=30.0,  # > 0: also bound the run by wall time: the lr schedule
+      # follows max(step/steps, time/max_minutes); stop at 1
+      image_frames=4,
+    )
+  )  # held-out frames in the reconstruction image
 
   if variant == "quick":
     c.workdir = f"runs/hlq_{modality}_quick"

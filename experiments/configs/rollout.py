@@ -6,6 +6,7 @@
 gives the checkpoint's layout): keep it equal to the run's --config (tiny.py by default;
 override e.g. --config.pretrain.model.d_model=... only to match a run that did).
 """
+
 import dataclasses
 
 from ml_collections import ConfigDict
@@ -16,6 +17,7 @@ from experiments.configs import tiny
 def simulator_config() -> ConfigDict:
   """SimulatorConfig's fields (p3sim_jax/simulator/config.py) as an overridable block."""
   from p3sim_jax.simulator import SimulatorConfig
+
   d = dataclasses.asdict(SimulatorConfig())
   d["memory"]["bounds"] = ConfigDict({"lo": (0.0, 0.0, 0.0), "hi": (0.0, 0.0, 0.0)})  # all 0: from frame 0
   return ConfigDict(d)
@@ -24,8 +26,8 @@ def simulator_config() -> ConfigDict:
 def get_config() -> ConfigDict:
   c = ConfigDict()
   c.pretrain = tiny.get_config()
-  c.workdir = "runs/tiny"       # pretraining workdir (WORKDIR/checkpoints/STEP)
-  c.step = 0                    # checkpoint step; 0 = latest
+  c.workdir = "runs/tiny"  # pretraining workdir (WORKDIR/checkpoints/STEP)
+  c.step = 0  # checkpoint step; 0 = latest
   # Per modality: a codec directory (experiments.train_tokenizer's WORKDIR/codec), "reference"
   # (data_pipeline's training-free codec, what the quickstart's token store used) or "none".
   c.codecs = ConfigDict(dict(rgb="reference", depth="reference", flow="reference"))
@@ -34,11 +36,14 @@ def get_config() -> ConfigDict:
   # benchmark case (nvs: camera moves; object: objects move; joint: both), motions and
   # cameras from its ground truth.
   c.clip = ConfigDict(dict(path="", case="joint", index=0, frames=5))
-  c.rollout = ConfigDict(dict(
-      steps=4,                  # predicted frames (clip frames stride, 2*stride, ...)
+  c.rollout = ConfigDict(
+    dict(
+      steps=4,  # predicted frames (clip frames stride, 2*stride, ...)
       stride=1,
-      samples=1,                # samples per step (the first is integrated and continued)
-      seed=0))
-  c.out = ""                    # default: WORKDIR/rollout_<case>_<index>
-  c.predictor = ConfigDict(dict(seed=0))   # evaluation predictor (sample key = f(seed, item))
+      samples=1,  # samples per step (the first is integrated and continued)
+      seed=0,
+    )
+  )
+  c.out = ""  # default: WORKDIR/rollout_<case>_<index>
+  c.predictor = ConfigDict(dict(seed=0))  # evaluation predictor (sample key = f(seed, item))
   return c

@@ -4,6 +4,7 @@ starting point.
     python -m experiments.bench.train_step            # uses this config
     python -m experiments.pretrain --config experiments/configs/small.py --workdir runs/small
 """
+
 from experiments.configs import tiny
 
 
@@ -13,8 +14,19 @@ def get_config():
   # scan_layers False: with a layer scan and no remat, every layer's residuals are written
   # into stacked buffers and sliced back out in the backward loop (dynamic-update-slice /
   # dynamic-slice copies, ~10% of the step on CPU); 8 unrolled layers compile in ~25 s.
-  c.model.update(dict(d_model=512, num_layers=8, num_heads=8, head_dim=64, mlp_dim=1536,
-                      rope_theta=1000.0, remat="none", attention_chunk=256, scan_layers=False))
+  c.model.update(
+    dict(
+      d_model=512,
+      num_layers=8,
+      num_heads=8,
+      head_dim=64,
+      mlp_dim=1536,
+      rope_theta=1000.0,
+      remat="none",
+      attention_chunk=256,
+      scan_layers=False,
+    )
+  )
   c.data.global_batch = 8
   c.data.final_seq_len = 0
   c.data.final_seq_len_steps = 0

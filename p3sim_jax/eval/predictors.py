@@ -8,6 +8,7 @@ simulator becomes one more by registering a factory:
     from p3sim_jax.eval import predictors
     predictors.register("p3sim", lambda **kw: SimulatorPredictor(**kw))
 """
+
 from __future__ import annotations
 
 from typing import Callable, Protocol
@@ -19,66 +20,77 @@ from p3sim_jax.eval.items import ItemError, Prediction, PredictorInput
 
 
 class Predictor(Protocol):
-    name: str
+  name: str
 
-    def predict(self, inputs: PredictorInput) -> Prediction: ...
+  def predict(self, inputs: PredictorInput) -> Prediction: ...
 
 
 class CopySource:
-    """Predict the (primary) source image unchanged: the floor for any camera / object change."""
+  """Predict the (primary) source image unchanged: the floor for any camera / object change."""
 
-    name = "copy_source"
+  name = "copy_source"
 
-    def predict(self, inputs: PredictorInput) -> Prediction:
-        return Prediction(rgb=inputs.source_rgb[0].astype(np.float32), seg=inputs.source_seg,
-                          depth=None if inputs.source_depth is None else inputs.source_depth[0])
+  def predict(self, inputs: PredictorInput) -> Prediction:
+    return Prediction(
+      rgb=inputs.source_rgb[0].astype(np.float32),
+      seg=inputs.source_seg,
+      depth=None if inputs.source_depth is None else inputs.source_depth[0],
+    )
 
 
 class ForwardWarp:
-    """Depth-based forward warping with z-buffered splatting; holes left black, filled from
-    the nearest pixel, or filled from the background side of each hole (`forward_warp`).
+  """Depth-based forward warping with z-buffered splatting; holes left black, filled from
+  the nearest pixel, or filled from the background side of each hole (`forward_warp`).
 
-    Needs source depth (the benchmark's, a depth file beside the item, or exact synthetic
-    depth); an item without depth is an error for this predictor (reported, not skipped).
-    """
+  Needs source depth (the benchmark's, a depth file beside the item, or exact synthetic
+  depth); an item without depth is an error for this predictor (reported, not skipped).
+  """
 
-    def __init__(self, fill: str = "none", z_tol: float = 0.03):
-        self.fill, self.z_tol = fill, z_tol
-        self.name = {"none": "warp_holes", "nearest": "warp_filled", "background": "warp_bgfill"}[fill]
+  def __init__(self, fill: str = "none", z_tol: float = 0.03):
+    self.fill, self.z_tol = fill, z_tol
+    self.name = {"none": "warp_holes", "nearest": "warp_filled", "background": "warp_bgfill"}[fill]
 
-    def predict(self, inputs: PredictorInput) -> Prediction:
-        if inputs.source_depth is None:
-            raise ItemError(f"item {inputs.name!r}: {self.name} needs source depth, the item has none")
-        r = forward_warp(inputs.source_rgb, inputs.source_depth, inputs.K, inputs.source_poses,
-                         inputs.target_pose, seg=inputs.source_seg, motions=inputs.motions,
-                         fill=self.fill, z_tol=self.z_tol)
-        return Prediction(rgb=r.rgb, depth=r.depth, seg=r.seg, holes=r.holes)
+  def predict(self, inputs: PredictorInput) -> Prediction:
+    if inputs.source_depth is None:
+      raise ItemError(f"item {inputs.name!r}: {self.name} needs source depth, the item has none")
+    r = forward_warp(
+      inputs.source_rgb,
+      inputs.source_depth,
+      inputs.K,
+      inputs.source_poses,
+      inputs.target_pose,
+      seg=inputs.source_seg,
+      motions=inputs.motions,
+      fill=self.fill,
+      z_tol=self.z_tol,
+    )
+    return Prediction(rgb=r.rgb, depth=r.depth, seg=r.seg, holes=r.holes)
 
 
 _REGISTRY: dict[str, Callable[..., Predictor]] = {
-    "copy_source": CopySource,
-    "warp_holes": lambda **kw: ForwardWarp(fill="none", **kw),
-    "warp_filled": lambda **kw: ForwardWarp(fill="nearest", **kw),
-    "warp_bgfill": lambda **kw: ForwardWarp(fill="background", **kw),
+  "copy_source": CopySource,
+  "warp_holes": lambda **kw: ForwardWarp(fill="none", **kw),
+  "warp_filled": lambda **kw: ForwardWarp(fill="nearest", **kw),
+  "warp_bgfill": lambda **kw: ForwardWarp(fill="background", **kw),
 }
 
 
 def register(name: str, factory: Callable[..., Predictor]) -> None:
-    """Make `--predictor NAME` build `factory(**kwargs)`."""
-    _REGISTRY[name] = factory
+  """Make `--predictor NAME` build `factory(**kwargs)`."""
+  _REGISTRY[name] = factory
 
 
 def available() -> list[str]:
-    return sorted(_REGISTRY)
+  return sorted(_REGISTRY)
 
 
 def make_predictor(name: str, **kwargs) -> Predictor:
-    """A registered predictor, or 'module.path:factory' for one defined elsewhere."""
-    if name in _REGISTRY:
-        return _REGISTRY[name](**kwargs)
-    if ":" in name:
-        import importlib
+  """A registered predictor, or 'module.path:factory' for one defined elsewhere."""
+  if name in _REGISTRY:
+    return _REGISTRY[name](**kwargs)
+  if ":" in name:
+    import importlib
 
-        module, _, attr = name.partition(":")
-        return getattr(importlib.import_module(module), attr)(**kwargs)
-    raise ValueError(f"unknown predictor {name!r}; available: {available()} or 'module:factory'")
+    module, _, attr = name.partition(":")
+    return getattr(importlib.import_module(module), attr)(**kwargs)
+  raise ValueError(f"unknown predictor {name!r}; available: {available()} or 'module:factory'")

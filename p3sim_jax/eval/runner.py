@@ -11,6 +11,7 @@ Writes into `out_dir`:
   grid.png         source | prediction | target for the first few items
   predictions/     the predictor's images in the benchmark's predictions layout
 """
+
 from __future__ import annotations
 
 import json
@@ -31,147 +32,170 @@ from p3sim_jax.eval.scoring import Scorer
 log = logging.getLogger(__name__)
 
 ITEMS, FAILURES, AGGREGATE, RUN, GRID, PREDICTIONS = (
-    "items.jsonl", "failures.jsonl", "aggregate.json", "run.json", "grid.png", "predictions")
+  "items.jsonl",
+  "failures.jsonl",
+  "aggregate.json",
+  "run.json",
+  "grid.png",
+  "predictions",
+)
 
 
 def _clean(x):
-    """JSON-safe: NaN / inf -> None, numpy scalars -> Python."""
-    if isinstance(x, dict):
-        return {k: _clean(v) for k, v in x.items()}
-    if isinstance(x, (list, tuple)):
-        return [_clean(v) for v in x]
-    if isinstance(x, (np.floating, float)):
-        return None if not math.isfinite(float(x)) else float(x)
-    if isinstance(x, np.integer):
-        return int(x)
-    return x
+  """JSON-safe: NaN / inf -> None, numpy scalars -> Python."""
+  if isinstance(x, dict):
+    return {k: _clean(v) for k, v in x.items()}
+  if isinstance(x, (list, tuple)):
+    return [_clean(v) for v in x]
+  if isinstance(x, (np.floating, float)):
+    return None if not math.isfinite(float(x)) else float(x)
+  if isinstance(x, np.integer):
+    return int(x)
+  return x
 
 
 def _read_jsonl(path: str) -> list[dict]:
-    if not os.path.exists(path):
-        return []
-    out = []
-    with open(path) as f:
-        for line in f:
-            line = line.strip()
-            if line:
-                try:
-                    out.append(json.loads(line))
-                except json.JSONDecodeError:  # a line cut by a crash: that item is redone
-                    log.warning("ignoring a truncated line in %s", path)
-    return out
+  if not os.path.exists(path):
+    return []
+  out = []
+  with open(path) as f:
+    for line in f:
+      line = line.strip()
+      if line:
+        try:
+          out.append(json.loads(line))
+        except json.JSONDecodeError:  # a line cut by a crash: that item is redone
+          log.warning("ignoring a truncated line in %s", path)
+  return out
 
 
 def _mean_metrics(records: list[dict]) -> dict:
-    vals = defaultdict(list)
-    for r in records:
-        for k, v in r["metrics"].items():
-            if v is not None and math.isfinite(v):
-                vals[k].append(v)
-    out = {k: float(np.mean(v)) for k, v in sorted(vals.items())}
-    out.update({f"{k}_items": len(v) for k, v in sorted(vals.items()) if len(v) != len(records)})
-    if vals:
-        out["median"] = {k: float(np.median(v)) for k, v in sorted(vals.items())}
-    return out
+  vals = defaultdict(list)
+  for r in records:
+    for k, v in r["metrics"].items():
+      if v is not None and math.isfinite(v):
+        vals[k].append(v)
+  out = {k: float(np.mean(v)) for k, v in sorted(vals.items())}
+  out.update({f"{k}_items": len(v) for k, v in sorted(vals.items()) if len(v) != len(records)})
+  if vals:
+    out["median"] = {k: float(np.median(v)) for k, v in sorted(vals.items())}
+  return out
 
 
 def aggregate(records: list[dict], failures: dict[str, str], run: dict) -> dict:
-    agg = dict(run)
-    agg.update({"psnr": None, "ssim": None, "lpips": None})
-    if run.get("benchmark") in ("3deditbench", "synthetic"):
-        agg["edit_adherence"] = None
-    agg.update(_mean_metrics(records))
-    groups = defaultdict(list)
-    for r in records:
-        if r.get("group"):
-            groups[r["group"]].append(r)
-    if groups:
-        agg["by_group"] = {g: dict(items=len(rs), **_mean_metrics(rs)) for g, rs in sorted(groups.items())}
-    if "edit_adherence" in agg and agg["edit_adherence"] is None and records:
-        agg["edit_adherence_note"] = (
-            "no item had both masks: the 'gt' mask source needs exact target labels (synthetic) and "
-            "predicted labels (Prediction.seg); for 3DEditBench use --config.mask_source=sam:/path/to/sam.pth")
-    agg["items"] = len(records)
-    agg["failed"] = len(failures)
-    agg["failed_items"] = sorted(failures)
-    return _clean(agg)
+  agg = dict(run)
+  agg.update({"psnr": None, "ssim": None, "lpips": None})
+  if run.get("benchmark") in ("3deditbench", "synthetic"):
+    agg["edit_adherence"] = None
+  agg.update(_mean_metrics(records))
+  groups = defaultdict(list)
+  for r in records:
+    if r.get("group"):
+      groups[r["group"]].append(r)
+  if groups:
+    agg["by_group"] = {g: dict(items=len(rs), **_mean_metrics(rs)) for g, rs in sorted(groups.items())}
+  if "edit_adherence" in agg and agg["edit_adherence"] is None and records:
+    agg["edit_adherence_note"] = (
+      "no item had both masks: the 'gt' mask source needs exact target labels (synthetic) and "
+      "predicted labels (Prediction.seg); for 3DEditBench use --config.mask_source=sam:/path/to/sam.pth"
+    )
+  agg["items"] = len(records)
+  agg["failed"] = len(failures)
+  agg["failed_items"] = sorted(failures)
+  return _clean(agg)
 
 
 def load_prediction_file(predictions_dir: str, rel: str, item) -> Prediction:
-    path = os.path.join(predictions_dir, rel)
-    if not os.path.exists(path):
-        raise ImageFileError(f"item {item.name!r}: prediction {path} is missing")
-    pred = Prediction(rgb=read_rgb(path))
-    if pred.rgb.shape[:2] != item.target_rgb.shape[:2]:
-        raise ItemError(f"item {item.name!r}: prediction {path} is {pred.rgb.shape[1]}x{pred.rgb.shape[0]} "
-                        f"but the processed ground truth is {item.target_rgb.shape[1]}x{item.target_rgb.shape[0]} "
-                        "(predictions are never resized: write them at the benchmark's resolution)")
-    return pred
+  path = os.path.join(predictions_dir, rel)
+  if not os.path.exists(path):
+    raise ImageFileError(f"item {item.name!r}: prediction {path} is missing")
+  pred = Prediction(rgb=read_rgb(path))
+  if pred.rgb.shape[:2] != item.target_rgb.shape[:2]:
+    raise ItemError(
+      f"item {item.name!r}: prediction {path} is {pred.rgb.shape[1]}x{pred.rgb.shape[0]} "
+      f"but the processed ground truth is {item.target_rgb.shape[1]}x{item.target_rgb.shape[0]} "
+      "(predictions are never resized: write them at the benchmark's resolution)"
+    )
+  return pred
 
 
-def evaluate(benchmark: Benchmark, out_dir: str, scorer: Scorer, predictor=None,
-             predictions_dir: str | None = None, run_info: dict | None = None,
-             limit: int | None = None, grid_items: int = 4) -> dict:
-    """Score every item (skipping those already in out_dir/items.jsonl); return the aggregate."""
-    if (predictor is None) == (predictions_dir is None):
-        raise ValueError("evaluate: pass exactly one of predictor= and predictions_dir=")
-    os.makedirs(out_dir, exist_ok=True)
-    run = dict(run_info or {}, benchmark=benchmark.name,
-               source=(f"predictor:{predictor.name}" if predictor is not None else f"predictions:{os.path.abspath(predictions_dir)}"))
-    run_path = os.path.join(out_dir, RUN)
-    if os.path.exists(run_path):
-        with open(run_path) as f:
-            prev = json.load(f)
-        if prev != _clean(run):
-            raise ValueError(f"{out_dir} holds a different run ({prev}); resume only the same run, or use a new --out")
-    with open(run_path, "w") as f:
-        json.dump(_clean(run), f, indent=1, sort_keys=True)
+def evaluate(
+  benchmark: Benchmark,
+  out_dir: str,
+  scorer: Scorer,
+  predictor=None,
+  predictions_dir: str | None = None,
+  run_info: dict | None = None,
+  limit: int | None = None,
+  grid_items: int = 4,
+) -> dict:
+  """Score every item (skipping those already in out_dir/items.jsonl); return the aggregate."""
+  if (predictor is None) == (predictions_dir is None):
+    raise ValueError("evaluate: pass exactly one of predictor= and predictions_dir=")
+  os.makedirs(out_dir, exist_ok=True)
+  run = dict(
+    run_info or {},
+    benchmark=benchmark.name,
+    source=(
+      f"predictor:{predictor.name}" if predictor is not None else f"predictions:{os.path.abspath(predictions_dir)}"
+    ),
+  )
+  run_path = os.path.join(out_dir, RUN)
+  if os.path.exists(run_path):
+    with open(run_path) as f:
+      prev = json.load(f)
+    if prev != _clean(run):
+      raise ValueError(f"{out_dir} holds a different run ({prev}); resume only the same run, or use a new --out")
+  with open(run_path, "w") as f:
+    json.dump(_clean(run), f, indent=1, sort_keys=True)
 
-    names = benchmark.item_names()
-    if limit:
-        names = names[:limit]
-    done = {r["name"]: r for r in _read_jsonl(os.path.join(out_dir, ITEMS)) if r.get("name") in set(names)}
-    failures: dict[str, str] = dict(getattr(benchmark, "listing_errors", {}))
-    todo = [n for n in names if n not in done]
-    if done:
-        log.info("resuming: %d of %d items already scored", len(done), len(names))
-    pred_out = os.path.join(out_dir, PREDICTIONS)
-    with open(os.path.join(out_dir, ITEMS), "a") as items_f:
-        for name in tqdm(todo, desc=f"{benchmark.name}:{run['source'].split(':')[0]}", file=sys.stderr,
-                         unit="item", dynamic_ncols=True):
-            try:
-                item = benchmark.load(name)
-                rel = benchmark.prediction_file(name)
-                if predictor is not None:
-                    pred = validate_prediction(predictor.predict(item.request()), item)
-                    pred.rgb = quantize(pred.rgb)  # score exactly what the PNG below holds
-                    os.makedirs(os.path.dirname(os.path.join(pred_out, rel)), exist_ok=True)
-                    write_rgb(os.path.join(pred_out, rel), pred.rgb)
-                else:
-                    pred = load_prediction_file(predictions_dir, rel, item)
-                metrics = scorer(item, pred)
-            except Exception as e:  # reported by name and counted, never dropped silently
-                failures[name] = f"{type(e).__name__}: {e}"
-                log.warning("item %s failed: %s", name, failures[name])
-                continue
-            rec = _clean({"name": name, "group": item.meta.get("group"), "prediction": rel, "metrics": metrics})
-            items_f.write(json.dumps(rec) + "\n")
-            items_f.flush()
-            done[name] = rec
+  names = benchmark.item_names()
+  if limit:
+    names = names[:limit]
+  done = {r["name"]: r for r in _read_jsonl(os.path.join(out_dir, ITEMS)) if r.get("name") in set(names)}
+  failures: dict[str, str] = dict(getattr(benchmark, "listing_errors", {}))
+  todo = [n for n in names if n not in done]
+  if done:
+    log.info("resuming: %d of %d items already scored", len(done), len(names))
+  pred_out = os.path.join(out_dir, PREDICTIONS)
+  with open(os.path.join(out_dir, ITEMS), "a") as items_f:
+    for name in tqdm(
+      todo, desc=f"{benchmark.name}:{run['source'].split(':')[0]}", file=sys.stderr, unit="item", dynamic_ncols=True
+    ):
+      try:
+        item = benchmark.load(name)
+        rel = benchmark.prediction_file(name)
+        if predictor is not None:
+          pred = validate_prediction(predictor.predict(item.request()), item)
+          pred.rgb = quantize(pred.rgb)  # score exactly what the PNG below holds
+          os.makedirs(os.path.dirname(os.path.join(pred_out, rel)), exist_ok=True)
+          write_rgb(os.path.join(pred_out, rel), pred.rgb)
+        else:
+          pred = load_prediction_file(predictions_dir, rel, item)
+        metrics = scorer(item, pred)
+      except Exception as e:  # reported by name and counted, never dropped silently
+        failures[name] = f"{type(e).__name__}: {e}"
+        log.warning("item %s failed: %s", name, failures[name])
+        continue
+      rec = _clean({"name": name, "group": item.meta.get("group"), "prediction": rel, "metrics": metrics})
+      items_f.write(json.dumps(rec) + "\n")
+      items_f.flush()
+      done[name] = rec
 
-    with open(os.path.join(out_dir, FAILURES), "w") as f:
-        for name, err in sorted(failures.items()):
-            f.write(json.dumps({"name": name, "error": err}) + "\n")
-    records = [done[n] for n in names if n in done]
-    agg = aggregate(records, failures, run)
-    with open(os.path.join(out_dir, AGGREGATE), "w") as f:
-        json.dump(agg, f, indent=1, sort_keys=True)
-    if records and grid_items > 0:
-        try:
-            from p3sim_jax.eval.grid import write_grid
+  with open(os.path.join(out_dir, FAILURES), "w") as f:
+    for name, err in sorted(failures.items()):
+      f.write(json.dumps({"name": name, "error": err}) + "\n")
+  records = [done[n] for n in names if n in done]
+  agg = aggregate(records, failures, run)
+  with open(os.path.join(out_dir, AGGREGATE), "w") as f:
+    json.dump(agg, f, indent=1, sort_keys=True)
+  if records and grid_items > 0:
+    try:
+      from p3sim_jax.eval.grid import write_grid
 
-            write_grid(os.path.join(out_dir, GRID), benchmark, records[:grid_items],
-                       predictions_dir if predictor is None else pred_out)
-        except Exception as e:  # a picture must never cost the numbers
-            log.warning("could not write %s: %s", GRID, e)
-    return agg
+      write_grid(
+        os.path.join(out_dir, GRID), benchmark, records[:grid_items], predictions_dir if predictor is None else pred_out
+      )
+    except Exception as e:  # a picture must never cost the numbers
+      log.warning("could not write %s: %s", GRID, e)
+  return agg

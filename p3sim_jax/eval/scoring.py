@@ -1,5 +1,6 @@
 """Score one prediction against its item: whole-image metrics, per-region metrics, edit
 adherence. Host-side wrapper around the jitted metric functions."""
+
 from __future__ import annotations
 
 import math
@@ -21,29 +22,29 @@ _ssim = jax.jit(image_metrics.ssim)
 
 
 def _f(x) -> float:
-    x = float(x)
-    return x if math.isnan(x) else min(x, PSNR_CAP)
+  x = float(x)
+  return x if math.isnan(x) else min(x, PSNR_CAP)
 
 
 class Scorer:
-    """Callable: (item, prediction) -> {metric: float}; NaN where a metric is undefined."""
+  """Callable: (item, prediction) -> {metric: float}; NaN where a metric is undefined."""
 
-    def __init__(self, lpips: LPIPS | None = None, mask_source: MaskSource | None = None):
-        self.lpips = lpips or LPIPS()
-        self.mask_source = mask_source or GroundTruthMasks()
+  def __init__(self, lpips: LPIPS | None = None, mask_source: MaskSource | None = None):
+    self.lpips = lpips or LPIPS()
+    self.mask_source = mask_source or GroundTruthMasks()
 
-    def __call__(self, item: EvalItem, pred: Prediction) -> dict[str, float]:
-        image_metrics.check_image_pair(pred.rgb, item.target_rgb, f"item {item.name!r}")
-        p, t = jnp.asarray(pred.rgb, jnp.float32), jnp.asarray(item.target_rgb, jnp.float32)
-        out = {"psnr": _f(_psnr(p, t)), "ssim": float(_ssim(p, t)), "lpips": float(self.lpips(pred.rgb, item.target_rgb))}
-        if item.edit_labels:
-            out["edit_adherence"] = edit_adherence(item, pred, self.mask_source)
-        if pred.holes is not None:
-            out["hole_fraction"] = float(np.mean(pred.holes))
-        for region, mask in sorted(item.regions.items()):
-            m = jnp.asarray(mask)
-            out[f"{region}_fraction"] = float(np.mean(mask))
-            out[f"{region}_psnr"] = _f(_psnr(p, t, m))
-            out[f"{region}_ssim"] = float(_ssim(p, t, m))
-            out[f"{region}_lpips"] = float(self.lpips(pred.rgb, item.target_rgb, mask=mask))
-        return out
+  def __call__(self, item: EvalItem, pred: Prediction) -> dict[str, float]:
+    image_metrics.check_image_pair(pred.rgb, item.target_rgb, f"item {item.name!r}")
+    p, t = jnp.asarray(pred.rgb, jnp.float32), jnp.asarray(item.target_rgb, jnp.float32)
+    out = {"psnr": _f(_psnr(p, t)), "ssim": float(_ssim(p, t)), "lpips": float(self.lpips(pred.rgb, item.target_rgb))}
+    if item.edit_labels:
+      out["edit_adherence"] = edit_adherence(item, pred, self.mask_source)
+    if pred.holes is not None:
+      out["hole_fraction"] = float(np.mean(pred.holes))
+    for region, mask in sorted(item.regions.items()):
+      m = jnp.asarray(mask)
+      out[f"{region}_fraction"] = float(np.mean(mask))
+      out[f"{region}_psnr"] = _f(_psnr(p, t, m))
+      out[f"{region}_ssim"] = float(_ssim(p, t, m))
+      out[f"{region}_lpips"] = float(self.lpips(pred.rgb, item.target_rgb, mask=mask))
+    return out

@@ -18,6 +18,7 @@ KV cache (for the sampler): pass `cache=(k, v)` of shape (B, S_max, kv_heads, he
 [cache_index, cache_index + L) and queries attend to every cached key at or before their own
 absolute position. Returns the updated (k, v). Without a cache, attention is plain causal.
 """
+
 from __future__ import annotations
 
 import functools
@@ -56,11 +57,10 @@ def _chunked_attention(q, k, v, chunk: int):
   outs = []
   for i in range(n):
     stop = (i + 1) * chunk
-    qi = q[:, i * chunk:stop]
+    qi = q[:, i * chunk : stop]
     q_pos = i * chunk + jnp.arange(chunk)
-    mask = (jnp.arange(stop)[None, :] <= q_pos[:, None])[None, None]    # (1, 1, chunk, stop)
-    outs.append(jax.nn.dot_product_attention(qi, k[:, :stop], v[:, :stop], mask=mask,
-                                             implementation="xla"))
+    mask = (jnp.arange(stop)[None, :] <= q_pos[:, None])[None, None]  # (1, 1, chunk, stop)
+    outs.append(jax.nn.dot_product_attention(qi, k[:, :stop], v[:, :stop], mask=mask, implementation="xla"))
   return jnp.concatenate(outs, axis=1)
 
 
@@ -84,13 +84,20 @@ def _blockwise_attention(q, k, v, chunk: int):
 def _splash_kernel(num_heads: int, length: int, block: int, interpret: bool):
   from jax.experimental.pallas.ops.tpu.splash_attention import splash_attention_kernel as sk
   from jax.experimental.pallas.ops.tpu.splash_attention import splash_attention_mask as sm
+
   block = min(block, length)
-  sizes = sk.BlockSizes(block_q=block, block_kv=block, block_kv_compute=block,
-                        block_q_dkv=block, block_kv_dkv=block, block_kv_dkv_compute=block,
-                        block_q_dq=block, block_kv_dq=block)
+  sizes = sk.BlockSizes(
+    block_q=block,
+    block_kv=block,
+    block_kv_compute=block,
+    block_q_dkv=block,
+    block_kv_dkv=block,
+    block_kv_dkv_compute=block,
+    block_q_dq=block,
+    block_kv_dq=block,
+  )
   mask = sm.MultiHeadMask([sm.CausalMask((length, length)) for _ in range(num_heads)])
-  return sk.make_splash_mha(mask, block_sizes=sizes, head_shards=1, q_seq_shards=1,
-                            interpret=interpret)
+  return sk.make_splash_mha(mask, block_sizes=sizes, head_shards=1, q_seq_shards=1, interpret=interpret)
 
 
 def _splash_attention(q, k, v, block: int):
@@ -99,7 +106,7 @@ def _splash_attention(q, k, v, block: int):
   scale = 1.0 / math.sqrt(q.shape[-1])
   k, v = _repeat_kv_heads(q, k, v)
 
-  def local(q, k, v):                              # (b, L, h, hd) per shard
+  def local(q, k, v):  # (b, L, h, hd) per shard
     kernel = _splash_kernel(q.shape[2], q.shape[1], block, interpret)
     qh, kh, vh = (t.swapaxes(1, 2) for t in (q * jnp.asarray(scale, q.dtype), k, v))
     out = jax.vmap(kernel)(qh, kh, vh)
@@ -110,8 +117,7 @@ def _splash_attention(q, k, v, block: int):
     return local(q, k, v)
   mesh, rules = ctx
   spec = logical.logical_to_spec(("batch", None, "act_heads", None), rules, mesh)
-  return jax.shard_map(local, mesh=mesh, in_specs=(spec, spec, spec), out_specs=spec,
-                       check_vma=False)(q, k, v)
+  return jax.shard_map(local, mesh=mesh, in_specs=(spec, spec, spec), out_specs=spec, check_vma=False)(q, k, v)
 
 
 class Attention(nnx.Module):

@@ -19,6 +19,7 @@ Same maths as jax.nn.dot_product_attention(is_causal=True): fp32 scores, fp32 ma
 normaliser, bf16 probabilities into the value matmul. q, k, v: (B, L, H, D), kv heads
 already repeated.
 """
+
 from __future__ import annotations
 
 import functools
@@ -68,21 +69,21 @@ def _causal_bias(i: int, chunk: int):
 
 def _forward(q, k, v, chunk):
   dt = q.dtype
-  kh = _heads_major(k)                                                   # (B, H, L, D)
-  qt = _heads_major_t(_scaled(q))                                        # (B, H, D, L)
-  vt = _heads_major_t(v)                                                 # (B, H, D, L)
+  kh = _heads_major(k)  # (B, H, L, D)
+  qt = _heads_major_t(_scaled(q))  # (B, H, D, L)
+  vt = _heads_major_t(v)  # (B, H, D, L)
   outs, probs, inv_sums = [], [], []
   for i in range(q.shape[1] // chunk):
     stop, rows = (i + 1) * chunk, slice(i * chunk, (i + 1) * chunk)
-    st = _mm(kh[:, :, :stop], qt[..., rows]) + _causal_bias(i, chunk)   # (B, H, stop, c) fp32
-    m = jnp.max(st, axis=-2, keepdims=True)                              # (B, H, 1, c)
-    e32 = jnp.exp(st - m)                                                # unnormalised P^T
-    inv = 1.0 / jnp.sum(e32, axis=-2, keepdims=True)                     # (B, H, 1, c)
+    st = _mm(kh[:, :, :stop], qt[..., rows]) + _causal_bias(i, chunk)  # (B, H, stop, c) fp32
+    m = jnp.max(st, axis=-2, keepdims=True)  # (B, H, 1, c)
+    e32 = jnp.exp(st - m)  # unnormalised P^T
+    inv = 1.0 / jnp.sum(e32, axis=-2, keepdims=True)  # (B, H, 1, c)
     e = e32.astype(dt)
-    outs.append((_mm(vt[..., :stop], e) * inv).astype(dt))               # O^T block (B, H, D, c)
+    outs.append((_mm(vt[..., :stop], e) * inv).astype(dt))  # O^T block (B, H, D, c)
     probs.append(e)
     inv_sums.append(inv)
-  out = jnp.transpose(jnp.concatenate(outs, axis=-1), (0, 3, 1, 2))      # (B, L, H, D)
+  out = jnp.transpose(jnp.concatenate(outs, axis=-1), (0, 3, 1, 2))  # (B, L, H, D)
   return out, (q, k, v, out, probs, inv_sums)
 
 
@@ -98,31 +99,31 @@ def _fwd(q, k, v, chunk):
 
 def _bwd(chunk, res, g):
   """With P^T = E^T * inv (inv = 1 / rowsum, per query column):
-     dV = P^T dO,  dP^T = V dO^T,  dS^T = P^T * (dP^T - delta),  delta = rowsum(dO * O),
-     dK = dS^T (scale Q),  dQ^T = scale K^T dS^T."""
+  dV = P^T dO,  dP^T = V dO^T,  dS^T = P^T * (dP^T - delta),  delta = rowsum(dO * O),
+  dK = dS^T (scale Q),  dQ^T = scale K^T dS^T."""
   q, k, v, out, probs, inv_sums = res
   dt = q.dtype
   scale = 1.0 / math.sqrt(q.shape[-1])
   g = g.astype(dt)
-  delta = jnp.sum(g.astype(jnp.float32) * out.astype(jnp.float32), axis=-1)   # (B, L, H)
-  delta = jnp.swapaxes(delta, 1, 2)[:, :, None, :]                             # (B, H, 1, L)
-  qh = _heads_major(_scaled(q))                                          # (B, H, L, D)
-  kt = _heads_major_t(k)                                                 # (B, H, D, L)
-  vh = _heads_major(v)                                                   # (B, H, L, D)
-  gh = _heads_major(g)                                                   # (B, H, L, D)
-  gt = _heads_major_t(g)                                                 # (B, H, D, L)
+  delta = jnp.sum(g.astype(jnp.float32) * out.astype(jnp.float32), axis=-1)  # (B, L, H)
+  delta = jnp.swapaxes(delta, 1, 2)[:, :, None, :]  # (B, H, 1, L)
+  qh = _heads_major(_scaled(q))  # (B, H, L, D)
+  kt = _heads_major_t(k)  # (B, H, D, L)
+  vh = _heads_major(v)  # (B, H, L, D)
+  gh = _heads_major(g)  # (B, H, L, D)
+  gt = _heads_major_t(g)  # (B, H, D, L)
   n = q.shape[1] // chunk
   dk_blocks, dv_blocks = [None] * n, [None] * n
   dq_blocks = []
   for i in range(n):
     stop, rows = (i + 1) * chunk, slice(i * chunk, (i + 1) * chunk)
-    e, inv = probs[i], inv_sums[i]                                       # (B,H,stop,c), (B,H,1,c)
-    g_scaled = (gh[:, :, rows] * jnp.swapaxes(inv, -1, -2)).astype(dt)   # dO rows / rowsum
-    dv = _mm(e, g_scaled)                                                # (B, H, stop, D)
-    dpt = _mm(vh[:, :, :stop], gt[..., rows])                            # (B, H, stop, c)
+    e, inv = probs[i], inv_sums[i]  # (B,H,stop,c), (B,H,1,c)
+    g_scaled = (gh[:, :, rows] * jnp.swapaxes(inv, -1, -2)).astype(dt)  # dO rows / rowsum
+    dv = _mm(e, g_scaled)  # (B, H, stop, D)
+    dpt = _mm(vh[:, :, :stop], gt[..., rows])  # (B, H, stop, c)
     dst = (e.astype(jnp.float32) * inv * (dpt - delta[..., rows])).astype(dt)
-    dk = _mm(dst, qh[:, :, rows])                                        # (B, H, stop, D)
-    dq_blocks.append(_mm(kt[..., :stop], dst))                           # dQ^T block (B,H,D,c)
+    dk = _mm(dst, qh[:, :, rows])  # (B, H, stop, D)
+    dq_blocks.append(_mm(kt[..., :stop], dst))  # dQ^T block (B,H,D,c)
     for j in range(i + 1):
       blk = slice(j * chunk, (j + 1) * chunk)
       dk_blocks[j] = dk[:, :, blk] if dk_blocks[j] is None else dk_blocks[j] + dk[:, :, blk]

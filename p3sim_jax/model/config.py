@@ -1,4 +1,5 @@
 """Psi's hyper-parameters as a frozen dataclass, built from the config file's `model` block."""
+
 from __future__ import annotations
 
 import dataclasses
@@ -20,7 +21,7 @@ class PsiConfig:
   num_heads: int
   head_dim: int
   mlp_dim: int
-  num_kv_heads: int | None = None       # None: multi-head (= num_heads); fewer: grouped-query
+  num_kv_heads: int | None = None  # None: multi-head (= num_heads); fewer: grouped-query
   mlp_type: Literal["swiglu", "gelu"] = "swiglu"
   # Rotary dims per coordinate axis (x, y, t, c); each even, summing to head_dim. None: equal split.
   rope_sections: tuple[int, int, int, int] | None = None
@@ -35,8 +36,8 @@ class PsiConfig:
   remat: Literal["full", "save_projections", "none"] = "full"
   scan_layers: bool = True
   attention: Literal["auto", "xla", "splash", "chunked", "blockwise"] = "auto"
-  attention_chunk: int = 512            # query/key block of the "chunked" and "blockwise" paths
-  splash_block: int = 512               # q/kv block of the TPU splash kernel
+  attention_chunk: int = 512  # query/key block of the "chunked" and "blockwise" paths
+  splash_block: int = 512  # q/kv block of the TPU splash kernel
 
   def __post_init__(self):
     problems = []
@@ -98,8 +99,8 @@ class PsiConfig:
     d, h, kv, hd, f = self.d_model, self.num_heads, self.kv_heads, self.head_dim, self.mlp_dim
     attn = d * h * hd + 2 * d * kv * hd + h * hd * d
     mlp = (3 if self.mlp_type == "swiglu" else 2) * d * f
-    per_layer = attn + mlp + 2 * d                       # two RMSNorm scales
-    body = self.num_layers * per_layer + d               # final norm
+    per_layer = attn + mlp + 2 * d  # two RMSNorm scales
+    body = self.num_layers * per_layer + d  # final norm
     head = d * self.vocab_size
-    embeds = self.vocab_size * d + self.num_token_types * d + 4 * d + d   # coord proj + bias
+    embeds = self.vocab_size * d + self.num_token_types * d + 4 * d + d  # coord proj + bias
     return body + head + (embeds if include_embeddings else 0)

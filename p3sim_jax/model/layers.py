@@ -7,6 +7,7 @@ TPUs work and, on CPU, ~4x faster than a bf16-out matmul. The fp32 result is cas
 bf16 right away so no fp32 activation copies are stored. Projections go through
 matmul.dense, whose CPU backward keeps all three dots on the fast bf16 path.
 """
+
 from __future__ import annotations
 
 import math
@@ -24,8 +25,15 @@ from p3sim_jax.model.matmul import dense
 LAYERS = "layers"
 
 
-def param(rngs: nnx.Rngs | None, shape: Sequence[int], names: Sequence[str], std: float,
-          dtype, stack: int | None = None, init: str = "normal") -> nnx.Param:
+def param(
+  rngs: nnx.Rngs | None,
+  shape: Sequence[int],
+  names: Sequence[str],
+  std: float,
+  dtype,
+  stack: int | None = None,
+  init: str = "normal",
+) -> nnx.Param:
   """A Param of `shape` (prefixed by `stack` layers when given) with logical names."""
   if stack is not None:
     shape, names = (stack, *shape), (LAYERS, *names)
@@ -46,7 +54,7 @@ def project(x: jax.Array, w: jax.Array, spec: str, dtype, name: str | None = Non
   lhs, out = spec.replace(" ", "").split("->")
   xs, ws = lhs.split(",")
   contract = sum(1 for a in xs if a in ws and a not in out)
-  if not contract or xs[len(xs) - contract:] != ws[:contract] or out != xs[:len(xs) - contract] + ws[contract:]:
+  if not contract or xs[len(xs) - contract :] != ws[:contract] or out != xs[: len(xs) - contract] + ws[contract:]:
     raise ValueError(f"project: {spec!r} is not x's trailing axes contracted with w's leading ones")
   y = dense(x, w, contract, dtype)
   return checkpoint_name(y, name) if name else y

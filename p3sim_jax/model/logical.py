@@ -6,6 +6,7 @@ no-op; inside `axis_rules(mesh, rules)` it becomes `with_sharding_constraint` wi
 PartitionSpec the rules give. Parameters carry their logical names as `logical_axes`
 metadata on the nnx.Param; p3sim_jax.train.sharding turns those into shardings.
 """
+
 from __future__ import annotations
 
 import contextlib
@@ -17,8 +18,7 @@ from jax.sharding import Mesh, NamedSharding, PartitionSpec
 
 Rules = Sequence[tuple[str, str | tuple[str, ...] | None]]
 
-_ACTIVE: contextvars.ContextVar[tuple[Mesh, dict] | None] = contextvars.ContextVar(
-    "p3sim_axis_rules", default=None)
+_ACTIVE: contextvars.ContextVar[tuple[Mesh, dict] | None] = contextvars.ContextVar("p3sim_axis_rules", default=None)
 
 
 def logical_to_spec(names: Sequence[str | None], rules: dict, mesh: Mesh | None = None) -> PartitionSpec:

@@ -16,6 +16,7 @@ The custom VJP is a CPU device-level optimisation only: on TPU and GPU the MXU/t
 take transposed operands for free, so `dense` is a plain einsum there and the program (and
 the v5e plan) is unchanged. Both paths compute the same maths; tests compare them.
 """
+
 from __future__ import annotations
 
 import math
@@ -31,7 +32,7 @@ def _weight_transpose(w: jax.Array) -> jax.Array:
   k = w.shape[0]
   if k % 2:
     return w.T
-  return jnp.concatenate([w[: k // 2].T, w[k // 2:].T], axis=1)
+  return jnp.concatenate([w[: k // 2].T, w[k // 2 :].T], axis=1)
 
 
 def materialized_transpose(x: jax.Array) -> jax.Array:
@@ -83,12 +84,11 @@ def dense(x: jax.Array, w: jax.Array, contract: int, dtype, out_dtype=None) -> j
   elsewhere a plain einsum."""
   out_dtype = out_dtype or dtype
   k_shape, n_shape = w.shape[:contract], w.shape[contract:]
-  if tuple(x.shape[x.ndim - contract:]) != tuple(k_shape):
+  if tuple(x.shape[x.ndim - contract :]) != tuple(k_shape):
     raise ValueError(f"dense: x {x.shape} does not end in w's contracted axes {k_shape}")
-  batch = x.shape[:x.ndim - contract]
+  batch = x.shape[: x.ndim - contract]
   if target_platform() != "cpu":
-    y = jnp.tensordot(x.astype(dtype), w.astype(dtype), axes=contract,
-                      preferred_element_type=jnp.float32)
+    y = jnp.tensordot(x.astype(dtype), w.astype(dtype), axes=contract, preferred_element_type=jnp.float32)
     return y.astype(out_dtype)
   x2 = x.astype(dtype).reshape(math.prod(batch), math.prod(k_shape))
   y = _canonical_matmul(x2, w.reshape(math.prod(k_shape), math.prod(n_shape)))

@@ -9,6 +9,7 @@ parameters are stacked on a leading "layers" axis; with scan_layers the forward 
 lax.scan over them (one block compiled once), otherwise a Python loop over slices (same
 parameters, so checkpoints are interchangeable). The remat policy wraps one block.
 """
+
 from __future__ import annotations
 
 import math
@@ -31,7 +32,8 @@ def remat_policy(name: str):
     return jax.checkpoint_policies.nothing_saveable
   if name == "save_projections":
     return jax.checkpoint_policies.save_only_these_names(
-        "q_proj", "k_proj", "v_proj", "qkv_proj", "out_proj", "mlp_in", "mlp_out")
+      "q_proj", "k_proj", "v_proj", "qkv_proj", "out_proj", "mlp_in", "mlp_out"
+    )
   raise ValueError(f"unknown remat policy {name!r}")
 
 
@@ -56,8 +58,7 @@ class Psi(nnx.Module):
     d = cfg.d_model
     self.cfg = cfg
     self.token_embed = param(rngs, (cfg.vocab_size, d), ("vocab", "embed"), cfg.init_std, cfg.pdtype)
-    self.modality_embed = param(rngs, (cfg.num_token_types, d), (None, "embed"), cfg.init_std,
-                                cfg.pdtype)
+    self.modality_embed = param(rngs, (cfg.num_token_types, d), (None, "embed"), cfg.init_std, cfg.pdtype)
     self.coord_proj = param(rngs, (4, d), (None, "embed"), cfg.init_std, cfg.pdtype)
     self.coord_bias = param(None, (d,), ("norm",), 0.0, cfg.pdtype, init="zeros")
     self.blocks = Block(cfg, rngs, stack=cfg.num_layers)
@@ -115,8 +116,7 @@ class Psi(nnx.Module):
 
   def logits(self, h):
     """fp32 logits (B, L, vocab) from hidden states."""
-    out = jnp.einsum("bld,dv->blv", h, self.head[...].astype(h.dtype),
-                     preferred_element_type=jnp.float32)
+    out = jnp.einsum("bld,dv->blv", h, self.head[...].astype(h.dtype), preferred_element_type=jnp.float32)
     return constrain(out, ("batch", "length", "act_vocab"))
 
   def __call__(self, tokens, positions, modality, cache=None, cache_index=None):

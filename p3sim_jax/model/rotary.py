@@ -6,6 +6,7 @@ style: the first half of the head holds the pairs' first elements. So the dot pr
 rotated query and key depends on the coordinates only through their differences per axis,
 which is what lets random-order (LRAS) patches attend by relative location.
 """
+
 from __future__ import annotations
 
 import jax
@@ -24,7 +25,7 @@ def rotary_tables(positions: jax.Array, sections: tuple[int, ...], theta: float)
     axis_of_pair.append(np.full(half, axis))
   freqs = jnp.asarray(np.concatenate(freqs), jnp.float32)
   axis_of_pair = np.concatenate(axis_of_pair)
-  angles = positions.astype(jnp.float32)[..., axis_of_pair] * freqs   # (B, L, hd/2)
+  angles = positions.astype(jnp.float32)[..., axis_of_pair] * freqs  # (B, L, hd/2)
   return jnp.cos(angles)[:, :, None, :], jnp.sin(angles)[:, :, None, :]
 
 

@@ -18,6 +18,7 @@ head_dim), costs a transposed fp32 copy of the cache per layer and step on CPU).
 a row's real end hold stale or padding entries; the mask hides them and a later write
 overwrites them. The maths is the model's (tests compare against a full forward pass).
 """
+
 from __future__ import annotations
 
 import math
@@ -77,13 +78,15 @@ def _attend(q, k_new, v_new, k_cache, v_cache, write_index):
     def dot(spec, x, y):
       return jnp.einsum(spec, x.astype(jnp.float32), y.astype(jnp.float32))
   else:
+
     def dot(spec, x, y):
       return jnp.einsum(spec, x, y.astype(x.dtype), precision=precision, preferred_element_type=jnp.float32)
+
   s_cache = dot("bwkrd,bksd->bkrws", qg, k_cache) * scale
   s_new = dot("bwkrd,bvkd->bkrwv", qg, k_new) * scale
-  seen = jnp.arange(k_cache.shape[2])[None, :] < write_index[:, None]             # (B, S)
+  seen = jnp.arange(k_cache.shape[2])[None, :] < write_index[:, None]  # (B, S)
   s_cache = jnp.where(seen[:, None, None, None, :], s_cache, -jnp.inf)
-  causal = jnp.arange(w)[None, :] <= jnp.arange(w)[:, None]                         # (W, W)
+  causal = jnp.arange(w)[None, :] <= jnp.arange(w)[:, None]  # (W, W)
   s_new = jnp.where(causal, s_new, -jnp.inf)
   m = jnp.maximum(s_cache.max(-1, keepdims=True), s_new.max(-1, keepdims=True))
   p_cache, p_new = jnp.exp(s_cache - m), jnp.exp(s_new - m)
@@ -98,7 +101,7 @@ def write(cache, k_new, v_new, write_index):
   """k_new/v_new (L, B, W, KV, hd) into the cache at row b's indices write_index[b] + [0, W)."""
   _, b, w, _, _ = k_new.shape
   rows = jnp.arange(b)[:, None]
-  idx = write_index[:, None] + jnp.arange(w, dtype=jnp.int32)[None, :]              # (B, W)
+  idx = write_index[:, None] + jnp.arange(w, dtype=jnp.int32)[None, :]  # (B, W)
   ck, cv = cache
   # advanced indices (rows, idx) around a slice: the update is laid out (B, W, L, KV, hd)
   ck = ck.at[:, rows, :, idx].set(k_new.transpose(1, 2, 0, 3, 4).astype(ck.dtype), mode="drop")
@@ -146,7 +149,7 @@ def range_logits(model: Psi, h, lo, hi, width: int):
   width static >= max(hi - lo). Returns (logits (R, width) fp32, -inf outside [lo, hi),
   start (R,): the vocabulary id of column 0, full-vocabulary logsumexp (R,)).
   """
-  full = model.logits(h[:, None])[:, 0]                        # (R, V) fp32
+  full = model.logits(h[:, None])[:, 0]  # (R, V) fp32
   v = full.shape[-1]
   start = jnp.clip(lo, 0, v - width)
   ids = start[:, None] + jnp.arange(width)[None, :]

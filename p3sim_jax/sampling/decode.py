@@ -7,6 +7,7 @@ Both are pure functions of (model, arrays); p3sim_jax.sampling.sampler jits them
 model's parameters as arguments (sharded like training) and the graph as a static argument.
 A row's draws depend only on its own key: step j of row r uses fold_in(key[r], j).
 """
+
 from __future__ import annotations
 
 from typing import NamedTuple
@@ -22,15 +23,15 @@ from p3sim_jax.sequence import PAD_ID
 
 
 class DecodeState(NamedTuple):
-  cache: tuple          # (k, v), each (num_layers, R, kv_heads, max_len, head_dim)
-  length: jax.Array     # int32 (R,) tokens written per row
-  hidden: jax.Array     # (R, d_model) final-normed hidden state of each row's last token
+  cache: tuple  # (k, v), each (num_layers, R, kv_heads, max_len, head_dim)
+  length: jax.Array  # int32 (R,) tokens written per row
+  hidden: jax.Array  # (R, d_model) final-normed hidden state of each row's last token
 
 
 class DecodeOutput(NamedTuple):
-  values: jax.Array     # int32 (R, M) drawn vocabulary ids, -1 past a row's last value
-  logprobs: jax.Array   # float32 (R, M) log p(value) under the model itself (full vocabulary,
-                        #   temperature 1, no filters): for scoring futures
+  values: jax.Array  # int32 (R, M) drawn vocabulary ids, -1 past a row's last value
+  logprobs: jax.Array  # float32 (R, M) log p(value) under the model itself (full vocabulary,
+  #   temperature 1, no filters): for scoring futures
   logits: jax.Array | None  # float32 (R, M, value_width) raw logits over each value's range
   starts: jax.Array | None  # int32 (R, M) vocabulary id of logits[..., 0]
 
@@ -48,18 +49,20 @@ def prefill(model: Psi, a: DecodeArrays, *, cache_len: int, chunk: int) -> Decod
   count = jnp.asarray(a.prefill_count, jnp.int32)
   if n % chunk:
     raise ValueError(f"prefill length {n} must be a multiple of the chunk {chunk}")
-  pieces = [x.reshape(b, n // chunk, chunk, *x.shape[2:]).swapaxes(0, 1)
-            for x in (a.prefill_tokens, a.prefill_positions, a.prefill_modality)]
+  pieces = [
+    x.reshape(b, n // chunk, chunk, *x.shape[2:]).swapaxes(0, 1)
+    for x in (a.prefill_tokens, a.prefill_positions, a.prefill_modality)
+  ]
   # the first chunk sees an empty cache: the model's plain causal attention, no cache read
-  h, cache = cached_forward.forward(model, *(p[0] for p in pieces), cache, jnp.zeros((b,), jnp.int32),
-                                    fresh=True)
+  h, cache = cached_forward.forward(model, *(p[0] for p in pieces), cache, jnp.zeros((b,), jnp.int32), fresh=True)
   last = _last_hidden(h, jnp.clip(count, 0, chunk))
   if n > chunk:
+
     def body(carry, xs):
       cache, last = carry
       i, tok, pos, mod = xs
       h, cache = cached_forward.forward(model, tok, pos, mod, cache, jnp.full((b,), i * chunk, jnp.int32))
-      local = count - i * chunk                      # the row's last token, if it is in this chunk
+      local = count - i * chunk  # the row's last token, if it is in this chunk
       here = (local >= 1) & (local <= chunk)
       last = jnp.where(here[:, None], _last_hidden(h, local), last)
       return (cache, last), None
@@ -73,13 +76,25 @@ def repeat_rows(state: DecodeState, num_samples: int) -> DecodeState:
   if num_samples == 1:
     return state
   cache = cached_forward.constrain_cache(tuple(jnp.repeat(c, num_samples, axis=1) for c in state.cache))
-  return DecodeState(cache, jnp.repeat(state.length, num_samples, axis=0),
-                     constrain(jnp.repeat(state.hidden, num_samples, axis=0), ("batch", "act_embed")))
+  return DecodeState(
+    cache,
+    jnp.repeat(state.length, num_samples, axis=0),
+    constrain(jnp.repeat(state.hidden, num_samples, axis=0), ("batch", "act_embed")),
+  )
 
 
-def decode(model: Psi, state: DecodeState, a: DecodeArrays, keys: jax.Array,
-           settings: filters.SamplingSettings, *, k_cap: int, value_width: int,
-           return_logits: bool, progress=None) -> tuple[DecodeOutput, DecodeState]:
+def decode(
+  model: Psi,
+  state: DecodeState,
+  a: DecodeArrays,
+  keys: jax.Array,
+  settings: filters.SamplingSettings,
+  *,
+  k_cap: int,
+  value_width: int,
+  return_logits: bool,
+  progress=None,
+) -> tuple[DecodeOutput, DecodeState]:
   """Draw every row's values in plan order. `a` holds the step fields for all R rows.
 
   progress: optional (every, host_fn): host_fn(j, total) is called every `every` steps

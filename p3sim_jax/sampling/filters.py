@@ -11,6 +11,7 @@ candidates instead of sorting the whole range (64000 ids in the paper's vocabula
 The result is exact whenever every row's top_k <= k_cap; `candidate_cap` picks the
 smallest power of two that guarantees that (or the whole range when top-k is off).
 """
+
 from __future__ import annotations
 
 from typing import NamedTuple
@@ -29,6 +30,7 @@ class SamplingSettings(NamedTuple):
   top_p: nucleus mass in (0, 1], 1 disables. greedy: argmax (ties: the lowest id).
   The defaults are the paper's inference settings (supplementary, "Inference settings").
   """
+
   temperature: float | np.ndarray = 1.0
   top_k: int | np.ndarray = 1000
   top_p: float | np.ndarray = 0.9
@@ -41,6 +43,7 @@ GREEDY = SamplingSettings(temperature=0.0, top_k=1, top_p=1.0, greedy=True)
 
 def settings_arrays(settings: SamplingSettings, rows: int) -> SamplingSettings:
   """Validated settings as per-row NumPy arrays of shape (rows,) (what the decode loop takes)."""
+
   def per_row(name, value, dtype):
     a = np.asarray(value)
     if a.ndim == 0:

@@ -15,6 +15,7 @@ last value and any trailing known tokens, so the cache ends holding the whole se
 Rows are right-padded: prefill to `prefill_len`, steps to `num_steps` (`count` 0 = no-op),
 step width to `width`. Bucketing the padded sizes keeps the number of compiled shapes small.
 """
+
 from __future__ import annotations
 
 from typing import NamedTuple, Sequence
@@ -23,28 +24,29 @@ import numpy as np
 
 from p3sim_jax.sequence import PAD_ID, Prompt
 
-SAMPLE = -1   # plan token meaning "draw this value"
+SAMPLE = -1  # plan token meaning "draw this value"
 
 
 class DecodeArrays(NamedTuple):
-  prefill_tokens: np.ndarray     # int32 (B, N)
+  prefill_tokens: np.ndarray  # int32 (B, N)
   prefill_positions: np.ndarray  # int32 (B, N, 4)
-  prefill_modality: np.ndarray   # int32 (B, N)
-  prefill_count: np.ndarray      # int32 (B,) real tokens in the prefill
-  step_tokens: np.ndarray        # int32 (B, M, W): SAMPLE at slot 0 = the value just drawn
-  step_positions: np.ndarray     # int32 (B, M, W, 4)
-  step_modality: np.ndarray      # int32 (B, M, W)
-  step_count: np.ndarray         # int32 (B, M) tokens each step writes (0: row finished)
-  value_lo: np.ndarray           # int32 (B, M) id range of value j
-  value_hi: np.ndarray           # int32 (B, M)
-  num_values: np.ndarray         # int32 (B,) values each row draws
+  prefill_modality: np.ndarray  # int32 (B, N)
+  prefill_count: np.ndarray  # int32 (B,) real tokens in the prefill
+  step_tokens: np.ndarray  # int32 (B, M, W): SAMPLE at slot 0 = the value just drawn
+  step_positions: np.ndarray  # int32 (B, M, W, 4)
+  step_modality: np.ndarray  # int32 (B, M, W)
+  step_count: np.ndarray  # int32 (B, M) tokens each step writes (0: row finished)
+  value_lo: np.ndarray  # int32 (B, M) id range of value j
+  value_hi: np.ndarray  # int32 (B, M)
+  num_values: np.ndarray  # int32 (B,) values each row draws
 
 
 class Layout(NamedTuple):
   """Where each row's tokens go, to rebuild full sequences on the host."""
-  evidence: list                  # per prompt: evidence tokens (N_e,)
-  plan_tokens: list               # per prompt: plan tokens (Q,), SAMPLE where drawn
-  value_lo: list                  # per prompt: (num_values,) lo of each drawn value
+
+  evidence: list  # per prompt: evidence tokens (N_e,)
+  plan_tokens: list  # per prompt: plan tokens (Q,), SAMPLE where drawn
+  value_lo: list  # per prompt: (num_values,) lo of each drawn value
 
 
 def round_up(n: int, multiple: int) -> int:
@@ -54,16 +56,23 @@ def round_up(n: int, multiple: int) -> int:
 
 def _check_prompt(i: int, p: Prompt, vocab_size: int, num_token_types: int):
   ev, q = p.evidence, p.query
-  for name, a, shape in (("evidence.tokens", ev.tokens, (None,)), ("evidence.positions", ev.positions, (None, 4)),
-                         ("evidence.modality", ev.modality, (None,)), ("query.tokens", q.tokens, (None,)),
-                         ("query.positions", q.positions, (None, 4)), ("query.modality", q.modality, (None,)),
-                         ("query.value_lo", q.value_lo, (None,)), ("query.value_hi", q.value_hi, (None,))):
+  for name, a, shape in (
+    ("evidence.tokens", ev.tokens, (None,)),
+    ("evidence.positions", ev.positions, (None, 4)),
+    ("evidence.modality", ev.modality, (None,)),
+    ("query.tokens", q.tokens, (None,)),
+    ("query.positions", q.positions, (None, 4)),
+    ("query.modality", q.modality, (None,)),
+    ("query.value_lo", q.value_lo, (None,)),
+    ("query.value_hi", q.value_hi, (None,)),
+  ):
     a = np.asarray(a)
     if not np.issubdtype(a.dtype, np.integer):
       raise TypeError(f"prompt {i}: {name} must be integers, got {a.dtype}")
     if a.ndim != len(shape) or any(s is not None and a.shape[d] != s for d, s in enumerate(shape)):
-      raise ValueError(f"prompt {i}: {name} must have shape {tuple('L' if s is None else s for s in shape)}, "
-                       f"got {a.shape}")
+      raise ValueError(
+        f"prompt {i}: {name} must have shape {tuple('L' if s is None else s for s in shape)}, got {a.shape}"
+      )
   if not (len(ev.tokens) == len(ev.positions) == len(ev.modality)):
     raise ValueError(f"prompt {i}: evidence tokens/positions/modality lengths differ")
   n = len(q.tokens)
@@ -73,8 +82,9 @@ def _check_prompt(i: int, p: Prompt, vocab_size: int, num_token_types: int):
     raise ValueError(f"prompt {i} is empty")
   toks = np.concatenate([ev.tokens, q.tokens[q.tokens != SAMPLE]])
   if toks.size and (toks.min() < 0 or toks.max() >= vocab_size):
-    raise ValueError(f"prompt {i}: token ids must lie in [0, {vocab_size}) (query: -1 = sample), got "
-                     f"[{toks.min()}, {toks.max()}]")
+    raise ValueError(
+      f"prompt {i}: token ids must lie in [0, {vocab_size}) (query: -1 = sample), got [{toks.min()}, {toks.max()}]"
+    )
   mods = np.concatenate([ev.modality, q.modality])
   if mods.min() < 0 or mods.max() >= num_token_types:
     raise ValueError(f"prompt {i}: modality ids must lie in [0, {num_token_types})")
@@ -84,16 +94,19 @@ def _check_prompt(i: int, p: Prompt, vocab_size: int, num_token_types: int):
   lo, hi = q.value_lo[s], q.value_hi[s]
   if np.any(lo >= hi) or np.any(lo < 0) or np.any(hi > vocab_size):
     j = int(np.argmax((lo >= hi) | (lo < 0) | (hi > vocab_size)))
-    raise ValueError(f"prompt {i}: sampled entry {j} has value range [{lo[j]}, {hi[j]}), which must be a "
-                     f"non-empty range inside [0, {vocab_size})")
+    raise ValueError(
+      f"prompt {i}: sampled entry {j} has value range [{lo[j]}, {hi[j]}), which must be a "
+      f"non-empty range inside [0, {vocab_size})"
+    )
   if len(ev.tokens) == 0 and (n == 0 or q.tokens[0] == SAMPLE):
     raise ValueError(f"prompt {i}: the first token must be known (evidence or the first query pointer)")
   if np.any(q.tokens < SAMPLE):
     raise ValueError(f"prompt {i}: query tokens must be ids >= 0 or -1 (sample)")
 
 
-def build(prompts: Sequence[Prompt], *, vocab_size: int, num_token_types: int,
-          length_bucket: int = 128, step_bucket: int = 64) -> tuple[DecodeArrays, Layout, int]:
+def build(
+  prompts: Sequence[Prompt], *, vocab_size: int, num_token_types: int, length_bucket: int = 128, step_bucket: int = 64
+) -> tuple[DecodeArrays, Layout, int]:
   """-> (arrays, layout, value_width): value_width = max(hi - lo) over drawn values."""
   if not prompts:
     raise ValueError("no prompts")
@@ -104,9 +117,13 @@ def build(prompts: Sequence[Prompt], *, vocab_size: int, num_token_types: int,
     ev, q = p.evidence, p.query
     drawn = np.flatnonzero(q.tokens == SAMPLE)
     head = drawn[0] if drawn.size else len(q.tokens)
-    pre.append((np.concatenate([ev.tokens, q.tokens[:head]]),
-                np.concatenate([ev.positions, q.positions[:head]]),
-                np.concatenate([ev.modality, q.modality[:head]])))
+    pre.append(
+      (
+        np.concatenate([ev.tokens, q.tokens[:head]]),
+        np.concatenate([ev.positions, q.positions[:head]]),
+        np.concatenate([ev.modality, q.modality[:head]]),
+      )
+    )
     bounds = np.append(drawn, len(q.tokens))
     row = [(q.tokens[a:b], q.positions[a:b], q.modality[a:b]) for a, b in zip(bounds[:-1], bounds[1:])]
     steps.append((row, q.value_lo[drawn], q.value_hi[drawn]))
@@ -121,16 +138,23 @@ def build(prompts: Sequence[Prompt], *, vocab_size: int, num_token_types: int,
   n = round_up(max(len(t) for t, _, _ in pre), length_bucket)
   m = round_up(max(len(r[0]) for r in steps), step_bucket)
   a = DecodeArrays(
-      prefill_tokens=np.full((b, n), PAD_ID, np.int32), prefill_positions=np.zeros((b, n, 4), np.int32),
-      prefill_modality=np.zeros((b, n), np.int32), prefill_count=np.zeros(b, np.int32),
-      step_tokens=np.full((b, m, width), PAD_ID, np.int32), step_positions=np.zeros((b, m, width, 4), np.int32),
-      step_modality=np.zeros((b, m, width), np.int32), step_count=np.zeros((b, m), np.int32),
-      value_lo=np.zeros((b, m), np.int32), value_hi=np.ones((b, m), np.int32), num_values=np.zeros(b, np.int32))
+    prefill_tokens=np.full((b, n), PAD_ID, np.int32),
+    prefill_positions=np.zeros((b, n, 4), np.int32),
+    prefill_modality=np.zeros((b, n), np.int32),
+    prefill_count=np.zeros(b, np.int32),
+    step_tokens=np.full((b, m, width), PAD_ID, np.int32),
+    step_positions=np.zeros((b, m, width, 4), np.int32),
+    step_modality=np.zeros((b, m, width), np.int32),
+    step_count=np.zeros((b, m), np.int32),
+    value_lo=np.zeros((b, m), np.int32),
+    value_hi=np.ones((b, m), np.int32),
+    num_values=np.zeros(b, np.int32),
+  )
   for i, ((t, pos, mod), (row, lo, hi)) in enumerate(zip(pre, steps)):
-    a.prefill_tokens[i, :len(t)], a.prefill_positions[i, :len(t)], a.prefill_modality[i, :len(t)] = t, pos, mod
+    a.prefill_tokens[i, : len(t)], a.prefill_positions[i, : len(t)], a.prefill_modality[i, : len(t)] = t, pos, mod
     a.prefill_count[i] = len(t)
     a.num_values[i] = len(row)
-    a.value_lo[i, :len(lo)], a.value_hi[i, :len(hi)] = lo, hi
+    a.value_lo[i, : len(lo)], a.value_hi[i, : len(hi)] = lo, hi
     for j, (st, sp, sm) in enumerate(row):
       k = len(st)
       a.step_tokens[i, j, :k], a.step_positions[i, j, :k], a.step_modality[i, j, :k] = st, sp, sm

@@ -11,6 +11,7 @@ greedy (filters.py). Evidence is prefilled once per prompt (and shared by its sa
 the values are then drawn by one compiled loop over a KV cache. Shapes are bucketed
 (length_bucket, step_bucket) so a new prompt of similar size reuses the compiled code.
 """
+
 from __future__ import annotations
 
 import contextlib
@@ -36,17 +37,18 @@ from p3sim_jax.train import sharding as sharding_lib
 @dataclasses.dataclass
 class SampleResult:
   """Rows are prompt-major: row = prompt * num_samples + sample."""
-  tokens: np.ndarray         # int32 (R, L) full sequences (evidence + plan with drawn values), PAD-padded
-  lengths: np.ndarray        # int32 (R,)
-  values: np.ndarray         # int32 (R, M) drawn vocabulary ids in plan order, -1 past a row's count
-  codes: np.ndarray          # int32 (R, M) the same as code indices (id - value_lo), -1 padded
-  logprobs: np.ndarray       # float32 (R, M) log p(value) under the unfiltered model
-  num_values: np.ndarray     # int32 (R,)
-  prompt_index: np.ndarray   # int32 (R,)
-  sample_index: np.ndarray   # int32 (R,)
-  prefill_s: float           # wall time of the prefill call (incl. compilation on first use)
-  decode_s: float            # wall time of the decode loop
-  logits: np.ndarray | None = None        # float32 (R, M, width) raw logits over each range
+
+  tokens: np.ndarray  # int32 (R, L) full sequences (evidence + plan with drawn values), PAD-padded
+  lengths: np.ndarray  # int32 (R,)
+  values: np.ndarray  # int32 (R, M) drawn vocabulary ids in plan order, -1 past a row's count
+  codes: np.ndarray  # int32 (R, M) the same as code indices (id - value_lo), -1 padded
+  logprobs: np.ndarray  # float32 (R, M) log p(value) under the unfiltered model
+  num_values: np.ndarray  # int32 (R,)
+  prompt_index: np.ndarray  # int32 (R,)
+  sample_index: np.ndarray  # int32 (R,)
+  prefill_s: float  # wall time of the prefill call (incl. compilation on first use)
+  decode_s: float  # wall time of the decode loop
+  logits: np.ndarray | None = None  # float32 (R, M, width) raw logits over each range
   logit_starts: np.ndarray | None = None  # int32 (R, M) vocabulary id of logits[..., 0]
 
   def parse(self, vocab: Vocabulary, row: int):
@@ -68,12 +70,14 @@ class SampleResult:
 def _cast_matrices(params, dtype):
   """Blocks' and head's weights -> dtype (they are only ever used cast to it); embeddings,
   norms and biases stay as they are (they enter fp32 sums before any cast)."""
+
   def cast(path, x):
     names = [getattr(k, "key", None) for k in path]
     matrix = names[0] == "head" or (names[0] == "blocks" and names[1] in ("attn", "mlp"))
     if matrix and jnp.issubdtype(x.dtype, jnp.floating):
-      return jax.jit(lambda a: a.astype(dtype))(x)     # keeps a sharded leaf's sharding
+      return jax.jit(lambda a: a.astype(dtype))(x)  # keeps a sharded leaf's sharding
     return x
+
   return jax.tree_util.tree_map_with_path(cast, params)
 
 
@@ -91,8 +95,7 @@ class _Progress:
     self.last = j
     dt = time.perf_counter() - self.t0
     rate = j / max(dt, 1e-9)
-    logging.info("decode step %d/%d (%d rows): %.1f steps/s, ETA %.0fs", j, total, self.rows, rate,
-                 (total - j) / rate)
+    logging.info("decode step %d/%d (%d rows): %.1f steps/s, ETA %.0fs", j, total, self.rows, rate, (total - j) / rate)
 
 
 def _as_key(key) -> jax.Array:
@@ -128,10 +131,20 @@ class Sampler:
   products are slower than converting fp32 weights on the fly).
   """
 
-  def __init__(self, graphdef, params, *, mesh: Mesh | None = None, rules=sharding_lib.RULES,
-               length_bucket: int = 128, step_bucket: int = 64, prefill_chunk: int = 4096,
-               compute_dtype: str | None = None, cast_params: bool | None = None,
-               progress_every: int = 256):
+  def __init__(
+    self,
+    graphdef,
+    params,
+    *,
+    mesh: Mesh | None = None,
+    rules=sharding_lib.RULES,
+    length_bucket: int = 128,
+    step_bucket: int = 64,
+    prefill_chunk: int = 4096,
+    compute_dtype: str | None = None,
+    cast_params: bool | None = None,
+    progress_every: int = 256,
+  ):
     model = nnx.merge(graphdef, params)
     if not isinstance(model, Psi):
       raise TypeError(f"Sampler needs a Psi graph, got {type(model).__name__}")
@@ -157,8 +170,9 @@ class Sampler:
       params = _cast_matrices(params, self.cfg.dtype)
     self.params = params
     self._prefill = jax.jit(self._prefill_impl, static_argnames=("cache_len", "chunk", "num_samples"))
-    self._decode = jax.jit(self._decode_impl, static_argnames=("k_cap", "value_width", "return_logits"),
-                           donate_argnums=(1,))
+    self._decode = jax.jit(
+      self._decode_impl, static_argnames=("k_cap", "value_width", "return_logits"), donate_argnums=(1,)
+    )
 
   @classmethod
   def from_model(cls, model: Psi, **kw) -> "Sampler":
@@ -190,21 +204,37 @@ class Sampler:
   def _prefill_impl(self, params, arrays, *, cache_len, chunk, num_samples):
     model = nnx.merge(self.graphdef, params)
     b = arrays.prefill_tokens.shape[0]
-    with self._ctx(b):                  # the prompts' rows (may not split over the mesh) ...
+    with self._ctx(b):  # the prompts' rows (may not split over the mesh) ...
       state = decode_lib.prefill(model, arrays, cache_len=cache_len, chunk=chunk)
-    with self._ctx(b * num_samples):    # ... then all R rows (usually do)
+    with self._ctx(b * num_samples):  # ... then all R rows (usually do)
       return decode_lib.repeat_rows(state, num_samples)
 
   def _decode_impl(self, params, state, arrays, keys, settings, *, k_cap, value_width, return_logits):
     model = nnx.merge(self.graphdef, params)
     progress = (self.progress_every, self._progress) if self.progress_every > 0 else None
     with self._ctx(keys.shape[0]):
-      return decode_lib.decode(model, state, arrays, keys, settings, k_cap=k_cap,
-                               value_width=value_width, return_logits=return_logits, progress=progress)
+      return decode_lib.decode(
+        model,
+        state,
+        arrays,
+        keys,
+        settings,
+        k_cap=k_cap,
+        value_width=value_width,
+        return_logits=return_logits,
+        progress=progress,
+      )
 
   # ---- public API ---------------------------------------------------------------------------
-  def sample(self, prompts: Prompt | Sequence[Prompt], key, settings: filters.SamplingSettings = filters.PAPER,
-             *, num_samples: int = 1, return_logits: bool = False) -> SampleResult:
+  def sample(
+    self,
+    prompts: Prompt | Sequence[Prompt],
+    key,
+    settings: filters.SamplingSettings = filters.PAPER,
+    *,
+    num_samples: int = 1,
+    return_logits: bool = False,
+  ) -> SampleResult:
     """Draw every queried value of every prompt, num_samples times each.
 
     prompts: one Prompt or a list (B); rows = B * num_samples, prompt-major. key: int seed
@@ -218,8 +248,13 @@ class Sampler:
       raise ValueError(f"num_samples must be >= 1, got {num_samples}")
     cfg = self.cfg
     bucket = self.length_bucket
-    a, layout, width = plan.build(prompts, vocab_size=cfg.vocab_size, num_token_types=cfg.num_token_types,
-                                  length_bucket=bucket, step_bucket=self.step_bucket)
+    a, layout, width = plan.build(
+      prompts,
+      vocab_size=cfg.vocab_size,
+      num_token_types=cfg.num_token_types,
+      length_bucket=bucket,
+      step_bucket=self.step_bucket,
+    )
     n = a.prefill_tokens.shape[1]
     # chunks of at most prefill_chunk tokens, as equal as the bucket allows (768 -> 2 x 384,
     # not 2 x 512 with a padded quarter)
@@ -227,18 +262,34 @@ class Sampler:
     chunk = plan.round_up(-(-n // pieces), bucket) if pieces > 1 else n
     grow = pieces * chunk - n
     if grow:
-      a = a._replace(prefill_tokens=np.pad(a.prefill_tokens, ((0, 0), (0, grow))),
-                     prefill_positions=np.pad(a.prefill_positions, ((0, 0), (0, grow), (0, 0))),
-                     prefill_modality=np.pad(a.prefill_modality, ((0, 0), (0, grow))))
+      a = a._replace(
+        prefill_tokens=np.pad(a.prefill_tokens, ((0, 0), (0, grow))),
+        prefill_positions=np.pad(a.prefill_positions, ((0, 0), (0, grow), (0, 0))),
+        prefill_modality=np.pad(a.prefill_modality, ((0, 0), (0, grow))),
+      )
     cache_len = plan.cache_length(a, bucket)
     b = len(prompts)
     rows = b * num_samples
     st = filters.settings_arrays(settings, rows)
     k_cap = filters.candidate_cap(st, width)
-    steps = a if num_samples == 1 else a._replace(**{
-        f: np.repeat(getattr(a, f), num_samples, axis=0)
-        for f in ("step_tokens", "step_positions", "step_modality", "step_count", "value_lo", "value_hi",
-                  "num_values")})
+    steps = (
+      a
+      if num_samples == 1
+      else a._replace(
+        **{
+          f: np.repeat(getattr(a, f), num_samples, axis=0)
+          for f in (
+            "step_tokens",
+            "step_positions",
+            "step_modality",
+            "step_count",
+            "value_lo",
+            "value_hi",
+            "num_values",
+          )
+        }
+      )
+    )
     base = _as_key(key)
     keys = jax.vmap(lambda i: jax.random.fold_in(base, i))(jnp.arange(rows))
 
@@ -247,8 +298,9 @@ class Sampler:
     jax.block_until_ready(state)
     t1 = time.perf_counter()
     self._progress.start(rows)
-    out, state = self._decode(self.params, state, steps, keys, st, k_cap=k_cap, value_width=width,
-                              return_logits=return_logits)
+    out, state = self._decode(
+      self.params, state, steps, keys, st, k_cap=k_cap, value_width=width, return_logits=return_logits
+    )
     out = jax.device_get(out)
     t2 = time.perf_counter()
     del state
@@ -263,11 +315,26 @@ class Sampler:
     codes = np.where(values >= 0, values - lo, -1).astype(np.int32)
     tokens, lengths = plan.assemble(layout, values, prompt_of_row)
     total = int(counts.sum())
-    logging.info("sampled %d values in %d rows: prefill %.3fs (%d tokens), decode %.3fs (%.1f values/s)",
-                 total, rows, t1 - t0, int(a.prefill_count.sum()), t2 - t1, total / max(t2 - t1, 1e-9))
+    logging.info(
+      "sampled %d values in %d rows: prefill %.3fs (%d tokens), decode %.3fs (%.1f values/s)",
+      total,
+      rows,
+      t1 - t0,
+      int(a.prefill_count.sum()),
+      t2 - t1,
+      total / max(t2 - t1, 1e-9),
+    )
     return SampleResult(
-        tokens=tokens, lengths=lengths, values=values, codes=codes,
-        logprobs=np.asarray(out.logprobs)[:, :m], num_values=counts, prompt_index=prompt_of_row,
-        sample_index=np.tile(np.arange(num_samples), b).astype(np.int32), prefill_s=t1 - t0, decode_s=t2 - t1,
-        logits=None if out.logits is None else np.asarray(out.logits)[:, :m],
-        logit_starts=None if out.starts is None else np.asarray(out.starts)[:, :m])
+      tokens=tokens,
+      lengths=lengths,
+      values=values,
+      codes=codes,
+      logprobs=np.asarray(out.logprobs)[:, :m],
+      num_values=counts,
+      prompt_index=prompt_of_row,
+      sample_index=np.tile(np.arange(num_samples), b).astype(np.int32),
+      prefill_s=t1 - t0,
+      decode_s=t2 - t1,
+      logits=None if out.logits is None else np.asarray(out.logits)[:, :m],
+      logit_starts=None if out.starts is None else np.asarray(out.starts)[:, :m],
+    )

@@ -1,10 +1,20 @@
 """The P3Sim simulator: Psi + Gamma + mu + HLQ codecs at rollout time. See docs/interfaces.md
 "## Simulator"."""
+
 from p3sim_jax.simulator.config import SimulatorConfig
 from p3sim_jax.simulator.frame import Frame, check_frame
 from p3sim_jax.simulator.prompt import SlotLayout, StepPrompt, step_prompt
 from p3sim_jax.simulator.rollout import Rollout
 from p3sim_jax.simulator.simulator import Simulator, StepResult
 
-__all__ = ["Simulator", "SimulatorConfig", "StepResult", "Frame", "check_frame", "Rollout", "SlotLayout",
-           "StepPrompt", "step_prompt"]
+__all__ = [
+  "Simulator",
+  "SimulatorConfig",
+  "StepResult",
+  "Frame",
+  "check_frame",
+  "Rollout",
+  "SlotLayout",
+  "StepPrompt",
+  "step_prompt",
+]

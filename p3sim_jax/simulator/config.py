@@ -1,4 +1,5 @@
 """SimulatorConfig: how a step turns Gamma's conditioning into a prompt and samples it."""
+
 from __future__ import annotations
 
 import dataclasses
@@ -18,9 +19,9 @@ class SimulatorConfig:
   greedy: bool = False
   # Pathway (main text, "Flexible inference pathways"): D_1 ~ Psi(I_0, D_0, F, D_1^sparse)
   # for the depth patches Gamma could not supply, then I_1 ~ Psi(I_0, D_0, F, D_1).
-  use_flow: bool = True          # prompt F_{0->1} (valid patches); False: depth-only pathway
+  use_flow: bool = True  # prompt F_{0->1} (valid patches); False: depth-only pathway
   use_sparse_depth: bool = True  # prompt D_1^sparse (valid patches)
-  sample_depth: bool = True      # query the missing D_1 patches before I_1 (else I_1 sees sparse D_1 only)
+  sample_depth: bool = True  # query the missing D_1 patches before I_1 (else I_1 sees sparse D_1 only)
   # Multi-step (supplementary, scene description): I_0 stays in slot 0, the latest frame
   # (I_{t-1}, D_{t-1}) in slot 1, the target in slot 2: D_2 ~ Psi(I_0, I_1, D_1, F_12, D_2^sparse).
   # Needs max_frames >= 3; otherwise (or False) the latest frame is the only context.
@@ -36,7 +37,7 @@ class SimulatorConfig:
   # Sampler shape buckets (compiled shapes are reused across prompts of similar size).
   length_bucket: int = 128
   step_bucket: int = 64
-  prefill_chunk: int = 4096   # evidence prefilled in one pass up to this length (the sampler's default)
+  prefill_chunk: int = 4096  # evidence prefilled in one pass up to this length (the sampler's default)
 
   def __post_init__(self):
     if self.conditioning not in CONDITIONING:
@@ -48,6 +49,7 @@ class SimulatorConfig:
 
   def sampling(self):
     from p3sim_jax.sampling import SamplingSettings
+
     return SamplingSettings(temperature=self.temperature, top_k=self.top_k, top_p=self.top_p, greedy=self.greedy)
 
   @classmethod
@@ -65,9 +67,9 @@ class SimulatorConfig:
     if isinstance(d.get("memory"), Mapping) or hasattr(d.get("memory"), "to_dict"):
       m = dict(d["memory"])
       b = m.get("bounds")
-      if isinstance(b, Mapping) or hasattr(b, "to_dict"):   # config files: {"lo": xyz, "hi": xyz}
+      if isinstance(b, Mapping) or hasattr(b, "to_dict"):  # config files: {"lo": xyz, "hi": xyz}
         b = (tuple(b["lo"]), tuple(b["hi"]))
-        b = None if not any(b[0]) and not any(b[1]) else b   # all zeros: from the first frame
+        b = None if not any(b[0]) and not any(b[1]) else b  # all zeros: from the first frame
       m["bounds"] = None if b is None else tuple(tuple(v) for v in b)
       d["memory"] = MemoryConfig(**m)
     return cls(**d)

@@ -7,6 +7,7 @@ sampler draws it. Comparing the ground truth's NLL with the training loss (and w
 shuffled answer's) tells whether the prompts speak the language Psi was trained on: a
 layout the model never saw gives NLLs far above its training loss.
 """
+
 from __future__ import annotations
 
 import jax
@@ -33,8 +34,9 @@ def fill_answers(vocab: Vocabulary, sp: StepPrompt, codes: dict[str, np.ndarray]
   return tokens
 
 
-def answer_nll(model, vocab: Vocabulary, sp: StepPrompt, codes: dict[str, np.ndarray], *,
-               normalize: str = "range") -> dict:
+def answer_nll(
+  model, vocab: Vocabulary, sp: StepPrompt, codes: dict[str, np.ndarray], *, normalize: str = "range"
+) -> dict:
   """{"all", "depth", "rgb"}: mean NLL (nats) per queried value of the given answer.
 
   normalize: "range" (over the value's own id range, as the sampler draws) or "vocab"
@@ -49,7 +51,7 @@ def answer_nll(model, vocab: Vocabulary, sp: StepPrompt, codes: dict[str, np.nda
   logits = np.asarray(jax.jit(lambda t, p, m: model(t, p, m))(tokens[None], positions[None], modality[None]))[0]
   n_ev = len(ev.tokens)
   drawn = np.flatnonzero(q.tokens == -1)
-  at = n_ev + drawn                                   # sequence index of each drawn value
+  at = n_ev + drawn  # sequence index of each drawn value
   out, per = {}, []
   for k, i in enumerate(at):
     lo, hi = q.value_lo[drawn[k]], q.value_hi[drawn[k]]

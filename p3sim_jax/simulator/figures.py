@@ -1,6 +1,7 @@
 """Pictures of a rollout: one row per step, columns
 source | Gamma's sparse target depth | Gamma's flow | prediction | predicted depth | ground truth.
 """
+
 from __future__ import annotations
 
 import numpy as np
@@ -9,17 +10,18 @@ from PIL import Image, ImageDraw
 COLUMNS = ("source", "sparse depth", "flow", "prediction", "pred. depth", "ground truth")
 
 
-def depth_image(depth: np.ndarray, valid: np.ndarray | None = None, lo: float | None = None,
-                hi: float | None = None) -> np.ndarray:
+def depth_image(
+  depth: np.ndarray, valid: np.ndarray | None = None, lo: float | None = None, hi: float | None = None
+) -> np.ndarray:
   """(H, W) z-depth -> (H, W, 3) in [0, 1]: near bright yellow, far dark blue, invalid black."""
   valid = (depth > 0) & np.isfinite(depth) if valid is None else valid & (depth > 0)
   if not valid.any():
     return np.zeros(depth.shape + (3,), np.float32)
   inv = np.where(valid, 1.0 / np.maximum(depth, 1e-6), 0.0)
-  inv_lo = float(inv[valid].min()) if hi is None else 1.0 / hi   # far end
-  inv_hi = float(inv[valid].max()) if lo is None else 1.0 / lo   # near end
+  inv_lo = float(inv[valid].min()) if hi is None else 1.0 / hi  # far end
+  inv_hi = float(inv[valid].max()) if lo is None else 1.0 / lo  # near end
   u = np.clip((inv - inv_lo) / max(inv_hi - inv_lo, 1e-9), 0, 1)
-  rgb = np.stack([0.1 + 0.9 * u, 0.1 + 0.8 * u ** 1.5, 0.5 * (1 - u) + 0.1], -1)
+  rgb = np.stack([0.1 + 0.9 * u, 0.1 + 0.8 * u**1.5, 0.5 * (1 - u) + 0.1], -1)
   return np.where(valid[..., None], rgb, 0.0).astype(np.float32)
 
 
@@ -59,10 +61,14 @@ def rollout_strip(rows: list[dict], path: str, scale: int = 2) -> str:
   for r, row in enumerate(rows):
     y = head + r * (th + head + gap)
     draw.text((pad + 2, y), row.get("label", f"step {r + 1}"), fill=(0, 0, 0))
-    tiles = [row["source"], depth_image(row["sparse_depth"], row["sparse_valid"], lo, hi),
-             flow_image(row["flow"], row["flow_valid"]), row["prediction"],
-             depth_image(row["pred_depth"], None, lo, hi),
-             row["target"] if row.get("target") is not None else np.zeros((h, w, 3), np.float32)]
+    tiles = [
+      row["source"],
+      depth_image(row["sparse_depth"], row["sparse_valid"], lo, hi),
+      flow_image(row["flow"], row["flow_valid"]),
+      row["prediction"],
+      depth_image(row["pred_depth"], None, lo, hi),
+      row["target"] if row.get("target") is not None else np.zeros((h, w, 3), np.float32),
+    ]
     for c, tile in enumerate(tiles):
       img = Image.fromarray((np.clip(tile, 0, 1) * 255 + 0.5).astype(np.uint8)).resize((tw, th), Image.NEAREST)
       canvas.paste(img, (pad + c * (tw + pad), y + head - 2))
@@ -82,8 +88,9 @@ def sample_strip(samples: np.ndarray, target: np.ndarray | None, path: str, psnr
   for c, (tile, name) in enumerate(zip(tiles, names)):
     x = pad + c * (w * scale + pad)
     draw.text((x + 2, 1), name, fill=(0, 0, 0))
-    img = Image.fromarray((np.clip(tile, 0, 1) * 255 + 0.5).astype(np.uint8)).resize((w * scale, h * scale),
-                                                                                     Image.NEAREST)
+    img = Image.fromarray((np.clip(tile, 0, 1) * 255 + 0.5).astype(np.uint8)).resize(
+      (w * scale, h * scale), Image.NEAREST
+    )
     canvas.paste(img, (x, head))
   canvas.save(path)
   return path

@@ -4,6 +4,7 @@ Every array follows DESIGN.md section 3: rgb float32 in [0, 1] (H, W, 3), z-dept
 (0 = no measurement), K (3, 3) pixels, pose world-from-camera (OpenCV), seg int labels
 (0 = background). Errors are ValueErrors that name the argument.
 """
+
 from __future__ import annotations
 
 import dataclasses
@@ -15,11 +16,11 @@ from geometry import validation
 
 @dataclasses.dataclass(frozen=True)
 class Frame:
-  rgb: np.ndarray            # (H, W, 3) float32 in [0, 1]
-  depth: np.ndarray          # (H, W) float32 z-depth, 0 = no measurement
-  K: np.ndarray              # (3, 3) float64
-  pose: np.ndarray           # (4, 4) float64 world-from-camera
-  seg: np.ndarray | None = None   # (H, W) int32 labels
+  rgb: np.ndarray  # (H, W, 3) float32 in [0, 1]
+  depth: np.ndarray  # (H, W) float32 z-depth, 0 = no measurement
+  K: np.ndarray  # (3, 3) float64
+  pose: np.ndarray  # (4, 4) float64 world-from-camera
+  seg: np.ndarray | None = None  # (H, W) int32 labels
 
   @property
   def size(self) -> tuple[int, int]:
@@ -39,8 +40,7 @@ def check_frame(rgb, depth, K, pose, seg=None, *, size: int | None = None, name:
     raise ValueError(f"{name} rgb must lie in [0, 1], got [{rgb.min():.3g}, {rgb.max():.3g}]")
   h, w = rgb.shape[:2]
   if size is not None and (h, w) != (size, size):
-    raise ValueError(f"{name} rgb is {h}x{w}; the model works at {size}x{size} (resize first, "
-                     f"scaling K with it)")
+    raise ValueError(f"{name} rgb is {h}x{w}; the model works at {size}x{size} (resize first, scaling K with it)")
   if depth is None:
     raise ValueError(f"{name} depth is required (z-depth, 0 = no measurement)")
   depth_arr = np.asarray(depth)

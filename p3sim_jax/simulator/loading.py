@@ -9,6 +9,7 @@ block rebuilds Psi and its optimizer/schedule blocks give the checkpoint's state
 p3sim_jax never imports data_pipeline, so the training-free reference codec is passed in
 (`make_reference(modality, n_codes, codebook_size, patch)`) by the entry point.
 """
+
 from __future__ import annotations
 
 import logging
@@ -23,6 +24,7 @@ log = logging.getLogger(__name__)
 
 def latest_step(workdir: str) -> int | None:
   import orbax.checkpoint as ocp
+
   directory = os.path.join(workdir, "checkpoints")
   if "://" not in directory and not os.path.isdir(directory):
     return None
@@ -40,8 +42,10 @@ def load_psi(pretrain_config, workdir: str, step: int | None = None, *, mesh=Non
   directory = os.path.join(workdir, "checkpoints")
   directory = directory if "://" in directory else os.path.abspath(directory)
   if "://" not in directory and not os.path.isdir(directory):
-    raise FileNotFoundError(f"no checkpoints under {directory!r}: train first (python -m experiments.pretrain "
-                            f"--workdir {workdir}) or point the config's workdir at a pretraining run")
+    raise FileNotFoundError(
+      f"no checkpoints under {directory!r}: train first (python -m experiments.pretrain "
+      f"--workdir {workdir}) or point the config's workdir at a pretraining run"
+    )
   run_config.check_same_model(workdir, pretrain_config.model, "the rollout's config.pretrain")
   # One device is enough at rollout time; orbax reshards the saved arrays onto it.
   mesh = mesh or sharding_lib.make_mesh(dict(data=1, fsdp=1, tensor=1), devices=jax.devices()[:1])
@@ -63,14 +67,17 @@ def load_psi(pretrain_config, workdir: str, step: int | None = None, *, mesh=Non
 def load_codecs(specs: Mapping[str, object], seq_cfg, *, make_reference: Callable | None = None) -> dict:
   """{modality: codec dir | "reference" | a codec object | "none"} -> {modality: codec}."""
   from p3sim_jax.tokenizer import load_codec
+
   out = {}
   for m, spec in specs.items():
     if spec is None or spec == "none" or spec == "":
       continue
     if isinstance(spec, str) and spec == "reference":
       if make_reference is None:
-        raise ValueError(f"{m} codec 'reference' needs make_reference (the entry point passes "
-                         f"data_pipeline.reference_codec.ReferenceCodec)")
+        raise ValueError(
+          f"{m} codec 'reference' needs make_reference (the entry point passes "
+          f"data_pipeline.reference_codec.ReferenceCodec)"
+        )
       if m not in seq_cfg["modalities"]:
         raise ValueError(f"{m} codec: the sequence config has no {m} modality")
       mc = seq_cfg["modalities"][m]

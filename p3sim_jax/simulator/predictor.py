@@ -10,6 +10,7 @@ pathway of Simulator.step. Items at another (square) resolution are resampled to
 model's (K scaled with the image) and the prediction back. The sample key is derived
 from the item's name, so a rerun reproduces every image.
 """
+
 from __future__ import annotations
 
 import zlib
@@ -23,15 +24,15 @@ from p3sim_jax.simulator.frame import check_frame
 
 
 class SimulatorPredictor:
-
   def __init__(self, simulator, *, seed: int = 0, name: str = "p3sim"):
     self.simulator, self.seed, self.name = simulator, int(seed), name
 
   def predict(self, inputs: PredictorInput) -> Prediction:
     sim = self.simulator
     if inputs.source_depth is None:
-      raise ItemError(f"item {inputs.name!r}: p3sim needs source depth (the benchmark's or a depth file); "
-                      f"the item has none")
+      raise ItemError(
+        f"item {inputs.name!r}: p3sim needs source depth (the benchmark's or a depth file); the item has none"
+      )
     V, H, W, _ = inputs.source_rgb.shape
     if H != W:
       raise ItemError(f"item {inputs.name!r}: p3sim works on square images, got {H}x{W}")
@@ -46,7 +47,7 @@ class SimulatorPredictor:
     except ValueError as e:
       raise ItemError(f"item {inputs.name!r}: {e}") from e
     cond = None
-    if V > 1 and inputs.motions is None:   # static scene: every view's geometry, view 0 last (its flow)
+    if V > 1 and inputs.motions is None:  # static scene: every view's geometry, view 0 last (its flow)
       memory = SceneMemory(sim.config.memory)
       for v in list(range(1, V)) + [0]:
         memory.integrate(depth[v], K, inputs.source_poses[v], seg if v == 0 else None, None)
@@ -60,5 +61,9 @@ class SimulatorPredictor:
       pred_depth = resize_nearest(pred_depth, H, W)
       pred_seg = None if pred_seg is None else resize_nearest(pred_seg, H, W)
       holes = resize_nearest(holes, H, W)
-    return Prediction(rgb=np.clip(pred_rgb, 0, 1).astype(np.float32), depth=pred_depth.astype(np.float32),
-                      seg=None if pred_seg is None else pred_seg.astype(np.int32), holes=holes)
+    return Prediction(
+      rgb=np.clip(pred_rgb, 0, 1).astype(np.float32),
+      depth=pred_depth.astype(np.float32),
+      seg=None if pred_seg is None else pred_seg.astype(np.int32),
+      holes=holes,
+    )

@@ -13,6 +13,7 @@ Because decoding is autoregressive, every RGB value is drawn after (and conditio
 the whole target depth. The layout follows the training sequences: flow sits between the
 frames it connects and a frame's depth precedes its RGB (data_pipeline.training_sequences).
 """
+
 from __future__ import annotations
 
 import dataclasses
@@ -25,8 +26,9 @@ from p3sim_jax.sequence import Prompt, Segment, Vocabulary, build_prompt
 @dataclasses.dataclass(frozen=True)
 class SlotLayout:
   """Which frame slot holds what in one step's prompt."""
-  context: int               # slot of the latest (source) frame; the flow starts here
-  target: int                # slot being predicted (= context + 1)
+
+  context: int  # slot of the latest (source) frame; the flow starts here
+  target: int  # slot being predicted (= context + 1)
   anchor: int | None = None  # slot of the first frame's RGB in multi-step rollouts
 
   @classmethod
@@ -44,18 +46,28 @@ class SlotLayout:
 class StepPrompt:
   prompt: Prompt
   layout: SlotLayout
-  depth_evidence: np.ndarray   # (G, G) bool: target-depth patches given as evidence
-  flow_evidence: np.ndarray    # (G, G) bool: flow patches given as evidence
-  depth_query: np.ndarray      # (G, G) bool: target-depth patches Psi samples
-  rgb_query: np.ndarray        # (G, G) bool: target-RGB patches Psi samples
-  counts: dict                 # patches per segment name (see `segments`)
-  segments: list               # [(name, modality, slot, n_patches, "evidence" | "query")] in order
+  depth_evidence: np.ndarray  # (G, G) bool: target-depth patches given as evidence
+  flow_evidence: np.ndarray  # (G, G) bool: flow patches given as evidence
+  depth_query: np.ndarray  # (G, G) bool: target-depth patches Psi samples
+  rgb_query: np.ndarray  # (G, G) bool: target-RGB patches Psi samples
+  counts: dict  # patches per segment name (see `segments`)
+  segments: list  # [(name, modality, slot, n_patches, "evidence" | "query")] in order
 
 
-def step_prompt(vocab: Vocabulary, rng: np.random.Generator, layout: SlotLayout, *,
-                rgb_context: np.ndarray, depth_context: np.ndarray, depth_sparse: np.ndarray | None,
-                depth_valid: np.ndarray, flow: np.ndarray | None, flow_valid: np.ndarray,
-                rgb_anchor: np.ndarray | None = None, sample_depth: bool = True) -> StepPrompt:
+def step_prompt(
+  vocab: Vocabulary,
+  rng: np.random.Generator,
+  layout: SlotLayout,
+  *,
+  rgb_context: np.ndarray,
+  depth_context: np.ndarray,
+  depth_sparse: np.ndarray | None,
+  depth_valid: np.ndarray,
+  flow: np.ndarray | None,
+  flow_valid: np.ndarray,
+  rgb_anchor: np.ndarray | None = None,
+  sample_depth: bool = True,
+) -> StepPrompt:
   """Code grids (G, G, n_codes) int and patch masks (G, G) bool -> the step's prompt.
 
   depth_sparse / flow None: that evidence is left out (its mask is ignored).
@@ -63,8 +75,9 @@ def step_prompt(vocab: Vocabulary, rng: np.random.Generator, layout: SlotLayout,
   g, p = vocab.grid, vocab.num_patches
   for name, mask in (("depth_valid", depth_valid), ("flow_valid", flow_valid)):
     if np.asarray(mask).shape != (g, g) or np.asarray(mask).dtype != bool:
-      raise ValueError(f"{name} must be a ({g}, {g}) bool patch mask, got {np.asarray(mask).dtype} "
-                       f"{np.asarray(mask).shape}")
+      raise ValueError(
+        f"{name} must be a ({g}, {g}) bool patch mask, got {np.asarray(mask).dtype} {np.asarray(mask).shape}"
+      )
   if (rgb_anchor is None) != (layout.anchor is None):
     raise ValueError("rgb_anchor must be given exactly when the layout has an anchor slot")
   depth_ev = np.asarray(depth_valid, bool) if depth_sparse is not None else np.zeros((g, g), bool)
@@ -93,7 +106,9 @@ def step_prompt(vocab: Vocabulary, rng: np.random.Generator, layout: SlotLayout,
   add("depth_query", Segment("depth", layout.target, order=perm(), keep=depth_q), "query")
   add("rgb_query", Segment("rgb", layout.target, order=perm(), keep=rgb_q), "query")
   prompt = build_prompt(vocab, evidence, queries)
-  counts = {name: 0 for name in ("rgb_anchor", "rgb_context", "depth_context", "flow", "depth_sparse",
-                                 "depth_query", "rgb_query")}
+  counts = {
+    name: 0
+    for name in ("rgb_anchor", "rgb_context", "depth_context", "flow", "depth_sparse", "depth_query", "rgb_query")
+  }
   counts.update({name: n for name, _, _, n, _ in segments})
   return StepPrompt(prompt, layout, depth_ev, flow_ev, depth_q, rgb_q, counts, segments)

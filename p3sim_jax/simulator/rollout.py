@@ -11,6 +11,7 @@ Step t uses I_0 in slot 0, the latest frame (I_{t-1}, D_{t-1}) in slot 1 and pre
 the frame closest to the current target"); the first step is the plain two-slot pathway.
 `motions` are always previous frame -> target, as in SceneMemory.integrate.
 """
+
 from __future__ import annotations
 
 import jax
@@ -21,12 +22,12 @@ from p3sim_jax.simulator.frame import Frame, check_frame, check_motions
 
 
 class Rollout:
-
   def __init__(self, simulator, first: Frame):
     self.simulator = simulator
     cfg = simulator.config
-    first = check_frame(first.rgb, first.depth, first.K, first.pose, first.seg, size=simulator.image_size,
-                        name="first frame")
+    first = check_frame(
+      first.rgb, first.depth, first.K, first.pose, first.seg, size=simulator.image_size, name="first frame"
+    )
     self.memory = SceneMemory(cfg.memory)
     self.memory.integrate(first.depth, first.K, first.pose, first.seg, None)
     self.frames: list[Frame] = [first]
@@ -34,8 +35,7 @@ class Rollout:
 
   @property
   def uses_anchor(self) -> bool:
-    return (self.simulator.config.anchor_first_frame and len(self.frames) > 1
-            and self.simulator.vocab.max_frames >= 3)
+    return self.simulator.config.anchor_first_frame and len(self.frames) > 1 and self.simulator.vocab.max_frames >= 3
 
   def step(self, target_pose, motions=None, *, key=0, num_samples: int = 1, keep: int = 0):
     """Predict the next frame, integrate sample `keep` into the memory, return the StepResult."""
@@ -49,8 +49,7 @@ class Rollout:
     if sim.config.conditioning == "memory":
       cond = self.memory.geometrize(target_pose, motions)
     anchor = self.frames[0].rgb if self.uses_anchor else None
-    out = sim.step(latest, target_pose, motions, key=key, num_samples=num_samples, anchor_rgb=anchor,
-                   conditioning=cond)
+    out = sim.step(latest, target_pose, motions, key=key, num_samples=num_samples, anchor_rgb=anchor, conditioning=cond)
     frame = Frame(out.rgb[keep], out.depth[keep], latest.K, target_pose, out.seg)
     self.memory.integrate(frame.depth, frame.K, frame.pose, frame.seg, motions)
     self.frames.append(frame)

@@ -11,6 +11,7 @@ A step (see prompt.py for the exact token layout):
   3. Psi samples the missing target-depth patches, then every target RGB patch.
   4. The codecs decode the drawn codes; target labels come from the moved geometry.
 """
+
 from __future__ import annotations
 
 import dataclasses
@@ -37,16 +38,17 @@ CODEC_FIELDS = ("modality", "patch", "n_codes", "codebook_size", "encode", "deco
 @dataclasses.dataclass
 class StepResult:
   """One step's prediction. Sample-leading arrays have S = num_samples rows."""
-  rgb: np.ndarray              # (S, H, W, 3) float32 in [0, 1]
-  depth: np.ndarray            # (S, H, W) float32 z-depth (0 = none)
-  seg: np.ndarray | None       # (H, W) int32 target labels (None: the source had none)
-  target_pose: np.ndarray      # (4, 4)
-  conditioning: Conditioning   # Gamma's output for this step
-  prompt: StepPrompt           # the prompt, its layout, masks and per-segment patch counts
-  rgb_codes: np.ndarray        # (S, G, G, n_rgb) int32 sampled target RGB codes
-  depth_codes: np.ndarray      # (S, G, G, n_depth) int32 target depth codes (evidence + sampled)
-  samples: SampleResult        # the sampler's raw output (tokens, logprobs, timings)
-  timings: dict                # seconds: geometry, encode, sample, decode, labels
+
+  rgb: np.ndarray  # (S, H, W, 3) float32 in [0, 1]
+  depth: np.ndarray  # (S, H, W) float32 z-depth (0 = none)
+  seg: np.ndarray | None  # (H, W) int32 target labels (None: the source had none)
+  target_pose: np.ndarray  # (4, 4)
+  conditioning: Conditioning  # Gamma's output for this step
+  prompt: StepPrompt  # the prompt, its layout, masks and per-segment patch counts
+  rgb_codes: np.ndarray  # (S, G, G, n_rgb) int32 sampled target RGB codes
+  depth_codes: np.ndarray  # (S, G, G, n_depth) int32 target depth codes (evidence + sampled)
+  samples: SampleResult  # the sampler's raw output (tokens, logprobs, timings)
+  timings: dict  # seconds: geometry, encode, sample, decode, labels
 
   def frame(self, sample: int = 0, K: np.ndarray | None = None) -> Frame:
     """The predicted frame of one sample (the next step's source)."""
@@ -68,8 +70,10 @@ def check_codecs(codecs: Mapping, vocab: Vocabulary, need: tuple[str, ...]) -> d
     got = (c.modality, int(c.patch), int(c.n_codes), int(c.codebook_size))
     want = (m, vocab.patch_size, spec.n_codes, spec.codebook_size)
     if got != want:
-      raise ValueError(f"{m} codec does not fit the vocabulary: (modality, patch, n_codes, codebook_size) "
-                       f"is {got}, the model's sequence config wants {want}")
+      raise ValueError(
+        f"{m} codec does not fit the vocabulary: (modality, patch, n_codes, codebook_size) "
+        f"is {got}, the model's sequence config wants {want}"
+      )
     out[m] = c
   return out
 
@@ -90,17 +94,19 @@ class Simulator:
     self.vocab = vocab
     self.sampler = sampler
     if sampler.cfg.vocab_size < vocab.vocab_size or sampler.cfg.num_token_types < vocab.num_token_types:
-      raise ValueError(f"Psi (vocab {sampler.cfg.vocab_size}, {sampler.cfg.num_token_types} types) does not "
-                       f"cover the vocabulary {vocab!r}")
+      raise ValueError(
+        f"Psi (vocab {sampler.cfg.vocab_size}, {sampler.cfg.num_token_types} types) does not "
+        f"cover the vocabulary {vocab!r}"
+      )
     need = ("rgb", "depth") + (("flow",) if self.config.use_flow else ())
     self.codecs = check_codecs(codecs, vocab, need)
 
   @classmethod
-  def from_model(cls, model, vocab: Vocabulary, codecs: Mapping, config: SimulatorConfig | None = None,
-                 **sampler_kw) -> "Simulator":
+  def from_model(
+    cls, model, vocab: Vocabulary, codecs: Mapping, config: SimulatorConfig | None = None, **sampler_kw
+  ) -> "Simulator":
     config = config or SimulatorConfig()
-    kw = dict(length_bucket=config.length_bucket, step_bucket=config.step_bucket,
-              prefill_chunk=config.prefill_chunk)
+    kw = dict(length_bucket=config.length_bucket, step_bucket=config.step_bucket, prefill_chunk=config.prefill_chunk)
     kw.update(sampler_kw)
     return cls(Sampler.from_model(model, **kw), vocab, codecs, config)
 
@@ -114,8 +120,9 @@ class Simulator:
 
   def condition(self, source: Frame, target_pose, motions=None) -> Conditioning:
     """Gamma from one frame (geometry.geometrize)."""
-    return geometrize(source.depth, source.K, source.pose, target_pose, seg=source.seg, motions=motions,
-                      config=self.config.geometrizer)
+    return geometrize(
+      source.depth, source.K, source.pose, target_pose, seg=source.seg, motions=motions, config=self.config.geometrizer
+    )
 
   def _encode(self, modality: str, x: np.ndarray) -> np.ndarray:
     return np.asarray(self.codecs[modality].encode(np.asarray(x, np.float32)), np.int32)
@@ -124,8 +131,17 @@ class Simulator:
     return np.asarray(self.codecs[modality].decode(np.asarray(codes, np.int32)), np.float32)
 
   # ------------------------------------------------------------------ step
-  def step(self, source: Frame, target_pose, motions=None, *, key=0, num_samples: int = 1,
-           anchor_rgb: np.ndarray | None = None, conditioning: Conditioning | None = None) -> StepResult:
+  def step(
+    self,
+    source: Frame,
+    target_pose,
+    motions=None,
+    *,
+    key=0,
+    num_samples: int = 1,
+    anchor_rgb: np.ndarray | None = None,
+    conditioning: Conditioning | None = None,
+  ) -> StepResult:
     """Predict the target frame from `source` moved by the camera (`target_pose`) and `motions`.
 
     source: a Frame (use `frame(...)` / check_frame to build one from arrays). motions:
@@ -144,8 +160,7 @@ class Simulator:
     if num_samples < 1:
       raise ValueError(f"num_samples must be >= 1, got {num_samples}")
     if anchor_rgb is not None:
-      anchor_rgb = check_frame(anchor_rgb, source.depth, source.K, source.pose, size=self.image_size,
-                               name="anchor").rgb
+      anchor_rgb = check_frame(anchor_rgb, source.depth, source.K, source.pose, size=self.image_size, name="anchor").rgb
     layout = SlotLayout.for_step(vocab, anchor_rgb is not None)
     order_key, sample_key = jax.random.split(_as_key(key))
     rng = np.random.default_rng(np.asarray(jax.random.key_data(order_key)).astype(np.uint32))
@@ -170,10 +185,19 @@ class Simulator:
     flow_codes = self._encode("flow", cond.flow[None])[0] if cfg.use_flow else None
     t["encode"] = time.perf_counter() - t0
 
-    sp = step_prompt(vocab, rng, layout, rgb_context=rgb_codes[-1], depth_context=depth_codes[0],
-                     depth_sparse=depth_codes[1] if cfg.use_sparse_depth else None, depth_valid=depth_valid,
-                     flow=flow_codes, flow_valid=flow_valid,
-                     rgb_anchor=rgb_codes[0] if anchor_rgb is not None else None, sample_depth=cfg.sample_depth)
+    sp = step_prompt(
+      vocab,
+      rng,
+      layout,
+      rgb_context=rgb_codes[-1],
+      depth_context=depth_codes[0],
+      depth_sparse=depth_codes[1] if cfg.use_sparse_depth else None,
+      depth_valid=depth_valid,
+      flow=flow_codes,
+      flow_valid=flow_valid,
+      rgb_anchor=rgb_codes[0] if anchor_rgb is not None else None,
+      sample_depth=cfg.sample_depth,
+    )
     t0 = time.perf_counter()
     result = self.sampler.sample(sp.prompt, sample_key, cfg.sampling(), num_samples=num_samples)
     t["sample"] = time.perf_counter() - t0
@@ -183,12 +207,12 @@ class Simulator:
     rgb_grid = result.code_grid(vocab, "rgb", target)
     depth_grid = result.code_grid(vocab, "depth", target)
     if np.any(rgb_grid < 0):
-      raise RuntimeError("the sampler left target RGB patches unanswered")   # every patch is queried
-    present = np.all(depth_grid >= 0, axis=-1)                              # (S, G, G)
+      raise RuntimeError("the sampler left target RGB patches unanswered")  # every patch is queried
+    present = np.all(depth_grid >= 0, axis=-1)  # (S, G, G)
     rgb = self._decode("rgb", rgb_grid)
     depth = self._decode("depth", np.maximum(depth_grid, 0))[..., 0]
     hole = np.repeat(np.repeat(~present, patch, axis=1), patch, axis=2)
-    depth = np.where(hole, 0.0, depth).astype(np.float32)   # patches neither given nor sampled
+    depth = np.where(hole, 0.0, depth).astype(np.float32)  # patches neither given nor sampled
     if cfg.paste_evidence_depth and cfg.use_sparse_depth:
       depth = np.where(cond.depth_valid[None], cond.depth[None], depth).astype(np.float32)
     t["decode"] = time.perf_counter() - t0
@@ -196,14 +220,20 @@ class Simulator:
     t0 = time.perf_counter()
     seg = target_labels(cond, source, target_pose, motions)
     t["labels"] = time.perf_counter() - t0
-    log.info("step: %s evidence patches, %d depth + %d rgb queried, %d sample(s); %s",
-             {k: v for k, v in sp.counts.items() if k in ("flow", "depth_sparse")},
-             sp.counts["depth_query"], sp.counts["rgb_query"], num_samples,
-             ", ".join(f"{k} {v:.2f}s" for k, v in t.items()))
-    return StepResult(np.clip(rgb, 0, 1).astype(np.float32), depth, seg, target_pose, cond, sp, rgb_grid,
-                      depth_grid, result, t)
+    log.info(
+      "step: %s evidence patches, %d depth + %d rgb queried, %d sample(s); %s",
+      {k: v for k, v in sp.counts.items() if k in ("flow", "depth_sparse")},
+      sp.counts["depth_query"],
+      sp.counts["rgb_query"],
+      num_samples,
+      ", ".join(f"{k} {v:.2f}s" for k, v in t.items()),
+    )
+    return StepResult(
+      np.clip(rgb, 0, 1).astype(np.float32), depth, seg, target_pose, cond, sp, rgb_grid, depth_grid, result, t
+    )
 
   def start(self, first: Frame):
     """A multi-step rollout from an observed first frame (see rollout.py)."""
     from p3sim_jax.simulator.rollout import Rollout
+
     return Rollout(self, first)

@@ -8,6 +8,7 @@ It is written to a temporary sibling and renamed into place, so a directory name
 codec is complete. `codec.identity` = modality, shape facts and a hash of the config and
 the weights: equal identities mean equal codes for equal inputs.
 """
+
 from __future__ import annotations
 
 import functools
@@ -40,14 +41,17 @@ class CodecError(ValueError):
 
 def _flat_params(params: nnx.State) -> dict[str, np.ndarray]:
   flat = nnx.to_flat_state(params)
-  return {"/".join(str(k) for k in path): np.asarray(v.get_value() if hasattr(v, "get_value")
-                                                    else v.value)
-          for path, v in flat}
+  return {
+    "/".join(str(k) for k in path): np.asarray(v.get_value() if hasattr(v, "get_value") else v.value)
+    for path, v in flat
+  }
 
 
 def _flat_shapes(state: nnx.State) -> dict[str, tuple]:
-  return {"/".join(str(k) for k in path): tuple(getattr(v, "get_value", lambda: v.value)().shape)
-          for path, v in nnx.to_flat_state(state)}
+  return {
+    "/".join(str(k) for k in path): tuple(getattr(v, "get_value", lambda: v.value)().shape)
+    for path, v in nnx.to_flat_state(state)
+  }
 
 
 def weights_hash(cfg: HLQConfig, params: nnx.State) -> str:
@@ -60,8 +64,7 @@ def weights_hash(cfg: HLQConfig, params: nnx.State) -> str:
 
 def make_identity(cfg: HLQConfig, params: nnx.State) -> str:
   levels = "-".join(str(l) for l in cfg.levels)
-  return (f"hlq-{cfg.modality}-p{cfg.patch}-c{cfg.n_codes}-L{levels}-"
-          f"{weights_hash(cfg, params)[:16]}")
+  return f"hlq-{cfg.modality}-p{cfg.patch}-c{cfg.n_codes}-L{levels}-{weights_hash(cfg, params)[:16]}"
 
 
 @functools.lru_cache(maxsize=16)
@@ -121,12 +124,11 @@ class Codec:
     if c != self.channels:
       raise CodecError(f"{name}: expected {self.channels} channel(s), got {c} (shape {shape})")
     if h % self.patch or w % self.patch or h == 0 or w == 0:
-      raise CodecError(f"{name}: H and W must be positive multiples of the patch "
-                       f"{self.patch}, got {h}x{w}")
+      raise CodecError(f"{name}: H and W must be positive multiples of the patch {self.patch}, got {h}x{w}")
     if not jnp.issubdtype(x.dtype, jnp.floating):
       raise CodecError(f"{name}: expected float input, got {x.dtype}")
     x = jnp.asarray(x, jnp.float32)
-    if self.modality == "depth":   # 0 and +inf mean "no measurement"; NaN is an error
+    if self.modality == "depth":  # 0 and +inf mean "no measurement"; NaN is an error
       bad = bool(jnp.any(jnp.isnan(x) | (x == -jnp.inf)))
       hint = " (use 0 for 'no measurement')"
     else:
@@ -138,14 +140,14 @@ class Codec:
   def validate_codes(self, codes) -> jax.Array:
     shape = getattr(codes, "shape", None)
     if shape is None or len(shape) != 4 or shape[-1] != self.n_codes:
-      raise CodecError(f"{self.modality} codec decode: expected (B, h, w, {self.n_codes}) codes, "
-                       f"got shape {shape}")
+      raise CodecError(f"{self.modality} codec decode: expected (B, h, w, {self.n_codes}) codes, got shape {shape}")
     if not jnp.issubdtype(codes.dtype, jnp.integer):
       raise CodecError(f"{self.modality} codec decode: codes must be integers, got {codes.dtype}")
     lo, hi = int(jnp.min(codes)), int(jnp.max(codes))
     if lo < 0 or hi >= self.codebook_size:
-      raise CodecError(f"{self.modality} codec decode: codes must lie in [0, {self.codebook_size})"
-                       f", got range [{lo}, {hi}]")
+      raise CodecError(
+        f"{self.modality} codec decode: codes must lie in [0, {self.codebook_size}), got range [{lo}, {hi}]"
+      )
     return jnp.asarray(codes, jnp.int32)
 
   def __repr__(self):
@@ -163,8 +165,7 @@ def _check_same_structure(template: nnx.State, params: nnx.State, what: str):
     if extra:
       parts.append(f"unexpected {extra[:3]}")
     if wrong:
-      parts.append("shape mismatch " + ", ".join(f"{k}: config wants {want[k]}, got {got[k]}"
-                                                for k in wrong[:3]))
+      parts.append("shape mismatch " + ", ".join(f"{k}: config wants {want[k]}, got {got[k]}" for k in wrong[:3]))
     raise CodecError(f"{what} do not fit the config: " + "; ".join(parts))
 
 
@@ -174,8 +175,12 @@ def save_codec(path: str, cfg: HLQConfig, params: nnx.State, meta: dict | None =
   with atomic_directory(path) as tmp:
     np.savez(os.path.join(tmp, "params.npz"), **_flat_params(params))
     with open(os.path.join(tmp, "codec.json"), "w") as f:
-      json.dump({"format": FORMAT, "version": VERSION, "config": cfg.to_dict(),
-                 "identity": identity, "meta": meta or {}}, f, indent=1, sort_keys=True)
+      json.dump(
+        {"format": FORMAT, "version": VERSION, "config": cfg.to_dict(), "identity": identity, "meta": meta or {}},
+        f,
+        indent=1,
+        sort_keys=True,
+      )
   return identity
 
 
@@ -187,8 +192,7 @@ def load_codec(path: str, expect: HLQConfig | None = None) -> Codec:
   with open(meta_path) as f:
     info = json.load(f)
   if info.get("format") != FORMAT or info.get("version") != VERSION:
-    raise CodecError(f"{path!r}: format {info.get('format')} v{info.get('version')}, "
-                     f"expected {FORMAT} v{VERSION}")
+    raise CodecError(f"{path!r}: format {info.get('format')} v{info.get('version')}, expected {FORMAT} v{VERSION}")
   try:
     cfg = HLQConfig.from_dict(info["config"])
   except (TypeError, ValueError) as e:
@@ -202,8 +206,10 @@ def load_codec(path: str, expect: HLQConfig | None = None) -> Codec:
   params = _unflatten_like(template, arrays, path)
   codec = Codec(cfg, params, info.get("meta"))
   if info.get("identity") and info["identity"] != codec.identity:
-    raise CodecError(f"{path!r}: weights do not match the recorded identity "
-                     f"{info['identity']} (got {codec.identity}); the directory is corrupt")
+    raise CodecError(
+      f"{path!r}: weights do not match the recorded identity "
+      f"{info['identity']} (got {codec.identity}); the directory is corrupt"
+    )
   return codec
 
 
@@ -220,8 +226,10 @@ def _unflatten_like(template: nnx.State, arrays: dict[str, np.ndarray], where: s
     if extra:
       msg.append(f"unexpected {extra[:3]}")
     if wrong:
-      msg.append("shape mismatch " + ", ".join(
-          f"{k}: config wants {tuple(want[k].shape)}, file has {arrays[k].shape}" for k in wrong[:3]))
+      msg.append(
+        "shape mismatch "
+        + ", ".join(f"{k}: config wants {tuple(want[k].shape)}, file has {arrays[k].shape}" for k in wrong[:3])
+      )
     raise CodecError(f"{where}: parameters do not fit the config: " + "; ".join(msg))
   leaves = [jnp.asarray(arrays["/".join(str(k) for k in p)]) for p, _ in flat]
   return nnx.from_flat_state([(p, v.replace(leaf)) for (p, v), leaf in zip(flat, leaves)])

@@ -4,6 +4,7 @@ A frozen dataclass so that it hashes, compares field by field (checkpoint mismat
 messages name the differing fields) and round-trips through JSON (`to_dict` /
 `from_dict`) inside codec directories and training workdirs.
 """
+
 from __future__ import annotations
 
 import dataclasses
@@ -15,26 +16,26 @@ MODALITY_CHANNELS = {"rgb": 3, "depth": 1, "flow": 2}
 
 @dataclasses.dataclass(frozen=True)
 class HLQConfig:
-  modality: str = "rgb"                  # "rgb" | "depth" | "flow"
-  patch: int = 16                        # patch side in pixels; codes are per patch
-  n_codes: int = 4                       # code positions per patch; code 0 is the coarse one
-  levels: tuple[int, ...] = (8, 8, 8, 5, 5, 5)   # FSQ levels, shared by every code position
+  modality: str = "rgb"  # "rgb" | "depth" | "flow"
+  patch: int = 16  # patch side in pixels; codes are per patch
+  n_codes: int = 4  # code positions per patch; code 0 is the coarse one
+  levels: tuple[int, ...] = (8, 8, 8, 5, 5, 5)  # FSQ levels, shared by every code position
   # Encoder stages run at P/2, P/4, ... (the wavelet halves the patch); a 2x2 stride-2
   # conv joins stages; each stage has encoder_blocks[i] 3x3 residual blocks.
   encoder_widths: tuple[int, ...] = (32, 64, 128)
-  encoder_blocks: tuple[int, ...] = (1, 1, 0)   # no 3x3 conv at 2x2: slow on XLA:CPU, the MLP mixes it
-  encoder_hidden: int = 256              # MLP from the last stage to the codes
-  decoder_grid_width: int = 192          # width of the non-local stage on the patch grid
-  decoder_grid_blocks: int = 1           # residual blocks on the patch grid (3x3: sees neighbours)
+  encoder_blocks: tuple[int, ...] = (1, 1, 0)  # no 3x3 conv at 2x2: slow on XLA:CPU, the MLP mixes it
+  encoder_hidden: int = 256  # MLP from the last stage to the codes
+  decoder_grid_width: int = 192  # width of the non-local stage on the patch grid
+  decoder_grid_blocks: int = 1  # residual blocks on the patch grid (3x3: sees neighbours)
   decoder_widths: tuple[int, ...] = (128, 64)  # one residual block after each 2x upsampling;
-                                         # the output conv upsamples the rest of the way
-  compute_dtype: str = "bfloat16"        # conv/matmul inputs; params and accumulation fp32
-  coarse_cells: int = 2                  # preview cells per patch side (paper: 32x32 at 256 px)
-  coarse_hidden: int = 128               # hidden width of the coarse head
+  # the output conv upsamples the rest of the way
+  compute_dtype: str = "bfloat16"  # conv/matmul inputs; params and accumulation fp32
+  coarse_cells: int = 2  # preview cells per patch side (paper: 32x32 at 256 px)
+  coarse_hidden: int = 128  # hidden width of the coarse head
   # depth: normalised disparity d = disparity_scale / z, clipped to [0, 1]; the paper's
   # conditioning disparity has a maximum of 0.6, so disparity_scale = 0.6 * nearest depth.
   disparity_scale: float = 0.6
-  min_disparity: float = 1e-3            # decoded disparity below this means "no measurement"
+  min_disparity: float = 1e-3  # decoded disparity below this means "no measurement"
   # flow: model space = flow / (flow_scale * image size); l2 on it is l2 on the
   # displacement normalised by image size, up to a constant.
   flow_scale: float = 0.125

@@ -17,6 +17,7 @@ Multi-codebook use: the quantizer acts on the last axis, so `z` of shape
 (..., n_codes, d) quantizes every code position independently (one FSQ per position,
 with shared levels); `codes_to_indexes` gives (..., n_codes) int32.
 """
+
 from __future__ import annotations
 
 from typing import Sequence
@@ -87,8 +88,9 @@ class FSQ:
 
   def _check_last_axis(self, z) -> None:
     if z.shape[-1] != self.dim:
-      raise ValueError(f"FSQ with levels {list(self.levels)} expects a last axis of {self.dim}, "
-                       f"got shape {tuple(z.shape)}")
+      raise ValueError(
+        f"FSQ with levels {list(self.levels)} expects a last axis of {self.dim}, got shape {tuple(z.shape)}"
+      )
 
   def __repr__(self) -> str:
     return f"FSQ(levels={list(self.levels)})"

@@ -3,6 +3,7 @@
 Works in model space (see modality.py). The public, validating, integer-code API is
 `Codec` in codec.py; this module is what training differentiates.
 """
+
 from __future__ import annotations
 
 import jax
@@ -16,7 +17,6 @@ from p3sim_jax.tokenizer.wavelet import haar_dwt, haar_idwt
 
 
 class HLQ(nnx.Module):
-
   def __init__(self, cfg: HLQConfig, *, rngs: nnx.Rngs):
     self.cfg = cfg
     self.fsq = FSQ(cfg.levels)
@@ -39,8 +39,7 @@ class HLQ(nnx.Module):
 
   def __call__(self, x_model: jax.Array):
     codes = self.quantized(x_model)
-    return {"codes": codes, "recon": self.decode_codes(codes),
-            "coarse": self.coarse_preview(codes)}
+    return {"codes": codes, "recon": self.decode_codes(codes), "coarse": self.coarse_preview(codes)}
 
   # --- integer codes ---------------------------------------------------------------
   def encode_indexes(self, x_model: jax.Array) -> jax.Array:

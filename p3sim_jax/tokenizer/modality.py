@@ -10,6 +10,7 @@
 and depth (an invalid depth pixel is a real target: "no measurement"), the caller's
 validity mask for flow.
 """
+
 from __future__ import annotations
 
 import jax.numpy as jnp

@@ -10,6 +10,7 @@ Convs and matmuls take `compute_dtype` inputs (bf16 by default: ~2x faster convs
 this CPU's AMX) and accumulate in fp32; parameters, the code projection, FSQ and the
 outputs stay fp32.
 """
+
 from __future__ import annotations
 
 import jax
@@ -47,13 +48,23 @@ def _dtype(cfg: HLQConfig):
 
 def conv(cfg, cin, cout, k, *, strides=1, padding="SAME", zero_init=False, rngs):
   kw = {"kernel_init": nnx.initializers.zeros} if zero_init else {}
-  return nnx.Conv(cin, cout, (k, k), strides=strides, padding=padding, dtype=_dtype(cfg),
-                  preferred_element_type=jnp.float32, rngs=rngs, **kw)
+  return nnx.Conv(
+    cin,
+    cout,
+    (k, k),
+    strides=strides,
+    padding=padding,
+    dtype=_dtype(cfg),
+    preferred_element_type=jnp.float32,
+    rngs=rngs,
+    **kw,
+  )
 
 
 def linear(cfg, cin, cout, *, rngs, fp32=False):
-  return nnx.Linear(cin, cout, dtype=jnp.float32 if fp32 else _dtype(cfg),
-                    preferred_element_type=jnp.float32, rngs=rngs)
+  return nnx.Linear(
+    cin, cout, dtype=jnp.float32 if fp32 else _dtype(cfg), preferred_element_type=jnp.float32, rngs=rngs
+  )
 
 
 class ResBlock(nnx.Module):
@@ -74,18 +85,18 @@ class PatchLocalEncoder(nnx.Module):
     self.cfg = cfg
     widths, blocks = cfg.encoder_widths, cfg.encoder_blocks
     self.conv_in = conv(cfg, 4 * cfg.channels, widths[0], 3, rngs=rngs)
-    self.stages = nnx.List([nnx.List([ResBlock(cfg, w, rngs=rngs) for _ in range(n)])
-                            for w, n in zip(widths, blocks)])
-    self.downs = nnx.List([conv(cfg, a, b, 2, strides=2, padding="VALID", rngs=rngs)
-                           for a, b in zip(widths[:-1], widths[1:])])
+    self.stages = nnx.List([nnx.List([ResBlock(cfg, w, rngs=rngs) for _ in range(n)]) for w, n in zip(widths, blocks)])
+    self.downs = nnx.List(
+      [conv(cfg, a, b, 2, strides=2, padding="VALID", rngs=rngs) for a, b in zip(widths[:-1], widths[1:])]
+    )
     side = (cfg.patch // 2) // 2 ** (len(widths) - 1)
     self.hidden = linear(cfg, side * side * widths[-1], cfg.encoder_hidden, rngs=rngs)
     self.out = linear(cfg, cfg.encoder_hidden, cfg.n_codes * cfg.code_dim, rngs=rngs, fp32=True)
 
   def __call__(self, wavelet_image: jax.Array) -> jax.Array:
     cfg = self.cfg
-    q = cfg.patch // 2                                   # patch side in the wavelet image
-    patches = patchify(wavelet_image, q)                 # (B, nh, nw, q, q, 4C)
+    q = cfg.patch // 2  # patch side in the wavelet image
+    patches = patchify(wavelet_image, q)  # (B, nh, nw, q, q, 4C)
     b, nh, nw = patches.shape[:3]
     x = self.conv_in(patches.reshape(b * nh * nw, q, q, patches.shape[-1]))  # a patch per row
     for i, stage in enumerate(self.stages):
@@ -104,17 +115,16 @@ class NonLocalDecoder(nnx.Module):
     self.cfg = cfg
     gw = cfg.decoder_grid_width
     self.embed = linear(cfg, cfg.n_codes * cfg.code_dim, gw, rngs=rngs, fp32=True)
-    self.grid_blocks = nnx.List([ResBlock(cfg, gw, rngs=rngs)
-                                 for _ in range(cfg.decoder_grid_blocks)])
+    self.grid_blocks = nnx.List([ResBlock(cfg, gw, rngs=rngs) for _ in range(cfg.decoder_grid_blocks)])
     self.ups = nnx.List()
     self.up_blocks = nnx.List()
     w_in = gw
     for w in cfg.decoder_widths:
-      self.ups.append(conv(cfg, w_in, 4 * w, 1, rngs=rngs))        # then depth_to_space
+      self.ups.append(conv(cfg, w_in, 4 * w, 1, rngs=rngs))  # then depth_to_space
       self.up_blocks.append(ResBlock(cfg, w, rngs=rngs))
       w_in = w
     self.final_factor = (cfg.patch // 2) // 2 ** len(cfg.decoder_widths)
-    self.out = conv(cfg, w_in, self.final_factor ** 2 * 4 * cfg.channels, 3, rngs=rngs)
+    self.out = conv(cfg, w_in, self.final_factor**2 * 4 * cfg.channels, 3, rngs=rngs)
 
   def __call__(self, codes: jax.Array) -> jax.Array:
     b, nh, nw = codes.shape[:3]
@@ -134,7 +144,7 @@ class CoarseHead(nnx.Module):
     h = cfg.coarse_hidden
     self.fc1 = linear(cfg, cfg.code_dim, h, rngs=rngs, fp32=True)
     self.fc2 = linear(cfg, h, h, rngs=rngs, fp32=True)
-    self.fc3 = linear(cfg, h, cfg.coarse_cells ** 2 * cfg.channels, rngs=rngs, fp32=True)
+    self.fc3 = linear(cfg, h, cfg.coarse_cells**2 * cfg.channels, rngs=rngs, fp32=True)
 
   def __call__(self, coarse_code: jax.Array) -> jax.Array:
     cfg = self.cfg

@@ -6,6 +6,7 @@ Data parallelism: a 1-D mesh over all devices, axis "data"; the batch is sharded
 leading axis, parameters and optimizer state are replicated, XLA inserts the gradient
 all-reduce.
 """
+
 from __future__ import annotations
 
 import functools
@@ -35,8 +36,7 @@ def make_optimizer(b1: float = 0.9, b2: float = 0.99, clip: float = 1.0):
   return optax.chain(optax.clip_by_global_norm(clip), optax.scale_by_adam(b1=b1, b2=b2))
 
 
-def learning_rate(progress: float, step: int, peak: float, warmup: int,
-                  final_fraction: float = 0.05) -> float:
+def learning_rate(progress: float, step: int, peak: float, warmup: int, final_fraction: float = 0.05) -> float:
   """Linear warmup over `warmup` steps, then cosine from peak to final_fraction * peak
   as progress goes 0 -> 1."""
   warm = min(1.0, (step + 1) / max(1, warmup))
@@ -58,8 +58,15 @@ def _jitted_init(cfg: HLQConfig):
   return jax.jit(lambda key: nnx.state(HLQ(cfg, rngs=nnx.Rngs(key))))
 
 
-def make_train_step(cfg: HLQConfig, loss_cfg: LossConfig, graphdef, tx, mesh: Mesh,
-                    distance_fn: Callable | None = None, weight_decay: float = 0.0):
+def make_train_step(
+  cfg: HLQConfig,
+  loss_cfg: LossConfig,
+  graphdef,
+  tx,
+  mesh: Mesh,
+  distance_fn: Callable | None = None,
+  weight_decay: float = 0.0,
+):
   """-> step(params, opt_state, batch, perceptual_params, lr) -> (params, opt_state, metrics).
 
   batch = {"x": (B, H, W, C) user units, "mask": (B, H, W, 1) float}; B % devices == 0.
@@ -81,8 +88,12 @@ def make_train_step(cfg: HLQConfig, loss_cfg: LossConfig, graphdef, tx, mesh: Me
     terms["grad_norm"] = optax.global_norm(grads)
     return params, opt_state, terms
 
-  return jax.jit(step, in_shardings=(replicated, replicated, sharded, replicated, replicated),
-                 out_shardings=(replicated, replicated, replicated), donate_argnums=(0, 1))
+  return jax.jit(
+    step,
+    in_shardings=(replicated, replicated, sharded, replicated, replicated),
+    out_shardings=(replicated, replicated, replicated),
+    donate_argnums=(0, 1),
+  )
 
 
 def make_eval_fn(cfg: HLQConfig, graphdef):
@@ -94,14 +105,18 @@ def make_eval_fn(cfg: HLQConfig, graphdef):
     rec = from_model(cfg, model.decode_indexes(idx))
     coarse = from_model(cfg, model.coarse_from_indexes(idx, x.shape[1:3]))
     idx_again = model.encode_indexes(to_model(cfg, rec))
-    out = {"recon": rec, "coarse": coarse, "codes": idx,
-           "code_stable": jnp.mean((idx_again == idx).astype(jnp.float32), axis=(1, 2, 3)),
-           "patch_stable": jnp.mean(jnp.all(idx_again == idx, -1).astype(jnp.float32), (1, 2))}
+    out = {
+      "recon": rec,
+      "coarse": coarse,
+      "codes": idx,
+      "code_stable": jnp.mean((idx_again == idx).astype(jnp.float32), axis=(1, 2, 3)),
+      "patch_stable": jnp.mean(jnp.all(idx_again == idx, -1).astype(jnp.float32), (1, 2)),
+    }
     if cfg.modality == "rgb":
       out["psnr"], out["coarse_psnr"] = psnr(rec, x), psnr(coarse, x)
     elif cfg.modality == "depth":
       out["abs_rel"], out["coarse_abs_rel"] = abs_rel(rec, x), abs_rel(coarse, x)
-      disp = lambda z: (cfg.disparity_scale / jnp.where(z > 0, z, jnp.inf))
+      disp = lambda z: cfg.disparity_scale / jnp.where(z > 0, z, jnp.inf)
       out["disparity_psnr"] = psnr(jnp.clip(disp(rec), 0, 1), jnp.clip(disp(x), 0, 1))
     else:
       out["epe"], out["coarse_epe"] = end_point_error(rec, x, mask), end_point_error(coarse, x, mask)
@@ -110,15 +125,24 @@ def make_eval_fn(cfg: HLQConfig, graphdef):
   return jax.jit(evaluate)
 
 
-SCALARS = ("psnr", "coarse_psnr", "abs_rel", "coarse_abs_rel", "disparity_psnr", "epe",
-           "coarse_epe", "code_stable", "patch_stable")
+SCALARS = (
+  "psnr",
+  "coarse_psnr",
+  "abs_rel",
+  "coarse_abs_rel",
+  "disparity_psnr",
+  "epe",
+  "coarse_epe",
+  "code_stable",
+  "patch_stable",
+)
 
 
 def evaluate_split(eval_fn, params, x: np.ndarray, mask: np.ndarray, batch_size: int):
   """Means over a whole split of every per-image scalar metric; plus the first batch's images."""
   sums, n, first = {}, 0, None
   for i in range(0, len(x), batch_size):
-    out = eval_fn(params, jnp.asarray(x[i:i + batch_size]), jnp.asarray(mask[i:i + batch_size]))
+    out = eval_fn(params, jnp.asarray(x[i : i + batch_size]), jnp.asarray(mask[i : i + batch_size]))
     if first is None:
       first = {k: np.asarray(out[k]) for k in ("recon", "coarse")}
     for k in SCALARS:
@@ -131,8 +155,7 @@ def evaluate_split(eval_fn, params, x: np.ndarray, mask: np.ndarray, batch_size:
 class FrameSampler:
   """Random training batches from in-memory frames, with random horizontal flips."""
 
-  def __init__(self, modality: str, x: np.ndarray, mask: np.ndarray, seed: int, flip: bool = True,
-               crop: int = 0):
+  def __init__(self, modality: str, x: np.ndarray, mask: np.ndarray, seed: int, flip: bool = True, crop: int = 0):
     if len(x) == 0:
       raise ValueError("no training frames")
     if crop and (crop > min(x.shape[1:3])):
@@ -148,16 +171,16 @@ class FrameSampler:
 
   def sample(self, batch_size: int) -> dict[str, np.ndarray]:
     idx = self.rng.integers(0, len(self.x), batch_size)
-    if self.crop:   # random crops (any offset): cheaper steps, more varied patch contents
+    if self.crop:  # random crops (any offset): cheaper steps, more varied patch contents
       c, (h, w) = self.crop, self.x.shape[1:3]
       i0, j0 = self.rng.integers(0, h - c + 1, batch_size), self.rng.integers(0, w - c + 1, batch_size)
-      x = np.stack([self.x[k, i:i + c, j:j + c] for k, i, j in zip(idx, i0, j0)])
-      mask = np.stack([self.mask[k, i:i + c, j:j + c] for k, i, j in zip(idx, i0, j0)])
+      x = np.stack([self.x[k, i : i + c, j : j + c] for k, i, j in zip(idx, i0, j0)])
+      mask = np.stack([self.mask[k, i : i + c, j : j + c] for k, i, j in zip(idx, i0, j0)])
     else:
       x, mask = self.x[idx].copy(), self.mask[idx].copy()
     if self.flip:
       flip = self.rng.random(batch_size) < 0.5
       x[flip], mask[flip] = x[flip][:, :, ::-1], mask[flip][:, :, ::-1]
       if self.modality == "flow":
-        x[flip, ..., 0] *= -1.0                  # mirrored columns: dx changes sign
+        x[flip, ..., 0] *= -1.0  # mirrored columns: dx changes sign
     return {"x": x, "mask": mask}

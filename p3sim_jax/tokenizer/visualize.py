@@ -1,4 +1,5 @@
 """PNG figures for tokenizer runs: reconstruction grids and training curves."""
+
 from __future__ import annotations
 
 import numpy as np
@@ -7,6 +8,7 @@ import numpy as np
 def flow_to_rgb(flow: np.ndarray, max_mag: float | None = None) -> np.ndarray:
   """(..., H, W, 2) flow -> (..., H, W, 3) colours: hue = direction, saturation = magnitude."""
   import matplotlib.colors as mcolors
+
   mag = np.linalg.norm(flow, axis=-1)
   max_mag = max_mag or max(float(np.percentile(mag, 99)), 1e-6)
   hue = (np.arctan2(flow[..., 1], flow[..., 0]) / (2 * np.pi)) % 1.0
@@ -17,6 +19,7 @@ def flow_to_rgb(flow: np.ndarray, max_mag: float | None = None) -> np.ndarray:
 def to_display(modality: str, x: np.ndarray, ref: np.ndarray | None = None) -> np.ndarray:
   """Frames (N, H, W, C) in user units -> (N, H, W, 3) in [0, 1] for a figure."""
   import matplotlib
+
   if modality == "rgb":
     return np.clip(x, 0, 1)
   if modality == "depth":
@@ -27,12 +30,13 @@ def to_display(modality: str, x: np.ndarray, ref: np.ndarray | None = None) -> n
   return flow_to_rgb(x, max(float(np.percentile(ref_mag, 99)), 1e-6))
 
 
-def save_reconstruction_grid(path: str, modality: str, rows: dict[str, np.ndarray],
-                             title: str = "") -> None:
+def save_reconstruction_grid(path: str, modality: str, rows: dict[str, np.ndarray], title: str = "") -> None:
   """rows: {"input": (N,H,W,C), "full": ..., "coarse only": ...} -> one PNG, a row each."""
   import matplotlib
+
   matplotlib.use("Agg")
   import matplotlib.pyplot as plt
+
   ref = rows[next(iter(rows))]
   n = ref.shape[0]
   fig, axes = plt.subplots(len(rows), n, figsize=(2.2 * n, 2.3 * len(rows)), squeeze=False)
@@ -51,13 +55,13 @@ def save_reconstruction_grid(path: str, modality: str, rows: dict[str, np.ndarra
   plt.close(fig)
 
 
-def save_curves(path: str, history: list[dict], keys_train=("loss/total", "loss/recon"),
-                keys_eval=()) -> None:
+def save_curves(path: str, history: list[dict], keys_train=("loss/total", "loss/recon"), keys_eval=()) -> None:
   import matplotlib
+
   matplotlib.use("Agg")
   import matplotlib.pyplot as plt
-  fig, axes = plt.subplots(1, 1 + bool(keys_eval), figsize=(10 if keys_eval else 5, 3.5),
-                           squeeze=False)
+
+  fig, axes = plt.subplots(1, 1 + bool(keys_eval), figsize=(10 if keys_eval else 5, 3.5), squeeze=False)
   tr = [h for h in history if h.get("split") == "train"]
   ev = [h for h in history if h.get("split") == "heldout"]
   for k in keys_train:

@@ -8,6 +8,7 @@ keeps the energy of every band comparable; the inverse is exact up to float roun
 Layout: (B, H, W, C) -> (B, H/2, W/2, 4C) with channel blocks [LL, LH, HL, HH], each C
 wide (LL = low-pass both axes; LH = vertical detail; HL = horizontal detail).
 """
+
 from __future__ import annotations
 
 import jax
@@ -41,7 +42,7 @@ def haar_idwt(y: jax.Array) -> jax.Array:
   x01 = (ll + lh - hl - hh) * 0.5
   x10 = (ll - lh + hl - hh) * 0.5
   x11 = (ll - lh - hl + hh) * 0.5
-  top = jnp.stack([x00, x01], axis=3)      # (B, h, w, 2, C)
+  top = jnp.stack([x00, x01], axis=3)  # (B, h, w, 2, C)
   bottom = jnp.stack([x10, x11], axis=3)
-  x = jnp.stack([top, bottom], axis=2)     # (B, h, 2, w, 2, C)
+  x = jnp.stack([top, bottom], axis=2)  # (B, h, 2, w, 2, C)
   return x.reshape(b, 2 * h, 2 * w, c4 // 4)

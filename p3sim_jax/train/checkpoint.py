@@ -6,6 +6,7 @@ The data iterator state (source.get_state(): a JSON-able dict) goes through grai
 handler, which writes one file per process (process_<i>-of-<n>.json): each host iterates
 over its own rows of the global batch.
 """
+
 from __future__ import annotations
 
 import json
@@ -41,8 +42,8 @@ class Checkpointer:
     directory = directory if "://" in directory else os.path.abspath(directory)
     self.every = int(every)
     options = ocp.CheckpointManagerOptions(
-        max_to_keep=keep, save_interval_steps=1, enable_async_checkpointing=async_save,
-        create=True)
+      max_to_keep=keep, save_interval_steps=1, enable_async_checkpointing=async_save, create=True
+    )
     self.manager = ocp.CheckpointManager(directory, options=options)
     self.directory = directory
 
@@ -54,9 +55,10 @@ class Checkpointer:
       return False
     if step in self.manager.all_steps():
       return False
-    args = {"state": ocp.args.StandardSave(state),
-            "data": grain.checkpoint.CheckpointSave(
-                _DataStateItem(source, snapshot=source.get_state()))}
+    args = {
+      "state": ocp.args.StandardSave(state),
+      "data": grain.checkpoint.CheckpointSave(_DataStateItem(source, snapshot=source.get_state())),
+    }
     saved = self.manager.save(step, args=ocp.args.Composite(**args), force=True)
     if saved:
       logging.info("checkpoint: saving step %d to %s (async)", step, self.directory)
@@ -64,8 +66,10 @@ class Checkpointer:
 
   def restore(self, step: int, abstract_state, source):
     """The train state at `step`; `source` is set to its saved iterator state in place."""
-    args = {"state": ocp.args.StandardRestore(abstract_state),
-            "data": grain.checkpoint.CheckpointRestore(_DataStateItem(source))}
+    args = {
+      "state": ocp.args.StandardRestore(abstract_state),
+      "data": grain.checkpoint.CheckpointRestore(_DataStateItem(source)),
+    }
     out = self.manager.restore(step, args=ocp.args.Composite(**args))
     return out["state"]
 

@@ -8,6 +8,7 @@ forward instead of replaying the stream's start. The saved state names the activ
 and that loader's state, so a resume in either phase continues exactly.
 (p3sim_jax never imports data_pipeline; experiments.pretrain passes the factory in.)
 """
+
 from __future__ import annotations
 
 import json
@@ -21,20 +22,19 @@ def _as_dict(state) -> dict:
 
 
 class CurriculumSource:
-  def __init__(self, make_loader: Callable[[int], object], *, vocab_size: int,
-               num_token_types: int, type_names):
+  def __init__(self, make_loader: Callable[[int], object], *, vocab_size: int, num_token_types: int, type_names):
     self._make = make_loader
     self.vocab_size, self.num_token_types = int(vocab_size), int(num_token_types)
     self.type_names = tuple(type_names)
     self.length = None
     self.loader = None
-    self.steps_done = 0          # global train steps drawn so far
+    self.steps_done = 0  # global train steps drawn so far
 
   def _switch(self, length: int, state: dict | None = None):
     if self.loader is not None and hasattr(self.loader, "close"):
       self.loader.close()
     self.loader, self.length = self._make(length), length
-    if state is None:                             # continue the stream at this step
+    if state is None:  # continue the stream at this step
       state = _as_dict(self.loader.get_state())
       state["next_step"] = self.steps_done
     self.loader.set_state(json.dumps(state, sort_keys=True).encode())

@@ -10,6 +10,7 @@ model needs only the lower triangle, half of that, which is what we count by def
 (`causal=False` gives PaLM's figure; the 7B plan and the bench report both). Remat
 recomputation is not counted: these are model FLOPs, not hardware FLOPs.
 """
+
 from __future__ import annotations
 
 from p3sim_jax.model import PsiConfig

@@ -6,6 +6,7 @@ host of a TPU pod alike. `source` is any object with
     get_state() -> JSON-able dict,  set_state(dict),
     vocab_size, num_token_types, type_names  (for checks and per-modality loss names).
 """
+
 from __future__ import annotations
 
 import logging
@@ -28,12 +29,18 @@ from p3sim_jax.train.step import jit_train_step
 
 def check_batch_values(batch: dict, cfg, global_batch: int, seq_len: int) -> None:
   """Host-side validation of one batch (this process's shards): shapes, ranges, finiteness."""
+
   def local(a):
     if isinstance(a, jax.Array):
       return np.concatenate([np.asarray(s.data).reshape(-1) for s in a.addressable_shards])
     return np.asarray(a).reshape(-1)
-  want = {"tokens": (global_batch, seq_len), "positions": (global_batch, seq_len, 4),
-          "modality": (global_batch, seq_len), "loss_weights": (global_batch, seq_len)}
+
+  want = {
+    "tokens": (global_batch, seq_len),
+    "positions": (global_batch, seq_len, 4),
+    "modality": (global_batch, seq_len),
+    "loss_weights": (global_batch, seq_len),
+  }
   for k, shape in want.items():
     if k not in batch:
       raise KeyError(f"batch is missing {k!r}; has {sorted(batch)}")
@@ -43,8 +50,7 @@ def check_batch_values(batch: dict, cfg, global_batch: int, seq_len: int) -> Non
   if tok.min() < 0 or tok.max() >= cfg.vocab_size:
     raise ValueError(f"token ids span [{tok.min()}, {tok.max()}], model vocab_size={cfg.vocab_size}")
   if mod.min() < 0 or mod.max() >= cfg.num_token_types:
-    raise ValueError(f"modality ids span [{mod.min()}, {mod.max()}], "
-                     f"num_token_types={cfg.num_token_types}")
+    raise ValueError(f"modality ids span [{mod.min()}, {mod.max()}], num_token_types={cfg.num_token_types}")
   if not np.isfinite(w).all() or w.min() < 0:
     raise ValueError("loss_weights must be finite and >= 0")
   if pos.min() < 0:
@@ -53,8 +59,9 @@ def check_batch_values(batch: dict, cfg, global_batch: int, seq_len: int) -> Non
 
 def seq_len_for(config, step: int) -> int:
   d = config.data
-  return schedule_lib.seq_len_at(step, config.sequence.length, d.final_seq_len,
-                                 d.final_seq_len_steps, config.schedule.total_steps)
+  return schedule_lib.seq_len_at(
+    step, config.sequence.length, d.final_seq_len, d.final_seq_len_steps, config.schedule.total_steps
+  )
 
 
 def microbatches_for(config, seq_len: int) -> int:
@@ -77,8 +84,12 @@ _COMPILED: dict[tuple, tuple[TrainSetup, dict]] = {}
 
 
 def _setup_and_steps(config, mesh) -> tuple[TrainSetup, dict]:
-  key = (config.to_json_best_effort(sort_keys=True), mesh.axis_names, mesh.devices.shape,
-         tuple(d.id for d in mesh.devices.flat))
+  key = (
+    config.to_json_best_effort(sort_keys=True),
+    mesh.axis_names,
+    mesh.devices.shape,
+    tuple(d.id for d in mesh.devices.flat),
+  )
   if key not in _COMPILED:
     if len(_COMPILED) >= 2:
       _COMPILED.pop(next(iter(_COMPILED)))
@@ -94,14 +105,25 @@ def train(config, workdir: str, source, *, mesh=None) -> dict:
   for phase_len in {config.sequence.length, config.data.final_seq_len or config.sequence.length}:
     sharding_lib.check_batch(gb, microbatches_for(config, phase_len), mesh)
   if source.vocab_size > cfg.vocab_size or source.num_token_types > cfg.num_token_types:
-    raise ValueError(f"data needs vocab {source.vocab_size} / {source.num_token_types} token "
-                     f"types; model has {cfg.vocab_size} / {cfg.num_token_types}")
+    raise ValueError(
+      f"data needs vocab {source.vocab_size} / {source.num_token_types} token "
+      f"types; model has {cfg.vocab_size} / {cfg.num_token_types}"
+    )
   primary = jax.process_index() == 0
-  logging.info("mesh %s; %s params (%.1fM); global batch %d", dict(mesh.shape),
-               f"{cfg.param_count():,}", cfg.param_count() / 1e6, gb)
+  logging.info(
+    "mesh %s; %s params (%.1fM); global batch %d",
+    dict(mesh.shape),
+    f"{cfg.param_count():,}",
+    cfg.param_count() / 1e6,
+    gb,
+  )
 
-  ckpt = Checkpointer(os.path.join(workdir, "checkpoints"), keep=config.checkpoint.keep,
-                      every=config.checkpoint.every, async_save=config.checkpoint.async_save)
+  ckpt = Checkpointer(
+    os.path.join(workdir, "checkpoints"),
+    keep=config.checkpoint.keep,
+    every=config.checkpoint.every,
+    async_save=config.checkpoint.async_save,
+  )
   start = ckpt.latest_step() or 0
   if start:
     run_config.check_same_model(workdir, config.model, "--config")
@@ -111,7 +133,7 @@ def train(config, workdir: str, source, *, mesh=None) -> dict:
     if "init" not in step_fns:
       step_fns["init"] = jax.jit(setup._init_fn, out_shardings=setup.state_shardings)
     state = step_fns["init"](jax.random.key(int(config.seed)))
-  if primary:                      # after the check: it compares against the saved one
+  if primary:  # after the check: it compares against the saved one
     run_config.save(workdir, config)
   steps = int(config.train.steps)
   writer = MetricsWriter(workdir, total_steps=steps, start_step=start, enabled=primary)
@@ -127,7 +149,7 @@ def train(config, workdir: str, source, *, mesh=None) -> dict:
     seq_len = seq_len_for(config, step)
     micro = microbatches_for(config, seq_len)
     batch = source.next_batch(seq_len)
-    if seq_len not in checked:                            # first batch of each length
+    if seq_len not in checked:  # first batch of each length
       check_batch_values(batch, cfg, gb, seq_len)
       checked.add(seq_len)
     if (seq_len, micro) not in step_fns:
@@ -135,7 +157,7 @@ def train(config, workdir: str, source, *, mesh=None) -> dict:
       step_fns[(seq_len, micro)] = jit_train_step(setup, _train_cfg_for(config, micro), config.schedule)
     state, metrics = step_fns[(seq_len, micro)](state, batch)
     s = step + 1
-    if t_last is None:                                    # first step: includes compilation
+    if t_last is None:  # first step: includes compilation
       jax.block_until_ready(metrics)
       summary["first_step_s"] = time.time() - t_step
       t_last, s_last = time.time(), s
@@ -150,8 +172,7 @@ def train(config, workdir: str, source, *, mesh=None) -> dict:
       if s > s_last:
         dt = (now - t_last) / (s - s_last)
         fl = flops_lib.flops_per_step(cfg, gb, seq_len)
-        scalars.update(step_time_s=dt, tokens_per_s=gb * seq_len / dt,
-                       model_flops_per_s=fl / dt)
+        scalars.update(step_time_s=dt, tokens_per_s=gb * seq_len / dt, model_flops_per_s=fl / dt)
         if peak > 0:
           scalars["mfu"] = fl / dt / (peak * mesh.size)
       writer.write(s, scalars)

@@ -15,6 +15,7 @@ same however it is split into microbatches):
   weight    sum_i w_i
   per_type_nll, per_type_weight   (num_token_types,) the same split by the target's type
 """
+
 from __future__ import annotations
 
 import jax
@@ -26,11 +27,12 @@ from p3sim_jax.model.matmul import dense
 
 def shift_targets(batch):
   """(targets, weights, target_types) aligned to positions: position i -> token i + 1."""
+
   def shift(a, fill):
     pad = jnp.full_like(a[:, :1], fill)
     return jnp.concatenate([a[:, 1:], pad], axis=1)
-  return (shift(batch["tokens"], 0), shift(batch["loss_weights"].astype(jnp.float32), 0.0),
-          shift(batch["modality"], 0))
+
+  return (shift(batch["tokens"], 0), shift(batch["loss_weights"].astype(jnp.float32), 0.0), shift(batch["modality"], 0))
 
 
 def chunked_cross_entropy(h, head, targets, weights, types, num_types: int, chunk: int):
@@ -49,9 +51,11 @@ def chunked_cross_entropy(h, head, targets, weights, types, num_types: int, chun
     nll = (lse - tgt) * wc
     onehot = jax.nn.one_hot(mc, num_types, dtype=jnp.float32)
     return {
-        "nll": nll.sum(), "z": (wc * lse * lse).sum(), "weight": wc.sum(),
-        "per_type_nll": jnp.einsum("bl,blt->t", nll, onehot),
-        "per_type_weight": jnp.einsum("bl,blt->t", wc, onehot),
+      "nll": nll.sum(),
+      "z": (wc * lse * lse).sum(),
+      "weight": wc.sum(),
+      "per_type_nll": jnp.einsum("bl,blt->t", nll, onehot),
+      "per_type_weight": jnp.einsum("bl,blt->t", wc, onehot),
     }
 
   def split(a):
@@ -61,8 +65,13 @@ def chunked_cross_entropy(h, head, targets, weights, types, num_types: int, chun
     out = piece(*xs)
     return jax.tree.map(jnp.add, acc, out), None
 
-  zeros = {"nll": 0.0, "z": 0.0, "weight": 0.0,
-           "per_type_nll": jnp.zeros(num_types), "per_type_weight": jnp.zeros(num_types)}
+  zeros = {
+    "nll": 0.0,
+    "z": 0.0,
+    "weight": 0.0,
+    "per_type_nll": jnp.zeros(num_types),
+    "per_type_weight": jnp.zeros(num_types),
+  }
   zeros = jax.tree.map(lambda z: jnp.asarray(z, jnp.float32), zeros)
   if n == 1:
     return piece(h, targets, weights, types)

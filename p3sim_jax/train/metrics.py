@@ -4,6 +4,7 @@
 The workdir may be local or a bucket (gs://...; etils.epath, which orbax already uses). Object
 stores cannot append, so metrics.jsonl is kept in memory and rewritten whole on a remote
 workdir (it is small: one line per logged step); a local one is appended to."""
+
 from __future__ import annotations
 
 import json
@@ -32,21 +33,22 @@ class MetricsWriter:
       self._lines = self._lines_up_to(start_step) if start_step > 0 else []
       self.path.write_text("".join(self._lines))
       from tensorboardX import SummaryWriter
+
       self._tb = SummaryWriter(os.path.join(workdir, "tensorboard"))
 
   def _lines_up_to(self, step: int) -> list[str]:
     """On resume, the lines logged up to the checkpoint (later ones will be logged again)."""
     if not self.path.exists():
       return []
-    return [l + "\n" for l in self.path.read_text().splitlines()
-            if l.strip() and json.loads(l)["step"] <= step]
+    return [l + "\n" for l in self.path.read_text().splitlines() if l.strip() and json.loads(l)["step"] <= step]
 
   def write(self, step: int, scalars: dict) -> None:
     if not self.enabled:
       return
     row = {"step": int(step)}
-    row.update({k: (float(v) if isinstance(v, (int, float, np.floating, np.integer)) else v)
-                for k, v in scalars.items()})
+    row.update(
+      {k: (float(v) if isinstance(v, (int, float, np.floating, np.integer)) else v) for k, v in scalars.items()}
+    )
     line = json.dumps(row) + "\n"
     self._lines.append(line)
     if is_remote(self.workdir):
@@ -60,10 +62,18 @@ class MetricsWriter:
     done = step - self._s0
     rate = done / max(time.time() - self._t0, 1e-9)
     eta = (self.total - step) / rate if rate > 0 else float("inf")
-    extra = "".join(f" {k}={row[k]:.4g}" for k in ("lr", "grad_norm", "tokens_per_s", "mfu")
-                    if k in row and isinstance(row[k], float))
-    logging.info("step %d/%d loss=%.4f%s | %.2f steps/s, ETA %s", step, self.total,
-                 row.get("loss", float("nan")), extra, rate, _fmt_eta(eta))
+    extra = "".join(
+      f" {k}={row[k]:.4g}" for k in ("lr", "grad_norm", "tokens_per_s", "mfu") if k in row and isinstance(row[k], float)
+    )
+    logging.info(
+      "step %d/%d loss=%.4f%s | %.2f steps/s, ETA %s",
+      step,
+      self.total,
+      row.get("loss", float("nan")),
+      extra,
+      rate,
+      _fmt_eta(eta),
+    )
 
   def close(self) -> str | None:
     if not self.enabled:
@@ -81,8 +91,10 @@ def _fmt_eta(s: float) -> str:
 
 def plot_loss_curve(jsonl: str, png: str) -> str | None:
   import matplotlib
+
   matplotlib.use("Agg")
   import matplotlib.pyplot as plt
+
   jsonl, png_path = epath.Path(jsonl), epath.Path(png)
   if not jsonl.exists():
     return None

@@ -1,4 +1,5 @@
 """SIGTERM / JAX preemption notice -> save and exit cleanly at the next step boundary."""
+
 from __future__ import annotations
 
 import logging

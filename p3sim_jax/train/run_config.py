@@ -4,6 +4,7 @@ A resumed run and a rollout read it back to catch the one mistake that orbax wou
 report as an opaque shape error: a checkpoint of one model restored into another.
 Works for local and gs:// workdirs (etils.epath).
 """
+
 from __future__ import annotations
 
 import json
@@ -35,16 +36,17 @@ def model_differences(workdir: str, model_block) -> dict[str, tuple]:
   if saved is None:
     return {}
   given = _plain(model_block)
-  return {k: (saved.get(k), given.get(k)) for k in sorted(set(saved) | set(given))
-          if saved.get(k) != given.get(k)}
+  return {k: (saved.get(k), given.get(k)) for k in sorted(set(saved) | set(given)) if saved.get(k) != given.get(k)}
 
 
 def check_same_model(workdir: str, model_block, what: str) -> None:
   diffs = model_differences(workdir, model_block)
   if diffs:
     text = ", ".join(f"{k}: run {a!r} vs {what} {b!r}" for k, (a, b) in diffs.items())
-    raise ValueError(f"workdir {workdir!r} was trained with another model ({text}); "
-                     f"pass the run's own config (see {workdir}/{FILE}) or use a fresh workdir")
+    raise ValueError(
+      f"workdir {workdir!r} was trained with another model ({text}); "
+      f"pass the run's own config (see {workdir}/{FILE}) or use a fresh workdir"
+    )
 
 
 def save(workdir: str, config) -> None:

@@ -6,6 +6,7 @@ weight matrix is split over "fsdp" along its embed dimension (ZeRO-3 / FSDP: XLA
 a layer's weights for its matmuls and reduce-scatters its gradients), heads / mlp / vocab go
 over "tensor", and the batch goes over ("data", "fsdp").
 """
+
 from __future__ import annotations
 
 import math
@@ -22,24 +23,24 @@ from p3sim_jax.model.logical import logical_to_spec
 MESH_AXES = ("data", "fsdp", "tensor")
 
 RULES: tuple[tuple[str, Any], ...] = (
-    # activations
-    ("batch", ("data", "fsdp")),
-    ("length", None),
-    ("act_embed", None),
-    ("act_heads", "tensor"),
-    ("act_kv_heads", "tensor"),
-    ("act_mlp", "tensor"),
-    ("act_vocab", "tensor"),
-    # parameters
-    ("embed", "fsdp"),
-    ("vocab", "tensor"),
-    ("heads", "tensor"),
-    ("kv_heads", "tensor"),
-    ("mlp", "tensor"),
-    ("mlp_gate", None),
-    ("head_dim", None),
-    ("layers", None),
-    ("norm", None),
+  # activations
+  ("batch", ("data", "fsdp")),
+  ("length", None),
+  ("act_embed", None),
+  ("act_heads", "tensor"),
+  ("act_kv_heads", "tensor"),
+  ("act_mlp", "tensor"),
+  ("act_vocab", "tensor"),
+  # parameters
+  ("embed", "fsdp"),
+  ("vocab", "tensor"),
+  ("heads", "tensor"),
+  ("kv_heads", "tensor"),
+  ("mlp", "tensor"),
+  ("mlp_gate", None),
+  ("head_dim", None),
+  ("layers", None),
+  ("norm", None),
 )
 
 
@@ -55,13 +56,13 @@ def mesh_shape(mesh_cfg, num_devices: int) -> tuple[int, int, int]:
   if -1 in shape:
     rest = math.prod(s for s in shape if s != -1)
     if num_devices % rest:
-      raise ShardingConfigError(
-          f"mesh {dict(zip(MESH_AXES, shape))}: {num_devices} devices not divisible by {rest}")
+      raise ShardingConfigError(f"mesh {dict(zip(MESH_AXES, shape))}: {num_devices} devices not divisible by {rest}")
     shape[shape.index(-1)] = num_devices // rest
   if math.prod(shape) != num_devices:
     raise ShardingConfigError(
-        f"mesh {dict(zip(MESH_AXES, shape))} has {math.prod(shape)} slots but there are "
-        f"{num_devices} devices (data * fsdp * tensor must equal the device count)")
+      f"mesh {dict(zip(MESH_AXES, shape))} has {math.prod(shape)} slots but there are "
+      f"{num_devices} devices (data * fsdp * tensor must equal the device count)"
+    )
   return tuple(shape)
 
 
@@ -76,16 +77,16 @@ def make_mesh(mesh_cfg, devices: Sequence[jax.Device] | None = None) -> Mesh:
 
 
 def _logical_axes(abstract_state) -> Any:
-  return jax.tree.map(lambda v: v.get_metadata().get("logical_axes"), abstract_state,
-                      is_leaf=lambda x: isinstance(x, nnx.Variable))
+  return jax.tree.map(
+    lambda v: v.get_metadata().get("logical_axes"), abstract_state, is_leaf=lambda x: isinstance(x, nnx.Variable)
+  )
 
 
 def param_specs(abstract_state, mesh: Mesh, rules=RULES):
   """Pure dict of PartitionSpecs matching nnx.to_pure_dict(params)."""
   rules = dict(rules)
   names = nnx.to_pure_dict(_logical_axes(abstract_state))
-  return jax.tree.map(lambda n: logical_to_spec(n, rules, mesh), names,
-                      is_leaf=lambda x: isinstance(x, tuple))
+  return jax.tree.map(lambda n: logical_to_spec(n, rules, mesh), names, is_leaf=lambda x: isinstance(x, tuple))
 
 
 def to_shardings(specs, mesh: Mesh):
@@ -112,20 +113,24 @@ def check_batch(global_batch: int, microbatches: int, mesh: Mesh) -> None:
   """The global batch must split into microbatches that each split over (data, fsdp)."""
   shards = mesh.shape["data"] * mesh.shape["fsdp"]
   if microbatches < 1 or global_batch % microbatches:
-    raise ShardingConfigError(
-        f"global batch {global_batch} is not divisible by microbatches={microbatches}")
+    raise ShardingConfigError(f"global batch {global_batch} is not divisible by microbatches={microbatches}")
   micro = global_batch // microbatches
   if micro % shards:
     raise ShardingConfigError(
-        f"microbatch of {micro} sequences (global batch {global_batch} / {microbatches} "
-        f"microbatches) is not divisible by data*fsdp = {mesh.shape['data']}*"
-        f"{mesh.shape['fsdp']} = {shards} batch shards")
+      f"microbatch of {micro} sequences (global batch {global_batch} / {microbatches} "
+      f"microbatches) is not divisible by data*fsdp = {mesh.shape['data']}*"
+      f"{mesh.shape['fsdp']} = {shards} batch shards"
+    )
 
 
 def check_model(model_cfg, mesh: Mesh) -> None:
   t = mesh.shape["tensor"]
-  for name, v in (("num_heads", model_cfg.num_heads), ("num_kv_heads", model_cfg.kv_heads),
-                  ("mlp_dim", model_cfg.mlp_dim), ("vocab_size", model_cfg.vocab_size)):
+  for name, v in (
+    ("num_heads", model_cfg.num_heads),
+    ("num_kv_heads", model_cfg.kv_heads),
+    ("mlp_dim", model_cfg.mlp_dim),
+    ("vocab_size", model_cfg.vocab_size),
+  ):
     if v % t:
       raise ShardingConfigError(f"{name}={v} is not divisible by tensor={t}")
 

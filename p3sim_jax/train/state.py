@@ -5,6 +5,7 @@
 `TrainSetup` holds what is fixed for a run: the model's graphdef, the abstract parameters
 with their logical names, the optimizer, the mesh and the state's shardings.
 """
+
 from __future__ import annotations
 
 import dataclasses
@@ -25,7 +26,7 @@ from p3sim_jax.train import sharding as sharding_lib
 class TrainSetup:
   model_cfg: PsiConfig
   graphdef: Any
-  abstract_params: Any          # nnx.State with logical_axes metadata (ShapeDtypeStructs)
+  abstract_params: Any  # nnx.State with logical_axes metadata (ShapeDtypeStructs)
   optimizer: optax.GradientTransformation
   mesh: Mesh
   rules: tuple
@@ -35,14 +36,12 @@ class TrainSetup:
   def abstract_state(self):
     """ShapeDtypeStructs with shardings: the restore target and the AOT-compile input."""
     shapes = jax.eval_shape(self._init_fn, jax.random.key(0))
-    return jax.tree.map(lambda s, sh: jax.ShapeDtypeStruct(s.shape, s.dtype, sharding=sh),
-                        shapes, self.state_shardings)
+    return jax.tree.map(lambda s, sh: jax.ShapeDtypeStruct(s.shape, s.dtype, sharding=sh), shapes, self.state_shardings)
 
   def _init_fn(self, key):
     model = Psi(self.model_cfg, rngs=nnx.Rngs(params=key))
     params = nnx.to_pure_dict(nnx.state(model, nnx.Param))
-    return {"step": jnp.zeros((), jnp.int32), "params": params,
-            "opt_state": self.optimizer.init(params)}
+    return {"step": jnp.zeros((), jnp.int32), "params": params, "opt_state": self.optimizer.init(params)}
 
   def init_state(self, seed: int):
     """Initialise directly into the sharded layout (no host copy of the full model)."""
@@ -60,9 +59,9 @@ def build(config, mesh: Mesh, rules=sharding_lib.RULES) -> TrainSetup:
   sharding_lib.check_divisible(nnx.to_pure_dict(abstract_params), p_specs, mesh)
   abs_pure = nnx.to_pure_dict(abstract_params)
   abs_opt = jax.eval_shape(opt.init, abs_pure)
-  opt_specs = optax.tree_map_params(opt, lambda _, s: s, abs_opt, p_specs,
-                                    transform_non_params=lambda _: P(),
-                                    is_leaf=lambda x: isinstance(x, P))
+  opt_specs = optax.tree_map_params(
+    opt, lambda _, s: s, abs_opt, p_specs, transform_non_params=lambda _: P(), is_leaf=lambda x: isinstance(x, P)
+  )
   specs = {"step": P(), "params": p_specs, "opt_state": opt_specs}
   shardings = sharding_lib.to_shardings(specs, mesh)
   return TrainSetup(model_cfg, graphdef, abstract_params, opt, mesh, tuple(rules), specs, shardings)

@@ -3,6 +3,7 @@
 Loss normalisation is over the whole global batch (sum of weighted NLL / sum of weights),
 so a step with M microbatches computes the same update as one with a single batch.
 """
+
 from __future__ import annotations
 
 import jax
@@ -34,8 +35,9 @@ def make_loss_fn(setup: TrainSetup, z_loss: float, ce_chunk: int):
   def loss_fn(params, mb):
     model = nnx.merge(setup.graphdef, params)
     h, _ = model.hidden(mb["tokens"], mb["positions"], mb["modality"], rope=mb.get("rope"))
-    sums = chunked_cross_entropy(h, model.head[...], mb["targets"], mb["weights"], mb["types"],
-                                 cfg.num_token_types, ce_chunk)
+    sums = chunked_cross_entropy(
+      h, model.head[...], mb["targets"], mb["weights"], mb["types"], cfg.num_token_types, ce_chunk
+    )
     return sums["nll"] + z_loss * sums["z"], sums
 
   return loss_fn
@@ -57,9 +59,15 @@ def make_train_step(setup: TrainSetup, train_cfg, sched_cfg):
       # Rotary tables once per step, outside the microbatch loop: computed inside it, XLA:CPU
       # fuses cos/sin into every layer's rotation (once per head, forward and backward).
       rope = rotary_tables(batch["positions"], cfg.sections, cfg.rope_theta)
-      data = {"tokens": batch["tokens"], "positions": batch["positions"],
-              "modality": batch["modality"], "targets": targets, "weights": weights,
-              "types": types, "rope": rope}
+      data = {
+        "tokens": batch["tokens"],
+        "positions": batch["positions"],
+        "modality": batch["modality"],
+        "targets": targets,
+        "weights": weights,
+        "types": types,
+        "rope": rope,
+      }
       if m == 1:
         grads, sums = grad_fn(params, data)
       else:
@@ -84,14 +92,14 @@ def make_train_step(setup: TrainSetup, train_cfg, sched_cfg):
       new_params = optax.apply_updates(params, updates)
       new_state = {"step": state["step"] + 1, "params": new_params, "opt_state": opt_state}
       metrics = {
-          "loss": sums["nll"] / denom,
-          "z_loss": sums["z"] / denom,
-          "grad_norm": grad_norm,
-          "param_norm": optax.tree.norm(new_params),
-          "lr": lr_fn(state["step"]),
-          "supervised_tokens": sums["weight"],
-          "per_type_loss": sums["per_type_nll"] / jnp.maximum(sums["per_type_weight"], 1e-9),
-          "per_type_weight": sums["per_type_weight"],
+        "loss": sums["nll"] / denom,
+        "z_loss": sums["z"] / denom,
+        "grad_norm": grad_norm,
+        "param_norm": optax.tree.norm(new_params),
+        "lr": lr_fn(state["step"]),
+        "supervised_tokens": sums["weight"],
+        "per_type_loss": sums["per_type_nll"] / jnp.maximum(sums["per_type_weight"], 1e-9),
+        "per_type_weight": sums["per_type_weight"],
       }
       return new_state, metrics
 
@@ -107,14 +115,20 @@ def jit_train_step(setup: TrainSetup, train_cfg, sched_cfg):
   """jit with explicit in/out shardings and the state donated."""
   step = make_train_step(setup, train_cfg, sched_cfg)
   replicated = NamedSharding(setup.mesh, P())
-  return jax.jit(step, in_shardings=(setup.state_shardings, batch_shardings(setup)),
-                 out_shardings=(setup.state_shardings, replicated), donate_argnums=(0,))
+  return jax.jit(
+    step,
+    in_shardings=(setup.state_shardings, batch_shardings(setup)),
+    out_shardings=(setup.state_shardings, replicated),
+    donate_argnums=(0,),
+  )
 
 
 def abstract_batch(setup: TrainSetup, global_batch: int, seq_len: int):
   sh = batch_shardings(setup)
-  shapes = {"tokens": ((global_batch, seq_len), jnp.int32),
-            "positions": ((global_batch, seq_len, 4), jnp.int32),
-            "modality": ((global_batch, seq_len), jnp.int32),
-            "loss_weights": ((global_batch, seq_len), jnp.float32)}
+  shapes = {
+    "tokens": ((global_batch, seq_len), jnp.int32),
+    "positions": ((global_batch, seq_len, 4), jnp.int32),
+    "modality": ((global_batch, seq_len), jnp.int32),
+    "loss_weights": ((global_batch, seq_len), jnp.float32),
+  }
   return {k: jax.ShapeDtypeStruct(s, d, sharding=sh[k]) for k, (s, d) in shapes.items()}

@@ -10,6 +10,7 @@ model that attends to earlier tokens can learn them. Patches appear in random or
 Deterministic and resumable: batch n is a pure function of (seed, n, row), so the whole
 iterator state is {"next_index": n}, and each process builds only its own rows.
 """
+
 from __future__ import annotations
 
 import jax
@@ -21,8 +22,9 @@ TYPE_NAMES = ("pointer",) + tuple(m for m, _ in MODALITIES)
 
 
 class SyntheticTokenSource:
-  def __init__(self, *, seed: int, global_batch: int, grid: int = 4, frames: int = 3,
-               codebook: int = 64, sharding=None):
+  def __init__(
+    self, *, seed: int, global_batch: int, grid: int = 4, frames: int = 3, codebook: int = 64, sharding=None
+  ):
     self.seed, self.global_batch = int(seed), int(global_batch)
     self.grid, self.frames, self.codebook = int(grid), int(frames), int(codebook)
     self.sharding = sharding
@@ -50,7 +52,7 @@ class SyntheticTokenSource:
     n = 0
     while n < seq_len:
       for frame in range(self.frames):
-        for m in (1, 0):                     # a frame's depth (frames >= 1), then its RGB
+        for m in (1, 0):  # a frame's depth (frames >= 1), then its RGB
           codes = MODALITIES[m][1]
           if m == 1 and frame == 0:
             continue
@@ -72,10 +74,10 @@ class SyntheticTokenSource:
             n += 1 + codes
       # a long sequence repeats the scene's frames (the grid is small)
     return {
-        "tokens": np.asarray(out["tokens"][:seq_len], np.int32),
-        "positions": np.asarray(out["positions"][:seq_len], np.int32),
-        "modality": np.asarray(out["modality"][:seq_len], np.int32),
-        "loss_weights": np.asarray(out["loss_weights"][:seq_len], np.float32),
+      "tokens": np.asarray(out["tokens"][:seq_len], np.int32),
+      "positions": np.asarray(out["positions"][:seq_len], np.int32),
+      "modality": np.asarray(out["modality"][:seq_len], np.int32),
+      "loss_weights": np.asarray(out["loss_weights"][:seq_len], np.float32),
     }
 
   def local_rows(self) -> range:
