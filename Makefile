@@ -9,7 +9,7 @@ WORKDIR ?= runs/quickstart
 # override with `make quickstart PYOPENGL_PLATFORM=egl`.
 export PYOPENGL_PLATFORM ?= osmesa
 
-.PHONY: setup quickstart test clean
+.PHONY: setup quickstart test lint format clean
 setup: $(VENV)/.installed
 
 $(VENV)/.installed: setup.py constraints.txt scripts/system_deps.sh
@@ -49,7 +49,16 @@ $(WORKDIR)/hlq_%/summary.json:
 	$(PY) -m experiments.train_tokenizer --config experiments/configs/hlq_$*.py:quick \
 		--config.workdir=$(WORKDIR)/hlq_$* $(HLQ_QUICK)
 
-test: setup
+# House style (pyproject.toml): `make format` applies it, `make lint` fails on drift.
+lint: setup
+	$(VENV)/bin/ruff format --check --diff .
+	$(VENV)/bin/ruff check .
+
+format: setup
+	$(VENV)/bin/ruff format .
+	$(VENV)/bin/ruff check --fix .
+
+test: lint
 	$(PY) -m pytest -q tests
 
 clean:

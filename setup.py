@@ -42,6 +42,6 @@ setup(
     "plan": ["libtpu==0.0.53.2"],  # TPU compiler for experiments.plan (AOT compile on CPU; matches jax 0.10.2)
     # embreex: Embree ray casting for trimesh; the tests build ground truth by ray-casting
     # the synthetic world's meshes (trimesh's fallback needs rtree and is ~100x slower).
-    "dev": ["pytest>=8.0", "pytest-xdist>=3.5", "embreex>=4.4"],
+    "dev": ["pytest>=8.0", "pytest-xdist>=3.5", "embreex>=4.4", "ruff>=0.17.5"],
   },
 )

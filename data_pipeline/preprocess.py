@@ -14,7 +14,8 @@ import json
 import logging
 import os
 import time
-from typing import Callable, Mapping, Protocol
+from collections.abc import Callable, Mapping
+from typing import Protocol
 
 import numpy as np
 

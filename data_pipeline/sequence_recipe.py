@@ -19,7 +19,8 @@ from __future__ import annotations
 import dataclasses
 import logging
 import math
-from typing import Any, Mapping
+from collections.abc import Mapping
+from typing import Any
 
 import numpy as np
 
@@ -138,7 +139,7 @@ class SequenceRecipe:
     self.mode_probs = {k: v / z for k, v in self.mode_probs.items()}
 
   @classmethod
-  def from_config(cls, config: Any, length: int | None = None) -> "SequenceRecipe":
+  def from_config(cls, config: Any, length: int | None = None) -> SequenceRecipe:
     vocab = Vocabulary.from_config(config.sequence)
     d = config.data
     modes = []

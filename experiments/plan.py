@@ -27,7 +27,6 @@ import logging  # noqa: E402
 import re  # noqa: E402
 import time  # noqa: E402
 
-import jax  # noqa: E402
 from absl import flags  # noqa: E402
 
 from experiments import cli  # noqa: E402

@@ -85,6 +85,7 @@ def teacher_forced(sim, out, rgb, depth, rng) -> dict:
   """NLL per queried value (nats) of the ground-truth answer and of a patch-shuffled one."""
   import numpy as np
   from flax import nnx
+
   from p3sim_jax.simulator.diagnostics import answer_nll
 
   model = nnx.merge(sim.sampler.graphdef, sim.sampler.params)

@@ -68,6 +68,7 @@ def load_splits(config):
   """-> {"train": (x, mask), "heldout": (x, mask)} frames for config.model.modality."""
   import numpy as np
   from tqdm import tqdm
+
   from data_pipeline.clip_format import list_clips, load_clip
 
   d, modality = config.data, config.model.modality
@@ -128,10 +129,10 @@ def _check_resume_config(workdir: str, cfg) -> None:
 def train(config) -> dict:
   """Train, evaluate and export; returns the final summary (also in summary.json)."""
   import jax
-  import jax.numpy as jnp
   import numpy as np
   import orbax.checkpoint as ocp
   from tqdm import tqdm
+
   from p3sim_jax.tokenizer import LossConfig, save_codec
   from p3sim_jax.tokenizer.perceptual import load_feature_network
   from p3sim_jax.tokenizer.train import (

@@ -19,7 +19,7 @@ from __future__ import annotations
 
 import numpy as np
 
-from geometry.camera import pixel_rays, transform_points
+from geometry.camera import transform_points
 from geometry.isosurface import free_space_boundary
 
 _BIG = np.float32(1e6)  # "infinitely" free / hidden: walls hug the finite side

@@ -16,7 +16,7 @@ import dataclasses
 
 import numpy as np
 
-from geometry import validation
+from geometry import frustum_mesh, frustum_volume, validation
 from geometry.camera import backproject
 from geometry.conditioning import (
   BACKGROUND,
@@ -26,7 +26,6 @@ from geometry.conditioning import (
   render_sparse_depth,
   reproject_flow,
 )
-from geometry import frustum_mesh, frustum_volume
 from geometry.surface import surface_meshes
 
 

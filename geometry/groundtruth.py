@@ -88,7 +88,7 @@ class GroundTruth:
     true_motions=None,
     visibility_tol: float = 1e-3,
     other_source_poses=(),
-  ) -> "GroundTruth":
+  ) -> GroundTruth:
     """`true_motions`: {label: SE(3)} how each object really moved (default: `motions`).
     `other_source_poses`: more cameras of the (static) source scene; covisible then means
     seen by any source camera (the memory's ground truth)."""

@@ -65,7 +65,7 @@ class VoxelVolume:
 
   def carve(
     self,
-    frame: "DepthFrame",
+    frame: DepthFrame,
     K: np.ndarray,
     pose: np.ndarray,
     epsilon: float,

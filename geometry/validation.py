@@ -6,7 +6,7 @@ of the wrong shape would give silently wrong conditioning, so every entry point 
 
 from __future__ import annotations
 
-from typing import Mapping
+from collections.abc import Mapping
 
 import numpy as np
 

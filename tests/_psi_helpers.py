@@ -2,9 +2,6 @@
 
 from __future__ import annotations
 
-import copy
-
-import numpy as np
 from ml_collections import ConfigDict
 
 from p3sim_jax.model import PsiConfig

@@ -8,6 +8,7 @@ import sys
 
 import numpy as np
 import pytest
+from test_eval_formats import write_editbench_item, write_seva_scene
 
 from p3sim_jax.eval.editbench import EditBenchBenchmark
 from p3sim_jax.eval.lpips import LPIPS
@@ -15,7 +16,6 @@ from p3sim_jax.eval.predictors import make_predictor
 from p3sim_jax.eval.runner import evaluate
 from p3sim_jax.eval.scoring import Scorer
 from p3sim_jax.eval.seva import SevaBenchmark
-from test_eval_formats import write_editbench_item, write_seva_scene
 
 REPO = os.path.dirname(os.path.dirname(os.path.abspath(__file__)))
 
@@ -140,8 +140,9 @@ def test_cli_synthetic_benchmark_end_to_end(tmp_path, scorer):
 
 
 def test_editbench_edit_adherence_with_a_sam_stand_in(editbench, scorer, tmp_path):
-  from p3sim_jax.eval.edit_adherence import SamMasks
   from test_metrics_edit_adherence import FakeSam
+
+  from p3sim_jax.eval.edit_adherence import SamMasks
 
   # Prompts in the prediction: the source object points (copy-source leaves the object there).
   sam = SamMasks(predictor_factory=FakeSam, track_points=lambda item, pred: item.source_points)

@@ -1,7 +1,7 @@
 """PSNR and SSIM against independent computations (NumPy by hand, scikit-image)."""
 
-import numpy as np
 import jax.numpy as jnp
+import numpy as np
 import pytest
 from skimage.metrics import structural_similarity
 

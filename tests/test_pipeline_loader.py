@@ -1,11 +1,12 @@
 """The grain loader on 8 simulated devices: global arrays, content, orbax resume, workers."""
 
+import grain
 import jax
 import numpy as np
 import orbax.checkpoint as ocp
-import grain
 import pytest
-from jax.sharding import Mesh, NamedSharding, PartitionSpec as P
+from jax.sharding import Mesh, NamedSharding
+from jax.sharding import PartitionSpec as P
 
 from data_pipeline.loader import make_train_loader, process_rows
 from data_pipeline.testing import build_tiny_store, tiny_config

@@ -50,7 +50,7 @@ def test_presets_exact_length(size, length):
     p = r.plan(rng, 8, ALL)
     seen.add(p.mode)
     assert sum(int(k) * v.tokens_per_patch(m) for (m, _), k in zip(p.segments, p.counts)) == length
-    for (m, t), k, idx in zip(p.segments, p.counts, p.patches):
+    for _segment, k, idx in zip(p.segments, p.counts, p.patches):
       assert idx.shape == (k,) and len(set(idx.tolist())) == k  # no patch twice
   if length == 8192:  # at 256 px only 4-frame rgb+depth(+flow) can fill 8192 exactly
     assert set(r.mode_probs) == {"rgb_depth", "rgb_depth_flow"}

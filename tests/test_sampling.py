@@ -8,7 +8,6 @@ inside a query plan, top_k=1 == greedy, and the decode loop under the training m
 """
 
 import jax
-import jax.numpy as jnp
 import numpy as np
 import optax
 import pytest

@@ -9,7 +9,7 @@ import pytest
 from data_pipeline import clip_format
 from data_pipeline.preprocess import BadClipError, fit_clip, preprocess
 from data_pipeline.testing import reference_codecs, tiny_config, write_fake_clips
-from data_pipeline.token_store import StoreError, StoreWriter, TokenStore
+from data_pipeline.token_store import StoreError, TokenStore
 
 
 @pytest.fixture(scope="module")

@@ -10,9 +10,9 @@ import numpy as np
 import pytest
 from flax import nnx
 
-from p3sim_jax.tokenizer import Codec, CodecError, HLQ, HLQConfig, haar_dwt, haar_idwt, load_codec, save_codec
-from p3sim_jax.tokenizer.modality import from_model, to_model
+from p3sim_jax.tokenizer import Codec, CodecError, HLQConfig, haar_dwt, haar_idwt, load_codec, save_codec
 from p3sim_jax.tokenizer.codec import abstract_model
+from p3sim_jax.tokenizer.modality import from_model, to_model
 
 TINY = dict(
   encoder_widths=(8, 16, 16),

@@ -25,6 +25,7 @@ TINY = dict(
 def numpy_params(cfg, seed=0):
   """Host-made random parameters: no XLA compile of the initialiser (slow on a busy CPU)."""
   from flax import nnx
+
   from p3sim_jax.tokenizer.codec import abstract_model
 
   rng = np.random.default_rng(seed)
@@ -39,13 +40,13 @@ def numpy_params(cfg, seed=0):
 @pytest.fixture(scope="module")
 def setup():
   from flax import nnx
+
   from p3sim_jax.tokenizer.codec import abstract_model
 
   cfg = HLQConfig(modality="rgb", **TINY)
   graphdef, _ = nnx.split(abstract_model(cfg))
   params = numpy_params(cfg)
   tx = make_optimizer()
-  rng = np.random.default_rng(0)
   yy, xx = np.mgrid[:32, :32] / 32.0
   base = np.stack([np.sin(6 * xx), np.cos(5 * yy), xx * yy], -1) * 0.4 + 0.5
   x = np.stack([np.roll(base, (i, 2 * i), (0, 1)) for i in range(8)]).astype(np.float32)

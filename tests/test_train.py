@@ -4,6 +4,7 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 import pytest
+from _psi_helpers import micro_batch, micro_config
 from jax.sharding import Mesh
 
 from p3sim_jax.train import sharding as sharding_lib
@@ -11,7 +12,6 @@ from p3sim_jax.train.loss import chunked_cross_entropy, reference_cross_entropy,
 from p3sim_jax.train.state import build
 from p3sim_jax.train.step import jit_train_step, make_loss_fn
 from p3sim_jax.train.synthetic_tokens import SyntheticTokenSource
-from _psi_helpers import micro_batch, micro_config
 
 
 def _mesh(data, fsdp, tensor):

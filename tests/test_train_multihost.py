@@ -5,10 +5,9 @@ run on 8 devices step for step."""
 
 import json
 import os
+import socket
 import subprocess
 import sys
-
-import socket
 
 ROOT = os.path.dirname(os.path.dirname(os.path.abspath(__file__)))
 OVERRIDES = [

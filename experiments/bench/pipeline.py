@@ -99,6 +99,7 @@ def time_loader(config, path: str, workers: int, batches: int) -> dict:
   os.environ.setdefault("PYTHONWARNINGS", "ignore:resource_tracker:UserWarning")
   import jax
   from jax.sharding import Mesh
+
   from data_pipeline.loader import make_train_loader
 
   c = config.copy_and_resolve_references()

@@ -34,9 +34,8 @@ import os
 import time
 
 import jax
-import jax.numpy as jnp
 import numpy as np
-from absl import app, flags
+from absl import flags
 
 from experiments import cli
 from p3sim_jax.model import PsiConfig, init_psi

@@ -40,6 +40,7 @@ def main(argv):
   del argv
   import jax
   import numpy as np
+
   from p3sim_jax.tokenizer import Codec, load_codec
 
   if _CODEC.value:

@@ -27,7 +27,6 @@ import time
 
 import jax
 import jax.numpy as jnp
-import numpy as np
 from absl import flags
 
 from experiments import cli
@@ -38,7 +37,7 @@ PROFILE = flags.DEFINE_bool("profile", True, "Trace one step and break its time 
 TINY = flags.DEFINE_bool("tiny", True, "Also time experiments/configs/tiny.py.")
 
 
-@functools.lru_cache(maxsize=None)
+@functools.cache
 def _matmul(shape):
   m, k, n = shape
   a, b = jnp.ones((m, k), jnp.bfloat16), jnp.ones((k, n), jnp.bfloat16)

@@ -17,7 +17,8 @@ NaN and is excluded (and counted) in the aggregate, never silently zero.
 
 from __future__ import annotations
 
-from typing import Callable, Protocol
+from collections.abc import Callable
+from typing import Protocol
 
 import numpy as np
 

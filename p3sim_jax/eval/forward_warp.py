@@ -17,7 +17,6 @@ import dataclasses
 import numpy as np
 from scipy import ndimage
 
-
 FILLS = ("none", "nearest", "background")
 
 

@@ -11,7 +11,8 @@ simulator becomes one more by registering a factory:
 
 from __future__ import annotations
 
-from typing import Callable, Protocol
+from collections.abc import Callable
+from typing import Protocol
 
 import numpy as np
 

@@ -17,7 +17,7 @@ source frustum, or occluded there) -- where a world model must beat warping.
 from __future__ import annotations
 
 import os
-from typing import Callable
+from collections.abc import Callable
 
 import numpy as np
 

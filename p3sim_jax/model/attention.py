@@ -27,7 +27,6 @@ import math
 import jax
 import jax.numpy as jnp
 from flax import nnx
-from jax.sharding import PartitionSpec as P
 
 from p3sim_jax.model import logical
 from p3sim_jax.model.blockwise_attention import blockwise_causal_attention

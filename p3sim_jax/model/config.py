@@ -82,7 +82,7 @@ class PsiConfig:
     return jnp.dtype(self.param_dtype)
 
   @classmethod
-  def from_config(cls, c) -> "PsiConfig":
+  def from_config(cls, c) -> PsiConfig:
     """From an ml_collections ConfigDict (or dict); unknown keys are an error."""
     d = dict(c.to_dict() if hasattr(c, "to_dict") else c)
     names = {f.name for f in dataclasses.fields(cls)}

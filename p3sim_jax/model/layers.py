@@ -11,7 +11,7 @@ matmul.dense, whose CPU backward keeps all three dots on the fast bf16 path.
 from __future__ import annotations
 
 import math
-from typing import Sequence
+from collections.abc import Sequence
 
 import jax
 import jax.numpy as jnp

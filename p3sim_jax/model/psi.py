@@ -20,7 +20,7 @@ from flax import nnx
 
 from p3sim_jax.model.attention import Attention
 from p3sim_jax.model.config import PsiConfig
-from p3sim_jax.model.layers import MLP, RMSNorm, param, project
+from p3sim_jax.model.layers import MLP, RMSNorm, param
 from p3sim_jax.model.logical import constrain
 from p3sim_jax.model.rotary import rotary_tables
 
@@ -108,7 +108,7 @@ class Psi(nnx.Module):
     else:
       outs = []
       for i in range(cfg.num_layers):
-        layer = jax.tree.map(lambda a: a[i], (stacked, cache))
+        layer = jax.tree.map(lambda a, i=i: a[i], (stacked, cache))
         x, c = body(x, layer)
         outs.append(c)
       new_cache = None if cache is None else jax.tree.map(lambda *a: jnp.stack(a), *outs)

@@ -3,7 +3,7 @@
 
 from p3sim_jax.sampling.decode import DecodeOutput, DecodeState
 from p3sim_jax.sampling.filters import GREEDY, PAPER, SamplingSettings, filter_candidates, filter_logits
-from p3sim_jax.sampling.sampler import SampleResult, Sampler
+from p3sim_jax.sampling.sampler import Sampler, SampleResult
 
 __all__ = [
   "Sampler",

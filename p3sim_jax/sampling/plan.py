@@ -18,7 +18,8 @@ step width to `width`. Bucketing the padded sizes keeps the number of compiled s
 
 from __future__ import annotations
 
-from typing import NamedTuple, Sequence
+from collections.abc import Sequence
+from typing import NamedTuple
 
 import numpy as np
 

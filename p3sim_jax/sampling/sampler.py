@@ -18,7 +18,7 @@ import contextlib
 import dataclasses
 import logging
 import time
-from typing import Sequence
+from collections.abc import Sequence
 
 import jax
 import jax.numpy as jnp
@@ -26,8 +26,7 @@ import numpy as np
 from flax import nnx
 from jax.sharding import Mesh
 
-from p3sim_jax.model import Psi
-from p3sim_jax.model import logical
+from p3sim_jax.model import Psi, logical
 from p3sim_jax.sampling import decode as decode_lib
 from p3sim_jax.sampling import filters, plan
 from p3sim_jax.sequence import Prompt, Vocabulary, parse
@@ -175,12 +174,12 @@ class Sampler:
     )
 
   @classmethod
-  def from_model(cls, model: Psi, **kw) -> "Sampler":
+  def from_model(cls, model: Psi, **kw) -> Sampler:
     graphdef, _ = nnx.split(model)
     return cls(graphdef, nnx.to_pure_dict(nnx.state(model, nnx.Param)), **kw)
 
   @classmethod
-  def from_train_state(cls, setup, state, **kw) -> "Sampler":
+  def from_train_state(cls, setup, state, **kw) -> Sampler:
     """From p3sim_jax.train's TrainSetup and a (restored) train state: same mesh and rules."""
     kw.setdefault("mesh", setup.mesh)
     kw.setdefault("rules", setup.rules)

@@ -11,7 +11,8 @@ then samples that patch's n_codes values, each restricted to its code position's
 
 from __future__ import annotations
 
-from typing import NamedTuple, Sequence
+from collections.abc import Sequence
+from typing import NamedTuple
 
 import numpy as np
 

@@ -9,7 +9,8 @@ the training pipeline calls it directly). `serialize` is the readable front end 
 from __future__ import annotations
 
 import dataclasses
-from typing import NamedTuple, Sequence
+from collections.abc import Sequence
+from typing import NamedTuple
 
 import numpy as np
 

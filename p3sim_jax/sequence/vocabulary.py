@@ -34,7 +34,8 @@ NumPy only: the loader's worker processes import this without jax.
 from __future__ import annotations
 
 import dataclasses
-from typing import Any, Mapping
+from collections.abc import Mapping
+from typing import Any
 
 import numpy as np
 
@@ -124,7 +125,7 @@ class Vocabulary:
 
   # -- construction from the config section ----------------------------------------------
   @classmethod
-  def from_config(cls, seq_cfg: Any) -> "Vocabulary":
+  def from_config(cls, seq_cfg: Any) -> Vocabulary:
     """From the `sequence` section of a config (experiments/configs/common_sequence.py)."""
     c = seq_cfg  # a ConfigDict or a plain nested dict: item access works for both
     mods = {

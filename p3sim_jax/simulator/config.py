@@ -3,7 +3,8 @@
 from __future__ import annotations
 
 import dataclasses
-from typing import Any, Mapping
+from collections.abc import Mapping
+from typing import Any
 
 from geometry import GeometrizerConfig, MemoryConfig
 
@@ -53,7 +54,7 @@ class SimulatorConfig:
     return SamplingSettings(temperature=self.temperature, top_k=self.top_k, top_p=self.top_p, greedy=self.greedy)
 
   @classmethod
-  def from_config(cls, c: Mapping[str, Any] | None) -> "SimulatorConfig":
+  def from_config(cls, c: Mapping[str, Any] | None) -> SimulatorConfig:
     """From a ConfigDict / dict; `geometrizer` and `memory` may be sub-dicts. Unknown keys are errors."""
     if c is None:
       return cls()

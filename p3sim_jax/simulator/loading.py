@@ -14,7 +14,7 @@ from __future__ import annotations
 
 import logging
 import os
-from typing import Callable, Mapping
+from collections.abc import Callable, Mapping
 
 import jax
 from flax import nnx
@@ -35,6 +35,7 @@ def latest_step(workdir: str) -> int | None:
 def load_psi(pretrain_config, workdir: str, step: int | None = None, *, mesh=None):
   """(Psi with the checkpoint's parameters, step). step None/0: the latest in WORKDIR/checkpoints."""
   import orbax.checkpoint as ocp
+
   from p3sim_jax.train import run_config
   from p3sim_jax.train import sharding as sharding_lib
   from p3sim_jax.train.state import build

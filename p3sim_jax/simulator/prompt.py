@@ -32,7 +32,7 @@ class SlotLayout:
   anchor: int | None = None  # slot of the first frame's RGB in multi-step rollouts
 
   @classmethod
-  def for_step(cls, vocab: Vocabulary, with_anchor: bool) -> "SlotLayout":
+  def for_step(cls, vocab: Vocabulary, with_anchor: bool) -> SlotLayout:
     if with_anchor:
       if vocab.max_frames < 3:
         raise ValueError(f"an anchor frame needs max_frames >= 3 (the vocabulary has {vocab.max_frames})")

@@ -16,8 +16,7 @@ from __future__ import annotations
 
 import jax
 
-from geometry import SceneMemory
-from geometry import validation
+from geometry import SceneMemory, validation
 from p3sim_jax.simulator.frame import Frame, check_frame, check_motions
 
 

@@ -17,14 +17,13 @@ from __future__ import annotations
 import dataclasses
 import logging
 import time
-from typing import Mapping
+from collections.abc import Mapping
 
 import jax
 import numpy as np
 
-from geometry import Conditioning, geometrize
-from geometry import validation
-from p3sim_jax.sampling import SampleResult, Sampler
+from geometry import Conditioning, geometrize, validation
+from p3sim_jax.sampling import Sampler, SampleResult
 from p3sim_jax.sequence import Vocabulary
 from p3sim_jax.simulator.config import SimulatorConfig
 from p3sim_jax.simulator.frame import Frame, check_frame, check_motions
@@ -104,7 +103,7 @@ class Simulator:
   @classmethod
   def from_model(
     cls, model, vocab: Vocabulary, codecs: Mapping, config: SimulatorConfig | None = None, **sampler_kw
-  ) -> "Simulator":
+  ) -> Simulator:
     config = config or SimulatorConfig()
     kw = dict(length_bucket=config.length_bucket, step_bucket=config.step_bucket, prefill_chunk=config.prefill_chunk)
     kw.update(sampler_kw)

@@ -49,7 +49,7 @@ def _flat_params(params: nnx.State) -> dict[str, np.ndarray]:
 
 def _flat_shapes(state: nnx.State) -> dict[str, tuple]:
   return {
-    "/".join(str(k) for k in path): tuple(getattr(v, "get_value", lambda: v.value)().shape)
+    "/".join(str(k) for k in path): tuple(getattr(v, "get_value", lambda v=v: v.value)().shape)
     for path, v in nnx.to_flat_state(state)
   }
 

@@ -9,7 +9,8 @@ from __future__ import annotations
 
 import dataclasses
 import json
-from typing import Any, Mapping
+from collections.abc import Mapping
+from typing import Any
 
 MODALITY_CHANNELS = {"rgb": 3, "depth": 1, "flow": 2}
 
@@ -73,7 +74,7 @@ class HLQConfig:
     return {k: list(v) if isinstance(v, tuple) else v for k, v in dataclasses.asdict(self).items()}
 
   @classmethod
-  def from_dict(cls, d: Mapping[str, Any]) -> "HLQConfig":
+  def from_dict(cls, d: Mapping[str, Any]) -> HLQConfig:
     names = {f.name for f in dataclasses.fields(cls)}
     unknown = sorted(set(d) - names)
     if unknown:
@@ -83,7 +84,7 @@ class HLQConfig:
   def to_json(self) -> str:
     return json.dumps(self.to_dict(), sort_keys=True)
 
-  def diff(self, other: "HLQConfig") -> dict[str, tuple[Any, Any]]:
+  def diff(self, other: HLQConfig) -> dict[str, tuple[Any, Any]]:
     """Fields that differ: {name: (self's value, other's value)}."""
     a, b = self.to_dict(), other.to_dict()
     return {k: (a[k], b[k]) for k in a if a[k] != b[k]}

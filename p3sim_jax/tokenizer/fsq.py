@@ -20,7 +20,7 @@ with shared levels); `codes_to_indexes` gives (..., n_codes) int32.
 
 from __future__ import annotations
 
-from typing import Sequence
+from collections.abc import Sequence
 
 import jax
 import jax.numpy as jnp

@@ -7,7 +7,6 @@ Works in model space (see modality.py). The public, validating, integer-code API
 from __future__ import annotations
 
 import jax
-import jax.numpy as jnp
 from flax import nnx
 
 from p3sim_jax.tokenizer.config import HLQConfig

@@ -18,7 +18,7 @@ from __future__ import annotations
 import importlib.util
 import os
 import pickle
-from typing import Callable
+from collections.abc import Callable
 
 import jax
 import jax.numpy as jnp

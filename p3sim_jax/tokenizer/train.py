@@ -10,14 +10,15 @@ all-reduce.
 from __future__ import annotations
 
 import functools
-from typing import Callable
+from collections.abc import Callable
 
 import jax
 import jax.numpy as jnp
 import numpy as np
 import optax
 from flax import nnx
-from jax.sharding import Mesh, NamedSharding, PartitionSpec as P
+from jax.sharding import Mesh, NamedSharding
+from jax.sharding import PartitionSpec as P
 
 from p3sim_jax.tokenizer.config import HLQConfig
 from p3sim_jax.tokenizer.hlq import HLQ

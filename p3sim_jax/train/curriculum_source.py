@@ -12,7 +12,7 @@ and that loader's state, so a resume in either phase continues exactly.
 from __future__ import annotations
 
 import json
-from typing import Callable
+from collections.abc import Callable
 
 
 def _as_dict(state) -> dict:

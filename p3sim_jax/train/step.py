@@ -10,7 +10,8 @@ import jax
 import jax.numpy as jnp
 import optax
 from flax import nnx
-from jax.sharding import NamedSharding, PartitionSpec as P
+from jax.sharding import NamedSharding
+from jax.sharding import PartitionSpec as P
 
 from p3sim_jax.model import logical
 from p3sim_jax.model.rotary import rotary_tables
