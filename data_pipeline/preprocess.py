@@ -20,7 +20,7 @@ from typing import Protocol
 import numpy as np
 
 from data_pipeline import clip_format
-from data_pipeline.token_store import StoreWriter, make_plan
+from data_pipeline.token_store import StoreWriter, flow_array, make_plan
 
 log = logging.getLogger(__name__)
 
@@ -97,6 +97,40 @@ def fit_clip(clip: clip_format.Clip, size: int) -> dict[str, np.ndarray | None]:
   return out
 
 
+def fit_flow(flow: np.ndarray, valid: np.ndarray | None, size: int) -> np.ndarray:
+  """(T, H, W, 2) pixel flow -> (T, size, size, 2) as fit_clip fits a clip's flow."""
+  flow = np.asarray(flow, np.float32)
+  if valid is not None:
+    flow = np.where(valid[..., None], flow, 0.0).astype(np.float32)
+  h, w = flow.shape[1:3]
+  if (h, w) == (size, size):
+    return flow
+  from skimage.transform import resize
+
+  s = min(h, w)
+  top, left = (h - s) // 2, (w - s) // 2
+  flow = flow[:, top : top + s, left : left + s]
+  return (
+    resize(flow, (flow.shape[0], size, size, 2), order=0, anti_aliasing=False, preserve_range=True) * (size / s)
+  ).astype(np.float32)
+
+
+def gap_flows(clip: clip_format.Clip, frames: int, max_gap: int, size: int) -> dict[int, np.ndarray]:
+  """{g: (frames - g, size, size, 2)} flow over g = 2..max_gap frames, for the gaps the clip's
+  geometry gives (data_pipeline.pair_flow; none for a clip without depth, poses or object poses)."""
+  from data_pipeline.pair_flow import can_compute, flow_between
+
+  out = {}
+  if not can_compute(clip):
+    return out
+  for g in range(2, min(int(max_gap), frames - 1) + 1):
+    pairs = [flow_between(clip, t, t + g) for t in range(frames - g)]
+    if any(p is None for p in pairs):
+      break
+    out[g] = fit_flow(np.stack([f for f, _ in pairs]), np.stack([v for _, v in pairs]), size)
+  return out
+
+
 def encode_frames(codec: Codec, x: np.ndarray, batch: int) -> np.ndarray:
   if x.ndim == 3:
     x = x[..., None]
@@ -145,7 +179,9 @@ def preprocess(
   max_frames: int | None = None,
   batch: int = 16,
   progress: Callable | None = None,
+  flow_gaps: int = 1,
 ) -> Summary:
+  """flow_gaps: G > 1 also stores flow over 2..G frames where a clip's geometry gives it."""
   check_codecs(codecs, seq_cfg)
   i, n = shard
   if not 0 <= i < n:
@@ -161,6 +197,7 @@ def preprocess(
     patch_size=seq_cfg.patch_size,
     max_frames=max_frames,
     clip_names=names,
+    flow_gaps=flow_gaps if "flow" in codecs else 1,
     modalities={
       m: {"n_codes": c.n_codes, "codebook_size": c.codebook_size, "codec": c.identity} for m, c in codecs.items()
     },
@@ -196,6 +233,8 @@ def preprocess(
       codes["depth"] = encode_frames(codecs["depth"], arrays["depth"][:t], batch)
     if "flow" in codecs and arrays["flow"] is not None and t > 1:
       codes["flow"] = encode_frames(codecs["flow"], arrays["flow"][: t - 1], batch)
+      for g, f in gap_flows(clip, t, flow_gaps, seq_cfg.image_size).items():
+        codes[flow_array(g)] = encode_frames(codecs["flow"], f, batch)
     writer.write_clip(name, codes)
     summary.written += 1
     summary.frames += t

@@ -10,8 +10,9 @@ others are skipped with a warning, so one config serves 4096 and 8192).
 Layout of one sequence, frame slot by slot: [flow into t] [depth t] [rgb t] [depth t]:
 flow sits between the RGB frames it connects, depth goes before or after its frame's RGB
 (a coin per frame). A mode may be any non-empty subset of rgb, depth, flow. Inside a segment the kept patches come in a random permutation.
-The store holds flow between consecutive clip frames only, so a mode with flow uses gap 1
-for every pair (its regime is "adjacent" whatever was drawn).
+A mode with flow draws its gaps from the regime too, each capped at the longest flow gap the
+store holds for that clip (`max_flow_gap`: 1 for a store with adjacent flow only, where such
+a mode always uses gap 1 and its regime is "adjacent"; see token_store "flow@g").
 """
 
 from __future__ import annotations
@@ -182,11 +183,11 @@ class SequenceRecipe:
       hit = self._choice_cache[key] = np.cumsum(probs / probs.sum())
     return hit
 
-  def plan(self, rng: np.random.Generator, frames: int, has: Mapping[str, bool]) -> Plan:
+  def plan(self, rng: np.random.Generator, frames: int, has: Mapping[str, bool], max_flow_gap: int = 1) -> Plan:
     cum = self._choices(frames, has)
     s = self.structures[min(int(np.searchsorted(cum, rng.random(), side="right")), len(cum) - 1)][0]
     f = s.num_frames
-    if "flow" in s.mode.modalities:
+    if "flow" in s.mode.modalities and max_flow_gap <= 1:
       regime, gaps = "adjacent", [1] * (f - 1)
     else:
       r = self.regimes[min(int(np.searchsorted(self._regime_cum, rng.random(), side="right")), len(self.regimes) - 1)]
@@ -195,6 +196,8 @@ class SequenceRecipe:
       total = sum(gaps)
       if total > frames - 1:  # clip too short for the regime: shrink gaps
         gaps = [max(1, (g * (frames - 1)) // total) for g in gaps]
+      if "flow" in s.mode.modalities:  # only gaps the store has flow for
+        gaps = [min(g, int(max_flow_gap)) for g in gaps]
     start = int(rng.integers(0, frames - sum(gaps)))
     clip_frames = np.cumsum([start] + gaps)
 

@@ -9,6 +9,10 @@ Layout under STORE (a local path or any tensorstore kvstore URL, e.g. gs://bucke
                           frame fewer (flow t -> t+1 is stored at frame t). One shard per
                           clip (so processes writing different clips never share a file),
                           one inner chunk per frame (a sequence reads only its frames).
+  codes/flow@<g>/         (only when the plan's flow has "gaps": G > 1) flow over a gap of g
+                          frames, g = 2..G: (num_clips, frames - g, ...), t -> t+g at frame t.
+                          A clip whose geometry cannot give it (data_pipeline.pair_flow) has
+                          fewer gaps; index.json's clips.flow_gaps says how many.
   complete/<row>.json     written after a clip's arrays: {name, row, frames, modalities}.
                           A clip without it is not in the store (a killed write is redone).
   index.json              plan + the completed clips' table; written when every planned clip
@@ -44,6 +48,23 @@ def store_url(path: str) -> str:
 
 def code_dtype(codebook_size: int) -> str:
   return "uint16" if codebook_size <= 1 << 16 else "int32"
+
+
+def flow_array(gap: int) -> str:
+  """Name of the store array holding flow over `gap` frames ("flow" for adjacent frames)."""
+  return "flow" if int(gap) == 1 else f"flow@{int(gap)}"
+
+
+def stored_arrays(modalities: Mapping[str, Mapping[str, Any]]) -> dict[str, tuple[str, int]]:
+  """{array name: (modality, frames fewer than the clip)} for a plan's modalities."""
+  out = {}
+  for m, spec in modalities.items():
+    if m == "flow":
+      for g in range(1, int(spec.get("gaps", 1)) + 1):
+        out[flow_array(g)] = (m, g)
+    else:
+      out[m] = (m, 0)
+  return out
 
 
 def _array_spec(url: str, modality: str, shape: Sequence[int] | None = None, dtype: str | None = None) -> dict:
@@ -113,9 +134,16 @@ def make_plan(
   max_frames: int,
   clip_names: Sequence[str],
   modalities: Mapping[str, Mapping[str, Any]],
+  flow_gaps: int = 1,
 ) -> dict:
-  """modalities: {m: {"n_codes", "codebook_size", "codec"}} for every modality stored."""
-  return {
+  """modalities: {m: {"n_codes", "codebook_size", "codec"}} for every modality stored.
+
+  flow_gaps: G > 1 also stores flow over 2..G frames (codes/flow@g, see the module doc).
+  """
+  flow_gaps = int(flow_gaps)
+  if not 1 <= flow_gaps < max(int(max_frames), 2):
+    raise ValueError(f"flow_gaps={flow_gaps}: need 1 <= flow_gaps < max_frames={max_frames}")
+  plan = {
     "format": FORMAT,
     "version": VERSION,
     "image_size": int(image_size),
@@ -133,6 +161,9 @@ def make_plan(
     },
     "clip_names": list(clip_names),
   }
+  if flow_gaps > 1 and "flow" in plan["modalities"]:
+    plan["modalities"]["flow"]["gaps"] = flow_gaps
+  return plan
 
 
 def _plan_mismatch(a: dict, b: dict) -> list[str]:
@@ -169,37 +200,54 @@ class StoreWriter:
     self.rows = {name: i for i, name in enumerate(plan["clip_names"])}
     n, t, g = len(plan["clip_names"]), plan["max_frames"], plan["grid"]
     self.arrays = {}
-    for m, spec in plan["modalities"].items():
-      frames = t - 1 if m == "flow" else t
-      self.arrays[m] = ts.open(
-        _array_spec(self.url, m, (n, frames, g, g, spec["n_codes"]), spec["dtype"]), create=True, open=True
+    self.layout = stored_arrays(plan["modalities"])
+    for name, (m, fewer) in self.layout.items():
+      spec = plan["modalities"][m]
+      self.arrays[name] = ts.open(
+        _array_spec(self.url, name, (n, t - fewer, g, g, spec["n_codes"]), spec["dtype"]), create=True, open=True
       ).result()
 
   def completed_rows(self) -> set[int]:
     return {int(os.path.basename(k).split(".")[0]) for k in self.kv.list("complete/")}
 
   def write_clip(self, name: str, codes: Mapping[str, np.ndarray]) -> None:
-    """codes: {modality: (frames, Hp, Wp, n_codes) int}; rgb required. Marks the clip complete last."""
+    """codes: {array: (frames, Hp, Wp, n_codes) int}; rgb required. Marks the clip complete last.
+
+    Arrays are modalities, plus flow@g (g = 2..gaps) for flow over g frames: a clip may give
+    flow@2..flow@k for any k <= gaps (those its geometry allows), never a gap without the
+    smaller ones.
+    """
     row = self.rows[name]
     if "rgb" not in codes:
       raise StoreError(f"clip {name!r}: rgb codes are required")
+    unknown = sorted(set(codes) - set(self.layout))
+    if unknown:
+      raise StoreError(f"clip {name!r}: arrays {unknown} are not in the store's plan ({sorted(self.layout)})")
+    gaps = 0
+    while flow_array(gaps + 1) in codes:
+      gaps += 1
+    if sum(1 for a in codes if self.layout[a][0] == "flow") != gaps:
+      raise StoreError(f"clip {name!r}: flow gaps must be 1..k without holes, got {sorted(codes)}")
     frames = int(codes["rgb"].shape[0])
     futures = []
-    for m, c in codes.items():
+    for a, c in codes.items():
+      m, fewer = self.layout[a]
       spec = self.plan["modalities"][m]
-      want_t = frames - 1 if m == "flow" else frames
+      want_t = max(frames - fewer, 0)
       g = self.plan["grid"]
       if c.shape != (want_t, g, g, spec["n_codes"]):
-        raise StoreError(f"clip {name!r}: {m} codes have shape {c.shape}, expected {(want_t, g, g, spec['n_codes'])}")
+        raise StoreError(f"clip {name!r}: {a} codes have shape {c.shape}, expected {(want_t, g, g, spec['n_codes'])}")
       if c.size and (c.min() < 0 or c.max() >= spec["codebook_size"]):
-        raise StoreError(f"clip {name!r}: {m} codes outside [0, {spec['codebook_size']})")
+        raise StoreError(f"clip {name!r}: {a} codes outside [0, {spec['codebook_size']})")
       if want_t:
-        futures.append(self.arrays[m][row, :want_t].write(c.astype(spec["dtype"])))
+        futures.append(self.arrays[a][row, :want_t].write(c.astype(spec["dtype"])))
     for f in futures:
       f.result()
-    self.kv.write_json(
-      f"complete/{row:09d}.json", {"name": name, "row": row, "frames": frames, "modalities": sorted(codes)}
-    )
+    mods = sorted({self.layout[a][0] for a in codes})
+    record = {"name": name, "row": row, "frames": frames, "modalities": mods}
+    if gaps > 1:
+      record["flow_gaps"] = gaps
+    self.kv.write_json(f"complete/{row:09d}.json", record)
     self.kv.delete(f"bad/{row:09d}.json")
 
   def mark_bad(self, name: str, reason: str) -> None:
@@ -227,6 +275,8 @@ def write_index(kv: _Kv, plan: dict, records: Sequence[dict], bad: Sequence[str]
     "frames": [r["frames"] for r in records],
     **{f"has_{m}": [int(m in r["modalities"]) for r in records] for m in mods},
   }
+  if "gaps" in plan["modalities"].get("flow", {}):
+    index["clips"]["flow_gaps"] = [int(r.get("flow_gaps", int("flow" in r["modalities"]))) for r in records]
   kv.write_json("index.json", index)
 
 
@@ -252,6 +302,10 @@ class TokenStore:
     self.rows = np.asarray(clips["row"], np.int64)
     self.frames = np.asarray(clips["frames"], np.int64)
     self.has = {m: np.asarray(clips[f"has_{m}"], bool) for m in self.modalities}
+    # Longest flow gap stored per clip (0: no flow; 1: adjacent frames only).
+    has_flow = self.has.get("flow", np.zeros(len(self.rows), bool))
+    self.flow_gaps = np.asarray(clips.get("flow_gaps", has_flow.astype(np.int64)), np.int64)
+    self.layout = stored_arrays(self.modalities)
     self.names = [index["clip_names"][r] for r in self.rows]
     self._arrays = None
 
@@ -289,13 +343,14 @@ class TokenStore:
   def _open(self):
     if self._arrays is None:
       ctx = ts.Context({"cache_pool": {"total_bytes_limit": self.cache_bytes}})
-      self._arrays = {m: ts.open(_array_spec(self.url, m), open=True, context=ctx).result() for m in self.modalities}
+      self._arrays = {a: ts.open(_array_spec(self.url, a), open=True, context=ctx).result() for a in self.layout}
     return self._arrays
 
   def read(self, requests: Iterable[tuple[str, int, Sequence[int]]]) -> list[np.ndarray]:
-    """[(modality, clip i, frame indices)] -> [(len(frames), Hp, Wp, n_codes)], read concurrently.
+    """[(array, clip i, frame indices)] -> [(len(frames), Hp, Wp, n_codes)], read concurrently.
 
-    `i` is the clip's position in this store (0..len-1), frames are clip frame indices.
+    An array is a modality or flow@g (`flow_array`). `i` is the clip's position in this store
+    (0..len-1), frames are clip frame indices (flow: the pair's first frame).
     """
     requests = list(requests)
     arrays = self._open()
@@ -316,7 +371,8 @@ class TokenStore:
     out = []
     for (m, _, _), f in zip(requests, futures):
       if f is None:
-        out.append(np.zeros((0, self.grid, self.grid, self.modalities[m]["n_codes"]), np.int64))
+        n_codes = self.modalities[self.layout[m][0]]["n_codes"]
+        out.append(np.zeros((0, self.grid, self.grid, n_codes), np.int64))
         continue
       data = f[0].result()
       out.append(data if f[1] is None else data[f[1]])

@@ -10,7 +10,7 @@ from __future__ import annotations
 import numpy as np
 
 from data_pipeline.sequence_recipe import Plan, SequenceRecipe
-from data_pipeline.token_store import TokenStore
+from data_pipeline.token_store import TokenStore, flow_array
 from p3sim_jax.sequence.serialize import serialize_blocks
 
 
@@ -42,21 +42,22 @@ class SequenceBuilder:
 
   def plan(self, epoch: int, index_in_epoch: int, clip: int) -> Plan:
     rng = example_rng(self.seed, epoch, index_in_epoch)
-    return self.recipe.plan(rng, int(self.store.frames[clip]), self._has_of_mask[int(self._mask[clip])])
+    return self.recipe.plan(
+      rng, int(self.store.frames[clip]), self._has_of_mask[int(self._mask[clip])], int(self.store.flow_gaps[clip])
+    )
 
   def build(self, plan: Plan, clip: int) -> dict[str, np.ndarray]:
     v = self.vocab
-    # One store read per modality, covering every frame that modality needs.
+    # One store read per array (modality, or flow over one gap), covering every frame it needs.
     need: dict[str, list[int]] = {}
     for (m, t), k in zip(plan.segments, plan.counts):
       if k:
-        f = int(plan.frames[t - 1]) if m == "flow" else int(plan.frames[t])  # flow t-1 -> t at t-1
-        need.setdefault(m, [])
-        if f not in need[m]:
-          need[m].append(f)
-    mods = list(need)
-    arrays = self.store.read([(m, clip, need[m]) for m in mods])
-    grids = dict(zip(mods, arrays))
+        a, f = _array_and_frame(plan, m, t)
+        need.setdefault(a, [])
+        if f not in need[a]:
+          need[a].append(f)
+    names = list(need)
+    grids = dict(zip(names, self.store.read([(a, clip, need[a]) for a in names])))
 
     n = int(plan.counts.sum())
     modality = np.empty(n, np.int64)
@@ -68,8 +69,8 @@ class SequenceBuilder:
     for (m, t), k, idx in zip(plan.segments, plan.counts, plan.patches):
       if not k:
         continue
-      f = int(plan.frames[t - 1]) if m == "flow" else int(plan.frames[t])
-      g = grids[m][need[m].index(f)].reshape(v.num_patches, -1)
+      a, f = _array_and_frame(plan, m, t)
+      g = grids[a][need[a].index(f)].reshape(v.num_patches, -1)
       modality[o : o + k] = v.modality_index[m]
       slot[o : o + k] = t
       codes[o : o + k, : g.shape[1]] = g[idx]
@@ -88,3 +89,12 @@ class SequenceBuilder:
     if self.with_index:
       out["example_index"] = np.int32(global_index % (1 << 31))
     return out
+
+
+def _array_and_frame(plan: Plan, modality: str, slot: int) -> tuple[str, int]:
+  """The store array and clip frame of segment (modality, slot): flow into slot t is the
+  flow from frame[t-1] over frame[t] - frame[t-1] frames, stored at frame[t-1]."""
+  if modality != "flow":
+    return modality, int(plan.frames[slot])
+  f0, f1 = int(plan.frames[slot - 1]), int(plan.frames[slot])
+  return flow_array(f1 - f0), f0

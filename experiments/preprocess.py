@@ -93,6 +93,7 @@ def main(argv):
     max_frames=MAX_FRAMES.value,
     batch=BATCH.value,
     progress=tqdm,
+    flow_gaps=int(config.data.get("flow_gaps", 1)),
   )
   d = summary.as_dict()
   print(

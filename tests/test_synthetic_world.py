@@ -168,3 +168,18 @@ def test_rgb_has_structure(clips):
   for clip in clips.values():
     gy = np.abs(np.diff(clip.rgb, axis=1)).mean()
     assert gy > 0.01 and clip.rgb.std() > 0.1
+
+
+def test_supersampled_rgb_is_antialiased_and_leaves_geometry_exact():
+  """supersample=2 box-filters a 2x render: depth/labels/flow are the same point samples, and
+  RGB converges to the pixel-area integral (approximated by a 4x render)."""
+  render = lambda s: generate_clip(7, SyntheticConfig(size=64, frames=2, supersample=s))
+  aliased, smooth, reference = render(1), render(2), render(4)
+  np.testing.assert_array_equal(smooth.depth, aliased.depth)
+  np.testing.assert_array_equal(smooth.seg, aliased.seg)
+  np.testing.assert_array_equal(smooth.flow, aliased.flow)
+  err = lambda c: np.abs(c.rgb.astype(np.float64) - reference.rgb).mean()
+  assert abs(smooth.rgb.mean() - aliased.rgb.mean()) < 0.01  # same exposure: a filter, not another render
+  assert err(smooth) < 0.7 * err(aliased)
+  with pytest.raises(ValueError, match="supersample"):
+    SyntheticConfig(supersample=0)

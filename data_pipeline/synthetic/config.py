@@ -20,12 +20,17 @@ class SyntheticConfig:
   tumble_prob: float = 0.25  # a moving object also rotates about a random axis
   max_speed: float = 0.1  # object translation per frame, scene units
   max_spin_deg: float = 8.0  # object rotation per frame
+  # RGB anti-aliasing: render at supersample x the size, box-filter down (1 = aliased point
+  # samples, the renders before this option existed). Depth, labels and flow are unaffected.
+  supersample: int = 2
   znear: float = 0.05
   zfar: float = 50.0
 
   def __post_init__(self):
     if not 16 <= self.size <= 1024:
       raise ValueError(f"size must be in [16, 1024], got {self.size}")
+    if not 1 <= self.supersample <= 8:
+      raise ValueError(f"supersample must be in [1, 8], got {self.supersample}")
     if self.frames < 2:
       raise ValueError(f"frames must be >= 2 (flow needs two), got {self.frames}")
     if not 1 <= self.min_objects <= self.max_objects:

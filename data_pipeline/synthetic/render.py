@@ -1,4 +1,9 @@
-"""Render a SyntheticScene headless with pyrender: RGB + z-depth in one pass, labels in a SEG pass.
+"""Render a SyntheticScene headless with pyrender: RGB, z-depth and labels.
+
+RGB is anti-aliased by supersampling (`SyntheticConfig.supersample` = s): rendered at s x the
+size and box-filtered, as a camera integrates light over each pixel's area. Depth and labels
+stay point samples at the pixel centres (one render at the output size), so they remain exact
+for flow, Gamma and covisibility; a label or depth is never a blend of two surfaces.
 
 Cameras are OpenCV world-from-camera; pyrender wants OpenGL axes, so the pose is
 converted here and only here (DESIGN.md §3). pyrender's IntrinsicsCamera puts integer
@@ -35,42 +40,69 @@ def _primitive_from_arrays(mesh, material=None, texture=None) -> pyrender.Mesh:
   return pyrender.Mesh([prim])
 
 
-class SceneRenderer:
-  """Holds the pyrender scene of one SyntheticScene; renders any of its frames."""
+class _GLScene:
+  """One pyrender scene of a SyntheticScene, seen by an intrinsics camera at `scale` x the size."""
 
-  def __init__(self, scene: SyntheticScene):
-    cfg = scene.config
-    self.scene = scene
-    self.size = cfg.size
-    self.gl_scene = pyrender.Scene(ambient_light=np.full(3, 0.35), bg_color=np.zeros(4))
+  def __init__(self, scene: SyntheticScene, scale: int):
+    cfg, K = scene.config, scene.K
+    self.gl = pyrender.Scene(ambient_light=np.full(3, 0.35), bg_color=np.zeros(4))
     self.seg_map = {}
     for surface in scene.room:
-      node = self.gl_scene.add(_primitive_from_arrays(surface.mesh, texture=surface.texture))
+      node = self.gl.add(_primitive_from_arrays(surface.mesh, texture=surface.texture))
       self.seg_map[node] = np.zeros(3)
     self.object_nodes = []
     for obj in scene.objects:
-      node = self.gl_scene.add(_primitive_from_arrays(obj.mesh), pose=obj.pose(0))
+      node = self.gl.add(_primitive_from_arrays(obj.mesh), pose=obj.pose(0))
       self.object_nodes.append(node)
       # SEG colours encode the label in the red channel (labels <= 255).
       self.seg_map[node] = np.array([obj.label, 0, 0], dtype=np.float64)
-    K = scene.K
+    # Pixel j at `scale` spans [scale*j, scale*j + scale) of the finer grid, and pyrender
+    # counts from pixel edges: cx' + 0.5 = scale * (cx + 0.5) (scale 1: the usual cx + 0.5).
     camera = pyrender.IntrinsicsCamera(
-      fx=K[0, 0], fy=K[1, 1], cx=K[0, 2] + 0.5, cy=K[1, 2] + 0.5, znear=cfg.znear, zfar=cfg.zfar
+      fx=K[0, 0] * scale,
+      fy=K[1, 1] * scale,
+      cx=(K[0, 2] + 0.5) * scale,
+      cy=(K[1, 2] + 0.5) * scale,
+      znear=cfg.znear,
+      zfar=cfg.zfar,
     )
-    self.camera_node = self.gl_scene.add(camera, pose=np.eye(4))
-    sun_pose = _light_pose(scene.light_direction)
-    self.gl_scene.add(pyrender.DirectionalLight(intensity=scene.light_intensity), pose=sun_pose)
-    self.gl_scene.add(pyrender.PointLight(intensity=6.0), pose=_translation([0.0, 0.0, 2.6]))
-    self.renderer = offscreen_renderer(self.size, self.size)
+    self.camera_node = self.gl.add(camera, pose=np.eye(4))
+    self.gl.add(pyrender.DirectionalLight(intensity=scene.light_intensity), pose=_light_pose(scene.light_direction))
+    self.gl.add(pyrender.PointLight(intensity=6.0), pose=_translation([0.0, 0.0, 2.6]))
+    # pyrender binds meshes to one GL context, so each scene has its own renderer size.
+    self.renderer = offscreen_renderer(cfg.size * scale, cfg.size * scale)
+
+  def pose_frame(self, scene: SyntheticScene, t: int) -> None:
+    for obj, node in zip(scene.objects, self.object_nodes):
+      self.gl.set_pose(node, obj.pose(t))
+    self.gl.set_pose(self.camera_node, scene.camera_poses[t] @ OPENCV_TO_OPENGL)
+
+
+class SceneRenderer:
+  """Holds the pyrender scene(s) of one SyntheticScene; renders any of its frames."""
+
+  def __init__(self, scene: SyntheticScene):
+    self.scene = scene
+    self.size = scene.config.size
+    self.supersample = int(scene.config.supersample)
+    self.exact = _GLScene(scene, 1)
+    self.colour = _GLScene(scene, self.supersample) if self.supersample > 1 else None
 
   def render(self, t: int) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
     """(rgb float32 [0,1] (H,W,3), z-depth float32 (H,W), labels int32 (H,W)) at frame t."""
-    for obj, node in zip(self.scene.objects, self.object_nodes):
-      self.gl_scene.set_pose(node, obj.pose(t))
-    self.gl_scene.set_pose(self.camera_node, self.scene.camera_poses[t] @ OPENCV_TO_OPENGL)
-    colour, depth = self.renderer.render(self.gl_scene)
-    seg, _ = self.renderer.render(self.gl_scene, flags=pyrender.RenderFlags.SEG, seg_node_map=self.seg_map)
-    return (colour.astype(np.float32) / 255.0, depth.astype(np.float32), seg[..., 0].astype(np.int32))
+    ex = self.exact
+    ex.pose_frame(self.scene, t)
+    seg, _ = ex.renderer.render(ex.gl, flags=pyrender.RenderFlags.SEG, seg_node_map=ex.seg_map)
+    if self.colour is None:
+      colour, depth = ex.renderer.render(ex.gl)
+      rgb = colour.astype(np.float32) / 255.0
+    else:
+      depth = ex.renderer.render(ex.gl, flags=pyrender.RenderFlags.DEPTH_ONLY)
+      self.colour.pose_frame(self.scene, t)
+      colour, _ = self.colour.renderer.render(self.colour.gl)
+      s, n = self.supersample, self.size
+      rgb = colour.astype(np.float32).reshape(n, s, n, s, 3).mean(axis=(1, 3)) / 255.0
+    return rgb, depth.astype(np.float32), seg[..., 0].astype(np.int32)
 
 
 def _translation(xyz) -> np.ndarray:

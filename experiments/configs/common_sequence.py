@@ -63,6 +63,9 @@ def data_config(*, store: str = "runs/quickstart/store", global_batch: int = 16,
       seed=seed,  # example = f(seed, epoch, index)
       global_batch=global_batch,  # sequences per step over all hosts
       num_epochs=0,  # 0: repeat forever (each epoch reshuffled)
+      # experiments.preprocess: also store flow over 2..flow_gaps frames (clips whose geometry
+      # gives it); modes with flow then draw their gaps from the regimes below, up to this.
+      flow_gaps=1,
       worker_count=2,  # grain worker processes per host (0: in the main process)
       worker_buffer_size=2,  # batches each worker prefetches
       read_threads=2,  # threads per worker reading and building examples
