@@ -1,7 +1,8 @@
 """Training-sequence recipes: modes, temporal regimes, and the per-example plan.
 
 A *mode* picks (i) the modalities, (ii) the number of frames (2-4), and comes with hard
-keep caps per (modality, first/later frame); a *regime* picks the temporal spacing (a gap
+keep caps per (modality, first/later frame), optionally per slot (`depth_0`, `flow_1`, ...), and
+may fix, per slot, whether depth precedes RGB; a *regime* picks the temporal spacing (a gap
 range between consecutive chosen frames). Both are drawn with the config's probabilities
 from the modes the clip supports (it has the modalities and enough frames) and that can
 fill the sequence length exactly (decided once per (mode, frames) by the allocator; the
@@ -20,6 +21,7 @@ from __future__ import annotations
 import dataclasses
 import logging
 import math
+import re
 from collections.abc import Mapping
 from typing import Any
 
@@ -30,6 +32,7 @@ from p3sim_jax.sequence.vocabulary import MODALITIES, Vocabulary
 
 log = logging.getLogger(__name__)
 KEEP_KEYS = ("rgb_first", "rgb_rest", "depth_first", "depth_rest", "flow")
+SLOT_KEY = re.compile(r"(rgb|depth|flow)_[0-9]+")
 
 
 @dataclasses.dataclass(frozen=True)
@@ -39,6 +42,9 @@ class Mode:
   modalities: tuple[str, ...]
   frames: tuple[int, ...]
   keep: Mapping[str, tuple[float, float]]
+  # Per slot: probability that its depth segment comes before its RGB (None: the recipe's
+  # depth_before_rgb_prob for every slot). Lets a mode fix the simulator's exact layout.
+  depth_before_rgb: tuple[float, ...] | None = None
 
 
 @dataclasses.dataclass(frozen=True)
@@ -146,7 +152,17 @@ class SequenceRecipe:
     modes = []
     for name, m in d.modes.items():
       keep = {k: _pair(m.keep[k], f"mode {name} keep.{k}") for k in KEEP_KEYS}
-      modes.append(Mode(name, float(m.prob), _modalities(m.modalities), tuple(int(f) for f in m.frames), keep))
+      for k in m.keep:  # per-slot caps, e.g. depth_0 or flow_1, override the key above for that slot
+        if k not in KEEP_KEYS:
+          if not SLOT_KEY.fullmatch(k):
+            raise ValueError(f"mode {name} keep.{k}: keys are {KEEP_KEYS} or <modality>_<slot> (e.g. flow_1)")
+          keep[k] = _pair(m.keep[k], f"mode {name} keep.{k}")
+      order = m.get("depth_before_rgb", None)
+      if order is not None:
+        order = tuple(float(x) for x in order)
+        if len(order) < max(int(f) for f in m.frames) or not all(0.0 <= x <= 1.0 for x in order):
+          raise ValueError(f"mode {name} depth_before_rgb: one probability in [0, 1] per slot, got {order}")
+      modes.append(Mode(name, float(m.prob), _modalities(m.modalities), tuple(int(f) for f in m.frames), keep, order))
     regimes = [Regime(name, float(r.prob), (int(r.gap[0]), int(r.gap[1]))) for name, r in d.regimes.items()]
     return cls(vocab, modes, regimes, length or config.sequence.length, d.depth_before_rgb_prob)
 
@@ -158,7 +174,7 @@ class SequenceRecipe:
         if mod == "flow" and t == 0:
           continue
         key = "flow" if mod == "flow" else f"{mod}_{'first' if t == 0 else 'rest'}"
-        a, b = m.keep[key]
+        a, b = m.keep.get(f"{mod}_{t}", m.keep[key])
         segs.append((mod, t))
         costs.append(self.vocab.tokens_per_patch(mod))
         lo.append(math.ceil(a * p - 1e-9))
@@ -204,7 +220,8 @@ class SequenceRecipe:
     counts = allocate(rng, s.costs, s.lo, s.hi, self.length)
     alloc = dict(zip(s.segments, counts.tolist()))
     # Sequence order: per slot [flow into t] [depth] rgb [depth].
-    depth_first = (rng.random(f) < self.depth_before_rgb_prob).tolist()
+    p_first = self.depth_before_rgb_prob if s.mode.depth_before_rgb is None else np.asarray(s.mode.depth_before_rgb[:f])
+    depth_first = (rng.random(f) < p_first).tolist()
     order = []
     for t in range(f):
       if ("flow", t) in alloc:

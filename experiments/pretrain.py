@@ -82,6 +82,26 @@ def make_source(config, mesh):
   raise ValueError(f"unknown data.source {d.source!r} (known: 'pipeline', 'synthetic_tokens')")
 
 
+def make_heldout(config, mesh, source):
+  """The held-out set named by config.heldout (None when heldout.store is empty)."""
+  h = config.get("heldout", None)
+  if h is None or not h.store or not int(h.every):
+    return None
+  if config.data.source != "pipeline":
+    raise ValueError("config.heldout needs data.source='pipeline' (held-out clips come from a token store)")
+  from data_pipeline.loader import make_train_loader
+  from data_pipeline.token_store import TokenStore
+  from p3sim_jax.train import sharding as sharding_lib
+  from p3sim_jax.train.heldout import HeldoutSet, check_disjoint
+
+  check_disjoint(TokenStore(str(config.data.store)).names, TokenStore(str(h.store)).names)
+  hc = config.copy_and_resolve_references()
+  with hc.unlocked():
+    hc.data.store, hc.data.seed, hc.data.worker_count = str(h.store), int(h.seed), 0
+  sharding = sharding_lib.batch_sharding(mesh)
+  return HeldoutSet(lambda length: make_train_loader(hc, mesh, sharding, length=length), int(h.batches))
+
+
 class _QuietLibraries(logging.Filter):
   """Keep INFO from our code; orbax logs a dozen INFO lines per checkpoint."""
 
@@ -105,7 +125,7 @@ def main(argv):
 
   mesh = sharding_lib.make_mesh(config.mesh)
   source = make_source(config, mesh)
-  summary = train(config, WORKDIR.value, source, mesh=mesh)
+  summary = train(config, WORKDIR.value, source, mesh=mesh, heldout=make_heldout(config, mesh, source))
   if jax.process_index() == 0:
     print(json.dumps(summary))
 

@@ -31,7 +31,7 @@ def _define_flags():
 
 
 # --- data ------------------------------------------------------------------------------
-def _frames(clip, modality: str):
+def _frames(clip, modality: str, flow_gaps: int = 1):
   import numpy as np
 
   if modality == "rgb":
@@ -47,7 +47,17 @@ def _frames(clip, modality: str):
     return None
   valid = clip.flow_valid if clip.flow_valid is not None else np.isfinite(clip.flow).all(-1)
   valid = valid & np.isfinite(clip.flow).all(-1)
-  x = np.where(valid[..., None], clip.flow, 0.0).astype(np.float32)
+  flows, valids = [clip.flow], [valid]
+  if flow_gaps > 1:  # flow over longer gaps, as the token store holds them (data.flow_gaps)
+    from data_pipeline.pair_flow import can_compute, flow_between
+
+    if can_compute(clip):
+      for g in range(2, min(flow_gaps, clip.rgb.shape[0] - 1) + 1):
+        for t in range(clip.rgb.shape[0] - g):
+          f, v = flow_between(clip, t, t + g)
+          flows.append(f[None]), valids.append(v[None])
+  flow, valid = np.concatenate(flows), np.concatenate(valids)
+  x = np.where(valid[..., None], flow, 0.0).astype(np.float32)
   return x, valid[..., None].astype(np.float32)
 
 
@@ -77,7 +87,9 @@ def load_splits(config):
     if len(paths) < 2:
       raise ValueError(f"need >= 2 clips in {d.clips_dir!r} (a train and a held-out split)")
     order = np.random.default_rng(config.seed).permutation(len(paths))
-    n_held = min(len(paths) - 1, max(1, int(round(d.heldout_fraction * len(paths)))))
+    if d.get("max_clips", 0):  # a seeded subset of a large clip folder (frames are held in memory)
+      order = order[: max(2, int(d.max_clips))]
+    n_held = min(len(order) - 1, max(1, int(round(d.heldout_fraction * len(order)))))
     sources = {"heldout": [paths[i] for i in order[:n_held]], "train": [paths[i] for i in order[n_held:]]}
     get = load_clip
   else:
@@ -92,7 +104,7 @@ def load_splits(config):
   for split, items in sources.items():
     xs, ms = [], []
     for item in tqdm(items, desc=f"{split} clips", leave=False):
-      fr = _frames(get(item), modality)
+      fr = _frames(get(item), modality, int(d.get("flow_gaps", 1)))
       if fr is not None:
         xs.append(fr[0]), ms.append(fr[1])
     if not xs:

@@ -56,6 +56,8 @@ def base_config(modality: str, variant: str | None = None) -> ConfigDict:
     dict(
       clips_dir="",  # "" = generate synthetic clips (cached in cache_dir)
       heldout_fraction=0.125,  # with clips_dir: seeded split of the listed clips
+      max_clips=0,  # with clips_dir: use a seeded subset of this many clips (0 = all)
+      flow_gaps=1,  # flow: also frames t -> t+g for g = 2..flow_gaps (as data.flow_gaps stores them)
       size=128,
       frames=8,
       train_clips=48,

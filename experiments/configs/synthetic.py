@@ -18,4 +18,5 @@ def get_config() -> ConfigDict:
   c.world.static_object_prob = 0.3
   c.world.max_speed = 0.1
   c.world.max_spin_deg = 8.0
+  c.world.supersample = 2  # RGB anti-aliasing (1 = point-sampled renders, as before)
   return c

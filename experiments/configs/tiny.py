@@ -77,6 +77,9 @@ def get_config() -> ConfigDict:
   )
   c.optimizer = ConfigDict(dict(b1=0.9, b2=0.95, eps=1e-8, weight_decay=0.1, grad_clip=1.0))
   c.checkpoint = ConfigDict(dict(every=50, keep=3, async_save=True))
+  # Held-out loss every `every` steps on `batches` fixed batches of a token store built from
+  # clips never trained on (experiments.preprocess on held-out seeds); "" or every=0: off.
+  c.heldout = ConfigDict(dict(store="", every=0, batches=2, seed=1))
   # experiments.plan: a quick ahead-of-time compile of this config for a small TPU slice
   c.plan = ConfigDict(
     dict(topology="v5e:2x2", hbm_bytes=int(15.75 * 2**30), peak_flops_per_device=197e12, projected_mfu=0.5)

@@ -17,6 +17,7 @@ import jax
 import numpy as np
 
 from p3sim_jax.train import flops as flops_lib
+from p3sim_jax.train import heldout as heldout_lib
 from p3sim_jax.train import run_config
 from p3sim_jax.train import schedule as schedule_lib
 from p3sim_jax.train import sharding as sharding_lib
@@ -97,7 +98,8 @@ def _setup_and_steps(config, mesh) -> tuple[TrainSetup, dict]:
   return _COMPILED[key]
 
 
-def train(config, workdir: str, source, *, mesh=None) -> dict:
+def train(config, workdir: str, source, *, mesh=None, heldout=None) -> dict:
+  """heldout: a p3sim_jax.train.heldout.HeldoutSet, scored every config.heldout.every steps."""
   mesh = mesh or sharding_lib.make_mesh(config.mesh)
   setup, step_fns = _setup_and_steps(config, mesh)
   cfg = setup.model_cfg
@@ -143,6 +145,10 @@ def train(config, workdir: str, source, *, mesh=None) -> dict:
   t_last, s_last, preempted, summary = None, start, False, {}
   log_every = max(int(config.train.log_every), 1)
 
+  heldout_every = int(config.get("heldout", {}).get("every", 0)) if heldout is not None else 0
+  if heldout_every and "heldout" not in step_fns:
+    step_fns["heldout"] = heldout_lib.make_eval_fn(setup, int(config.train.ce_chunk))
+
   checked: set[int] = set()
   for step in range(start, steps):
     t_step = time.time()
@@ -175,6 +181,9 @@ def train(config, workdir: str, source, *, mesh=None) -> dict:
         scalars.update(step_time_s=dt, tokens_per_s=gb * seq_len / dt, model_flops_per_s=fl / dt)
         if peak > 0:
           scalars["mfu"] = fl / dt / (peak * mesh.size)
+      if heldout_every and (s % heldout_every == 0 or s == steps):
+        scalars.update(heldout_lib.evaluate(step_fns["heldout"], state["params"], heldout.batches(seq_len), names))
+        summary["heldout_loss"] = scalars["heldout/loss"]
       writer.write(s, scalars)
       summary.update(step=s, loss=scalars["loss"])
       t_last, s_last = time.time(), s

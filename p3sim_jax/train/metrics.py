@@ -106,6 +106,9 @@ def plot_loss_curve(jsonl: str, png: str) -> str | None:
   ax.plot(steps, [r["loss"] for r in rows], label="loss (value tokens)")
   for k in sorted(k for k in rows[-1] if k.startswith("loss/")):
     ax.plot(steps, [r.get(k, np.nan) for r in rows], label=k, alpha=0.7)
+  held = [(r["step"], r["heldout/loss"]) for r in rows if "heldout/loss" in r]
+  if held:  # clips never trained on: the gap to the training loss is memorisation
+    ax.plot(*zip(*held), "k--o", ms=3, label="held-out loss")
   ax.set_xlabel("step"), ax.set_ylabel("cross entropy (nats)"), ax.legend(), ax.grid(alpha=0.3)
   ax.set_title("Psi pretraining loss")
   if "lr" in rows[-1]:
