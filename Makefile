@@ -9,7 +9,7 @@ WORKDIR ?= runs/quickstart
 # override with `make quickstart PYOPENGL_PLATFORM=egl`.
 export PYOPENGL_PLATFORM ?= osmesa
 
-.PHONY: setup quickstart test lint format clean
+.PHONY: setup quickstart test lint format clean world-cpu world-study
 setup: $(VENV)/.installed
 
 $(VENV)/.installed: setup.py constraints.txt scripts/system_deps.sh
@@ -43,6 +43,57 @@ quickstart: setup
 	$(PY) -m experiments.evaluate --benchmark synthetic --data $(WORKDIR)/eval_data \
 		--predictor p3sim --config.p3sim_workdir=$(WORKDIR)/tiny --config.limit=6 \
 		$(foreach c,$(CODECS),--config.p3sim_codecs.$(c)) --out $(WORKDIR)/eval_p3sim
+
+# The reference recipe (README "A Psi that learns the world"): 2,400 synthetic clips, codecs,
+# token stores with flow over 1-7 frames, Psi (experiments/configs/world_cpu.py, SIZE=m),
+# then the held-out benchmark and the diagnostics. Every stage resumes or skips what exists.
+WORLD ?= runs/world
+SIZE ?= m
+WORLD_CODECS = rgb=$(WORLD)/hlq_rgb/codec depth=$(WORLD)/hlq_depth/codec flow=$(WORLD)/hlq_flow/codec
+WORLD_CFG = experiments/configs/world_cpu.py
+world-cpu: setup $(WORLD)/store/index.json $(WORLD)/heldout_store/index.json
+	$(PY) -m experiments.pretrain --config $(WORLD_CFG):$(SIZE) --workdir $(WORLD)/psi_$(SIZE) --cpu_devices=1 \
+		--config.data.store=$(WORLD)/store --config.heldout.store=$(WORLD)/heldout_store
+	$(MAKE) --no-print-directory world-eval WORLD_RUN=$(WORLD)/psi_$(SIZE)
+
+# The scaling study (sizes s, m, l x 3 FLOP budgets) on the same stores.
+world-study: setup $(WORLD)/store/index.json $(WORLD)/heldout_store/index.json
+	$(PY) -m experiments.scaling --workdir $(WORLD)/study \
+		--override=data.store=$(WORLD)/store --override=heldout.store=$(WORLD)/heldout_store
+
+world-eval:
+	$(PY) -m experiments.evaluate --benchmark synthetic --data $(WORLD)/eval_data \
+		--predictor copy_source --out $(WORLD_RUN)/eval_copy_source
+	$(PY) -m experiments.evaluate --benchmark synthetic --data $(WORLD)/eval_data \
+		--predictor warp_bgfill --out $(WORLD_RUN)/eval_warp_bgfill
+	$(PY) -m experiments.evaluate --benchmark synthetic --data $(WORLD)/eval_data \
+		--predictor p3sim --config.p3sim_workdir=$(WORLD_RUN) \
+		--config.p3sim_config=experiments/configs/rollout_world.py:$(SIZE) \
+		$(foreach c,$(WORLD_CODECS),--config.p3sim_codecs.$(c)) --out $(WORLD_RUN)/eval_p3sim
+
+$(WORLD)/clips/.done:
+	$(PY) -m experiments.make_synthetic --out $(WORLD)/clips --clips 2400 --seed 0 --contact-sheet $(WORLD)/contact_sheet.png
+	touch $@
+$(WORLD)/heldout_clips/.done:
+	$(PY) -m experiments.make_synthetic --out $(WORLD)/heldout_clips --clips 64 --seed 5000000
+	touch $@
+# Codecs on a seeded subset of the training clips; the flow codec also sees flow over 2-7 frames.
+$(WORLD)/hlq_rgb/summary.json: $(WORLD)/clips/.done
+	$(PY) -m experiments.train_tokenizer --config experiments/configs/hlq_rgb.py --config.workdir=$(WORLD)/hlq_rgb \
+		--config.data.clips_dir=$(WORLD)/clips --config.data.max_clips=300 "--config.model.levels=(8,5,5,5)" \
+		--config.train.steps=1200 --config.train.max_minutes=25
+$(WORLD)/hlq_depth/summary.json: $(WORLD)/clips/.done
+	$(PY) -m experiments.train_tokenizer --config experiments/configs/hlq_depth.py:quick --config.workdir=$(WORLD)/hlq_depth \
+		--config.data.clips_dir=$(WORLD)/clips --config.data.max_clips=200 "--config.model.levels=(8,5,5,5)" \
+		--config.train.steps=800 --config.train.max_minutes=8
+$(WORLD)/hlq_flow/summary.json: $(WORLD)/clips/.done
+	$(PY) -m experiments.train_tokenizer --config experiments/configs/hlq_flow.py:quick --config.workdir=$(WORLD)/hlq_flow \
+		--config.data.clips_dir=$(WORLD)/clips --config.data.max_clips=150 --config.data.flow_gaps=7 \
+		"--config.model.levels=(8,5,5,5)" --config.train.steps=800 --config.train.max_minutes=8
+$(WORLD)/%/index.json: $(WORLD)/hlq_rgb/summary.json $(WORLD)/hlq_depth/summary.json $(WORLD)/hlq_flow/summary.json \
+		$(WORLD)/clips/.done $(WORLD)/heldout_clips/.done
+	$(PY) -m experiments.preprocess --config $(WORLD_CFG) --clips $(WORLD)/$(if $(filter heldout_store,$*),heldout_clips,clips) \
+		--out $(WORLD)/$* $(foreach c,$(WORLD_CODECS),--codec $(c))
 
 # Small HLQ tokenizers on the quickstart clips (reused once trained: summary.json is written last).
 $(WORKDIR)/hlq_%/summary.json:

@@ -116,14 +116,15 @@ def fit_flow(flow: np.ndarray, valid: np.ndarray | None, size: int) -> np.ndarra
 
 
 def gap_flows(clip: clip_format.Clip, frames: int, max_gap: int, size: int) -> dict[int, np.ndarray]:
-  """{g: (frames - g, size, size, 2)} flow over g = 2..max_gap frames, for the gaps the clip's
-  geometry gives (data_pipeline.pair_flow; none for a clip without depth, poses or object poses)."""
+  """{g: (frames - g, size, size, 2)} Gamma's flow over g = 1..max_gap frames, for the gaps the
+  clip's geometry gives (data_pipeline.pair_flow; none for a clip without depth, poses or
+  object poses, which keeps its own adjacent flow)."""
   from data_pipeline.pair_flow import can_compute, flow_between
 
   out = {}
   if not can_compute(clip):
     return out
-  for g in range(2, min(int(max_gap), frames - 1) + 1):
+  for g in range(1, min(int(max_gap), frames - 1) + 1):
     pairs = [flow_between(clip, t, t + g) for t in range(frames - g)]
     if any(p is None for p in pairs):
       break
@@ -233,8 +234,9 @@ def preprocess(
       codes["depth"] = encode_frames(codecs["depth"], arrays["depth"][:t], batch)
     if "flow" in codecs and arrays["flow"] is not None and t > 1:
       codes["flow"] = encode_frames(codecs["flow"], arrays["flow"][: t - 1], batch)
-      for g, f in gap_flows(clip, t, flow_gaps, seq_cfg.image_size).items():
-        codes[flow_array(g)] = encode_frames(codecs["flow"], f, batch)
+      if flow_gaps > 1:  # the store is built for the simulator: Gamma's flow, every gap (gap 1 too)
+        for g, f in gap_flows(clip, t, flow_gaps, seq_cfg.image_size).items():
+          codes[flow_array(g)] = encode_frames(codecs["flow"], f, batch)
     writer.write_clip(name, codes)
     summary.written += 1
     summary.frames += t

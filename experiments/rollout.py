@@ -223,12 +223,16 @@ def rollout(config, out_dir: str) -> dict:
 
 
 def load_config_file(path: str):
+  """A config file's get_config(); `path:arg` calls get_config(arg) (as --config does)."""
   import importlib.util
 
+  arg = None
+  if ":" in os.path.basename(path):
+    path, arg = path.rsplit(":", 1)
   spec = importlib.util.spec_from_file_location("p3sim_rollout_config", path)
   module = importlib.util.module_from_spec(spec)
   spec.loader.exec_module(module)
-  return module.get_config()
+  return module.get_config() if arg is None else module.get_config(arg)
 
 
 def p3sim_predictor(config=None, workdir: str | None = None, **unused):

@@ -48,11 +48,12 @@ def _frames(clip, modality: str, flow_gaps: int = 1):
   valid = clip.flow_valid if clip.flow_valid is not None else np.isfinite(clip.flow).all(-1)
   valid = valid & np.isfinite(clip.flow).all(-1)
   flows, valids = [clip.flow], [valid]
-  if flow_gaps > 1:  # flow over longer gaps, as the token store holds them (data.flow_gaps)
+  if flow_gaps > 1:  # Gamma's flow over gaps 1..flow_gaps, as the token store holds it (data.flow_gaps)
     from data_pipeline.pair_flow import can_compute, flow_between
 
     if can_compute(clip):
-      for g in range(2, min(flow_gaps, clip.rgb.shape[0] - 1) + 1):
+      flows, valids = [], []
+      for g in range(1, min(flow_gaps, clip.rgb.shape[0] - 1) + 1):
         for t in range(clip.rgb.shape[0] - g):
           f, v = flow_between(clip, t, t + g)
           flows.append(f[None]), valids.append(v[None])

@@ -30,12 +30,20 @@ def gap_store(tmp_path_factory):
   return clips, TokenStore(str(root / "store")), codecs, config
 
 
-def test_adjacent_pair_flow_is_the_clips_own_flow(gap_store):
+def test_pair_flow_is_gammas_flow_and_agrees_with_the_clips_own(gap_store):
+  from geometry import geometrize
+
   clips, *_ = gap_store
+  c = clips[0]
   for t in range(3):
-    flow, valid = flow_between(clips[0], t, t + 1)
-    np.testing.assert_array_equal(valid, clips[0].flow_valid[t])
-    np.testing.assert_allclose(flow, clips[0].flow[t], atol=1e-5)
+    flow, valid = flow_between(c, t, t + 1)
+    # where the clip's (visibility-tested) flow is valid, Gamma's rule is valid and equal ...
+    assert np.all(valid[c.flow_valid[t]])
+    np.testing.assert_allclose(flow[c.flow_valid[t]], c.flow[t][c.flow_valid[t]], atol=1e-3)
+    # ... and it is exactly what the simulator prompts Psi with
+    cond = geometrize(c.depth[t], c.K, c.poses[t], c.poses[t + 1], seg=c.seg[t], motions=c.motions(t, t + 1))
+    np.testing.assert_array_equal(valid, cond.flow_valid)
+    np.testing.assert_allclose(flow, cond.flow, atol=1e-4)
 
 
 def test_store_holds_each_gap_as_its_codec_encodes_it(gap_store):
@@ -43,7 +51,7 @@ def test_store_holds_each_gap_as_its_codec_encodes_it(gap_store):
   assert store.flow_gaps.tolist() == [GAPS, GAPS]
   for g in (2, 3):
     got = store.read([(f"flow@{g}", 0, range(5 - g))])[0]
-    flows = [flow_between(clips[0], t, t + g) for t in range(5 - g)]
+    flows = [flow_between(clips[0], t, t + g) for t in range(5 - g)]  # Gamma's flow over g frames
     want = codecs["flow"].encode(np.stack([np.where(v[..., None], f, 0.0) for f, v in flows]).astype(np.float32))
     np.testing.assert_array_equal(got, np.asarray(want))
   # longer gaps move further: the mean flow magnitude grows with the gap here (moving objects)

@@ -1,0 +1,102 @@
+"""The reference recipe: a Psi that learns the synthetic world on a 2-core CPU, and the same
+recipe scaled to one GPU (the scaling study of README "A Psi that learns the world").
+
+    make world-cpu                                   # clips, codecs, stores, Psi, evaluation
+    python -m experiments.pretrain --config experiments/configs/world_cpu.py:m \
+        --workdir runs/world/psi_m --cpu_devices=1   # the Psi stage alone (resumable)
+
+Variants are model sizes (one recipe, only the width and depth change): `s` (~2M
+parameters), `m` (~7M, the default), `l` (~18M), and `gpu` (~85M, same data and code, for one
+GPU: `--cpu_devices=0` there). `experiments.scaling` trains s/m/l at several FLOP budgets and
+picks the recipe's size and length from the curve.
+
+The data is what the simulator asks of Psi (experiments/configs/common_sequence.py has the
+generic recipe): 128 px, 2048-token sequences (so the simulator's whole step prompt fits:
+1216 tokens for the two-slot step, 1536 with the anchor frame), flow stored over 1-7 frames
+(data.flow_gaps: the benchmark jumps 3 and 7 frames), and two modes that reproduce the
+simulator's prompts slot for slot (`sim_step`, `anchor_step`), beside the generic ones.
+"""
+
+from ml_collections import ConfigDict
+
+from experiments.configs import common_sequence as cs
+from experiments.configs import tiny
+
+SIZES = {
+  "s": dict(d_model=128, num_layers=4, num_heads=4, head_dim=32, mlp_dim=384),
+  "m": dict(d_model=256, num_layers=6, num_heads=4, head_dim=64, mlp_dim=768),
+  "l": dict(d_model=384, num_layers=8, num_heads=6, head_dim=64, mlp_dim=1152),
+  "gpu": dict(d_model=768, num_layers=12, num_heads=12, head_dim=64, mlp_dim=2304),
+}
+FULL = (1.0, 1.0)
+NONE = (0.0, 0.0)
+
+
+def data_modes() -> dict:
+  keep = cs._keep
+  return dict(
+    # I0 D0 | F01 D1 I1 | two more slots: Simulator.step's prompt, then more evidence.
+    # Gamma's flow covers 5-100% of the patches; D1 is all there (evidence + queries).
+    sim_step=dict(
+      prob=0.35,
+      modalities="rgb,depth,flow",
+      frames=(4,),
+      keep=dict(keep(), rgb_0=FULL, depth_0=FULL, flow_1=(0.05, 1.0), depth_1=FULL, rgb_1=FULL),
+      depth_before_rgb=(0.0, 1.0, 0.5, 0.5),  # the simulator's order: I0 D0 | F D1 I1
+    ),
+    # I_anchor | I_t-1 D_t-1 | F D_t I_t | one more slot: a rollout step after the first.
+    anchor_step=dict(
+      prob=0.2,
+      modalities="rgb,depth,flow",
+      frames=(4,),
+      keep=dict(
+        keep(),
+        rgb_0=FULL,
+        depth_0=NONE,
+        flow_1=NONE,
+        rgb_1=FULL,
+        depth_1=FULL,
+        flow_2=(0.05, 1.0),
+        depth_2=FULL,
+        rgb_2=FULL,
+      ),
+      depth_before_rgb=(0.5, 0.0, 1.0, 0.5),
+    ),
+    rgb_depth_flow=dict(prob=0.2, modalities="rgb,depth,flow", frames=(4,), keep=keep()),
+    # (no RGB-video mode: with depth capped at 25% no 4-frame sequence fills 2048 tokens)
+    rgb_depth=dict(prob=0.25, modalities="rgb,depth", frames=(4,), keep=keep()),
+  )
+
+
+def get_config(size: str = "m") -> ConfigDict:
+  size = size or "m"
+  if size not in SIZES:
+    raise ValueError(f"unknown size {size!r}: one of {sorted(SIZES)}")
+  c = tiny.get_config()
+  c.sequence = cs.sequence_config(image_size=128, length=2048, codebook_size=1000)
+  c.data = cs.data_config(store="runs/world/store", global_batch=8)
+  c.data.update(dict(source="pipeline", final_seq_len=0, final_seq_len_steps=0, worker_count=1, flow_gaps=7))
+  c.data.synthetic = tiny.get_config().data.synthetic
+  c.data.modes = data_modes()
+  c.data.regimes = dict(
+    adjacent=dict(prob=0.3, gap=(1, 1)), near=dict(prob=0.4, gap=(1, 3)), far=dict(prob=0.3, gap=(2, 7))
+  )
+  vocab, types = cs.vocab_fields(c.sequence)
+  c.model.update(dict(vocab_size=vocab, num_token_types=types, rope_theta=1000.0, remat="none", scan_layers=False))
+  c.model.update(SIZES[size])
+  c.train.update(dict(steps=1500, microbatches=1, ce_chunk=512, log_every=10))
+  # One CPU device (pretrain --cpu_devices=1): the whole 2-core CPU's matmul peak.
+  c.train.peak_flops_per_device = 900e9
+  c.schedule.update(dict(peak_lr=2e-3, total_steps=1500, warmup_steps=10, decay_steps=300))
+  c.checkpoint.update(dict(every=100, keep=3))
+  c.heldout.update(dict(store="runs/world/heldout_store", every=20, batches=4, seed=1))
+  # The clips behind the two stores (make world-cpu): seeds [train_seed, train_seed + train_clips)
+  # for training, [heldout_seed, ...) for the held-out loss; both far from the synthetic
+  # benchmark's seeds (p3sim_jax.eval.synthetic.HELDOUT_SEED_BASE). tests/test_world_recipe.py
+  # checks that no range overlaps another.
+  c.world = ConfigDict(dict(train_seed=0, train_clips=2400, heldout_seed=5_000_000, heldout_clips=64, frames=8))
+  if size == "gpu":
+    c.data.global_batch = 32
+    c.train.peak_flops_per_device = 989e12  # H100 SXM dense bf16
+    c.schedule.peak_lr = 1e-3
+  return c
