@@ -118,6 +118,10 @@ def main(argv) -> None:
       for modality, codec in config.p3sim_codecs.items():
         if codec:
           sim_config.codecs[modality] = codec
+      if config.p3sim_sampling:
+        from p3sim_jax.simulator.config import sampling_preset
+
+        sim_config.simulator.update(sampling_preset(config.p3sim_sampling))
     predictor = p3sim_predictor(config=sim_config, workdir=config.p3sim_workdir or None)
   elif config.predictor:
     predictor = make_predictor(config.predictor)

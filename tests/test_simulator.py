@@ -276,3 +276,16 @@ def test_config_blocks_parse_and_unknown_keys_fail():
     SimulatorConfig.from_config({"temprature": 1.0})
   with pytest.raises(ValueError, match="conditioning"):
     SimulatorConfig(conditioning="oracle")
+
+
+def test_sampling_presets():
+  from p3sim_jax.simulator import SimulatorConfig
+  from p3sim_jax.simulator.config import sampling_preset
+
+  paper = SimulatorConfig()
+  assert sampling_preset("paper") == dict(temperature=paper.temperature, top_k=paper.top_k, top_p=paper.top_p, greedy=False)
+  assert sampling_preset("greedy")["greedy"] is True
+  assert sampling_preset("t0.5") == dict(temperature=0.5, top_k=1000, top_p=0.9, greedy=False)
+  for bad in ("t0", "t-1", "tx", "hot"):
+    with pytest.raises(ValueError, match="sampling preset"):
+      sampling_preset(bad)

@@ -16,6 +16,9 @@ def get_config() -> ConfigDict:
   # Codec per modality for the simulator ("" = the rollout config's): the directories that
   # built the run's token store (experiments.train_tokenizer's WORKDIR/codec) or "reference".
   c.p3sim_codecs = ConfigDict(dict(rgb="", depth="", flow=""))
+  # Sampling for --predictor p3sim: "" = the rollout config's (the paper's settings), or a
+  # preset of p3sim_jax.simulator.config.sampling_preset: "paper", "greedy", "t0.5", ...
+  c.p3sim_sampling = ""
   c.predictions = ""  # or: a folder of predicted images in the benchmark's layout
   c.out = "runs/eval"
   c.views = 1  # SEVA: train_test_split_{views}.json (1 = single-view setting)

@@ -11,6 +11,25 @@ from geometry import GeometrizerConfig, MemoryConfig
 CONDITIONING = ("memory", "frame")
 
 
+def sampling_preset(name: str) -> dict:
+  """Sampling fields of a named setting: "paper" (temperature 1, top-p 0.9, top-k 1000, the
+  supplementary's "Inference settings"), "greedy" (arg-max), or "t<x>" (temperature x with the
+  paper's top-p and top-k, e.g. "t0.5")."""
+  paper = dict(temperature=1.0, top_k=1000, top_p=0.9, greedy=False)
+  if name == "paper":
+    return paper
+  if name == "greedy":
+    return {**paper, "greedy": True}
+  if name.startswith("t"):
+    try:
+      t = float(name[1:])
+    except ValueError:
+      t = -1.0
+    if t > 0:
+      return {**paper, "temperature": t}
+  raise ValueError(f"unknown sampling preset {name!r}: 'paper', 'greedy' or 't<temperature>' (e.g. 't0.5')")
+
+
 @dataclasses.dataclass(frozen=True)
 class SimulatorConfig:
   # Sampling (supplementary "Inference settings": temperature 1.0, top-p 0.9, top-k 1000).

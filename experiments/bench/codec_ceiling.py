@@ -1,0 +1,68 @@
+"""An RGB codec's ceiling on a set of frames: PSNR and LPIPS of decode(encode(x)).
+
+  python -m experiments.bench.codec_ceiling --codec runs/world/hlq_rgb/codec --clips runs/world/heldout_clips
+  python -m experiments.bench.codec_ceiling --codec A/codec --codec B/codec --clips C1 --clips C2
+
+No prediction can beat its codec on the pixels it is decoded to, so this is the ceiling of
+every Psi score that passes through it. With several codecs and clip folders, each codec is
+scored on each folder (e.g. a codec trained on aliased renders and one trained on
+anti-aliased renders, each on its own kind of frames). Prints a table; the last line is JSON.
+"""
+
+from __future__ import annotations
+
+import json
+
+import numpy as np
+from absl import app, flags
+
+CODECS = flags.DEFINE_multi_string("codec", [], "RGB codec directories (p3sim_jax.tokenizer.load_codec)")
+CLIPS = flags.DEFINE_multi_string("clips", [], "clip folders to score on")
+MAX_CLIPS = flags.DEFINE_integer("max_clips", 16, "clips per folder (sorted, the first N)")
+FRAMES = flags.DEFINE_integer("frames", 4, "frames per clip (evenly spaced)")
+
+
+def ceiling(codec, frames: np.ndarray, lpips) -> dict:
+  from p3sim_jax.eval.image_metrics import psnr
+
+  rec = np.concatenate([np.asarray(codec.decode(codec.encode(frames[i : i + 16]))) for i in range(0, len(frames), 16)])
+  rec = np.clip(rec, 0.0, 1.0)
+  p = [float(psnr(r, f)) for r, f in zip(rec, frames)]
+  lp = [float(lpips(r, f)) for r, f in zip(rec, frames)]
+  return dict(psnr=float(np.mean(p)), lpips=float(np.mean(lp)), frames=len(frames))
+
+
+def load_frames(folder: str) -> np.ndarray:
+  from data_pipeline.clip_format import list_clips, load_clip
+
+  out = []
+  for path in list_clips(folder)[: MAX_CLIPS.value]:
+    rgb = load_clip(path).rgb
+    idx = np.linspace(0, len(rgb) - 1, FRAMES.value).round().astype(int)
+    out.append(rgb[idx].astype(np.float32))
+  if not out:
+    raise ValueError(f"no clips in {folder!r}")
+  return np.concatenate(out)
+
+
+def main(argv):
+  del argv
+  from p3sim_jax.eval.lpips import LPIPS
+  from p3sim_jax.tokenizer import load_codec
+
+  if not CODECS.value or not CLIPS.value:
+    raise app.UsageError("give at least one --codec and one --clips")
+  lpips = LPIPS()
+  frames = {c: load_frames(c) for c in CLIPS.value}
+  rows = []
+  for cdir in CODECS.value:
+    codec = load_codec(cdir)
+    for folder, x in frames.items():
+      r = dict(codec=cdir, clips=folder, **ceiling(codec, x, lpips))
+      rows.append(r)
+      print(f"{cdir:48s} on {folder:40s} PSNR {r['psnr']:6.2f} dB  LPIPS {r['lpips']:.4f}  ({r['frames']} frames)")
+  print(json.dumps(dict(ceilings=rows)))
+
+
+if __name__ == "__main__":
+  app.run(main)
