@@ -203,13 +203,13 @@ def main(argv):
     rungs = ladder(fps, budgets, DECAY.value)
     every = rungs[0]["branch"]
     top = rungs[-1]
-    stable_dir = os.path.join(study, f"{size}_{top['budget']:.0e}")
+    stable_dir = os.path.join(study, f"{size}_{top['budget']:.2g}")
     logging.info("size %s: %.1fM params, %.1f GFLOP/step, ladder %s", size, params / 1e6, fps / 1e9, rungs)
     if not REPORT.value:
       t = _run(stable_dir, size, top, every, keep=100)
       timings[stable_dir] = timings.get(stable_dir, 0.0) + t
     for rung in rungs:
-      wd = stable_dir if rung is top else os.path.join(study, f"{size}_{rung['budget']:.0e}")
+      wd = stable_dir if rung is top else os.path.join(study, f"{size}_{rung['budget']:.2g}")
       if rung is not top and not REPORT.value:
         _branch(stable_dir, wd, rung["branch"])
         timings[wd] = timings.get(wd, 0.0) + _run(wd, size, rung, every, keep=2)
