@@ -4,6 +4,8 @@
         --predictor warp_filled --out runs/eval/synthetic_warp_filled
     python -m experiments.evaluate --benchmark seva --data /data/seva/re10k --views 1 \
         --predictions my_model_out/ --out runs/eval/re10k_mine
+    python -m experiments.evaluate --benchmark seva --data /data/seva/dtu --predictor warp_filled \
+        --config.depth_source=estimator --config.depth_estimator=depth_anything:/models/da3 --out runs/eval/dtu
     python -m experiments.evaluate --benchmark 3deditbench --data /data/3DEditBench \
         --predictor copy_source --out runs/eval/editbench_copy --config.mask_source=sam:/ckpt/sam_vit_h.pth
 
@@ -64,13 +66,31 @@ def ensure_synthetic_benchmark(root: str, cfg) -> None:
     )
 
 
+def seva_source_depth(config):
+  """None (depth files) or the estimator path: monocular depth scaled to the poses per scene."""
+  if config.depth_source == "dataset":
+    return None
+  if config.depth_source != "estimator":
+    raise ValueError(f"depth_source must be 'dataset' or 'estimator', got {config.depth_source!r}")
+  if not config.depth_estimator:
+    raise ValueError("depth_source='estimator' needs --config.depth_estimator (e.g. depth_anything:/models/da3)")
+  from data_pipeline.estimators.depth import make_depth_estimator
+  from data_pipeline.estimators.flow import make_flow_estimator
+  from data_pipeline.estimators.nvs_depth import EstimatedSourceDepth
+
+  flow = make_flow_estimator(config.flow_estimator)
+  if flow is None:
+    raise ValueError("depth_source='estimator' needs a flow estimator to fix the scale (--config.flow_estimator=dis)")
+  return EstimatedSourceDepth(make_depth_estimator(config.depth_estimator), flow, config.scale_neighbours)
+
+
 def build_benchmark(config):
   from p3sim_jax.eval.editbench import EditBenchBenchmark
   from p3sim_jax.eval.seva import SevaBenchmark
   from p3sim_jax.eval.synthetic import SyntheticBenchmark
 
   if config.benchmark == "seva":
-    return SevaBenchmark(config.data, views=config.views, size=config.seva_size)
+    return SevaBenchmark(config.data, views=config.views, size=config.seva_size, source_depth=seva_source_depth(config))
   if config.benchmark == "3deditbench":
     return EditBenchBenchmark(config.data, size=config.editbench_size)
   if config.benchmark == "synthetic":
@@ -104,7 +124,9 @@ def main(argv) -> None:
   scorer = Scorer(LPIPS(config.lpips_weights or None), make_mask_source(config.mask_source))
   run_info = {"data": os.path.abspath(config.data), "mask_source": config.mask_source}
   if config.benchmark == "seva":
-    run_info.update(views=config.views, size=config.seva_size)
+    run_info.update(views=config.views, size=config.seva_size, depth_source=config.depth_source)
+    if config.depth_source == "estimator":
+      run_info.update(depth_estimator=config.depth_estimator, flow_estimator=config.flow_estimator)
   elif config.benchmark == "3deditbench":
     run_info.update(size=config.editbench_size)
   else:

@@ -81,19 +81,30 @@ def align_scale(
   K: np.ndarray,
   pose: np.ndarray,
   pairs: list[FlowPair],
+  **kw,
+) -> ScaleFit:
+  """The scalar s such that depth s * `depth` and the poses best explain the flows in `pairs`."""
+  return align_scene_scale(K, [(depth, pose, pairs)], **kw)
+
+
+def align_scene_scale(
+  K: np.ndarray,
+  views: list[tuple[np.ndarray, np.ndarray, list[FlowPair]]],
   *,
   truncate_px: float = 8.0,
   search: tuple[float, float] = (1e-3, 1e3),
   grid: int = 241,
 ) -> ScaleFit:
-  """The scalar s such that depth s * `depth` and the poses best explain the flows in `pairs`."""
-  depth, valid = check_depth(depth, "depth")
+  """One scale for a scene: views are (depth, world-from-camera pose, flow pairs from that view)."""
   K = check_intrinsics(K)
-  pose = check_se3("pose", pose)
-  if not pairs:
+  terms = []
+  for v, (depth, pose, pairs) in enumerate(views):
+    depth, valid = check_depth(depth, f"depth of view {v}")
+    pose = check_se3(f"pose of view {v}", pose)
+    rays = pixel_rays(depth.shape, K)
+    terms += [_Pair(rays, depth.astype(np.float64), valid, K, pose, p, depth.shape) for p in pairs]
+  if not terms:
     raise ScaleAlignmentError("no flow pair to align against")
-  rays = pixel_rays(depth.shape, K)
-  terms = [_Pair(rays, depth.astype(np.float64), valid, K, pose, p, depth.shape) for p in pairs]
   n = sum(len(t.A) for t in terms)
   if n == 0:
     raise ScaleAlignmentError("no covisible pixel: the flow is invalid wherever the depth is valid")

@@ -23,6 +23,13 @@ def get_config() -> ConfigDict:
   c.out = "runs/eval"
   c.views = 1  # SEVA: train_test_split_{views}.json (1 = single-view setting)
   c.seva_size = 576  # SEVA: short side -> size, centre crop size x size
+  # SEVA source depth: "dataset" (depth_file_path in transforms.json) or "estimator": the
+  # depth estimator's depth scaled to the scene's poses by matching flows (NVS scale alignment,
+  # data_pipeline.estimators.nvs_depth) over the scale_neighbours frames nearest each source.
+  c.depth_source = "dataset"
+  c.depth_estimator = ""  # depth_anything:/local/model_dir | module.path:factory
+  c.flow_estimator = "dis"  # dis | dis:PRESET | module.path:factory
+  c.scale_neighbours = 2
   c.editbench_size = 256  # 3DEditBench evaluates at 256 x 256
   # Edit-adherence masks: "gt" (exact target labels + the predictor's own labels) or
   # "sam:/path/to/sam_vit_h.pth" (SAM point prompts as 3DEditBench; needs segment_anything).

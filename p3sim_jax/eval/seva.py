@@ -10,6 +10,11 @@ single-view setting).
 Each test frame of each scene is one item; its sources are the scene's train frames. Images
 are resized so the short side is `size` (576 in SEVA) and centre-cropped to size x size, K
 adjusted alike. Predictions live at `<scene folder name>/<test image file name>`.
+
+Source depth comes from the `depth_file_path`s, or, with `source_depth` (a callable
+`(scene, source_ids, sources, size) -> ((V, H, W) depth, meta)`, e.g.
+`data_pipeline.estimators.nvs_depth.EstimatedSourceDepth`), from an estimator scaled to the
+scene's poses; its meta lands in the item's meta under "source_depth".
 """
 
 from __future__ import annotations
@@ -117,10 +122,10 @@ class SevaBenchmark:
 
   name = "seva"
 
-  def __init__(self, root: str, views: int = 1, size: int = 576):
+  def __init__(self, root: str, views: int = 1, size: int = 576, source_depth=None):
     if not os.path.isdir(root):
       raise BenchmarkError(f"SEVA benchmark root {root!r} is not a directory")
-    self.root, self.views, self.size = root, views, size
+    self.root, self.views, self.size, self.source_depth = root, views, size, source_depth
     self._scenes: dict[str, str] = {}
     for d, _, files in sorted(os.walk(root)):
       if TRANSFORMS in files:
@@ -156,6 +161,13 @@ class SevaBenchmark:
     srcs = [scene.load_frame(i, self.size) for i in train]
     tgt_rgb, K_t, T_t, _ = scene.load_frame(t, self.size)
     depths = [s[3] for s in srcs]
+    depth_meta = None
+    if self.source_depth is not None:
+      try:
+        est, depth_meta = self.source_depth(scene, train, srcs, self.size)
+      except ValueError as e:  # e.g. no covisible pixel to fix the scale: report the item
+        raise BenchmarkError(f"item {name!r}: estimated source depth: {e}") from e
+      depths = list(est)
     inputs = PredictorInput(
       name=name,
       source_rgb=np.stack([s[0] for s in srcs]),
@@ -179,6 +191,7 @@ class SevaBenchmark:
           "train_ids": train,
           # scenes under DATASET/SCENE folders group by DATASET
           "group": scene_name.split(os.sep)[0] if os.sep in scene_name else None,
+          **({"source_depth": depth_meta} if depth_meta is not None else {}),
         },
       )
     )
