@@ -158,6 +158,42 @@ def check_codecs(codecs: Mapping[str, Codec], seq_cfg) -> None:
     raise ValueError("codecs do not fit the sequence config: " + "; ".join(problems))
 
 
+def encode_clip(
+  clip: clip_format.Clip, codecs: Mapping[str, Codec], image_size: int, max_frames: int, batch: int, flow_gaps: int = 1
+) -> tuple[dict[str, np.ndarray], int, bool]:
+  """The per-clip work of every engine (this loop, data_pipeline.distributed): fit, encode.
+
+  Returns ({store array: codes}, frames kept, whether the clip was truncated to max_frames).
+  """
+  arrays = fit_clip(clip, image_size)
+  t = arrays["rgb"].shape[0]
+  truncated = t > max_frames
+  t = min(t, max_frames)
+  codes = {"rgb": encode_frames(codecs["rgb"], arrays["rgb"][:t], batch)}
+  if "depth" in codecs and arrays["depth"] is not None:
+    codes["depth"] = encode_frames(codecs["depth"], arrays["depth"][:t], batch)
+  if "flow" in codecs and arrays["flow"] is not None and t > 1:
+    codes["flow"] = encode_frames(codecs["flow"], arrays["flow"][: t - 1], batch)
+    if flow_gaps > 1:  # the store is built for the simulator: Gamma's flow, every gap (gap 1 too)
+      for g, f in gap_flows(clip, t, flow_gaps, image_size).items():
+        codes[flow_array(g)] = encode_frames(codecs["flow"], f, batch)
+  return codes, t, truncated
+
+
+def store_plan(names: list[str], codecs: Mapping[str, Codec], seq_cfg, max_frames: int, flow_gaps: int = 1) -> dict:
+  """The store's plan.json for these clips and codecs (every engine writes the same store)."""
+  return make_plan(
+    image_size=seq_cfg.image_size,
+    patch_size=seq_cfg.patch_size,
+    max_frames=max_frames,
+    clip_names=names,
+    flow_gaps=flow_gaps if "flow" in codecs else 1,
+    modalities={
+      m: {"n_codes": c.n_codes, "codebook_size": c.codebook_size, "codec": c.identity} for m, c in codecs.items()
+    },
+  )
+
+
 def _max_frames(paths: list[str]) -> int:
   t = 0
   for p in paths:
@@ -193,16 +229,7 @@ def preprocess(
   names = [os.path.basename(p) for p in paths]
   if max_frames is None:
     max_frames = _max_frames(paths)
-  plan = make_plan(
-    image_size=seq_cfg.image_size,
-    patch_size=seq_cfg.patch_size,
-    max_frames=max_frames,
-    clip_names=names,
-    flow_gaps=flow_gaps if "flow" in codecs else 1,
-    modalities={
-      m: {"n_codes": c.n_codes, "codebook_size": c.codebook_size, "codec": c.identity} for m, c in codecs.items()
-    },
-  )
+  plan = store_plan(names, codecs, seq_cfg, max_frames, flow_gaps)
   writer = StoreWriter(out, plan)
   done = writer.completed_rows()
   mine = list(range(i, len(paths), n))
@@ -224,19 +251,8 @@ def preprocess(
       if bar:
         bar.update(1)
       continue
-    arrays = fit_clip(clip, seq_cfg.image_size)
-    t = arrays["rgb"].shape[0]
-    if t > max_frames:
-      summary.truncated += 1
-      t = max_frames
-    codes = {"rgb": encode_frames(codecs["rgb"], arrays["rgb"][:t], batch)}
-    if "depth" in codecs and arrays["depth"] is not None:
-      codes["depth"] = encode_frames(codecs["depth"], arrays["depth"][:t], batch)
-    if "flow" in codecs and arrays["flow"] is not None and t > 1:
-      codes["flow"] = encode_frames(codecs["flow"], arrays["flow"][: t - 1], batch)
-      if flow_gaps > 1:  # the store is built for the simulator: Gamma's flow, every gap (gap 1 too)
-        for g, f in gap_flows(clip, t, flow_gaps, seq_cfg.image_size).items():
-          codes[flow_array(g)] = encode_frames(codecs["flow"], f, batch)
+    codes, t, truncated = encode_clip(clip, codecs, seq_cfg.image_size, max_frames, batch, flow_gaps)
+    summary.truncated += int(truncated)
     writer.write_clip(name, codes)
     summary.written += 1
     summary.frames += t

@@ -106,7 +106,7 @@ _P3D = np.diag([-1.0, -1.0, 1.0])
 
 def write_co3d(root: str, category: str = "teddybear", seqs=("101_1_1",), n: int = 6, depth_scale: float = 2.0):
   records = []
-  for s, seq in enumerate(seqs):
+  for seq in seqs:
     for i, T in enumerate(camera_poses(n)):
       rgb, depth = render(T, K_SRC, H, W)
       base = f"{category}/{seq}"

@@ -6,7 +6,14 @@ import os
 
 import numpy as np
 import pytest
-from _convert_fixtures import camera_poses, write_co3d, write_image_folder, write_nerfstudio, write_poses_file, write_re10k
+from _convert_fixtures import (
+  camera_poses,
+  write_co3d,
+  write_image_folder,
+  write_nerfstudio,
+  write_poses_file,
+  write_re10k,
+)
 from PIL import Image
 
 from data_pipeline.clip_format import list_clips

@@ -42,11 +42,14 @@ def test_normalised_depth_gives_the_codec_disparity_with_max_0_6():
 
 
 def test_static_flow_matches_the_scene_and_masks_occlusion():
-  (rgb0, d0), (rgb1, d1) = FRAMES[0], FRAMES[1]
+  d0, d1 = FRAMES[0][1], FRAMES[1][1]
   flow, valid = static_flow(d0, d1, K_SRC, POSES[0], POSES[1])
   # independent check: the world point of each pixel, projected into camera 1 by hand
   cols, rows = np.meshgrid(np.arange(W), np.arange(H))
-  X = np.stack([(cols - K_SRC[0, 2]) / K_SRC[0, 0], (rows - K_SRC[1, 2]) / K_SRC[1, 1], np.ones((H, W))], -1) * d0[..., None]
+  X = (
+    np.stack([(cols - K_SRC[0, 2]) / K_SRC[0, 0], (rows - K_SRC[1, 2]) / K_SRC[1, 1], np.ones((H, W))], -1)
+    * d0[..., None]
+  )
   Xw = X @ POSES[0][:3, :3].T + POSES[0][:3, 3]
   Xc = (Xw - POSES[1][:3, 3]) @ POSES[1][:3, :3]
   uv = Xc[..., :2] / Xc[..., 2:] * K_SRC.diagonal()[:2] + K_SRC[:2, 2]

@@ -143,7 +143,11 @@ def sequences(src: str) -> Iterator[SourceSequence]:
     root, cats = os.path.dirname(os.path.abspath(src)), [os.path.basename(os.path.abspath(src))]
   else:
     root = src
-    cats = sorted(c for c in os.listdir(src) if os.path.isfile(os.path.join(src, c, ANNOTATIONS))) if os.path.isdir(src) else []
+    cats = (
+      sorted(c for c in os.listdir(src) if os.path.isfile(os.path.join(src, c, ANNOTATIONS)))
+      if os.path.isdir(src)
+      else []
+    )
   if not cats:
     raise ConvertError(f"{src}: no CO3D category (<category>/{ANNOTATIONS})")
   for cat in cats:

@@ -171,5 +171,9 @@ def sequences(src: str) -> Iterator[SourceSequence]:
     yield SourceSequence(
       name=sequence_name(os.path.splitext(base)[0] if os.path.isfile(item) else base),
       frames=lambda item=item, pf=poses_file, inf=intr_file: _frames(item, pf, inf),
-      meta={"video": item, "poses_file": poses_file, "intrinsics": "file" if intr_file else f"assumed_fov_{DEFAULT_FOV_DEG:g}"},
+      meta={
+        "video": item,
+        "poses_file": poses_file,
+        "intrinsics": "file" if intr_file else f"assumed_fov_{DEFAULT_FOV_DEG:g}",
+      },
     )

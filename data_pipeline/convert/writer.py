@@ -67,7 +67,9 @@ class ConvertSummary:
     return d
 
 
-def windows(frames: Iterable[LazyFrame], frames_per_clip: int, stride: int) -> Iterator[list[tuple[LazyFrame, RawFrame]]]:
+def windows(
+  frames: Iterable[LazyFrame], frames_per_clip: int, stride: int
+) -> Iterator[list[tuple[LazyFrame, RawFrame]]]:
   """Consecutive windows of loaded frames; frames skipped by the stride are never decoded."""
   window: list[tuple[LazyFrame, RawFrame]] = []
   for k, ref in enumerate(frames):

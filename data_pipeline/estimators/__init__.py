@@ -129,6 +129,4 @@ def complete_clip(clip: Clip, est: ClipEstimators) -> Clip:
     pairs = [cache.get((t, t + 1)) or est.flow(rgb[t], rgb[t + 1]) for t in range(len(rgb) - 1)]
     flow, flow_valid = np.stack([p[0] for p in pairs]), np.stack([p[1] for p in pairs])
     meta["flow_source"] = est.flow.name
-  return dataclasses.replace(
-    clip, K=K, poses=poses, depth=depth, flow=flow, flow_valid=flow_valid, meta=meta
-  )
+  return dataclasses.replace(clip, K=K, poses=poses, depth=depth, flow=flow, flow_valid=flow_valid, meta=meta)

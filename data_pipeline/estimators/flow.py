@@ -87,7 +87,9 @@ class DISFlow:
     g0, g1 = (cv2.cvtColor(np.round(np.clip(a, 0, 1) * 255).astype(np.uint8), cv2.COLOR_RGB2GRAY) for a in (rgb0, rgb1))
     fwd = self._dis.calc(g0, g1, None)
     bwd = self._dis.calc(g1, g0, None)
-    valid = consistency(fwd, bwd, self.fb_abs_px, self.fb_rel) & textured(g0.astype(np.float32) / 255.0, self.min_texture)
+    valid = consistency(fwd, bwd, self.fb_abs_px, self.fb_rel) & textured(
+      g0.astype(np.float32) / 255.0, self.min_texture
+    )
     return np.where(valid[..., None], fwd, 0.0).astype(np.float32), valid
 
 

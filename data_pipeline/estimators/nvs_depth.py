@@ -62,7 +62,9 @@ class EstimatedSourceDepth:
       "scale_pixels": fit.pixels,
       "scale_frames": used,
     }
-    log.info("scene %s: depth scale %.4g (residual %.2f px on %d px)", scene.name, fit.scale, fit.residual_px, fit.pixels)
+    log.info(
+      "scene %s: depth scale %.4g (residual %.2f px on %d px)", scene.name, fit.scale, fit.residual_px, fit.pixels
+    )
     out = ((raw * np.float32(fit.scale)).astype(np.float32), meta)
     self._cache[key] = out
     return out
