@@ -147,3 +147,19 @@ def test_nerfstudio_distortion_is_removed(tmp_path):
 def render_error_of(out, scene, dist):
   convert("nerfstudio", scene, out, ConvertConfig(size=SIZE, frames_per_clip=3))
   return float(np.mean([render_error(load_clip(p)) for p in list_clips(out)]))
+
+
+def test_cli_converts_and_reports(tmp_path):
+  import subprocess
+  import sys
+
+  scene = write_nerfstudio(str(tmp_path / "src" / "room"))
+  repo = os.path.dirname(os.path.dirname(os.path.abspath(__file__)))
+  cmd = [sys.executable, "-m", "experiments.convert", "--format", "nerfstudio", os.path.dirname(scene)]
+  cmd += ["--out", str(tmp_path / "clips"), "--config.size=32", "--config.frames_per_clip=3", "--config.flow=none"]
+  p = subprocess.run(cmd, cwd=repo, capture_output=True, text=True, timeout=300)
+  assert p.returncode == 0, p.stderr[-2000:]
+  d = json.loads(p.stdout.strip().splitlines()[-1])
+  assert d["clips"] == 2 and d["bad_count"] == 0 and d["format"] == "nerfstudio"
+  clip = load_clip(list_clips(str(tmp_path / "clips"))[0])
+  assert clip.meta["flow_source"] == "geometric" and clip.meta["dataset"] == "nerfstudio"

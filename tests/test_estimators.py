@@ -216,3 +216,39 @@ def save_tiny_depth_anything(path, transformers, kind="metric"):
     image_std=[0.229, 0.224, 0.225],
   )
   proc.save_pretrained(path)
+
+
+def test_colmap_poses_for_a_clip_without_them():
+  pytest.importorskip("pycolmap")
+  from scipy.ndimage import gaussian_filter, map_coordinates
+
+  from data_pipeline.estimators.poses import ColmapPoses
+
+  rng = np.random.default_rng(0)
+  tex = np.stack([gaussian_filter(rng.random((512, 512)), 2.0) for _ in range(3)], -1)
+  tex = (tex - tex.min()) / np.ptp(tex)
+
+  def speckled(X):  # SIFT needs blobs, not the sinusoids of the other tests
+    uv = [(X[..., 1] + 4) / 8 * 511, (X[..., 0] + 4) / 8 * 511]
+    return np.stack([map_coordinates(tex[..., c], uv, order=1, mode="reflect") for c in range(3)], -1)
+
+  import _convert_fixtures as fx
+
+  K, h, w = K_SRC * np.array([[3], [3], [1]]), 144, 216
+  poses = camera_poses(5)
+  old, fx.texture = fx.texture, speckled
+  try:
+    rgb = np.stack([render(T, K, h, w)[0] for T in poses]).astype(np.float32)
+  finally:
+    fx.texture = old
+  clip = Clip(rgb=rgb, K=K, poses=None, meta={"name": "no_poses"})
+  out = complete_clip(clip, ClipEstimators(poses=ColmapPoses(), normalize_depth=False))
+  assert out.meta["pose_source"] == "colmap" and out.poses.shape == (5, 4, 4)
+  rel = lambda P: np.linalg.inv(P[0]) @ P  # noqa: E731  (frame 0 as the world: COLMAP picks its own)
+  a, b = rel(poses), rel(out.poses)
+  s = np.linalg.norm(a[-1, :3, 3]) / np.linalg.norm(b[-1, :3, 3])  # and its own unit
+  for x, y in zip(a, b):
+    cos = np.clip((np.trace(x[:3, :3].T @ y[:3, :3]) - 1) / 2, -1, 1)
+    assert np.degrees(np.arccos(cos)) < 0.5
+    assert np.linalg.norm(x[:3, 3] - s * y[:3, 3]) < 0.03 * np.linalg.norm(a[-1, :3, 3])
+  np.testing.assert_allclose(out.K, K, atol=1e-6)

@@ -165,11 +165,11 @@ class ClipWriter:
           summary.converted += 1
           summary.clips += len(clips)
           summary.frames += sum(clips.values())
-      if bar:
+      if bar is not None:
         bar.update(1)
         el = time.perf_counter() - t0
         bar.set_postfix(clips=summary.clips, bad=len(summary.bad), clips_per_s=f"{summary.clips / el:.2f}")
-    if bar:
+    if bar is not None:
       bar.close()
     summary.seconds = time.perf_counter() - t0
     _write_json(os.path.join(self.out, SUMMARY), summary.as_dict())

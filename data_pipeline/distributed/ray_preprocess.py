@@ -158,10 +158,10 @@ def preprocess_ray(
       else:
         summary.bad.append(str(rec["name"]))
         summary.bad_reasons[str(rec["name"])] = str(rec["reason"])
-      if bar:
+      if bar is not None:
         bar.update(1)
         bar.set_postfix(clips_per_s=f"{summary.written / (time.perf_counter() - t0):.2f}", bad=len(summary.bad))
-    if bar:
+    if bar is not None:
       bar.close()
   summary.seconds = time.perf_counter() - t0
   summary.bad.sort()

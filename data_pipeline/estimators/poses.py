@@ -40,7 +40,7 @@ def _matrix(rigid) -> np.ndarray:
 
 @dataclasses.dataclass
 class ColmapPoses:
-  refine_intrinsics: bool = True
+  refine_intrinsics: bool = False  # True: let bundle adjustment refine the focal length (K assumed)
   min_matches: int = 15
   name: str = "colmap"
 
@@ -64,8 +64,11 @@ class ColmapPoses:
       pycolmap.match_exhaustive(db)
       opts = pycolmap.IncrementalPipelineOptions()
       opts.min_num_matches = self.min_matches
-      opts.mapper.ba_refine_focal_length = self.refine_intrinsics
-      opts.mapper.ba_refine_principal_point = False
+      opts.ba_refine_focal_length = self.refine_intrinsics
+      opts.ba_refine_principal_point = False
+      opts.ba_refine_extra_params = False
+      opts.random_seed = 0
+      opts.num_threads = 1
       maps = pycolmap.incremental_mapping(db, images, out, opts)
       if not maps:
         raise PoseEstimationError(f"COLMAP reconstructed nothing from {T} frames (too little texture or motion?)")
