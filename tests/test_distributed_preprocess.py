@@ -1,5 +1,6 @@
 """Ray Data preprocessing (local runner): the same store as the loop, idempotent, resumable, bad clips named."""
 
+import dataclasses
 import functools
 import json
 import os
@@ -98,3 +99,30 @@ def test_bad_clips_are_named_and_kept_out(local_ray, clips, tmp_path):
   assert len(store) == 5 and "clip_004" not in store.names and store.index["bad_clips"] == ["clip_004"]
   with open(os.path.join(out, SUMMARY_KEY)) as f:
     assert json.load(f)["bad_count"] == 1
+
+
+def test_ray_conversion_writes_the_clips_the_local_converter_writes(local_ray, tmp_path):
+  pytest.importorskip("cv2")
+  from _convert_fixtures import write_re10k
+
+  from data_pipeline.convert import ConvertConfig, convert
+  from data_pipeline.distributed.ray_convert import convert_ray
+
+  src = str(tmp_path / "src")
+  for name in ("a", "b", "c"):
+    write_re10k(src, name)
+  cam = os.path.join(src, "train", "b.txt")
+  lines = open(cam).read().splitlines()
+  open(cam, "w").write("\n".join(lines[:-1] + ["1 2 3"]) + "\n")
+  cfg = ConvertConfig(size=32, frames_per_clip=3, skip_bad=True)
+  local = convert("re10k", src, str(tmp_path / "local"), cfg)
+  convert("re10k", src, str(tmp_path / "ray"), dataclasses.replace(cfg, max_sequences=1))  # a partial run: a only
+  s = convert_ray("re10k", src, str(tmp_path / "ray"), cfg, workers=2)
+  assert s.skipped_done == 1 and s.converted == 1 and list(s.bad) == ["train__b"] and f"{cam}:7" in s.bad["train__b"]
+  a = clip_format.list_clips(str(tmp_path / "local"))
+  b = clip_format.list_clips(str(tmp_path / "ray"))
+  assert [os.path.basename(p) for p in a] == [os.path.basename(p) for p in b] and len(a) == local.clips == 4
+  for pa, pb in zip(a, b):
+    ca, cb = clip_format.load_clip(pa), clip_format.load_clip(pb)
+    np.testing.assert_array_equal(ca.rgb, cb.rgb)
+    np.testing.assert_array_equal(ca.poses, cb.poses)
