@@ -252,3 +252,40 @@ def test_colmap_poses_for_a_clip_without_them():
     assert np.degrees(np.arccos(cos)) < 0.5
     assert np.linalg.norm(x[:3, 3] - s * y[:3, 3]) < 0.03 * np.linalg.norm(a[-1, :3, 3])
   np.testing.assert_allclose(out.K, K, atol=1e-6)
+
+
+def test_exported_flow_network_from_a_local_file(tmp_path):
+  """A tiny RAFT-shaped network (random convs + a known global shift), exported with torch.export."""
+  torch = pytest.importorskip("torch")
+  pytest.importorskip("cv2")
+  from data_pipeline.estimators.flow import make_flow_estimator
+
+  class TinyFlow(torch.nn.Module):
+    def __init__(self):
+      super().__init__()
+      self.enc = torch.nn.Conv2d(6, 8, 3, padding=1)
+      self.head = torch.nn.Conv2d(8, 2, 3, padding=1)
+
+    def forward(self, image1: torch.Tensor, image2: torch.Tensor) -> list[torch.Tensor]:
+      x = torch.cat([image1, image2], 1) / 255.0
+      residual = 1e-3 * self.head(torch.relu(self.enc(x)))
+      # "forward" pair (first image brighter on the left half) gets +shift, the backward one -shift
+      sign = torch.where(image1.mean(dim=(1, 2, 3)) >= image2.mean(dim=(1, 2, 3)), 1.0, -1.0)
+      shift = torch.tensor([1.5, -0.5]).view(1, 2, 1, 1) * sign.view(-1, 1, 1, 1)
+      return [residual, shift + residual]
+
+  torch.manual_seed(0)
+  path = str(tmp_path / "tiny_flow.pt2")
+  b, h, w = (torch.export.Dim(n, min=1, max=256) for n in "bhw")
+  shapes = {k: {0: b, 2: 8 * h, 3: 8 * w} for k in ("image1", "image2")}  # RAFT-style: sizes of 8
+  example = (255 * torch.rand(2, 3, 48, 72), 255 * torch.rand(2, 3, 48, 72))
+  torch.export.save(torch.export.export(TinyFlow().eval(), example, dynamic_shapes=shapes), path)
+  est = make_flow_estimator(f"torch:{path}")
+  a = FRAMES[0][0][:45, :70]  # not a multiple of 8: padded inside
+  flow, valid = est(a, a * 0.9)
+  assert flow.shape == (45, 70, 2) and valid.shape == (45, 70)
+  assert valid.mean() > 0.8  # +shift and -shift agree forward-backward
+  np.testing.assert_allclose(flow[valid], np.broadcast_to([1.5, -0.5], flow[valid].shape), atol=0.02)
+  assert not valid[:, -1].any()  # +1.5 px lands outside the last column
+  with pytest.raises(FileNotFoundError, match="nothing is downloaded"):
+    make_flow_estimator(f"torch:{tmp_path / 'absent.pt2'}")

@@ -5,8 +5,13 @@ flow. `valid` is where the estimate can be trusted: forward-backward consistent,
 inside frame 1, and on texture (in a flat region any small flow fits the images).
 
 - `DISFlow`: OpenCV's dense inverse search (built in; `opencv-python-headless`).
-- anything else: `module.path:factory`, a callable returning an estimator (e.g. a RAFT-class
-  model loaded from local weights).
+- `TorchFlow`: a RAFT-class network (RAFT, SEA-RAFT, DPFlow, a ptlflow model wrapped to this
+  signature) saved as a `torch.export` program (`.pt2`, exported with dynamic batch and
+  image size) or as TorchScript (other suffixes), loaded from a local file:
+  `model(image0, image1)` with (B, 3, H, W) float images in `input_range` -> (B, 2, H, W)
+  flow in pixels (or a list of refinements, the last taken). Images are padded to
+  `pad_multiple`; validity is the forward-backward check. Needs the `estimators` extra.
+- anything else: `module.path:factory`, a callable returning an estimator.
 """
 
 from __future__ import annotations
@@ -93,6 +98,66 @@ class DISFlow:
     return np.where(valid[..., None], fwd, 0.0).astype(np.float32), valid
 
 
+@dataclasses.dataclass
+class TorchFlow:
+  """A RAFT-class flow network from a local .pt2 (torch.export) or TorchScript file (no download)."""
+
+  path: str
+  input_range: str = "0-255"  # "0-255" (RAFT) | "0-1" | "-1-1"
+  pad_multiple: int = 8
+  device: str = "cpu"
+  fb_abs_px: float = 1.0
+  fb_rel: float = 0.05
+  name: str = "torch_flow"
+
+  def __post_init__(self):
+    import os
+
+    if not os.path.isfile(self.path):
+      raise FileNotFoundError(f"no flow model file at {self.path!r} (nothing is downloaded)")
+    if self.input_range not in ("0-255", "0-1", "-1-1"):
+      raise ValueError(f"input_range must be '0-255', '0-1' or '-1-1', got {self.input_range!r}")
+    try:
+      import torch
+    except ImportError as e:
+      raise ImportError("TorchFlow needs torch: pip install -e '.[estimators]'") from e
+    if self.path.endswith(".pt2"):
+      self._model = torch.export.load(self.path).module().to(self.device)  # modes were fixed at export
+    else:
+      self._model = torch.jit.load(self.path, map_location=self.device).eval()
+    self.name = f"torch_flow:{os.path.basename(self.path)}"
+
+  def _flow(self, a, b):
+    import torch
+
+    with torch.no_grad():
+      out = self._model(a, b)
+    if isinstance(out, (list, tuple)):
+      out = out[-1]
+    return out
+
+  def __call__(self, rgb0: np.ndarray, rgb1: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+    import torch
+
+    check_pair(rgb0, rgb1)
+    h, w = rgb0.shape[:2]
+    m = self.pad_multiple
+    ph, pw = -h % m, -w % m
+    scale, shift = {"0-255": (255.0, 0.0), "0-1": (1.0, 0.0), "-1-1": (2.0, -1.0)}[self.input_range]
+
+    def tensor(x):
+      x = np.pad(np.clip(x, 0, 1), ((0, ph), (0, pw), (0, 0)), mode="edge") * scale + shift
+      return torch.from_numpy(np.ascontiguousarray(x.transpose(2, 0, 1)[None], np.float32)).to(self.device)
+
+    a, b = tensor(rgb0), tensor(rgb1)
+    both = self._flow(torch.cat([a, b]), torch.cat([b, a]))  # forward and backward in one call
+    if tuple(both.shape) != (2, 2, h + ph, w + pw):
+      raise ValueError(f"{self.path}: model returned shape {tuple(both.shape)}, expected (2, 2, {h + ph}, {w + pw})")
+    f = both.float().cpu().numpy()[:, :, :h, :w].transpose(0, 2, 3, 1)
+    valid = consistency(f[0], f[1], self.fb_abs_px, self.fb_rel) & np.all(np.isfinite(f[0]), -1)
+    return np.where(valid[..., None], f[0], 0.0).astype(np.float32), valid
+
+
 def resolve_factory(spec: str):
   """'package.module:factory' -> the callable (the same spelling as --predictor)."""
   mod, _, attr = spec.partition(":")
@@ -103,12 +168,16 @@ def resolve_factory(spec: str):
 
 
 def make_flow_estimator(spec: str) -> FlowEstimator | None:
-  """'' or 'none' -> None; 'dis' / 'dis:PRESET'; 'module:factory' (called with no argument)."""
+  """'' or 'none' -> None; 'dis' / 'dis:PRESET'; 'torch:MODEL.pt'; 'module:factory' (called with no argument)."""
   if spec in ("", "none"):
     return None
   kind, _, arg = spec.partition(":")
   if kind == "dis":
     return DISFlow(preset=arg or "medium")
+  if kind == "torch" and arg:
+    return TorchFlow(arg)
   if "." in kind and arg:
     return resolve_factory(spec)()
-  raise ValueError(f"unknown flow estimator {spec!r} (known: 'dis', 'dis:PRESET', 'module.path:factory', 'none')")
+  raise ValueError(
+    f"unknown flow estimator {spec!r} (known: 'dis', 'dis:PRESET', 'torch:MODEL.pt', 'module.path:factory', 'none')"
+  )

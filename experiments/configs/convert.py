@@ -1,7 +1,7 @@
 """Dataset conversion into clips (experiments/convert.py). Override with --config.FIELD=value.
 
 Estimator specs: depth '' (the dataset's, else none) | 'depth_anything:/local/model_dir' |
-'module.path:factory'; flow 'dis' | 'dis:fast' | 'none' | 'module.path:factory'; poses ''
+'module.path:factory'; flow 'dis' | 'dis:fast' | 'torch:/local/raft.pt2' | 'none' | 'module.path:factory'; poses ''
 (the dataset's) | 'colmap' | 'module.path:factory'.
 """
 
