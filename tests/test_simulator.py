@@ -283,9 +283,7 @@ def test_sampling_presets():
   from p3sim_jax.simulator.config import sampling_preset
 
   paper = SimulatorConfig()
-  assert sampling_preset("paper") == dict(
-    temperature=paper.temperature, top_k=paper.top_k, top_p=paper.top_p, greedy=False
-  )
+  assert sampling_preset("paper") == dict(temperature=paper.temperature, top_k=paper.top_k, top_p=paper.top_p, greedy=False)
   assert sampling_preset("greedy")["greedy"] is True
   assert sampling_preset("t0.5") == dict(temperature=0.5, top_k=1000, top_p=0.9, greedy=False)
   for bad in ("t0", "t-1", "tx", "hot"):
