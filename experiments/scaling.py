@@ -129,7 +129,8 @@ def summarize(workdir: str, rung: dict, size: str, flops_per_step: float, second
   if not rows or rows[-1]["step"] < rung["steps"]:
     return None
   last = rows[-1]
-  train = [r["loss"] for r in rows if r["step"] > rung["steps"] - 3 * max(1, rows[-1]["step"] - rows[-2]["step"])]
+  every = rows[-1]["step"] - rows[-2]["step"] if len(rows) > 1 else 1  # a short branch may log once
+  train = [r["loss"] for r in rows if r["step"] > rung["steps"] - 3 * max(1, every)]
   out = dict(
     size=size,
     budget=rung["budget"],
