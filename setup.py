@@ -50,6 +50,9 @@ setup(
     "distributed": ["ray[data]>=2.61"],
     # embreex: Embree ray casting for trimesh; the tests build ground truth by ray-casting
     # the synthetic world's meshes (trimesh's fallback needs rtree and is ~100x slower).
-    "dev": ["pytest>=8.0", "pytest-xdist>=3.5", "embreex>=4.4", "ruff>=0.17.5"],
+    # The physics clip families (data_pipeline/synthetic/families.py): MuJoCo rigid bodies and
+    # flex cloth; the cloth's flow ray-casts its mesh (Embree through trimesh).
+    "physics": ["mujoco>=4.0.1", "embreex>=4.4"],
+    "dev": ["pytest>=8.0", "pytest-xdist>=3.5", "embreex>=4.4", "ruff>=0.17.5", "mujoco>=4.0.1"],
   },
 )

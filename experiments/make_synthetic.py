@@ -2,6 +2,7 @@
 
     python -m experiments.make_synthetic --out DIR --clips N [--size S --frames T --seed K]
         [--contact-sheet sheet.png] [--config experiments/configs/synthetic.py --config.world.max_objects=4]
+        [--families procedural,collision,drop,agents,deformable]
 
 Clips already on disk are skipped (writes are atomic), so an interrupted run resumes.
 """
@@ -17,6 +18,7 @@ from tqdm import tqdm
 
 from data_pipeline.clip_format import is_clip_dir, load_clip, save_clip
 from data_pipeline.synthetic import SyntheticConfig, generate_clip
+from data_pipeline.synthetic.config import PHYSICS_FAMILIES
 from data_pipeline.visualize import write_contact_sheet
 from experiments import cli
 
@@ -27,6 +29,29 @@ _SIZE = flags.DEFINE_integer("size", None, "Square resolution (config: world.siz
 _FRAMES = flags.DEFINE_integer("frames", None, "Frames per clip (config: world.frames).")
 _SEED = flags.DEFINE_integer("seed", None, "Seed of the first clip (config: seed).")
 _SHEET = flags.DEFINE_string("contact-sheet", None, "Write a PNG contact sheet here (config: contact_sheet).")
+_FAMILIES = flags.DEFINE_string("families", None, "Comma list of clip families, round-robin (config: families).")
+
+
+def clip_names(families: str, seed: int, clips: int) -> list[tuple[str, str, int]]:
+  """[(name, family, seed)] of clip i = seed + i, family i mod len(families)."""
+  fams = [f.strip() for f in families.split(",") if f.strip()]
+  known = ("procedural",) + PHYSICS_FAMILIES
+  bad = [f for f in fams if f not in known]
+  if bad or not fams:
+    raise ValueError(f"families {families!r}: a comma list of {known}")
+  out = []
+  for i in range(clips):
+    fam, s = fams[i % len(fams)], seed + i
+    out.append((f"synthetic_{s:06d}" if fam == "procedural" else f"{fam}_{s:06d}", fam, s))
+  return out
+
+
+def make_clip(family: str, seed: int, world: SyntheticConfig, name: str):
+  if family == "procedural":
+    return generate_clip(seed, world, name=name)
+  from data_pipeline.synthetic.physics_clip import generate_physics_clip
+
+  return generate_physics_clip(seed, family, world, name=name)
 
 
 def main(argv):
@@ -40,22 +65,25 @@ def main(argv):
       ("world.frames", _FRAMES.value),
       ("seed", _SEED.value),
       ("contact_sheet", _SHEET.value),
+      ("families", _FAMILIES.value),
     ]:
       cli.set_if_given(config, dotted, value)
   world = SyntheticConfig(**config.world.to_dict())
   os.makedirs(config.out, exist_ok=True)
-  names = [f"synthetic_{config.seed + i:06d}" for i in range(config.clips)]
-  todo = [n for n in names if not is_clip_dir(os.path.join(config.out, n))]
+  plan = clip_names(config.families, config.seed, config.clips)
+  names = [n for n, _, _ in plan]
+  todo = [(n, f, s) for n, f, s in plan if not is_clip_dir(os.path.join(config.out, n))]
   logging.info("%d clips requested, %d already on disk", len(names), len(names) - len(todo))
 
   start, frames = time.perf_counter(), 0
-  for name in tqdm(todo, desc="clips", unit="clip"):
-    seed = int(name.rsplit("_", 1)[1])
-    save_clip(generate_clip(seed, world, name=name), os.path.join(config.out, name))
+  for name, family, seed in tqdm(todo, desc="clips", unit="clip"):
+    save_clip(make_clip(family, seed, world, name), os.path.join(config.out, name))
     frames += world.frames
   elapsed = time.perf_counter() - start
   if config.contact_sheet:
-    shown = [load_clip(os.path.join(config.out, n)) for n in names[: config.contact_sheet_clips]]
+    # At least one clip of every family requested.
+    count = max(config.contact_sheet_clips, len({f for _, f, _ in plan}))
+    shown = [load_clip(os.path.join(config.out, n)) for n in names[:count]]
     write_contact_sheet(shown, config.contact_sheet)
     print(f"contact sheet: {config.contact_sheet}")
   fps = frames / elapsed if frames else 0.0

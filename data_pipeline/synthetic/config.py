@@ -5,6 +5,8 @@ from __future__ import annotations
 import dataclasses
 
 TRAJECTORIES = ("static", "pan", "dolly", "orbit", "mixed")
+# Clip families simulated with MuJoCo (families.py); "procedural" (scene.py) is the scripted one.
+PHYSICS_FAMILIES = ("collision", "drop", "agents", "deformable")
 
 
 @dataclasses.dataclass(frozen=True)

@@ -44,18 +44,27 @@ def forward_flow(depth0, seg0, depth1, seg1, K, pose0, pose1, motions: dict[int,
 
   motions: label -> world-frame SE(3) from frame 0 to frame 1 (every label in seg0).
   """
-  h, w = depth0.shape
   points = backproject(depth0, K, pose0)
   moved = np.empty_like(points)
   for label in np.unique(seg0):
     m = seg0 == label
     M = motions[int(label)]
     moved[m] = points[m] @ M[:3, :3].T + M[:3, 3]
+  return flow_from_moved_points(moved, depth0, seg0, depth1, seg1, K, pose1)
+
+
+def flow_from_moved_points(moved, depth0, seg0, depth1, seg1, K, pose1):
+  """(flow, valid) of pixels whose surface points are at `moved` (H, W, 3) world in frame 1.
+
+  The validity test of `forward_flow`; a NaN moved point (motion unknown) is invalid.
+  """
+  h, w = depth0.shape
   xy, z = project(moved, K, pose1)
   flow = (xy - pixel_grid(h, w)[..., :2]).astype(np.float32)
 
   has_depth = np.isfinite(depth0) & (depth0 > 0)
-  ok = has_depth & (z > 1e-6) & np.all(np.isfinite(xy), axis=-1)
+  with np.errstate(invalid="ignore"):
+    ok = has_depth & (z > 1e-6) & np.all(np.isfinite(xy), axis=-1)
   x = np.where(ok, xy[..., 0], -1.0)
   y = np.where(ok, xy[..., 1], -1.0)
   # The landing point must have all four neighbouring pixel centres inside frame 1 ...
@@ -76,6 +85,7 @@ def forward_flow(depth0, seg0, depth1, seg1, K, pose0, pose1, motions: dict[int,
     ok &= ~needed | ((seg1_flat[flat] == seg0) & np.isfinite(d) & (d > 0))
     d1 += np.where(ok & needed, wt * d, 0.0)
   # ... and frame 1's depth there, interpolated, equal to the point's depth (not occluded).
-  ok &= np.abs(d1 - z) <= DEPTH_TEST_RTOL * z
+  with np.errstate(invalid="ignore"):
+    ok &= np.abs(d1 - z) <= DEPTH_TEST_RTOL * z
   flow[~ok] = 0.0
   return flow, ok

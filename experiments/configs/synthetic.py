@@ -10,6 +10,9 @@ def get_config() -> ConfigDict:
   c.seed = 0  # clip i has seed `seed + i`: the same clip whatever the count
   c.contact_sheet = ""  # PNG path; empty = none
   c.contact_sheet_clips = 4
+  # Comma list of clip families, assigned round-robin by clip index: "procedural" (scripted
+  # motion, scene.py) and the MuJoCo ones (families.py): collision, drop, agents, deformable.
+  c.families = "procedural"
   c.world = ConfigDict()
   c.world.size = 128
   c.world.frames = 8

@@ -1,0 +1,108 @@
+"""generate_physics_clip(seed, family, cfg): a simulated PhysicsScene rendered into a Clip.
+
+Rendering is render.py's SceneRenderer (rigid objects follow their simulated poses); a
+cloth adds one draw call whose mesh is replaced every frame. Flow is exact: rigid pixels
+move by their object's SE(3) (as in the procedural world), cloth pixels by the simulated
+vertex motion (deformable.cloth_moved_points), with the same validity test.
+"""
+
+from __future__ import annotations
+
+import numpy as np
+
+from data_pipeline.clip_format import Clip
+from data_pipeline.synthetic.config import SyntheticConfig
+from data_pipeline.synthetic.deformable import cloth_moved_points
+from data_pipeline.synthetic.families import FAMILIES, FRAME_DT, TIMESTEP, PhysicsScene, sample_physics_scene
+from data_pipeline.synthetic.flow import backproject, flow_from_moved_points, pixel_grid
+from data_pipeline.synthetic.render import SceneRenderer, _primitive_from_arrays
+
+
+class PhysicsRenderer(SceneRenderer):
+  """SceneRenderer plus the cloth (a mesh that changes every frame)."""
+
+  def __init__(self, scene: PhysicsScene):
+    super().__init__(scene)
+    self._cloth_node = None
+
+  def render(self, t: int):
+    cloth = self.scene.cloth
+    if cloth is not None:
+      if self._cloth_node is not None:
+        self.gl_scene.remove_node(self._cloth_node)
+        self.seg_map.pop(self._cloth_node, None)
+      self._cloth_node = self.gl_scene.add(_primitive_from_arrays(cloth.mesh(t)))
+      self.seg_map[self._cloth_node] = np.array([cloth.label, 0, 0], dtype=np.float64)
+    return super().render(t)
+
+
+def clip_motions(scene: PhysicsScene, t0: int, t1: int) -> dict[int, np.ndarray]:
+  """{label: world SE(3) t0 -> t1} of the background and every rigid object (not the cloth)."""
+  out = {0: np.eye(4)}
+  for o in scene.objects:
+    out[o.label] = o.pose(t1) @ np.linalg.inv(o.pose(t0))
+  return out
+
+
+def physics_flow(scene: PhysicsScene, t: int, depth, seg):
+  """(flow (H, W, 2), valid (H, W)) from frame t to t + 1 of rendered depth/labels (T, H, W)."""
+  K, pose0, pose1 = scene.K, scene.camera_poses[t], scene.camera_poses[t + 1]
+  points = backproject(depth[t], K, pose0)
+  moved = np.full_like(points, np.nan)
+  for label, M in clip_motions(scene, t, t + 1).items():
+    m = seg[t] == label
+    moved[m] = points[m] @ M[:3, :3].T + M[:3, 3]
+  if scene.cloth is not None:
+    rows, cols = np.nonzero(seg[t] == scene.cloth.label)
+    pix = pixel_grid(*depth[t].shape)[rows, cols]
+    directions = (pix @ np.linalg.inv(K).T) @ pose0[:3, :3].T
+    origins = np.broadcast_to(pose0[:3, 3], directions.shape)
+    moved[rows, cols] = cloth_moved_points(scene.cloth, t, origins, directions)
+  return flow_from_moved_points(moved, depth[t], seg[t], depth[t + 1], seg[t + 1], K, pose1)
+
+
+def generate_physics_clip(seed: int, family: str, cfg: SyntheticConfig = SyntheticConfig(), name=None) -> Clip:
+  scene = sample_physics_scene(seed, family, cfg)
+  renderer = PhysicsRenderer(scene)
+  frames = [renderer.render(t) for t in range(cfg.frames)]
+  rgb, depth, seg = (np.stack(x) for x in zip(*frames))
+  labels = scene.labels
+  object_poses = (
+    np.stack([scene.object_poses(t) for t in range(cfg.frames)]) if len(labels) else np.zeros((cfg.frames, 0, 4, 4))
+  )
+  meta = {
+    "name": name or f"{family}_{seed:06d}",
+    "source": "synthetic",
+    "family": family,
+    "seed": int(seed),
+    "trajectory": scene.trajectory,
+    "shapes": [o.shape for o in scene.objects],
+    "driven": list(scene.driven),  # labels whose motion a task gives (pushed / grasped / our agent)
+    "deformable": [] if scene.cloth is None else [int(scene.cloth.label)],  # no SE(3): not in object_poses
+    "physics": {"engine": "mujoco", "frame_dt": FRAME_DT, "timestep": TIMESTEP},
+  }
+  if family == "agents":
+    meta["agents"] = [int(label) for label in labels]
+  if scene.cloth is not None and scene.cloth.grasp_points is not None:
+    meta["grasp"] = {
+      "label": int(scene.cloth.label),
+      "vertex": int(scene.cloth.grasp_vertex),
+      "points": np.round(scene.cloth.grasp_points, 6).tolist(),  # (T, 3) world, per frame
+    }
+  clip = Clip(
+    rgb=rgb,
+    depth=depth,
+    seg=seg,
+    K=scene.K,
+    poses=scene.camera_poses,
+    object_poses=object_poses,
+    object_labels=labels,
+    meta=meta,
+  )
+  flows = [physics_flow(scene, t, depth, seg) for t in range(cfg.frames - 1)]
+  clip.flow = np.stack([f for f, _ in flows])
+  clip.flow_valid = np.stack([v for _, v in flows])
+  return clip
+
+
+__all__ = ["FAMILIES", "PhysicsRenderer", "generate_physics_clip", "physics_flow", "clip_motions"]
