@@ -1,0 +1,266 @@
+"""Partial dynamics (main text, "Flexible inference pathways", unknown or partial dynamics):
+
+    D_1 ~ Psi(I_0, [D_0,] F^sparse, D_1^sparse),   then   I_1 ~ Psi(I_0, [D_0,] F, D_1)
+
+The user knows the motion of only part of the scene: an SE(3) for some labels (`known`),
+and/or a few point displacements (`PointPrompt`: a source pixel and its 3D displacement,
+e.g. the contact points of a grasp). Everything else (the objects a push sets moving, the
+rest of a cloth, other agents) has unknown motion. Gamma gives flow and sparse target depth
+only where motion is known (a label missing from `known` is unknown, DESIGN.md §3); Psi
+then samples, in this order, the flow of every other patch (an *output*: where the model
+thinks the rest moves), the missing target depth, and every target RGB patch.
+
+    pd = PartialDynamics(simulator)
+    out = pd.step(src, target_pose, known={0: I, 3: M}, points=PointPrompt(xy, d), key=0, num_samples=4)
+    out.flow (S, H, W, 2) decoded (exact where given), out.seg (S, H, W) labels moved by it,
+    out.flow_known / out.prompt.flow_evidence: where motion was given (pixels / patches)
+
+A point prompt fixes the flow of its 16x16 patch: the patch's pixels whose motion Gamma
+does not know take the point's 3D displacement (the patch moves locally with the contact),
+the others keep Gamma's flow. It adds no depth patch: the moved pixels rarely cover a whole
+target patch. The known-dynamics pathway (Simulator.step, Rollout) is untouched.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import time
+
+import jax
+import numpy as np
+
+from geometry import Conditioning, validation
+from geometry.conditioning import HIT_SURFACE
+from p3sim_jax.sampling import SampleResult
+from p3sim_jax.sequence import Prompt, Segment, build_prompt
+from p3sim_jax.simulator.frame import Frame, check_frame
+from p3sim_jax.simulator.prompt import SlotLayout
+from p3sim_jax.simulator.simulator import Simulator, _as_key
+
+
+@dataclasses.dataclass(frozen=True)
+class PointPrompt:
+  pixels: np.ndarray  # (N, 2) float (x, y) source pixel coordinates (x = column)
+  displacements: np.ndarray  # (N, 3) world-frame 3D displacement, source -> target
+
+
+def check_points(points: PointPrompt | None, source: Frame) -> PointPrompt | None:
+  if points is None:
+    return None
+  px = np.asarray(points.pixels, np.float64)
+  disp = np.asarray(points.displacements, np.float64)
+  if px.ndim != 2 or px.shape[1] != 2 or disp.shape != (len(px), 3):
+    raise ValueError(f"point prompts: pixels (N, 2) and displacements (N, 3), got {px.shape} and {disp.shape}")
+  if not (np.all(np.isfinite(px)) and np.all(np.isfinite(disp))):
+    raise ValueError("point prompts: pixels and displacements must be finite")
+  h, w = source.size
+  outside = (px[:, 0] < 0) | (px[:, 0] > w - 1) | (px[:, 1] < 0) | (px[:, 1] > h - 1)
+  if outside.any():
+    raise ValueError(f"point prompts {np.nonzero(outside)[0].tolist()} lie outside the {w}x{h} image: {px[outside]}")
+  r, c = np.round(px[:, 1]).astype(int), np.round(px[:, 0]).astype(int)
+  if np.any(source.depth[r, c] <= 0):
+    raise ValueError(f"point prompts {np.nonzero(source.depth[r, c] <= 0)[0].tolist()} have no source depth")
+  return PointPrompt(px, disp)
+
+
+def check_known(known, source: Frame, deformable=()) -> dict[int, np.ndarray]:
+  """The known motions: validated SE(3)s of labels present in the source; background static unless given."""
+  known = validation.check_motions(known if known is not None else {}, "known")
+  deformable = {int(d) for d in deformable}
+  labels = set() if source.seg is None else {int(v) for v in np.unique(source.seg)}
+  for label in known:
+    if label in deformable:
+      raise ValueError(f"label {label} is deformable: it has no single SE(3) (give point displacements instead)")
+    if label != 0 and label not in labels:
+      raise ValueError(f"known motion for label {label}, which is not in the source labels {sorted(labels)}")
+  known.setdefault(0, np.eye(4))
+  return known
+
+
+def point_flow(source: Frame, target_pose: np.ndarray, cond: Conditioning, points: PointPrompt | None, patch: int):
+  """(flow (H, W, 2), flow_known (H, W) bool, point_patches (G, G) bool): Gamma's flow plus the points'."""
+  flow, known = cond.flow.copy(), cond.flow_valid.copy()
+  g = source.size[0] // patch
+  patches = np.zeros((g, g), bool)
+  if points is None:
+    return flow, known, patches
+  inv_k = np.linalg.inv(source.K)
+  for (x, y), d in zip(points.pixels, points.displacements):
+    pr, pc = int(round(y)) // patch, int(round(x)) // patch
+    patches[pr, pc] = True
+    rows, cols = np.mgrid[pr * patch : (pr + 1) * patch, pc * patch : (pc + 1) * patch]
+    take = ~cond.flow_valid[rows, cols] & (source.depth[rows, cols] > 0)
+    rows, cols = rows[take], cols[take]
+    cam = np.stack([cols, rows, np.ones_like(rows)], -1) @ inv_k.T * source.depth[rows, cols][:, None]
+    world = cam @ source.pose[:3, :3].T + source.pose[:3, 3] + d
+    tcam = (world - target_pose[:3, 3]) @ target_pose[:3, :3]
+    uv = tcam @ source.K.T
+    ok = tcam[:, 2] > 1e-6
+    xy = uv[:, :2] / np.where(ok, uv[:, 2], 1.0)[:, None]
+    flow[rows[ok], cols[ok]] = (xy[ok] - np.stack([cols[ok], rows[ok]], -1)).astype(np.float32)
+    known[rows[ok], cols[ok]] = True
+  return flow, known, patches
+
+
+def splat_labels(seg: np.ndarray, depth: np.ndarray, flow: np.ndarray) -> np.ndarray:
+  """(H, W) target labels: each source pixel moved by its flow (nearest), nearest depth wins; holes 0."""
+  h, w = seg.shape
+  rows, cols = np.mgrid[0:h, 0:w]
+  x = np.round(cols + flow[..., 0]).astype(np.int64)
+  y = np.round(rows + flow[..., 1]).astype(np.int64)
+  ok = (x >= 0) & (x < w) & (y >= 0) & (y < h) & (depth > 0)
+  order = np.argsort(-depth[ok], kind="stable")  # far first, near overwrites
+  out = np.zeros((h, w), np.int32)
+  out[y[ok][order], x[ok][order]] = seg[ok][order]
+  return out
+
+
+@dataclasses.dataclass
+class PartialPrompt:
+  prompt: Prompt
+  layout: SlotLayout
+  flow_evidence: np.ndarray  # (G, G) bool: flow patches given (known motion or point prompts)
+  depth_evidence: np.ndarray  # (G, G) bool
+  flow_query: np.ndarray  # (G, G) bool: flow patches Psi samples
+  depth_query: np.ndarray
+  counts: dict
+
+
+def partial_prompt(vocab, rng, layout, *, rgb, depth, flow, flow_ev, depth_sparse, depth_ev, sample_flow: bool):
+  """Evidence I_src, [D_src], F (flow_ev), D_tgt^sp (depth_ev); queries F (rest), D_tgt (rest), I_tgt."""
+  p = vocab.num_patches
+  perm = lambda: rng.permutation(p)
+  ctx, tgt = layout.context, layout.target
+  evidence = [Segment("rgb", ctx, rgb, order=perm())]
+  if depth is not None:
+    evidence.append(Segment("depth", ctx, depth, order=perm()))
+  flow_q = ~flow_ev if sample_flow else np.zeros_like(flow_ev)
+  depth_q = ~depth_ev
+  if flow_ev.any():
+    evidence.append(Segment("flow", tgt, flow, order=perm(), keep=flow_ev))
+  if depth_ev.any():
+    evidence.append(Segment("depth", tgt, depth_sparse, order=perm(), keep=depth_ev))
+  queries = [Segment(m, tgt, order=perm(), keep=k) for m, k in (("flow", flow_q), ("depth", depth_q)) if k.any()]
+  queries.append(Segment("rgb", tgt, order=perm()))
+  counts = {
+    "rgb_context": p,
+    "depth_context": p if depth is not None else 0,
+    "flow": int(flow_ev.sum()),
+    "depth_sparse": int(depth_ev.sum()),
+    "flow_query": int(flow_q.sum()),
+    "depth_query": int(depth_q.sum()),
+    "rgb_query": p,
+  }
+  return PartialPrompt(build_prompt(vocab, evidence, queries), layout, flow_ev, depth_ev, flow_q, depth_q, counts)
+
+
+@dataclasses.dataclass
+class PartialStepResult:
+  rgb: np.ndarray  # (S, H, W, 3)
+  depth: np.ndarray  # (S, H, W)
+  flow: np.ndarray  # (S, H, W, 2) source grid: given where flow_known, sampled elsewhere
+  seg: np.ndarray | None  # (S, H, W) target labels (source labels moved by each sample's flow)
+  flow_known: np.ndarray  # (H, W) bool: pixels whose motion was given
+  conditioning: Conditioning  # Gamma's output for the known motions (before the point prompts)
+  prompt: PartialPrompt
+  known: dict  # the motions that were given (background included)
+  points: PointPrompt | None
+  target_pose: np.ndarray
+  samples: SampleResult
+  timings: dict
+
+  def frame(self, sample: int = 0, K=None) -> Frame:
+    return Frame(
+      self.rgb[sample], self.depth[sample], K, self.target_pose, None if self.seg is None else self.seg[sample]
+    )
+
+
+class PartialDynamics:
+  """The partial-dynamics pathway on a Simulator's sampler, vocabulary and codecs."""
+
+  def __init__(self, simulator: Simulator, *, source_depth: bool = True, sample_flow: bool = True):
+    if "flow" not in simulator.codecs:
+      raise ValueError("partial dynamics needs a flow codec (the simulator was built with use_flow=False)")
+    self.sim = simulator
+    self.source_depth = source_depth  # prompt D_0 (the paper's partial pathway omits it; our training sees it)
+    self.sample_flow = sample_flow
+
+  def step(
+    self, source: Frame, target_pose, known=None, points=None, *, deformable=(), key=0, num_samples=1
+  ) -> PartialStepResult:
+    sim, vocab = self.sim, self.sim.vocab
+    if not isinstance(source, Frame):
+      raise ValueError(f"source must be a Frame (Simulator.frame builds one), got {type(source).__name__}")
+    source = check_frame(source.rgb, source.depth, source.K, source.pose, source.seg, size=sim.image_size)
+    target_pose = validation.check_se3("target_pose", target_pose)
+    known = check_known(known, source, deformable)
+    points = check_points(points, source)
+    if int(num_samples) < 1:
+      raise ValueError(f"num_samples must be >= 1, got {num_samples}")
+    layout = SlotLayout.for_step(vocab, False)
+    order_key, sample_key = jax.random.split(_as_key(key))
+    rng = np.random.default_rng(np.asarray(jax.random.key_data(order_key)).astype(np.uint32))
+    t = {}
+    t0 = time.perf_counter()
+    cond = sim.condition(source, target_pose, known)
+    patch = vocab.patch_size
+    flow, flow_known, point_patches = point_flow(source, target_pose, cond, points, patch)
+    g = vocab.grid
+    flow_ev = flow_known.reshape(g, patch, g, patch).all(axis=(1, 3)) | point_patches
+    depth_ev = cond.patch_valid(patch, "depth")
+    t["geometry"] = time.perf_counter() - t0
+
+    t0 = time.perf_counter()
+    rgb_codes = sim._encode("rgb", source.rgb[None])[0]
+    depth_codes = sim._encode("depth", np.stack([source.depth, cond.depth])[..., None])
+    flow_codes = sim._encode("flow", flow[None])[0]
+    t["encode"] = time.perf_counter() - t0
+    pp = partial_prompt(
+      vocab,
+      rng,
+      layout,
+      rgb=rgb_codes,
+      depth=depth_codes[0] if self.source_depth else None,
+      flow=flow_codes,
+      flow_ev=flow_ev,
+      depth_sparse=depth_codes[1],
+      depth_ev=depth_ev,
+      sample_flow=self.sample_flow,
+    )
+    t0 = time.perf_counter()
+    res = sim.sampler.sample(pp.prompt, sample_key, sim.config.sampling(), num_samples=int(num_samples))
+    t["sample"] = time.perf_counter() - t0
+
+    t0 = time.perf_counter()
+    tgt = layout.target
+    rgb = np.clip(sim._decode("rgb", res.code_grid(vocab, "rgb", tgt)), 0, 1).astype(np.float32)
+    dgrid = res.code_grid(vocab, "depth", tgt)
+    depth = sim._decode("depth", np.maximum(dgrid, 0))[..., 0]
+    hole = np.repeat(np.repeat(~np.all(dgrid >= 0, -1), patch, 1), patch, 2)
+    depth = np.where(hole, 0.0, depth)
+    depth = np.where(cond.depth_valid[None], cond.depth[None], depth).astype(np.float32)  # exact where given
+    fgrid = res.code_grid(vocab, "flow", tgt)
+    pred_flow = sim._decode("flow", np.maximum(fgrid, 0))
+    fhole = np.repeat(np.repeat(~np.all(fgrid >= 0, -1), patch, 1), patch, 2)
+    pred_flow = np.where(fhole[..., None], 0.0, pred_flow)
+    pred_flow = np.where(flow_known[None, ..., None], flow[None], pred_flow).astype(np.float32)
+    t["decode"] = time.perf_counter() - t0
+    seg = None
+    if source.seg is not None:
+      seg = np.stack([splat_labels(source.seg, source.depth, f) for f in pred_flow])
+      hit = (cond.hit_kind == HIT_SURFACE) & (cond.hit_label >= 0)
+      seg[:, hit] = cond.hit_label[hit]
+    return PartialStepResult(rgb, depth, pred_flow, seg, flow_known, cond, pp, known, points, target_pose, res, t)
+
+  def rollout(self, first: Frame, target_poses, known_per_step, points_per_step=None, *, deformable=(), key=0):
+    """Chained steps, each from the previous prediction (sample 0); returns the step results."""
+    base = jax.random.key(key) if isinstance(key, int) else key
+    points_per_step = points_per_step or [None] * len(target_poses)
+    if not len(target_poses) == len(known_per_step) == len(points_per_step):
+      raise ValueError("target_poses, known_per_step and points_per_step must have one entry per step")
+    frame, outs = first, []
+    for i, (pose, known, pts) in enumerate(zip(target_poses, known_per_step, points_per_step)):
+      out = self.step(frame, pose, known, pts, deformable=deformable, key=jax.random.fold_in(base, i))
+      outs.append(out)
+      frame = out.frame(0, first.K)
+    return outs

@@ -1,0 +1,155 @@
+"""Partial dynamics on a tiny untrained Psi with the reference codecs at 64 px, on a MuJoCo
+collision clip: flow and sparse depth evidence exactly where motion is known (a subset of
+labels, point prompts), the rest of the flow sampled and decoded, labels moved by it,
+determinism, and the errors the API promises."""
+
+import numpy as np
+import pytest
+
+from data_pipeline.reference_codec import ReferenceCodec
+from data_pipeline.synthetic import SyntheticConfig
+from data_pipeline.synthetic.physics_clip import generate_physics_clip
+from geometry.conditioning import HIT_SURFACE
+from p3sim_jax.model import PsiConfig, init_psi
+from p3sim_jax.sequence import Vocabulary, parse
+from p3sim_jax.simulator import Simulator, SimulatorConfig, check_frame
+from p3sim_jax.simulator.partial import PartialDynamics, PointPrompt, splat_labels
+
+SIZE, CODEBOOK = 64, 64  # reference codecs: 4 levels per RGB channel
+VOCAB = Vocabulary(
+  image_size=SIZE,
+  patch_size=16,
+  max_frames=3,
+  vocab_multiple=8,
+  modalities={"rgb": (4, CODEBOOK), "depth": (2, CODEBOOK), "flow": (2, CODEBOOK)},
+)
+
+
+@pytest.fixture(scope="module")
+def pd():
+  codecs = {m: ReferenceCodec(m, n, CODEBOOK, 16) for m, n in (("rgb", 4), ("depth", 2), ("flow", 2))}
+  psi = init_psi(
+    PsiConfig(
+      vocab_size=VOCAB.vocab_size,
+      num_token_types=VOCAB.num_token_types,
+      d_model=32,
+      num_layers=1,
+      num_heads=2,
+      head_dim=16,
+      mlp_dim=64,
+      attention="xla",
+      remat="none",
+      compute_dtype="float32",
+    ),
+    seed=0,
+  )
+  sim = Simulator.from_model(psi, VOCAB, codecs, SimulatorConfig(), length_bucket=512, step_bucket=128)
+  return PartialDynamics(sim)
+
+
+@pytest.fixture(scope="module")
+def clip():
+  return generate_physics_clip(4, "collision", SyntheticConfig(size=SIZE, frames=3))
+
+
+@pytest.fixture(scope="module")
+def src(clip):
+  return check_frame(clip.rgb[0], clip.depth[0], clip.K, clip.poses[0], clip.seg[0])
+
+
+@pytest.fixture(scope="module")
+def step(pd, clip, src):
+  known = {0: np.eye(4), 1: clip.motions(0, 1)[1]}  # only the thrown object's motion
+  return pd.step(src, clip.poses[1], known, key=5, num_samples=2)
+
+
+def test_evidence_is_exactly_where_motion_is_known(step, src):
+  unknown = ~np.isin(src.seg, [0, 1])
+  assert unknown.sum() > 50  # objects whose motion is not given are in view
+  assert not (step.flow_known & unknown).any()  # no flow on them
+  assert step.flow_known[np.isin(src.seg, [0, 1])].mean() > 0.5
+  cond = step.conditioning
+  hit = cond.hit_label[cond.depth_valid]
+  assert np.isin(hit, [0, 1]).all() and (cond.hit_kind[cond.depth_valid] == HIT_SURFACE).all()
+  g = VOCAB.grid
+  flow_ev = step.flow_known.reshape(g, 16, g, 16).all(axis=(1, 3))
+  np.testing.assert_array_equal(step.prompt.flow_evidence, flow_ev)
+  ev = parse(VOCAB, step.prompt.prompt.evidence.tokens)
+  np.testing.assert_array_equal(ev.present.get(("flow", 1), np.zeros((g, g), bool)), flow_ev)
+  np.testing.assert_array_equal(ev.present[("depth", 1)], cond.patch_valid(16, "depth"))
+  # Queries: flow on every other patch, then the missing depth, then all of the RGB.
+  c = step.prompt.counts
+  assert c["flow_query"] == g * g - flow_ev.sum() > 0 and c["rgb_query"] == g * g
+  q = step.prompt.prompt.query
+  ptr = q.tokens[q.tokens >= 0]
+  mods = VOCAB.np_modality_of_id[ptr]
+  nf, nd = c["flow_query"], c["depth_query"]
+  assert np.all(mods[:nf] == VOCAB.modality_index["flow"]) and np.all(
+    mods[nf : nf + nd] == VOCAB.modality_index["depth"]
+  )
+  assert np.all(mods[nf + nd :] == VOCAB.modality_index["rgb"])
+
+
+def test_sampled_flow_decodes_and_given_flow_is_exact(step, pd):
+  s = step.samples
+  assert step.flow.shape == (2, SIZE, SIZE, 2) and np.all(np.isfinite(step.flow))
+  np.testing.assert_array_equal(
+    step.flow[:, step.flow_known],
+    np.broadcast_to(step.conditioning.flow[step.flow_known], (2, step.flow_known.sum(), 2)),
+  )
+  grid = s.code_grid(VOCAB, "flow", 1)
+  assert np.all(grid >= 0)  # evidence + sampled: every patch
+  decoded = pd.sim._decode("flow", grid)
+  free = ~step.flow_known
+  np.testing.assert_allclose(step.flow[:, free], decoded[:, free], atol=1e-6)
+  assert (
+    step.rgb.shape == (2, SIZE, SIZE, 3) and step.depth.shape == (2, SIZE, SIZE) and step.seg.shape == (2, SIZE, SIZE)
+  )
+  assert not np.array_equal(step.rgb[0], step.rgb[1])  # two futures
+
+
+def test_same_key_same_future(pd, clip, src, step):
+  again = pd.step(src, clip.poses[1], {0: np.eye(4), 1: clip.motions(0, 1)[1]}, key=5, num_samples=2)
+  np.testing.assert_array_equal(again.rgb, step.rgb)
+  np.testing.assert_array_equal(again.flow, step.flow)
+
+
+def test_point_prompt_moves_its_patch(pd, clip, src):
+  rows, cols = np.nonzero(src.seg == 2)
+  r, c = int(rows[len(rows) // 2]), int(cols[len(cols) // 2])
+  d = np.array([0.1, -0.05, 0.02])
+  out = pd.step(src, clip.poses[0], {}, PointPrompt(np.array([[c, r]], float), d[None]), key=1)
+  assert out.prompt.flow_evidence[r // 16, c // 16]
+  X = np.linalg.inv(src.K) @ np.array([c, r, 1.0]) * src.depth[r, c]
+  X = src.pose[:3, :3] @ X + src.pose[:3, 3] + d
+  cam = src.pose[:3, :3].T @ (X - src.pose[:3, 3])
+  uv = src.K @ cam
+  np.testing.assert_allclose(out.flow[0, r, c], uv[:2] / uv[2] - [c, r], atol=1e-3)
+  assert out.flow_known[r, c] and np.abs(out.flow[0, r, c]).max() > 0.5
+
+
+def test_splat_labels_moves_and_occludes():
+  seg = np.zeros((8, 8), np.int32)
+  seg[2:4, 2:4] = 1
+  depth = np.full((8, 8), 5.0)
+  depth[2:4, 2:4] = 1.0
+  flow = np.zeros((8, 8, 2), np.float32)
+  flow[2:4, 2:4] = [3.0, 1.0]
+  out = splat_labels(seg, depth, flow)
+  assert (out[3:5, 5:7] == 1).all() and out[2, 2] == 0
+
+
+def test_clear_errors(pd, clip, src):
+  pose = clip.poses[1]
+  with pytest.raises(ValueError, match="not in the source labels"):
+    pd.step(src, pose, {99: np.eye(4)})
+  with pytest.raises(ValueError, match="outside"):
+    pd.step(src, pose, {}, PointPrompt(np.array([[SIZE + 3.0, 2.0]]), np.zeros((1, 3))))
+  with pytest.raises(ValueError, match="deformable"):
+    pd.step(src, pose, {2: np.eye(4)}, deformable=(2,))
+  bad = np.eye(4)
+  bad[0, 0] = 2.0
+  with pytest.raises(ValueError, match="known"):
+    pd.step(src, pose, {1: bad})
+  with pytest.raises(ValueError, match=r"\(N, 2\)"):
+    pd.step(src, pose, {}, PointPrompt(np.zeros((2, 3)), np.zeros((2, 3))))
