@@ -13,6 +13,7 @@ from geometry.conditioning import HIT_SURFACE
 from p3sim_jax.model import PsiConfig, init_psi
 from p3sim_jax.sequence import Vocabulary, parse
 from p3sim_jax.simulator import Simulator, SimulatorConfig, check_frame
+from p3sim_jax.simulator.amodal import amodal_step, orbit_poses
 from p3sim_jax.simulator.partial import PartialDynamics, PointPrompt, splat_labels
 
 SIZE, CODEBOOK = 64, 64  # reference codecs: 4 levels per RGB channel
@@ -153,3 +154,38 @@ def test_clear_errors(pd, clip, src):
     pd.step(src, pose, {1: bad})
   with pytest.raises(ValueError, match=r"\(N, 2\)"):
     pd.step(src, pose, {}, PointPrompt(np.zeros((2, 3)), np.zeros((2, 3))))
+
+
+def test_amodal_removes_the_object_from_the_evidence(pd, src):
+  label = int(np.bincount(src.seg.ravel())[1:].argmax() + 1)  # the largest object
+  out = amodal_step(pd, src, label, key=2, num_samples=1)
+  removed = src.seg == label
+  np.testing.assert_array_equal(out.removed, removed)
+  g = VOCAB.grid
+  touching = removed.reshape(g, 16, g, 16).any(axis=(1, 3))
+  np.testing.assert_array_equal(out.hidden_patches, touching)
+  ev = parse(VOCAB, out.step.prompt.prompt.evidence.tokens)
+  np.testing.assert_array_equal(ev.present[("rgb", 0)], ~touching)  # no patch showing the object
+  np.testing.assert_array_equal(ev.present[("depth", 0)], ~touching)
+  assert ev.present[("flow", 1)].all()  # same view, static scene: zero flow everywhere
+  assert not (out.step.conditioning.depth_valid & removed).any()  # nothing is seen through it
+  assert out.step.prompt.counts["depth_query"] >= touching.sum() and out.step.prompt.counts["flow_query"] == 0
+  assert (out.step.seg[0][removed] != label).all()
+  with pytest.raises(ValueError, match="background"):
+    amodal_step(pd, src, 0)
+  with pytest.raises(ValueError, match="not in the source labels"):
+    amodal_step(pd, src, 77)
+
+
+def test_orbit_poses_turn_about_the_centre(src):
+  centre = np.array([0.2, -0.1, 0.3])
+  poses = orbit_poses(src.pose, centre, [0.0, 30.0, -45.0])
+  np.testing.assert_allclose(poses[0], src.pose, atol=1e-12)
+  d0 = np.linalg.norm(src.pose[:3, 3] - centre)
+  for p in poses:
+    np.testing.assert_allclose(np.linalg.norm(p[:3, 3] - centre), d0)
+    np.testing.assert_allclose(p[:3, :3].T @ p[:3, :3], np.eye(3), atol=1e-12)
+    # The centre stays at the same place in the image.
+    a = src.pose[:3, :3].T @ (centre - src.pose[:3, 3])
+    b = p[:3, :3].T @ (centre - p[:3, 3])
+    np.testing.assert_allclose(a, b, atol=1e-9)

@@ -126,14 +126,18 @@ class PartialPrompt:
   counts: dict
 
 
-def partial_prompt(vocab, rng, layout, *, rgb, depth, flow, flow_ev, depth_sparse, depth_ev, sample_flow: bool):
-  """Evidence I_src, [D_src], F (flow_ev), D_tgt^sp (depth_ev); queries F (rest), D_tgt (rest), I_tgt."""
+def partial_prompt(
+  vocab, rng, layout, *, rgb, depth, flow, flow_ev, depth_sparse, depth_ev, sample_flow: bool, context_keep=None
+):
+  """Evidence I_src, [D_src] (context_keep patches), F (flow_ev), D_tgt^sp (depth_ev);
+  queries F (rest), D_tgt (rest), I_tgt (all)."""
   p = vocab.num_patches
   perm = lambda: rng.permutation(p)
   ctx, tgt = layout.context, layout.target
-  evidence = [Segment("rgb", ctx, rgb, order=perm())]
+  shown = None if context_keep is None or np.all(context_keep) else np.asarray(context_keep, bool)
+  evidence = [Segment("rgb", ctx, rgb, order=perm(), keep=shown)]
   if depth is not None:
-    evidence.append(Segment("depth", ctx, depth, order=perm()))
+    evidence.append(Segment("depth", ctx, depth, order=perm(), keep=shown))
   flow_q = ~flow_ev if sample_flow else np.zeros_like(flow_ev)
   depth_q = ~depth_ev
   if flow_ev.any():
@@ -143,8 +147,8 @@ def partial_prompt(vocab, rng, layout, *, rgb, depth, flow, flow_ev, depth_spars
   queries = [Segment(m, tgt, order=perm(), keep=k) for m, k in (("flow", flow_q), ("depth", depth_q)) if k.any()]
   queries.append(Segment("rgb", tgt, order=perm()))
   counts = {
-    "rgb_context": p,
-    "depth_context": p if depth is not None else 0,
+    "rgb_context": p if shown is None else int(shown.sum()),
+    "depth_context": 0 if depth is None else (p if shown is None else int(shown.sum())),
     "flow": int(flow_ev.sum()),
     "depth_sparse": int(depth_ev.sum()),
     "flow_query": int(flow_q.sum()),
@@ -186,8 +190,25 @@ class PartialDynamics:
     self.sample_flow = sample_flow
 
   def step(
-    self, source: Frame, target_pose, known=None, points=None, *, deformable=(), key=0, num_samples=1
+    self,
+    source: Frame,
+    target_pose,
+    known=None,
+    points=None,
+    *,
+    deformable=(),
+    key=0,
+    num_samples=1,
+    context_keep=None,
+    conditioning: Conditioning | None = None,
+    sample_flow: bool | None = None,
   ) -> PartialStepResult:
+    """One partial-dynamics step (module docstring). known: {label: SE(3)} of the labels whose
+    motion is given (background static unless given); points: PointPrompt; deformable: labels
+    that have no SE(3) (an error if given one). context_keep: (G, G) bool, the source patches
+    shown (default all; amodal completion hides the removed object's). conditioning: Gamma's
+    output when the caller made it. sample_flow: query the flow of the other patches (default:
+    the instance's)."""
     sim, vocab = self.sim, self.sim.vocab
     if not isinstance(source, Frame):
       raise ValueError(f"source must be a Frame (Simulator.frame builds one), got {type(source).__name__}")
@@ -202,10 +223,14 @@ class PartialDynamics:
     rng = np.random.default_rng(np.asarray(jax.random.key_data(order_key)).astype(np.uint32))
     t = {}
     t0 = time.perf_counter()
-    cond = sim.condition(source, target_pose, known)
+    cond = conditioning if conditioning is not None else sim.condition(source, target_pose, known)
+    if cond.depth.shape != source.size:
+      raise ValueError(f"conditioning is {cond.depth.shape}, the source frame {source.size}")
+    g = vocab.grid
+    if context_keep is not None and (np.shape(context_keep) != (g, g) or np.asarray(context_keep).dtype != bool):
+      raise ValueError(f"context_keep must be a ({g}, {g}) bool patch mask, got {np.shape(context_keep)}")
     patch = vocab.patch_size
     flow, flow_known, point_patches = point_flow(source, target_pose, cond, points, patch)
-    g = vocab.grid
     flow_ev = flow_known.reshape(g, patch, g, patch).all(axis=(1, 3)) | point_patches
     depth_ev = cond.patch_valid(patch, "depth")
     t["geometry"] = time.perf_counter() - t0
@@ -225,7 +250,8 @@ class PartialDynamics:
       flow_ev=flow_ev,
       depth_sparse=depth_codes[1],
       depth_ev=depth_ev,
-      sample_flow=self.sample_flow,
+      sample_flow=self.sample_flow if sample_flow is None else bool(sample_flow),
+      context_keep=context_keep,
     )
     t0 = time.perf_counter()
     res = sim.sampler.sample(pp.prompt, sample_key, sim.config.sampling(), num_samples=int(num_samples))
