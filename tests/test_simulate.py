@@ -1,0 +1,139 @@
+"""experiments.simulate end to end on every task with a tiny random Psi (64 px, reference
+codecs): the files each task promises, the JSON figures, determinism, and bad input."""
+
+import json
+import os
+
+import numpy as np
+import pytest
+from ml_collections import ConfigDict
+
+from data_pipeline.reference_codec import ReferenceCodec
+from experiments import simulate
+from experiments.configs import simulate as simulate_config
+from p3sim_jax.model import PsiConfig, init_psi
+from p3sim_jax.sequence import Vocabulary
+from p3sim_jax.simulator import Simulator, SimulatorConfig
+
+SIZE = 64
+
+
+def _config(task, tmp, **kw) -> ConfigDict:
+  c = simulate_config.get_config()
+  c.pretrain.sequence.image_size = SIZE
+  c.pretrain.sequence.modalities.rgb.codebook_size = 64
+  c.pretrain.sequence.modalities.depth.codebook_size = 64
+  c.pretrain.sequence.modalities.flow.codebook_size = 64
+  c.simulator.memory.resolution = 24
+  c.task, c.steps, c.samples, c.frames = task, 1, 2, 2
+  c.out = str(tmp / task)
+  for k, v in kw.items():
+    c[k] = v
+  return c
+
+
+@pytest.fixture(scope="module")
+def tiny_sim():
+  c = _config("nvs", __import__("pathlib").Path("."))  # only the sequence and simulator blocks are read
+  vocab = Vocabulary.from_config(c.pretrain.sequence)
+  psi = init_psi(
+    PsiConfig(
+      vocab_size=vocab.vocab_size,
+      num_token_types=vocab.num_token_types,
+      d_model=32,
+      num_layers=1,
+      num_heads=2,
+      head_dim=16,
+      mlp_dim=64,
+      attention="xla",
+      remat="none",
+      compute_dtype="float32",
+    ),
+    seed=0,
+  )
+  codecs = {m: ReferenceCodec(m, s.n_codes, s.codebook_size, 16) for m, s in vocab.specs.items()}
+  cfg = SimulatorConfig.from_config(c.simulator)
+  return Simulator.from_model(psi, vocab, codecs, cfg, length_bucket=512, step_bucket=256)
+
+
+@pytest.fixture()
+def patched(monkeypatch, tiny_sim):
+  import experiments.rollout as rollout
+
+  monkeypatch.setattr(rollout, "build_simulator", lambda config: (tiny_sim, 0))
+  return tiny_sim
+
+
+@pytest.mark.parametrize("task", simulate.TASKS)
+def test_every_task_writes_its_outputs(task, patched, tmp_path):
+  summary = simulate.run_task(_config(task, tmp_path), str(tmp_path / task))
+  out = tmp_path / task
+  assert os.path.isfile(out / "strip.png") and os.path.isfile(out / "rollout.gif")
+  result = json.load(open(out / "result.json"))
+  assert result["task"] == task and result["clip_seed"] == simulate.task_seed(task, 0)
+  assert summary["files"]["strip"].endswith("strip.png")
+  rec = result["record"]
+  if task in ("collision", "agents", "deformable"):
+    s = rec["scores"]
+    assert len(s["psnr"]) == 2 and len(s["iou"]) == 2 and s["undriven_labels"]
+    assert rec["evidence"]["flow_query"] > 0  # the undriven motion is an output
+    if task == "deformable":
+      assert rec["points"] is not None and len(rec["points"][0]) == 5  # the grasp point prompt
+  if task in ("scene", "object", "amodal"):
+    pass
+  if task == "scene":
+    assert os.path.isfile(rec["meshes"]["scene_map"]) and rec["scene_map_vertices"] > 100
+  if task == "object":
+    assert os.path.isfile(rec["meshes"][f"object_{rec['label']}"])
+  if task == "amodal":
+    assert rec["removed_pixels"] > 0 and len(rec["psnr_behind"]) == 2
+  if task in ("nvs", "rigid", "joint"):
+    assert len(rec["steps"]) == 1 and len(rec["steps"][0]["psnr"]) == 2
+
+
+def test_same_seed_same_result(patched, tmp_path):
+  a = simulate.run_task(_config("agents", tmp_path / "a"), str(tmp_path / "a"))
+  b = simulate.run_task(_config("agents", tmp_path / "b"), str(tmp_path / "b"))
+  ra = json.load(open(tmp_path / "a" / "result.json"))["record"]["scores"]
+  rb = json.load(open(tmp_path / "b" / "result.json"))["record"]["scores"]
+  assert ra == rb and a["clip"] == b["clip"]
+
+
+def test_user_input_and_its_errors(patched, tmp_path):
+  from PIL import Image
+
+  from data_pipeline.synthetic import SyntheticConfig, generate_clip
+
+  clip = generate_clip(1, SyntheticConfig(size=SIZE, frames=2))
+  Image.fromarray((clip.rgb[0] * 255).astype(np.uint8)).save(tmp_path / "rgb.png")
+  np.save(tmp_path / "depth.npy", clip.depth[0])
+  np.save(tmp_path / "seg.npy", clip.seg[0])
+  label = int(np.bincount(clip.seg[0].ravel())[1:].argmax() + 1)
+  rows, cols = np.nonzero(clip.seg[0] == label)
+
+  def cfg(**inp):
+    c = _config("deformable", tmp_path)
+    c.input.rgb, c.input.depth, c.input.seg = (
+      str(tmp_path / "rgb.png"),
+      str(tmp_path / "depth.npy"),
+      str(tmp_path / "seg.npy"),
+    )
+    for k, v in inp.items():
+      c.input[k] = v
+    return c
+
+  point = json.dumps([[int(cols[0]), int(rows[0]), 0.0, 0.0, 0.2]])
+  summary = simulate.run_task(cfg(points=point, deformable=str(label)), str(tmp_path / "user"))
+  assert summary["clip"] == "input" and os.path.isfile(tmp_path / "user" / "strip.png")
+  with pytest.raises(ValueError, match="outside"):
+    simulate.run_task(cfg(points=json.dumps([[SIZE + 5, 3, 0, 0, 0.1]])), str(tmp_path / "x"))
+  with pytest.raises(ValueError, match="not in the source labels"):
+    simulate.run_task(cfg(known=json.dumps({"42": np.eye(4).ravel().tolist()})), str(tmp_path / "x"))
+  with pytest.raises(ValueError, match="deformable"):
+    simulate.run_task(
+      cfg(known=json.dumps({str(label): np.eye(4).ravel().tolist()}), deformable=str(label)), str(tmp_path / "x")
+    )
+  with pytest.raises(ValueError, match="no such file"):
+    simulate.run_task(cfg(depth=str(tmp_path / "missing.npy")), str(tmp_path / "x"))
+  with pytest.raises(ValueError, match="task must be one of"):
+    simulate.run_task(_config("explode", tmp_path), str(tmp_path / "x"))
