@@ -33,6 +33,8 @@ class PredictorInput:
   motions:      {label: 4x4 world-frame SE(3)} moving each object source -> target; a label
                 missing from the dict has unknown motion; None = static scene.
   points:       (N, 2) (x, y) pixel prompts on the edited object in view 0, if any.
+  point_displacements: (N, 3) world displacement (source -> target) of each point, when the
+                points are partial-dynamics prompts (e.g. a grasp); None otherwise.
   """
 
   name: str
@@ -44,6 +46,7 @@ class PredictorInput:
   source_seg: np.ndarray | None = None
   motions: dict[int, np.ndarray] | None = None
   points: np.ndarray | None = None
+  point_displacements: np.ndarray | None = None
 
   @property
   def size(self) -> tuple[int, int]:
@@ -79,6 +82,7 @@ class EvalItem:
   source_points: (N, 2) the same object points in source view 0 (for point tracking).
   regions:       {name: (H, W) bool} extra scoring regions in the target (e.g.
                  "covisible", "disoccluded" on the synthetic benchmark).
+  target_depth:  (H, W) exact target z-depth (synthetic data): regions also score depth AbsRel.
   prediction_file: path of this item's image inside a predictions folder.
   """
 
@@ -90,6 +94,7 @@ class EvalItem:
   target_points: np.ndarray | None = None
   source_points: np.ndarray | None = None
   regions: dict[str, np.ndarray] = dataclasses.field(default_factory=dict)
+  target_depth: np.ndarray | None = None
   meta: dict[str, Any] = dataclasses.field(default_factory=dict)
 
   @property
@@ -133,6 +138,13 @@ def validate_item(item: EvalItem) -> EvalItem:
   if inp.motions is not None:
     for label, m in inp.motions.items():
       check_se3(m, f"item {n!r}, motions[{label}]")
+  if inp.point_displacements is not None:
+    pts = None if inp.points is None else np.asarray(inp.points)
+    disp = np.asarray(inp.point_displacements)
+    if pts is None or disp.shape != (len(pts), 3) or not np.all(np.isfinite(disp)):
+      raise ItemError(f"item {n!r}, point_displacements: expected finite (N, 3) beside points (N, 2)")
+  if item.target_depth is not None and item.target_depth.shape != (H, W):
+    raise ItemError(f"item {n!r}, target_depth: expected ({H}, {W}), got {item.target_depth.shape}")
   for rname, mask in item.regions.items():
     if mask.shape != (H, W) or mask.dtype != np.bool_:
       raise ItemError(f"item {n!r}, region {rname!r}: expected bool ({H}, {W}), got {mask.dtype} {mask.shape}")

@@ -47,4 +47,12 @@ class Scorer:
       out[f"{region}_psnr"] = _f(_psnr(p, t, m))
       out[f"{region}_ssim"] = float(_ssim(p, t, m))
       out[f"{region}_lpips"] = float(self.lpips(pred.rgb, item.target_rgb, mask=mask))
+      if pred.depth is not None and item.target_depth is not None:
+        out[f"{region}_depth_abs_rel"] = depth_abs_rel(pred.depth, item.target_depth, mask)
     return out
+
+
+def depth_abs_rel(pred: np.ndarray, target: np.ndarray, mask: np.ndarray) -> float:
+  """Mean |pred - target| / target over mask pixels where both have depth; NaN if none."""
+  m = np.asarray(mask, bool) & (target > 0) & (pred > 0) & np.isfinite(pred)
+  return float(np.mean(np.abs(pred[m] - target[m]) / target[m])) if m.any() else float("nan")

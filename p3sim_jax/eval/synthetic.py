@@ -146,7 +146,9 @@ class SyntheticBenchmark:
     self.root, self._load_clip, self.target_frames = root, load_clip, tuple(target_frames)
     self._index: dict[str, tuple[str, str, int]] = {}
     self.listing_errors: dict[str, str] = {}
-    for case in CASES:
+    from p3sim_jax.eval.partial_cases import PARTIAL_CASES
+
+    for case in CASES + PARTIAL_CASES:
       d = os.path.join(root, case)
       if not os.path.isdir(d):
         continue
@@ -162,7 +164,7 @@ class SyntheticBenchmark:
           t1 = t % frames
           self._index[f"{case}/{clip_name}/t0-{t1}"] = (case, clip_name, t1)
     if not self._index and not self.listing_errors:
-      raise BenchmarkError(f"no clips under {root!r}/{{{','.join(CASES)}}}/")
+      raise BenchmarkError(f"no clips under {root!r}/{{{','.join(CASES + PARTIAL_CASES)}}}/")
 
   @staticmethod
   def _num_frames(cdir: str) -> int | None:
@@ -184,4 +186,8 @@ class SyntheticBenchmark:
   def load(self, name: str) -> EvalItem:
     case, clip_name, t1 = self._index[name]
     clip = self._load_clip(os.path.join(self.root, case, clip_name))
-    return item_from_clip(clip, case, 0, t1, clip_name)
+    if case in CASES:
+      return item_from_clip(clip, case, 0, t1, clip_name)
+    from p3sim_jax.eval.partial_cases import partial_item_from_clip
+
+    return partial_item_from_clip(clip, case, 0, t1, clip_name)

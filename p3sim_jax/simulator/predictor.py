@@ -6,7 +6,9 @@
 One step from source view 0 to the target camera: Gamma from view 0 (or, for a static
 scene with several views, from the scene memory after integrating every view, view 0
 last), then the
-pathway of Simulator.step. Items at another (square) resolution are resampled to the
+pathway of Simulator.step; items whose motion is partly unknown (a source label without a
+motion, or point displacements) go through PartialDynamics (the undriven flow sampled,
+labels moved by it). Items at another (square) resolution are resampled to the
 model's (K scaled with the image) and the prediction back. The sample key is derived
 from the item's name, so a rerun reproduces every image.
 """
@@ -23,9 +25,32 @@ from p3sim_jax.eval.items import ItemError, Prediction, PredictorInput
 from p3sim_jax.simulator.frame import check_frame
 
 
+def _is_partial(inputs: PredictorInput, seg) -> bool:
+  """Point displacements given, or a source label without a motion (unknown dynamics)."""
+  if inputs.point_displacements is not None:
+    return True
+  if inputs.motions is None or seg is None:
+    return False
+  return bool(set(int(v) for v in np.unique(seg)) - set(inputs.motions))
+
+
 class SimulatorPredictor:
   def __init__(self, simulator, *, seed: int = 0, name: str = "p3sim"):
     self.simulator, self.seed, self.name = simulator, int(seed), name
+    self._partial = None  # PartialDynamics, made on the first partial item
+
+  def _partial_step(self, source, inputs: PredictorInput, K, scale: float, key: int):
+    from p3sim_jax.simulator.partial import PartialDynamics, PointPrompt
+
+    if self._partial is None:
+      self._partial = PartialDynamics(self.simulator)
+    points = None
+    if inputs.point_displacements is not None:
+      points = PointPrompt(np.asarray(inputs.points, np.float64) * scale, np.asarray(inputs.point_displacements))
+    try:
+      return self._partial.step(source, inputs.target_pose, inputs.motions, points, key=key)
+    except ValueError as e:
+      raise ItemError(f"item {inputs.name!r}: {e}") from e
 
   def predict(self, inputs: PredictorInput) -> Prediction:
     sim = self.simulator
@@ -53,8 +78,12 @@ class SimulatorPredictor:
         memory.integrate(depth[v], K, inputs.source_poses[v], seg if v == 0 else None, None)
       cond = memory.geometrize(inputs.target_pose, inputs.motions)
     key = (self.seed * 1_000_003 + zlib.crc32(inputs.name.encode())) % (1 << 31)
-    out = sim.step(source, inputs.target_pose, inputs.motions, key=key, conditioning=cond)
-    pred_rgb, pred_depth, pred_seg = out.rgb[0], out.depth[0], out.seg
+    if _is_partial(inputs, seg):  # some motion unknown: the partial-dynamics pathway (flow sampled)
+      out = self._partial_step(source, inputs, K, s, key)
+      pred_rgb, pred_depth, pred_seg = out.rgb[0], out.depth[0], None if out.seg is None else out.seg[0]
+    else:
+      out = sim.step(source, inputs.target_pose, inputs.motions, key=key, conditioning=cond)
+      pred_rgb, pred_depth, pred_seg = out.rgb[0], out.depth[0], out.seg
     holes = ~out.conditioning.depth_valid
     if n != W:
       pred_rgb = resize_rgb(pred_rgb, H, W)

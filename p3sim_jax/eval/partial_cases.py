@@ -1,0 +1,98 @@
+"""Partial-dynamics cases of the synthetic benchmark: `collision` and `deformable` (held-out
+clips of the MuJoCo families, data_pipeline/synthetic/families.py).
+
+- collision: only the thrown object's motion (and the static background) is given;
+- deformable: only the grasp point's displacement (`points` + `point_displacements`) and
+  the static background; the cloth has no SE(3) and the rigid objects' motion is unknown.
+Scored on the pixels of the objects whose motion was *not* given (region "undriven": where
+they were in the source or are in the target): PSNR, SSIM, LPIPS, depth AbsRel there, and
+edit adherence = mean IoU between where the prediction puts each undriven object
+(`Prediction.seg`) and where it really went. Baselines: copy_source, and the warps (which
+leave undriven objects where they were).
+
+The clip is duck-typed (rgb, depth, seg, K, poses, motions(), meta with "driven",
+"deformable", "grasp"); this module never imports data_pipeline.
+"""
+
+from __future__ import annotations
+
+import numpy as np
+
+from p3sim_jax.eval.benchmark import BenchmarkError
+from p3sim_jax.eval.items import EvalItem, PredictorInput, validate_item
+from p3sim_jax.eval.partial_scores import undriven_region
+
+PARTIAL_CASES = ("collision", "deformable")  # case name = the clip family
+# Held-out seeds, disjoint from the known-dynamics cases' (synthetic.heldout_seed).
+PARTIAL_SEED_BASE = 10_500_000
+
+
+def partial_heldout_seed(case: str, index: int) -> int:
+  return PARTIAL_SEED_BASE + 1000 * PARTIAL_CASES.index(case) + int(index)
+
+
+def grasp_prompt(clip, t0: int, t1: int):
+  """((1, 2) pixel of the grasp point in frame t0, (1, 3) its displacement t0 -> t1) or (None, None)."""
+  grasp = clip.meta.get("grasp")
+  if not grasp:
+    return None, None
+  g = np.asarray(grasp["points"], np.float64)
+  pose = clip.poses[t0]
+  cam = (g[t0] - pose[:3, 3]) @ pose[:3, :3]
+  if cam[2] <= 1e-6:
+    return None, None
+  uv = np.asarray(clip.K) @ cam
+  xy = uv[:2] / uv[2]
+  h, w = clip.rgb.shape[1:3]
+  if not (0 <= xy[0] <= w - 1 and 0 <= xy[1] <= h - 1):
+    return None, None
+  return xy[None], (g[t1] - g[t0])[None]
+
+
+def partial_item_from_clip(clip, case: str, source_frame: int, target_frame: int, clip_name: str) -> EvalItem:
+  if case not in PARTIAL_CASES:
+    raise BenchmarkError(f"partial case must be one of {PARTIAL_CASES}, got {case!r}")
+  t0, t1 = source_frame, target_frame % clip.rgb.shape[0]
+  if clip.depth is None or clip.seg is None:
+    raise BenchmarkError(f"clip {clip_name!r}: the partial cases need exact depth and labels")
+  all_motions = clip.motions(t0, t1) or {0: np.eye(4)}
+  driven = [int(d) for d in clip.meta.get("driven", [])] if case == "collision" else []
+  motions = {0: np.eye(4)} | {d: all_motions[d] for d in driven if d in all_motions}
+  points, displacements = grasp_prompt(clip, t0, t1) if case == "deformable" else (None, None)
+  seg0, seg1 = clip.seg[t0].astype(np.int32), clip.seg[t1].astype(np.int32)
+  present = {int(v) for v in np.unique(seg0)} | {int(v) for v in np.unique(seg1)}
+  undriven = tuple(sorted(present - set(motions)))
+  region = undriven_region(seg0, seg1, undriven)
+  inputs = PredictorInput(
+    name=f"{case}/{clip_name}/t{t0}-{t1}",
+    source_rgb=clip.rgb[t0][None].astype(np.float32),
+    source_poses=clip.poses[t0][None],
+    K=np.asarray(clip.K, np.float64),
+    target_pose=clip.poses[t1],
+    source_depth=clip.depth[t0][None].astype(np.float32),
+    source_seg=seg0,
+    motions=motions,
+    points=points,
+    point_displacements=displacements,
+  )
+  return validate_item(
+    EvalItem(
+      inputs=inputs,
+      target_rgb=clip.rgb[t1].astype(np.float32),
+      prediction_file=f"{case}/{clip_name}/{t1:03d}.png",
+      target_seg=seg1,
+      edit_labels=undriven,  # edit adherence: where the undriven objects end up
+      regions={"undriven": region},
+      target_depth=clip.depth[t1].astype(np.float32),
+      meta={
+        "case": case,
+        "group": case,
+        "clip": clip_name,
+        "source_frame": t0,
+        "target_frame": t1,
+        "given_labels": sorted(motions),
+        "undriven_labels": list(undriven),
+        "undriven_fraction": float(region.mean()),
+      },
+    )
+  )

@@ -1,0 +1,57 @@
+"""The synthetic benchmark's partial-dynamics cases (collision, deformable): what the
+predictor is given (only the driven motion / the grasp point), the undriven region and
+labels that are scored, the depth and IoU scores, and the baselines' behaviour."""
+
+import numpy as np
+import pytest
+from ml_collections import ConfigDict
+
+from data_pipeline.clip_format import load_clip
+from experiments.evaluate import ensure_synthetic_benchmark
+from p3sim_jax.eval.edit_adherence import GroundTruthMasks, edit_adherence, mask_iou
+from p3sim_jax.eval.partial_cases import PARTIAL_CASES
+from p3sim_jax.eval.predictors import make_predictor
+from p3sim_jax.eval.scoring import depth_abs_rel
+from p3sim_jax.eval.synthetic import SyntheticBenchmark
+
+
+@pytest.fixture(scope="module")
+def bench(tmp_path_factory):
+  root = tmp_path_factory.mktemp("bench")
+  cfg = ConfigDict(dict(clips_per_case=1, size=64, frames=4, partial_cases="collision,deformable"))
+  ensure_synthetic_benchmark(str(root), cfg)
+  return SyntheticBenchmark(str(root), load_clip, target_frames=(2,))
+
+
+def test_partial_items_give_only_the_driven_motion(bench):
+  names = [n for n in bench.item_names() if n.split("/")[0] in PARTIAL_CASES]
+  assert sorted({n.split("/")[0] for n in names}) == ["collision", "deformable"]
+  for name in names:
+    item = bench.load(name)
+    inp = item.inputs
+    case = item.meta["case"]
+    if case == "collision":
+      assert sorted(inp.motions) == [0, 1] and inp.points is None  # the thrown object only
+    else:
+      assert sorted(inp.motions) == [0] and inp.points.shape == (1, 2) and inp.point_displacements.shape == (1, 3)
+      assert np.linalg.norm(inp.point_displacements) > 0.01  # the grasp moves
+    undriven = set(item.edit_labels)
+    assert undriven and not undriven & set(inp.motions)
+    region = item.regions["undriven"]
+    want = np.isin(inp.source_seg, list(undriven)) | np.isin(item.target_seg, list(undriven))
+    np.testing.assert_array_equal(region, want)
+    assert item.target_depth.shape == region.shape
+
+
+def test_baselines_leave_undriven_objects_in_place(bench):
+  name = next(n for n in bench.item_names() if n.startswith("collision/"))
+  item = bench.load(name)
+  copy = make_predictor("copy_source").predict(item.request())
+  score = edit_adherence(item, copy, GroundTruthMasks())
+  want = np.mean([mask_iou(item.inputs.source_seg == u, item.target_seg == u) for u in item.edit_labels])
+  assert score == pytest.approx(want)
+  warp = make_predictor("warp_bgfill").predict(item.request())
+  assert np.isfinite(edit_adherence(item, warp, GroundTruthMasks()))
+  d = depth_abs_rel(warp.depth, item.target_depth, item.regions["undriven"])
+  assert 0 <= d < 1.0
+  assert np.isnan(depth_abs_rel(np.zeros_like(warp.depth), item.target_depth, item.regions["undriven"]))
