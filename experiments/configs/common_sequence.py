@@ -83,6 +83,11 @@ def data_config(*, store: str = "runs/quickstart/store", global_batch: int = 16,
           frames=(3, 4),
           keep=_keep(rgb_rest=(0.5, 1.0), depth_first=(0.0, 0.25), depth_rest=(0.0, 0.25)),
         ),
+        # Partial dynamics (simulator/partial.py): flow on a few patches, very sparse target
+        # depth, as the collision / agents / deformable prompts give (data_pipeline/recipe_stats.py).
+        partial_dynamics=dict(
+          prob=0.1, modalities="rgb,depth,flow", frames=(3, 4), keep=_keep(depth_rest=(0.0, 0.15), flow=(0.0, 0.25))
+        ),
       ),
       # Gap between consecutive chosen clip frames, uniform in [min, max] (shrunk to fit the
       # clip). Modes with flow always use gap 1 (the store has flow between adjacent frames).
