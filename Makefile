@@ -28,7 +28,8 @@ HLQ_QUICK = --config.data.clips_dir=$(WORKDIR)/clips "--config.model.levels=(8,5
 CODECS = rgb=$(WORKDIR)/hlq_rgb/codec depth=$(WORKDIR)/hlq_depth/codec flow=$(WORKDIR)/hlq_flow/codec
 
 quickstart: setup
-	$(PY) -m experiments.make_synthetic --out $(WORKDIR)/clips --clips 16 --contact-sheet $(WORKDIR)/contact_sheet.png
+	$(PY) -m experiments.make_synthetic --out $(WORKDIR)/clips --clips 16 --contact-sheet $(WORKDIR)/contact_sheet.png \
+		--families procedural,collision,procedural,drop,procedural,agents,procedural,deformable
 	$(PY) -m experiments.geometry_demo --out $(WORKDIR)/geometry_demo.png
 	$(MAKE) --no-print-directory $(foreach m,rgb depth flow,$(WORKDIR)/hlq_$(m)/summary.json)
 	$(PY) -m experiments.preprocess --clips $(WORKDIR)/clips --out $(WORKDIR)/store \
@@ -37,6 +38,8 @@ quickstart: setup
 		--config.data.store=$(WORKDIR)/store
 	$(PY) -m experiments.rollout --config experiments/configs/rollout.py --workdir $(WORKDIR)/tiny \
 		--out $(WORKDIR)/rollout --config.rollout.steps=3 \
+		$(foreach c,$(CODECS),--config.codecs.$(c))
+	$(PY) -m experiments.simulate --task collision --workdir $(WORKDIR)/tiny --out $(WORKDIR)/simulate_collision \
 		$(foreach c,$(CODECS),--config.codecs.$(c))
 	$(PY) -m experiments.evaluate --benchmark synthetic --data $(WORKDIR)/eval_data \
 		--predictor warp_bgfill --out $(WORKDIR)/eval_warp_bgfill
