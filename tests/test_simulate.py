@@ -25,7 +25,7 @@ def _config(task, tmp, **kw) -> ConfigDict:
   c.pretrain.sequence.modalities.depth.codebook_size = 64
   c.pretrain.sequence.modalities.flow.codebook_size = 64
   c.simulator.memory.resolution = 24
-  c.task, c.steps, c.samples, c.frames = task, 1, 2, 2
+  c.task, c.steps, c.samples, c.frames = task, 1, 1, 2  # one compiled sampler shape for every task
   c.out = str(tmp / task)
   for k, v in kw.items():
     c[k] = v
@@ -75,20 +75,18 @@ def test_every_task_writes_its_outputs(task, patched, tmp_path):
   rec = result["record"]
   if task in ("collision", "agents", "deformable"):
     s = rec["scores"]
-    assert len(s["psnr"]) == 2 and len(s["iou"]) == 2 and s["undriven_labels"]
+    assert len(s["psnr"]) == 1 and len(s["iou"]) == 1 and s["undriven_labels"]
     assert rec["evidence"]["flow_query"] > 0  # the undriven motion is an output
     if task == "deformable":
       assert rec["points"] is not None and len(rec["points"][0]) == 5  # the grasp point prompt
-  if task in ("scene", "object", "amodal"):
-    pass
   if task == "scene":
     assert os.path.isfile(rec["meshes"]["scene_map"]) and rec["scene_map_vertices"] > 100
   if task == "object":
     assert os.path.isfile(rec["meshes"][f"object_{rec['label']}"])
   if task == "amodal":
-    assert rec["removed_pixels"] > 0 and len(rec["psnr_behind"]) == 2
+    assert rec["removed_pixels"] > 0 and len(rec["psnr_behind"]) == 1 and np.isfinite(rec["psnr_behind"][0])
   if task in ("nvs", "rigid", "joint"):
-    assert len(rec["steps"]) == 1 and len(rec["steps"][0]["psnr"]) == 2
+    assert len(rec["steps"]) == 1 and len(rec["steps"][0]["psnr"]) == 1
 
 
 def test_same_seed_same_result(patched, tmp_path):
@@ -97,6 +95,26 @@ def test_same_seed_same_result(patched, tmp_path):
   ra = json.load(open(tmp_path / "a" / "result.json"))["record"]["scores"]
   rb = json.load(open(tmp_path / "b" / "result.json"))["record"]["scores"]
   assert ra == rb and a["clip"] == b["clip"]
+
+
+def test_undriven_scores_best_of_s_and_spread():
+  from p3sim_jax.eval.partial_scores import undriven_scores
+
+  src = np.zeros((8, 8), np.int32)
+  src[1:3, 1:3] = 2  # object 2 (undriven) starts here, object 1 (driven) elsewhere
+  src[5:7, 5:7] = 1
+  tgt = np.zeros_like(src)
+  tgt[1:3, 3:5] = 2  # it really moved two columns right
+  pred = np.zeros((2, 8, 8), np.int32)
+  pred[0, 1:3, 1:3] = 2  # sample 0 leaves it in place (IoU 0)
+  pred[1, 1:3, 3:5] = 2  # sample 1 gets it right (IoU 1)
+  rgb = np.zeros((8, 8, 3))
+  s = undriven_scores(np.zeros((2, 8, 8, 3)), np.ones((2, 8, 8)), pred, rgb, np.ones((8, 8)), tgt, src, [1, 2, 0])
+  assert s["undriven_labels"] == [1, 2]  # 0 (background) is never scored
+  assert s["iou_per_label"]["2"] == [0.0, 1.0]
+  assert s["best_of_samples"]["sample"] == 1
+  assert s["centroid_spread_px"] == pytest.approx(np.std([1.5, 3.5]), abs=1e-9)  # x centroids 1.5 and 3.5
+  assert s["region_pixels"] == 12 and s["depth_abs_rel"] == [0.0, 0.0]
 
 
 def test_user_input_and_its_errors(patched, tmp_path):
