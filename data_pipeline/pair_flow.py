@@ -23,6 +23,8 @@ from geometry.conditioning import reproject_flow
 def can_compute(clip, static: bool = False) -> bool:
   if clip.depth is None or clip.poses is None or clip.K is None:
     return False
+  if getattr(clip, "meta", {}).get("deformable"):  # a cloth moves by no SE(3): keep its simulated flow
+    return False
   return clip.object_poses is not None or static
 
 

@@ -57,6 +57,11 @@ def test_every_family_is_valid_and_named(clips):
   assert cloth not in deform.object_labels.tolist()  # no SE(3): motion unknown to Clip.motions
   assert cloth not in deform.motions(0, 1)
   assert (deform.seg[0] == cloth).sum() > 20
+  # The token store keeps a deformable clip's own (simulated) flow instead of Gamma's, which
+  # would have none on the cloth.
+  from data_pipeline.pair_flow import can_compute
+
+  assert not can_compute(deform) and can_compute(clips["collision"][0])
 
 
 def test_labels_and_depth_match_ray_cast(clips):

@@ -19,20 +19,28 @@ from data_pipeline.synthetic.render import SceneRenderer, _primitive_from_arrays
 
 
 class PhysicsRenderer(SceneRenderer):
-  """SceneRenderer plus the cloth (a mesh that changes every frame)."""
+  """SceneRenderer plus the cloth: a mesh that changes every frame, redrawn in each GL scene
+  the renderer keeps (the exact one for depth and labels, the supersampled one for colour)."""
 
   def __init__(self, scene: PhysicsScene):
     super().__init__(scene)
-    self._cloth_node = None
+    self._cloth_nodes: dict[int, object] = {}
+
+  def _gl_scenes(self):
+    return [g for g in (getattr(self, "exact", None), getattr(self, "colour", None)) if g is not None]
 
   def render(self, t: int):
     cloth = self.scene.cloth
     if cloth is not None:
-      if self._cloth_node is not None:
-        self.gl_scene.remove_node(self._cloth_node)
-        self.seg_map.pop(self._cloth_node, None)
-      self._cloth_node = self.gl_scene.add(_primitive_from_arrays(cloth.mesh(t)))
-      self.seg_map[self._cloth_node] = np.array([cloth.label, 0, 0], dtype=np.float64)
+      mesh = cloth.mesh(t)
+      for k, g in enumerate(self._gl_scenes()):
+        old = self._cloth_nodes.pop(k, None)
+        if old is not None:
+          g.gl.remove_node(old)
+          g.seg_map.pop(old, None)
+        node = g.gl.add(_primitive_from_arrays(mesh))  # one pyrender mesh per GL context
+        g.seg_map[node] = np.array([cloth.label, 0, 0], dtype=np.float64)
+        self._cloth_nodes[k] = node
     return super().render(t)
 
 
