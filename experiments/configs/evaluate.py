@@ -43,6 +43,7 @@ def get_config() -> ConfigDict:
   c.synthetic.frames = 8
   c.synthetic.target_frames = (3, -1)  # source is frame 0; a near and a far target
   c.synthetic.generate_if_missing = True
-  # Partial-dynamics cases (MuJoCo clips; p3sim_jax/eval/partial_cases.py), same clip count.
-  c.synthetic.partial_cases = "collision,deformable"  # comma list; empty: none
+  # Partial-dynamics cases (MuJoCo clips; p3sim_jax/eval/partial_cases.py), same clip count:
+  # "collision,deformable" adds them (opt-in: a run's item list, and --config.limit, stay as they were).
+  c.synthetic.partial_cases = ""
   return c
