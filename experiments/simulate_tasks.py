@@ -295,10 +295,10 @@ def amodal_task(ctx, scene, renderer_without=None) -> dict:
     rec["depth_abs_rel_behind"] = [float(np.mean(np.abs(d[m] - behind[1][m]) / behind[1][m])) for d in res.depth]
   # The object seen from around it (object-centric novel views, known dynamics).
   centre = object_centre(first, label)
-  targets = [(p, None) for p in orbit_poses(first.pose, centre, [-25.0, 25.0])]
-  _, orbit_rows, orbit_records, _ = _rollout(ctx, first, targets[:1], None, "around the object")
-  _, more, more_records, _ = _rollout(ctx, first, targets[1:], None, "around the object")
-  rows += orbit_rows + more
-  rec["orbit"] = orbit_records + more_records
+  rec["orbit"] = []
+  for deg, pose in zip((-25.0, 25.0), orbit_poses(first.pose, centre, [-25.0, 25.0])):  # each from the input
+    _, orbit_rows, orbit_records, _ = _rollout(ctx, first, [(pose, None)], None, f"around it, {deg:+.0f} deg:")
+    rows += orbit_rows
+    rec["orbit"] += [dict(r, degrees=deg) for r in orbit_records]
   rec["files"] = _write(ctx, rows, [first.rgb] + [res.rgb[0]])
   return rec
