@@ -3,49 +3,29 @@ collision clip: flow and sparse depth evidence exactly where motion is known (a 
 labels, point prompts), the rest of the flow sampled and decoded, labels moved by it,
 determinism, and the errors the API promises."""
 
+import _tiny_sim
 import numpy as np
 import pytest
 
-from data_pipeline.reference_codec import ReferenceCodec
 from data_pipeline.synthetic import SyntheticConfig
 from data_pipeline.synthetic.physics_clip import generate_physics_clip
 from geometry.conditioning import HIT_SURFACE
-from p3sim_jax.model import PsiConfig, init_psi
-from p3sim_jax.sequence import Vocabulary, parse
-from p3sim_jax.simulator import Simulator, SimulatorConfig, check_frame
+from p3sim_jax.sequence import parse
+from p3sim_jax.simulator import check_frame
 from p3sim_jax.simulator.amodal import amodal_step, orbit_poses
 from p3sim_jax.simulator.partial import PartialDynamics, PointPrompt, splat_labels
 
-SIZE, CODEBOOK = 64, 64  # reference codecs: 4 levels per RGB channel
-VOCAB = Vocabulary(
-  image_size=SIZE,
-  patch_size=16,
-  max_frames=3,
-  vocab_multiple=8,
-  modalities={"rgb": (4, CODEBOOK), "depth": (2, CODEBOOK), "flow": (2, CODEBOOK)},
-)
+SIZE = _tiny_sim.SIZE
 
 
 @pytest.fixture(scope="module")
 def pd():
-  codecs = {m: ReferenceCodec(m, n, CODEBOOK, 16) for m, n in (("rgb", 4), ("depth", 2), ("flow", 2))}
-  psi = init_psi(
-    PsiConfig(
-      vocab_size=VOCAB.vocab_size,
-      num_token_types=VOCAB.num_token_types,
-      d_model=32,
-      num_layers=1,
-      num_heads=2,
-      head_dim=16,
-      mlp_dim=64,
-      attention="xla",
-      remat="none",
-      compute_dtype="float32",
-    ),
-    seed=0,
-  )
-  sim = Simulator.from_model(psi, VOCAB, codecs, SimulatorConfig(), length_bucket=512, step_bucket=128)
-  return PartialDynamics(sim)
+  return PartialDynamics(_tiny_sim.tiny_simulator())
+
+
+@pytest.fixture(scope="module")
+def vocab(pd):
+  return pd.sim.vocab
 
 
 @pytest.fixture(scope="module")
@@ -61,10 +41,10 @@ def src(clip):
 @pytest.fixture(scope="module")
 def step(pd, clip, src):
   known = {0: np.eye(4), 1: clip.motions(0, 1)[1]}  # only the thrown object's motion
-  return pd.step(src, clip.poses[1], known, key=5, num_samples=2)
+  return pd.step(src, clip.poses[1], known, key=5)  # one row: the one compiled sampler shape of these tests
 
 
-def test_evidence_is_exactly_where_motion_is_known(step, src):
+def test_evidence_is_exactly_where_motion_is_known(step, src, vocab):
   unknown = ~np.isin(src.seg, [0, 1])
   assert unknown.sum() > 50  # objects whose motion is not given are in view
   assert not (step.flow_known & unknown).any()  # no flow on them
@@ -72,10 +52,10 @@ def test_evidence_is_exactly_where_motion_is_known(step, src):
   cond = step.conditioning
   hit = cond.hit_label[cond.depth_valid]
   assert np.isin(hit, [0, 1]).all() and (cond.hit_kind[cond.depth_valid] == HIT_SURFACE).all()
-  g = VOCAB.grid
+  g = vocab.grid
   flow_ev = step.flow_known.reshape(g, 16, g, 16).all(axis=(1, 3))
   np.testing.assert_array_equal(step.prompt.flow_evidence, flow_ev)
-  ev = parse(VOCAB, step.prompt.prompt.evidence.tokens)
+  ev = parse(vocab, step.prompt.prompt.evidence.tokens)
   np.testing.assert_array_equal(ev.present.get(("flow", 1), np.zeros((g, g), bool)), flow_ev)
   np.testing.assert_array_equal(ev.present[("depth", 1)], cond.patch_valid(16, "depth"))
   # Queries: flow on every other patch, then the missing depth, then all of the RGB.
@@ -83,36 +63,39 @@ def test_evidence_is_exactly_where_motion_is_known(step, src):
   assert c["flow_query"] == g * g - flow_ev.sum() > 0 and c["rgb_query"] == g * g
   q = step.prompt.prompt.query
   ptr = q.tokens[q.tokens >= 0]
-  mods = VOCAB.np_modality_of_id[ptr]
+  mods = vocab.np_modality_of_id[ptr]
   nf, nd = c["flow_query"], c["depth_query"]
-  assert np.all(mods[:nf] == VOCAB.modality_index["flow"]) and np.all(
-    mods[nf : nf + nd] == VOCAB.modality_index["depth"]
+  assert np.all(mods[:nf] == vocab.modality_index["flow"]) and np.all(
+    mods[nf : nf + nd] == vocab.modality_index["depth"]
   )
-  assert np.all(mods[nf + nd :] == VOCAB.modality_index["rgb"])
+  assert np.all(mods[nf + nd :] == vocab.modality_index["rgb"])
 
 
-def test_sampled_flow_decodes_and_given_flow_is_exact(step, pd):
+def test_sampled_flow_decodes_and_given_flow_is_exact(step, pd, vocab):
   s = step.samples
-  assert step.flow.shape == (2, SIZE, SIZE, 2) and np.all(np.isfinite(step.flow))
+  assert step.flow.shape == (1, SIZE, SIZE, 2) and np.all(np.isfinite(step.flow))
   np.testing.assert_array_equal(
     step.flow[:, step.flow_known],
-    np.broadcast_to(step.conditioning.flow[step.flow_known], (2, step.flow_known.sum(), 2)),
+    np.broadcast_to(step.conditioning.flow[step.flow_known], (1, step.flow_known.sum(), 2)),
   )
-  grid = s.code_grid(VOCAB, "flow", 1)
+  grid = s.code_grid(vocab, "flow", 1)
   assert np.all(grid >= 0)  # evidence + sampled: every patch
   decoded = pd.sim._decode("flow", grid)
   free = ~step.flow_known
   np.testing.assert_allclose(step.flow[:, free], decoded[:, free], atol=1e-6)
   assert (
-    step.rgb.shape == (2, SIZE, SIZE, 3) and step.depth.shape == (2, SIZE, SIZE) and step.seg.shape == (2, SIZE, SIZE)
+    step.rgb.shape == (1, SIZE, SIZE, 3) and step.depth.shape == (1, SIZE, SIZE) and step.seg.shape == (1, SIZE, SIZE)
   )
-  assert not np.array_equal(step.rgb[0], step.rgb[1])  # two futures
 
 
 def test_same_key_same_future(pd, clip, src, step):
-  again = pd.step(src, clip.poses[1], {0: np.eye(4), 1: clip.motions(0, 1)[1]}, key=5, num_samples=2)
+  known = {0: np.eye(4), 1: clip.motions(0, 1)[1]}
+  again = pd.step(src, clip.poses[1], known, key=5)
   np.testing.assert_array_equal(again.rgb, step.rgb)
   np.testing.assert_array_equal(again.flow, step.flow)
+  other = pd.step(src, clip.poses[1], known, key=6)  # another future
+  assert not np.array_equal(other.rgb, step.rgb) and not np.array_equal(other.flow, step.flow)
+  np.testing.assert_array_equal(other.flow[:, step.flow_known], step.flow[:, step.flow_known])  # the given part stays
 
 
 def test_point_prompt_moves_its_patch(pd, clip, src):
@@ -156,15 +139,15 @@ def test_clear_errors(pd, clip, src):
     pd.step(src, pose, {}, PointPrompt(np.zeros((2, 3)), np.zeros((2, 3))))
 
 
-def test_amodal_removes_the_object_from_the_evidence(pd, src):
+def test_amodal_removes_the_object_from_the_evidence(pd, src, vocab):
   label = int(np.bincount(src.seg.ravel())[1:].argmax() + 1)  # the largest object
   out = amodal_step(pd, src, label, key=2, num_samples=1)
   removed = src.seg == label
   np.testing.assert_array_equal(out.removed, removed)
-  g = VOCAB.grid
+  g = vocab.grid
   touching = removed.reshape(g, 16, g, 16).any(axis=(1, 3))
   np.testing.assert_array_equal(out.hidden_patches, touching)
-  ev = parse(VOCAB, out.step.prompt.prompt.evidence.tokens)
+  ev = parse(vocab, out.step.prompt.prompt.evidence.tokens)
   np.testing.assert_array_equal(ev.present[("rgb", 0)], ~touching)  # no patch showing the object
   np.testing.assert_array_equal(ev.present[("depth", 0)], ~touching)
   assert ev.present[("flow", 1)].all()  # same view, static scene: zero flow everywhere

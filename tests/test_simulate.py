@@ -4,29 +4,18 @@ codecs): the files each task promises, the JSON figures, determinism, and bad in
 import json
 import os
 
+import _tiny_sim
 import numpy as np
 import pytest
 from ml_collections import ConfigDict
 
-from data_pipeline.reference_codec import ReferenceCodec
 from experiments import simulate
-from experiments.configs import simulate as simulate_config
-from p3sim_jax.model import PsiConfig, init_psi
-from p3sim_jax.sequence import Vocabulary
-from p3sim_jax.simulator import Simulator, SimulatorConfig
 
-SIZE = 64
+SIZE = _tiny_sim.SIZE
 
 
 def _config(task, tmp, **kw) -> ConfigDict:
-  c = simulate_config.get_config()
-  c.pretrain.sequence.image_size = SIZE
-  c.pretrain.sequence.modalities.rgb.codebook_size = 64
-  c.pretrain.sequence.modalities.depth.codebook_size = 64
-  c.pretrain.sequence.modalities.flow.codebook_size = 64
-  c.simulator.memory.resolution = 24
-  c.task, c.steps, c.samples, c.frames = task, 1, 1, 2  # one compiled sampler shape for every task
-  c.out = str(tmp / task)
+  c = _tiny_sim.simulate_config(task, str(tmp / task))
   for k, v in kw.items():
     c[k] = v
   return c
@@ -34,26 +23,7 @@ def _config(task, tmp, **kw) -> ConfigDict:
 
 @pytest.fixture(scope="module")
 def tiny_sim():
-  c = _config("nvs", __import__("pathlib").Path("."))  # only the sequence and simulator blocks are read
-  vocab = Vocabulary.from_config(c.pretrain.sequence)
-  psi = init_psi(
-    PsiConfig(
-      vocab_size=vocab.vocab_size,
-      num_token_types=vocab.num_token_types,
-      d_model=32,
-      num_layers=1,
-      num_heads=2,
-      head_dim=16,
-      mlp_dim=64,
-      attention="xla",
-      remat="none",
-      compute_dtype="float32",
-    ),
-    seed=0,
-  )
-  codecs = {m: ReferenceCodec(m, s.n_codes, s.codebook_size, 16) for m, s in vocab.specs.items()}
-  cfg = SimulatorConfig.from_config(c.simulator)
-  return Simulator.from_model(psi, vocab, codecs, cfg, length_bucket=512, step_bucket=256)
+  return _tiny_sim.tiny_simulator()
 
 
 @pytest.fixture()
