@@ -167,8 +167,9 @@ def orbit_pose(centre: np.ndarray, distance: float, azimuth: float, elevation: f
 
 def turntable(mesh: trimesh.Trimesh, size: int = 128, views: int = 4, elevation_deg: float = 25.0) -> np.ndarray:
   """(size, views * size, 3) pictures of `mesh` from `views` azimuths around its centre."""
-  centre = mesh.bounds.mean(axis=0)
-  radius = max(float(np.linalg.norm(mesh.extents)) / 2, 1e-3)
+  # Robust framing: fused geometry from predicted depth has stray fragments far from the object.
+  centre = np.median(mesh.vertices, axis=0)
+  radius = max(float(np.percentile(np.linalg.norm(mesh.vertices - centre, axis=1), 95)), 1e-3)
   f = 0.5 * size / np.tan(np.deg2rad(25.0))
   K = np.array([[f, 0, (size - 1) / 2], [0, f, (size - 1) / 2], [0, 0, 1.0]])
   dist = radius / np.sin(np.deg2rad(25.0)) * 1.1
