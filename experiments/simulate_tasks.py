@@ -60,13 +60,19 @@ def first_frame(ctx, scene):
 
 
 def largest_object(frame, label: int = -1) -> int:
+  """`label` if given (> 0), else the largest object clear of the image border (else the largest)."""
   if label is not None and label > 0:
     return int(label)
+  if frame.seg is None:
+    raise ValueError("this task needs labels (seg) to pick an object")
   counts = np.bincount(frame.seg.ravel())
   counts[0] = 0
   if counts.max() == 0:
     raise ValueError("no object in the frame")
-  return int(counts.argmax())
+  border = np.unique(np.concatenate([frame.seg[0], frame.seg[-1], frame.seg[:, 0], frame.seg[:, -1]]))
+  inside = counts.copy()
+  inside[border[border < len(inside)]] = 0
+  return int(inside.argmax() if inside.max() > 0 else counts.argmax())
 
 
 def _truth(scene, t):
