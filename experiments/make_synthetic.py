@@ -22,14 +22,21 @@ from data_pipeline.synthetic.config import PHYSICS_FAMILIES
 from data_pipeline.visualize import write_contact_sheet
 from experiments import cli
 
-_CONFIG = cli.define_config("synthetic")
-_OUT = flags.DEFINE_string("out", None, "Output directory (config: out).")
-_CLIPS = flags.DEFINE_integer("clips", None, "Number of clips (config: clips).")
-_SIZE = flags.DEFINE_integer("size", None, "Square resolution (config: world.size).")
-_FRAMES = flags.DEFINE_integer("frames", None, "Frames per clip (config: world.frames).")
-_SEED = flags.DEFINE_integer("seed", None, "Seed of the first clip (config: seed).")
-_SHEET = flags.DEFINE_string("contact-sheet", None, "Write a PNG contact sheet here (config: contact_sheet).")
-_FAMILIES = flags.DEFINE_string("families", None, "Comma list of clip families, round-robin (config: families).")
+_FLAGS = {}  # defined only when run as a program: tests import clip_names beside other entry points
+
+
+def _define_flags() -> None:
+  _FLAGS["config"] = cli.define_config("synthetic")
+  for name, kind, help_text in (
+    ("out", flags.DEFINE_string, "Output directory (config: out)."),
+    ("clips", flags.DEFINE_integer, "Number of clips (config: clips)."),
+    ("size", flags.DEFINE_integer, "Square resolution (config: world.size)."),
+    ("frames", flags.DEFINE_integer, "Frames per clip (config: world.frames)."),
+    ("seed", flags.DEFINE_integer, "Seed of the first clip (config: seed)."),
+    ("contact-sheet", flags.DEFINE_string, "Write a PNG contact sheet here (config: contact_sheet)."),
+    ("families", flags.DEFINE_string, "Comma list of clip families, round-robin (config: families)."),
+  ):
+    _FLAGS[name] = kind(name, None, help_text)
 
 
 def clip_names(families: str, seed: int, clips: int) -> list[tuple[str, str, int]]:
@@ -56,16 +63,16 @@ def make_clip(family: str, seed: int, world: SyntheticConfig, name: str):
 
 def main(argv):
   del argv
-  config = _CONFIG.value
+  config = _FLAGS["config"].value
   with config.unlocked():
     for dotted, value in [
-      ("out", _OUT.value),
-      ("clips", _CLIPS.value),
-      ("world.size", _SIZE.value),
-      ("world.frames", _FRAMES.value),
-      ("seed", _SEED.value),
-      ("contact_sheet", _SHEET.value),
-      ("families", _FAMILIES.value),
+      ("out", _FLAGS["out"].value),
+      ("clips", _FLAGS["clips"].value),
+      ("world.size", _FLAGS["size"].value),
+      ("world.frames", _FLAGS["frames"].value),
+      ("seed", _FLAGS["seed"].value),
+      ("contact_sheet", _FLAGS["contact-sheet"].value),
+      ("families", _FLAGS["families"].value),
     ]:
       cli.set_if_given(config, dotted, value)
   world = SyntheticConfig(**config.world.to_dict())
@@ -94,4 +101,5 @@ def main(argv):
 
 
 if __name__ == "__main__":
+  _define_flags()
   cli.run(main)
