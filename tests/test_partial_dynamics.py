@@ -1,0 +1,174 @@
+"""Partial dynamics on a tiny untrained Psi with the reference codecs at 64 px, on a MuJoCo
+collision clip: flow and sparse depth evidence exactly where motion is known (a subset of
+labels, point prompts), the rest of the flow sampled and decoded, labels moved by it,
+determinism, and the errors the API promises."""
+
+import _tiny_sim
+import numpy as np
+import pytest
+
+from data_pipeline.synthetic import SyntheticConfig
+from data_pipeline.synthetic.physics_clip import generate_physics_clip
+from geometry.conditioning import HIT_SURFACE
+from p3sim_jax.sequence import parse
+from p3sim_jax.simulator import check_frame
+from p3sim_jax.simulator.amodal import amodal_step, orbit_poses
+from p3sim_jax.simulator.partial import PartialDynamics, PointPrompt, splat_labels
+
+SIZE = _tiny_sim.SIZE
+
+
+@pytest.fixture(scope="module")
+def pd():
+  return PartialDynamics(_tiny_sim.tiny_simulator())
+
+
+@pytest.fixture(scope="module")
+def vocab(pd):
+  return pd.sim.vocab
+
+
+@pytest.fixture(scope="module")
+def clip():
+  return generate_physics_clip(4, "collision", SyntheticConfig(size=SIZE, frames=3))
+
+
+@pytest.fixture(scope="module")
+def src(clip):
+  return check_frame(clip.rgb[0], clip.depth[0], clip.K, clip.poses[0], clip.seg[0])
+
+
+@pytest.fixture(scope="module")
+def step(pd, clip, src):
+  known = {0: np.eye(4), 1: clip.motions(0, 1)[1]}  # only the thrown object's motion
+  return pd.step(src, clip.poses[1], known, key=5)  # one row: the one compiled sampler shape of these tests
+
+
+def test_evidence_is_exactly_where_motion_is_known(step, src, vocab):
+  unknown = ~np.isin(src.seg, [0, 1])
+  assert unknown.sum() > 50  # objects whose motion is not given are in view
+  assert not (step.flow_known & unknown).any()  # no flow on them
+  assert step.flow_known[np.isin(src.seg, [0, 1])].mean() > 0.5
+  cond = step.conditioning
+  hit = cond.hit_label[cond.depth_valid]
+  assert np.isin(hit, [0, 1]).all() and (cond.hit_kind[cond.depth_valid] == HIT_SURFACE).all()
+  g = vocab.grid
+  flow_ev = step.flow_known.reshape(g, 16, g, 16).all(axis=(1, 3))
+  np.testing.assert_array_equal(step.prompt.flow_evidence, flow_ev)
+  ev = parse(vocab, step.prompt.prompt.evidence.tokens)
+  np.testing.assert_array_equal(ev.present.get(("flow", 1), np.zeros((g, g), bool)), flow_ev)
+  np.testing.assert_array_equal(ev.present[("depth", 1)], cond.patch_valid(16, "depth"))
+  # Queries: flow on every other patch, then the missing depth, then all of the RGB.
+  c = step.prompt.counts
+  assert c["flow_query"] == g * g - flow_ev.sum() > 0 and c["rgb_query"] == g * g
+  q = step.prompt.prompt.query
+  ptr = q.tokens[q.tokens >= 0]
+  mods = vocab.np_modality_of_id[ptr]
+  nf, nd = c["flow_query"], c["depth_query"]
+  assert np.all(mods[:nf] == vocab.modality_index["flow"]) and np.all(
+    mods[nf : nf + nd] == vocab.modality_index["depth"]
+  )
+  assert np.all(mods[nf + nd :] == vocab.modality_index["rgb"])
+
+
+def test_sampled_flow_decodes_and_given_flow_is_exact(step, pd, vocab):
+  s = step.samples
+  assert step.flow.shape == (1, SIZE, SIZE, 2) and np.all(np.isfinite(step.flow))
+  np.testing.assert_array_equal(
+    step.flow[:, step.flow_known],
+    np.broadcast_to(step.conditioning.flow[step.flow_known], (1, step.flow_known.sum(), 2)),
+  )
+  grid = s.code_grid(vocab, "flow", 1)
+  assert np.all(grid >= 0)  # evidence + sampled: every patch
+  decoded = pd.sim._decode("flow", grid)
+  free = ~step.flow_known
+  np.testing.assert_allclose(step.flow[:, free], decoded[:, free], atol=1e-6)
+  assert (
+    step.rgb.shape == (1, SIZE, SIZE, 3) and step.depth.shape == (1, SIZE, SIZE) and step.seg.shape == (1, SIZE, SIZE)
+  )
+
+
+def test_same_key_same_future(pd, clip, src, step):
+  known = {0: np.eye(4), 1: clip.motions(0, 1)[1]}
+  again = pd.step(src, clip.poses[1], known, key=5)
+  np.testing.assert_array_equal(again.rgb, step.rgb)
+  np.testing.assert_array_equal(again.flow, step.flow)
+  other = pd.step(src, clip.poses[1], known, key=6)  # another future
+  assert not np.array_equal(other.rgb, step.rgb) and not np.array_equal(other.flow, step.flow)
+  np.testing.assert_array_equal(other.flow[:, step.flow_known], step.flow[:, step.flow_known])  # the given part stays
+
+
+def test_point_prompt_moves_its_patch(pd, clip, src):
+  rows, cols = np.nonzero(src.seg == 2)
+  r, c = int(rows[len(rows) // 2]), int(cols[len(cols) // 2])
+  d = np.array([0.1, -0.05, 0.02])
+  out = pd.step(src, clip.poses[0], {}, PointPrompt(np.array([[c, r]], float), d[None]), key=1)
+  assert out.prompt.flow_evidence[r // 16, c // 16]
+  X = np.linalg.inv(src.K) @ np.array([c, r, 1.0]) * src.depth[r, c]
+  X = src.pose[:3, :3] @ X + src.pose[:3, 3] + d
+  cam = src.pose[:3, :3].T @ (X - src.pose[:3, 3])
+  uv = src.K @ cam
+  np.testing.assert_allclose(out.flow[0, r, c], uv[:2] / uv[2] - [c, r], atol=1e-3)
+  assert out.flow_known[r, c] and np.abs(out.flow[0, r, c]).max() > 0.5
+
+
+def test_splat_labels_moves_and_occludes():
+  seg = np.zeros((8, 8), np.int32)
+  seg[2:4, 2:4] = 1
+  depth = np.full((8, 8), 5.0)
+  depth[2:4, 2:4] = 1.0
+  flow = np.zeros((8, 8, 2), np.float32)
+  flow[2:4, 2:4] = [3.0, 1.0]
+  out = splat_labels(seg, depth, flow)
+  assert (out[3:5, 5:7] == 1).all() and out[2, 2] == 0
+
+
+def test_clear_errors(pd, clip, src):
+  pose = clip.poses[1]
+  with pytest.raises(ValueError, match="not in the source labels"):
+    pd.step(src, pose, {99: np.eye(4)})
+  with pytest.raises(ValueError, match="outside"):
+    pd.step(src, pose, {}, PointPrompt(np.array([[SIZE + 3.0, 2.0]]), np.zeros((1, 3))))
+  with pytest.raises(ValueError, match="deformable"):
+    pd.step(src, pose, {2: np.eye(4)}, deformable=(2,))
+  bad = np.eye(4)
+  bad[0, 0] = 2.0
+  with pytest.raises(ValueError, match="known"):
+    pd.step(src, pose, {1: bad})
+  with pytest.raises(ValueError, match=r"\(N, 2\)"):
+    pd.step(src, pose, {}, PointPrompt(np.zeros((2, 3)), np.zeros((2, 3))))
+
+
+def test_amodal_removes_the_object_from_the_evidence(pd, src, vocab):
+  label = int(np.bincount(src.seg.ravel())[1:].argmax() + 1)  # the largest object
+  out = amodal_step(pd, src, label, key=2, num_samples=1)
+  removed = src.seg == label
+  np.testing.assert_array_equal(out.removed, removed)
+  g = vocab.grid
+  touching = removed.reshape(g, 16, g, 16).any(axis=(1, 3))
+  np.testing.assert_array_equal(out.hidden_patches, touching)
+  ev = parse(vocab, out.step.prompt.prompt.evidence.tokens)
+  np.testing.assert_array_equal(ev.present[("rgb", 0)], ~touching)  # no patch showing the object
+  np.testing.assert_array_equal(ev.present[("depth", 0)], ~touching)
+  assert ev.present[("flow", 1)].all()  # same view, static scene: zero flow everywhere
+  assert not (out.step.conditioning.depth_valid & removed).any()  # nothing is seen through it
+  assert out.step.prompt.counts["depth_query"] >= touching.sum() and out.step.prompt.counts["flow_query"] == 0
+  assert (out.step.seg[0][removed] != label).all()
+  with pytest.raises(ValueError, match="background"):
+    amodal_step(pd, src, 0)
+  with pytest.raises(ValueError, match="not in the source labels"):
+    amodal_step(pd, src, 77)
+
+
+def test_orbit_poses_turn_about_the_centre(src):
+  centre = np.array([0.2, -0.1, 0.3])
+  poses = orbit_poses(src.pose, centre, [0.0, 30.0, -45.0])
+  np.testing.assert_allclose(poses[0], src.pose, atol=1e-12)
+  d0 = np.linalg.norm(src.pose[:3, 3] - centre)
+  for p in poses:
+    np.testing.assert_allclose(np.linalg.norm(p[:3, 3] - centre), d0)
+    np.testing.assert_allclose(p[:3, :3].T @ p[:3, :3], np.eye(3), atol=1e-12)
+    # The centre stays at the same place in the image.
+    a = src.pose[:3, :3].T @ (centre - src.pose[:3, 3])
+    b = p[:3, :3].T @ (centre - p[:3, 3])
+    np.testing.assert_allclose(a, b, atol=1e-9)
