@@ -48,10 +48,10 @@ quickstart: setup
 		$(foreach c,$(CODECS),--config.p3sim_codecs.$(c)) --out $(WORKDIR)/eval_p3sim
 
 # The reference recipe (README "A Psi that learns the world"): 2,400 synthetic clips, codecs,
-# token stores with flow over 1-7 frames, Psi (experiments/configs/world_cpu.py, SIZE=m),
+# token stores with flow over 1-7 frames, Psi (experiments/configs/world_cpu.py, SIZE=s),
 # then the held-out benchmark and the diagnostics. Every stage resumes or skips what exists.
 WORLD ?= runs/world
-SIZE ?= m
+SIZE ?= s
 WORLD_CODECS = rgb=$(WORLD)/hlq_rgb/codec depth=$(WORLD)/hlq_depth/codec flow=$(WORLD)/hlq_flow/codec
 WORLD_CFG = experiments/configs/world_cpu.py
 world-cpu: setup $(WORLD)/store/index.json $(WORLD)/heldout_store/index.json

@@ -2,13 +2,14 @@
 recipe scaled to one GPU (the scaling study of README "A Psi that learns the world").
 
     make world-cpu                                   # clips, codecs, stores, Psi, evaluation
-    python -m experiments.pretrain --config experiments/configs/world_cpu.py:m \
-        --workdir runs/world/psi_m --cpu_devices=1   # the Psi stage alone (resumable)
+    python -m experiments.pretrain --config experiments/configs/world_cpu.py:s \
+        --workdir runs/world/psi_s --cpu_devices=1   # the Psi stage alone (resumable)
 
-Variants are model sizes (one recipe, only the width and depth change): `s` (~2M
-parameters), `m` (~7M, the default), `l` (~18M), and `gpu` (~85M, same data and code, for one
-GPU: `--cpu_devices=0` there). `experiments.scaling` trains s/m/l at several FLOP budgets and
-picks the recipe's size and length from the curve.
+Variants are model sizes (one recipe, only the width and depth change): `s` (1.8M
+parameters, the default: the scaling study's best at every budget measured here), `m`
+(7.0M), `l` (18.2M), and `gpu` (98M, same data and code, for one GPU: `--cpu_devices=0`
+there). `experiments.scaling` trains s/m/l at several FLOP budgets (README table). The
+default 1,500 steps of `s` (3.5e14 FLOPs) take about 80 minutes on this 2-core CPU.
 
 The data is what the simulator asks of Psi (experiments/configs/common_sequence.py has the
 generic recipe): 128 px, 2048-token sequences (so the simulator's whole step prompt fits:
@@ -68,8 +69,8 @@ def data_modes() -> dict:
   )
 
 
-def get_config(size: str = "m") -> ConfigDict:
-  size = size or "m"
+def get_config(size: str = "s") -> ConfigDict:
+  size = size or "s"
   if size not in SIZES:
     raise ValueError(f"unknown size {size!r}: one of {sorted(SIZES)}")
   c = tiny.get_config()
