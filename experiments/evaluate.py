@@ -24,15 +24,20 @@ from absl import flags
 
 from experiments import cli
 
-_CONFIG = cli.define_config("evaluate")
-flags.DEFINE_enum("benchmark", None, ["seva", "3deditbench", "synthetic"], "Benchmark format.")
-flags.DEFINE_string("data", None, "Benchmark folder.")
-flags.DEFINE_string(
-  "predictor", None, "Predictor to run (copy_source, warp_holes, warp_filled, warp_bgfill, p3sim, module:factory)."
-)
-flags.DEFINE_string("predictions", None, "Folder of predicted images to score instead of running a predictor.")
-flags.DEFINE_string("out", None, "Output folder.")
-flags.DEFINE_integer("views", None, "SEVA: number of input views (train_test_split_N.json).")
+_FLAGS = {}  # defined only when run as a program: tests import helpers beside other entry points
+
+
+def _define_flags():
+  _FLAGS["config"] = cli.define_config("evaluate")
+  flags.DEFINE_enum("benchmark", None, ["seva", "3deditbench", "synthetic"], "Benchmark format.")
+  flags.DEFINE_string("data", None, "Benchmark folder.")
+  flags.DEFINE_string(
+    "predictor", None, "Predictor to run (copy_source, warp_holes, warp_filled, warp_bgfill, p3sim, module:factory)."
+  )
+  flags.DEFINE_string("predictions", None, "Folder of predicted images to score instead of running a predictor.")
+  flags.DEFINE_string("out", None, "Output folder.")
+  flags.DEFINE_integer("views", None, "SEVA: number of input views (train_test_split_N.json).")
+
 
 log = logging.getLogger("evaluate")
 
@@ -117,7 +122,7 @@ def build_benchmark(config):
 def main(argv) -> None:
   del argv
   logging.basicConfig(level=logging.INFO, format="%(asctime)s %(name)s: %(message)s")
-  config = _CONFIG.value
+  config = _FLAGS["config"].value
   with config.unlocked():
     for field in ("benchmark", "data", "predictor", "predictions", "out", "views"):
       cli.set_if_given(config, field, getattr(flags.FLAGS, field))
@@ -173,4 +178,5 @@ def main(argv) -> None:
 
 
 if __name__ == "__main__":
+  _define_flags()
   cli.run(main)
