@@ -209,7 +209,13 @@ def main(argv):
     if not REPORT.value:
       t = _run(stable_dir, size, top, every, keep=100)
       timings[stable_dir] = timings.get(stable_dir, 0.0) + t
+    warmup = int(config.schedule.warmup_steps)
     for rung in rungs:
+      if rung["steps"] < warmup + rung["decay_steps"]:  # no WSD run fits: warm-up + decay > budget
+        logging.warning(
+          "size %s: budget %.2g is %d steps, less than warm-up + decay; skipped", size, rung["budget"], rung["steps"]
+        )
+        continue
       wd = stable_dir if rung is top else os.path.join(study, f"{size}_{rung['budget']:.2g}")
       if rung is not top and not REPORT.value:
         _branch(stable_dir, wd, rung["branch"])
