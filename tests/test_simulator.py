@@ -248,7 +248,7 @@ def test_load_psi_from_a_pretraining_checkpoint(tmp_path):
 
 
 def test_teacher_forced_answer_matches_the_sampled_sequence(sim, step1):
-  from p3sim_jax.simulator.diagnostics import answer_nll, fill_answers
+  from p3sim_jax.simulator.teacher_forcing import answer_nll, fill_answers
 
   codes = {"rgb": step1.rgb_codes[0], "depth": step1.depth_codes[0]}
   filled = fill_answers(VOCAB, step1.prompt, codes)

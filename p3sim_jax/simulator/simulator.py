@@ -54,6 +54,19 @@ class StepResult:
     return Frame(self.rgb[sample], self.depth[sample], K, self.target_pose, self.seg)
 
 
+@dataclasses.dataclass
+class PreparedStep:
+  """A step up to its prompt (`Simulator.prepare`): what `step` then samples."""
+
+  source: Frame  # the checked source frame
+  target_pose: np.ndarray  # (4, 4)
+  motions: dict | None
+  conditioning: Conditioning  # Gamma's output
+  prompt: StepPrompt
+  sample_key: jax.Array  # the key `step` samples with
+  timings: dict  # seconds: geometry, encode
+
+
 def check_codecs(codecs: Mapping, vocab: Vocabulary, need: tuple[str, ...]) -> dict:
   out = {}
   for m in need:
@@ -130,24 +143,20 @@ class Simulator:
     return np.asarray(self.codecs[modality].decode(np.asarray(codes, np.int32)), np.float32)
 
   # ------------------------------------------------------------------ step
-  def step(
+  def prepare(
     self,
     source: Frame,
     target_pose,
     motions=None,
     *,
     key=0,
-    num_samples: int = 1,
     anchor_rgb: np.ndarray | None = None,
     conditioning: Conditioning | None = None,
-  ) -> StepResult:
-    """Predict the target frame from `source` moved by the camera (`target_pose`) and `motions`.
+  ) -> PreparedStep:
+    """Everything of `step` before sampling: Gamma, the codecs and the step's prompt.
 
-    source: a Frame (use `frame(...)` / check_frame to build one from arrays). motions:
-    None (static scene) or {label: 4x4 world-frame SE(3), source -> target}; labels missing
-    from it have unknown motion. key: int or PRNG key; the same key gives the same patch
-    orders and the same samples. anchor_rgb: (H, W, 3) first frame of a rollout (slot 0).
-    conditioning: Gamma's output when the caller has it (e.g. from the scene memory).
+    The same arguments as `step` give the same prompt (patch orders from `key`), so
+    teacher-forced diagnostics (p3sim_jax.eval.diagnostics) score exactly what `step` samples.
     """
     cfg, vocab = self.config, self.vocab
     if not isinstance(source, Frame):
@@ -155,9 +164,6 @@ class Simulator:
     source = check_frame(source.rgb, source.depth, source.K, source.pose, source.seg, size=self.image_size)
     target_pose = validation.check_se3("target_pose", target_pose)
     motions = check_motions(motions)
-    num_samples = int(num_samples)
-    if num_samples < 1:
-      raise ValueError(f"num_samples must be >= 1, got {num_samples}")
     if anchor_rgb is not None:
       anchor_rgb = check_frame(anchor_rgb, source.depth, source.K, source.pose, size=self.image_size, name="anchor").rgb
     layout = SlotLayout.for_step(vocab, anchor_rgb is not None)
@@ -197,8 +203,36 @@ class Simulator:
       rgb_anchor=rgb_codes[0] if anchor_rgb is not None else None,
       sample_depth=cfg.sample_depth,
     )
+    return PreparedStep(source, target_pose, motions, cond, sp, sample_key, t)
+
+  def step(
+    self,
+    source: Frame,
+    target_pose,
+    motions=None,
+    *,
+    key=0,
+    num_samples: int = 1,
+    anchor_rgb: np.ndarray | None = None,
+    conditioning: Conditioning | None = None,
+  ) -> StepResult:
+    """Predict the target frame from `source` moved by the camera (`target_pose`) and `motions`.
+
+    source: a Frame (use `frame(...)` / check_frame to build one from arrays). motions:
+    None (static scene) or {label: 4x4 world-frame SE(3), source -> target}; labels missing
+    from it have unknown motion. key: int or PRNG key; the same key gives the same patch
+    orders and the same samples. anchor_rgb: (H, W, 3) first frame of a rollout (slot 0).
+    conditioning: Gamma's output when the caller has it (e.g. from the scene memory).
+    """
+    cfg, vocab = self.config, self.vocab
+    num_samples = int(num_samples)
+    if num_samples < 1:
+      raise ValueError(f"num_samples must be >= 1, got {num_samples}")
+    prep = self.prepare(source, target_pose, motions, key=key, anchor_rgb=anchor_rgb, conditioning=conditioning)
+    source, target_pose, motions, cond, sp = prep.source, prep.target_pose, prep.motions, prep.conditioning, prep.prompt
+    t, layout, patch = dict(prep.timings), sp.layout, vocab.patch_size
     t0 = time.perf_counter()
-    result = self.sampler.sample(sp.prompt, sample_key, cfg.sampling(), num_samples=num_samples)
+    result = self.sampler.sample(sp.prompt, prep.sample_key, cfg.sampling(), num_samples=num_samples)
     t["sample"] = time.perf_counter() - t0
 
     t0 = time.perf_counter()
