@@ -10,7 +10,9 @@ memory, so each step's conditioning comes from all frames so far. Writes to --ou
   rollout.png    one row per step: source | Gamma's sparse depth | flow | prediction |
                  predicted depth | ground truth
   samples_stepN.png  with --config.rollout.samples=S > 1: the S samples of step N and the truth
-  metrics.json   per-step PSNR (and the forward-warp baseline's), evidence patch counts, timings
+  metrics.json   per-step PSNR (and the forward-warp baseline's), evidence patch counts, timings,
+                 and the teacher-forced diagnostics of each step's prompt (`teacher_forced`: NLL and
+                 accuracy of the true frame's codes, the copy prior, chance, the codec; by split)
 The last stdout line is metrics.json's summary as one JSON object.
 
 This module also registers the evaluation predictor "p3sim" (p3sim_jax.eval.predictors):
@@ -81,25 +83,26 @@ def _motions(clip, t0: int, t1: int):
   return None if clip.object_poses is None else clip.motions(t0, t1)
 
 
-def teacher_forced(sim, out, rgb, depth, rng) -> dict:
-  """NLL per queried value (nats) of the ground-truth answer and of a patch-shuffled one."""
-  import numpy as np
-  from flax import nnx
+def teacher_forced(sim, forcer, out, clip, t0: int, t1: int) -> dict:
+  """The step's diagnostics table (p3sim_jax.eval.diagnostics): Psi's teacher-forced NLL and
+  accuracy of the true frame t1's codes under the prompt the step actually used, beside the
+  copy prior (from that prompt's source codes and flow), chance and the codec, split by
+  covisibility of the true frames t0 -> t1."""
+  from p3sim_jax.eval.diagnostics import StepInput, diagnose_steps, step_table
+  from p3sim_jax.eval.synthetic import covisibility
 
-  from p3sim_jax.simulator.diagnostics import answer_nll
+  seg = (None, None) if clip.seg is None else (clip.seg[t0], clip.seg[t1])
+  cov = covisibility(
+    clip.K, clip.poses[t0], clip.depth[t0], seg[0], clip.poses[t1], clip.depth[t1], seg[1], _motions(clip, t0, t1)
+  )
+  step = StepInput.from_prepared(out, clip.rgb[t1], clip.depth[t1], cov, name=f"frame {t0} -> {t1}")
+  [d] = diagnose_steps(forcer, sim.vocab, sim.codecs, [step])
+  return step_table(sim.vocab, d)
 
-  model = nnx.merge(sim.sampler.graphdef, sim.sampler.params)
-  codes = {
-    "rgb": np.asarray(sim.codecs["rgb"].encode(rgb[None]))[0],
-    "depth": np.asarray(sim.codecs["depth"].encode(depth[None, ..., None]))[0],
-  }
-  g = sim.vocab.grid
-  perm = rng.permutation(g * g)
-  shuffled = {m: c.reshape(g * g, -1)[perm].reshape(c.shape) for m, c in codes.items()}
-  return {
-    "ground_truth": answer_nll(model, sim.vocab, out.prompt, codes),
-    "shuffled_patches": answer_nll(model, sim.vocab, out.prompt, shuffled),
-  }
+
+def _series(records: list[dict], modality: str, column: str) -> list:
+  """One column of every step's teacher-forced table (split "all"); None where a step has no such tokens."""
+  return [r["teacher_forced"].get(modality, {}).get("all", {}).get(column) for r in records]
 
 
 def rollout(config, out_dir: str) -> dict:
@@ -109,6 +112,7 @@ def rollout(config, out_dir: str) -> dict:
   from p3sim_jax.eval.image_metrics import psnr
   from p3sim_jax.simulator import check_frame
   from p3sim_jax.simulator.figures import rollout_strip, sample_strip
+  from p3sim_jax.simulator.teacher_forcing import TeacherForcer
 
   t_start = time.time()
   sim, ckpt_step = build_simulator(config)
@@ -124,6 +128,7 @@ def rollout(config, out_dir: str) -> dict:
     clip.rgb[0], clip.depth[0], clip.K, clip.poses[0], seg0, size=sim.image_size, name=f"clip {clip_name} frame 0"
   )
   run = sim.start(first)
+  forcer = TeacherForcer.from_sampler(sim.sampler)  # one extra forward pass per step
   os.makedirs(out_dir, exist_ok=True)
   rows, records, prev = [], [], 0
   import jax
@@ -146,7 +151,7 @@ def rollout(config, out_dir: str) -> dict:
       motions=_motions(clip, 0, t),
       fill="background",
     )
-    nll = teacher_forced(sim, out, gt, clip.depth[t], np.random.default_rng(i))
+    tf = teacher_forced(sim, forcer, out, clip, prev, t)
     ceiling = np.asarray(sim.codecs["rgb"].decode(sim.codecs["rgb"].encode(gt[None])))[0]
     rec = dict(
       step=i + 1,
@@ -154,7 +159,7 @@ def rollout(config, out_dir: str) -> dict:
       psnr=float(psnr(out.rgb[0], gt)),
       psnr_samples=[float(psnr(x, gt)) for x in out.rgb],
       psnr_rgb_codec_ceiling=float(psnr(ceiling, gt)),  # the ground truth through the codec
-      nll=nll,
+      teacher_forced=tf,  # {modality: {split: row}}, see p3sim_jax/eval/diagnostics.py
       psnr_warp_bgfill_from_frame0=float(psnr(warp.rgb, gt)),
       depth_abs_rel=(
         float(np.median(np.abs(out.depth[0] - clip.depth[t])[clip.depth[t] > 0] / clip.depth[t][clip.depth[t] > 0]))
@@ -170,15 +175,19 @@ def rollout(config, out_dir: str) -> dict:
     records.append(rec)
     log.info(
       "step %d/%d (frame %d): PSNR %.2f dB (warp from frame 0: %.2f dB, codec ceiling %.2f dB), "
-      "NLL/value of the truth %.3f (shuffled %.3f), %d/%d depth patches from Gamma, %.1f s, ETA %.0f s",
+      "teacher-forced RGB NLL/value of the truth %.3f (copy prior %.3f, chance %.3f), acc %.3f (copy %.3f), "
+      "%d/%d depth patches from Gamma, %.1f s, ETA %.0f s",
       i + 1,
       len(targets),
       t,
       rec["psnr"],
       rec["psnr_warp_bgfill_from_frame0"],
       rec["psnr_rgb_codec_ceiling"],
-      nll["ground_truth"]["all"],
-      nll["shuffled_patches"]["all"],
+      tf["rgb"]["all"]["model_nll"],
+      tf["rgb"]["all"]["copy_nll"],
+      tf["rgb"]["all"]["chance_nll"],
+      tf["rgb"]["all"]["model_acc"],
+      tf["rgb"]["all"]["copy_acc"],
       out.prompt.counts["depth_sparse"],
       sim.vocab.num_patches,
       rec["seconds"],
@@ -212,8 +221,13 @@ def rollout(config, out_dir: str) -> dict:
     psnr_median=float(np.median([r["psnr"] for r in records])),
     psnr_warp_bgfill_from_frame0=[r["psnr_warp_bgfill_from_frame0"] for r in records],
     psnr_rgb_codec_ceiling=[r["psnr_rgb_codec_ceiling"] for r in records],
-    nll_ground_truth=[r["nll"]["ground_truth"]["all"] for r in records],
-    nll_shuffled=[r["nll"]["shuffled_patches"]["all"] for r in records],
+    # teacher-forced NLL (nats per value) and top-1 accuracy of the true frame's codes, beside the copy prior's
+    tf_rgb_nll=_series(records, "rgb", "model_nll"),
+    tf_rgb_acc=_series(records, "rgb", "model_acc"),
+    copy_rgb_nll=_series(records, "rgb", "copy_nll"),
+    copy_rgb_acc=_series(records, "rgb", "copy_acc"),
+    tf_depth_nll=_series(records, "depth", "model_nll"),
+    copy_depth_nll=_series(records, "depth", "copy_nll"),
     png=png,
     seconds=time.time() - t_start,
   )
@@ -251,7 +265,9 @@ def p3sim_predictor(config=None, workdir: str | None = None, **unused):
       config.workdir = workdir
   sim, step = build_simulator(config)
   log.info("p3sim predictor: Psi step %d from %s", step, config.workdir)
-  return SimulatorPredictor(sim, seed=int(config.predictor.seed))
+  return SimulatorPredictor(
+    sim, seed=int(config.predictor.seed), diagnose=bool(config.predictor.get("diagnostics", True))
+  )
 
 
 def _register():

@@ -294,3 +294,48 @@ def test_diagnose_entry_point_writes_table_png_and_json(workdir, tmp_path, capsy
   rgb = res["tables"]["all"]["rgb"]
   assert rgb["covisible"]["tokens"] + rgb["disoccluded"]["tokens"] == rgb["all"]["tokens"] == 8 * 4 * G * G
   assert rgb["all"]["copy_acc"] > rgb["all"]["model_acc"]  # copying beats a random model
+
+
+def test_rollout_steps_and_evaluation_items_carry_the_teacher_forced_numbers(sim, workdir, tmp_path, monkeypatch):
+  import experiments.rollout as rollout_mod
+  from experiments.configs import rollout as rollout_config
+  from p3sim_jax.eval.items import ItemError
+  from p3sim_jax.eval.runner import evaluate
+  from p3sim_jax.eval.synthetic import SyntheticBenchmark
+  from p3sim_jax.simulator.predictor import SimulatorPredictor
+
+  P, chance = G * G, np.log(CODEBOOK)
+  # The rollout: every step's record holds the table of the prompt it sampled from.
+  c = rollout_config.get_config()
+  c.clip.case, c.rollout.steps = "joint", 2
+  c.pretrain.sequence = _pretrain_config().sequence
+  monkeypatch.setattr(rollout_mod, "build_simulator", lambda config: (sim, 7))  # the shared, compiled Psi
+  summary = rollout_mod.rollout(c, str(tmp_path / "rollout"))
+  steps = json.loads((tmp_path / "rollout" / "metrics.json").read_text())["steps"]
+  assert [s["layout"]["target"] for s in steps] == [1, 2]  # step 2: the anchored three-slot prompt
+  for s in steps:
+    row = s["teacher_forced"]["rgb"]["all"]
+    assert row["tokens"] == 4 * P and abs(row["model_nll"] - chance) < 0.25 and 0 <= row["copy_acc"] <= 1
+    assert s["teacher_forced"]["depth"]["all"]["tokens"] == 2 * s["evidence"]["depth_query"]
+  assert summary["tf_rgb_nll"] == [s["teacher_forced"]["rgb"]["all"]["model_nll"] for s in steps]
+  assert len(summary["copy_rgb_nll"]) == 2
+
+  # The evaluation predictor: per item, flat metrics (averaged in the aggregate) and the table.
+  from data_pipeline.clip_format import load_clip
+
+  root = tmp_path / "bench"
+  save_clip(
+    generate_clip(11, SyntheticConfig(size=SIZE, frames=4, **CASE_OVERRIDES["joint"])), str(root / "joint" / "c0")
+  )
+  bench = SyntheticBenchmark(str(root), load_clip, target_frames=(3,))
+  predictor = SimulatorPredictor(sim)
+  with pytest.raises(ItemError, match="must follow predict"):
+    predictor.diagnostics(bench.load(bench.item_names()[0]))
+  agg = evaluate(bench, str(tmp_path / "eval"), lambda item, pred: {"psnr": 0.0}, predictor=predictor)
+  [rec] = [json.loads(line) for line in (tmp_path / "eval" / "items.jsonl").read_text().splitlines()]
+  table = rec["diagnostics"]["teacher_forced"]
+  assert rec["diagnostics"]["true_depth"] and table["rgb"]["all"]["tokens"] == 4 * P
+  assert table["rgb"]["covisible"]["tokens"] + table["rgb"]["disoccluded"]["tokens"] == 4 * P
+  assert rec["metrics"]["tf_rgb_nll"] == pytest.approx(table["rgb"]["all"]["model_nll"])
+  assert rec["metrics"]["copy_rgb_disoccluded_nll"] == pytest.approx(table["rgb"]["disoccluded"]["copy_nll"])
+  assert agg["tf_rgb_nll"] == pytest.approx(rec["metrics"]["tf_rgb_nll"]) and "tf_depth_acc" in agg

@@ -45,5 +45,7 @@ def get_config() -> ConfigDict:
     )
   )
   c.out = ""  # default: WORKDIR/rollout_<case>_<index>
-  c.predictor = ConfigDict(dict(seed=0))  # evaluation predictor (sample key = f(seed, item))
+  # evaluation predictor: sample key = f(seed, item); diagnostics: teacher-forced NLL of each
+  # item's truth beside the copy prior (one extra forward pass per item)
+  c.predictor = ConfigDict(dict(seed=0, diagnostics=True))
   return c

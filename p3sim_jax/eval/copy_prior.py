@@ -113,7 +113,7 @@ def fit_eps(correct: int, total: int, codebook_size: int) -> dict:
   nll = -acc * np.log(acc)
   if acc < 1.0:
     nll -= (1.0 - acc) * np.log((1.0 - acc) / (V - 1))
-  return {"acc": acc, "eps": float(eps), "nll": max(float(nll), 0.0)}  # no -0.0 for a perfect copy
+  return {"acc": acc, "eps": float(eps), "nll": max(float(nll), 0.0) + 0.0}  # + 0.0: no -0.0 for a perfect copy
 
 
 def log_prob(predicted: np.ndarray, true: np.ndarray, eps: float, codebook_size: int) -> np.ndarray:

@@ -82,7 +82,8 @@ class EvalItem:
   source_points: (N, 2) the same object points in source view 0 (for point tracking).
   regions:       {name: (H, W) bool} extra scoring regions in the target (e.g.
                  "covisible", "disoccluded" on the synthetic benchmark).
-  target_depth:  (H, W) exact target z-depth (synthetic data): regions also score depth AbsRel.
+  target_depth:  (H, W) exact target z-depth (synthetic data): regions also score depth AbsRel;
+                 a predictor's `diagnostics(item)` hook sees it too, `predict` never.
   prediction_file: path of this item's image inside a predictions folder.
   """
 

@@ -2,7 +2,9 @@
 
 Writes into `out_dir`:
   run.json         what was evaluated (a resumed run must match it)
-  items.jsonl      one JSON object per scored item (appended as it goes: resumable)
+  items.jsonl      one JSON object per scored item (appended as it goes: resumable); with a
+                   predictor that has a `diagnostics(item)` hook (p3sim: teacher-forced NLL of
+                   the truth, p3sim_jax/eval/diagnostics.py), its metrics and a "diagnostics" field
   failures.jsonl   items that were missing or corrupt, by name, with the error
   aggregate.json   means over scored items of the per-item values (PSNR too, as the public
                    benchmarks average it); undefined values (NaN) are skipped and the number
@@ -105,6 +107,20 @@ def aggregate(records: list[dict], failures: dict[str, str], run: dict) -> dict:
   return _clean(agg)
 
 
+def _add_diagnostics(rec: dict, predictor, item) -> None:
+  """A predictor's optional `diagnostics(item)` hook, called after `predict(item.request())` with
+  the whole item (ground truth included): {"metrics": {name: float}, "detail": JSON} joins the
+  record (metrics averaged in the aggregate like the others). A failing hook never costs the item."""
+  try:
+    extra = predictor.diagnostics(item) or {}
+    rec["metrics"].update(extra.get("metrics", {}))
+    if "detail" in extra:
+      rec["diagnostics"] = extra["detail"]
+  except Exception as e:
+    rec["diagnostics_error"] = f"{type(e).__name__}: {e}"
+    log.warning("item %s: diagnostics failed: %s", item.name, rec["diagnostics_error"])
+
+
 def load_prediction_file(predictions_dir: str, rel: str, item) -> Prediction:
   path = os.path.join(predictions_dir, rel)
   if not os.path.exists(path):
@@ -177,7 +193,10 @@ def evaluate(
         failures[name] = f"{type(e).__name__}: {e}"
         log.warning("item %s failed: %s", name, failures[name])
         continue
-      rec = _clean({"name": name, "group": item.meta.get("group"), "prediction": rel, "metrics": metrics})
+      rec = {"name": name, "group": item.meta.get("group"), "prediction": rel, "metrics": metrics}
+      if predictor is not None and callable(getattr(predictor, "diagnostics", None)):
+        _add_diagnostics(rec, predictor, item)
+      rec = _clean(rec)
       items_f.write(json.dumps(rec) + "\n")
       items_f.flush()
       done[name] = rec

@@ -125,6 +125,7 @@ def item_from_clip(clip, case: str, source_frame: int, target_frame: int, clip_n
       target_seg=seg1,
       edit_labels=edited,
       regions={"covisible": cov, "disoccluded": ~cov},
+      target_depth=clip.depth[t1].astype(np.float32),
       meta={
         "case": case,
         "group": case,

@@ -11,6 +11,12 @@ motion, or point displacements) go through PartialDynamics (the undriven flow sa
 labels moved by it). Items at another (square) resolution are resampled to the
 model's (K scaled with the image) and the prediction back. The sample key is derived
 from the item's name, so a rerun reproduces every image.
+
+`diagnostics(item)` (the evaluation runner calls it after `predict`, with the ground truth):
+Psi's teacher-forced NLL and accuracy of the item's true target codes under the prompt the
+prediction was sampled from, beside the copy prior, chance and the codec
+(p3sim_jax/eval/diagnostics.py): one extra forward pass per item. A low NLL with a bad
+picture says sampling went astray; an NLL near chance says the model does not know.
 """
 
 from __future__ import annotations
@@ -35,9 +41,11 @@ def _is_partial(inputs: PredictorInput, seg) -> bool:
 
 
 class SimulatorPredictor:
-  def __init__(self, simulator, *, seed: int = 0, name: str = "p3sim"):
-    self.simulator, self.seed, self.name = simulator, int(seed), name
+  def __init__(self, simulator, *, seed: int = 0, name: str = "p3sim", diagnose: bool = True):
+    self.simulator, self.seed, self.name, self.diagnose = simulator, int(seed), name, bool(diagnose)
     self._partial = None  # PartialDynamics, made on the first partial item
+    self._last = None  # (item name, StepResult or None) of the latest prediction, for `diagnostics`
+    self._forcer = None
 
   def _partial_step(self, source, inputs: PredictorInput, K, scale: float, key: int):
     from p3sim_jax.simulator.partial import PartialDynamics, PointPrompt
@@ -81,9 +89,11 @@ class SimulatorPredictor:
     if _is_partial(inputs, seg):  # some motion unknown: the partial-dynamics pathway (flow sampled)
       out = self._partial_step(source, inputs, K, s, key)
       pred_rgb, pred_depth, pred_seg = out.rgb[0], out.depth[0], None if out.seg is None else out.seg[0]
+      self._last = (inputs.name, None)  # another prompt layout: not diagnosed
     else:
       out = sim.step(source, inputs.target_pose, inputs.motions, key=key, conditioning=cond)
       pred_rgb, pred_depth, pred_seg = out.rgb[0], out.depth[0], out.seg
+      self._last = (inputs.name, out)
     holes = ~out.conditioning.depth_valid
     if n != W:
       pred_rgb = resize_rgb(pred_rgb, H, W)
@@ -96,3 +106,30 @@ class SimulatorPredictor:
       seg=None if pred_seg is None else pred_seg.astype(np.int32),
       holes=holes,
     )
+
+  def diagnostics(self, item) -> dict | None:
+    """{"metrics": flat scalars, "detail": the step's table} for the item just predicted."""
+    from p3sim_jax.eval.diagnostics import StepInput, diagnose_steps, flat_metrics, step_table
+    from p3sim_jax.simulator.teacher_forcing import TeacherForcer
+
+    if not self.diagnose:
+      return None
+    if self._last is None or self._last[0] != item.name:
+      raise ItemError(f"item {item.name!r}: diagnostics(item) must follow predict() of the same item")
+    out, self._last = self._last[1], None
+    if out is None:  # the partial-dynamics pathway: its prompt is not the step prompt scored here
+      return None
+    sim, n = self.simulator, self.simulator.image_size
+    H, W = item.target_rgb.shape[:2]
+    resize = (lambda x: resize_nearest(x, n, n)) if (H, W) != (n, n) else (lambda x: x)
+    rgb = resize_rgb(item.target_rgb, n, n) if (H, W) != (n, n) else item.target_rgb
+    depth = None if item.target_depth is None else resize(item.target_depth).astype(np.float32)
+    cov = item.regions.get("covisible")
+    cov = None if cov is None else resize(cov).astype(bool)
+    if self._forcer is None:
+      self._forcer = TeacherForcer.from_sampler(sim.sampler)
+    # Without the true depth, the sampled depth stands in so RGB is scored after the same sequence.
+    step = StepInput.from_prepared(out, rgb, depth, cov, depth_fill=out.depth_codes[0], name=item.name)
+    [d] = diagnose_steps(self._forcer, sim.vocab, sim.codecs, [step])
+    table = step_table(sim.vocab, d)
+    return {"metrics": flat_metrics(table), "detail": {"teacher_forced": table, "true_depth": depth is not None}}
