@@ -19,7 +19,8 @@ def write_diagnostics_png(tables: dict[str, dict], path: str, title: str = "") -
   groups = [g for g, t in tables.items() if t]
   if not groups:
     raise ValueError("nothing to plot: every table is empty")
-  fig, axes = plt.subplots(len(groups), 2, figsize=(13, 3.6 * len(groups)), squeeze=False)
+  most = max(sum(len(s) for s in tables[g].values()) for g in groups)
+  fig, axes = plt.subplots(len(groups), 2, figsize=(max(13.0, 2.0 * most), 3.6 * len(groups)), squeeze=False)
   panels = (
     ("NLL per value token (nats)", (("model_nll", "Psi"), ("copy_nll", "copy prior"), ("chance_nll", "chance"))),
     (
