@@ -9,7 +9,7 @@ WORKDIR ?= runs/quickstart
 # override with `make quickstart PYOPENGL_PLATFORM=egl`.
 export PYOPENGL_PLATFORM ?= osmesa
 
-.PHONY: setup quickstart test lint format clean world-cpu world-study
+.PHONY: setup quickstart test lint format clean world-cpu world-study plan-env
 setup: $(VENV)/.installed
 
 $(VENV)/.installed: setup.py constraints.txt scripts/system_deps.sh
@@ -102,6 +102,17 @@ $(WORLD)/%/index.json: $(WORLD)/hlq_rgb/summary.json $(WORLD)/hlq_depth/summary.
 $(WORKDIR)/hlq_%/summary.json:
 	$(PY) -m experiments.train_tokenizer --config experiments/configs/hlq_$*.py:quick \
 		--config.workdir=$(WORKDIR)/hlq_$* $(HLQ_QUICK)
+
+# The TPU plan (experiments.plan) needs libtpu, which must not share the CPU environment:
+# with libtpu installed, jax's profiler loads libtpu's plugin (a segfault in CPU profiles) and
+# libtpu leaves a lockfile in the temp directory that later CPU runs trip over.
+PLAN_VENV ?= .venv-plan
+plan-env: $(PLAN_VENV)/.installed
+$(PLAN_VENV)/.installed: setup.py constraints.txt
+	test -x $(PLAN_VENV)/bin/python || $(PYTHON) -m venv $(PLAN_VENV)
+	$(PLAN_VENV)/bin/python -m pip install -q --upgrade pip
+	$(PLAN_VENV)/bin/python -m pip install -q -c constraints.txt -e '.[plan]'
+	touch $@
 
 # House style (pyproject.toml): `make format` applies it, `make lint` fails on drift.
 lint: setup

@@ -18,6 +18,7 @@ from typing import Any
 
 import numpy as np
 
+from geometry import validation
 from geometry.validation import se3_problem
 from p3sim_jax.atomic_dir import atomic_directory
 
@@ -127,17 +128,19 @@ def validate(clip: Clip) -> None:
     _check_shape(field, arr, dims, name)
     if field != "rgb" and arr.dtype != _FIELDS[field][0]:
       raise ClipFormatError(f"clip {name!r}, field {field!r}: expected dtype {_FIELDS[field][0]}, got {arr.dtype}")
-  if not np.all(np.isfinite(clip.rgb)) or clip.rgb.min() < 0 or clip.rgb.max() > 1:
-    raise ClipFormatError(f"clip {name!r}, field 'rgb': values must be finite and in [0, 1]")
-  if not np.all(np.isfinite(clip.K)) or abs(np.linalg.det(clip.K)) < 1e-12 or np.any(clip.K[2] != [0, 0, 1]):
-    raise ClipFormatError(f"clip {name!r}, field 'K': must be finite, invertible, last row [0, 0, 1]")
+  # The validity contract (docs/validity.md), shared with the codecs, the simulator and Gamma.
+  problems = {
+    "rgb": validation.rgb_problem(clip.rgb),
+    "K": validation.intrinsics_problem(clip.K),
+    "depth": None if clip.depth is None else validation.depth_problem(clip.depth),
+    "flow": None if clip.flow is None else validation.flow_problem(clip.flow, clip.flow_valid),
+  }
+  for field, problem in problems.items():
+    if problem:
+      raise ClipFormatError(f"clip {name!r}, field {field!r}: {problem}")
   for field in ("poses", "object_poses"):
     if getattr(clip, field) is not None:
       check_se3(getattr(clip, field), f"clip {name!r}, field {field!r}")
-  if clip.flow is not None and not np.all(
-    np.isfinite(clip.flow[clip.flow_valid] if clip.flow_valid is not None else clip.flow)
-  ):
-    raise ClipFormatError(f"clip {name!r}, field 'flow': non-finite values where flow is valid")
   if (clip.flow is None) != (clip.flow_valid is None):
     raise ClipFormatError(f"clip {name!r}: 'flow' and 'flow_valid' must come together")
   if (clip.object_poses is None) != (clip.object_labels is None):
@@ -180,6 +183,16 @@ def list_clips(root: str) -> list[str]:
   return sorted(os.path.join(root, d) for d in os.listdir(root) if is_clip_dir(os.path.join(root, d)))
 
 
+def list_clip_dirs(root: str) -> list[str]:
+  """Every visible subdirectory of `root`, sorted: the clips, and directories meant to be clips
+  that lack meta.json (which a reader should report by name rather than leave out)."""
+  if not os.path.isdir(root):
+    raise ClipFormatError(f"clip root {root!r} is not a directory")
+  return sorted(
+    os.path.join(root, d) for d in os.listdir(root) if not d.startswith(".") and os.path.isdir(os.path.join(root, d))
+  )
+
+
 def load_clip(path: str, fields: tuple[str, ...] | None = None) -> Clip:
   """Read and validate the clip at `path`. `fields` limits which optional arrays are read."""
   name = os.path.basename(os.path.normpath(path))
@@ -189,8 +202,10 @@ def load_clip(path: str, fields: tuple[str, ...] | None = None) -> Clip:
   try:
     with open(meta_path) as f:
       meta = json.load(f)
-  except (OSError, json.JSONDecodeError) as e:
+  except (OSError, ValueError) as e:  # ValueError: JSONDecodeError, UnicodeDecodeError
     raise ClipFormatError(f"clip {name!r}: corrupt {META_FILE}: {e}") from e
+  if not isinstance(meta, dict):
+    raise ClipFormatError(f"clip {name!r}: {META_FILE} must be a JSON object, got {type(meta).__name__}")
   if meta.get("format") != FORMAT_NAME or meta.get("version") != FORMAT_VERSION:
     raise ClipFormatError(
       f"clip {name!r}: not a {FORMAT_NAME} v{FORMAT_VERSION} clip "
@@ -213,6 +228,10 @@ def load_clip(path: str, fields: tuple[str, ...] | None = None) -> Clip:
     if arr.dtype != dtype:
       raise ClipFormatError(f"clip {name!r}, field {field!r}: expected dtype {dtype}, got {arr.dtype}")
     arrays[field] = arr
+  if meta.get("frames") != arrays["rgb"].shape[0]:
+    raise ClipFormatError(
+      f"clip {name!r}: {META_FILE} says frames={meta.get('frames')!r}, rgb.npy has {arrays['rgb'].shape[0]}"
+    )
   arrays["rgb"] = arrays["rgb"].astype(np.float32) / 255.0
   clip = Clip(meta=meta, **arrays)
   validate(clip)

@@ -80,6 +80,24 @@ def example_dataset(
   return ds, builder
 
 
+def die_with_parent(worker_index: int = 0, worker_count: int = 0) -> None:
+  """grain worker set-up: the kernel kills this worker when its parent dies (kill -9 of the
+  trainer included), so no orphaned worker (nor multiprocessing's resource tracker, which
+  exits once every process holding it has) outlives the run. Linux only; elsewhere a no-op."""
+  import ctypes
+  import os
+  import signal
+  import sys
+
+  if not sys.platform.startswith("linux"):
+    return
+  pr_set_pdeathsig = 1
+  parent = os.getppid()
+  ctypes.CDLL(None, use_errno=True).prctl(pr_set_pdeathsig, int(signal.SIGKILL), 0, 0, 0)
+  if os.getppid() != parent:  # the parent died before the call above
+    os._exit(1)
+
+
 def process_rows(batch_sharding, global_batch: int, length: int) -> list[int]:
   """Rows of the (global_batch, length) array that this process's devices hold, in order."""
   idx = batch_sharding.addressable_devices_indices_map((global_batch, length))
@@ -150,7 +168,8 @@ class GlobalBatchIterator(Iterator[dict]):
     )
     if self.worker_count > 0:
       ds = ds.mp_prefetch(
-        grain.MultiprocessingOptions(num_workers=self.worker_count, per_worker_buffer_size=self.buffer)
+        grain.MultiprocessingOptions(num_workers=self.worker_count, per_worker_buffer_size=self.buffer),
+        worker_init_fn=die_with_parent,
       )
     self._it = iter(ds)
 

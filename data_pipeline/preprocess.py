@@ -2,9 +2,14 @@
 
 Each process takes every n-th clip of the sorted clip list (`shard=(i, n)`), writes only
 those, and skips clips the store already marks complete. Whoever finds every clip
-complete writes the index. A clip that cannot be read stops the run with its name,
+complete writes the index. A clip that cannot be read (no or malformed meta.json, a
+frame count that disagrees with its arrays, an invalid array) stops the run with its name,
 unless skip_bad, which logs it, counts it, marks it bad in the store and moves on (the
 index then leaves it out; a later run retries it).
+
+Every run redoes complete clips whose shard files are gone; `verify` also re-reads every
+complete clip of this shard (chunk checksums and the marker's digests) and redoes the
+damaged ones.
 """
 
 from __future__ import annotations
@@ -20,6 +25,7 @@ from typing import Protocol
 import numpy as np
 
 from data_pipeline import clip_format
+from data_pipeline.store_integrity import missing_shards, verify_clip
 from data_pipeline.token_store import StoreWriter, flow_array, make_plan
 
 log = logging.getLogger(__name__)
@@ -46,6 +52,8 @@ class Summary:
   skipped_complete: int = 0
   written: int = 0
   bad: list[str] = dataclasses.field(default_factory=list)
+  verified: int = 0  # complete clips re-read against their checksums and digests (verify)
+  repaired: list[str] = dataclasses.field(default_factory=list)  # damaged clips found and rewritten
   truncated: int = 0  # clips longer than max_frames (their first max_frames kept)
   frames: int = 0
   seconds: float = 0.0
@@ -56,6 +64,10 @@ class Summary:
     d["bad_count"] = len(self.bad)
     d["frames_per_s"] = self.frames / self.seconds if self.seconds else 0.0
     return d
+
+
+def tqdm_or_none(progress: Callable | None, items: list, desc: str):
+  return progress(items, desc=desc, unit="clip") if progress else items
 
 
 def fit_clip(clip: clip_format.Clip, size: int) -> dict[str, np.ndarray | None]:
@@ -194,15 +206,51 @@ def store_plan(names: list[str], codecs: Mapping[str, Codec], seq_cfg, max_frame
   )
 
 
-def _max_frames(paths: list[str]) -> int:
-  t = 0
+def clip_frames(path: str) -> int:
+  """A clip's frame count from meta.json, checked against rgb.npy's header (no array is read)."""
+  name = os.path.basename(path)
+  meta_path = os.path.join(path, clip_format.META_FILE)
+  if not os.path.isfile(meta_path):
+    raise BadClipError(f"clip {name!r}: no {clip_format.META_FILE} in {path!r}")
+  try:
+    with open(meta_path) as f:
+      meta = json.load(f)
+  except (OSError, UnicodeDecodeError, json.JSONDecodeError) as e:
+    raise BadClipError(f"clip {name!r}: unreadable {clip_format.META_FILE}: {e}") from e
+  if not isinstance(meta, dict):
+    raise BadClipError(f"clip {name!r}: {clip_format.META_FILE} must be a JSON object, got {type(meta).__name__}")
+  frames = meta.get("frames")
+  if isinstance(frames, bool) or not isinstance(frames, int) or frames < 1:
+    raise BadClipError(f"clip {name!r}: {clip_format.META_FILE} needs 'frames' (a positive integer), got {frames!r}")
+  rgb = os.path.join(path, "rgb.npy")
+  try:
+    shape = np.load(rgb, mmap_mode="r").shape  # reads the header only
+  except (OSError, ValueError) as e:
+    raise BadClipError(f"clip {name!r}: cannot read {rgb}: {e}") from e
+  if not shape or shape[0] != frames:
+    raise BadClipError(f"clip {name!r}: meta.json says {frames} frames, rgb.npy has shape {tuple(shape)}")
+  return frames
+
+
+def scan_clips(paths: list[str], skip_bad: bool) -> tuple[dict[str, int], dict[str, str]]:
+  """({name: frames} of the readable clips, {name: reason} of the others); stops on the first bad
+  clip unless skip_bad."""
+  frames, bad = {}, {}
   for p in paths:
+    name = os.path.basename(p)
     try:
-      with open(os.path.join(p, clip_format.META_FILE)) as f:
-        t = max(t, int(json.load(f)["frames"]))
-    except (OSError, ValueError, KeyError) as e:
-      raise BadClipError(f"clip {os.path.basename(p)!r}: unreadable {clip_format.META_FILE}: {e}") from e
-  return t
+      frames[name] = clip_frames(p)
+    except BadClipError as e:
+      if not skip_bad:
+        raise
+      log.warning("skipping bad clip %s: %s", name, e)
+      bad[name] = str(e)
+  return frames, bad
+
+
+def _max_frames(paths: list[str]) -> int:
+  """The longest clip's frame count (strict: the first bad clip is a BadClipError)."""
+  return max(scan_clips(paths, skip_bad=False)[0].values())
 
 
 def preprocess(
@@ -213,6 +261,7 @@ def preprocess(
   *,
   shard: tuple[int, int] = (0, 1),
   skip_bad: bool = False,
+  verify: bool = False,
   max_frames: int | None = None,
   batch: int = 16,
   progress: Callable | None = None,
@@ -223,19 +272,46 @@ def preprocess(
   i, n = shard
   if not 0 <= i < n:
     raise ValueError(f"shard {i}/{n}: need 0 <= i < n")
-  paths = clip_format.list_clips(clips_dir)
+  paths = clip_format.list_clip_dirs(clips_dir)
   if not paths:
     raise BadClipError(f"no clips under {clips_dir}")
   names = [os.path.basename(p) for p in paths]
+  frames, bad = scan_clips(paths, skip_bad)
+  if not frames:
+    raise BadClipError(f"no readable clips under {clips_dir} ({len(bad)} bad: {sorted(bad)[:5]})")
   if max_frames is None:
-    max_frames = _max_frames(paths)
+    max_frames = max(frames.values())
+  if max_frames < 1:
+    raise ValueError(f"max_frames must be >= 1, got {max_frames}")
   plan = store_plan(names, codecs, seq_cfg, max_frames, flow_gaps)
   writer = StoreWriter(out, plan)
-  done = writer.completed_rows()
   mine = list(range(i, len(paths), n))
   summary = Summary(planned=len(paths), assigned=len(mine))
-  todo = [r for r in mine if r not in done]
-  summary.skipped_complete = len(mine) - len(todo)
+  done = writer.completed_rows() & set(mine)
+  # A complete clip whose shard file is gone is redone (one listing per array, every run);
+  # --verify also re-reads every complete clip against its checksums and digests.
+  damaged = {r: f"shard missing for {', '.join(ms)}" for r, ms in missing_shards(writer, done).items()}
+  if verify:
+    for r in tqdm_or_none(progress, sorted(done - set(damaged)), f"verify shard {i}/{n}"):
+      problem = verify_clip(writer, r)
+      if problem:
+        damaged[r] = problem
+    summary.verified = len(done)
+  for r, problem in sorted(damaged.items()):
+    log.warning("clip %s is damaged in the store (%s): rewriting it", names[r], problem)
+    writer.invalidate(r)
+    summary.repaired.append(names[r])
+  done -= set(damaged)
+  todo = []
+  for r in mine:
+    if r in done:
+      continue
+    if names[r] in bad:
+      writer.mark_bad(names[r], bad[names[r]])
+      summary.bad.append(names[r])
+      continue
+    todo.append(r)
+  summary.skipped_complete = len(done)
   t0 = time.perf_counter()
   bar = progress(total=len(todo), desc=f"preprocess shard {i}/{n}", unit="clip") if progress else None
   for r in todo:

@@ -13,16 +13,25 @@ Layout under STORE (a local path or any tensorstore kvstore URL, e.g. gs://bucke
                           frames, g = 2..G: (num_clips, frames - g, ...), t -> t+g at frame t.
                           A clip whose geometry cannot give it (data_pipeline.pair_flow) has
                           fewer gaps; index.json's clips.flow_gaps says how many.
-  complete/<row>.json     written after a clip's arrays: {name, row, frames, modalities}.
-                          A clip without it is not in the store (a killed write is redone).
+  complete/<row>.json     written after a clip's arrays: {name, row, frames, modalities,
+                          digests}. A clip without it is not in the store (a killed write
+                          is redone).
   index.json              plan + the completed clips' table; written when every planned clip
                           is complete. The loader reads only this.
 
 Codes are stored as uint16 when the codebook fits (else int32).
+
+Integrity (nothing is read silently wrong): every inner chunk (one clip frame) carries a
+crc32c checksum that tensorstore verifies on read, and arrays are opened with
+`fill_missing_data_reads=False`, so a deleted shard or chunk is an error naming the clip,
+never a frame of zeros (chunks equal to the fill value are stored for the same reason).
+Each completion marker also records a sha256 per array of the codes as written
+(data_pipeline/store_integrity.py re-reads a clip and compares: preprocess --verify).
 """
 
 from __future__ import annotations
 
+import hashlib
 import json
 import os
 from collections.abc import Iterable, Mapping, Sequence
@@ -31,8 +40,10 @@ from typing import Any
 import numpy as np
 import tensorstore as ts
 
+from data_pipeline.store_index import index_problem
+
 FORMAT = "p3sim-token-store"
-VERSION = 1
+VERSION = 2  # 2: per-chunk crc32c, stored fill-value chunks, digests in the markers
 
 
 class StoreError(ValueError):
@@ -67,8 +78,20 @@ def stored_arrays(modalities: Mapping[str, Mapping[str, Any]]) -> dict[str, tupl
   return out
 
 
+def codes_digest(codes: np.ndarray, dtype: str) -> str:
+  """sha256 of a clip's codes as stored (dtype, little endian, C order)."""
+  return hashlib.sha256(np.ascontiguousarray(codes, np.dtype(dtype).newbyteorder("<")).tobytes()).hexdigest()
+
+
 def _array_spec(url: str, modality: str, shape: Sequence[int] | None = None, dtype: str | None = None) -> dict:
-  spec: dict[str, Any] = {"driver": "zarr3", "kvstore": f"{url}codes/{modality}/"}
+  spec: dict[str, Any] = {
+    "driver": "zarr3",
+    "kvstore": f"{url}codes/{modality}/",
+    # A chunk that is not there is an error, not the fill value (a deleted shard is loud).
+    "fill_missing_data_reads": False,
+    # ... so a chunk that happens to equal the fill value must be written all the same.
+    "store_data_equal_to_fill_value": True,
+  }
   if shape is not None:
     n, t, hp, wp, c = shape
     spec["metadata"] = {
@@ -81,7 +104,7 @@ def _array_spec(url: str, modality: str, shape: Sequence[int] | None = None, dty
           "name": "sharding_indexed",
           "configuration": {
             "chunk_shape": [1, 1, hp, wp, c],
-            "codecs": [{"name": "bytes", "configuration": {"endian": "little"}}],
+            "codecs": [{"name": "bytes", "configuration": {"endian": "little"}}, {"name": "crc32c"}],
             "index_codecs": [{"name": "bytes", "configuration": {"endian": "little"}}, {"name": "crc32c"}],
           },
         }
@@ -102,7 +125,13 @@ class _Kv:
     r = self.kv.read(key).result()
     if r.state != "value":
       return None
-    return json.loads(r.value.decode())
+    return self._parse(key, r.value)
+
+  def _parse(self, key: str, value: bytes) -> Any:
+    try:
+      return json.loads(value.decode())
+    except (UnicodeDecodeError, json.JSONDecodeError) as e:
+      raise StoreError(f"{self.url}{key} is not valid JSON ({e}); the store is damaged") from e
 
   def read_json_many(self, keys: Sequence[str], chunk: int = 4096) -> list[Any]:
     """Concurrent reads (a store's millions of completion markers on gs:// in minutes, not hours)."""
@@ -113,7 +142,7 @@ class _Kv:
         r = f.result()
         if r.state != "value":
           raise StoreError(f"{self.url}{k} vanished while reading the completion markers")
-        out.append(json.loads(r.value.decode()))
+        out.append(self._parse(k, r.value))
     return out
 
   def write_json(self, key: str, obj: Any) -> None:
@@ -229,7 +258,7 @@ class StoreWriter:
     if sum(1 for a in codes if self.layout[a][0] == "flow") != gaps:
       raise StoreError(f"clip {name!r}: flow gaps must be 1..k without holes, got {sorted(codes)}")
     frames = int(codes["rgb"].shape[0])
-    futures = []
+    futures, digests = [], {}
     for a, c in codes.items():
       m, fewer = self.layout[a]
       spec = self.plan["modalities"][m]
@@ -239,16 +268,22 @@ class StoreWriter:
         raise StoreError(f"clip {name!r}: {a} codes have shape {c.shape}, expected {(want_t, g, g, spec['n_codes'])}")
       if c.size and (c.min() < 0 or c.max() >= spec["codebook_size"]):
         raise StoreError(f"clip {name!r}: {a} codes outside [0, {spec['codebook_size']})")
+      stored = c.astype(spec["dtype"])
+      digests[a] = codes_digest(stored, spec["dtype"])
       if want_t:
-        futures.append(self.arrays[a][row, :want_t].write(c.astype(spec["dtype"])))
+        futures.append(self.arrays[a][row, :want_t].write(stored))
     for f in futures:
       f.result()
     mods = sorted({self.layout[a][0] for a in codes})
-    record = {"name": name, "row": row, "frames": frames, "modalities": mods}
+    record = {"name": name, "row": row, "frames": frames, "modalities": mods, "digests": digests}
     if gaps > 1:
       record["flow_gaps"] = gaps
     self.kv.write_json(f"complete/{row:09d}.json", record)
     self.kv.delete(f"bad/{row:09d}.json")
+
+  def invalidate(self, row: int) -> None:
+    """Forget that a clip is complete (its next preprocess run rewrites it)."""
+    self.kv.delete(f"complete/{row:09d}.json")
 
   def mark_bad(self, name: str, reason: str) -> None:
     """Record a clip skipped as unreadable (--skip-bad): the index then leaves it out."""
@@ -293,8 +328,15 @@ class TokenStore:
         f"{path}: no index.json (not a token store, or preprocessing has not finished "
         f"every clip; rerun experiments.preprocess)"
       )
-    if index.get("format") != FORMAT or index.get("version") != VERSION:
-      raise StoreError(f"{path}: not a {FORMAT} v{VERSION} store")
+    if not isinstance(index, dict) or index.get("format") != FORMAT or index.get("version") != VERSION:
+      got = (index.get("format"), index.get("version")) if isinstance(index, dict) else type(index).__name__
+      raise StoreError(
+        f"{path}: index.json is not a {FORMAT} v{VERSION} index (got {got}); stores of older versions lack "
+        f"per-chunk checksums: rebuild with experiments.preprocess"
+      )
+    problem = index_problem(index)
+    if problem:
+      raise StoreError(f"{path}: index.json is damaged: {problem} (rerun experiments.preprocess to rewrite it)")
     self.index = index
     self.image_size, self.patch_size, self.grid = index["image_size"], index["patch_size"], index["grid"]
     self.modalities = dict(index["modalities"])
@@ -369,11 +411,17 @@ class TokenStore:
       else:
         futures.append((arrays[m][row][frames].read(), None))
     out = []
-    for (m, _, _), f in zip(requests, futures):
+    for (m, i, frames), f in zip(requests, futures):
       if f is None:
         n_codes = self.modalities[self.layout[m][0]]["n_codes"]
         out.append(np.zeros((0, self.grid, self.grid, n_codes), np.int64))
         continue
-      data = f[0].result()
+      try:
+        data = f[0].result()
+      except ValueError as e:  # tensorstore: a missing chunk (NOT_FOUND) or a bad checksum (DATA_LOSS)
+        raise StoreError(
+          f"token store {self.path}: clip {self.names[i]!r} (row {int(self.rows[i])}), {m} frames "
+          f"{list(frames)[:8]}: {e}. Rerun experiments.preprocess with --verify to rewrite damaged clips."
+        ) from e
       out.append(data if f[1] is None else data[f[1]])
     return out

@@ -130,6 +130,8 @@ def main(argv) -> None:
     raise SystemExit("--data is required")
   if bool(config.predictor) == bool(config.predictions):
     raise SystemExit("give exactly one of --predictor NAME and --predictions DIR")
+  if config.predictions and not os.path.isdir(config.predictions):
+    raise SystemExit(f"--predictions {config.predictions!r} is not a directory (scoring it would score 0 items)")
 
   from p3sim_jax.eval.edit_adherence import make_mask_source
   from p3sim_jax.eval.lpips import LPIPS

@@ -75,6 +75,10 @@ def main(argv):
       ("families", _FLAGS["families"].value),
     ]:
       cli.set_if_given(config, dotted, value)
+  if isinstance(config.clips, bool) or not isinstance(config.clips, int) or config.clips < 1:
+    raise SystemExit(f"error: --clips must be a positive integer, got {config.clips!r}")
+  if not config.out:
+    raise SystemExit("error: --out (or config.out) is required")
   world = SyntheticConfig(**config.world.to_dict())
   os.makedirs(config.out, exist_ok=True)
   plan = clip_names(config.families, config.seed, config.clips)

@@ -1,6 +1,6 @@
 """Ahead-of-time plan: compile the real train step for a TPU topology on this (CPU) host.
 
-    pip install -e '.[plan]'          # libtpu, the TPU compiler (not in the base install)
+    make plan-env                     # libtpu, the TPU compiler, in its own .venv-plan (never the CPU env)
     python -m experiments.plan --config experiments/configs/p3sim_7b_v5e256.py
 
 Like MaxText's train_compile.py: jax.experimental.topologies gives the topology's abstract

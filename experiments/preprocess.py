@@ -2,11 +2,13 @@
 
     python -m experiments.preprocess --clips runs/quickstart/clips --out runs/quickstart/store \
         [--config experiments/configs/data_cpu.py] [--codec rgb=DIR --codec depth=DIR --codec flow=DIR] \
-        [--shard i/n | --jax-distributed] [--skip-bad] [--max-frames T] [--sequence-figure PNG]
+        [--shard i/n | --jax-distributed] [--skip-bad] [--verify] [--max-frames T] [--sequence-figure PNG]
 
 --codec MODALITY=DIR loads a trained codec (p3sim_jax.tokenizer.load_codec); MODALITY=reference
 uses the training-free reference codec (the default for every modality not given);
-MODALITY=none leaves the modality out. --out may be a local path or a kvstore URL (gs://...).
+MODALITY=none leaves the modality out. --verify re-reads every complete clip (per-chunk
+checksums, per-clip digests) and rewrites the damaged ones; without it, a run still redoes
+complete clips whose shard files are gone. --out may be a local path or a kvstore URL (gs://...).
 Prints a summary JSON as the last line.
 """
 
@@ -29,6 +31,9 @@ JAX_DISTRIBUTED = flags.DEFINE_bool(
   "jax-distributed", False, "call jax.distributed.initialize() and shard by JAX process index"
 )
 SKIP_BAD = flags.DEFINE_bool("skip-bad", False, "log and count unreadable clips instead of stopping")
+VERIFY = flags.DEFINE_bool(
+  "verify", False, "re-read every complete clip of this shard (checksums, digests) and rewrite the damaged ones"
+)
 MAX_FRAMES = flags.DEFINE_integer("max-frames", None, "frames kept per clip (default: the longest clip)")
 BATCH = flags.DEFINE_integer("batch", 16, "frames per codec call")
 FIGURE = flags.DEFINE_string(
@@ -90,15 +95,18 @@ def main(argv):
     config.sequence,
     shard=(i, n),
     skip_bad=SKIP_BAD.value,
+    verify=VERIFY.value,
     max_frames=MAX_FRAMES.value,
     batch=BATCH.value,
     progress=tqdm,
     flow_gaps=int(config.data.get("flow_gaps", 1)),
   )
   d = summary.as_dict()
+  verified = f" ({d['verified']} verified)" if VERIFY.value else ""
   print(
     f"preprocess shard {i}/{n}: wrote {d['written']} clips ({d['frames']} frames, "
-    f"{d['frames_per_s']:.1f} frames/s), skipped {d['skipped_complete']} complete, {d['bad_count']} bad; "
+    f"{d['frames_per_s']:.1f} frames/s), skipped {d['skipped_complete']} complete, {d['bad_count']} bad, "
+    f"{len(d['repaired'])} damaged and rewritten{verified}; "
     f"index {'written' if d['index_written'] else 'pending other shards'}"
   )
   if FIGURE.value and summary.index_written:

@@ -121,11 +121,19 @@ def main(argv):
     jax.distributed.initialize(**kwargs)
   config = CONFIG.value
   from p3sim_jax.train import sharding as sharding_lib
-  from p3sim_jax.train.loop import train
+  from p3sim_jax.train.loop import NonFiniteError, train
+  from p3sim_jax.train.workdir_lock import WorkdirLockedError
 
-  mesh = sharding_lib.make_mesh(config.mesh)
-  source = make_source(config, mesh)
-  summary = train(config, WORKDIR.value, source, mesh=mesh, heldout=make_heldout(config, mesh, source))
+  try:
+    mesh = sharding_lib.make_mesh(config.mesh)
+    source = make_source(config, mesh)
+    summary = train(config, WORKDIR.value, source, mesh=mesh, heldout=make_heldout(config, mesh, source))
+  except (WorkdirLockedError, NonFiniteError) as e:  # expected outcomes: a message, not a traceback
+    logging.error("%s", e)
+    raise SystemExit(f"error: {e}") from None
+  except KeyboardInterrupt:  # Ctrl-C before training began (train() itself saves and returns)
+    logging.warning("interrupted before training started: nothing to save")
+    raise SystemExit(130) from None
   if jax.process_index() == 0:
     print(json.dumps(summary))
 

@@ -150,6 +150,7 @@ def train(config) -> dict:
   from p3sim_jax.tokenizer.perceptual import load_feature_network
   from p3sim_jax.tokenizer.train import (
     FrameSampler,
+    check_finite,
     data_mesh,
     evaluate_split,
     init_model,
@@ -238,6 +239,7 @@ def train(config) -> dict:
     return scalars
 
   acc, steps_done = {}, 0
+  unchecked, last_saved = None, start or None  # NaN guard: (step, terms) not yet checked
   stopped_early = False
   bar = tqdm(range(start, t.steps), initial=start, total=t.steps, desc=f"hlq {cfg.modality}")
   for step in bar:
@@ -245,9 +247,15 @@ def train(config) -> dict:
     lr = learning_rate(progress(step), step, t.lr, t.warmup)
     params, opt_state, terms = step_fn(params, opt_state, batch, perceptual_params, np.float32(lr))
     steps_done += 1
-    for k, v in terms.items():
-      acc[k] = acc.get(k, 0.0) + v
     done = step + 1
+    if unchecked is not None:  # the previous step (done by now: no stall)
+      check_finite(*unchecked, last_saved)
+    unchecked = (done, terms)
+    if done % t.checkpoint_every == 0 or done == t.steps:
+      check_finite(done, terms, last_saved)
+    for k, v in terms.items():
+      if k != "finite":
+        acc[k] = acc.get(k, 0.0) + v
     if done % t.log_every == 0 or done == t.steps:
       n = max(1, (done - start) % t.log_every or t.log_every)
       rec = {k: float(v) / n for k, v in acc.items()}
@@ -275,6 +283,7 @@ def train(config) -> dict:
       acc = {}
     if done % t.checkpoint_every == 0:
       save(done)
+      last_saved = done
     if done % t.eval_every == 0 and done != t.steps:
       run_eval(done)
     if t.max_minutes and elapsed() > 60 * t.max_minutes:
@@ -287,6 +296,8 @@ def train(config) -> dict:
       stopped_early = True
       break
   final_step = start + steps_done
+  if unchecked is not None:
+    check_finite(*unchecked, last_saved)
   train_seconds = elapsed()
   if steps_done and manager.latest_step() != final_step:
     save(final_step)

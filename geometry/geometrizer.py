@@ -120,14 +120,30 @@ def geometrize(
   missing from it has unknown motion (no flow, no depth where it is hit first).
   """
   cfg = config or GeometrizerConfig()
+  if not isinstance(cfg, GeometrizerConfig):
+    raise ValueError(
+      f"config must be a GeometrizerConfig (GeometrizerConfig(**d) from a dict), got {type(cfg).__name__}"
+    )
   depth, valid = validation.check_depth(depth)
   K = validation.check_intrinsics(K)
   pose = validation.check_se3("pose", pose)
   target_pose = validation.check_se3("target_pose", target_pose)
   seg = validation.check_seg(seg, depth.shape)
   motions = validation.check_motions(motions)
+  pose, target_pose, motions = to_local_frame(pose, target_pose, motions)
   points = backproject(depth, K, pose)
   objects = frame_geometry(depth, valid, seg, K, pose, motions, cfg, points)
   sparse, sparse_valid, kind, label = render_sparse_depth(objects, motions, K, target_pose, depth.shape)
   flow, flow_valid = reproject_flow(depth, valid, seg, K, pose, target_pose, motions, points)
-  return Conditioning(flow, flow_valid, sparse, sparse_valid, kind, label)
+  return validation.check_conditioning(Conditioning(flow, flow_valid, sparse, sparse_valid, kind, label))
+
+
+def to_local_frame(pose: np.ndarray, target_pose: np.ndarray, motions):
+  """The same scene in a world frame centred on the source camera (flow and z-depth do not
+  change): meshes are rendered in float32, which far from the origin (poses translated by
+  1e6) would round vertices by centimetres and kill valid depth."""
+  shift, unshift = np.eye(4), np.eye(4)
+  shift[:3, 3], unshift[:3, 3] = -pose[:3, 3], pose[:3, 3]
+  if motions is not None:
+    motions = {label: shift @ m @ unshift for label, m in motions.items()}
+  return shift @ pose, shift @ target_pose, motions

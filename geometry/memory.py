@@ -134,6 +134,8 @@ class SceneMemory:
 
   def __init__(self, config: MemoryConfig | None = None, **overrides):
     cfg = config or MemoryConfig()
+    if not isinstance(cfg, MemoryConfig):
+      raise ValueError(f"config must be a MemoryConfig (MemoryConfig(**d) from a dict), got {type(cfg).__name__}")
     self.config = dataclasses.replace(cfg, **overrides) if overrides else cfg
     self._objects: dict[int, _Object] = {}
     self._poses: list[np.ndarray] = []
@@ -312,7 +314,7 @@ class SceneMemory:
     target_pose = validation.check_se3("target_pose", target_pose)
     motions = validation.check_motions(motions)
     K = self._last["K"] if K is None else validation.check_intrinsics(K)
-    shape = self._last["depth"].shape if shape is None else tuple(int(s) for s in shape)
+    shape = self._last["depth"].shape if shape is None else validation.check_image_shape(shape)
     sparse, sparse_valid, kind, label = render_sparse_depth(self._geometry(), motions, K, target_pose, shape)
     last = self._last
     if self.config.exact_last_frame and np.any(last["valid"]):
@@ -331,7 +333,7 @@ class SceneMemory:
       )
     else:  # flow lives on the source grid; another size has none
       flow, flow_valid = np.zeros(shape + (2,), np.float32), np.zeros(shape, bool)
-    return Conditioning(flow, flow_valid, sparse, sparse_valid, kind, label)
+    return validation.check_conditioning(Conditioning(flow, flow_valid, sparse, sparse_valid, kind, label))
 
   def surface_points(self, label: int | None = None) -> np.ndarray:
     """(N, 3) fused surface points (world, current frame) of one object or all."""

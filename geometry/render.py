@@ -31,6 +31,12 @@ def render_first_hit(
 ) -> tuple[np.ndarray, np.ndarray]:
   """((H, W) int32 code or NO_HIT, (H, W) float32 z-depth, 0 where nothing was hit)."""
   h, w = shape
+  # Render in the camera's local frame: vertices relative to the camera centre (in float64,
+  # before the float32 the GPU path takes), so world coordinates far from the origin (poses
+  # translated by 1e6) lose no precision. z-depth is unchanged by the shift.
+  origin = np.asarray(pose, np.float64)[:3, 3]
+  local_pose = np.array(pose, np.float64)
+  local_pose[:3, 3] = 0.0
   scene = pyrender.Scene(bg_color=[0, 0, 0, 0], ambient_light=[0, 0, 0])
   seg_map = {}
   for item in items:
@@ -39,7 +45,7 @@ def render_first_hit(
     if not 0 <= item.code <= MAX_CODE:
       raise ValueError(f"render code {item.code} out of range")
     prim = pyrender.Primitive(
-      positions=np.asarray(item.vertices, np.float32),
+      positions=(np.asarray(item.vertices, np.float64) - origin).astype(np.float32),
       indices=np.asarray(item.faces, np.uint32),
       mode=pyrender.constants.GLTF.TRIANGLES,
     )
@@ -48,7 +54,7 @@ def render_first_hit(
     seg_map[node] = np.array([(c >> 16) & 255, (c >> 8) & 255, c & 255], dtype=np.float64)
   # pyrender's intrinsics treat pixel edges as integers; ours put pixel centres there.
   cam = pyrender.IntrinsicsCamera(fx=K[0, 0], fy=K[1, 1], cx=K[0, 2] + 0.5, cy=K[1, 2] + 0.5, znear=znear, zfar=zfar)
-  scene.add(cam, pose=pose @ OPENCV_TO_OPENGL)
+  scene.add(cam, pose=local_pose @ OPENCV_TO_OPENGL)
   renderer = offscreen_renderer(w, h)
   colour, depth = renderer.render(scene, flags=pyrender.RenderFlags.SEG, seg_node_map=seg_map)
   colour = colour.astype(np.int32)

@@ -1,4 +1,9 @@
-"""Input checks for the public entry points: clear `ValueError`s that name the argument.
+"""The validity contract of the project (docs/validity.md), in one module.
+
+Every public entry point that takes images, depth, intrinsics, poses or flow (the clip
+loader, the codecs' encode, the simulator's frames, Gamma and mu) checks its inputs here.
+The `*_problem` functions say what is wrong (or None) and each part raises its own error
+type with the message; the `check_*` functions raise ValueError naming the argument.
 
 Geometry is called at rollout time on model outputs; a silently wrong pose or a depth map
 of the wrong shape would give silently wrong conditioning, so every entry point checks.
@@ -49,19 +54,73 @@ def check_se3(name: str, transform) -> np.ndarray:
   return t.astype(np.float64)
 
 
-def check_intrinsics(K) -> np.ndarray:
-  """(3, 3) float64 pinhole intrinsics without skew (the renderer has none)."""
+def intrinsics_problem(K) -> str | None:
+  """K: (3, 3), finite, fx > 0 and fy > 0, no skew, last row [0, 0, 1] (the renderer's model)."""
   k = np.asarray(K)
   if k.shape != (3, 3):
-    raise ValueError(f"K must be (3, 3), got shape {k.shape}")
+    return f"must be (3, 3), got shape {k.shape}"
+  if not (np.issubdtype(k.dtype, np.floating) or np.issubdtype(k.dtype, np.integer)):
+    return f"must be numeric, got dtype {k.dtype}"
   k = k.astype(np.float64)
   if not np.all(np.isfinite(k)):
-    raise ValueError("K has non-finite entries")
+    return "has non-finite entries"
   if not (k[0, 0] > 0 and k[1, 1] > 0):
-    raise ValueError(f"K is singular or flipped: focal lengths fx={k[0, 0]}, fy={k[1, 1]} must be > 0")
+    return f"is singular or flipped: focal lengths fx={k[0, 0]}, fy={k[1, 1]} must be > 0"
   if not np.allclose(k[2], [0, 0, 1]) or k[1, 0] != 0 or k[0, 1] != 0:
-    raise ValueError(f"K must be [[fx, 0, cx], [0, fy, cy], [0, 0, 1]] (no skew), got {k.tolist()}")
-  return k
+    return f"must be [[fx, 0, cx], [0, fy, cy], [0, 0, 1]] (no skew), got {k.tolist()}"
+  return None
+
+
+def check_intrinsics(K) -> np.ndarray:
+  """(3, 3) float64 pinhole intrinsics without skew (the renderer has none)."""
+  problem = intrinsics_problem(K)
+  if problem:
+    raise ValueError(f"K {problem}")
+  return np.asarray(K).astype(np.float64)
+
+
+def rgb_problem(rgb) -> str | None:
+  """Images: float, finite, in [0, 1] (any leading shape; uint8 exists only on disk)."""
+  x = np.asarray(rgb)
+  if not np.issubdtype(x.dtype, np.floating):
+    return f"must be float in [0, 1], got dtype {x.dtype}"
+  if not np.all(np.isfinite(x)):
+    return "has NaN or infinite values"
+  if x.size and (x.min() < 0 or x.max() > 1):
+    return f"must lie in [0, 1], got [{x.min():.3g}, {x.max():.3g}]"
+  return None
+
+
+def depth_problem(depth) -> str | None:
+  """z-depth: float; 0, NaN and +inf mean "no measurement"; negative values (and -inf) are errors."""
+  d = np.asarray(depth)
+  if not np.issubdtype(d.dtype, np.floating):
+    return f"must be a float array (z-depth), got dtype {d.dtype}"
+  negative = d < 0  # NaN compares False: it is "no measurement"
+  if np.any(negative):
+    return f"has {int(negative.sum())} negative values (min {d[negative].min()}); use 0, NaN or +inf for no measurement"
+  return None
+
+
+def depth_validity(depth) -> np.ndarray:
+  """Where a contract-valid depth map holds a measurement (finite and > 0)."""
+  d = np.asarray(depth)
+  return np.isfinite(d) & (d > 0)
+
+
+def flow_problem(flow, valid=None) -> str | None:
+  """Flow (..., 2) float: finite wherever it is marked valid (everywhere without a mask)."""
+  f = np.asarray(flow)
+  if f.shape[-1:] != (2,):
+    return f"must end in (..., 2) (dx, dy), got shape {f.shape}"
+  if not np.issubdtype(f.dtype, np.floating):
+    return f"must be float, got dtype {f.dtype}"
+  finite = np.all(np.isfinite(f), axis=-1)
+  if valid is not None:
+    finite = finite | ~np.asarray(valid, bool)
+  if not np.all(finite):
+    return f"has non-finite values at {int((~finite).sum())} valid pixels"
+  return None
 
 
 def check_depth(depth, name: str = "depth") -> tuple[np.ndarray, np.ndarray]:
@@ -71,14 +130,23 @@ def check_depth(depth, name: str = "depth") -> tuple[np.ndarray, np.ndarray]:
     raise ValueError(f"{name} must be (H, W), got shape {d.shape}")
   if d.shape[0] < 2 or d.shape[1] < 2:
     raise ValueError(f"{name} must be at least 2x2, got {d.shape}")
-  if not np.issubdtype(d.dtype, np.floating):
-    raise ValueError(f"{name} must be a float array (z-depth), got dtype {d.dtype}")
+  problem = depth_problem(d)
+  if problem:
+    raise ValueError(f"{name} {problem}")
   d = d.astype(np.float32, copy=False)
-  finite = np.isfinite(d)
-  if np.any(d[finite] < 0):
-    raise ValueError(f"{name} has negative values (min {d[finite].min()}); use 0 or NaN for no measurement")
-  valid = finite & (d > 0)
+  valid = depth_validity(d)
   return np.where(valid, d, np.float32(0)), valid
+
+
+def check_image_shape(shape, name: str = "shape") -> tuple[int, int]:
+  """(H, W) of an image to render: two integers >= 2."""
+  try:
+    h, w = (int(s) for s in shape)
+  except (TypeError, ValueError):
+    raise ValueError(f"{name} must be (H, W), got {shape!r}") from None
+  if h < 2 or w < 2:
+    raise ValueError(f"{name} must be at least 2x2, got {(h, w)}")
+  return h, w
 
 
 def check_seg(seg, shape: tuple[int, int]) -> np.ndarray:
@@ -112,3 +180,16 @@ def check_positive(name: str, value: float) -> float:
   if not np.isfinite(v) or v <= 0:
     raise ValueError(f"{name} must be a positive finite number, got {value}")
   return v
+
+
+def check_conditioning(cond):
+  """Gamma's output: non-finite flow or depth where it is marked valid means the inputs
+  overflowed float arithmetic (e.g. K with fx = 1e300): an error, never a valid NaN/inf."""
+  bad_flow = cond.flow_valid & ~np.all(np.isfinite(cond.flow), axis=-1)
+  bad_depth = cond.depth_valid & ~(np.isfinite(cond.depth) & (cond.depth > 0))
+  if bad_flow.any() or bad_depth.any():
+    raise ValueError(
+      f"geometrize produced non-finite values at {int(bad_flow.sum())} valid flow and {int(bad_depth.sum())} "
+      f"valid depth pixels: the inputs (K, depth, poses, motions) are out of floating-point range"
+    )
+  return cond

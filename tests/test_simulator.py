@@ -208,8 +208,10 @@ def test_bad_inputs_give_clear_errors(sim, clip, first, codecs):
     sim.frame(clip.rgb[0][:32, :32], clip.depth[0][:32, :32], clip.K, clip.poses[0])
   with pytest.raises(ValueError, match="depth must be"):
     sim.frame(clip.rgb[0], clip.depth[0][:32], clip.K, clip.poses[0])
-  with pytest.raises(ValueError, match="NaN"):
-    sim.frame(clip.rgb[0], np.full((SIZE, SIZE), np.nan, np.float32), clip.K, clip.poses[0])
+  # docs/validity.md: NaN depth is "no measurement" (stored as 0), negative depth an error
+  assert not sim.frame(clip.rgb[0], np.full((SIZE, SIZE), np.nan, np.float32), clip.K, clip.poses[0]).depth.any()
+  with pytest.raises(ValueError, match="negative"):
+    sim.frame(clip.rgb[0], -clip.depth[0], clip.K, clip.poses[0])
   with pytest.raises(ValueError, match=r"\[0, 1\]"):
     sim.frame(clip.rgb[0] * 255, clip.depth[0], clip.K, clip.poses[0])
   with pytest.raises(ValueError, match="Frame"):

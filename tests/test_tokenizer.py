@@ -136,11 +136,12 @@ def test_depth_units_and_missing_values():
   np.testing.assert_allclose(np.asarray(from_model(cfg, to_model(cfg, z))).ravel(), [1, 3, 0, 0], rtol=1e-5)
   codec = Codec(cfg, numpy_params(cfg))
   x = np.full((1, 16, 16, 1), 2.0, np.float32)
-  x[0, 0, 0], x[0, 0, 1] = 0.0, np.inf  # no measurement: accepted
+  x[0, 0, 0], x[0, 0, 1], x[0, 0, 2] = 0.0, np.inf, np.nan  # no measurement (docs/validity.md): accepted
   assert codec.encode(x).shape == (1, 1, 1, 2)
-  x[0, 0, 2] = np.nan
-  with pytest.raises(CodecError, match="use 0 for 'no measurement'"):
-    codec.encode(x)
+  for bad in (-1.0, -np.inf):
+    x[0, 0, 3] = bad
+    with pytest.raises(CodecError, match="negative values.*use 0, NaN or \\+inf"):
+      codec.encode(x)
   f = jnp.asarray(np.random.default_rng(0).normal(0, 5, (1, 16, 32, 2)), jnp.float32)
   fcfg = tiny("flow")
   np.testing.assert_allclose(np.asarray(from_model(fcfg, to_model(fcfg, f))), np.asarray(f), rtol=1e-5)

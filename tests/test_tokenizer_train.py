@@ -166,3 +166,19 @@ def test_entry_point_trains_exports_resumes_and_rejects_other_configs(tmp_path, 
   config.model.n_codes = 3
   with pytest.raises(ValueError, match="n_codes: checkpoint 2 vs config 3"):
     train(config)
+
+
+def test_non_finite_step_is_flagged_and_stops_codec_training(setup):
+  from p3sim_jax.tokenizer.train import NonFiniteError, check_finite
+
+  cfg, graphdef, params, tx, batch = setup
+  step = make_train_step(cfg, LossConfig(), graphdef, tx, data_mesh())
+  p = jax.tree.map(jnp.copy, params)
+  opt = tx.init(p)
+  p, opt, terms = step(p, opt, batch, None, np.float32(1e-3))
+  assert bool(terms["finite"])
+  check_finite(1, terms, None)
+  p, opt, terms = step(p, opt, batch, None, np.float32(np.nan))  # poisons the parameters
+  assert not bool(terms["finite"])
+  with pytest.raises(NonFiniteError, match="codec step 2 .*newest checkpoint is step 1"):
+    check_finite(2, terms, 1)

@@ -25,11 +25,15 @@ import statistics
 import tempfile
 import time
 
-import jax
-import jax.numpy as jnp
-from absl import flags
+# A CPU benchmark: never let an installed libtpu initialise (its profiler plugin crashes the
+# CPU profile, and it takes a lockfile in the temp directory).
+os.environ.setdefault("JAX_PLATFORMS", "cpu")
 
-from experiments import cli
+import jax  # noqa: E402
+import jax.numpy as jnp  # noqa: E402
+from absl import flags  # noqa: E402
+
+from experiments import cli  # noqa: E402
 
 CONFIG = cli.define_config("small")
 REPEATS = flags.DEFINE_integer("repeats", 5, "Timed train steps per config (median reported).")

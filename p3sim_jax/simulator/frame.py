@@ -1,7 +1,7 @@
 """A frame the simulator reasons about (observed or predicted), and the checks on it.
 
 Every array follows DESIGN.md section 3: rgb float32 in [0, 1] (H, W, 3), z-depth (H, W)
-(0 = no measurement), K (3, 3) pixels, pose world-from-camera (OpenCV), seg int labels
+(0, NaN or +inf = no measurement; stored as 0), K (3, 3) pixels, pose world-from-camera (OpenCV), seg int labels
 (0 = background). Errors are ValueErrors that name the argument.
 """
 
@@ -32,12 +32,9 @@ def check_frame(rgb, depth, K, pose, seg=None, *, size: int | None = None, name:
   rgb = np.asarray(rgb)
   if rgb.ndim != 3 or rgb.shape[-1] != 3:
     raise ValueError(f"{name} rgb must be (H, W, 3), got shape {rgb.shape}")
-  if not np.issubdtype(rgb.dtype, np.floating):
-    raise ValueError(f"{name} rgb must be float in [0, 1], got dtype {rgb.dtype}")
-  if not np.all(np.isfinite(rgb)):
-    raise ValueError(f"{name} rgb has NaN or infinite values")
-  if rgb.min() < 0 or rgb.max() > 1:
-    raise ValueError(f"{name} rgb must lie in [0, 1], got [{rgb.min():.3g}, {rgb.max():.3g}]")
+  problem = validation.rgb_problem(rgb)
+  if problem:
+    raise ValueError(f"{name} rgb {problem}")
   h, w = rgb.shape[:2]
   if size is not None and (h, w) != (size, size):
     raise ValueError(f"{name} rgb is {h}x{w}; the model works at {size}x{size} (resize first, scaling K with it)")
@@ -46,8 +43,6 @@ def check_frame(rgb, depth, K, pose, seg=None, *, size: int | None = None, name:
   depth_arr = np.asarray(depth)
   if depth_arr.shape != (h, w):
     raise ValueError(f"{name} depth must be (H, W) = {(h, w)} like rgb, got shape {depth_arr.shape}")
-  if np.issubdtype(depth_arr.dtype, np.floating) and np.any(np.isnan(depth_arr)):
-    raise ValueError(f"{name} depth has NaN values (use 0 for 'no measurement')")
   depth_arr, _ = validation.check_depth(depth_arr, name=f"{name} depth")
   K = validation.check_intrinsics(K)
   pose = validation.check_se3(f"{name} pose", pose)

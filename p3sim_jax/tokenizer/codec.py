@@ -21,6 +21,7 @@ import jax.numpy as jnp
 import numpy as np
 from flax import nnx
 
+from geometry import validation
 from p3sim_jax.atomic_dir import atomic_directory
 from p3sim_jax.tokenizer.config import HLQConfig
 from p3sim_jax.tokenizer.hlq import HLQ
@@ -127,15 +128,20 @@ class Codec:
       raise CodecError(f"{name}: H and W must be positive multiples of the patch {self.patch}, got {h}x{w}")
     if not jnp.issubdtype(x.dtype, jnp.floating):
       raise CodecError(f"{name}: expected float input, got {x.dtype}")
-    x = jnp.asarray(x, jnp.float32)
-    if self.modality == "depth":  # 0 and +inf mean "no measurement"; NaN is an error
-      bad = bool(jnp.any(jnp.isnan(x) | (x == -jnp.inf)))
-      hint = " (use 0 for 'no measurement')"
+    if b == 0:
+      raise CodecError(f"{name}: empty batch (shape {shape}); encode at least one frame")
+    # The validity contract (docs/validity.md): rgb in [0, 1]; depth 0/NaN/+inf = no
+    # measurement, negative is an error; flow finite.
+    host = np.asarray(x, np.float32)
+    if self.modality == "rgb":
+      problem = validation.rgb_problem(host)
+    elif self.modality == "depth":
+      problem = validation.depth_problem(host)
     else:
-      bad, hint = not bool(jnp.all(jnp.isfinite(x))), ""
-    if bad:
-      raise CodecError(f"{name}: input contains NaN or infinite values{hint}")
-    return x
+      problem = None if np.all(np.isfinite(host)) else "has NaN or infinite values"
+    if problem:
+      raise CodecError(f"{name}: input {problem}")
+    return jnp.asarray(host)
 
   def validate_codes(self, codes) -> jax.Array:
     shape = getattr(codes, "shape", None)
@@ -189,20 +195,29 @@ def load_codec(path: str, expect: HLQConfig | None = None) -> Codec:
   meta_path = os.path.join(path, "codec.json")
   if not os.path.exists(meta_path):
     raise CodecError(f"{path!r} is not a codec directory (no codec.json)")
-  with open(meta_path) as f:
-    info = json.load(f)
+  try:
+    with open(meta_path) as f:
+      info = json.load(f)
+  except (OSError, ValueError) as e:  # ValueError: JSONDecodeError, UnicodeDecodeError
+    raise CodecError(f"{meta_path!r} is not readable JSON ({e}); the codec directory is corrupt") from e
+  if not isinstance(info, dict):
+    raise CodecError(f"{meta_path!r} must hold a JSON object, got {type(info).__name__}")
   if info.get("format") != FORMAT or info.get("version") != VERSION:
     raise CodecError(f"{path!r}: format {info.get('format')} v{info.get('version')}, expected {FORMAT} v{VERSION}")
   try:
     cfg = HLQConfig.from_dict(info["config"])
-  except (TypeError, ValueError) as e:
+  except (TypeError, ValueError, KeyError, AttributeError) as e:
     raise CodecError(f"{path!r}: bad config: {e}") from e
   if expect is not None and cfg != expect:
     diffs = ", ".join(f"{k}: checkpoint {a!r} vs expected {b!r}" for k, (a, b) in cfg.diff(expect).items())
     raise CodecError(f"codec {path!r} was trained with another config: {diffs}")
   template = nnx.state(abstract_model(cfg))
-  with np.load(os.path.join(path, "params.npz")) as f:
-    arrays = {k: f[k] for k in f.files}
+  params_path = os.path.join(path, "params.npz")
+  try:
+    with np.load(params_path, allow_pickle=False) as f:
+      arrays = {k: f[k] for k in f.files}
+  except Exception as e:  # missing, truncated or not a zip: numpy raises many types
+    raise CodecError(f"{params_path!r} cannot be read ({type(e).__name__}: {e}); the codec directory is corrupt") from e
   params = _unflatten_like(template, arrays, path)
   codec = Codec(cfg, params, info.get("meta"))
   if info.get("identity") and info["identity"] != codec.identity:

@@ -87,6 +87,11 @@ def make_train_step(
     updates, opt_state = tx.update(grads, opt_state, params)
     params = jax.tree.map(lambda p, u: p - lr * (u + weight_decay * p), params, updates)
     terms["grad_norm"] = optax.global_norm(grads)
+    # NaN guard (checked by the caller, one step behind): this step's loss and gradient, and
+    # the parameters it produced.
+    terms["finite"] = (
+      jnp.isfinite(terms["loss/total"]) & jnp.isfinite(terms["grad_norm"]) & jnp.isfinite(optax.global_norm(params))
+    )
     return params, opt_state, terms
 
   return jax.jit(
@@ -94,6 +99,21 @@ def make_train_step(
     in_shardings=(replicated, replicated, sharded, replicated, replicated),
     out_shardings=(replicated, replicated, replicated),
     donate_argnums=(0, 1),
+  )
+
+
+class NonFiniteError(FloatingPointError):
+  """A codec train step produced a NaN or infinite loss, gradient norm or parameter norm."""
+
+
+def check_finite(step: int, terms: dict, last_saved: int | None) -> None:
+  """Raise NonFiniteError naming the step unless terms["finite"] (fetches one scalar)."""
+  if bool(terms["finite"]):
+    return
+  values = ", ".join(f"{k}={float(terms[k]):.4g}" for k in ("loss/total", "grad_norm") if k in terms)
+  raise NonFiniteError(
+    f"codec step {step} is not finite ({values}); stopped without saving this state. "
+    + (f"The newest checkpoint is step {last_saved}." if last_saved else "No checkpoint was saved.")
   )
 
 

@@ -5,6 +5,11 @@ iterator state saved together at the same step.
 The data iterator state (source.get_state(): a JSON-able dict) goes through grain's orbax
 handler, which writes one file per process (process_<i>-of-<n>.json): each host iterates
 over its own rows of the global batch.
+
+Never lost: `keep` counts the newest checkpoints kept (>= 1; 0 keeps every one), so the
+latest is never deleted. `restore_latest` falls back to the newest checkpoint that reads:
+one that does not is moved aside to `<directory>.unreadable/<step>` (kept for a post-mortem,
+and so a later save of that step is not skipped as present) and the skip is logged.
 """
 
 from __future__ import annotations
@@ -12,6 +17,7 @@ from __future__ import annotations
 import json
 import logging
 import os
+import time
 
 import grain
 import orbax.checkpoint as ocp
@@ -37,12 +43,22 @@ class _DataStateItem:
       self.source.start_prefetch()
 
 
+def check_keep(keep) -> int:
+  """checkpoint.keep: the newest N checkpoints are kept; 0 keeps all of them."""
+  if isinstance(keep, bool) or not isinstance(keep, int) or keep < 0:
+    raise ValueError(
+      f"checkpoint.keep must be an integer >= 1 (newest kept), or 0 to keep every checkpoint; got {keep!r}"
+    )
+  return keep
+
+
 class Checkpointer:
   def __init__(self, directory: str, *, keep: int = 3, every: int = 1000, async_save: bool = True):
     directory = directory if "://" in directory else os.path.abspath(directory)
     self.every = int(every)
+    keep = check_keep(keep)
     options = ocp.CheckpointManagerOptions(
-      max_to_keep=keep, save_interval_steps=1, enable_async_checkpointing=async_save, create=True
+      max_to_keep=keep or None, save_interval_steps=1, enable_async_checkpointing=async_save, create=True
     )
     self.manager = ocp.CheckpointManager(directory, options=options)
     self.directory = directory
@@ -50,8 +66,12 @@ class Checkpointer:
   def latest_step(self) -> int | None:
     return self.manager.latest_step()
 
+  def due(self, step: int) -> bool:
+    """Whether save(step) (not forced) writes a checkpoint."""
+    return self.every > 0 and step % self.every == 0
+
   def save(self, step: int, state, source, *, force: bool = False) -> bool:
-    if not force and (self.every <= 0 or step % self.every):
+    if not force and not self.due(step):
       return False
     if step in self.manager.all_steps():
       return False
@@ -72,6 +92,44 @@ class Checkpointer:
     }
     out = self.manager.restore(step, args=ocp.args.Composite(**args))
     return out["state"]
+
+  def restore_latest(self, abstract_state, source, *, primary: bool = True) -> tuple[int, object] | None:
+    """(step, state) of the newest checkpoint that restores, or None if there is none.
+
+    A checkpoint that fails to restore is logged with the reason and moved aside (by
+    process 0), and the next older one is tried; all failing is an error listing each."""
+    skipped = []
+    for step in sorted(self.manager.all_steps(), reverse=True):
+      try:
+        return step, self.restore(step, abstract_state, source)
+      except Exception as e:  # orbax/tensorstore raise many types for a damaged directory
+        reason = f"{type(e).__name__}: {str(e).splitlines()[0][:300] if str(e) else ''}"
+        logging.warning(
+          "checkpoint step %d in %s does not restore (%s); trying an older one", step, self.directory, reason
+        )
+        skipped.append((step, reason))
+        if primary:
+          self._move_aside(step)
+    if skipped:
+      raise RuntimeError(
+        f"no checkpoint in {self.directory} restores (moved aside to {self.directory}.unreadable/): "
+        + "; ".join(f"step {s}: {r}" for s, r in skipped)
+      )
+    return None
+
+  def _move_aside(self, step: int) -> None:
+    from etils import epath
+
+    src = epath.Path(self.directory) / str(step)
+    dst_dir = epath.Path(self.directory + ".unreadable")
+    dst_dir.mkdir(parents=True, exist_ok=True)
+    dst = dst_dir / f"{step}-{time.strftime('%Y%m%dT%H%M%S')}"
+    try:
+      src.rename(dst)
+      logging.warning("moved unreadable checkpoint %s to %s", src, dst)
+    except Exception as e:  # rename is not atomic on every object store; never fatal
+      logging.warning("could not move unreadable checkpoint %s aside: %s", src, e)
+    self.manager.reload()
 
   def reached_preemption(self, step: int) -> bool:
     try:

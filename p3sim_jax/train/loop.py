@@ -1,5 +1,11 @@
 """The pretraining loop: init or resume, step, log, checkpoint, stop on preemption.
 
+Nothing lost, nothing silent: the workdir is locked for the run (workdir_lock.py); resume
+falls back to the newest checkpoint that restores (checkpoint.py); SIGTERM and SIGINT save
+and exit at the step boundary (preemption.py); every step's loss, gradient norm and new
+parameter norm are checked for NaN/inf on device, one step behind so the host never waits,
+and before each save, so a poisoned state is never checkpointed (NonFiniteError).
+
 `train(config, workdir, source)` is what experiments.pretrain runs on one CPU and on every
 host of a TPU pod alike. `source` is any object with
     next_batch(seq_len) -> dict of global jax.Arrays (docs/interfaces.md "Batches for Psi"),
@@ -9,6 +15,7 @@ host of a TPU pod alike. `source` is any object with
 
 from __future__ import annotations
 
+import json
 import logging
 import os
 import time
@@ -21,11 +28,40 @@ from p3sim_jax.train import heldout as heldout_lib
 from p3sim_jax.train import run_config
 from p3sim_jax.train import schedule as schedule_lib
 from p3sim_jax.train import sharding as sharding_lib
-from p3sim_jax.train.checkpoint import Checkpointer
+from p3sim_jax.train.checkpoint import Checkpointer, check_keep
 from p3sim_jax.train.metrics import MetricsWriter
 from p3sim_jax.train.preemption import PreemptionWatch
 from p3sim_jax.train.state import TrainSetup, build
 from p3sim_jax.train.step import jit_train_step
+from p3sim_jax.train.workdir_lock import WorkdirLock
+
+
+class NonFiniteError(FloatingPointError):
+  """A train step produced a NaN or infinite loss, gradient norm or parameter norm."""
+
+
+def check_finite(step: int, metrics: dict, last_saved: int | None) -> None:
+  """Raise NonFiniteError naming the step unless metrics["finite"] (fetches one scalar)."""
+  if bool(metrics["finite"]):
+    return
+  m = jax.device_get(metrics)
+  values = ", ".join(f"{k}={float(m[k]):.4g}" for k in ("loss", "grad_norm", "param_norm", "lr") if k in m)
+  raise NonFiniteError(
+    f"step {step} is not finite ({values}); stopped without saving this state. "
+    + (f"The newest checkpoint is step {last_saved}." if last_saved else "No checkpoint was saved.")
+  )
+
+
+def check_run_settings(config) -> None:
+  """Settings that would silently do nothing, or lose checkpoints, fail before anything runs."""
+  steps = config.train.steps
+  if isinstance(steps, bool) or not isinstance(steps, int) or steps < 1:
+    raise ValueError(f"train.steps must be a positive integer (the step the run stops after), got {steps!r}")
+  check_keep(config.checkpoint.keep)
+  for k in ("peak_lr", "init_lr", "final_lr"):
+    v = config.schedule.get(k)
+    if v is not None and not np.isfinite(float(v)):
+      raise ValueError(f"schedule.{k} must be finite, got {v}")
 
 
 def check_batch_values(batch: dict, cfg, global_batch: int, seq_len: int) -> None:
@@ -84,9 +120,19 @@ def _train_cfg_for(config, micro: int):
 _COMPILED: dict[tuple, tuple[TrainSetup, dict]] = {}
 
 
+def _compile_key(config) -> str:
+  """The config without the fields that change no compiled function (where to stop, how often
+  to log and checkpoint), so a resumed run with another train.steps reuses the compile."""
+  c = json.loads(config.to_json_best_effort(sort_keys=True))
+  for k in ("steps", "log_every"):
+    c.get("train", {}).pop(k, None)
+  c.pop("checkpoint", None)
+  return json.dumps(c, sort_keys=True)
+
+
 def _setup_and_steps(config, mesh) -> tuple[TrainSetup, dict]:
   key = (
-    config.to_json_best_effort(sort_keys=True),
+    _compile_key(config),
     mesh.axis_names,
     mesh.devices.shape,
     tuple(d.id for d in mesh.devices.flat),
@@ -99,7 +145,20 @@ def _setup_and_steps(config, mesh) -> tuple[TrainSetup, dict]:
 
 
 def train(config, workdir: str, source, *, mesh=None, heldout=None) -> dict:
-  """heldout: a p3sim_jax.train.heldout.HeldoutSet, scored every config.heldout.every steps."""
+  """Train to config.train.steps (resuming from workdir's checkpoints); returns a summary.
+
+  heldout: a p3sim_jax.train.heldout.HeldoutSet, scored every config.heldout.every steps.
+  Raises WorkdirLockedError if another run holds the workdir, NonFiniteError on a NaN step."""
+  check_run_settings(config)
+  with WorkdirLock(workdir):
+    watch = PreemptionWatch()  # before anything slow: a Ctrl-C during compile also saves
+    try:
+      return _train_locked(config, workdir, source, mesh, watch, heldout)
+    finally:
+      watch.restore()
+
+
+def _train_locked(config, workdir: str, source, mesh, watch: PreemptionWatch, heldout) -> dict:
   mesh = mesh or sharding_lib.make_mesh(config.mesh)
   setup, step_fns = _setup_and_steps(config, mesh)
   cfg = setup.model_cfg
@@ -129,7 +188,10 @@ def train(config, workdir: str, source, *, mesh=None, heldout=None) -> dict:
   start = ckpt.latest_step() or 0
   if start:
     run_config.check_same_model(workdir, config.model, "--config")
-    state = ckpt.restore(start, setup.abstract_state(), source)
+    restored = ckpt.restore_latest(setup.abstract_state(), source, primary=primary)
+    start = restored[0] if restored else 0
+  if start:
+    state = restored[1]
     logging.info("resumed from step %d (%s)", start, ckpt.directory)
   else:
     if "init" not in step_fns:
@@ -139,15 +201,23 @@ def train(config, workdir: str, source, *, mesh=None, heldout=None) -> dict:
     run_config.save(workdir, config)
   steps = int(config.train.steps)
   writer = MetricsWriter(workdir, total_steps=steps, start_step=start, enabled=primary)
-  watch = PreemptionWatch()
   peak = float(config.train.get("peak_flops_per_device", 0.0))
   names = list(getattr(source, "type_names", [f"type{i}" for i in range(cfg.num_token_types)]))
   t_last, s_last, preempted, summary = None, start, False, {}
+  unchecked, last_saved = None, start or None  # (step, metrics) whose finite flag is not yet read
   log_every = max(int(config.train.log_every), 1)
 
   heldout_every = int(config.get("heldout", {}).get("every", 0)) if heldout is not None else 0
   if heldout_every and "heldout" not in step_fns:
     step_fns["heldout"] = heldout_lib.make_eval_fn(setup, int(config.train.ce_chunk))
+
+  def guard(s, metrics):
+    try:
+      check_finite(s, metrics, last_saved)
+    except NonFiniteError:
+      ckpt.close()  # finishes the earlier (finite) saves
+      writer.close()
+      raise
 
   checked: set[int] = set()
   for step in range(start, steps):
@@ -163,6 +233,11 @@ def train(config, workdir: str, source, *, mesh=None, heldout=None) -> dict:
       step_fns[(seq_len, micro)] = jit_train_step(setup, _train_cfg_for(config, micro), config.schedule)
     state, metrics = step_fns[(seq_len, micro)](state, batch)
     s = step + 1
+    if unchecked is not None:  # the previous step: done by now, so this read does not stall
+      guard(*unchecked)
+    unchecked = (s, metrics)
+    if ckpt.due(s) or s == steps:
+      guard(s, metrics)
     if t_last is None:  # first step: includes compilation
       jax.block_until_ready(metrics)
       summary["first_step_s"] = time.time() - t_step
@@ -170,7 +245,7 @@ def train(config, workdir: str, source, *, mesh=None, heldout=None) -> dict:
     if s % log_every == 0 or s == steps:
       m = jax.device_get(metrics)
       now = time.time()
-      scalars = {k: float(v) for k, v in m.items() if np.ndim(v) == 0}
+      scalars = {k: float(v) for k, v in m.items() if np.ndim(v) == 0 and k != "finite"}
       for i, name in enumerate(names[: cfg.num_token_types]):
         if m["per_type_weight"][i] > 0:
           scalars[f"loss/{name}"] = float(m["per_type_loss"][i])
@@ -187,9 +262,11 @@ def train(config, workdir: str, source, *, mesh=None, heldout=None) -> dict:
       writer.write(s, scalars)
       summary.update(step=s, loss=scalars["loss"])
       t_last, s_last = time.time(), s
-    ckpt.save(s, state, source)
+    if ckpt.save(s, state, source):
+      last_saved = s
     if watch.should_stop(s) or ckpt.reached_preemption(s):
-      logging.warning("preemption: checkpointing step %d and exiting", s)
+      logging.warning("preemption (%s): checkpointing step %d and exiting", watch.signalled or "notice", s)
+      guard(s, metrics)
       ckpt.save(s, state, source, force=True)
       preempted = True
       break
@@ -197,7 +274,6 @@ def train(config, workdir: str, source, *, mesh=None, heldout=None) -> dict:
     if steps > start:
       ckpt.save(steps, state, source, force=True)
   ckpt.close()
-  watch.restore()
   png = writer.close()
   summary.update(preempted=preempted, loss_curve=png, workdir=workdir)
   return summary

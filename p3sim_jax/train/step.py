@@ -92,11 +92,16 @@ def make_train_step(setup: TrainSetup, train_cfg, sched_cfg):
       updates, opt_state = setup.optimizer.update(grads, state["opt_state"], params)
       new_params = optax.apply_updates(params, updates)
       new_state = {"step": state["step"] + 1, "params": new_params, "opt_state": opt_state}
+      loss, param_norm = sums["nll"] / denom, optax.tree.norm(new_params)
       metrics = {
-        "loss": sums["nll"] / denom,
+        "loss": loss,
         "z_loss": sums["z"] / denom,
         "grad_norm": grad_norm,
-        "param_norm": optax.tree.norm(new_params),
+        "param_norm": param_norm,
+        # One on-device scalar the loop checks every step (NaN guard): the loss and gradient
+        # of this step, and the parameters it produced (a NaN learning rate poisons them while
+        # this step's loss is still finite).
+        "finite": jnp.isfinite(loss) & jnp.isfinite(grad_norm) & jnp.isfinite(param_norm),
         "lr": lr_fn(state["step"]),
         "supervised_tokens": sums["weight"],
         "per_type_loss": sums["per_type_nll"] / jnp.maximum(sums["per_type_weight"], 1e-9),
