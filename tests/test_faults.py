@@ -245,21 +245,28 @@ class _SlowSource:
 
 
 def test_sigint_at_many_points_saves_and_returns(tmp_path):
-  c = _resume_config()  # compiled by the tests above
-  c.train.steps = 40
+  c = _resume_config()
   mesh = sharding_lib.make_mesh(c.mesh)
-  late = []
+  c.train.steps = 1
+  _run(c, tmp_path / "warm")  # compiled (shared with the tests above): the timings below are the exit's own
+  c.train.steps = 40
+  late, sent = [], []
   previous = signal.signal(signal.SIGINT, lambda *a: late.append(a))  # a signal after train() returned
+
+  def interrupt():
+    sent.append(time.time())
+    os.kill(os.getpid(), signal.SIGINT)
+
   try:
     rng = np.random.default_rng(0)
     for trial, delay in enumerate(rng.uniform(0.05, 0.5, size=4)):
       workdir = tmp_path / f"run{trial}"
-      timer = threading.Timer(delay, os.kill, (os.getpid(), signal.SIGINT))
+      sent.clear()
+      timer = threading.Timer(delay, interrupt)
       timer.start()
-      t0 = time.time()
       out = _run(c, workdir, _SlowSource(make_source(c, mesh), 0.02))
       timer.join()
-      assert out["preempted"] and time.time() - t0 < 10, (trial, delay, out)
+      assert out["preempted"] and time.time() - sent[0] < 10, (trial, delay, out)
       assert _steps(workdir)[-1] == out["step"] == max(_rows(workdir)), (trial, delay)
   finally:
     signal.signal(signal.SIGINT, previous)
