@@ -39,7 +39,7 @@ from collections.abc import Callable, Mapping
 import numpy as np
 
 from data_pipeline import clip_format
-from data_pipeline.preprocess import BadClipError, Codec, Summary, _max_frames, check_codecs, encode_clip, store_plan
+from data_pipeline.preprocess import BadClipError, Codec, Summary, check_codecs, encode_clip, scan_clips, store_plan
 from data_pipeline.token_store import StoreWriter
 
 log = logging.getLogger(__name__)
@@ -122,7 +122,13 @@ def preprocess_ray(
   if not paths:
     raise BadClipError(f"no clips under {clips_dir}")
   names = [os.path.basename(p) for p in paths]
-  max_frames = _max_frames(paths) if max_frames is None else max_frames
+  if max_frames is None:
+    # As the loop does: with skip_bad an unreadable clip does not stop the plan (its worker
+    # then names it bad); without it, the first bad clip is a BadClipError here.
+    readable, _ = scan_clips(paths, skip_bad)
+    if not readable:
+      raise BadClipError(f"no readable clips under {clips_dir}")
+    max_frames = max(readable.values())
   plan = store_plan(names, codecs, seq_cfg, max_frames, flow_gaps)
   writer = StoreWriter(out, plan)
   done = writer.completed_rows()
