@@ -40,6 +40,20 @@ def define_config(default: str, name: str = "config") -> flags.FlagHolder:
     _exit_unknown_field(e, sys.argv)
 
 
+def load_config_file(path: str) -> ConfigDict:
+  """A config file's get_config() outside flag parsing; `path:arg` calls get_config(arg), as
+  --config=path:arg does."""
+  import importlib.util
+
+  arg = None
+  if ":" in os.path.basename(path):
+    path, arg = path.rsplit(":", 1)
+  spec = importlib.util.spec_from_file_location("p3sim_config_file", path)
+  module = importlib.util.module_from_spec(spec)
+  spec.loader.exec_module(module)
+  return module.get_config() if arg is None else module.get_config(arg)
+
+
 def set_if_given(config: ConfigDict, dotted: str, value) -> None:
   """Apply a convenience flag (e.g. --out) onto the config when the user gave it."""
   if value is None:

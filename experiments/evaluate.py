@@ -152,9 +152,9 @@ def main(argv) -> None:
     run_info.update(target_frames=list(config.synthetic.target_frames))
   predictor = None
   if config.predictor == "p3sim":
-    from experiments.rollout import load_config_file, p3sim_predictor
+    from experiments.rollout import p3sim_predictor
 
-    sim_config = load_config_file(config.p3sim_config or cli.config_path("rollout"))
+    sim_config = cli.load_config_file(config.p3sim_config or cli.config_path("rollout"))
     with sim_config.unlocked():
       for modality, codec in config.p3sim_codecs.items():
         if codec:

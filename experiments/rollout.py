@@ -236,19 +236,6 @@ def rollout(config, out_dir: str) -> dict:
   return summary
 
 
-def load_config_file(path: str):
-  """A config file's get_config(); `path:arg` calls get_config(arg) (as --config does)."""
-  import importlib.util
-
-  arg = None
-  if ":" in os.path.basename(path):
-    path, arg = path.rsplit(":", 1)
-  spec = importlib.util.spec_from_file_location("p3sim_rollout_config", path)
-  module = importlib.util.module_from_spec(spec)
-  spec.loader.exec_module(module)
-  return module.get_config() if arg is None else module.get_config(arg)
-
-
 def p3sim_predictor(config=None, workdir: str | None = None, **unused):
   """Evaluation predictor factory ("p3sim"): a rollout config (ConfigDict, a path, or
   $P3SIM_CONFIG / configs/rollout.py) and a pretraining workdir ($P3SIM_WORKDIR)."""
@@ -257,7 +244,7 @@ def p3sim_predictor(config=None, workdir: str | None = None, **unused):
   if unused:
     raise TypeError(f"p3sim_predictor: unexpected arguments {sorted(unused)}")
   if config is None or isinstance(config, str):
-    config = load_config_file(config or os.environ.get("P3SIM_CONFIG") or cli.config_path("rollout"))
+    config = cli.load_config_file(config or os.environ.get("P3SIM_CONFIG") or cli.config_path("rollout"))
   workdir = workdir or os.environ.get("P3SIM_WORKDIR")
   if workdir:
     config = config.copy_and_resolve_references()

@@ -58,23 +58,9 @@ def ladder(flops_per_step: float, budgets: list[float], decay: float) -> list[di
 
 
 def _size_config(size: str):
-  import importlib.util
+  from experiments.cli import load_config_file
 
-  spec = importlib.util.spec_from_file_location("scaling_recipe", CONFIG.value)
-  module = importlib.util.module_from_spec(spec)
-  spec.loader.exec_module(module)
-  return module.get_config(size)
-
-
-def _flops_per_step(config) -> float:
-  from p3sim_jax.model import PsiConfig
-  from p3sim_jax.train import flops
-
-  m = config.model.to_dict()
-  cfg = PsiConfig(
-    **{k: tuple(v) if isinstance(v, list) else v for k, v in m.items() if k in PsiConfig.__dataclass_fields__}
-  )
-  return flops.flops_per_step(cfg, int(config.data.global_batch), int(config.sequence.length))
+  return load_config_file(f"{CONFIG.value}:{size}")
 
 
 def _run(workdir: str, size: str, rung: dict, every: int, keep: int) -> float:
@@ -187,6 +173,7 @@ def main(argv):
   del argv
   logging.getLogger().setLevel(logging.INFO)
   from p3sim_jax.model import PsiConfig
+  from p3sim_jax.train import flops
 
   study = WORKDIR.value
   budgets = [float(b) for b in BUDGETS.value]
@@ -196,11 +183,9 @@ def main(argv):
     timings = json.load(open(tpath))
   for size in SIZES.value:
     config = _size_config(size)
-    fps = _flops_per_step(config)
-    m = config.model.to_dict()
-    params = PsiConfig(
-      **{k: tuple(v) if isinstance(v, list) else v for k, v in m.items() if k in PsiConfig.__dataclass_fields__}
-    ).param_count()
+    model_cfg = PsiConfig.from_config(config.model)
+    fps = flops.flops_per_step(model_cfg, int(config.data.global_batch), int(config.sequence.length))
+    params = model_cfg.param_count()
     rungs = ladder(fps, budgets, DECAY.value)
     every = rungs[0]["branch"]
     top = rungs[-1]
