@@ -185,10 +185,12 @@ def encode_clip(
   if "depth" in codecs and arrays["depth"] is not None:
     codes["depth"] = encode_frames(codecs["depth"], arrays["depth"][:t], batch)
   if "flow" in codecs and arrays["flow"] is not None and t > 1:
-    codes["flow"] = encode_frames(codecs["flow"], arrays["flow"][: t - 1], batch)
-    if flow_gaps > 1:  # the store is built for the simulator: Gamma's flow, every gap (gap 1 too)
-      for g, f in gap_flows(clip, t, flow_gaps, image_size).items():
-        codes[flow_array(g)] = encode_frames(codecs["flow"], f, batch)
+    # With flow_gaps > 1 the store is built for the simulator: Gamma's flow for every gap it
+    # can give, gap 1 too; the clip's own adjacent flow only where Gamma's is not available.
+    gaps = gap_flows(clip, t, flow_gaps, image_size) if flow_gaps > 1 else {}
+    gaps.setdefault(1, arrays["flow"][: t - 1])
+    for g, f in gaps.items():
+      codes[flow_array(g)] = encode_frames(codecs["flow"], f, batch)
   return codes, t, truncated
 
 
