@@ -215,8 +215,11 @@ def test_corrupted_latest_checkpoint_falls_back_to_the_previous_one(tmp_path):
   _run(c, full)
   _run(c, part)
   assert _steps(part) == [3, 6]
-  data = part / "checkpoints" / "6" / "state" / "ocdbt.process_0" / "d"
-  for f in data.iterdir():
+  # Every OCDBT data file of step 6, wherever orbax put it: the per-process database and the
+  # merged top-level one (values may be inlined in either, depending on the merge's timing).
+  data = [f for f in (part / "checkpoints" / "6" / "state").rglob("*") if f.is_file() and f.parent.name == "d"]
+  assert data
+  for f in data:
     f.write_bytes(f.read_bytes()[: f.stat().st_size // 2])
   c.train.steps = 7
   out = _run(c, part)  # resumes from 3: steps 4-7, bit-exact with the uninterrupted run
