@@ -79,7 +79,9 @@ def main(argv):
     raise SystemExit(f"error: --clips must be a positive integer, got {config.clips!r}")
   if not config.out:
     raise SystemExit("error: --out (or config.out) is required")
-  world = SyntheticConfig(**config.world.to_dict())
+  world = config.world.to_dict()
+  world["patterns"] = tuple(p.strip() for p in str(world.get("patterns", "")).split(",") if p.strip())
+  world = SyntheticConfig(**world)
   os.makedirs(config.out, exist_ok=True)
   plan = clip_names(config.families, config.seed, config.clips)
   names = [n for n, _, _ in plan]

@@ -25,6 +25,9 @@ class SyntheticConfig:
   # RGB anti-aliasing: render at supersample x the size, box-filter down (1 = aliased point
   # samples, the renders before this option existed). Depth, labels and flow are unaffected.
   supersample: int = 2
+  # Texture patterns surfaces and objects draw from (textures.PATTERNS: checker, noise,
+  # stripes, gradient); a subset isolates one texture statistic (experiments.bench.texture_statistics).
+  patterns: tuple[str, ...] = ("checker", "noise", "stripes", "gradient")
   znear: float = 0.05
   zfar: float = 50.0
 
@@ -33,6 +36,9 @@ class SyntheticConfig:
       raise ValueError(f"size must be in [16, 1024], got {self.size}")
     if not 1 <= self.supersample <= 8:
       raise ValueError(f"supersample must be in [1, 8], got {self.supersample}")
+    from data_pipeline.synthetic.textures import check_patterns
+
+    object.__setattr__(self, "patterns", check_patterns(self.patterns))
     if self.frames < 2:
       raise ValueError(f"frames must be >= 2 (flow needs two), got {self.frames}")
     if not 1 <= self.min_objects <= self.max_objects:

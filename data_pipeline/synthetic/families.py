@@ -60,7 +60,9 @@ class PhysicsScene(SyntheticScene):
     return out
 
 
-def _rigid(rng: np.random.Generator, shape: str, scale: float) -> tuple[trimesh.Trimesh, tuple[float, ...]]:
+def _rigid(
+  rng: np.random.Generator, shape: str, scale: float, patterns: tuple[str, ...]
+) -> tuple[trimesh.Trimesh, tuple[float, ...]]:
   """(coloured render mesh in the body frame, MuJoCo geom size) of one primitive."""
   s = scale
   if shape == "box":
@@ -78,7 +80,7 @@ def _rigid(rng: np.random.Generator, shape: str, scale: float) -> tuple[trimesh.
     raise ValueError(f"unknown shape {shape!r}")
   vertices, faces = trimesh.remesh.subdivide_to_size(mesh.vertices, mesh.faces, max_edge=_VERTEX_SPACING * 3)
   mesh = trimesh.Trimesh(vertices, faces, process=True)
-  colours = textures.pattern_field(rng, mesh.vertices)
+  colours = textures.pattern_field(rng, mesh.vertices, choices=patterns)
   rgba = np.concatenate([np.round(colours * 255), np.full((len(colours), 1), 255)], axis=1)
   mesh.visual = trimesh.visual.ColorVisuals(mesh, vertex_colors=rgba.astype(np.uint8))
   return mesh, size
@@ -119,7 +121,7 @@ def _collision(rng, cfg):
   shapes = ["sphere" if rng.uniform() < 0.5 else "box"] + [
     ("box", "cylinder", "sphere", "capsule")[rng.integers(4)] for _ in range(n - 1)
   ]
-  meshes = [_rigid(rng, s, rng.uniform(0.25, 0.4)) for s in shapes]
+  meshes = [_rigid(rng, s, rng.uniform(0.25, 0.4), cfg.patterns) for s in shapes]
   bodies, footprints = [None] * n, []
   for i in range(1, n):  # the struck cluster, upright on the floor
     mesh, size = meshes[i]
@@ -147,7 +149,7 @@ def _collision(rng, cfg):
 def _drop(rng, cfg):
   n = _count(rng, cfg, 2, 6)
   shapes = [("box", "cylinder", "sphere", "capsule")[rng.integers(4)] for _ in range(n)]
-  meshes = [_rigid(rng, s, rng.uniform(0.22, 0.36)) for s in shapes]
+  meshes = [_rigid(rng, s, rng.uniform(0.22, 0.36), cfg.patterns) for s in shapes]
   bodies, placed = [], []  # placed: (xy, bounding radius, top height at the start)
   for i, (mesh, size) in enumerate(meshes):
     R = _random_rotation(rng) if rng.uniform() < 0.7 else _yaw(rng.uniform(0, 2 * np.pi))
@@ -194,7 +196,7 @@ class _AgentController:
 def _agents(rng, cfg):
   n = _count(rng, cfg, 2, 5)
   shapes = [("box", "cylinder", "sphere")[rng.integers(3)] for _ in range(n)]
-  meshes = [_rigid(rng, s, rng.uniform(0.22, 0.38)) for s in shapes]
+  meshes = [_rigid(rng, s, rng.uniform(0.22, 0.38), cfg.patterns) for s in shapes]
   bodies, footprints = [], []
   for i, (mesh, size) in enumerate(meshes):
     radius = float(np.linalg.norm(mesh.vertices[:, :2], axis=1).max())
@@ -225,7 +227,7 @@ def _deformable(rng, cfg):
   cloth_half = spacing * (CLOTH_GRID - 1) / 2
   base = 0.02
   if drape:  # a box under the cloth's centre
-    mesh, size = _rigid(rng, "box", rng.uniform(0.2, 0.3))
+    mesh, size = _rigid(rng, "box", rng.uniform(0.2, 0.3), cfg.patterns)
     shapes.append("box")
     meshes.append((mesh, size))
     bodies.append(RigidBody("body1", "box", size, _resting(mesh, _yaw(rng.uniform(0, 2 * np.pi)), (0.0, 0.0))))
@@ -233,7 +235,7 @@ def _deformable(rng, cfg):
     footprints.append((np.zeros(2), 0.1))
   for _ in range(n):
     shape = ("box", "cylinder", "sphere")[rng.integers(3)]
-    mesh, size = _rigid(rng, shape, rng.uniform(0.2, 0.32))
+    mesh, size = _rigid(rng, shape, rng.uniform(0.2, 0.32), cfg.patterns)
     radius = float(np.linalg.norm(mesh.vertices[:, :2], axis=1).max())
     heading = rng.uniform(0, 2 * np.pi)
     xy = (cloth_half + radius + rng.uniform(0.05, 0.4)) * np.array([np.cos(heading), np.sin(heading)])
@@ -267,7 +269,7 @@ def sample_physics_scene(seed: int, family: str, cfg: SyntheticConfig = Syntheti
   if family not in _SAMPLERS:
     raise ValueError(f"unknown physics family {family!r}; known: {FAMILIES}")
   rng = np.random.default_rng([seed, FAMILIES.index(family) + 1])
-  room = _room(rng)
+  room = _room(rng, cfg.patterns)
   verts = np.concatenate([s.mesh.vertices for s in room])
   half, height = float(verts[:, 0].max()), float(verts[:, 2].max())
   shapes, meshes, bodies, cloth_spec, sim_kw, driven = _SAMPLERS[family](rng, cfg)

@@ -81,7 +81,7 @@ def _quad(corners: np.ndarray, uv_scale: float) -> trimesh.Trimesh:
   return mesh
 
 
-def _room(rng: np.random.Generator) -> list[RoomSurface]:
+def _room(rng: np.random.Generator, patterns: tuple[str, ...] = textures.PATTERNS) -> list[RoomSurface]:
   half = rng.uniform(4.5, 6.5)
   height = rng.uniform(3.0, 4.0)
   h, z = half, height
@@ -97,12 +97,14 @@ def _room(rng: np.random.Generator) -> list[RoomSurface]:
   for name, corners in quads.items():
     corners = np.asarray(corners, dtype=np.float64)
     mesh = _quad(corners, uv_scale=rng.uniform(1.0, 3.0))
-    pattern = "checker" if name == "floor" and rng.uniform() < 0.5 else None
-    surfaces.append(RoomSurface(mesh, textures.texture_image(rng, 128, pattern)))  # tiles repeat
+    # (the floor's coin is drawn whatever the patterns, so the rest of the scene is the same)
+    checker_floor = name == "floor" and rng.uniform() < 0.5
+    pattern = "checker" if checker_floor and "checker" in patterns else None
+    surfaces.append(RoomSurface(mesh, textures.texture_image(rng, 128, pattern, patterns)))  # tiles repeat
   return surfaces
 
 
-def _primitive(rng: np.random.Generator, shape: str) -> trimesh.Trimesh:
+def _primitive(rng: np.random.Generator, shape: str, patterns: tuple[str, ...] = textures.PATTERNS) -> trimesh.Trimesh:
   s = rng.uniform(0.25, 0.55)  # characteristic half-size
   if shape == "box":
     mesh = trimesh.creation.box(extents=rng.uniform(0.8, 2.0, size=3) * s)
@@ -125,7 +127,7 @@ def _primitive(rng: np.random.Generator, shape: str) -> trimesh.Trimesh:
     raise ValueError(f"unknown shape {shape!r}")
   vertices, faces = trimesh.remesh.subdivide_to_size(mesh.vertices, mesh.faces, max_edge=_VERTEX_SPACING * 3)
   mesh = trimesh.Trimesh(vertices, faces, process=True)
-  colours = textures.pattern_field(rng, mesh.vertices)
+  colours = textures.pattern_field(rng, mesh.vertices, choices=patterns)
   rgba = np.concatenate([np.round(colours * 255), np.full((len(colours), 1), 255)], axis=1)
   mesh.visual = trimesh.visual.ColorVisuals(mesh, vertex_colors=rgba.astype(np.uint8))
   return mesh
@@ -137,7 +139,7 @@ def _place_objects(rng: np.random.Generator, cfg: SyntheticConfig) -> list[Scene
   footprints: list[tuple[np.ndarray, float]] = []
   for label in range(1, n + 1):
     shape = SHAPES[rng.integers(len(SHAPES))]
-    mesh = _primitive(rng, shape)
+    mesh = _primitive(rng, shape, cfg.patterns)
     yaw = trimesh.transformations.rotation_matrix(rng.uniform(0, 2 * np.pi), [0, 0, 1])
     if shape in ("torus", "cylinder", "capsule") and rng.uniform() < 0.4:  # some lie on their side
       yaw = yaw @ trimesh.transformations.rotation_matrix(np.pi / 2, [1, 0, 0])
@@ -169,7 +171,7 @@ def _place_objects(rng: np.random.Generator, cfg: SyntheticConfig) -> list[Scene
 def sample_scene(seed: int, cfg: SyntheticConfig = SyntheticConfig()) -> SyntheticScene:
   """The scene of clip `seed`: deterministic, independent of anything but (seed, cfg)."""
   rng = np.random.default_rng(seed)
-  room = _room(rng)
+  room = _room(rng, cfg.patterns)
   objects = _place_objects(rng, cfg)
   centre = np.array([0.0, 0.0, 0.4])
   kind, poses = sample_trajectory(rng, cfg.frames, cfg.trajectory_probs, centre)

@@ -45,9 +45,20 @@ def _value_noise(rng: np.random.Generator, coords: np.ndarray, octaves: int = 3)
   return out / amp_total
 
 
-def pattern_field(rng: np.random.Generator, coords: np.ndarray, pattern: str | None = None) -> np.ndarray:
-  """Colours (N, 3) in [0, 1] of a random pattern evaluated at `coords` (N, 2 or 3)."""
-  pattern = pattern or PATTERNS[rng.integers(len(PATTERNS))]
+def check_patterns(patterns) -> tuple[str, ...]:
+  patterns = tuple(patterns)
+  unknown = [p for p in patterns if p not in PATTERNS]
+  if not patterns or unknown:
+    raise ValueError(f"patterns must be a non-empty subset of {PATTERNS}, got {patterns}")
+  return patterns
+
+
+def pattern_field(
+  rng: np.random.Generator, coords: np.ndarray, pattern: str | None = None, choices: tuple[str, ...] = PATTERNS
+) -> np.ndarray:
+  """Colours (N, 3) in [0, 1] of a pattern evaluated at `coords` (N, 2 or 3): `pattern`, or one
+  drawn uniformly from `choices` (the same draws as before `choices` existed when it is PATTERNS)."""
+  pattern = pattern or choices[rng.integers(len(choices))]
   c0, c1 = random_colour(rng), random_colour(rng)
   d = coords.shape[1]
   if pattern == "checker":
@@ -71,9 +82,11 @@ def pattern_field(rng: np.random.Generator, coords: np.ndarray, pattern: str | N
   return (1 - t)[:, None] * c0 + t[:, None] * c1
 
 
-def texture_image(rng: np.random.Generator, size: int = 256, pattern: str | None = None) -> np.ndarray:
+def texture_image(
+  rng: np.random.Generator, size: int = 256, pattern: str | None = None, choices: tuple[str, ...] = PATTERNS
+) -> np.ndarray:
   """An (size, size, 3) uint8 texture tile; patterns wrap in [0, 1)^2 except gradients."""
   u, v = np.meshgrid(np.arange(size) / size, np.arange(size) / size)
   coords = np.stack([u.ravel(), v.ravel()], axis=1)
-  rgb = pattern_field(rng, coords, pattern).reshape(size, size, 3)
+  rgb = pattern_field(rng, coords, pattern, choices).reshape(size, size, 3)
   return np.clip(np.round(rgb * 255), 0, 255).astype(np.uint8)

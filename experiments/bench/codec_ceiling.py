@@ -40,6 +40,7 @@ def write_benchmark_ceiling(codec, root: str, out: str, targets: list[int]) -> i
   import os
 
   from data_pipeline.clip_format import load_clip
+  from p3sim_jax.eval.codec_ceiling import reconstruct
   from p3sim_jax.eval.image_io import write_rgb
 
   n = 0
@@ -51,22 +52,12 @@ def write_benchmark_ceiling(codec, root: str, out: str, targets: list[int]) -> i
       rgb = load_clip(cdir).rgb
       for t in targets:
         t1 = t % rgb.shape[0]
-        rec = np.clip(np.asarray(codec.decode(codec.encode(rgb[t1][None].astype(np.float32))))[0], 0.0, 1.0)
+        rec = reconstruct(codec, rgb[t1][None].astype(np.float32))[0]
         path = os.path.join(out, case, name, f"{t1:03d}.png")
         os.makedirs(os.path.dirname(path), exist_ok=True)
         write_rgb(path, rec)
         n += 1
   return n
-
-
-def ceiling(codec, frames: np.ndarray, lpips) -> dict:
-  from p3sim_jax.eval.image_metrics import psnr
-
-  rec = np.concatenate([np.asarray(codec.decode(codec.encode(frames[i : i + 16]))) for i in range(0, len(frames), 16)])
-  rec = np.clip(rec, 0.0, 1.0)
-  p = [float(psnr(r, f)) for r, f in zip(rec, frames)]
-  lp = [float(lpips(r, f)) for r, f in zip(rec, frames)]
-  return dict(psnr=float(np.mean(p)), lpips=float(np.mean(lp)), frames=len(frames))
 
 
 def load_frames(folder: str) -> np.ndarray:
@@ -84,6 +75,7 @@ def load_frames(folder: str) -> np.ndarray:
 
 def main(argv):
   del argv
+  from p3sim_jax.eval.codec_ceiling import ceiling
   from p3sim_jax.eval.lpips import LPIPS
   from p3sim_jax.tokenizer import load_codec
 

@@ -8,8 +8,10 @@ interruption (the reference), then runs the same command in a second workdir and
 N times at random moments (cycling SIGKILL, SIGTERM, SIGINT; uniform over the reference's
 wall time, so kills land in start-up, compile, steps, checkpoint writes and the sequence-length
 curriculum switch), restarting it after each kill, and once more at the end if it has not
-finished. A fault is survived when the run after it resumes without error, a SIGTERM/SIGINT
-exits 0 within --grace seconds, and every loss, gradient norm and learning rate logged so far
+finished. A run that reaches the last step through its faults is compared and removed, so
+every fault lands on a run with steps left (not on the start-up of a finished one). A fault
+is survived when the run after it resumes without error, a SIGTERM/SIGINT exits 0 within
+--grace seconds, and every loss, gradient norm and learning rate logged so far
 equals the reference's bit for bit. The schedule is shortened so the 1024 -> 2048 switch
 happens inside the run. Prints `faults_survived / faults_injected` and, last, a JSON line.
 Slow (every restart recompiles): run it niced.
@@ -133,7 +135,7 @@ def main(argv):
   rng = np.random.default_rng(FLAGS.seed)
   cmd = pretrain_command(store, run_dir, FLAGS.steps)
   log_path = os.path.join(root, "faulted.log")
-  survived, injected, finished_early = 0, 0, 0
+  survived, injected, finished_early, completed_runs = 0, 0, 0, 0
   span = wall  # kill times are drawn over this; shrinks to a restarted run's length once one is seen
   attempts = 0
   while injected < FLAGS.faults and attempts < 3 * FLAGS.faults:
@@ -192,6 +194,9 @@ def main(argv):
       f"logged through step {done}: {'ok' if ok else 'FAILED ' + '; '.join(problems[:3])}",
       flush=True,
     )
+    if done >= FLAGS.steps:  # checked above against the reference; the next fault gets a fresh run
+      completed_runs += 1
+      shutil.rmtree(run_dir)
   rc, _ = run_to_end(cmd, log_path, env)  # finish whatever the last kill left
   final = rows(run_dir)
   final_ok = rc == 0 and sorted(final) == sorted(reference) and not mismatches(final, reference)
@@ -204,6 +209,7 @@ def main(argv):
         "faults_injected": injected,
         "final_bit_exact": final_ok,
         "finished_before_signal": finished_early,
+        "runs_completed_through_faults": completed_runs,
         "reference_wall_s": wall,
         "workdir": root,
       }

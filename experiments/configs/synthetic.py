@@ -22,4 +22,5 @@ def get_config() -> ConfigDict:
   c.world.max_speed = 0.1
   c.world.max_spin_deg = 8.0
   c.world.supersample = 2  # RGB anti-aliasing (1 = point-sampled renders, as before)
+  c.world.patterns = "checker,noise,stripes,gradient"  # texture patterns drawn from (comma list)
   return c
