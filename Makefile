@@ -19,33 +19,39 @@ $(VENV)/.installed: setup.py constraints.txt scripts/system_deps.sh
 	$(PY) -m pip install -q -c constraints.txt -e '.[dev]'
 	touch $@
 
-# The main job on the embedded default (synthetic data, CPU).
-# The main job, stage by stage in $(WORKDIR). Each stage resumes or skips what the workdir
-# already holds, so a second run is quick. Tokenizers use FSQ levels (8,5,5,5) (codebook
-# 1000) to match the tiny model's vocabulary (experiments/configs/tiny.py).
+# The main job on the embedded default (synthetic data, CPU), stage by stage in $(WORKDIR).
+# Each stage resumes or skips what the workdir already holds, so a second run is quick.
+# Psi is the scaling study's model (experiments/configs/quickstart.py: world_cpu `s` at a
+# quickstart budget); tokenizers use FSQ levels (8,5,5,5) (codebook 1000) to match it.
+QS_CFG = experiments/configs/quickstart.py
+QS_FAMILIES = procedural,collision,procedural,drop,procedural,agents,procedural,deformable
 HLQ_QUICK = --config.data.clips_dir=$(WORKDIR)/clips "--config.model.levels=(8,5,5,5)" \
-	--config.train.steps=600 --config.train.max_minutes=3
+	--config.train.steps=600 --config.train.max_minutes=4
 CODECS = rgb=$(WORKDIR)/hlq_rgb/codec depth=$(WORKDIR)/hlq_depth/codec flow=$(WORKDIR)/hlq_flow/codec
+QS_STORES = --config.data.store=$(WORKDIR)/store --config.heldout.store=$(WORKDIR)/heldout_store
+QS_RUN = --workdir $(WORKDIR)/psi --config.pretrain.data.store=$(WORKDIR)/store \
+	--config.pretrain.heldout.store=$(WORKDIR)/heldout_store $(foreach c,$(CODECS),--config.codecs.$(c))
+QS_P3SIM = --predictor p3sim --config.p3sim_workdir=$(WORKDIR)/psi --config.p3sim_config=$(QS_CFG):rollout \
+	--config.p3sim_sampling=greedy $(foreach c,$(CODECS),--config.p3sim_codecs.$(c))
 
 quickstart: setup
-	$(PY) -m experiments.make_synthetic --out $(WORKDIR)/clips --clips 16 --contact-sheet $(WORKDIR)/contact_sheet.png \
-		--families procedural,collision,procedural,drop,procedural,agents,procedural,deformable
+	$(PY) -m experiments.make_synthetic --out $(WORKDIR)/clips --clips 240 --contact-sheet $(WORKDIR)/contact_sheet.png \
+		--families $(QS_FAMILIES)
+	$(PY) -m experiments.make_synthetic --out $(WORKDIR)/heldout_clips --clips 16 --seed 5000000 --families $(QS_FAMILIES)
 	$(PY) -m experiments.geometry_demo --out $(WORKDIR)/geometry_demo.png
 	$(MAKE) --no-print-directory $(foreach m,rgb depth flow,$(WORKDIR)/hlq_$(m)/summary.json)
-	$(PY) -m experiments.preprocess --clips $(WORKDIR)/clips --out $(WORKDIR)/store \
+	$(PY) -m experiments.preprocess --config $(QS_CFG) --clips $(WORKDIR)/heldout_clips --out $(WORKDIR)/heldout_store \
+		$(foreach c,$(CODECS),--codec $(c))
+	$(PY) -m experiments.preprocess --config $(QS_CFG) --clips $(WORKDIR)/clips --out $(WORKDIR)/store \
 		$(foreach c,$(CODECS),--codec $(c)) --sequence-figure $(WORKDIR)/sequences.png
-	$(PY) -m experiments.pretrain --config experiments/configs/tiny.py --workdir $(WORKDIR)/tiny \
-		--config.data.store=$(WORKDIR)/store
-	$(PY) -m experiments.rollout --config experiments/configs/rollout.py --workdir $(WORKDIR)/tiny \
-		--out $(WORKDIR)/rollout --config.rollout.steps=3 \
-		$(foreach c,$(CODECS),--config.codecs.$(c))
-	$(PY) -m experiments.simulate --task collision --workdir $(WORKDIR)/tiny --out $(WORKDIR)/simulate_collision \
-		$(foreach c,$(CODECS),--config.codecs.$(c))
+	$(PY) -m experiments.pretrain --config $(QS_CFG) --workdir $(WORKDIR)/psi --cpu_devices=1 $(QS_STORES)
+	$(PY) -m experiments.rollout --config $(QS_CFG):rollout $(QS_RUN) --out $(WORKDIR)/rollout \
+		--config.rollout.steps=3 --config.simulator.greedy=True
+	$(PY) -m experiments.simulate --config $(QS_CFG):simulate --task collision $(QS_RUN) --out $(WORKDIR)/simulate_collision
+	$(foreach p,copy_source warp_bgfill,$(PY) -m experiments.evaluate --benchmark synthetic --data $(WORKDIR)/eval_data \
+		--config.synthetic.clips_per_case=2 --predictor $(p) --out $(WORKDIR)/eval_$(p) &&) true
 	$(PY) -m experiments.evaluate --benchmark synthetic --data $(WORKDIR)/eval_data \
-		--predictor warp_bgfill --out $(WORKDIR)/eval_warp_bgfill
-	$(PY) -m experiments.evaluate --benchmark synthetic --data $(WORKDIR)/eval_data \
-		--predictor p3sim --config.p3sim_workdir=$(WORKDIR)/tiny --config.limit=6 \
-		$(foreach c,$(CODECS),--config.p3sim_codecs.$(c)) --out $(WORKDIR)/eval_p3sim
+		--config.synthetic.clips_per_case=2 $(QS_P3SIM) --out $(WORKDIR)/eval_p3sim
 
 # The reference recipe (README "A Psi that learns the world"): 2,400 synthetic clips, codecs,
 # token stores with flow over 1-7 frames, Psi (experiments/configs/world_cpu.py, SIZE=s),
@@ -98,10 +104,11 @@ $(WORLD)/%/index.json: $(WORLD)/hlq_rgb/summary.json $(WORLD)/hlq_depth/summary.
 	$(PY) -m experiments.preprocess --config $(WORLD_CFG) --clips $(WORLD)/$(if $(filter heldout_store,$*),heldout_clips,clips) \
 		--out $(WORLD)/$* $(foreach c,$(WORLD_CODECS),--codec $(c))
 
-# Small HLQ tokenizers on the quickstart clips (reused once trained: summary.json is written last).
+# Small HLQ tokenizers on the quickstart clips (reused once trained: summary.json is written last);
+# the flow codec also sees flow over 2-7 frames (the store holds them: quickstart.py's data.flow_gaps).
 $(WORKDIR)/hlq_%/summary.json:
 	$(PY) -m experiments.train_tokenizer --config experiments/configs/hlq_$*.py:quick \
-		--config.workdir=$(WORKDIR)/hlq_$* $(HLQ_QUICK)
+		--config.workdir=$(WORKDIR)/hlq_$* $(HLQ_QUICK) $(if $(filter flow,$*),--config.data.flow_gaps=7)
 
 # The TPU plan (experiments.plan) needs libtpu, which must not share the CPU environment:
 # with libtpu installed, jax's profiler loads libtpu's plugin (a segfault in CPU profiles) and

@@ -72,3 +72,41 @@ def test_sim_step_and_anchor_step_match_the_simulator_prompt():
   assert min(seen.values()) > 40 and exact == seen
   # Gamma's flow validity covers a few to all patches: the kept fraction spans that range
   assert min(flow_fracs) <= 0.25 and max(flow_fracs) >= 0.9
+
+
+def test_quickstart_is_the_study_model_with_disjoint_seeds():
+  from experiments.configs import quickstart
+
+  c = quickstart.get_config()
+  assert c.model.to_dict() == world_cpu.get_config("s").model.to_dict()  # the study's best size
+  assert c.sequence.to_dict() == world_cpu.get_config("s").sequence.to_dict()
+  r = _ranges(c)
+  assert r["train"] == (0, quickstart.CLIPS) and r["heldout"][0] == 5_000_000
+  names = sorted(r)
+  for i, a in enumerate(names):
+    for b in names[i + 1 :]:
+      assert r[a][1] <= r[b][0] or r[b][1] <= r[a][0], (a, b)
+  assert c.schedule.total_steps == c.train.steps == quickstart.STEPS
+  assert c.schedule.warmup_steps + c.schedule.decay_steps < quickstart.STEPS
+  for stage in ("rollout", "simulate"):  # the downstream stages rebuild exactly this model
+    s = quickstart.get_config(stage)
+    assert s.pretrain.model.to_dict() == c.model.to_dict() and s.pretrain.sequence.to_dict() == c.sequence.to_dict()
+    assert all(v.startswith(quickstart.ROOT) for v in s.codecs.values())
+  with pytest.raises(ValueError, match="quickstart stage"):
+    quickstart.get_config("evaluate")
+
+
+def test_makefile_quickstart_generates_the_clips_the_config_names():
+  """`make quickstart` passes clip counts and seeds on the command line: keep them equal to the config's."""
+  import os
+  import re
+
+  from experiments.configs import quickstart
+
+  make = open(os.path.join(os.path.dirname(__file__), "..", "Makefile")).read()
+  target = make[make.index("\nquickstart:") :].split("\n\n")[0]
+  gens = re.findall(r"make_synthetic --out \$\(WORKDIR\)/(\w+) --clips (\d+)(?: --seed (\d+))?", target)
+  assert sorted(gens) == sorted(
+    [("clips", str(quickstart.CLIPS), ""), ("heldout_clips", str(quickstart.HELDOUT_CLIPS), "5000000")]
+  )
+  assert "--config $(QS_CFG)" in target and "QS_CFG = experiments/configs/quickstart.py" in make
