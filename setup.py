@@ -53,6 +53,8 @@ setup(
     # The physics clip families (data_pipeline/synthetic/families.py): MuJoCo rigid bodies and
     # flex cloth; the cloth's flow ray-casts its mesh (Embree through trimesh).
     "physics": ["mujoco>=4.0.1", "embreex>=4.4"],
-    "dev": ["pytest>=8.0", "pytest-xdist>=3.5", "embreex>=4.4", "ruff>=0.17.5", "mujoco>=4.0.1"],
+    # setuptools >= 70.1 builds wheels without the `wheel` package: tests/test_wheel.py builds
+    # one offline (--no-build-isolation) with the environment's setuptools.
+    "dev": ["pytest>=8.0", "pytest-xdist>=3.5", "embreex>=4.4", "ruff>=0.17.5", "mujoco>=4.0.1", "setuptools>=70.1"],
   },
 )
