@@ -12,11 +12,13 @@ from data_pipeline.clip_format import Clip, save_clip
 
 
 def tiny_config(store: str = "", *, image_size: int = 64, length: int = 256, global_batch: int = 8):
-  from experiments.configs import common_sequence as cs
+  from ml_collections import ConfigDict
 
-  c = cs.get_config()
-  c.sequence = cs.sequence_config(image_size=image_size, length=length, codebook_size=1000)
-  c.data = cs.data_config(store=store, global_batch=global_batch)
+  from data_pipeline.config_sections import data_config, sequence_config
+
+  c = ConfigDict()
+  c.sequence = sequence_config(image_size=image_size, length=length, codebook_size=1000)
+  c.data = data_config(store=store, global_batch=global_batch)
   c.data.worker_count = 0
   c.data.read_threads = 1
   return c

@@ -6,9 +6,8 @@ returning an ml_collections ConfigDict. Any field can be overridden:
     python -m experiments.NAME --config experiments/configs/tiny.py --config.train.steps=3
 
 ml_collections' config_flags rejects unknown keys and values of the wrong type
-with a message naming the field. `run(main)` parses flags and calls
-`main(config)` after applying `post_overrides` (for entry points that keep a few
-short flags such as --out for convenience).
+with a message naming the field. `run(main)` parses the flags, sets up the process
+(experiments/process_setup.py: it may re-execute the interpreter once) and calls `main(argv)`.
 """
 
 from __future__ import annotations
@@ -20,7 +19,7 @@ from collections.abc import Callable
 from absl import app, flags
 from ml_collections import ConfigDict, config_flags
 
-from experiments import cpu_runtime
+from experiments import process_setup
 
 CONFIG_DIR = os.path.join(os.path.dirname(os.path.abspath(__file__)), "configs")
 
@@ -87,6 +86,15 @@ def _exit_unknown_field(error: Exception, argv: list[str]):
   ) from None
 
 
-def run(main: Callable[[list[str]], None]) -> None:
-  cpu_runtime.configure()  # host-memory settings for CPU runs (may re-execute the process)
-  app.run(main, flags_parser=_parse_flags)
+def run(main: Callable[[list[str]], None], *, cpu_devices: flags.FlagHolder | None = None) -> None:
+  """Parse the flags, then `process_setup.configure` (before anything starts JAX; on a CPU host
+  it re-executes the interpreter once, see experiments/process_setup.py), then `main(argv)`.
+
+  cpu_devices: the flag giving the number of simulated CPU devices (experiments.pretrain's
+  --cpu_devices); None leaves the device count alone."""
+
+  def set_up_then_main(argv):
+    process_setup.configure(cpu_devices=None if cpu_devices is None else cpu_devices.value)
+    return main(argv)
+
+  app.run(set_up_then_main, flags_parser=_parse_flags)

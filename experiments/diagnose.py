@@ -235,10 +235,10 @@ def diagnose(config, out_dir: str) -> dict:
 def main(argv) -> None:
   del argv
   logging.getLogger().setLevel(logging.INFO)
-  from experiments.rollout import _QuietLibraries
+  from experiments.logging_filters import QuietLibraries
 
   for h in logging.getLogger().handlers:
-    h.addFilter(_QuietLibraries())
+    h.addFilter(QuietLibraries())
   config = CONFIG.value
   out = config.out or os.path.join(config.workdir, "diagnose")
   summary = diagnose(config, out)

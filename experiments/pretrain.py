@@ -14,37 +14,30 @@ command and jax.distributed.initialize() finds the others; elsewhere also give
 
 from __future__ import annotations
 
+import json
+import logging
 import os
-import sys
+
+import jax
+from absl import flags
+
+from experiments import cli
+from experiments.logging_filters import QuietLibraries
+
+# Flags are defined only when run as a program (_define_flags): tests import this module.
+CONFIG = WORKDIR = CPU_DEVICES = DISTRIBUTED = COORD = NPROC = PID = None
 
 
-def _preset_cpu_devices(argv) -> None:
-  """XLA reads this when the backend starts, i.e. before jax is imported."""
-  n = "8"
-  for a in argv:
-    if a.startswith("--cpu_devices="):
-      n = a.split("=", 1)[1]
-  if "xla_force_host_platform_device_count" not in os.environ.get("XLA_FLAGS", "") and int(n) > 0:
-    os.environ["XLA_FLAGS"] = (os.environ.get("XLA_FLAGS", "") + f" --xla_force_host_platform_device_count={n}").strip()
-
-
-_preset_cpu_devices(sys.argv)
-
-import json  # noqa: E402
-import logging  # noqa: E402
-
-import jax  # noqa: E402
-from absl import flags  # noqa: E402
-
-from experiments import cli  # noqa: E402
-
-CONFIG = cli.define_config("tiny")
-WORKDIR = flags.DEFINE_string("workdir", "runs/tiny", "Run directory (checkpoints, metrics, PNG); may be gs://.")
-flags.DEFINE_integer("cpu_devices", 8, "Simulated CPU devices (0: leave XLA_FLAGS alone).")
-DISTRIBUTED = flags.DEFINE_bool("distributed", False, "Call jax.distributed.initialize().")
-COORD = flags.DEFINE_string("coordinator_address", None, "host:port of process 0 (non-TPU).")
-NPROC = flags.DEFINE_integer("num_processes", None, "Number of processes (non-TPU).")
-PID = flags.DEFINE_integer("process_id", None, "This process's index (non-TPU).")
+def _define_flags():
+  global CONFIG, WORKDIR, CPU_DEVICES, DISTRIBUTED, COORD, NPROC, PID
+  CONFIG = cli.define_config("tiny")
+  WORKDIR = flags.DEFINE_string("workdir", "runs/tiny", "Run directory (checkpoints, metrics, PNG); may be gs://.")
+  # Applied by cli.run's process set-up (experiments/process_setup.py), before JAX starts.
+  CPU_DEVICES = flags.DEFINE_integer("cpu_devices", 8, "Simulated CPU devices (0: leave XLA_FLAGS alone).")
+  DISTRIBUTED = flags.DEFINE_bool("distributed", False, "Call jax.distributed.initialize().")
+  COORD = flags.DEFINE_string("coordinator_address", None, "host:port of process 0 (non-TPU).")
+  NPROC = flags.DEFINE_integer("num_processes", None, "Number of processes (non-TPU).")
+  PID = flags.DEFINE_integer("process_id", None, "This process's index (non-TPU).")
 
 
 def make_source(config, mesh):
@@ -102,18 +95,11 @@ def make_heldout(config, mesh, source):
   return HeldoutSet(lambda length: make_train_loader(hc, mesh, sharding, length=length), int(h.batches))
 
 
-class _QuietLibraries(logging.Filter):
-  """Keep INFO from our code; orbax logs a dozen INFO lines per checkpoint."""
-
-  def filter(self, record):
-    return record.levelno >= logging.WARNING or "/orbax/" not in record.pathname
-
-
 def main(argv):
   del argv
   logging.getLogger().setLevel(logging.INFO)
   for h in logging.getLogger().handlers:
-    h.addFilter(_QuietLibraries())
+    h.addFilter(QuietLibraries())
   if DISTRIBUTED.value:
     kwargs = {}
     if COORD.value:
@@ -139,4 +125,5 @@ def main(argv):
 
 
 if __name__ == "__main__":
-  cli.run(main)
+  _define_flags()
+  cli.run(main, cpu_devices=CPU_DEVICES)

@@ -32,6 +32,7 @@ import time
 from absl import flags
 
 from experiments import cli
+from experiments.logging_filters import QuietLibraries
 
 CONFIG = None  # flags are defined only when run as a program: importing this module (the
 # evaluation runner does, for the predictor) must not clash with its --config
@@ -266,18 +267,11 @@ def _register():
 _register()
 
 
-class _QuietLibraries(logging.Filter):
-  """Keep INFO from our code; orbax logs a dozen INFO lines per checkpoint restore."""
-
-  def filter(self, record):
-    return record.levelno >= logging.WARNING or "/orbax/" not in record.pathname
-
-
 def main(argv) -> None:
   del argv
   logging.getLogger().setLevel(logging.INFO)
   for h in logging.getLogger().handlers:
-    h.addFilter(_QuietLibraries())
+    h.addFilter(QuietLibraries())
   config = CONFIG.value
   with config.unlocked():
     cli.set_if_given(config, "workdir", flags.FLAGS.workdir)

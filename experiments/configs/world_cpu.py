@@ -34,7 +34,7 @@ NONE = (0.0, 0.0)
 
 
 def data_modes() -> dict:
-  keep = cs._keep
+  keep = cs.keep_caps
   return dict(
     # I0 D0 | F01 D1 I1 | two more slots: Simulator.step's prompt, then more evidence.
     # Gamma's flow covers 5-100% of the patches; D1 is all there (evidence + queries).

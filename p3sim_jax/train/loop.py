@@ -194,9 +194,7 @@ def _train_locked(config, workdir: str, source, mesh, watch: PreemptionWatch, he
     state = restored[1]
     logging.info("resumed from step %d (%s)", start, ckpt.directory)
   else:
-    if "init" not in step_fns:
-      step_fns["init"] = jax.jit(setup._init_fn, out_shardings=setup.state_shardings)
-    state = step_fns["init"](jax.random.key(int(config.seed)))
+    state = setup.init_state(int(config.seed))
   if primary:  # after the check: it compares against the saved one
     run_config.save(workdir, config)
   steps = int(config.train.steps)

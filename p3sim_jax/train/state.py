@@ -9,6 +9,7 @@ with their logical names, the optimizer, the mesh and the state's shardings.
 from __future__ import annotations
 
 import dataclasses
+import functools
 from typing import Any
 
 import jax
@@ -44,10 +45,14 @@ class TrainSetup:
     params = nnx.to_pure_dict(nnx.state(model, nnx.Param))
     return {"step": jnp.zeros((), jnp.int32), "params": params, "opt_state": self.optimizer.init(params)}
 
+  @functools.cached_property
+  def _jitted_init(self):
+    return jax.jit(self._init_fn, out_shardings=self.state_shardings)
+
   def init_state(self, seed: int):
-    """Initialise directly into the sharded layout (no host copy of the full model)."""
-    init = jax.jit(self._init_fn, out_shardings=self.state_shardings)
-    return init(jax.random.key(seed))
+    """Initialise directly into the sharded layout (no host copy of the full model). Jitted
+    once per setup, so a second run on the same setup (loop.py reuses it) does not retrace."""
+    return self._jitted_init(jax.random.key(seed))
 
 
 def build(config, mesh: Mesh, rules=sharding_lib.RULES) -> TrainSetup:
