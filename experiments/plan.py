@@ -49,6 +49,7 @@ def _hbm_oom_bytes(msg: str) -> dict:
 
 
 def compile_phase(config, setup, seq_len: int, micro: int) -> dict:
+  from p3sim_jax.train import chips
   from p3sim_jax.train import flops as flops_lib
   from p3sim_jax.train.loop import _train_cfg_for
   from p3sim_jax.train.step import abstract_batch, jit_train_step
@@ -68,7 +69,7 @@ def compile_phase(config, setup, seq_len: int, micro: int) -> dict:
   )
   analytic = flops_lib.flops_per_step(setup.model_cfg, gb, seq_len)
   analytic_palm = flops_lib.flops_per_step(setup.model_cfg, gb, seq_len, causal=False)
-  peak = float(config.plan.peak_flops_per_device)
+  peak = chips.peak_flops_per_device(setup.mesh.devices.flat[0].device_kind, override=config.plan.peak_flops_per_device)
   res = {
     "seq_len": seq_len,
     "microbatches": micro,

@@ -45,7 +45,7 @@ def make_source(config, mesh):
   from p3sim_jax.train import sharding as sharding_lib
 
   d = config.data
-  sharding = sharding_lib.batch_sharding(mesh)
+  sharding = sharding_lib.batch_sharding(mesh, sharding_lib.rules_from_config(config))
   if d.source == "synthetic_tokens":
     from p3sim_jax.train.synthetic_tokens import SyntheticTokenSource
 
@@ -91,7 +91,7 @@ def make_heldout(config, mesh, source):
   hc = config.copy_and_resolve_references()
   with hc.unlocked():
     hc.data.store, hc.data.seed, hc.data.worker_count = str(h.store), int(h.seed), 0
-  sharding = sharding_lib.batch_sharding(mesh)
+  sharding = sharding_lib.batch_sharding(mesh, sharding_lib.rules_from_config(config))
   return HeldoutSet(lambda length: make_train_loader(hc, mesh, sharding, length=length), int(h.batches))
 
 

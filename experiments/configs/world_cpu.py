@@ -20,8 +20,8 @@ simulator's prompts slot for slot (`sim_step`, `anchor_step`), beside the generi
 
 from ml_collections import ConfigDict
 
+from experiments.configs import base
 from experiments.configs import common_sequence as cs
-from experiments.configs import tiny
 
 SIZES = {
   "s": dict(d_model=128, num_layers=4, num_heads=4, head_dim=32, mlp_dim=384),
@@ -73,31 +73,30 @@ def get_config(size: str = "s") -> ConfigDict:
   size = size or "s"
   if size not in SIZES:
     raise ValueError(f"unknown size {size!r}: one of {sorted(SIZES)}")
-  c = tiny.get_config()
-  c.sequence = cs.sequence_config(image_size=128, length=2048, codebook_size=1000)
+  c = base.get_config()  # experiments/configs/base.py documents every field
+  # remat "none" and unrolled layers: host memory is plentiful, recomputation and the layer
+  # scan's stacked residuals are pure overhead on a CPU (experiments/configs/small.py).
+  c.model.update(dict(rope_theta=1000.0, coord_scale=(8.0, 8.0, 4.0, 11.0), remat="none", scan_layers=False))
+  c.model.update(SIZES[size])
+  base.set_sequence(c, image_size=128, length=2048, codebook_size=1000)
   c.data = cs.data_config(store="runs/world/store", global_batch=8)
   c.data.update(dict(source="pipeline", final_seq_len=0, final_seq_len_steps=0, worker_count=1, flow_gaps=7))
-  c.data.synthetic = tiny.get_config().data.synthetic
+  c.data.synthetic = base.get_config().data.synthetic
   c.data.modes = data_modes()
   c.data.regimes = dict(
     adjacent=dict(prob=0.3, gap=(1, 1)), near=dict(prob=0.4, gap=(1, 3)), far=dict(prob=0.3, gap=(2, 7))
   )
-  vocab, types = cs.vocab_fields(c.sequence)
-  c.model.update(dict(vocab_size=vocab, num_token_types=types, rope_theta=1000.0, remat="none", scan_layers=False))
-  c.model.update(SIZES[size])
-  c.train.update(dict(steps=1500, microbatches=1, ce_chunk=512, log_every=10))
-  # One CPU device (pretrain --cpu_devices=1): the whole 2-core CPU's matmul peak.
-  c.train.peak_flops_per_device = 900e9
+  c.train.update(dict(steps=1500, ce_chunk=512, log_every=10))
   c.schedule.update(dict(peak_lr=2e-3, total_steps=1500, warmup_steps=10, decay_steps=300))
   c.checkpoint.update(dict(every=100, keep=3))
   c.heldout.update(dict(store="runs/world/heldout_store", every=20, batches=4, seed=1))
+  c.plan.topology = "v5e:2x2"
   # The clips behind the two stores (make world-cpu): seeds [train_seed, train_seed + train_clips)
   # for training, [heldout_seed, ...) for the held-out loss; both far from the synthetic
   # benchmark's seeds (p3sim_jax.eval.synthetic.HELDOUT_SEED_BASE). tests/test_world_recipe.py
   # checks that no range overlaps another.
   c.world = ConfigDict(dict(train_seed=0, train_clips=2400, heldout_seed=5_000_000, heldout_clips=64, frames=8))
-  if size == "gpu":
+  if size == "gpu":  # MFU against the GPU's entry in the chip table (train.chip="auto")
     c.data.global_batch = 32
-    c.train.peak_flops_per_device = 989e12  # H100 SXM dense bf16
     c.schedule.peak_lr = 1e-3
   return c

@@ -23,9 +23,9 @@ import time
 import jax
 import numpy as np
 
+from p3sim_jax.train import chips, run_config
 from p3sim_jax.train import flops as flops_lib
 from p3sim_jax.train import heldout as heldout_lib
-from p3sim_jax.train import run_config
 from p3sim_jax.train import schedule as schedule_lib
 from p3sim_jax.train import sharding as sharding_lib
 from p3sim_jax.train.checkpoint import Checkpointer, check_keep
@@ -199,7 +199,12 @@ def _train_locked(config, workdir: str, source, mesh, watch: PreemptionWatch, he
     run_config.save(workdir, config)
   steps = int(config.train.steps)
   writer = MetricsWriter(workdir, total_steps=steps, start_step=start, enabled=primary)
-  peak = float(config.train.get("peak_flops_per_device", 0.0))
+  peak = chips.peak_flops_per_device(  # the MFU denominator (0: unknown, no MFU logged)
+    mesh.devices.flat[0].device_kind,
+    str(config.train.get("chip", "auto")),
+    float(config.train.get("peak_flops_per_device", 0.0)),
+    local_devices=len(mesh.local_devices),
+  )
   names = list(getattr(source, "type_names", [f"type{i}" for i in range(cfg.num_token_types)]))
   t_last, s_last, preempted, summary = None, start, False, {}
   unchecked, last_saved = None, start or None  # (step, metrics) whose finite flag is not yet read

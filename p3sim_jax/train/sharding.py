@@ -4,7 +4,8 @@ Mesh axes are ("data", "fsdp", "tensor"). Parameters carry logical axis names (t
 `logical_axes` metadata); RULES map logical names to mesh axes. With the defaults, every
 weight matrix is split over "fsdp" along its embed dimension (ZeRO-3 / FSDP: XLA all-gathers
 a layer's weights for its matmuls and reduce-scatters its gradients), heads / mlp / vocab go
-over "tensor", and the batch goes over ("data", "fsdp").
+over "tensor", and the batch goes over ("data", "fsdp"). A config sets its own rules in
+config.mesh.logical_axis_rules (experiments/configs/base.py); `rules_from_config` reads them.
 """
 
 from __future__ import annotations
@@ -20,7 +21,7 @@ from jax.experimental import mesh_utils
 from jax.sharding import Mesh, NamedSharding
 from jax.sharding import PartitionSpec as P
 
-from p3sim_jax.model.logical import logical_to_spec
+from p3sim_jax.model.logical import logical_to_spec, normalize_rules
 
 MESH_AXES = ("data", "fsdp", "tensor")
 
@@ -48,6 +49,17 @@ RULES: tuple[tuple[str, Any], ...] = (
 
 class ShardingConfigError(ValueError):
   pass
+
+
+def rules_from_config(config) -> tuple:
+  """config.mesh.logical_axis_rules as checked (name, mesh axes) pairs; RULES when absent."""
+  rules = config.mesh.get("logical_axis_rules", None) if "mesh" in config else None
+  if rules is None:
+    return RULES
+  try:
+    return normalize_rules(rules, MESH_AXES, known=[name for name, _ in RULES])
+  except ValueError as e:
+    raise ShardingConfigError(f"config.mesh.logical_axis_rules: {e}") from None
 
 
 def mesh_shape(mesh_cfg, num_devices: int) -> tuple[int, int, int]:

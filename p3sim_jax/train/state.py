@@ -55,7 +55,9 @@ class TrainSetup:
     return self._jitted_init(jax.random.key(seed))
 
 
-def build(config, mesh: Mesh, rules=sharding_lib.RULES) -> TrainSetup:
+def build(config, mesh: Mesh, rules=None) -> TrainSetup:
+  """rules: logical-axis rules (default: the config's, config.mesh.logical_axis_rules)."""
+  rules = sharding_lib.rules_from_config(config) if rules is None else rules
   model_cfg = PsiConfig.from_config(config.model)
   sharding_lib.check_model(model_cfg, mesh)
   abs_model = nnx.eval_shape(lambda: Psi(model_cfg, rngs=nnx.Rngs(0)))

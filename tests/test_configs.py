@@ -1,0 +1,133 @@
+"""Model configs over experiments/configs/base.py: the same resolved values as before the base
+existed (tests/golden/model_configs_before_base.json, written from the configs that inherited
+from tiny.py), except for the listed, intended changes; the MFU chip table; logical-axis rules
+from the config."""
+
+import json
+import os
+
+import pytest
+
+from experiments import cli
+from p3sim_jax.train import chips
+from p3sim_jax.train import sharding as sharding_lib
+
+GOLDEN = os.path.join(os.path.dirname(os.path.abspath(__file__)), "golden", "model_configs_before_base.json")
+CONFIGS = ("tiny", "small", "world_cpu:s", "world_cpu:m", "world_cpu:l", "world_cpu:gpu", "p3sim_7b_v5e256")
+
+# Intended changes, field -> value in every config now. The MFU denominators were hard-coded
+# figures; they now come from the chip table (p3sim_jax/train/chips.py) by device kind, which
+# gives the same figure on the chips the configs were written for (checked below), and a CPU
+# is measured instead of assuming one laptop's 900 GFLOP/s.
+INTENDED = {
+  "train.chip": "auto",
+  "train.peak_flops_per_device": 0.0,
+  "plan.peak_flops_per_device": 0.0,
+  # The rules every config used (sharding.RULES), now a field a config can change.
+  "mesh.logical_axis_rules": {name: (list(t) if isinstance(t, tuple) else t) for name, t in sharding_lib.RULES},
+}
+# The 7B now has the stand-in source's settings too (read only with data.source="synthetic_tokens").
+ADDED = {"p3sim_7b_v5e256": {"data.synthetic": {"codebook": 64, "frames": 3, "grid": 4}}}
+
+
+def _resolved(spec: str) -> dict:
+  name, _, arg = spec.partition(":")
+  return json.loads(cli.load_config_file(cli.config_path(name) + (f":{arg}" if arg else "")).to_json_best_effort())
+
+
+def _flat(d: dict, prefix="") -> dict:
+  out = {}
+  for k, v in d.items():
+    if isinstance(v, dict) and f"{prefix}{k}" not in INTENDED and f"{prefix}{k}" != "data.synthetic":
+      out.update(_flat(v, f"{prefix}{k}."))
+    else:
+      out[f"{prefix}{k}"] = v
+  return out
+
+
+@pytest.fixture(scope="module")
+def before():
+  with open(GOLDEN) as f:
+    return json.load(f)
+
+
+@pytest.mark.parametrize("spec", CONFIGS)
+def test_configs_resolve_as_before_except_the_intended_changes(spec, before):
+  now, was = _flat(_resolved(spec)), _flat(before[spec])
+  expected = dict(was, **INTENDED, **ADDED.get(spec, {}))
+  assert sorted(now) == sorted(expected)
+  diff = {k: (expected[k], now[k]) for k in now if now[k] != expected[k]}
+  assert not diff, f"{spec}: fields that changed unintentionally (expected, now): {diff}"
+
+
+def test_the_chip_table_gives_the_figures_the_configs_hard_coded(before):
+  # v5e (the 7B's plan and train figure), H100 SXM (world_cpu:gpu), the 7B plan's topology.
+  assert chips.peak_flops_per_device("TPU v5 lite") == before["p3sim_7b_v5e256"]["train"]["peak_flops_per_device"]
+  assert chips.peak_flops_per_device("TPU v5 lite") == before["p3sim_7b_v5e256"]["plan"]["peak_flops_per_device"]
+  assert (
+    chips.peak_flops_per_device("NVIDIA H100 80GB HBM3") == before["world_cpu:gpu"]["train"]["peak_flops_per_device"]
+  )
+  kinds = {
+    "TPU v4": "tpu_v4",
+    "TPU v5 lite": "tpu_v5e",
+    "TPU v5": "tpu_v5p",
+    "TPU v5p": "tpu_v5p",
+    "TPU v6 lite": "tpu_v6e",
+    "NVIDIA H100 80GB HBM3": "h100",
+    "NVIDIA H100 PCIe": "h100_pcie",
+    "NVIDIA H200": "h200",
+    "NVIDIA A100-SXM4-80GB": "a100",
+    "cpu": "cpu",
+    "Some New Accelerator": None,
+  }
+  assert {k: chips.chip_name(k) for k in kinds} == kinds
+
+
+def test_peak_overrides_off_switch_and_bad_names():
+  assert chips.peak_flops_per_device("Some New Accelerator") == 0.0  # unknown: no MFU, no guess
+  assert chips.peak_flops_per_device("TPU v4", override=1e12) == 1e12
+  assert chips.peak_flops_per_device("TPU v4", chip="none") == 0.0
+  assert chips.peak_flops_per_device("Some New Accelerator", chip="h200") == 989e12
+  with pytest.raises(ValueError, match="not in the chip table"):
+    chips.peak_flops_per_device("cpu", chip="v5e")
+
+
+def test_a_cpu_is_measured_and_shared_by_its_simulated_devices():
+  whole = chips.peak_flops_per_device("cpu", local_devices=1)
+  assert whole > 1e9  # a bf16 matmul runs at GFLOP/s, whatever the machine
+  assert chips.peak_flops_per_device("cpu", local_devices=8) == pytest.approx(whole / 8)
+
+
+def _tiny(**rules):
+  c = cli.load_config_file(cli.config_path("tiny"))
+  with c.unlocked():
+    c.mesh.logical_axis_rules.update(rules)
+  return c
+
+
+def test_logical_axis_rules_come_from_the_config():
+  import jax
+
+  from p3sim_jax.train.state import build
+
+  mesh = sharding_lib.make_mesh(dict(data=1, fsdp=-1, tensor=1), jax.devices()[:8])
+  default = build(_tiny(), mesh)
+  assert dict(default.rules) == dict(sharding_lib.RULES)
+
+  def fsdp_sharded(setup):
+    specs = jax.tree.leaves(setup.state_specs["params"], is_leaf=lambda x: isinstance(x, jax.sharding.PartitionSpec))
+    return sum("fsdp" in tuple(s) for s in specs), len(specs)
+
+  sharded, total = fsdp_sharded(default)
+  assert sharded >= total // 2  # every weight matrix over fsdp (norms replicated)
+  # Weights replicated (embed -> None): no parameter is split over "fsdp" any more.
+  replicated = build(_tiny(embed=None), mesh)
+  assert dict(replicated.rules)["embed"] is None
+  assert fsdp_sharded(replicated) == (0, total)
+
+
+def test_bad_logical_axis_rules_fail_naming_the_rule():
+  with pytest.raises(sharding_lib.ShardingConfigError, match="embed.*not mesh axes"):
+    sharding_lib.rules_from_config(_tiny(embed="model"))
+  with pytest.raises(sharding_lib.ShardingConfigError, match="'embd' is not a logical axis name"):
+    sharding_lib.rules_from_config(_tiny(embd="fsdp"))
