@@ -2,7 +2,7 @@
 
 Synthetic clips and real ones (video frames with depth/flow from any estimator, or
 datasets with ground-truth depth) share this format, and `load_clip` validates both.
-The table of arrays is in docs/interfaces.md. Conventions (DESIGN.md §3): OpenCV
+The table of arrays is in docs/interfaces.md. Conventions (docs/design.md §3): OpenCV
 cameras, world-from-camera poses, z-depth, forward flow t -> t+1 as (dx, dy).
 
 Writes are atomic: a clip is written to a hidden sibling directory and renamed into

@@ -55,7 +55,7 @@ class ObjectGeometry:
   undersurface: tuple[np.ndarray, np.ndarray]
   # Undersurface faces whose *back* also invalidates: those lying just behind observed
   # surfaces. The frustum walls are left one-sided, so a camera beside the source camera
-  # (outside its frustum) still sees into it (DESIGN.md section 5).
+  # (outside its frustum) still sees into it (docs/design.md §5).
   opaque_back: tuple[np.ndarray, np.ndarray] | None = None
 
 

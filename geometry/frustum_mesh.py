@@ -8,7 +8,7 @@ directly skips the volume and the level-set search (about 10x faster at 256x256)
 the frustum apex exactly at the camera. `tests/test_geometry_frustum.py` checks that both
 constructions render the same first hits.
 
-Orientation: front faces look into free space (DESIGN.md section 5).
+Orientation: front faces look into free space (docs/design.md §5).
 """
 
 from __future__ import annotations

@@ -1,6 +1,6 @@
 """Undersurfaces of one depth map, from frustum-aligned occupancy volumes.
 
-A world-aligned voxel grid makes the source frustum a staircase (DESIGN.md section 5). Here
+A world-aligned voxel grid makes the source frustum a staircase (docs/design.md §5). Here
 the volume is aligned with the camera instead: one column of nodes per pixel ray, so the
 carved free space {z < D(u) + epsilon} is represented exactly. The field sampled at the
 nodes is the signed distance along the ray to the carving depth, linear in z, so marching
@@ -12,7 +12,7 @@ Two kinds of volume:
     invalid pixels, outside the frustum);
   * an object's: only the slab behind its own pixels, from D + epsilon to D + epsilon +
     extent (its plausible depth), so that moving the object does not drag the whole scene's
-    hidden volume along (DESIGN.md section 5).
+    hidden volume along (docs/design.md §5).
 """
 
 from __future__ import annotations

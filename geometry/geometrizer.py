@@ -7,7 +7,7 @@ undersurface (boundary of unobserved space) from a frustum-aligned occupancy vol
 with depth + epsilon. Each object's pair is moved by its SE(3) and the composite is rendered
 from the target camera with back faces culled: depth is valid where the first hit is the
 surface of an object of known motion. Flow moves each back-projected source point by its
-own object's motion and re-projects it. See DESIGN.md sections 3 and 5.
+own object's motion and re-projects it. See docs/design.md §3 and §5.
 """
 
 from __future__ import annotations
@@ -41,7 +41,7 @@ class GeometrizerConfig:
   # marching cubes on the frustum-aligned occupancy volume (frustum_volume.py, reference).
   undersurface: str = "mesh"
   # Hidden space an object carries when it moves: "slab" (the space behind its own pixels,
-  # DESIGN.md section 5) or "copy" (the paper read literally: the whole scene's hidden
+  # docs/design.md §5) or "copy" (the paper read literally: the whole scene's hidden
   # volume; a moved object then hides much of the visible scene; kept for comparison).
   object_hidden: str = "slab"
 

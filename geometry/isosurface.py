@@ -2,7 +2,7 @@
 
 The field is positive in observed (free) space and negative in unobserved (hidden) space;
 its zero level set is the undersurface. Faces are wound so that their front faces look
-into free space (DESIGN.md section 5): a ray leaving free space into hidden space hits a
+into free space (docs/design.md §5): a ray leaving free space into hidden space hits a
 front face, a camera standing in hidden space sees through the wall from behind.
 """
 

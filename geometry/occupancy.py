@@ -5,7 +5,7 @@ both only ever raised (max), so carving is monotone:
   free:   > 0 where some view saw through the voxel (in front of depth + epsilon);
   claim:  > 0 where the voxel may hold this object: the background claims everything; an
           object claims the slab [D + eps, D + eps + extent] behind its own pixels
-          (DESIGN.md section 5: a moved object must not drag the scene's hidden volume).
+          (docs/design.md §5: a moved object must not drag the scene's hidden volume).
 Hidden = claimed and not free; the undersurface is the zero level set of max(free, -claim),
 extracted by marching cubes with sub-voxel accuracy along rays.
 
@@ -13,7 +13,7 @@ Transporting the volume by an object's motion only changes `world_from_grid` (no
 resampling, so no blur and nothing carved comes back). Carving projects voxel centres into
 the image (no ray marching); the frustum is dilated by one voxel footprint so that the
 staircase of a coarse grid does not block rays along the frustum walls, and space nearer
-than the closest observed surface is observed (DESIGN.md section 5).
+than the closest observed surface is observed (docs/design.md §5).
 """
 
 from __future__ import annotations

@@ -4,7 +4,7 @@ Adjacent same-label pixels are triangulated; a triangle is kept only if its norm
 `max_angle_deg` of the direction back to the camera: steeper triangles are either grazing
 surfaces (unreliable depth) or bridges across a depth discontinuity inside one label.
 Triangles are wound so that their front face looks at the camera that observed them (the
-renderer culls back faces; see DESIGN.md section 5).
+renderer culls back faces; see docs/design.md §5).
 """
 
 from __future__ import annotations

@@ -56,7 +56,7 @@ def test_ground_truth_is_not_trivial(results):
 
 def test_per_object_slabs_beat_the_literal_copy_of_the_hidden_volume():
   # The paper read literally gives every object the whole scene's undersurface; once an
-  # object moves it drags that volume in front of the visible scene (DESIGN.md section 5).
+  # object moves it drags that volume in front of the visible scene (docs/design.md §5).
   from geometry import GeometrizerConfig
 
   s = G.scenario(sample_scene(0, SyntheticConfig(size=SIZE, frames=T1 + 1)), "object", 0, T1)

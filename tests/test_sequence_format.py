@@ -46,7 +46,7 @@ def test_paper_table_sizes():
   assert v.num_used_ids == 1 + 256 * 11 + 3 * 64000
   assert v.vocab_size % 128 == 0 and v.vocab_size >= v.num_used_ids
   assert v.num_token_types == 7 and v.position_ranges == {"x": 16, "y": 16, "t": 4, "c": 11}
-  # DESIGN.md section 4: 2 RGB frames + 1 depth + 1 flow = 4096 tokens.
+  # docs/design.md §4: 2 RGB frames + 1 depth + 1 flow = 4096 tokens.
   assert 2 * 256 * v.tokens_per_patch("rgb") + 256 * (v.tokens_per_patch("depth") + v.tokens_per_patch("flow")) == 4096
   assert "rgb pointers" in v.describe()
 

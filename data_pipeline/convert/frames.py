@@ -4,7 +4,7 @@ A converter parses its dataset's layout into `SourceSequence`s. Each sequence yi
 `LazyFrame`s in time order; a frame's pixels are decoded only when `load()` is called (the
 windowing in `writer.py` calls it for the frames it keeps, right away, so a sequential
 video decoder can back it). A `RawFrame` is already in the project's conventions
-(DESIGN.md §3): OpenCV axes, world-from-camera pose, K with pixel centres at integer
+(docs/design.md §3): OpenCV axes, world-from-camera pose, K with pixel centres at integer
 coordinates, z-depth in the pose's unit (0 = no measurement).
 
 `fit_frame` resizes (short side -> size) and centre-crops to size x size with K updated

@@ -6,7 +6,7 @@ stay point samples at the pixel centres (one render at the output size), so they
 for flow, Gamma and covisibility; a label or depth is never a blend of two surfaces.
 
 Cameras are OpenCV world-from-camera; pyrender wants OpenGL axes, so the pose is
-converted here and only here (DESIGN.md §3). pyrender's IntrinsicsCamera puts integer
+converted here and only here (docs/design.md §3). pyrender's IntrinsicsCamera puts integer
 coordinates on pixel edges, hence cx + 0.5, cy + 0.5.
 """
 
@@ -21,7 +21,7 @@ OPENCV_TO_OPENGL = np.diag([1.0, -1.0, -1.0, 1.0])
 
 
 def _primitive_from_arrays(mesh, material=None, texture=None) -> pyrender.Mesh:
-  """pyrender.Mesh built straight from arrays (Mesh.from_trimesh is slow, DESIGN.md §5)."""
+  """pyrender.Mesh built straight from arrays (Mesh.from_trimesh is slow, docs/design.md §5)."""
   kwargs = {}
   if texture is not None:
     tex = pyrender.Texture(source=texture, source_channels="RGB")

@@ -5,7 +5,7 @@ Definition (the one place it is written down; docs and diagnostics refer here):
 
 Inputs: the source frame's code grid S (G, G, n) of one modality (RGB or depth: any grid
 of patch codes), Gamma's pixel flow F (H, W, 2) from source to target with its validity
-(H, W) (DESIGN.md §3: forward flow, channel 0 = dx, 1 = dy, target = source + flow), and
+(H, W) (docs/design.md §3: forward flow, channel 0 = dx, 1 = dy, target = source + flow), and
 the patch size p (H = W = G * p).
 
 1. Carry. Every source pixel (i, j) with valid flow lands at the target pixel

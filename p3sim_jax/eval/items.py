@@ -2,7 +2,7 @@
 
 `EvalItem` is one scored case. `EvalItem.request()` strips everything a predictor must not
 see (the target image and ground-truth masks); `Prediction` is its answer. All arrays follow
-DESIGN.md §3: images float32 in [0, 1], poses world-from-camera (OpenCV), z-depth, int32
+docs/design.md §3: images float32 in [0, 1], poses world-from-camera (OpenCV), z-depth, int32
 labels with 0 = background, motions as {label: world-frame SE(3)}.
 """
 

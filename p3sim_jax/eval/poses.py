@@ -1,6 +1,6 @@
 """Camera-pose conventions of the public benchmarks, converted in one place.
 
-The project's convention (DESIGN.md §3) is OpenCV axes (x right, y down, z forward) and
+The project's convention (docs/design.md §3) is OpenCV axes (x right, y down, z forward) and
 world-from-camera 4x4 poses. NeRF-style `transforms.json` files (SEVA / ReconFusion,
 nerfstudio, instant-ngp) store camera-to-world matrices in the OpenGL convention (x right,
 y up, z backward); flipping the camera's y and z axes maps one onto the other.

@@ -1,6 +1,6 @@
 """A frame the simulator reasons about (observed or predicted), and the checks on it.
 
-Every array follows DESIGN.md section 3: rgb float32 in [0, 1] (H, W, 3), z-depth (H, W)
+Every array follows docs/design.md §3: rgb float32 in [0, 1] (H, W, 3), z-depth (H, W)
 (0, NaN or +inf = no measurement; stored as 0), K (3, 3) pixels, pose world-from-camera (OpenCV), seg int labels
 (0 = background). Errors are ValueErrors that name the argument.
 """

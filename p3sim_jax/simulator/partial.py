@@ -6,7 +6,7 @@ The user knows the motion of only part of the scene: an SE(3) for some labels (`
 and/or a few point displacements (`PointPrompt`: a source pixel and its 3D displacement,
 e.g. the contact points of a grasp). Everything else (the objects a push sets moving, the
 rest of a cloth, other agents) has unknown motion. Gamma gives flow and sparse target depth
-only where motion is known (a label missing from `known` is unknown, DESIGN.md §3); Psi
+only where motion is known (a label missing from `known` is unknown, docs/design.md §3); Psi
 then samples, in this order, the flow of every other patch (an *output*: where the model
 thinks the rest moves), the missing target depth, and every target RGB patch.
 
