@@ -86,15 +86,20 @@ def _exit_unknown_field(error: Exception, argv: list[str]):
   ) from None
 
 
-def run(main: Callable[[list[str]], None], *, cpu_devices: flags.FlagHolder | None = None) -> None:
+def run(
+  main: Callable[[list[str]], None], *, cpu_devices: flags.FlagHolder | None = None, tpu_compile_only: bool = False
+) -> None:
   """Parse the flags, then `process_setup.configure` (before anything starts JAX; on a CPU host
   it re-executes the interpreter once, see experiments/process_setup.py), then `main(argv)`.
 
   cpu_devices: the flag giving the number of simulated CPU devices (experiments.pretrain's
-  --cpu_devices); None leaves the device count alone."""
+  --cpu_devices); None leaves the device count alone. tpu_compile_only: the process compiles
+  for an absent TPU (experiments.plan)."""
 
   def set_up_then_main(argv):
-    process_setup.configure(cpu_devices=None if cpu_devices is None else cpu_devices.value)
+    process_setup.configure(
+      cpu_devices=None if cpu_devices is None else cpu_devices.value, tpu_compile_only=tpu_compile_only
+    )
     return main(argv)
 
   app.run(set_up_then_main, flags_parser=_parse_flags)

@@ -17,19 +17,15 @@ printed is one JSON object with both phases and the headline numbers:
 
 from __future__ import annotations
 
+import json
+import logging
 import os
+import re
+import time
 
-os.environ.setdefault("TPU_WORKER_HOSTNAMES", "localhost")  # quiets libtpu's host lookup
-os.environ.setdefault("TPU_ACCELERATOR_TYPE", "v5litepod-256")
+from absl import flags
 
-import json  # noqa: E402
-import logging  # noqa: E402
-import re  # noqa: E402
-import time  # noqa: E402
-
-from absl import flags  # noqa: E402
-
-from experiments import cli  # noqa: E402
+from experiments import cli
 
 CONFIG = cli.define_config("p3sim_7b_v5e256")
 TOPOLOGY = flags.DEFINE_string("topology", None, "Override config.plan.topology (e.g. v5e:16x16).")
@@ -175,4 +171,4 @@ def main(argv):
 
 
 if __name__ == "__main__":
-  cli.run(main)
+  cli.run(main, tpu_compile_only=True)

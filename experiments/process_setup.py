@@ -12,6 +12,9 @@ no re-execution. What `configure` does, in order:
 2. Simulated CPU devices: with cpu_devices=N > 0 (experiments.pretrain's --cpu_devices,
    default 8) XLA's host platform is given N devices, so the sharded program of a pod runs on
    one CPU. An XLA_FLAGS that already sets the count wins.
+3. Compiling for a TPU that is not there (experiments.plan, tpu_compile_only=True): the
+   environment libtpu reads (TPU_COMPILE_ONLY_ENV), unless the user set it, so that it
+   does not look for TPU hosts.
 
 Both work through environment variables that XLA reads once, when JAX's backend starts, so
 `configure` must run before anything touches a device; it raises if something already did.
@@ -24,6 +27,10 @@ import os
 from experiments import cpu_runtime
 
 DEVICE_COUNT_FLAG = "--xla_force_host_platform_device_count"
+TPU_COMPILE_ONLY_ENV = {
+  "TPU_WORKER_HOSTNAMES": "localhost",  # quiets libtpu's host lookup
+  "TPU_ACCELERATOR_TYPE": "v5litepod-256",
+}
 
 
 def _backend_started() -> bool:
@@ -44,7 +51,7 @@ def simulate_cpu_devices(n: int) -> None:
   os.environ["XLA_FLAGS"] = f"{xla_flags} {DEVICE_COUNT_FLAG}={int(n)}".strip()
 
 
-def configure(*, cpu_devices: int | None = None) -> None:
+def configure(*, cpu_devices: int | None = None, tpu_compile_only: bool = False) -> None:
   """Apply the process set-up above; may replace the process (os.execve) to do so."""
   if _backend_started():
     raise RuntimeError(
@@ -54,3 +61,6 @@ def configure(*, cpu_devices: int | None = None) -> None:
   cpu_runtime.configure()
   if cpu_devices is not None:
     simulate_cpu_devices(cpu_devices)
+  if tpu_compile_only:
+    for k, v in TPU_COMPILE_ONLY_ENV.items():
+      os.environ.setdefault(k, v)
