@@ -1,9 +1,11 @@
 """Process set-up for the entry points: the one place that changes the process itself.
 
 Every entry point (`python -m experiments.NAME`) ends with `cli.run(main, ...)`, and cli.run
-calls `configure` below after parsing the flags and before calling `main`. Importing an entry
-point, or any library module, changes nothing about the process: no environment variables,
-no re-execution. What `configure` does, in order:
+calls `configure` below after parsing the flags and before calling `main`, so importing an
+entry point changes nothing about the process (tests/test_process_setup.py checks pretrain,
+rollout and plan). Two imports still set a variable: geometry/gl.py picks PyOpenGL's platform
+(read when OpenGL is first imported), and experiments/bench/train_step.py pins JAX to the
+CPU. What `configure` does, in order:
 
 1. Host runtime (experiments/cpu_runtime.py), on CPU hosts only and unless
    P3SIM_CPU_RUNTIME=0: glibc malloc settings, which glibc reads only at process start, so
@@ -16,8 +18,9 @@ no re-execution. What `configure` does, in order:
    environment libtpu reads (TPU_COMPILE_ONLY_ENV), unless the user set it, so that it
    does not look for TPU hosts.
 
-Both work through environment variables that XLA reads once, when JAX's backend starts, so
-`configure` must run before anything touches a device; it raises if something already did.
+All three work through environment variables read once, when JAX's backend starts (XLA,
+libtpu), so `configure` must run before anything touches a device; it raises if something
+already did.
 """
 
 from __future__ import annotations
