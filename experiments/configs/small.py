@@ -3,6 +3,8 @@ starting point.
 
     python -m experiments.bench.train_step            # uses this config
     python -m experiments.pretrain --config experiments/configs/small.py --workdir runs/small
+
+tiny.py's recipe (over base.py) with a wider, deeper model and the CPU settings below.
 """
 
 from experiments.configs import tiny
