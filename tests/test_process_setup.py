@@ -60,3 +60,21 @@ print(json.dumps(dict(env=[k for k in set(before) | set(os.environ) if before.ge
   r = _python(code)
   assert r.returncode == 0, r.stderr
   assert json.loads(r.stdout.strip().splitlines()[-1]) == dict(env=[], flags=[])
+
+
+def test_compile_only_tpu_environment_is_set_unless_the_user_set_it():
+  code = (
+    "import json, os; from experiments import process_setup; process_setup.configure(tpu_compile_only=True); "
+    "print(json.dumps({k: os.environ.get(k) for k in process_setup.TPU_COMPILE_ONLY_ENV}))"
+  )
+  clean = {k: v for k, v in os.environ.items() if not k.startswith("TPU_")}
+  r = subprocess.run(
+    [sys.executable, "-c", code],
+    env=dict(clean, P3SIM_CPU_RUNTIME="0", TPU_ACCELERATOR_TYPE="v4-8"),
+    cwd=ROOT,
+    capture_output=True,
+    text=True,
+    timeout=120,
+  )
+  assert r.returncode == 0, r.stderr
+  assert json.loads(r.stdout) == {"TPU_WORKER_HOSTNAMES": "localhost", "TPU_ACCELERATOR_TYPE": "v4-8"}
