@@ -13,7 +13,16 @@ from p3sim_jax.train import chips
 from p3sim_jax.train import sharding as sharding_lib
 
 GOLDEN = os.path.join(os.path.dirname(os.path.abspath(__file__)), "golden", "model_configs_before_base.json")
-CONFIGS = ("tiny", "small", "world_cpu:s", "world_cpu:m", "world_cpu:l", "world_cpu:gpu", "p3sim_7b_v5e256")
+CONFIGS = (
+  "tiny",
+  "small",
+  "world_cpu:s",
+  "world_cpu:m",
+  "world_cpu:l",
+  "world_cpu:gpu",
+  "p3sim_7b_v5e256",
+  "quickstart",
+)
 
 # Intended changes, field -> value in every config now. The MFU denominators were hard-coded
 # figures; they now come from the chip table (p3sim_jax/train/chips.py) by device kind, which
