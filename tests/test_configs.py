@@ -101,10 +101,11 @@ def test_peak_overrides_off_switch_and_bad_names():
     chips.peak_flops_per_device("cpu", chip="v5e")
 
 
-def test_a_cpu_is_measured_and_shared_by_its_simulated_devices():
-  whole = chips.peak_flops_per_device("cpu", local_devices=1)
-  assert whole > 1e9  # a bf16 matmul runs at GFLOP/s, whatever the machine
-  assert chips.peak_flops_per_device("cpu", local_devices=8) == pytest.approx(whole / 8)
+def test_a_cpu_is_measured_on_its_simulated_devices(monkeypatch):
+  assert chips.peak_flops_per_device("cpu", local_devices=2) > 1e8  # GFLOP/s, whatever the machine
+  seen = []
+  monkeypatch.setattr(chips, "host_matmul_peak", lambda n: seen.append(n) or 1e9)
+  assert chips.peak_flops_per_device("cpu", local_devices=8) == 1e9 and seen == [8]
 
 
 def _tiny(**rules):

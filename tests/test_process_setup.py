@@ -53,9 +53,11 @@ import json, os, sys
 import jax, ml_collections  # third-party imports set a few variables of their own (TF_CPP_*)
 from absl import flags
 before, argv = dict(os.environ), list(sys.argv)
-import experiments.pretrain, experiments.rollout, experiments.plan, experiments.cli
+import experiments.pretrain, experiments.rollout, experiments.cli
+flags_defined = sorted(f for f in flags.FLAGS if f.startswith(("config", "workdir", "cpu_devices")))
+import experiments.plan  # (defines its flags at import, but sets no environment variable)
 print(json.dumps(dict(env=[k for k in set(before) | set(os.environ) if before.get(k) != os.environ.get(k)],
-                      flags=sorted(f for f in flags.FLAGS if f.startswith(("config", "workdir", "cpu_devices"))))))
+                      flags=flags_defined)))
 """
   r = _python(code)
   assert r.returncode == 0, r.stderr

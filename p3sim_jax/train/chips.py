@@ -7,16 +7,17 @@
 topology) look the peak up from the devices the program is built for. Figures are the
 vendors' dense (no sparsity) bf16 peaks per JAX device (a TPU chip, a GPU).
 
-A CPU has no published figure: the "cpu" entry is measured in place (a bf16 x bf16 -> fp32
-matmul, the dtype pair the model's matmuls use), once per process, and split evenly over the
-host's simulated devices, which share its cores. The measurement is this machine's at that
-moment (a shared host gives less); `experiments.bench.train_step` measures it more carefully,
-and `override` (config train.peak_flops_per_device) sets it outright.
+A CPU has no published figure: the "cpu" entry is measured in place, once per process, as
+bf16 x bf16 -> fp32 matmuls (the dtype pair the model's matmuls use) on all the host's
+simulated devices at once, since they share its cores. It is the share of the machine the
+run had at that moment: on a busy host it is low, and MFU high. `experiments.bench.train_step`
+measures the peak more carefully; `override` (config train.peak_flops_per_device) sets it.
 """
 
 from __future__ import annotations
 
 import functools
+import logging
 import time
 
 # (name, patterns in the lower-cased device_kind, peak dense bf16 FLOP/s per device). Searched
@@ -45,21 +46,25 @@ def chip_name(device_kind: str) -> str | None:
 
 
 @functools.cache
-def host_matmul_peak(size: int = 2048, repeats: int = 3) -> float:
-  """FLOP/s of one bf16 x bf16 -> fp32 matmul on the default CPU device (best of `repeats`)."""
+def host_matmul_peak(local_devices: int = 1, size: int = 2048, repeats: int = 3) -> float:
+  """FLOP/s per device of bf16 x bf16 -> fp32 matmuls run on `local_devices` CPU devices at
+  once (the host's cores are shared by its simulated devices, as in a training step); the
+  best of `repeats` rounds."""
   import jax
   import jax.numpy as jnp
 
-  cpu = jax.devices("cpu")[0]
-  a = jax.device_put(jnp.ones((size, size), jnp.bfloat16), cpu)
+  devices = jax.devices("cpu")[: max(int(local_devices), 1)]
   matmul = jax.jit(lambda x, y: jnp.dot(x, y, preferred_element_type=jnp.float32))
-  matmul(a, a).block_until_ready()
+  inputs = [jax.device_put(jnp.ones((size, size), jnp.bfloat16), d) for d in devices]
+  for a in inputs:  # compile and warm up on every device
+    matmul(a, a).block_until_ready()
   best = float("inf")
   for _ in range(repeats):
     t = time.perf_counter()
-    matmul(a, a).block_until_ready()
+    for out in [matmul(a, a) for a in inputs]:  # dispatched together, so they run concurrently
+      out.block_until_ready()
     best = min(best, time.perf_counter() - t)
-  return 2.0 * size**3 / best
+  return 2.0 * size**3 / best  # (devices x 2 size^3 FLOPs) / wall / devices
 
 
 def peak_flops_per_device(device_kind: str, chip: str = "auto", override: float = 0.0, local_devices: int = 1) -> float:
@@ -82,5 +87,6 @@ def peak_flops_per_device(device_kind: str, chip: str = "auto", override: float 
     raise ValueError(f"train.chip={chip!r} is not in the chip table; use 'auto', 'none' or one of {list(NAMES)}")
   peak = dict((n, p) for n, _, p in CHIPS)[name]
   if peak is None:  # the CPU: measured here
-    return host_matmul_peak() / max(int(local_devices), 1)
+    peak = host_matmul_peak(max(int(local_devices), 1))
+    logging.info("MFU denominator: %.3g FLOP/s per CPU device, measured (%d devices)", peak, local_devices)
   return peak
