@@ -87,16 +87,30 @@ def _exit_unknown_field(error: Exception, argv: list[str]):
 
 
 def run(
-  main: Callable[[list[str]], None], *, cpu_devices: flags.FlagHolder | None = None, tpu_compile_only: bool = False
+  main: Callable[[list[str]], None],
+  *,
+  cpu_devices: flags.FlagHolder | None = None,
+  tpu_compile_only: bool = False,
+  defer_signals: bool = False,
 ) -> None:
   """Parse the flags, then `process_setup.configure` (before anything starts JAX; on a CPU host
   it re-executes the interpreter once, see experiments/process_setup.py), then `main(argv)`.
 
   cpu_devices: the flag giving the number of simulated CPU devices (experiments.pretrain's
   --cpu_devices); None leaves the device count alone. tpu_compile_only: the process compiles
-  for an absent TPU (experiments.plan)."""
+  for an absent TPU (experiments.plan). defer_signals: SIGTERM/SIGINT from here on are recorded
+  for the training loop's PreemptionWatch instead of raising (p3sim_jax/train/preemption.py
+  says why); the entry point must not import JAX before this call."""
+  if defer_signals:
+    from p3sim_jax.train import preemption
+
+    preemption.defer_signals()
 
   def set_up_then_main(argv):
+    if defer_signals:  # the set-up may re-execute the process, which would forget a recorded signal
+      from p3sim_jax.train import preemption
+
+      preemption.exit_if_signalled_during_start_up()
     process_setup.configure(
       cpu_devices=None if cpu_devices is None else cpu_devices.value, tpu_compile_only=tpu_compile_only
     )

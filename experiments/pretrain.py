@@ -18,7 +18,6 @@ import json
 import logging
 import os
 
-import jax
 from absl import flags
 
 from experiments import cli
@@ -97,6 +96,8 @@ def make_heldout(config, mesh, source):
 
 def main(argv):
   del argv
+  import jax  # here, not at import: cli.run has deferred SIGINT/SIGTERM by now (see its docstring)
+
   logging.getLogger().setLevel(logging.INFO)
   for h in logging.getLogger().handlers:
     h.addFilter(QuietLibraries())
@@ -126,4 +127,4 @@ def main(argv):
 
 if __name__ == "__main__":
   _define_flags()
-  cli.run(main, cpu_devices=CPU_DEVICES)
+  cli.run(main, cpu_devices=CPU_DEVICES, defer_signals=True)  # JAX is imported only in main

@@ -276,6 +276,46 @@ def test_sigint_at_many_points_saves_and_returns(tmp_path):
   assert not late
 
 
+def test_sigint_during_start_up_is_kept_for_the_loop_not_lost(tmp_path):
+  """preemption.defer_signals: a start-up Ctrl-C is recorded (not raised, where JAX's gc callback
+  could swallow it), the PreemptionWatch adopts it, and train() returns before compiling."""
+  from p3sim_jax.train import preemption
+
+  previous = {s: signal.getsignal(s) for s in preemption.SIGNALS}
+  try:
+    preemption.defer_signals()
+    os.kill(os.getpid(), signal.SIGINT)  # no KeyboardInterrupt: only recorded
+    assert preemption._pending == ["SIGINT"]
+    out = _run(_resume_config(), tmp_path / "run")
+    assert out["preempted"] and out["step"] is None
+    assert not (tmp_path / "run" / "checkpoints").exists() and not (tmp_path / "run" / "metrics.jsonl").exists()
+    assert preemption._pending == [] and signal.getsignal(signal.SIGINT) is previous[signal.SIGINT]
+  finally:
+    for sig, handler in previous.items():
+      signal.signal(sig, handler)
+    preemption._pending.clear()
+
+
+def test_sigint_in_the_first_second_of_pretrain_is_not_ignored(tmp_path):
+  """The bug this guards: a Ctrl-C while JAX was importing was discarded and the run trained to
+  the end. Now it exits (during set-up, by the signal; later, before training) within seconds."""
+  argv = [
+    sys.executable,
+    "-m",
+    "experiments.pretrain",
+    f"--workdir={tmp_path / 'run'}",
+    "--config.data.source=synthetic_tokens",
+    "--config.train.steps=3",
+  ]
+  proc = subprocess.Popen(argv, stdout=subprocess.PIPE, stderr=subprocess.STDOUT, text=True, cwd=os.getcwd())
+  time.sleep(0.5)
+  proc.send_signal(signal.SIGINT)
+  out, _ = proc.communicate(timeout=120)
+  assert '"preempted": false' not in out, out[-2000:]  # it did not run to the end
+  assert proc.returncode in (0, 1, 130, -signal.SIGINT), (proc.returncode, out[-2000:])
+  assert not (tmp_path / "run" / "checkpoints").exists()
+
+
 def test_second_run_on_a_locked_workdir_exits_at_once(tmp_path):
   workdir = tmp_path / "run"
   with WorkdirLock(str(workdir)):

@@ -153,6 +153,9 @@ def train(config, workdir: str, source, *, mesh=None, heldout=None) -> dict:
   with WorkdirLock(workdir):
     watch = PreemptionWatch()  # before anything slow: a Ctrl-C during compile also saves
     try:
+      if watch.signalled:  # during start-up (preemption.defer_signals): nothing trained, nothing to save
+        logging.warning("%s received before training began: exiting without training", watch.signalled)
+        return dict(preempted=True, step=None, workdir=workdir)
       return _train_locked(config, workdir, source, mesh, watch, heldout)
     finally:
       watch.restore()

@@ -6,6 +6,13 @@ queue `put` while its writer thread holds the lock, and hang the process at exit
 the loop finishes the step it is in, checkpoints and returns, whatever the signal interrupted.
 A second signal means "now": the previous handlers are put back and the signal is re-raised
 (Ctrl-C twice gives the usual KeyboardInterrupt, SIGTERM twice the default exit).
+
+Start-up is covered too: an entry point calls `defer_signals()` before its slow imports
+(experiments.cli.run(..., defer_signals=True)). Without it, a Ctrl-C in the first seconds
+raised KeyboardInterrupt while importing JAX, where it often lands inside JAX's gc callback,
+and Python discards an exception raised there ("Exception ignored in _xla_gc_callback"): the
+run went on to the end as if nothing had happened. The deferred handlers only record the
+signal; the PreemptionWatch adopts it, and train() then returns before compiling anything.
 """
 
 from __future__ import annotations
@@ -14,16 +21,47 @@ import logging
 import os
 import signal
 
-import jax
-from jax.experimental import multihost_utils
-
 SIGNALS = (signal.SIGTERM, signal.SIGINT)
+_pending: list[str] = []  # signals recorded by the deferred handlers, for the next PreemptionWatch
+_before_deferred: dict = {}  # the handlers defer_signals replaced
+
+
+def defer_signals() -> None:
+  """Until a PreemptionWatch takes over, SIGTERM/SIGINT are only recorded (a second one: now)."""
+  for s in SIGNALS:
+    previous = signal.signal(s, _record_deferred)
+    if previous is not _record_deferred:
+      _before_deferred[s] = previous
+
+
+def exit_if_signalled_during_start_up() -> None:
+  """Before anything that would lose the record (process_setup's re-execution): a signal already
+  received ends the process now, by the signal's own default action (nothing has started)."""
+  if _pending:
+    sig = getattr(signal, _pending[0])
+    logging.warning("%s received during start-up: exiting before anything started", _pending[0])
+    signal.signal(sig, signal.SIG_DFL)
+    os.kill(os.getpid(), sig)
+
+
+def _record_deferred(signum, frame):
+  name = signal.Signals(signum).name
+  if _pending:
+    logging.warning("%s received again during start-up: exiting now", name)
+    for s, previous in _before_deferred.items():
+      signal.signal(s, previous)
+    os.kill(os.getpid(), signum)
+    return
+  logging.warning("%s received during start-up: will exit before training", name)
+  _pending.append(name)
 
 
 class PreemptionWatch:
   def __init__(self):
-    self.signalled: str | None = None
-    self._previous = {s: signal.signal(s, self._on_signal) for s in SIGNALS}
+    self.signalled: str | None = _pending.pop(0) if _pending else None  # one received during start-up
+    _pending.clear()
+    replaced = {s: signal.signal(s, self._on_signal) for s in SIGNALS}
+    self._previous = {s: _before_deferred.get(s, h) if h is _record_deferred else h for s, h in replaced.items()}
 
   def _on_signal(self, signum, frame):
     name = signal.Signals(signum).name
@@ -39,6 +77,9 @@ class PreemptionWatch:
     """True on every process at the same step: the local signal flag is agreed across
     processes, and JAX's preemption sync point (set up by jax.distributed on TPU pods)
     is consulted too."""
+    import jax
+    from jax.experimental import multihost_utils
+
     stop = bool(self.signalled)
     try:
       stop = stop or bool(multihost_utils.reached_preemption_sync_point(step))
