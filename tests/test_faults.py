@@ -296,6 +296,21 @@ def test_sigint_during_start_up_is_kept_for_the_loop_not_lost(tmp_path):
     preemption._pending.clear()
 
 
+def test_pretraining_configs_load_without_importing_jax():
+  """cli.run defers signals before JAX is imported, but the --config file is loaded while the
+  flags are defined, earlier: a config that imports JAX reopens the window (base.py did, for
+  the axis rules; they live in the JAX-free p3sim_jax/train/axis_rules.py now)."""
+  code = (
+    "import sys\n"
+    "from experiments.configs import tiny, small, world_cpu, quickstart, p3sim_7b_v5e256\n"
+    "for m in (tiny, small, quickstart, p3sim_7b_v5e256): m.get_config()\n"
+    "world_cpu.get_config('s')\n"
+    "print('jax' in sys.modules)\n"
+  )
+  r = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, cwd=os.getcwd())
+  assert r.returncode == 0 and r.stdout.strip() == "False", r.stderr[-2000:]
+
+
 def test_sigint_in_the_first_second_of_pretrain_is_not_ignored(tmp_path):
   """The bug this guards: a Ctrl-C while JAX was importing was discarded and the run trained to
   the end. Now it exits (during set-up, by the signal; later, before training) within seconds."""

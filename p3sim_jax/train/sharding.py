@@ -22,29 +22,7 @@ from jax.sharding import Mesh, NamedSharding
 from jax.sharding import PartitionSpec as P
 
 from p3sim_jax.model.logical import logical_to_spec, normalize_rules
-
-MESH_AXES = ("data", "fsdp", "tensor")
-
-RULES: tuple[tuple[str, Any], ...] = (
-  # activations
-  ("batch", ("data", "fsdp")),
-  ("length", None),
-  ("act_embed", None),
-  ("act_heads", "tensor"),
-  ("act_kv_heads", "tensor"),
-  ("act_mlp", "tensor"),
-  ("act_vocab", "tensor"),
-  # parameters
-  ("embed", "fsdp"),
-  ("vocab", "tensor"),
-  ("heads", "tensor"),
-  ("kv_heads", "tensor"),
-  ("mlp", "tensor"),
-  ("mlp_gate", None),
-  ("head_dim", None),
-  ("layers", None),
-  ("norm", None),
-)
+from p3sim_jax.train.axis_rules import MESH_AXES, RULES  # noqa: F401  (re-exported)
 
 
 class ShardingConfigError(ValueError):
