@@ -30,13 +30,31 @@ from geometry.surface import surface_meshes
 
 
 @dataclasses.dataclass(frozen=True)
-class GeometrizerConfig:
+class GeometryFields:
+  """The parameters Gamma (GeometrizerConfig) and mu (memory.MemoryConfig) share: how deep
+  the carve reaches, which surface triangles are kept and how deep an object's hidden slab is."""
+
   epsilon: float = 0.03  # carve to depth + epsilon: the undersurface lies this far behind
   max_angle_deg: float = 80.0  # keep surface triangles facing the camera within this angle
   # An object's hidden slab is extent_scale x the largest side of its visible points'
   # bounding box deep (at least min_extent): deep enough to hold its unseen back.
   extent_scale: float = 1.5
   min_extent: float = 0.1
+
+  def __post_init__(self):
+    validation.check_positive("epsilon", self.epsilon)
+    validation.check_positive("extent_scale", self.extent_scale)
+    validation.check_positive("min_extent", self.min_extent)
+    if not 0 < self.max_angle_deg < 90:
+      raise ValueError(f"max_angle_deg must be in (0, 90), got {self.max_angle_deg}")
+
+  def geometry_fields(self) -> dict:
+    """The shared fields as keyword arguments (for the other config)."""
+    return {f.name: getattr(self, f.name) for f in dataclasses.fields(GeometryFields)}
+
+
+@dataclasses.dataclass(frozen=True)
+class GeometrizerConfig(GeometryFields):
   # "mesh": the closed-form level set (frustum_mesh.py, default, fast); "marching_cubes":
   # marching cubes on the frustum-aligned occupancy volume (frustum_volume.py, reference).
   undersurface: str = "mesh"
@@ -46,15 +64,11 @@ class GeometrizerConfig:
   object_hidden: str = "slab"
 
   def __post_init__(self):
-    validation.check_positive("epsilon", self.epsilon)
-    validation.check_positive("extent_scale", self.extent_scale)
-    validation.check_positive("min_extent", self.min_extent)
+    super().__post_init__()
     if self.object_hidden not in ("slab", "copy"):
       raise ValueError(f"object_hidden must be 'slab' or 'copy', got {self.object_hidden!r}")
     if self.undersurface not in ("mesh", "marching_cubes"):
       raise ValueError(f"undersurface must be 'mesh' or 'marching_cubes', got {self.undersurface!r}")
-    if not 0 < self.max_angle_deg < 90:
-      raise ValueError(f"max_angle_deg must be in (0, 90), got {self.max_angle_deg}")
 
 
 def object_extent(points: np.ndarray, cfg: GeometrizerConfig) -> float:

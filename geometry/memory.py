@@ -32,7 +32,7 @@ from geometry.conditioning import (
   render_sparse_depth,
   reproject_flow,
 )
-from geometry.geometrizer import GeometrizerConfig, frame_geometry, object_extent
+from geometry.geometrizer import GeometrizerConfig, GeometryFields, frame_geometry, object_extent
 from geometry.occupancy import DepthFrame, VoxelVolume
 from geometry.surface import surface_meshes
 
@@ -41,16 +41,15 @@ POLICIES = ("overwrite", "refine", "preserve")
 
 
 @dataclasses.dataclass(frozen=True)
-class MemoryConfig:
-  epsilon: float = 0.03  # carve to depth + epsilon (as Gamma)
-  max_angle_deg: float = 80.0  # surface triangles steeper than this are dropped (as Gamma)
+class MemoryConfig(GeometryFields):
+  """mu's parameters: Gamma's shared ones (GeometryFields: epsilon, max_angle_deg,
+  extent_scale, min_extent) and the grids' and fusion's own."""
+
   resolution: int = 128  # voxels along the longest side of every object's grid
   # World-frame box of the background grid ((x0, y0, z0), (x1, y1, z1)); None: the first
   # frame's points and camera, padded by bounds_margin of the box size on every side.
   bounds: tuple | None = None
   bounds_margin: float = 0.1
-  extent_scale: float = 1.5  # an object's hidden slab depth, as in GeometrizerConfig
-  min_extent: float = 0.1
   truncation_voxels: float = 2.0  # signed-distance band of the occupancy fields
   policy: str = "overwrite"
   reobserved_tol: float = 0.02  # relative depth agreement for "this pixel sees a stored surface"
@@ -58,7 +57,7 @@ class MemoryConfig:
   exact_last_frame: bool = True
 
   def __post_init__(self):
-    validation.check_positive("epsilon", self.epsilon)
+    super().__post_init__()
     validation.check_positive("truncation_voxels", self.truncation_voxels)
     validation.check_positive("reobserved_tol", self.reobserved_tol)
     if self.policy not in POLICIES:
@@ -71,9 +70,7 @@ class MemoryConfig:
         raise ValueError(f"bounds must be ((x0, y0, z0), (x1, y1, z1)) with x1 > x0 etc., got {self.bounds}")
 
   def geometrizer(self) -> GeometrizerConfig:
-    return GeometrizerConfig(
-      epsilon=self.epsilon, max_angle_deg=self.max_angle_deg, extent_scale=self.extent_scale, min_extent=self.min_extent
-    )
+    return GeometrizerConfig(**self.geometry_fields())
 
 
 @dataclasses.dataclass

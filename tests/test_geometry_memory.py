@@ -5,7 +5,7 @@ import pytest
 import trimesh
 
 from data_pipeline.synthetic import SyntheticConfig, sample_scene
-from geometry import MemoryConfig, SceneMemory
+from geometry import GeometrizerConfig, MemoryConfig, SceneMemory
 from geometry import groundtruth as G
 
 SIZE = 64
@@ -189,6 +189,12 @@ def test_policies_do_not_duplicate_a_surface_seen_twice(policy):
   assert np.mean(G.surface_distance(world, _subsample(memory.surface_points(), 500), max_edge=0.2) < 0.02) >= 0.95
 
 
+def test_memory_passes_the_shared_fields_to_gamma():
+  shared = dict(epsilon=0.05, max_angle_deg=70.0, extent_scale=2.0, min_extent=0.2)
+  gamma = MemoryConfig(resolution=32, policy="refine", **shared).geometrizer()
+  assert gamma == GeometrizerConfig(**shared)
+
+
 def test_empty_and_bad_input():
   memory = SceneMemory(resolution=16)
   K = G.intrinsics(SIZE)
@@ -203,5 +209,7 @@ def test_empty_and_bad_input():
     memory.integrate(np.ones((8, 8), np.float32), K, np.eye(4))
   with pytest.raises(ValueError, match="policy"):
     MemoryConfig(policy="merge")
+  with pytest.raises(ValueError, match="max_angle_deg"):  # the fields shared with Gamma are checked here too
+    MemoryConfig(max_angle_deg=95.0)
   with pytest.raises(ValueError, match="label"):
     memory.surface_points(99)
