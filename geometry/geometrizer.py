@@ -78,6 +78,61 @@ def object_extent(points: np.ndarray, cfg: GeometrizerConfig) -> float:
   return max(cfg.min_extent, cfg.extent_scale * float(np.ptp(points, axis=0).max()))
 
 
+class FrameGeometry:
+  """One validated frame's per-label geometry (world coordinates), built once for any motions:
+  the surfaces and the background's undersurface when made, an object's hidden slab the first
+  time some motions move it apart from the background. `points`: the back-projection of
+  `depth`, if the caller already has it."""
+
+  def __init__(self, depth, valid, seg, K, pose, cfg: GeometrizerConfig, points: np.ndarray | None = None):
+    self.depth, self.valid, self.seg, self.K, self.pose, self.cfg = depth, valid, seg, K, pose, cfg
+    self.builder = frustum_mesh if cfg.undersurface == "mesh" else frustum_volume
+    points = backproject(depth, K, pose) if points is None else points
+    self.points = points.astype(np.float32)  # rendered as float32 anyway
+    self.surfaces = surface_meshes(self.points, valid, seg, pose[:3, 3], cfg.max_angle_deg)
+    self.labels = sorted(set(np.unique(seg[valid]).tolist()) | {BACKGROUND})
+    self.background_opaque_back = None
+    if self.builder is frustum_mesh:
+      verts, faces, height = frustum_mesh.background_undersurface(depth, valid, K, pose, cfg.epsilon, True)
+      self.background_under, self.background_opaque_back = (verts, faces), (verts, faces[height])
+    else:
+      self.background_under = self.builder.background_undersurface(depth, valid, K, pose, cfg.epsilon)
+    self._slabs: dict[int, tuple[np.ndarray, np.ndarray]] = {}
+
+  def _slab(self, label: int):
+    if label not in self._slabs:
+      mask = self.valid & (self.seg == label)
+      extent = object_extent(self.points[mask], self.cfg)
+      self._slabs[label] = self.builder.object_undersurface(
+        self.depth, mask, self.K, self.pose, self.cfg.epsilon, extent
+      )
+    return self._slabs[label]
+
+  def objects(self, motions) -> list[ObjectGeometry]:
+    """Every label's (surface, undersurface) for these motions (validated; source -> target)."""
+    background_motion = motion_of(BACKGROUND, motions)
+    background_motion = np.eye(4) if background_motion is None else background_motion
+    empty = (np.zeros((0, 3)), np.zeros((0, 3), np.int32))
+    out = []
+    for label in self.labels:
+      s = self.surfaces.get(label)
+      surface = (s.vertices, s.faces) if s is not None else empty
+      opaque_back = None
+      if label == BACKGROUND:
+        under, opaque_back = self.background_under, self.background_opaque_back
+      else:
+        motion = motion_of(label, motions)
+        motion = np.eye(4) if motion is None else motion
+        if np.allclose(motion, background_motion, atol=1e-9):
+          under = empty  # moves with the background: its slab is inside the background's volume
+        elif self.cfg.object_hidden == "copy":
+          under = out[0].undersurface  # the background's (labels are sorted, 0 first)
+        else:
+          under = self._slab(label)
+      out.append(ObjectGeometry(label, surface, under, opaque_back))
+    return out
+
+
 def frame_geometry(
   depth: np.ndarray,
   valid: np.ndarray,
@@ -90,37 +145,7 @@ def frame_geometry(
 ) -> list[ObjectGeometry]:
   """Every label's (surface, undersurface) in world coordinates, from one validated frame.
   `points`: the back-projection of `depth`, if the caller already has it."""
-  builder = frustum_mesh if cfg.undersurface == "mesh" else frustum_volume
-  points = backproject(depth, K, pose) if points is None else points
-  points = points.astype(np.float32)  # rendered as float32 anyway
-  surfaces = surface_meshes(points, valid, seg, pose[:3, 3], cfg.max_angle_deg)
-  labels = sorted(set(np.unique(seg[valid]).tolist()) | {BACKGROUND})
-  background_motion = motion_of(BACKGROUND, motions)
-  background_motion = np.eye(4) if background_motion is None else background_motion
-  empty = (np.zeros((0, 3)), np.zeros((0, 3), np.int32))
-  out = []
-  for label in labels:
-    s = surfaces.get(label)
-    surface = (s.vertices, s.faces) if s is not None else empty
-    opaque_back = None
-    if label == BACKGROUND and builder is frustum_mesh:
-      verts, faces, height = frustum_mesh.background_undersurface(depth, valid, K, pose, cfg.epsilon, True)
-      under, opaque_back = (verts, faces), (verts, faces[height])
-    elif label == BACKGROUND:
-      under = builder.background_undersurface(depth, valid, K, pose, cfg.epsilon)
-    else:
-      motion = motion_of(label, motions)
-      motion = np.eye(4) if motion is None else motion
-      if np.allclose(motion, background_motion, atol=1e-9):
-        under = empty  # moves with the background: its slab is inside the background's volume
-      elif cfg.object_hidden == "copy":
-        under = out[0].undersurface  # the background's (labels are sorted, 0 first)
-      else:
-        mask = valid & (seg == label)
-        extent = object_extent(points[mask], cfg)
-        under = builder.object_undersurface(depth, mask, K, pose, cfg.epsilon, extent)
-    out.append(ObjectGeometry(label, surface, under, opaque_back))
-  return out
+  return FrameGeometry(depth, valid, seg, K, pose, cfg, points).objects(motions)
 
 
 def geometrize(

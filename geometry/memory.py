@@ -32,7 +32,7 @@ from geometry.conditioning import (
   render_sparse_depth,
   reproject_flow,
 )
-from geometry.geometrizer import GeometrizerConfig, GeometryFields, frame_geometry, object_extent
+from geometry.geometrizer import FrameGeometry, GeometrizerConfig, GeometryFields, object_extent
 from geometry.occupancy import DepthFrame, VoxelVolume
 from geometry.surface import surface_meshes
 
@@ -139,6 +139,8 @@ class SceneMemory:
     self._Ks: list[np.ndarray] = []
     self._to_current: list[dict[int, np.ndarray | None]] = []  # per frame: label -> frame t -> now
     self._last = None
+    self._last_geometry: FrameGeometry | None = None  # the last frame's exact geometry
+    self._scene: list[ObjectGeometry] = []  # every object's meshes, world, now (see integrate)
 
   # ------------------------------------------------------------------ state
   @property
@@ -186,7 +188,16 @@ class SceneMemory:
     self._poses.append(pose)
     self._Ks.append(K)
     self._to_current.append({label: np.eye(4) for label in self._objects})
-    self._last = dict(depth=depth, valid=valid, seg=seg, K=K, pose=pose)
+    self._last = dict(depth=depth, valid=valid, seg=seg, K=K, pose=pose, points=points)
+    # What geometrize renders, brought up to date here once per frame: the grids remesh only
+    # the blocks this frame carved (occupancy.py), and the last frame's exact geometry is
+    # built once for every target and motions geometrize is asked for.
+    self._last_geometry = None
+    if cfg.exact_last_frame and np.any(valid):
+      self._last_geometry = FrameGeometry(depth, valid, seg, K, pose, cfg.geometrizer(), points)
+    self._scene = [
+      ObjectGeometry(label, obj.surface(), obj.volume.undersurface()) for label, obj in sorted(self._objects.items())
+    ]
 
   def _transport(self, motions) -> None:
     for label in list(self._objects):
@@ -299,9 +310,7 @@ class SceneMemory:
 
   # ----------------------------------------------------------------- output
   def _geometry(self) -> list[ObjectGeometry]:
-    return [
-      ObjectGeometry(label, obj.surface(), obj.volume.undersurface()) for label, obj in sorted(self._objects.items())
-    ]
+    return self._scene
 
   def geometrize(self, target_pose, motions=None, K=None, shape=None) -> Conditioning:
     """Gamma from the accumulated memory: sparse depth from every frame seen so far, flow
@@ -314,19 +323,17 @@ class SceneMemory:
     shape = self._last["depth"].shape if shape is None else validation.check_image_shape(shape)
     sparse, sparse_valid, kind, label = render_sparse_depth(self._geometry(), motions, K, target_pose, shape)
     last = self._last
-    if self.config.exact_last_frame and np.any(last["valid"]):
+    if self._last_geometry is not None:
       # The last frame's exact (frustum-aligned) hidden space contains the memory's true
       # hidden space, so its valid pixels are valid for the memory too; the grids then
       # add what earlier frames saw, without their voxel error at the last frame's edges.
-      exact = frame_geometry(
-        last["depth"], last["valid"], last["seg"], last["K"], last["pose"], motions, self.config.geometrizer()
-      )
+      exact = self._last_geometry.objects(motions)
       d1, v1, k1, l1 = render_sparse_depth(exact, motions, K, target_pose, shape)
       sparse, sparse_valid = np.where(v1, d1, sparse), v1 | sparse_valid
       kind, label = np.where(v1, k1, kind), np.where(v1, l1, label)
     if shape == last["depth"].shape:
       flow, flow_valid = reproject_flow(
-        last["depth"], last["valid"], last["seg"], last["K"], last["pose"], target_pose, motions
+        last["depth"], last["valid"], last["seg"], last["K"], last["pose"], target_pose, motions, last["points"]
       )
     else:  # flow lives on the source grid; another size has none
       flow, flow_valid = np.zeros(shape + (2,), np.float32), np.zeros(shape, bool)

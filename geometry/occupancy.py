@@ -7,7 +7,8 @@ both only ever raised (max), so carving is monotone:
           object claims the slab [D + eps, D + eps + extent] behind its own pixels
           (docs/design.md §5: a moved object must not drag the scene's hidden volume).
 Hidden = claimed and not free; the undersurface is the zero level set of max(free, -claim),
-extracted by marching cubes with sub-voxel accuracy along rays.
+extracted by marching cubes with sub-voxel accuracy along rays, block by block: a carve that
+changes a few blocks remeshes only those (block_isosurface.py).
 
 Transporting the volume by an object's motion only changes `world_from_grid` (no
 resampling, so no blur and nothing carved comes back). Carving projects voxel centres into
@@ -20,8 +21,8 @@ from __future__ import annotations
 
 import numpy as np
 
+from geometry.block_isosurface import BlockIsosurface
 from geometry.camera import transform_points
-from geometry.isosurface import free_space_boundary
 
 
 class VoxelVolume:
@@ -41,7 +42,8 @@ class VoxelVolume:
     self.claim_all = claim_all
     self.free = np.full(self.shape, -1.0, np.float32)
     self.claim = np.full(self.shape, 1.0 if claim_all else -1.0, np.float32)
-    self._mesh = None
+    self._mesh = None  # grid-frame undersurface, None after a carve
+    self._isosurface = BlockIsosurface()
     self._active = None  # flat indices of voxels a view can still change; None = all
     self._active_centres = None
 
@@ -121,6 +123,11 @@ class VoxelVolume:
     """Fraction of voxels the next view still has to project (1.0 before the first)."""
     return 1.0 if self._active is None else len(self._active) / self.free.size
 
+  @property
+  def blocks_meshed(self) -> int:
+    """Marching-cubes blocks run so far (block_isosurface.py): what the carves cost to remesh."""
+    return self._isosurface.blocks_meshed
+
   def free_field(self) -> np.ndarray:
     """max(free, -claim): positive where the voxel is not this object's hidden space."""
     return np.maximum(self.free, -self.claim)
@@ -134,8 +141,8 @@ class VoxelVolume:
       field = self.free_field()
       # Outside the grid: hidden for the background (unknown), free for an object.
       field = np.pad(field, 1, constant_values=-1.0 if self.claim_all else 1.0)
-      origin = self.origin - self.voxel
-      self._mesh = free_space_boundary(field, origin=origin, spacing=self.voxel)  # grid frame
+      verts, faces = self._isosurface.update(field)
+      self._mesh = (self.origin - self.voxel) + verts * self.voxel, faces  # grid frame
     verts, faces = self._mesh
     return transform_points(self.world_from_grid, verts), faces
 

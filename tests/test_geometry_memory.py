@@ -7,6 +7,10 @@ import trimesh
 from data_pipeline.synthetic import SyntheticConfig, sample_scene
 from geometry import GeometrizerConfig, MemoryConfig, SceneMemory
 from geometry import groundtruth as G
+from geometry.block_isosurface import BlockIsosurface
+from geometry.conditioning import ObjectGeometry, render_sparse_depth, reproject_flow
+from geometry.geometrizer import frame_geometry
+from geometry.isosurface import free_space_boundary
 
 SIZE = 64
 ORBIT_SEED = 7
@@ -213,3 +217,132 @@ def test_empty_and_bad_input():
     MemoryConfig(max_angle_deg=95.0)
   with pytest.raises(ValueError, match="label"):
     memory.surface_points(99)
+
+
+# ---------------------------------------------------------------- incremental memory
+# The memory remeshes its grids block by block as frames carve them and keeps the last frame's
+# exact geometry from integrate to integrate. The reference below is how geometrize worked
+# before: every grid remeshed whole by one marching-cubes pass, the last frame rebuilt per call.
+
+
+def _whole_grid_undersurface(volume):
+  field = np.pad(volume.free_field(), 1, constant_values=-1.0 if volume.claim_all else 1.0)
+  return free_space_boundary(
+    field, origin=volume.origin - volume.voxel, spacing=volume.voxel, transform=volume.world_from_grid
+  )
+
+
+def _reference_geometrize(memory, last, target, motions):
+  """Gamma from the memory as a full rebuild: last = (depth, seg, P, K) of the last frame."""
+  depth, seg, P, K = last
+  valid = depth > 0
+  objects = []
+  for label in memory.labels:
+    mesh = memory.surface_mesh(label)
+    surface = (np.asarray(mesh.vertices), np.asarray(mesh.faces, np.int32))
+    objects.append(ObjectGeometry(label, surface, _whole_grid_undersurface(memory.hidden_volume(label))))
+  shape = depth.shape
+  sparse, sparse_valid, kind, label = render_sparse_depth(objects, motions, K, target, shape)
+  exact = frame_geometry(depth, valid, seg, K, P, motions, memory.config.geometrizer())
+  d1, v1, k1, l1 = render_sparse_depth(exact, motions, K, target, shape)
+  sparse, sparse_valid = np.where(v1, d1, sparse), v1 | sparse_valid
+  kind, label = np.where(v1, k1, kind), np.where(v1, l1, label)
+  flow, flow_valid = reproject_flow(depth, valid, seg, K, P, target, motions)
+  return dict(depth=sparse, depth_valid=sparse_valid, hit_kind=kind, hit_label=label, flow=flow, flow_valid=flow_valid)
+
+
+def _assert_same_conditioning(cond, ref):
+  for name in ("depth_valid", "hit_kind", "hit_label", "flow_valid"):
+    np.testing.assert_array_equal(getattr(cond, name), ref[name], err_msg=name)
+  np.testing.assert_allclose(cond.depth, ref["depth"], rtol=1e-6, atol=0)
+  np.testing.assert_array_equal(cond.flow, ref["flow"])
+
+
+def _assert_same_triangles(mine, whole, atol=1e-5):
+  """Both meshes have the same triangles (same winding), whatever their vertex numbering."""
+  from scipy.spatial import cKDTree
+
+  (v1, f1), (v2, f2) = mine, whole
+  assert len(f1) == len(f2)
+  t1, t2 = np.asarray(v1, np.float64)[f1], np.asarray(v2, np.float64)[f2]
+  rotations = np.concatenate([np.roll(t2, -k, axis=1) for k in range(3)]).reshape(-1, 9)
+  distance, index = cKDTree(rotations).query(t1.reshape(-1, 9))
+  assert distance.max() <= atol
+  assert len(np.unique(index % len(f2))) == len(f2)  # one to one
+
+
+def test_memory_geometrize_equals_a_full_rebuild_static(static_run):
+  scene, world, memory, _ = static_run
+  depth, seg, P = _frame(world, scene, 8)
+  for t in (6, 2):
+    target = scene.camera_poses[t]
+    _assert_same_conditioning(
+      memory.geometrize(target), _reference_geometrize(memory, (depth, seg, P, scene.K), target, None)
+    )
+
+
+def test_memory_geometrize_equals_a_full_rebuild_after_every_moving_frame():
+  cfg = SyntheticConfig(size=SIZE, frames=4, static_object_prob=0.0, tumble_prob=0.0)
+  scene = sample_scene(3, cfg)
+  memory = SceneMemory()
+  for t in range(4):
+    depth, seg, P = _frame(scene.world_meshes(t), scene, t)
+    memory.integrate(depth, scene.K, P, seg, None if t == 0 else _motions(scene, t - 1, t))
+    for label in memory.labels:  # every grid's block mesh has the whole-grid triangles
+      mine = memory.hidden_volume(label).undersurface()
+      whole = _whole_grid_undersurface(memory.hidden_volume(label))
+      _assert_same_triangles(mine, whole)
+    ahead = t + 1 if t < 3 else 1  # the target: the next frame (after the last, an earlier one)
+    motions = _motions(scene, t, ahead)
+    unknown = dict(list(motions.items())[:-1])  # the last object's motion unknown
+    for m in (motions, unknown):
+      target = scene.camera_poses[ahead]
+      cond = memory.geometrize(target, m)
+      _assert_same_conditioning(cond, _reference_geometrize(memory, (depth, seg, P, scene.K), target, m))
+      assert cond.depth_valid.any()
+
+
+def _smooth_field(seed, shape=(37, 30, 21)):
+  from scipy.ndimage import gaussian_filter
+
+  rng = np.random.default_rng(seed)
+  field = np.clip(8 * gaussian_filter(rng.standard_normal(shape), 2.5), -1, 1).astype(np.float32)
+  field[field.shape[0] // 2, 3:9, 4] = 0.0  # nodes exactly at the level
+  return field
+
+
+def test_block_isosurface_equals_one_marching_cubes_pass():
+  for seed in range(3):
+    field = _smooth_field(seed)
+    mine = BlockIsosurface(block=8).update(field)
+    whole = free_space_boundary(field, origin=np.zeros(3), spacing=1.0)
+    assert len(whole[1]) > 100
+    _assert_same_triangles(mine, whole)
+
+
+def test_block_isosurface_remeshes_only_the_blocks_a_change_touches():
+  field = _smooth_field(0)  # 36 x 29 x 20 cells: 5 x 4 x 3 blocks of 8
+  surface = BlockIsosurface(block=8)
+  surface.update(field)
+  assert surface.blocks_meshed == 5 * 4 * 3
+  surface.update(field.copy())
+  assert surface.blocks_meshed == 60  # nothing changed: nothing remeshed
+  changed = field.copy()
+  changed[16, 12, 10] += 0.5  # on the seam between blocks 1 and 2 of axis 0, inside block 1 of the others
+  mine = surface.update(changed)
+  assert surface.blocks_meshed == 60 + 2  # the two blocks sharing node 16 along axis 0
+  whole = free_space_boundary(changed, origin=np.zeros(3), spacing=1.0)
+  _assert_same_triangles(mine, whole)
+  with pytest.raises(ValueError, match="3-D"):
+    surface.update(np.zeros((4, 4)))
+
+
+def test_integrating_the_same_view_again_remeshes_nothing():
+  scene = sample_scene(ORBIT_SEED, SyntheticConfig(size=SIZE, frames=2))
+  d, s, P = _frame(scene.world_meshes(0), scene, 0)
+  memory = SceneMemory(resolution=32)
+  memory.integrate(d, scene.K, P, s)
+  meshed = {label: memory.hidden_volume(label).blocks_meshed for label in memory.labels}
+  assert all(meshed.values())
+  memory.integrate(d, scene.K, P, s)  # carves nothing new
+  assert {label: memory.hidden_volume(label).blocks_meshed for label in memory.labels} == meshed

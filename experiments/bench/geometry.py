@@ -5,8 +5,13 @@
 Speed: `geometrize` with 3 moving objects, camera and objects moving (the costliest case:
 every object gets its own hidden slab), and `SceneMemory.integrate` (128^3 grid per object)
 over an orbiting clip with object motion: the first frame (builds the grids) and the median
-of the later ones. Wall and CPU (process) seconds are both reported, with the load average:
-on a shared machine wall time includes waiting for a core.
+of the later ones. Then Gamma from the memory against Gamma from one frame, as a rollout
+calls them: after integrating frame t, `memory.geometrize` for frame t + 1's camera and the
+motions t -> t + 1 (its first call after the integrate, and repeated calls), and
+`geometrize` from frame t alone for the same target and motions, on the same step of the
+same run; medians over the steps t >= 1 (the memory holds at least two frames). Wall and
+CPU (process) seconds are both reported, with the load average: on a shared machine wall
+time includes waiting for a core.
 
 Accuracy (--accuracy): issue #3's four cases at --accuracy_size against ray-cast truth,
 medians over --seeds scenes (needs the dev extra's embreex). Speed inputs come from the
@@ -16,7 +21,11 @@ Last stdout line: one JSON object with keys
   geometrize_s_<size>, geometrize_cpu_s_<size>       median seconds per call
   geometrize_breakdown_s_<size>                       {surfaces, undersurfaces, render, flow}
   integrate_first_s_<size>, integrate_s_<size>, integrate_cpu_s_<size>   (later frames: median)
-  memory_geometrize_s_<size>                          Gamma from the memory (marching cubes incl.)
+  memory_geometrize_s_<size>, memory_geometrize_cpu_s_<size>   Gamma from the memory, first
+                                                      call after each integrate (median over steps)
+  memory_geometrize_again_s_<size>                    the same call repeated (median)
+  one_frame_geometrize_s_<size>, one_frame_geometrize_cpu_s_<size>   Gamma from frame t alone
+  memory_geometrize_ratio_<size>, memory_geometrize_cpu_ratio_<size>  memory / one frame
   memory_grids_<size>                                 the grids' shapes (background first)
   load_average                                        1-minute load when the run ended
   accuracy_<case> (with --accuracy)                   medians of geometry.groundtruth.evaluate
@@ -25,6 +34,7 @@ Last stdout line: one JSON object with keys
 
 from __future__ import annotations
 
+import functools
 import json
 import os
 import time
@@ -43,7 +53,7 @@ from geometry.surface import surface_meshes
 
 _SIZES = flags.DEFINE_list("sizes", ["256", "512"], "Resolutions.")
 _REPEATS = flags.DEFINE_integer("repeats", 7, "Timed calls per figure (after a warm-up).")
-_FRAMES = flags.DEFINE_integer("frames", 6, "Frames integrated into the memory.")
+_FRAMES = flags.DEFINE_integer("frames", 7, "Frames integrated into the memory (>= 3).")
 _RESOLUTION = flags.DEFINE_integer("resolution", 128, "SceneMemory grid resolution per object.")
 _ACCURACY = flags.DEFINE_bool("accuracy", False, "Also measure the ground-truth figures.")
 _ACC_SIZE = flags.DEFINE_integer("accuracy_size", 256, "Resolution of the ground-truth figures.")
@@ -118,6 +128,7 @@ def bench_size(size: int, repeats: int) -> dict:
 
   memory = SceneMemory(resolution=_RESOLUTION.value)
   first, later, later_cpu = None, [], []
+  rows = {k: [] for k in ("memory", "memory_cpu", "again", "one_frame", "one_frame_cpu")}
   for t, (d, s, P) in enumerate(frames):
     w0, c0 = time.perf_counter(), time.process_time()
     memory.integrate(d, K, P, s, None if t == 0 else _motions(scene, t - 1, t))
@@ -127,14 +138,32 @@ def bench_size(size: int, repeats: int) -> dict:
     else:
       later.append(w)
       later_cpu.append(c)
+    if t == 0 or t + 1 == len(frames):
+      continue
+    step_target, step_motions = scene.camera_poses[t + 1], _motions(scene, t, t + 1)
+    w0, c0 = time.perf_counter(), time.process_time()
+    memory.geometrize(step_target, step_motions)  # what a rollout step pays after its integrate
+    rows["memory"].append(time.perf_counter() - w0)
+    rows["memory_cpu"].append(time.process_time() - c0)
+    again = functools.partial(memory.geometrize, step_target, step_motions)
+    rows["again"].append(_timed(again, repeats)[0])
+    one_wall, one_cpu = _timed(functools.partial(geometrize, d, K, P, step_target, s, step_motions), repeats)
+    rows["one_frame"].append(one_wall)
+    rows["one_frame_cpu"].append(one_cpu)
   grids = {l: memory.hidden_volume(l).shape for l in memory.labels}
-  w0 = time.perf_counter()
-  memory.geometrize(scene.camera_poses[-1])  # first call after integrate: marching cubes on every grid
-  mem_geo = time.perf_counter() - w0
+  med = {k: float(np.median(v)) for k, v in rows.items()}
+  ratio, ratio_cpu = med["memory"] / med["one_frame"], med["memory_cpu"] / med["one_frame_cpu"]
   print(
     f"{size}x{size} SceneMemory.integrate ({len(grids)} grids, longest side {_RESOLUTION.value}): first frame "
     f"{first:.3f} s, later frames {np.median(later):.3f} s wall, {np.median(later_cpu):.3f} s CPU "
-    f"(median of {len(later)}); memory.geometrize {mem_geo:.3f} s (marching cubes included)",
+    f"(median of {len(later)})",
+    flush=True,
+  )
+  print(
+    f"{size}x{size} memory.geometrize (first call after integrate) {med['memory']:.3f} s wall, "
+    f"{med['memory_cpu']:.3f} s CPU, repeated {med['again']:.3f} s; one-frame geometrize "
+    f"{med['one_frame']:.3f} s wall, {med['one_frame_cpu']:.3f} s CPU; ratio {ratio:.2f} wall, "
+    f"{ratio_cpu:.2f} CPU (medians over {len(rows['memory'])} steps)",
     flush=True,
   )
   return {
@@ -144,7 +173,13 @@ def bench_size(size: int, repeats: int) -> dict:
     f"integrate_first_s_{size}": round(first, 4),
     f"integrate_s_{size}": round(float(np.median(later)), 4),
     f"integrate_cpu_s_{size}": round(float(np.median(later_cpu)), 4),
-    f"memory_geometrize_s_{size}": round(mem_geo, 4),
+    f"memory_geometrize_s_{size}": round(med["memory"], 4),
+    f"memory_geometrize_cpu_s_{size}": round(med["memory_cpu"], 4),
+    f"memory_geometrize_again_s_{size}": round(med["again"], 4),
+    f"one_frame_geometrize_s_{size}": round(med["one_frame"], 4),
+    f"one_frame_geometrize_cpu_s_{size}": round(med["one_frame_cpu"], 4),
+    f"memory_geometrize_ratio_{size}": round(ratio, 3),
+    f"memory_geometrize_cpu_ratio_{size}": round(ratio_cpu, 3),
     f"memory_grids_{size}": [list(g) for g in grids.values()],
   }
 
