@@ -20,14 +20,12 @@ import numpy as np
 from skimage import measure
 
 _EMPTY = (np.zeros((0, 3)), np.zeros((0, 3), np.int32))
+BLOCK = 16  # cells per block side
 
 
 def _block_marching_cubes(sub: np.ndarray, corner: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
-  """Triangles of one block (nodes `sub`, first node at grid index `corner`), in grid indices."""
-  # skimage counts a node at exactly the level as below it: triangles need a node above 0
-  # and one at or below 0; otherwise it would raise "No surface found".
-  if not (sub.max() > 0 and sub.min() <= 0):
-    return _EMPTY
+  """Triangles of one block (nodes `sub`, first node at grid index `corner`), in grid indices;
+  the block has a node above the level and one at or below it (see _crossing_blocks)."""
   try:
     verts, faces, _, _ = measure.marching_cubes(sub, level=0.0, allow_degenerate=False)
   except RuntimeError:  # "No surface found": every crossing triangle was degenerate
@@ -42,8 +40,16 @@ def _block_marching_cubes(sub: np.ndarray, corner: np.ndarray) -> tuple[np.ndarr
   return verts.astype(np.float64), faces[keep].astype(np.int32)
 
 
-def _changed_blocks(changed: np.ndarray, block: int) -> np.ndarray:
-  """(blocks per axis) bool: blocks with a changed node, seams (shared nodes) included."""
+def _crossing_blocks(field: np.ndarray, block: int) -> np.ndarray:
+  """(blocks per axis) bool: blocks that can hold triangles. skimage counts a node exactly at
+  the level as below it, so that takes a node above 0 and one at or below 0 (without both,
+  marching cubes finds nothing and would raise)."""
+  above = field > 0
+  return _any_per_block(above, block) & _any_per_block(~above, block)
+
+
+def _any_per_block(changed: np.ndarray, block: int) -> np.ndarray:
+  """(blocks per axis) bool: blocks with a true node, seams (shared nodes) included."""
   out = changed
   for axis in range(3):
     n = out.shape[axis]
@@ -61,7 +67,7 @@ def _changed_blocks(changed: np.ndarray, block: int) -> np.ndarray:
 class BlockIsosurface:
   """The zero level set of a field that changes in place, remeshed where it changed."""
 
-  def __init__(self, block: int = 16):
+  def __init__(self, block: int = BLOCK):
     if int(block) < 1:
       raise ValueError(f"block must be >= 1, got {block}")
     self.block = int(block)
@@ -82,11 +88,14 @@ class BlockIsosurface:
       nb = [-(-(n - 1) // b) for n in field.shape]
       dirty = np.ones(nb, bool)
     else:
-      dirty = _changed_blocks(field != self._field, b)
+      dirty = _any_per_block(field != self._field, b)
       if not dirty.any():
         return self._mesh
     self._field = field
-    for i, j, k in zip(*np.nonzero(dirty)):
+    crossing = _crossing_blocks(field, b)
+    for i, j, k in zip(*np.nonzero(dirty & ~crossing)):
+      self._blocks.pop((int(i), int(j), int(k)), None)
+    for i, j, k in zip(*np.nonzero(dirty & crossing)):
       lo = np.array([i, j, k]) * b
       sub = field[lo[0] : lo[0] + b + 1, lo[1] : lo[1] + b + 1, lo[2] : lo[2] + b + 1]
       verts, faces = _block_marching_cubes(sub, lo)

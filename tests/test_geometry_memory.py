@@ -320,19 +320,33 @@ def test_block_isosurface_equals_one_marching_cubes_pass():
     _assert_same_triangles(mine, whole)
 
 
+def _blocks_with_both_signs(field, block, blocks):
+  """Brute force: the blocks (index triples) whose nodes hold a value > 0 and one <= 0."""
+  out = set()
+  for i, j, k in blocks:
+    sub = field[i * block : (i + 1) * block + 1, j * block : (j + 1) * block + 1, k * block : (k + 1) * block + 1]
+    if sub.max() > 0 and sub.min() <= 0:
+      out.add((i, j, k))
+  return out
+
+
 def test_block_isosurface_remeshes_only_the_blocks_a_change_touches():
-  field = _smooth_field(0)  # 36 x 29 x 20 cells: 5 x 4 x 3 blocks of 8
-  surface = BlockIsosurface(block=8)
+  grid = np.stack(np.meshgrid(*(np.arange(n) for n in (37, 30, 21)), indexing="ij"), -1)
+  field = np.clip(np.linalg.norm(grid - 10.0, axis=-1) - 6.0, -1, 1).astype(np.float32)  # a ball
+  surface = BlockIsosurface(block=8)  # 36 x 29 x 20 cells: 5 x 4 x 3 blocks of 8
   surface.update(field)
-  assert surface.blocks_meshed == 5 * 4 * 3
+  every = [(i, j, k) for i in range(5) for j in range(4) for k in range(3)]
+  meshed = len(_blocks_with_both_signs(field, 8, every))
+  assert 0 < surface.blocks_meshed == meshed < 20  # blocks without a crossing are skipped
   surface.update(field.copy())
-  assert surface.blocks_meshed == 60  # nothing changed: nothing remeshed
+  assert surface.blocks_meshed == meshed  # nothing changed: nothing remeshed
   changed = field.copy()
-  changed[16, 12, 10] += 0.5  # on the seam between blocks 1 and 2 of axis 0, inside block 1 of the others
+  changed[24, 20, 12] = -0.5  # far outside the ball: the two blocks sharing it now cross
+  # node 24 of axis 0 is the seam of blocks 2 and 3 there; 20 and 12 lie inside blocks 2 and 1
+  touched = _blocks_with_both_signs(changed, 8, [(2, 2, 1), (3, 2, 1)])
   mine = surface.update(changed)
-  assert surface.blocks_meshed == 60 + 2  # the two blocks sharing node 16 along axis 0
-  whole = free_space_boundary(changed, origin=np.zeros(3), spacing=1.0)
-  _assert_same_triangles(mine, whole)
+  assert surface.blocks_meshed == meshed + len(touched) and len(touched) == 2
+  _assert_same_triangles(mine, free_space_boundary(changed, origin=np.zeros(3), spacing=1.0))
   with pytest.raises(ValueError, match="3-D"):
     surface.update(np.zeros((4, 4)))
 
