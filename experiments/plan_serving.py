@@ -27,7 +27,7 @@ The evidence is the context minus --query_tokens (default one 256 px RGB frame: 
 x (1 pointer + 4 values)), prefilled in chunks of at most --prefill_chunk as the sampler does.
 --layout tensor (default) splits heads, MLP and vocabulary over all chips of the slice, the
 usual serving layout; --layout fsdp keeps the training config's mesh. The last line printed
-is one JSON object with every case.
+is one JSON object with every case, after a markdown table of them (the README's).
 """
 
 from __future__ import annotations
@@ -300,6 +300,22 @@ def plan_case(
   )
 
 
+def markdown_table(cases: list[dict]) -> str:
+  """The README's table of the cases (GiB per chip; the decode bound in ms per step)."""
+  rows = [
+    "| slice | S | context | weights | KV cache | compiled peak | fits | decode step >= | values/s <= |",
+    "|---|---|---|---|---|---|---|---|---|",
+  ]
+  for r in cases:
+    rows.append(
+      f"| {r['slice']} ({r['devices']} chips) | {r['num_samples']} | {r['context']} | "
+      f"{r['weights_bytes'] / 2**30:.2f} | {r['kv_cache_bytes'] / 2**30:.2f} | {r['peak_gib']:.2f} | "
+      f"{'yes' if r['fits_hbm'] else 'no'} | {r['decode_step_lower_bound_s'] * 1e3:.2f} ms | "
+      f"{r['decode_values_per_s_upper_bound']:.0f} |"
+    )
+  return "\n".join(rows)
+
+
 def main(argv):
   del argv
   os.environ.setdefault("TPU_WORKER_HOSTNAMES", "localhost")  # quiets libtpu's host lookup
@@ -342,6 +358,7 @@ def main(argv):
           flush=True,
         )
         cases.append(r)
+  print(markdown_table(cases))
   print(json.dumps({"params": setup.model_cfg.param_count(), "layout": f.layout, "cases": cases}))
 
 

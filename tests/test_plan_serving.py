@@ -74,6 +74,14 @@ def test_decode_lower_bound_and_fit(cases):
   assert out[1]["prefill_tokens"] == CONTEXT - QUERY and out[1]["cache_len"] == CONTEXT
 
 
+def test_markdown_table_has_a_row_per_case(cases):
+  _, _, out = cases
+  rows = [dict(r, slice="cpu") for r in out.values()]
+  table = plan_serving.markdown_table(rows).splitlines()
+  assert len(table) == 2 + len(rows)
+  assert table[3].startswith("| cpu (4 chips) | 8 | 256 |") and "| no |" in table[3]
+
+
 def test_prefill_chunking_follows_the_sampler():
   assert plan_serving.prefill_chunking(2816, 4096, 128) == (2816, 2816)
   assert plan_serving.prefill_chunking(6912, 4096, 128) == (6912, 3456)
