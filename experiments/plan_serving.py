@@ -22,6 +22,8 @@ v5e-16), futures S (--samples) and context length (--lengths) it reports per chi
                                    gathered whole) and its whole cache (attention reads every
                                    slot, masked)
   decode_step_lower_bound_s        decode_read_bytes / --hbm_bandwidth (819 GB/s on v5e)
+  compiler_decode_step_s           the same from the compiled decode program's own "bytes
+                                   accessed" (cost analysis; it counts the cache's copies too)
 
 The evidence is the context minus --query_tokens (default one 256 px RGB frame: 256 patches
 x (1 pointer + 4 values)), prefilled in chunks of at most --prefill_chunk as the sampler does.
@@ -273,6 +275,7 @@ def plan_case(
   # alone does not take the head, so its own total leaves that out): peak = both + the larger
   # program's scratch.
   scratch = max(m["temporaries"] + m["code"] for m in (prefill_mem, decode_mem))
+  accessed = _bytes_accessed(decode_c)  # the compiler's count for the decode program (one step)
   peak = weights + cache + scratch
   return dict(
     devices=int(mesh.size),
@@ -295,7 +298,8 @@ def plan_case(
     decode_weight_read_bytes=read,
     decode_step_lower_bound_s=step_read / float(hbm_bandwidth),
     decode_values_per_s_upper_bound=rows * float(hbm_bandwidth) / step_read,
-    compiler_decode_bytes_accessed=_bytes_accessed(decode_c),
+    compiler_decode_bytes_accessed=accessed,
+    compiler_decode_step_s=None if accessed is None else accessed / float(hbm_bandwidth),
     compile_s=dict(prefill=round(t1 - t0, 1), decode=round(t2 - t1, 1)),
   )
 
@@ -303,15 +307,17 @@ def plan_case(
 def markdown_table(cases: list[dict]) -> str:
   """The README's table of the cases (GiB per chip; the decode bound in ms per step)."""
   rows = [
-    "| slice | S | context | weights | KV cache | compiled peak | fits | decode step >= | values/s <= |",
-    "|---|---|---|---|---|---|---|---|---|",
+    "| slice | S | context | weights | KV cache | peak | fits | decode step >= | values/s <= | compiled step |",
+    "|---|---|---|---|---|---|---|---|---|---|",
   ]
   for r in cases:
     rows.append(
       f"| {r['slice']} ({r['devices']} chips) | {r['num_samples']} | {r['context']} | "
       f"{r['weights_bytes'] / 2**30:.2f} | {r['kv_cache_bytes'] / 2**30:.2f} | {r['peak_gib']:.2f} | "
       f"{'yes' if r['fits_hbm'] else 'no'} | {r['decode_step_lower_bound_s'] * 1e3:.2f} ms | "
-      f"{r['decode_values_per_s_upper_bound']:.0f} |"
+      f"{r['decode_values_per_s_upper_bound']:.0f} | "
+      + ("-" if r.get("compiler_decode_step_s") is None else f"{r['compiler_decode_step_s'] * 1e3:.2f} ms")
+      + " |"
     )
   return "\n".join(rows)
 
