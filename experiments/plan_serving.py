@@ -38,7 +38,6 @@ import contextlib
 import json
 import logging
 import math
-import os
 import time
 from unittest import mock
 
@@ -324,7 +323,6 @@ def markdown_table(cases: list[dict]) -> str:
 
 def main(argv):
   del argv
-  os.environ.setdefault("TPU_WORKER_HOSTNAMES", "localhost")  # quiets libtpu's host lookup
   logging.getLogger().setLevel(logging.INFO)
   config = _FLAGS["config"].value
   from jax.experimental import topologies
@@ -370,4 +368,4 @@ def main(argv):
 
 if __name__ == "__main__":
   _define_flags()
-  cli.run(main)
+  cli.run(main, tpu_compile_only=True)  # libtpu's environment for an absent TPU (process_setup.py)
