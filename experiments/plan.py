@@ -81,9 +81,10 @@ def compile_phase(config, setup, seq_len: int, micro: int) -> dict:
     res.update(compiled=False, error=msg.splitlines()[0][:400], fits_hbm=False, **_hbm_oom_bytes(msg))
     return res
   res["compile_s"] = round(time.time() - t1, 1)
-  mem = compiled.memory_analysis()
-  b = {k: int(getattr(mem, f"{k}_size_in_bytes", 0)) for k in ("argument", "output", "alias", "temp", "generated_code")}
-  total = b["argument"] + b["output"] - b["alias"] + b["temp"] + b["generated_code"]
+  from p3sim_jax.train.memory_analysis import per_device_bytes
+
+  per_device = per_device_bytes(compiled)
+  total = per_device["total"]
   cost = compiled.cost_analysis()
   cost = cost[0] if isinstance(cost, (list, tuple)) else cost
   dev_flops = float(cost.get("flops", 0.0)) if cost else 0.0
@@ -91,14 +92,7 @@ def compile_phase(config, setup, seq_len: int, micro: int) -> dict:
   mfu = float(config.plan.projected_mfu)
   res.update(
     compiled=True,
-    per_device_bytes=dict(
-      arguments=b["argument"],
-      outputs=b["output"],
-      aliased=b["alias"],
-      temporaries=b["temp"],
-      code=b["generated_code"],
-      total=total,
-    ),
+    per_device_bytes=per_device,
     per_device_gib=round(total / 2**30, 3),
     hbm_bytes=hbm,
     fits_hbm=total <= hbm,

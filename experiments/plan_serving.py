@@ -120,23 +120,6 @@ def _traced_for(platform: str):
     yield
 
 
-def _memory(compiled) -> dict:
-  mem = compiled.memory_analysis()
-  b = {
-    k: int(getattr(mem, f"{k}_size_in_bytes", 0) or 0)
-    for k in ("argument", "output", "alias", "temp", "generated_code")
-  }
-  total = b["argument"] + b["output"] - b["alias"] + b["temp"] + b["generated_code"]
-  return dict(
-    arguments=b["argument"],
-    outputs=b["output"],
-    aliased=b["alias"],
-    temporaries=b["temp"],
-    code=b["generated_code"],
-    total=total,
-  )
-
-
 def _bytes_accessed(compiled) -> float | None:
   cost = compiled.cost_analysis()
   cost = cost[0] if isinstance(cost, (list, tuple)) else cost
@@ -268,7 +251,9 @@ def plan_case(
   cache = sum(_shard_bytes(x, x.sharding) for x in jax.tree.leaves(state.cache))
   kv_read = cache  # every slot is read every step (masked past a row's length)
   hbm = int(hbm_bytes)
-  prefill_mem, decode_mem = _memory(prefill_c), _memory(decode_c)
+  from p3sim_jax.train.memory_analysis import per_device_bytes
+
+  prefill_mem, decode_mem = per_device_bytes(prefill_c), per_device_bytes(decode_c)
   step_read = read + kv_read
   # Serving keeps every weight and the cache resident while either program runs (the prefill
   # alone does not take the head, so its own total leaves that out): peak = both + the larger
