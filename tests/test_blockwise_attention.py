@@ -6,7 +6,7 @@ import jax.numpy as jnp
 import numpy as np
 import pytest
 
-from p3sim_jax.model.blockwise_attention import blockwise_causal_attention
+from p3sim_jax.kernels.blockwise_attention import blockwise_causal_attention
 
 B, L, H, D = 2, 32, 3, 8
 

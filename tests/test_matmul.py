@@ -6,7 +6,7 @@ import numpy as np
 import pytest
 
 from p3sim_jax.model.layers import project
-from p3sim_jax.model.matmul import dense
+from p3sim_jax.kernels.matmul import dense
 
 
 def _inputs(x_shape, w_shape, y_shape, seed=0):

@@ -72,6 +72,37 @@ def test_kv_cache_prefill_then_decode_matches_full_forward(model_and_batch):
   np.testing.assert_allclose(np.concatenate(steps, axis=1), np.asarray(full), atol=1e-4, rtol=0)
 
 
+def _at(x, span):
+  """x (B, L, ...) at each row's own positions span (B, W) -> (B, W, ...)."""
+  return np.take_along_axis(x, span.reshape(*span.shape, *([1] * (x.ndim - 2))), 1)
+
+
+@pytest.mark.parametrize("scan_layers", [True, False])
+def test_cached_forward_with_a_position_per_row_equals_the_uncached_forward(model_and_batch, forward, scan_layers):
+  """The sampler's use of the cache: rows hold different numbers of tokens, a prefill into an
+  empty cache (the static 0) writes past some rows' ends, and each step feeds W = 2 tokens
+  per row at the row's own position but advances rows by 1 or 2 (the rest is overwritten)."""
+  model, b = model_and_batch
+  params = nnx.state(model, nnx.Param)
+  graph = nnx.graphdef(nnx.eval_shape(lambda: Psi(micro_cfg(scan_layers=scan_layers), rngs=nnx.Rngs(1))))
+  tok, pos, mod = b["tokens"], b["positions"], b["modality"]
+  full = np.asarray(forward(params, tok, pos, mod))
+  prefill = jax.jit(lambda p, t, q, o, c: nnx.merge(graph, p)(t, q, o, cache=c, cache_index=0))
+  step = jax.jit(lambda p, t, q, o, c, i: nnx.merge(graph, p)(t, q, o, cache=c, cache_index=i))
+  rows, w = tok.shape[0], 2
+  index = np.array([3, 8, 12, 20])
+  logits, cache = prefill(params, tok[:, :20], pos[:, :20], mod[:, :20], model.init_cache(rows, 40))
+  np.testing.assert_allclose(np.asarray(logits), full[:, :20], atol=1e-4, rtol=0)
+  advance = np.array([1, 2, 1, 2])
+  for _ in range(5):
+    span = index[:, None] + np.arange(w)[None, :]  # (B, W)
+    at = [jnp.asarray(_at(np.asarray(x), span)) for x in (tok, pos, mod)]
+    logits, cache = step(params, *at, cache, jnp.asarray(index, jnp.int32))
+    want = _at(full, span)
+    np.testing.assert_allclose(np.asarray(logits), want, atol=1e-4, rtol=0)
+    index = index + advance
+
+
 def _loss_and_grads(model, b):
   def loss(m):
     return m(b["tokens"], b["positions"], b["modality"]).mean()
@@ -101,10 +132,10 @@ def test_variants_compute_the_same_function(model_and_batch, reference_grads, va
 def test_cpu_fused_qkv_projection_equals_three_projections(model_and_batch, reference_grads, monkeypatch):
   """On CPU q, k, v come from one concatenated projection; the separate projections that
   other backends use give the same loss and gradients (the reference here ran fused)."""
-  import p3sim_jax.model.attention as attention
+  from p3sim_jax.kernels import backend
 
-  real = attention.target_platform
-  monkeypatch.setattr(attention, "target_platform", lambda: "not-cpu" if real() == "cpu" else real())
+  real = backend.platform
+  monkeypatch.setattr(backend, "platform", lambda mesh=None: "not-cpu" if real(mesh) == "cpu" else real(mesh))
   model, b = model_and_batch
   params = nnx.state(model, nnx.Param)
   graph = nnx.graphdef(nnx.eval_shape(lambda: Psi(micro_cfg(), rngs=nnx.Rngs(1))))
@@ -116,7 +147,7 @@ def test_cpu_fused_qkv_projection_equals_three_projections(model_and_batch, refe
 
 
 def test_splash_kernel_matches_xla_in_interpret_mode():
-  from p3sim_jax.model.attention import _splash_attention, _xla_attention
+  from p3sim_jax.kernels.attention import _splash_attention, _xla_attention
 
   k1, k2, k3 = jax.random.split(jax.random.key(0), 3)
   q, k, v = (jax.random.normal(kk, (1, 256, 2, 64), jnp.float32) for kk in (k1, k2, k3))

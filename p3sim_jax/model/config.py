@@ -8,7 +8,7 @@ from typing import Literal
 import jax.numpy as jnp
 
 REMAT_POLICIES = ("full", "save_projections", "none")
-ATTENTION_IMPLS = ("auto", "xla", "splash", "chunked", "blockwise")
+ATTENTION_IMPLS = ("auto", "xla", "splash", "chunked", "blockwise", "cudnn")  # p3sim_jax/kernels/attention.py
 MLP_TYPES = ("swiglu", "gelu")
 
 
@@ -35,7 +35,7 @@ class PsiConfig:
   param_dtype: str = "float32"
   remat: Literal["full", "save_projections", "none"] = "full"
   scan_layers: bool = True
-  attention: Literal["auto", "xla", "splash", "chunked", "blockwise"] = "auto"
+  attention: Literal["auto", "xla", "splash", "chunked", "blockwise", "cudnn"] = "auto"
   attention_chunk: int = 512  # query/key block of the "chunked" and "blockwise" paths
   splash_block: int = 512  # q/kv block of the TPU splash kernel
 

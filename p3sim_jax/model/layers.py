@@ -5,7 +5,7 @@ Precision: parameters are stored in param_dtype (fp32) and cast to the compute d
 at use; every matmul accumulates and returns fp32 (`preferred_element_type`), which is how
 TPUs work and, on CPU, ~4x faster than a bf16-out matmul. The fp32 result is cast back to
 bf16 right away so no fp32 activation copies are stored. Projections go through
-matmul.dense, whose CPU backward keeps all three dots on the fast bf16 path.
+kernels.dense, whose CPU backward keeps all three dots on the fast bf16 path.
 """
 
 from __future__ import annotations
@@ -18,9 +18,9 @@ import jax.numpy as jnp
 from flax import nnx
 from jax.ad_checkpoint import checkpoint_name
 
+from p3sim_jax.kernels.matmul import dense
 from p3sim_jax.model.config import PsiConfig
 from p3sim_jax.model.logical import constrain
-from p3sim_jax.model.matmul import dense
 
 LAYERS = "layers"
 
@@ -50,7 +50,7 @@ def project(x: jax.Array, w: jax.Array, spec: str, dtype, name: str | None = Non
   """einsum `spec` in the compute dtype with fp32 accumulation, result in the compute dtype.
 
   `spec` contracts x's trailing axes with w's leading ones ("bld,dhk->blhk"), which is what
-  matmul.dense computes (with a fast backward on CPU); the spec says which axes those are."""
+  kernels.dense computes (with a fast backward on CPU); the spec says which axes those are."""
   lhs, out = spec.replace(" ", "").split("->")
   xs, ws = lhs.split(",")
   contract = sum(1 for a in xs if a in ws and a not in out)

@@ -18,6 +18,7 @@ import jax
 import jax.numpy as jnp
 from flax import nnx
 
+from p3sim_jax.model import kv_cache
 from p3sim_jax.model.attention import Attention
 from p3sim_jax.model.config import PsiConfig
 from p3sim_jax.model.layers import MLP, RMSNorm, param
@@ -31,9 +32,7 @@ def remat_policy(name: str):
   if name == "full":
     return jax.checkpoint_policies.nothing_saveable
   if name == "save_projections":
-    return jax.checkpoint_policies.save_only_these_names(
-      "q_proj", "k_proj", "v_proj", "qkv_proj", "out_proj", "mlp_in", "mlp_out"
-    )
+    return jax.checkpoint_policies.save_only_these_names("q_proj", "k_proj", "v_proj", "out_proj", "mlp_in", "mlp_out")
   raise ValueError(f"unknown remat policy {name!r}")
 
 
@@ -47,10 +46,11 @@ class Block(nnx.Module):
     self.mlp = MLP(cfg, rngs, stack)
 
   def __call__(self, x, rope, cache=None, cache_index=None):
-    a, new_cache = self.attn(self.attn_norm(x), rope, cache, cache_index)
+    """x (B, L, d) -> (x, the new tokens' (k, v) with a cache, else None); cache as in Attention."""
+    a, new_kv = self.attn(self.attn_norm(x), rope, cache, cache_index)
     x = constrain(x + a, ACT)
     x = constrain(x + self.mlp(self.mlp_norm(x)), ACT)
-    return x, new_cache
+    return x, new_kv
 
 
 class Psi(nnx.Module):
@@ -75,43 +75,48 @@ class Psi(nnx.Module):
     return constrain(h.astype(cfg.dtype), ACT)
 
   def init_cache(self, batch: int, max_len: int, dtype=None):
-    """Empty KV cache: (k, v), each (num_layers, batch, max_len, kv_heads, head_dim)."""
-    cfg = self.cfg
-    shape = (cfg.num_layers, batch, max_len, cfg.kv_heads, cfg.head_dim)
-    dt = dtype or cfg.dtype
-    return jnp.zeros(shape, dt), jnp.zeros(shape, dt)
+    """An empty KV cache for `batch` rows of up to `max_len` tokens (model/kv_cache.py)."""
+    return kv_cache.init(self.cfg, batch, max_len, dtype)
 
   def rotary(self, positions):
     """The rotary (cos, sin) tables for `positions` (B, L, 4), shared by all layers."""
     return rotary_tables(positions, self.cfg.sections, self.cfg.rope_theta)
 
-  def hidden(self, tokens, positions, modality, cache=None, cache_index=None, rope=None):
+  def hidden(self, tokens, positions, modality, cache=None, cache_index=None):
     """Final-normed hidden states (B, L, d_model) in the compute dtype, and the new cache.
 
-    `rope`: the tables from `rotary(positions)`, when the caller has computed them already
-    (the train step does so once per step, outside its microbatch loop)."""
+    With a cache (from init_cache), row b's L tokens sit at indices cache_index[b] + [0, L):
+    they attend to the row's first cache_index[b] cached tokens and causally to each other,
+    and the cache comes back with their keys/values written there. cache_index: (B,) int32,
+    one index for every row, or the Python int 0 (the cache is empty, known when tracing:
+    attention reads no cache). Without one, plain causal attention; the cache is None."""
     cfg = self.cfg
     _check_inputs(tokens, positions, modality, cfg)
     x = self.embed(tokens, positions, modality)
-    rope = self.rotary(positions) if rope is None else rope
+    rope = self.rotary(positions)
+    index = layer_index = None
+    if cache is not None:
+      if cache_index is None:
+        raise ValueError("hidden: a cache needs cache_index (tokens already in it per row, or 0)")
+      index = jnp.broadcast_to(jnp.asarray(cache_index, jnp.int32), tokens.shape[:1])
+      layer_index = 0 if isinstance(cache_index, int) and cache_index == 0 else index
     graph, stacked = nnx.split(self.blocks)
 
     def body(x, layer):
       state, layer_cache = layer
-      y, new_cache = nnx.merge(graph, state)(x, rope, layer_cache, cache_index)
-      return y, new_cache
+      return nnx.merge(graph, state)(x, rope, layer_cache, layer_index)
 
-    if cfg.remat != "none":
+    if cfg.remat != "none" and cache is None:  # a cached pass (sampling) is never differentiated
       body = jax.checkpoint(body, policy=remat_policy(cfg.remat), prevent_cse=not cfg.scan_layers)
     if cfg.scan_layers:
-      x, new_cache = jax.lax.scan(body, x, (stacked, cache))
+      x, new_kv = jax.lax.scan(body, x, (stacked, cache))
     else:
       outs = []
       for i in range(cfg.num_layers):
-        layer = jax.tree.map(lambda a, i=i: a[i], (stacked, cache))
-        x, c = body(x, layer)
-        outs.append(c)
-      new_cache = None if cache is None else jax.tree.map(lambda *a: jnp.stack(a), *outs)
+        x, kv = body(x, jax.tree.map(lambda a, i=i: a[i], (stacked, cache)))
+        outs.append(kv)
+      new_kv = jax.tree.map(lambda *a: jnp.stack(a), *outs)
+    new_cache = None if cache is None else kv_cache.write(cache, *new_kv, index)
     return self.final_norm(x), new_cache
 
   def logits(self, h):

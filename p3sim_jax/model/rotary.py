@@ -17,7 +17,9 @@ import numpy as np
 def rotary_tables(positions: jax.Array, sections: tuple[int, ...], theta: float):
   """positions int (B, L, 4) -> (cos, sin), each float32 (B, L, 1, head_dim // 2).
 
-  Computed once per forward pass and shared by every layer's queries and keys."""
+  Computed once per forward pass and shared by every layer's queries and keys: the
+  optimization barrier keeps them one computed table (left to itself, XLA fuses cos and sin
+  into every layer's rotation, recomputing them once per head, forward and backward)."""
   freqs, axis_of_pair = [], []
   for axis, dim in enumerate(sections):
     half = dim // 2
@@ -26,7 +28,7 @@ def rotary_tables(positions: jax.Array, sections: tuple[int, ...], theta: float)
   freqs = jnp.asarray(np.concatenate(freqs), jnp.float32)
   axis_of_pair = np.concatenate(axis_of_pair)
   angles = positions.astype(jnp.float32)[..., axis_of_pair] * freqs  # (B, L, hd/2)
-  return jnp.cos(angles)[:, :, None, :], jnp.sin(angles)[:, :, None, :]
+  return jax.lax.optimization_barrier((jnp.cos(angles)[:, :, None, :], jnp.sin(angles)[:, :, None, :]))
 
 
 def apply_rotary(x: jax.Array, tables) -> jax.Array:

@@ -3,8 +3,10 @@
     state = prefill(model, arrays, ...)        # one pass over the evidence (in chunks)
     out, state = decode(model, state, ...)     # lax.fori_loop over the values to draw
 
-Both are pure functions of (model, arrays); p3sim_jax.sampling.sampler jits them with the
-model's parameters as arguments (sharded like training) and the graph as a static argument.
+Both are pure functions of (model, arrays) that run the model's own cached forward pass
+(Psi.hidden with a KV cache and a write position per row); p3sim_jax.sampling.sampler jits
+them with the model's parameters as arguments (sharded like training) and the graph as a
+static argument.
 A row's draws depend only on its own key: step j of row r uses fold_in(key[r], j).
 """
 
@@ -15,15 +17,15 @@ from typing import NamedTuple
 import jax
 import jax.numpy as jnp
 
-from p3sim_jax.model import Psi
+from p3sim_jax.model import Psi, kv_cache
 from p3sim_jax.model.logical import constrain
-from p3sim_jax.sampling import cached_forward, filters
+from p3sim_jax.sampling import filters
 from p3sim_jax.sampling.plan import SAMPLE, DecodeArrays
 from p3sim_jax.sequence import PAD_ID
 
 
 class DecodeState(NamedTuple):
-  cache: tuple  # (k, v), each (num_layers, R, kv_heads, max_len, head_dim)
+  cache: tuple  # Psi's KV cache (model/kv_cache.py): (k, v), each (num_layers, R, kv_heads, max_len, head_dim)
   length: jax.Array  # int32 (R,) tokens written per row
   hidden: jax.Array  # (R, d_model) final-normed hidden state of each row's last token
 
@@ -42,10 +44,26 @@ def _last_hidden(h, count):
   return jnp.take_along_axis(h, idx[:, None, None], axis=1)[:, 0]
 
 
+def range_logits(model: Psi, h, lo, hi, width: int):
+  """Logits restricted to each row's value range.
+
+  h (R, d) hidden states; lo, hi (R,) the [lo, hi) id range of the value to sample;
+  width static >= max(hi - lo). Returns (logits (R, width) fp32, -inf outside [lo, hi),
+  start (R,): the vocabulary id of column 0, full-vocabulary logsumexp (R,)).
+  """
+  full = model.logits(h[:, None])[:, 0]  # (R, V) fp32
+  v = full.shape[-1]
+  start = jnp.clip(lo, 0, v - width)
+  ids = start[:, None] + jnp.arange(width)[None, :]
+  sliced = jnp.take_along_axis(full, ids, axis=1)
+  valid = (ids >= lo[:, None]) & (ids < hi[:, None])
+  return jnp.where(valid, sliced, -jnp.inf), start, jax.nn.logsumexp(full, axis=-1)
+
+
 def prefill(model: Psi, a: DecodeArrays, *, cache_len: int, chunk: int) -> DecodeState:
   """Write every row's prefill tokens into a fresh cache."""
   b, n = a.prefill_tokens.shape
-  cache = cached_forward.init_cache(model, b, cache_len)
+  cache = model.init_cache(b, cache_len)
   count = jnp.asarray(a.prefill_count, jnp.int32)
   if n % chunk:
     raise ValueError(f"prefill length {n} must be a multiple of the chunk {chunk}")
@@ -53,29 +71,29 @@ def prefill(model: Psi, a: DecodeArrays, *, cache_len: int, chunk: int) -> Decod
     x.reshape(b, n // chunk, chunk, *x.shape[2:]).swapaxes(0, 1)
     for x in (a.prefill_tokens, a.prefill_positions, a.prefill_modality)
   ]
-  # the first chunk sees an empty cache: the model's plain causal attention, no cache read
-  h, cache = cached_forward.forward(model, *(p[0] for p in pieces), cache, jnp.zeros((b,), jnp.int32), fresh=True)
+  # the first chunk sees an empty cache (a static 0): plain causal attention, no cache read
+  h, cache = model.hidden(*(p[0] for p in pieces), cache, 0)
   last = _last_hidden(h, jnp.clip(count, 0, chunk))
   if n > chunk:
 
     def body(carry, xs):
       cache, last = carry
       i, tok, pos, mod = xs
-      h, cache = cached_forward.forward(model, tok, pos, mod, cache, jnp.full((b,), i * chunk, jnp.int32))
+      h, cache = model.hidden(tok, pos, mod, cache, jnp.full((b,), i * chunk, jnp.int32))
       local = count - i * chunk  # the row's last token, if it is in this chunk
       here = (local >= 1) & (local <= chunk)
       last = jnp.where(here[:, None], _last_hidden(h, local), last)
       return (cache, last), None
 
     (cache, last), _ = jax.lax.scan(body, (cache, last), (jnp.arange(1, n // chunk), *(p[1:] for p in pieces)))
-  return DecodeState(cached_forward.constrain_cache(cache), count, constrain(last, ("batch", "act_embed")))
+  return DecodeState(kv_cache.constrain_axes(cache), count, constrain(last, ("batch", "act_embed")))
 
 
 def repeat_rows(state: DecodeState, num_samples: int) -> DecodeState:
   """Each row's state num_samples times (prompt-major): S futures share one prefill."""
   if num_samples == 1:
     return state
-  cache = cached_forward.constrain_cache(tuple(jnp.repeat(c, num_samples, axis=1) for c in state.cache))
+  cache = kv_cache.constrain_axes(tuple(jnp.repeat(c, num_samples, axis=1) for c in state.cache))
   return DecodeState(
     cache,
     jnp.repeat(state.length, num_samples, axis=0),
@@ -108,7 +126,7 @@ def decode(
     cache, length, h, values, logprobs, logits_buf, starts_buf = carry
     lo = jax.lax.dynamic_index_in_dim(a.value_lo, j, axis=1, keepdims=False)
     hi = jax.lax.dynamic_index_in_dim(a.value_hi, j, axis=1, keepdims=False)
-    logits, start, lse = cached_forward.range_logits(model, h, lo, hi, value_width)
+    logits, start, lse = range_logits(model, h, lo, hi, value_width)
     cand, ids = filters.filter_candidates(logits, settings, k_cap)
     choice = filters.sample_candidates(fold(keys, j), cand, ids)
     active = j < num_values
@@ -129,7 +147,7 @@ def decode(
     mod = jax.lax.dynamic_index_in_dim(a.step_modality, j, axis=1, keepdims=False)
     cnt = jax.lax.dynamic_index_in_dim(a.step_count, j, axis=1, keepdims=False)
     tok = jnp.where(tok == SAMPLE, jnp.where(active, value, PAD_ID)[:, None], tok)
-    hs, cache = cached_forward.forward(model, tok, pos, mod, cache, length)
+    hs, cache = model.hidden(tok, pos, mod, cache, length)
     h = jnp.where((cnt > 0)[:, None], _last_hidden(hs, cnt), h)
     return cache, length + cnt, h, values, logprobs, logits_buf, starts_buf
 

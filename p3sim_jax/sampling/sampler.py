@@ -26,9 +26,11 @@ import numpy as np
 from flax import nnx
 from jax.sharding import Mesh
 
+from p3sim_jax.kernels import backend
 from p3sim_jax.model import Psi, logical
 from p3sim_jax.sampling import decode as decode_lib
 from p3sim_jax.sampling import filters, plan
+from p3sim_jax.sampling.keys import as_key
 from p3sim_jax.sequence import Prompt, Vocabulary, parse
 from p3sim_jax.train import sharding as sharding_lib
 
@@ -97,19 +99,6 @@ class _Progress:
     logging.info("decode step %d/%d (%d rows): %.1f steps/s, ETA %.0fs", j, total, self.rows, rate, (total - j) / rate)
 
 
-def _as_key(key) -> jax.Array:
-  if isinstance(key, (int, np.integer)):
-    return jax.random.key(int(key))
-  key = jnp.asarray(key) if not isinstance(key, jax.Array) else key
-  if jnp.issubdtype(key.dtype, jax.dtypes.prng_key):
-    if key.shape != ():
-      raise ValueError(f"key must be a single PRNG key, got shape {key.shape}")
-    return key
-  if key.dtype == jnp.uint32 and key.shape == (2,):
-    return jax.random.wrap_key_data(key)
-  raise TypeError(f"key must be an int seed or a jax PRNG key, got {key.dtype} {key.shape}")
-
-
 class Sampler:
   """Compiled prefill + decode for one Psi; reusable across calls, prompts and settings.
 
@@ -164,7 +153,7 @@ class Sampler:
       specs = sharding_lib.param_specs(abstract, mesh, self.rules)
       params = jax.device_put(params, sharding_lib.to_shardings(specs, mesh))
     if cast_params is None:
-      cast_params = jax.default_backend() != "cpu"
+      cast_params = backend.platform(mesh) != "cpu"
     if cast_params:
       params = _cast_matrices(params, self.cfg.dtype)
     self.params = params
@@ -289,7 +278,7 @@ class Sampler:
         }
       )
     )
-    base = _as_key(key)
+    base = as_key(key)
     keys = jax.vmap(lambda i: jax.random.fold_in(base, i))(jnp.arange(rows))
 
     t0 = time.perf_counter()

@@ -32,10 +32,11 @@ import numpy as np
 from geometry import Conditioning, validation
 from geometry.conditioning import HIT_SURFACE
 from p3sim_jax.sampling import SampleResult
+from p3sim_jax.sampling.keys import as_key
 from p3sim_jax.sequence import Prompt, Segment, build_prompt
 from p3sim_jax.simulator.frame import Frame, check_frame
 from p3sim_jax.simulator.prompt import SlotLayout
-from p3sim_jax.simulator.simulator import Simulator, _as_key
+from p3sim_jax.simulator.simulator import Simulator
 
 
 @dataclasses.dataclass(frozen=True)
@@ -219,7 +220,7 @@ class PartialDynamics:
     if int(num_samples) < 1:
       raise ValueError(f"num_samples must be >= 1, got {num_samples}")
     layout = SlotLayout.for_step(vocab, False)
-    order_key, sample_key = jax.random.split(_as_key(key))
+    order_key, sample_key = jax.random.split(as_key(key))
     rng = np.random.default_rng(np.asarray(jax.random.key_data(order_key)).astype(np.uint32))
     t = {}
     t0 = time.perf_counter()

@@ -24,6 +24,7 @@ import numpy as np
 
 from geometry import Conditioning, geometrize, validation
 from p3sim_jax.sampling import Sampler, SampleResult
+from p3sim_jax.sampling.keys import as_key
 from p3sim_jax.sequence import Vocabulary
 from p3sim_jax.simulator.config import SimulatorConfig
 from p3sim_jax.simulator.frame import Frame, check_frame, check_motions
@@ -88,14 +89,6 @@ def check_codecs(codecs: Mapping, vocab: Vocabulary, need: tuple[str, ...]) -> d
       )
     out[m] = c
   return out
-
-
-def _as_key(key) -> jax.Array:
-  if isinstance(key, (int, np.integer)):
-    return jax.random.key(int(key))
-  if isinstance(key, jax.Array) and jax.dtypes.issubdtype(key.dtype, jax.dtypes.prng_key) and key.shape == ():
-    return key
-  raise TypeError(f"key must be an int seed or a scalar jax PRNG key, got {key!r}")
 
 
 class Simulator:
@@ -167,7 +160,7 @@ class Simulator:
     if anchor_rgb is not None:
       anchor_rgb = check_frame(anchor_rgb, source.depth, source.K, source.pose, size=self.image_size, name="anchor").rgb
     layout = SlotLayout.for_step(vocab, anchor_rgb is not None)
-    order_key, sample_key = jax.random.split(_as_key(key))
+    order_key, sample_key = jax.random.split(as_key(key))
     rng = np.random.default_rng(np.asarray(jax.random.key_data(order_key)).astype(np.uint32))
     t = {}
 

@@ -15,7 +15,6 @@ import jax
 import numpy as np
 
 from p3sim_jax.model import logical
-from p3sim_jax.model.rotary import rotary_tables
 from p3sim_jax.train.loss import shift_targets
 from p3sim_jax.train.state import TrainSetup
 from p3sim_jax.train.step import batch_shardings, make_loss_fn
@@ -53,7 +52,6 @@ class HeldoutSet:
 
 def make_eval_fn(setup: TrainSetup, ce_chunk: int):
   """jit(params, batch) -> loss sums (nll, weight, per type) of one batch, no gradient."""
-  cfg = setup.model_cfg
   loss_fn = make_loss_fn(setup, 0.0, ce_chunk)
 
   def eval_fn(params, batch):
@@ -66,7 +64,6 @@ def make_eval_fn(setup: TrainSetup, ce_chunk: int):
         targets=targets,
         weights=weights,
         types=types,
-        rope=rotary_tables(batch["positions"], cfg.sections, cfg.rope_theta),
       )
       return loss_fn(params, data)[1]
 

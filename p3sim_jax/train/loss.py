@@ -21,8 +21,8 @@ from __future__ import annotations
 import jax
 import jax.numpy as jnp
 
+from p3sim_jax.kernels.matmul import dense
 from p3sim_jax.model.logical import constrain
-from p3sim_jax.model.matmul import dense
 
 
 def shift_targets(batch):

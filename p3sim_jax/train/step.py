@@ -14,7 +14,6 @@ from jax.sharding import NamedSharding
 from jax.sharding import PartitionSpec as P
 
 from p3sim_jax.model import logical
-from p3sim_jax.model.rotary import rotary_tables
 from p3sim_jax.train import schedule as schedule_lib
 from p3sim_jax.train import sharding as sharding_lib
 from p3sim_jax.train.loss import chunked_cross_entropy, shift_targets
@@ -35,7 +34,7 @@ def make_loss_fn(setup: TrainSetup, z_loss: float, ce_chunk: int):
 
   def loss_fn(params, mb):
     model = nnx.merge(setup.graphdef, params)
-    h, _ = model.hidden(mb["tokens"], mb["positions"], mb["modality"], rope=mb.get("rope"))
+    h, _ = model.hidden(mb["tokens"], mb["positions"], mb["modality"])
     sums = chunked_cross_entropy(
       h, model.head[...], mb["targets"], mb["weights"], mb["types"], cfg.num_token_types, ce_chunk
     )
@@ -51,15 +50,11 @@ def make_train_step(setup: TrainSetup, train_cfg, sched_cfg):
   grad_fn = jax.grad(loss_fn, has_aux=True)
   lr_fn = schedule_lib.from_config(sched_cfg)
   param_shardings = setup.state_shardings["params"]
-  cfg = setup.model_cfg
 
   def train_step(state, batch):
     with logical.axis_rules(setup.mesh, setup.rules):
       params = state["params"]
       targets, weights, types = shift_targets(batch)
-      # Rotary tables once per step, outside the microbatch loop: computed inside it, XLA:CPU
-      # fuses cos/sin into every layer's rotation (once per head, forward and backward).
-      rope = rotary_tables(batch["positions"], cfg.sections, cfg.rope_theta)
       data = {
         "tokens": batch["tokens"],
         "positions": batch["positions"],
@@ -67,7 +62,6 @@ def make_train_step(setup: TrainSetup, train_cfg, sched_cfg):
         "targets": targets,
         "weights": weights,
         "types": types,
-        "rope": rope,
       }
       if m == 1:
         grads, sums = grad_fn(params, data)

@@ -14,7 +14,8 @@ autodiff, 446 GFLOP/s with this VJP (transposes included).
 
 The custom VJP is a CPU device-level optimisation only: on TPU and GPU the MXU/tensor cores
 take transposed operands for free, so `dense` is a plain einsum there and the program (and
-the v5e plan) is unchanged. Both paths compute the same maths; tests compare them.
+the v5e plan) is unchanged. Both paths compute the same maths; tests compare them. The
+platform comes from kernels.backend.platform().
 """
 
 from __future__ import annotations
@@ -24,7 +25,7 @@ import math
 import jax
 import jax.numpy as jnp
 
-from p3sim_jax.model.logical import target_platform
+from p3sim_jax.kernels import backend
 
 
 def _weight_transpose(w: jax.Array) -> jax.Array:
@@ -87,7 +88,7 @@ def dense(x: jax.Array, w: jax.Array, contract: int, dtype, out_dtype=None) -> j
   if tuple(x.shape[x.ndim - contract :]) != tuple(k_shape):
     raise ValueError(f"dense: x {x.shape} does not end in w's contracted axes {k_shape}")
   batch = x.shape[: x.ndim - contract]
-  if target_platform() != "cpu":
+  if backend.platform() != "cpu":
     y = jnp.tensordot(x.astype(dtype), w.astype(dtype), axes=contract, preferred_element_type=jnp.float32)
     return y.astype(out_dtype)
   x2 = x.astype(dtype).reshape(math.prod(batch), math.prod(k_shape))

@@ -2,7 +2,7 @@
 fused kernel (the CPU here; "splash" is the TPU path).
 
 Query block i (of `chunk` queries) attends to the key prefix [0, (i + 1) * chunk), so the
-masked half of the L x L square is skipped, as in attention.py's "chunked" path. What
+masked half of the L x L square is skipped, as in kernels/attention.py's "chunked" path. What
 differs is the layout and the backward pass, both chosen for XLA:CPU, where a batched
 bf16 x bf16 -> fp32 dot is fast only in canonical form (lhs (..., m, k), rhs (..., k, n);
 see matmul.py) and elementwise passes over (chunk x prefix) blocks are bound by memory:
@@ -28,7 +28,7 @@ import math
 import jax
 import jax.numpy as jnp
 
-from p3sim_jax.model.matmul import materialized_transpose
+from p3sim_jax.kernels.matmul import materialized_transpose
 
 
 def _mm(a, b):
