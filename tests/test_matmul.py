@@ -5,8 +5,8 @@ import jax.numpy as jnp
 import numpy as np
 import pytest
 
-from p3sim_jax.model.layers import project
 from p3sim_jax.kernels.matmul import dense
+from p3sim_jax.model.layers import project
 
 
 def _inputs(x_shape, w_shape, y_shape, seed=0):

@@ -8,7 +8,8 @@ p3sim_jax.kernels (which also owns the projections' backend-specific forms).
 
 With a KV cache (the sampler): `cache` is this layer's (k, v), each (B, KV, S, hd), read
 only, and `cache_index` says how many tokens each row has in it, (B,) int32, or the Python
-int 0 (statically empty: plain causal attention over the new tokens, no cache read). The new
+int 0 (statically empty: plain causal attention over the new tokens with the "xla" kernel,
+the sampler's prefill, which never needs a backward pass; no cache read). The new
 tokens attend to their row's cached keys and causally to each other; the layer returns
 their (k, v), which the caller writes into the cache after the last layer (model/kv_cache.py).
 """

@@ -8,6 +8,10 @@ Attention uses rotary embeddings over the (x, y, t, c) coordinates (rotary.py). 
 parameters are stacked on a leading "layers" axis; with scan_layers the forward pass is one
 lax.scan over them (one block compiled once), otherwise a Python loop over slices (same
 parameters, so checkpoints are interchangeable). The remat policy wraps one block.
+
+The same forward pass serves sampling: `hidden(..., cache, cache_index)` runs the blocks
+over new tokens that attend to a KV cache (model/kv_cache.py), with a write position per row.
+The backend-specific forms of the projections and attention are p3sim_jax.kernels'.
 """
 
 from __future__ import annotations
