@@ -7,8 +7,8 @@ import pytest
 from flax import nnx
 
 from experiments import plan_serving
+from p3sim_jax.kernels.cached_attention import cache_dtype
 from p3sim_jax.model import Psi
-from p3sim_jax.sampling import cached_forward
 from tests._psi_helpers import micro_cfg
 
 CONTEXT, QUERY, BUCKET = 256, 64, 32
@@ -39,7 +39,7 @@ def cases():
 
 def test_kv_cache_bytes_are_the_cache_shape_per_chip(cases):
   cfg, mesh, out = cases
-  itemsize = np.dtype(cached_forward.cache_dtype(cfg.dtype)).itemsize  # f32 on CPU
+  itemsize = np.dtype(cache_dtype(cfg.dtype)).itemsize  # f32 on CPU
   for s, r in out.items():
     kv_per_chip = cfg.kv_heads // mesh.shape["tensor"]  # kv heads split over the tensor axis
     expected = 2 * cfg.num_layers * s * kv_per_chip * CONTEXT * cfg.head_dim * itemsize
