@@ -93,12 +93,3 @@ def constrain(x: jax.Array, names: Sequence[str | None]) -> jax.Array:
   if len(names) != x.ndim:
     raise ValueError(f"logical names {tuple(names)} do not match array of shape {x.shape}")
   return jax.lax.with_sharding_constraint(x, NamedSharding(mesh, logical_to_spec(names, rules, mesh)))
-
-
-def target_platform() -> str:
-  """The platform the program is built for: the active mesh's devices (which may be an
-  abstract TPU topology during ahead-of-time compilation on a CPU host), else the backend."""
-  ctx = _ACTIVE.get()
-  if ctx is not None:
-    return ctx[0].devices.flat[0].platform
-  return jax.default_backend()
