@@ -99,6 +99,21 @@ class _Progress:
     logging.info("decode step %d/%d (%d rows): %.1f steps/s, ETA %.0fs", j, total, self.rows, rate, (total - j) / rate)
 
 
+def _row_keys(key, num_prompts: int, num_samples: int) -> jax.Array:
+  """(R,) keys: fold_in(key, r) for one key, fold_in(key[p], s) for one key per prompt."""
+  per_prompt = isinstance(key, (list, tuple)) or (
+    isinstance(key, jax.Array) and jnp.issubdtype(key.dtype, jax.dtypes.prng_key) and key.ndim == 1
+  )
+  if not per_prompt:
+    base = as_key(key)
+    return jax.vmap(lambda i: jax.random.fold_in(base, i))(jnp.arange(num_prompts * num_samples))
+  keys = jnp.stack([as_key(k) for k in key]) if isinstance(key, (list, tuple)) else key
+  if keys.shape[0] != num_prompts:
+    raise ValueError(f"got {keys.shape[0]} keys for {num_prompts} prompts (one key, or one per prompt)")
+  rows = jnp.arange(num_prompts * num_samples)
+  return jax.vmap(lambda p, s: jax.random.fold_in(keys[p], s))(rows // num_samples, rows % num_samples)
+
+
 class Sampler:
   """Compiled prefill + decode for one Psi; reusable across calls, prompts and settings.
 
@@ -227,7 +242,10 @@ class Sampler:
 
     prompts: one Prompt or a list (B); rows = B * num_samples, prompt-major. key: int seed
     or PRNG key; row r draws with fold_in(key, r), so a row's samples do not depend on
-    how many rows share the call. settings: scalars or per-row arrays of length R.
+    how many rows share the call. Or one key per prompt (a list of B, or a (B,) key array):
+    sample s of prompt p draws with fold_in(key[p], s), so B prompts sampled in one call
+    draw exactly what B one-prompt calls with those keys draw. settings: scalars or
+    per-row arrays of length R.
     """
     if isinstance(prompts, Prompt):
       prompts = [prompts]
@@ -278,8 +296,7 @@ class Sampler:
         }
       )
     )
-    base = as_key(key)
-    keys = jax.vmap(lambda i: jax.random.fold_in(base, i))(jnp.arange(rows))
+    keys = _row_keys(key, b, num_samples)
 
     t0 = time.perf_counter()
     state = self._prefill(self.params, a, cache_len=cache_len, chunk=chunk, num_samples=num_samples)
