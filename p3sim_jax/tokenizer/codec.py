@@ -86,8 +86,25 @@ def _compiled(cfg: HLQConfig):
   return graphdef, jax.jit(enc), jax.jit(dec), jax.jit(dec_coarse)
 
 
+def batch_bucket(n: int) -> int:
+  """The batch size a codec call of n frames runs at: the next power of two, so the frames
+  of batches of any size reuse a handful of compiled shapes (the padding frames are dropped)."""
+  return 1 << max(int(n) - 1, 0).bit_length()
+
+
+def _pad_batch(x: np.ndarray) -> np.ndarray:
+  b = x.shape[0]
+  return np.concatenate([x, np.zeros((batch_bucket(b) - b,) + x.shape[1:], x.dtype)]) if batch_bucket(b) > b else x
+
+
 class Codec:
-  """encode: (B, H, W, C) float32 -> int32 (B, H/P, W/P, n_codes); decode: the inverse map."""
+  """encode: (B, H, W, C) float32 -> int32 (B, H/P, W/P, n_codes); decode: the inverse map.
+
+  Each call is one jitted call at a bucketed batch size (`batch_bucket`: B padded to a power
+  of two with zero frames / codes, whose outputs are dropped): the model maps every frame
+  on its own, so the padding changes nothing, and calls of any B compile a handful of shapes.
+  Results come back as host NumPy arrays.
+  """
 
   def __init__(self, cfg: HLQConfig, params: nnx.State, meta: dict | None = None):
     self.config = cfg
@@ -104,19 +121,23 @@ class Codec:
   codebook_size = property(lambda self: int(np.prod(self.config.levels)))
   params = property(lambda self: self._params)
 
-  def encode(self, x) -> jax.Array:
+  def _bucketed(self, fn, x: np.ndarray) -> np.ndarray:
+    # the padding is cut on the host: slicing the device array would compile a slice per B
+    return np.asarray(fn(self._params, _pad_batch(x)))[: x.shape[0]]
+
+  def encode(self, x) -> np.ndarray:
     """(B, H, W, C) float32 in user units -> int32 codes (B, H/P, W/P, n_codes)."""
-    return self._encode(self._params, self.validate_input(x))
+    return self._bucketed(self._encode, self.validate_input(x))
 
-  def decode(self, codes) -> jax.Array:
+  def decode(self, codes) -> np.ndarray:
     """int codes (B, h, w, n_codes) -> (B, h*P, w*P, C) float32 in user units."""
-    return self._decode(self._params, self.validate_codes(codes))
+    return self._bucketed(self._decode, self.validate_codes(codes))
 
-  def decode_coarse(self, codes) -> jax.Array:
+  def decode_coarse(self, codes) -> np.ndarray:
     """Reconstruction from the coarse code alone, upsampled to (B, h*P, w*P, C)."""
-    return self._decode_coarse(self._params, self.validate_codes(codes))
+    return self._bucketed(self._decode_coarse, self.validate_codes(codes))
 
-  def validate_input(self, x) -> jax.Array:
+  def validate_input(self, x) -> np.ndarray:
     name = f"{self.modality} codec encode"
     shape = getattr(x, "shape", None)
     if shape is None or len(shape) != 4:
@@ -141,20 +162,23 @@ class Codec:
       problem = None if np.all(np.isfinite(host)) else "has NaN or infinite values"
     if problem:
       raise CodecError(f"{name}: input {problem}")
-    return jnp.asarray(host)
+    return host
 
-  def validate_codes(self, codes) -> jax.Array:
+  def validate_codes(self, codes) -> np.ndarray:
     shape = getattr(codes, "shape", None)
     if shape is None or len(shape) != 4 or shape[-1] != self.n_codes:
       raise CodecError(f"{self.modality} codec decode: expected (B, h, w, {self.n_codes}) codes, got shape {shape}")
     if not jnp.issubdtype(codes.dtype, jnp.integer):
       raise CodecError(f"{self.modality} codec decode: codes must be integers, got {codes.dtype}")
-    lo, hi = int(jnp.min(codes)), int(jnp.max(codes))
+    host = np.asarray(codes)  # checked on the host: a device reduction would compile per shape
+    if host.shape[0] == 0:
+      raise CodecError(f"{self.modality} codec decode: empty batch (shape {shape})")
+    lo, hi = int(host.min()), int(host.max())
     if lo < 0 or hi >= self.codebook_size:
       raise CodecError(
         f"{self.modality} codec decode: codes must lie in [0, {self.codebook_size}), got range [{lo}, {hi}]"
       )
-    return jnp.asarray(codes, jnp.int32)
+    return host.astype(np.int32)
 
   def __repr__(self):
     return f"Codec({self.identity})"
