@@ -5,12 +5,13 @@ from p3sim_jax.simulator.config import SimulatorConfig
 from p3sim_jax.simulator.frame import Frame, check_frame
 from p3sim_jax.simulator.prompt import SlotLayout, StepPrompt, step_prompt
 from p3sim_jax.simulator.rollout import Rollout
-from p3sim_jax.simulator.simulator import Simulator, StepResult
+from p3sim_jax.simulator.simulator import Simulator, StepItem, StepResult
 
 __all__ = [
   "Simulator",
   "SimulatorConfig",
   "StepResult",
+  "StepItem",
   "Frame",
   "check_frame",
   "Rollout",

@@ -10,7 +10,8 @@ pathway of Simulator.step; items whose motion is partly unknown (a source label 
 motion, or point displacements) go through PartialDynamics (the undriven flow sampled,
 labels moved by it). Items at another (square) resolution are resampled to the
 model's (K scaled with the image) and the prediction back. The sample key is derived
-from the item's name, so a rerun reproduces every image.
+from the item's name, so a rerun reproduces every image. `predict_many` predicts several
+items in one batched step (Simulator.step_many), each exactly as `predict` would.
 
 `diagnostics(item)` (the evaluation runner calls it after `predict`, with the ground truth):
 Psi's teacher-forced NLL and accuracy of the item's true target codes under the prompt the
@@ -22,6 +23,7 @@ picture says sampling went astray; an NLL near chance says the model does not kn
 from __future__ import annotations
 
 import zlib
+from collections.abc import Sequence
 
 import numpy as np
 
@@ -29,6 +31,7 @@ from geometry import SceneMemory
 from p3sim_jax.eval.image_io import resize_nearest, resize_rgb, scale_intrinsics
 from p3sim_jax.eval.items import ItemError, Prediction, PredictorInput
 from p3sim_jax.simulator.frame import check_frame
+from p3sim_jax.simulator.simulator import StepItem
 
 
 def _is_partial(inputs: PredictorInput, seg) -> bool:
@@ -44,7 +47,7 @@ class SimulatorPredictor:
   def __init__(self, simulator, *, seed: int = 0, name: str = "p3sim", diagnose: bool = True):
     self.simulator, self.seed, self.name, self.diagnose = simulator, int(seed), name, bool(diagnose)
     self._partial = None  # PartialDynamics, made on the first partial item
-    self._last = None  # (item name, StepResult or None) of the latest prediction, for `diagnostics`
+    self._last = {}  # item name -> StepResult (None: not diagnosed) of the latest predictions, for `diagnostics`
     self._forcer = None
 
   def _partial_step(self, source, inputs: PredictorInput, K, scale: float, key: int):
@@ -60,7 +63,8 @@ class SimulatorPredictor:
     except ValueError as e:
       raise ItemError(f"item {inputs.name!r}: {e}") from e
 
-  def predict(self, inputs: PredictorInput) -> Prediction:
+  def _prepare(self, inputs: PredictorInput):
+    """-> (source frame, K, scale, conditioning, key) at the model's resolution."""
     sim = self.simulator
     if inputs.source_depth is None:
       raise ItemError(
@@ -86,16 +90,14 @@ class SimulatorPredictor:
         memory.integrate(depth[v], K, inputs.source_poses[v], seg if v == 0 else None, None)
       cond = memory.geometrize(inputs.target_pose, inputs.motions)
     key = (self.seed * 1_000_003 + zlib.crc32(inputs.name.encode())) % (1 << 31)
-    if _is_partial(inputs, seg):  # some motion unknown: the partial-dynamics pathway (flow sampled)
-      out = self._partial_step(source, inputs, K, s, key)
-      pred_rgb, pred_depth, pred_seg = out.rgb[0], out.depth[0], None if out.seg is None else out.seg[0]
-      self._last = (inputs.name, None)  # another prompt layout: not diagnosed
-    else:
-      out = sim.step(source, inputs.target_pose, inputs.motions, key=key, conditioning=cond)
-      pred_rgb, pred_depth, pred_seg = out.rgb[0], out.depth[0], out.seg
-      self._last = (inputs.name, out)
+    return source, K, s, cond, key
+
+  def _prediction(self, inputs: PredictorInput, out, pred_seg) -> Prediction:
+    """A step's sample 0, back at the item's resolution."""
+    H, W = inputs.source_rgb.shape[1:3]
+    pred_rgb, pred_depth = out.rgb[0], out.depth[0]
     holes = ~out.conditioning.depth_valid
-    if n != W:
+    if self.simulator.image_size != W:
       pred_rgb = resize_rgb(pred_rgb, H, W)
       pred_depth = resize_nearest(pred_depth, H, W)
       pred_seg = None if pred_seg is None else resize_nearest(pred_seg, H, W)
@@ -107,6 +109,44 @@ class SimulatorPredictor:
       holes=holes,
     )
 
+  def predict(self, inputs: PredictorInput) -> Prediction:
+    [out] = self.predict_many([inputs])
+    if isinstance(out, Exception):
+      raise out
+    return out
+
+  def predict_many(self, inputs: Sequence[PredictorInput], *, pad_to: int | None = None) -> list:
+    """Predictions (or the Exception of each item that failed) of several items: every item
+    with known motions is one step of a single `Simulator.step_many` call (padded to `pad_to`
+    prompts, so a short last batch reuses the compiled shapes); partly unknown motions go
+    through PartialDynamics one at a time. Item i's prediction is what `predict` gives for it."""
+    out: list = [None] * len(inputs)
+    batch = []  # (index, StepItem)
+    self._last = {}
+    for i, inp in enumerate(inputs):
+      try:
+        source, K, s, cond, key = self._prepare(inp)
+        if _is_partial(inp, source.seg):  # some motion unknown: the partial-dynamics pathway (flow sampled)
+          res = self._partial_step(source, inp, K, s, key)
+          out[i] = self._prediction(inp, res, None if res.seg is None else res.seg[0])
+          self._last[inp.name] = None  # another prompt layout: not diagnosed
+        else:
+          batch.append((i, StepItem(source, inp.target_pose, inp.motions, key=key, conditioning=cond)))
+      except Exception as e:  # that item fails, not its batch
+        out[i] = e
+    if batch:
+      try:
+        steps = self.simulator.step_many([it for _, it in batch], pad_to=pad_to)
+      except Exception as e:
+        steps = [e] * len(batch)
+      for (i, _), res in zip(batch, steps):
+        if isinstance(res, Exception):
+          out[i] = res
+          continue
+        out[i] = self._prediction(inputs[i], res, res.seg)
+        self._last[inputs[i].name] = res
+    return out
+
   def diagnostics(self, item) -> dict | None:
     """{"metrics": flat scalars, "detail": the step's table} for the item just predicted."""
     from p3sim_jax.eval.diagnostics import StepInput, diagnose_steps, flat_metrics, step_table
@@ -114,9 +154,9 @@ class SimulatorPredictor:
 
     if not self.diagnose:
       return None
-    if self._last is None or self._last[0] != item.name:
+    if item.name not in self._last:
       raise ItemError(f"item {item.name!r}: diagnostics(item) must follow predict() of the same item")
-    out, self._last = self._last[1], None
+    out = self._last.pop(item.name)
     if out is None:  # the partial-dynamics pathway: its prompt is not the step prompt scored here
       return None
     sim, n = self.simulator, self.simulator.image_size

@@ -4,6 +4,11 @@
     out = sim.step(source_frame, target_pose, motions, key=0)        # one step, Gamma from the frame
     out = sim.step(source_frame, target_pose, motions, key=0, num_samples=8)   # 8 futures
     run = sim.start(first_frame); run.step(pose_1, motions_1); run.step(pose_2, motions_2)  # rollout.py
+    outs = sim.step_many([StepItem(frame_a, pose_a, key=1), StepItem(frame_b, pose_b, key=2)])  # one sampler call
+
+A batch of B steps (`step_many`) samples every item's prompt in one sampler call (rows split
+over the mesh's batch axes) and runs each codec once per modality over the whole batch; item
+i gets what `step` gives it with the same key (the same draws; floats to rounding).
 
 A step (see prompt.py for the exact token layout):
   1. Gamma: flow F_{src->tgt}, sparse target depth D^sparse and their per-patch validity.
@@ -17,7 +22,8 @@ from __future__ import annotations
 import dataclasses
 import logging
 import time
-from collections.abc import Mapping
+from collections.abc import Mapping, Sequence
+from typing import Any
 
 import jax
 import numpy as np
@@ -47,12 +53,24 @@ class StepResult:
   prompt: StepPrompt  # the prompt, its layout, masks and per-segment patch counts
   rgb_codes: np.ndarray  # (S, G, G, n_rgb) int32 sampled target RGB codes
   depth_codes: np.ndarray  # (S, G, G, n_depth) int32 target depth codes (evidence + sampled)
-  samples: SampleResult  # the sampler's raw output (tokens, logprobs, timings)
-  timings: dict  # seconds: geometry, encode, sample, decode, labels
+  samples: SampleResult  # the sampler's raw output for this step's rows (tokens, logprobs, timings)
+  timings: dict  # seconds: geometry, labels (this step); encode, sample, decode (its whole batch); batch (B)
 
   def frame(self, sample: int = 0, K: np.ndarray | None = None) -> Frame:
     """The predicted frame of one sample (the next step's source)."""
     return Frame(self.rgb[sample], self.depth[sample], K, self.target_pose, self.seg)
+
+
+@dataclasses.dataclass(frozen=True)
+class StepItem:
+  """One step of a batch (`Simulator.step_many`): the arguments of `Simulator.step`."""
+
+  source: Frame
+  target_pose: np.ndarray
+  motions: dict | None = None
+  key: Any = 0  # int seed or scalar PRNG key
+  anchor_rgb: np.ndarray | None = None
+  conditioning: Conditioning | None = None
 
 
 @dataclasses.dataclass
@@ -65,7 +83,7 @@ class PreparedStep:
   conditioning: Conditioning  # Gamma's output
   prompt: StepPrompt
   sample_key: jax.Array  # the key `step` samples with
-  timings: dict  # seconds: geometry, encode
+  timings: dict  # seconds: geometry (this step), encode (its whole batch)
 
 
 def check_codecs(codecs: Mapping, vocab: Vocabulary, need: tuple[str, ...]) -> dict:
@@ -89,6 +107,30 @@ def check_codecs(codecs: Mapping, vocab: Vocabulary, need: tuple[str, ...]) -> d
       )
     out[m] = c
   return out
+
+
+def _pad_frames(x: np.ndarray, n: int) -> np.ndarray:
+  return x if len(x) >= n else np.concatenate([x, np.zeros((n - len(x),) + x.shape[1:], x.dtype)])
+
+
+def _item_rows(result: SampleResult, item: int, num_samples: int) -> SampleResult:
+  """The rows of one prompt of a batched sampler call, trimmed as a one-prompt call returns them."""
+  rows = slice(item * num_samples, (item + 1) * num_samples)
+  m, n = int(result.num_values[rows].max()), int(result.lengths[rows].max())
+  cut = lambda a: None if a is None else a[rows, :m]
+  return dataclasses.replace(
+    result,
+    tokens=result.tokens[rows, :n],
+    lengths=result.lengths[rows],
+    values=cut(result.values),
+    codes=cut(result.codes),
+    logprobs=cut(result.logprobs),
+    num_values=result.num_values[rows],
+    prompt_index=np.zeros(num_samples, np.int32),
+    sample_index=result.sample_index[rows],
+    logits=cut(result.logits),
+    logit_starts=cut(result.logit_starts),
+  )
 
 
 class Simulator:
@@ -135,6 +177,28 @@ class Simulator:
   def _decode(self, modality: str, codes: np.ndarray) -> np.ndarray:
     return np.asarray(self.codecs[modality].decode(np.asarray(codes, np.int32)), np.float32)
 
+  def _encode_many(self, modality: str, stacks: Sequence[np.ndarray], min_frames: int = 0) -> list[np.ndarray]:
+    """Per item (n_i, H, W, C) frames -> per item (n_i, G, G, n) codes, in one codec call of
+    at least `min_frames` frames (zero frames pad it: a padded batch keeps the full one's shape)."""
+    codes = self._encode(modality, _pad_frames(np.concatenate(stacks), min_frames))
+    return np.split(codes, np.cumsum([len(s) for s in stacks]))[: len(stacks)]
+
+  def _decode_many(self, modality: str, grids: Sequence[np.ndarray], min_frames: int = 0) -> list[np.ndarray]:
+    values = self._decode(modality, _pad_frames(np.concatenate(grids), min_frames))
+    return np.split(values, np.cumsum([len(g) for g in grids]))[: len(grids)]
+
+  def batch_prompts(self, items: int, num_samples: int = 1) -> int:
+    """Prompts a batch of `items` steps is padded to: the fewest whose rows divide the
+    sampler mesh's batch shards (data x fsdp), so they split over it; one item is never padded."""
+    mesh = self.sampler.mesh
+    if mesh is None or items <= 1:
+      return items
+    shards = mesh.shape["data"] * mesh.shape["fsdp"]
+    b = items
+    while (b * num_samples) % shards:
+      b += 1
+    return b if b <= max(items, shards) else items  # no b <= shards fits: leave the rows replicated
+
   # ------------------------------------------------------------------ step
   def prepare(
     self,
@@ -151,52 +215,85 @@ class Simulator:
     The same arguments as `step` give the same prompt (patch orders from `key`), so
     teacher-forced diagnostics (p3sim_jax.eval.diagnostics) score exactly what `step` samples.
     """
-    cfg, vocab = self.config, self.vocab
+    [prep] = self.prepare_many([StepItem(source, target_pose, motions, key, anchor_rgb, conditioning)])
+    return prep
+
+  def _check_item(self, i: int, item: StepItem):
+    if not isinstance(item, StepItem):
+      raise ValueError(f"item {i} must be a StepItem, got {type(item).__name__}")
+    source = item.source
     if not isinstance(source, Frame):
       raise ValueError(f"source must be a Frame (Simulator.frame builds one), got {type(source).__name__}")
     source = check_frame(source.rgb, source.depth, source.K, source.pose, source.seg, size=self.image_size)
-    target_pose = validation.check_se3("target_pose", target_pose)
-    motions = check_motions(motions)
+    target_pose = validation.check_se3("target_pose", item.target_pose)
+    motions = check_motions(item.motions)
+    anchor_rgb = item.anchor_rgb
     if anchor_rgb is not None:
       anchor_rgb = check_frame(anchor_rgb, source.depth, source.K, source.pose, size=self.image_size, name="anchor").rgb
-    layout = SlotLayout.for_step(vocab, anchor_rgb is not None)
-    order_key, sample_key = jax.random.split(as_key(key))
-    rng = np.random.default_rng(np.asarray(jax.random.key_data(order_key)).astype(np.uint32))
-    t = {}
-
-    t0 = time.perf_counter()
-    if conditioning is None:
-      conditioning = self.condition(source, target_pose, motions)
-    cond = conditioning
-    if cond.depth.shape != source.size:
+    SlotLayout.for_step(self.vocab, anchor_rgb is not None)  # an anchor needs a third slot
+    cond = item.conditioning
+    if cond is not None and cond.depth.shape != source.size:
       raise ValueError(f"conditioning is {cond.depth.shape}, the source frame {source.size}")
-    patch = vocab.patch_size
-    depth_valid = cond.patch_valid(patch, "depth")
-    flow_valid = cond.patch_valid(patch, "flow")
-    t["geometry"] = time.perf_counter() - t0
+    return source, target_pose, motions, anchor_rgb, cond, as_key(item.key)
+
+  def _check_items(self, items: Sequence[StepItem]) -> list:
+    if not items:
+      raise ValueError("no items to step")
+    out = []
+    for i, item in enumerate(items):
+      try:
+        out.append(self._check_item(i, item))
+      except (ValueError, TypeError) as e:
+        if len(items) == 1:
+          raise
+        raise (TypeError if isinstance(e, TypeError) else ValueError)(f"item {i} of the batch: {e}") from e
+    return out
+
+  def prepare_many(self, items: Sequence[StepItem], *, pad_to: int = 0) -> list[PreparedStep]:
+    """`prepare` for a batch: Gamma per item, then each codec once over all items' frames
+    (padded to the frames of `pad_to` items, so a shorter batch reuses the codecs' shapes)."""
+    cfg, vocab = self.config, self.vocab
+    checked = self._check_items(items)
+    rows = max(len(items), int(pad_to))
+    conds, geometry_s = [], []
+    for source, target_pose, motions, _, cond, _ in checked:
+      t0 = time.perf_counter()
+      conds.append(cond if cond is not None else self.condition(source, target_pose, motions))
+      geometry_s.append(time.perf_counter() - t0)
 
     t0 = time.perf_counter()
-    rgbs = [source.rgb] if anchor_rgb is None else [anchor_rgb, source.rgb]
-    rgb_codes = self._encode("rgb", np.stack(rgbs))
-    depths = [source.depth] + ([cond.depth] if cfg.use_sparse_depth else [])
-    depth_codes = self._encode("depth", np.stack(depths)[..., None])
-    flow_codes = self._encode("flow", cond.flow[None])[0] if cfg.use_flow else None
-    t["encode"] = time.perf_counter() - t0
-
-    sp = step_prompt(
-      vocab,
-      rng,
-      layout,
-      rgb_context=rgb_codes[-1],
-      depth_context=depth_codes[0],
-      depth_sparse=depth_codes[1] if cfg.use_sparse_depth else None,
-      depth_valid=depth_valid,
-      flow=flow_codes,
-      flow_valid=flow_valid,
-      rgb_anchor=rgb_codes[0] if anchor_rgb is not None else None,
-      sample_depth=cfg.sample_depth,
+    rgb_frames = [np.stack([s.rgb] if a is None else [a, s.rgb]) for (s, _, _, a, _, _) in checked]
+    rgbs = self._encode_many("rgb", rgb_frames, rows)
+    depth_frames = 1 + int(cfg.use_sparse_depth)
+    depths = self._encode_many(
+      "depth",
+      [np.stack([s.depth] + [c.depth] * (depth_frames - 1))[..., None] for (s, *_), c in zip(checked, conds)],
+      rows * depth_frames,
     )
-    return PreparedStep(source, target_pose, motions, cond, sp, sample_key, t)
+    flows = self._encode_many("flow", [c.flow[None] for c in conds], rows) if cfg.use_flow else [None] * len(items)
+    encode_s = time.perf_counter() - t0
+
+    out, patch = [], vocab.patch_size
+    for (source, target_pose, motions, anchor_rgb, _, key), cond, rgb_codes, depth_codes, flow_codes, g_s in zip(
+      checked, conds, rgbs, depths, flows, geometry_s
+    ):
+      order_key, sample_key = jax.random.split(key)
+      rng = np.random.default_rng(np.asarray(jax.random.key_data(order_key)).astype(np.uint32))
+      sp = step_prompt(
+        vocab,
+        rng,
+        SlotLayout.for_step(vocab, anchor_rgb is not None),
+        rgb_context=rgb_codes[-1],
+        depth_context=depth_codes[0],
+        depth_sparse=depth_codes[1] if cfg.use_sparse_depth else None,
+        depth_valid=cond.patch_valid(patch, "depth"),
+        flow=None if flow_codes is None else flow_codes[0],
+        flow_valid=cond.patch_valid(patch, "flow"),
+        rgb_anchor=rgb_codes[0] if anchor_rgb is not None else None,
+        sample_depth=cfg.sample_depth,
+      )
+      out.append(PreparedStep(source, target_pose, motions, cond, sp, sample_key, dict(geometry=g_s, encode=encode_s)))
+    return out
 
   def step(
     self,
@@ -217,46 +314,86 @@ class Simulator:
     orders and the same samples. anchor_rgb: (H, W, 3) first frame of a rollout (slot 0).
     conditioning: Gamma's output when the caller has it (e.g. from the scene memory).
     """
+    item = StepItem(source, target_pose, motions, key, anchor_rgb, conditioning)
+    return self.step_many([item], num_samples=num_samples)[0]
+
+  def step_many(self, items: Sequence[StepItem], *, num_samples: int = 1, pad_to: int | None = None) -> list:
+    """`step` for B items at once: one sampler call for all B * num_samples rows, each codec
+    once per modality. Item i's StepResult equals `step` of it with the same key.
+
+    pad_to: pad the batch to this many prompts (repeating the last; their rows are dropped),
+    so a shorter last batch reuses the compiled shapes of the full ones. Either way it is
+    padded to `batch_prompts` (rows that split over the sampler's mesh).
+    """
     cfg, vocab = self.config, self.vocab
     num_samples = int(num_samples)
     if num_samples < 1:
       raise ValueError(f"num_samples must be >= 1, got {num_samples}")
-    prep = self.prepare(source, target_pose, motions, key=key, anchor_rgb=anchor_rgb, conditioning=conditioning)
-    source, target_pose, motions, cond, sp = prep.source, prep.target_pose, prep.motions, prep.conditioning, prep.prompt
-    t, layout, patch = dict(prep.timings), sp.layout, vocab.patch_size
+    items = list(items)
+    if pad_to is not None and int(pad_to) < len(items):
+      raise ValueError(f"pad_to {pad_to} is smaller than the batch ({len(items)} items)")
+    b = len(items)
+    padded = self.batch_prompts(max(b, int(pad_to or 0)), num_samples)
+    preps = self.prepare_many(items, pad_to=padded)
+    prompts = [p.prompt.prompt for p in preps] + [preps[-1].prompt.prompt] * (padded - b)
+    keys = [p.sample_key for p in preps] + [preps[-1].sample_key] * (padded - b)
     t0 = time.perf_counter()
-    result = self.sampler.sample(sp.prompt, prep.sample_key, cfg.sampling(), num_samples=num_samples)
-    t["sample"] = time.perf_counter() - t0
+    result = self.sampler.sample(prompts, keys, cfg.sampling(), num_samples=num_samples)
+    sample_s = time.perf_counter() - t0
 
     t0 = time.perf_counter()
-    target = layout.target
-    rgb_grid = result.code_grid(vocab, "rgb", target)
-    depth_grid = result.code_grid(vocab, "depth", target)
-    if np.any(rgb_grid < 0):
+    parts = [_item_rows(result, i, num_samples) for i in range(b)]
+    rgb_grids = [r.code_grid(vocab, "rgb", p.prompt.layout.target) for r, p in zip(parts, preps)]
+    depth_grids = [r.code_grid(vocab, "depth", p.prompt.layout.target) for r, p in zip(parts, preps)]
+    if any(np.any(g < 0) for g in rgb_grids):
       raise RuntimeError("the sampler left target RGB patches unanswered")  # every patch is queried
-    present = np.all(depth_grid >= 0, axis=-1)  # (S, G, G)
-    rgb = self._decode("rgb", rgb_grid)
-    depth = self._decode("depth", np.maximum(depth_grid, 0))[..., 0]
-    hole = np.repeat(np.repeat(~present, patch, axis=1), patch, axis=2)
-    depth = np.where(hole, 0.0, depth).astype(np.float32)  # patches neither given nor sampled
-    if cfg.paste_evidence_depth and cfg.use_sparse_depth:
-      depth = np.where(cond.depth_valid[None], cond.depth[None], depth).astype(np.float32)
-    t["decode"] = time.perf_counter() - t0
+    rgbs = self._decode_many("rgb", rgb_grids, padded * num_samples)
+    depths = self._decode_many("depth", [np.maximum(g, 0) for g in depth_grids], padded * num_samples)
+    decode_s = time.perf_counter() - t0
 
-    t0 = time.perf_counter()
-    seg = target_labels(cond, source, target_pose, motions)
-    t["labels"] = time.perf_counter() - t0
+    outs, patch = [], vocab.patch_size
+    for prep, part, rgb_grid, depth_grid, rgb, depth in zip(preps, parts, rgb_grids, depth_grids, rgbs, depths):
+      cond, t = prep.conditioning, dict(prep.timings, sample=sample_s, decode=decode_s)
+      present = np.all(depth_grid >= 0, axis=-1)  # (S, G, G)
+      hole = np.repeat(np.repeat(~present, patch, axis=1), patch, axis=2)
+      depth = np.where(hole, 0.0, depth[..., 0]).astype(np.float32)  # patches neither given nor sampled
+      if cfg.paste_evidence_depth and cfg.use_sparse_depth:
+        depth = np.where(cond.depth_valid[None], cond.depth[None], depth).astype(np.float32)
+      t0 = time.perf_counter()
+      seg = target_labels(cond, prep.source, prep.target_pose, prep.motions)
+      t["labels"] = time.perf_counter() - t0
+      t["batch"] = b
+      outs.append(
+        StepResult(
+          np.clip(rgb, 0, 1).astype(np.float32),
+          depth,
+          seg,
+          prep.target_pose,
+          cond,
+          prep.prompt,
+          rgb_grid,
+          depth_grid,
+          part,
+          t,
+        )
+      )
+    counts = [p.prompt.counts for p in preps]
     log.info(
-      "step: %s evidence patches, %d depth + %d rgb queried, %d sample(s); %s",
-      {k: v for k, v in sp.counts.items() if k in ("flow", "depth_sparse")},
-      sp.counts["depth_query"],
-      sp.counts["rgb_query"],
+      "%d step(s) (%d prompts): %s flow / %s sparse-depth evidence patches, %s depth + %d rgb queried, "
+      "%d sample(s); geometry %.2fs, encode %.2fs, sample %.2fs, decode %.2fs",
+      b,
+      padded,
+      [c["flow"] for c in counts],
+      [c["depth_sparse"] for c in counts],
+      [c["depth_query"] for c in counts],
+      counts[0]["rgb_query"],
       num_samples,
-      ", ".join(f"{k} {v:.2f}s" for k, v in t.items()),
+      sum(p.timings["geometry"] for p in preps),
+      preps[0].timings["encode"],
+      sample_s,
+      decode_s,
     )
-    return StepResult(
-      np.clip(rgb, 0, 1).astype(np.float32), depth, seg, target_pose, cond, sp, rgb_grid, depth_grid, result, t
-    )
+    return outs
 
   def start(self, first: Frame):
     """A multi-step rollout from an observed first frame (see rollout.py)."""
