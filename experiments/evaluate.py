@@ -10,7 +10,8 @@
         --predictor copy_source --out runs/eval/editbench_copy --config.mask_source=sam:/ckpt/sam_vit_h.pth
 
 Resumable (re-running with the same --out skips scored items); the last stdout line is the
-aggregate as one JSON object.
+aggregate as one JSON object. --predictor p3sim predicts --config.batch_items items (default 8)
+per batched simulator step; each is written when its batch is done.
 """
 
 from __future__ import annotations
@@ -175,6 +176,7 @@ def main(argv) -> None:
     run_info=run_info,
     limit=config.limit or None,
     grid_items=config.grid_items,
+    batch_items=int(config.batch_items),
   )
   print(json.dumps(agg, sort_keys=True))
 

@@ -7,11 +7,15 @@ simulator becomes one more by registering a factory:
 
     from p3sim_jax.eval import predictors
     predictors.register("p3sim", lambda **kw: SimulatorPredictor(**kw))
+
+A predictor may also have `predict_many(inputs, pad_to=B)` -> one Prediction (or the
+Exception that item raised) per input: the evaluation runner then hands it batches of
+`batch_items` items (p3sim: one batched simulator step per batch).
 """
 
 from __future__ import annotations
 
-from collections.abc import Callable
+from collections.abc import Callable, Sequence
 from typing import Protocol
 
 import numpy as np
@@ -24,6 +28,10 @@ class Predictor(Protocol):
   name: str
 
   def predict(self, inputs: PredictorInput) -> Prediction: ...
+
+
+class BatchPredictor(Predictor, Protocol):
+  def predict_many(self, inputs: Sequence[PredictorInput], *, pad_to: int | None = None) -> list: ...
 
 
 class CopySource:

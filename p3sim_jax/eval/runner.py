@@ -2,9 +2,10 @@
 
 Writes into `out_dir`:
   run.json         what was evaluated (a resumed run must match it)
-  items.jsonl      one JSON object per scored item (appended as it goes: resumable); with a
-                   predictor that has a `diagnostics(item)` hook (p3sim: teacher-forced NLL of
-                   the truth, p3sim_jax/eval/diagnostics.py), its metrics and a "diagnostics" field
+  items.jsonl      one JSON object per scored item (appended as each batch of `batch_items` is
+                   done: resumable); with a predictor that has a `diagnostics(item)` hook (p3sim:
+                   teacher-forced NLL of the truth, p3sim_jax/eval/diagnostics.py), its metrics
+                   and a "diagnostics" field
   failures.jsonl   items that were missing or corrupt, by name, with the error
   aggregate.json   means over scored items of the per-item values (PSNR too, as the public
                    benchmarks average it); undefined values (NaN) are skipped and the number
@@ -121,6 +122,28 @@ def _add_diagnostics(rec: dict, predictor, item) -> None:
     log.warning("item %s: diagnostics failed: %s", item.name, rec["diagnostics_error"])
 
 
+def _predict(predictor, items: list, batch: int) -> list:
+  """Each item's Prediction, or the Exception it raised. A predictor with
+  `predict_many(requests, pad_to=batch)` gets the whole batch in one call (p3sim: one batched
+  simulator step); otherwise `predict` runs per item."""
+  requests = [item.request() for item in items]
+  if batch > 1 and callable(getattr(predictor, "predict_many", None)):
+    try:
+      preds = list(predictor.predict_many(requests, pad_to=batch))
+    except Exception as e:  # the whole call failed: every item of it, each reported by name
+      return [e] * len(items)
+    if len(preds) != len(items):
+      raise RuntimeError(f"{predictor.name}.predict_many returned {len(preds)} predictions for {len(items)} items")
+    return preds
+  out = []
+  for request in requests:
+    try:
+      out.append(predictor.predict(request))
+    except Exception as e:
+      out.append(e)
+  return out
+
+
 def load_prediction_file(predictions_dir: str, rel: str, item) -> Prediction:
   path = os.path.join(predictions_dir, rel)
   if not os.path.exists(path):
@@ -144,8 +167,13 @@ def evaluate(
   run_info: dict | None = None,
   limit: int | None = None,
   grid_items: int = 4,
+  batch_items: int = 1,
 ) -> dict:
-  """Score every item (skipping those already in out_dir/items.jsonl); return the aggregate."""
+  """Score every item (skipping those already in out_dir/items.jsonl); return the aggregate.
+
+  batch_items: items predicted per call of a predictor that has `predict_many` (p3sim: one
+  batched simulator step); each item is written to items.jsonl when its batch is done, so an
+  interrupted run resumes after the last finished batch."""
   if (predictor is None) == (predictions_dir is None):
     raise ValueError("evaluate: pass exactly one of predictor= and predictions_dir=")
   os.makedirs(out_dir, exist_ok=True)
@@ -174,32 +202,51 @@ def evaluate(
   if done:
     log.info("resuming: %d of %d items already scored", len(done), len(names))
   pred_out = os.path.join(out_dir, PREDICTIONS)
+  batch = max(int(batch_items), 1) if predictor is not None else 1
   with open(os.path.join(out_dir, ITEMS), "a") as items_f:
-    for name in tqdm(
-      todo, desc=f"{benchmark.name}:{run['source'].split(':')[0]}", file=sys.stderr, unit="item", dynamic_ncols=True
-    ):
-      try:
-        item = benchmark.load(name)
-        rel = benchmark.prediction_file(name)
-        if predictor is not None:
-          pred = validate_prediction(predictor.predict(item.request()), item)
-          pred.rgb = quantize(pred.rgb)  # score exactly what the PNG below holds
-          os.makedirs(os.path.dirname(os.path.join(pred_out, rel)), exist_ok=True)
-          write_rgb(os.path.join(pred_out, rel), pred.rgb)
-        else:
-          pred = load_prediction_file(predictions_dir, rel, item)
-        metrics = scorer(item, pred)
-      except Exception as e:  # reported by name and counted, never dropped silently
-        failures[name] = f"{type(e).__name__}: {e}"
-        log.warning("item %s failed: %s", name, failures[name])
-        continue
-      rec = {"name": name, "group": item.meta.get("group"), "prediction": rel, "metrics": metrics}
-      if predictor is not None and callable(getattr(predictor, "diagnostics", None)):
-        _add_diagnostics(rec, predictor, item)
-      rec = _clean(rec)
-      items_f.write(json.dumps(rec) + "\n")
-      items_f.flush()
-      done[name] = rec
+    progress = tqdm(
+      total=len(todo),
+      desc=f"{benchmark.name}:{run['source'].split(':')[0]}",
+      file=sys.stderr,
+      unit="item",
+      dynamic_ncols=True,
+    )
+    for start in range(0, len(todo), batch):
+      chunk = todo[start : start + batch]
+      loaded = []  # (name, item, prediction file)
+      for name in chunk:
+        try:
+          loaded.append((name, benchmark.load(name), benchmark.prediction_file(name)))
+        except Exception as e:  # reported by name and counted, never dropped silently
+          failures[name] = f"{type(e).__name__}: {e}"
+          log.warning("item %s failed: %s", name, failures[name])
+      if predictor is not None and loaded:
+        preds = _predict(predictor, [item for _, item, _ in loaded], batch)
+      for k, (name, item, rel) in enumerate(loaded):
+        try:
+          if predictor is not None:
+            if isinstance(preds[k], Exception):
+              raise preds[k]
+            pred = validate_prediction(preds[k], item)
+            pred.rgb = quantize(pred.rgb)  # score exactly what the PNG below holds
+            os.makedirs(os.path.dirname(os.path.join(pred_out, rel)), exist_ok=True)
+            write_rgb(os.path.join(pred_out, rel), pred.rgb)
+          else:
+            pred = load_prediction_file(predictions_dir, rel, item)
+          metrics = scorer(item, pred)
+        except Exception as e:  # reported by name and counted, never dropped silently
+          failures[name] = f"{type(e).__name__}: {e}"
+          log.warning("item %s failed: %s", name, failures[name])
+          continue
+        rec = {"name": name, "group": item.meta.get("group"), "prediction": rel, "metrics": metrics}
+        if predictor is not None and callable(getattr(predictor, "diagnostics", None)):
+          _add_diagnostics(rec, predictor, item)
+        rec = _clean(rec)
+        items_f.write(json.dumps(rec) + "\n")
+        items_f.flush()
+        done[name] = rec
+      progress.update(len(chunk))
+    progress.close()
 
   with open(os.path.join(out_dir, FAILURES), "w") as f:
     for name, err in sorted(failures.items()):
