@@ -15,6 +15,11 @@ memory, so each step's conditioning comes from all frames so far. Writes to --ou
                  accuracy of the true frame's codes, the copy prior, chance, the codec; by split)
 The last stdout line is metrics.json's summary as one JSON object.
 
+Several trajectories: --config.clip.count=N held-out clips and/or --config.rollout.futures=F
+independent futures of each; --config.batch_items=B of them step together in one batched
+simulator step (Simulator.step_many). Each then writes the files above into
+--out/<clip>[_future<f>] when it is done, and the last line lists their summaries.
+
 This module also registers the evaluation predictor "p3sim" (p3sim_jax.eval.predictors):
     python -m experiments.evaluate --benchmark synthetic --data runs/eval/synthetic_data \
         --predictor experiments.rollout:p3sim_predictor --out runs/eval/synthetic_p3sim
@@ -106,114 +111,145 @@ def _series(records: list[dict], modality: str, column: str) -> list:
   return [r["teacher_forced"].get(modality, {}).get("all", {}).get(column) for r in records]
 
 
-def rollout(config, out_dir: str) -> dict:
+class _Trajectory:
+  """One rollout of one clip (one future): its run, targets, figures' rows and records."""
+
+  def __init__(self, sim, clip, clip_name: str, config, future: int, out_dir: str):
+    import jax
+
+    from p3sim_jax.simulator import check_frame
+
+    if clip.depth is None:
+      raise ValueError(f"clip {clip_name} has no depth; the simulator needs frame 0's depth")
+    stride, steps = int(config.rollout.stride), int(config.rollout.steps)
+    self.targets = [stride * (i + 1) for i in range(steps) if stride * (i + 1) < clip.rgb.shape[0]]
+    if not self.targets:
+      raise ValueError(f"clip {clip_name} has {clip.rgb.shape[0]} frames: nothing to predict with stride {stride}")
+    self.clip, self.clip_name, self.future, self.out_dir = clip, clip_name, future, out_dir
+    self.seg0 = None if clip.seg is None else clip.seg[0]
+    first = check_frame(
+      clip.rgb[0],
+      clip.depth[0],
+      clip.K,
+      clip.poses[0],
+      self.seg0,
+      size=sim.image_size,
+      name=f"clip {clip_name} frame 0",
+    )
+    self.run = sim.start(first)
+    # future 0 keeps the single rollout's keys; future f draws from seed + f
+    self.base = jax.random.key(int(config.rollout.seed) + future)
+    self.rows, self.records, self.prev = [], [], 0
+    self.t_start = time.time()
+
+  @property
+  def done(self) -> bool:
+    return len(self.records) == len(self.targets)
+
+  def next_step(self):
+    """(target pose, motions, key) of the next step."""
+    import jax
+
+    i = len(self.records)
+    t = self.targets[i]
+    return self.clip.poses[t], _motions(self.clip, self.prev, t), jax.random.fold_in(self.base, i)
+
+
+def _record_step(sim, forcer, traj: _Trajectory, out, seconds: float) -> dict:
+  """Score step i of a trajectory (PSNR, the warp baseline, the teacher-forced table) and keep its figure row."""
   import numpy as np
 
   from p3sim_jax.eval.forward_warp import forward_warp
   from p3sim_jax.eval.image_metrics import psnr
-  from p3sim_jax.simulator import check_frame
-  from p3sim_jax.simulator.figures import rollout_strip, sample_strip
-  from p3sim_jax.simulator.teacher_forcing import TeacherForcer
+  from p3sim_jax.simulator.figures import sample_strip
 
-  t_start = time.time()
-  sim, ckpt_step = build_simulator(config)
-  clip, clip_name = load_rollout_clip(config)
-  if clip.depth is None:
-    raise ValueError(f"clip {clip_name} has no depth; the simulator needs frame 0's depth")
-  stride, steps = int(config.rollout.stride), int(config.rollout.steps)
-  targets = [stride * (i + 1) for i in range(steps) if stride * (i + 1) < clip.rgb.shape[0]]
-  if not targets:
-    raise ValueError(f"clip {clip_name} has {clip.rgb.shape[0]} frames: nothing to predict with stride {stride}")
-  seg0 = None if clip.seg is None else clip.seg[0]
-  first = check_frame(
-    clip.rgb[0], clip.depth[0], clip.K, clip.poses[0], seg0, size=sim.image_size, name=f"clip {clip_name} frame 0"
+  clip, i, prev = traj.clip, len(traj.records), traj.prev
+  t = traj.targets[i]
+  source = traj.run.frames[-2]  # the step's source (the run has integrated its prediction since)
+  gt = clip.rgb[t]
+  # Baseline: forward-warping the observed frame 0 straight to frame t.
+  warp = forward_warp(
+    clip.rgb[0][None],
+    clip.depth[0][None],
+    clip.K,
+    clip.poses[0][None],
+    clip.poses[t],
+    seg=traj.seg0,
+    motions=_motions(clip, 0, t),
+    fill="background",
   )
-  run = sim.start(first)
-  forcer = TeacherForcer.from_sampler(sim.sampler)  # one extra forward pass per step
-  os.makedirs(out_dir, exist_ok=True)
-  rows, records, prev = [], [], 0
-  import jax
+  tf = teacher_forced(sim, forcer, out, clip, prev, t)
+  ceiling = np.asarray(sim.codecs["rgb"].decode(sim.codecs["rgb"].encode(gt[None])))[0]
+  rec = dict(
+    step=i + 1,
+    frame=t,
+    psnr=float(psnr(out.rgb[0], gt)),
+    psnr_samples=[float(psnr(x, gt)) for x in out.rgb],
+    psnr_rgb_codec_ceiling=float(psnr(ceiling, gt)),  # the ground truth through the codec
+    teacher_forced=tf,  # {modality: {split: row}}, see p3sim_jax/eval/diagnostics.py
+    psnr_warp_bgfill_from_frame0=float(psnr(warp.rgb, gt)),
+    depth_abs_rel=(
+      float(np.median(np.abs(out.depth[0] - clip.depth[t])[clip.depth[t] > 0] / clip.depth[t][clip.depth[t] > 0]))
+      if clip.depth is not None
+      else None
+    ),
+    evidence=dict(out.prompt.counts),
+    layout=vars(out.prompt.layout).copy(),
+    memory_frames=traj.run.memory.frames,
+    seconds=seconds,
+    timings={k: round(v, 3) for k, v in out.timings.items()},
+  )
+  traj.records.append(rec)
+  log.info(
+    "%s step %d/%d (frame %d): PSNR %.2f dB (warp from frame 0: %.2f dB, codec ceiling %.2f dB), "
+    "teacher-forced RGB NLL/value of the truth %.3f (copy prior %.3f, chance %.3f), acc %.3f (copy %.3f), "
+    "%d/%d depth patches from Gamma, %.1f s",
+    traj.clip_name if not traj.future else f"{traj.clip_name} future {traj.future}",
+    i + 1,
+    len(traj.targets),
+    t,
+    rec["psnr"],
+    rec["psnr_warp_bgfill_from_frame0"],
+    rec["psnr_rgb_codec_ceiling"],
+    tf["rgb"]["all"]["model_nll"],
+    tf["rgb"]["all"]["copy_nll"],
+    tf["rgb"]["all"]["chance_nll"],
+    tf["rgb"]["all"]["model_acc"],
+    tf["rgb"]["all"]["copy_acc"],
+    out.prompt.counts["depth_sparse"],
+    sim.vocab.num_patches,
+    rec["seconds"],
+  )
+  c = out.conditioning
+  traj.rows.append(
+    dict(
+      source=source.rgb,
+      sparse_depth=c.depth,
+      sparse_valid=c.depth_valid,
+      flow=c.flow,
+      flow_valid=c.flow_valid,
+      prediction=out.rgb[0],
+      pred_depth=out.depth[0],
+      target=gt,
+      label=f"step {i + 1}: frame {prev} -> {t}   PSNR {rec['psnr']:.2f} dB",
+    )
+  )
+  if len(out.rgb) > 1:  # the distribution over futures of this step
+    sample_strip(out.rgb, gt, os.path.join(traj.out_dir, f"samples_step{i + 1}.png"), rec["psnr_samples"])
+  traj.prev = t
+  return rec
 
-  base = jax.random.key(int(config.rollout.seed))
-  for i, t in enumerate(targets):
-    t0 = time.time()
-    motions = _motions(clip, prev, t)
-    source = run.frames[-1]
-    out = run.step(clip.poses[t], motions, key=jax.random.fold_in(base, i), num_samples=int(config.rollout.samples))
-    gt = clip.rgb[t]
-    # Baseline: forward-warping the observed frame 0 straight to frame t.
-    warp = forward_warp(
-      clip.rgb[0][None],
-      clip.depth[0][None],
-      clip.K,
-      clip.poses[0][None],
-      clip.poses[t],
-      seg=seg0,
-      motions=_motions(clip, 0, t),
-      fill="background",
-    )
-    tf = teacher_forced(sim, forcer, out, clip, prev, t)
-    ceiling = np.asarray(sim.codecs["rgb"].decode(sim.codecs["rgb"].encode(gt[None])))[0]
-    rec = dict(
-      step=i + 1,
-      frame=t,
-      psnr=float(psnr(out.rgb[0], gt)),
-      psnr_samples=[float(psnr(x, gt)) for x in out.rgb],
-      psnr_rgb_codec_ceiling=float(psnr(ceiling, gt)),  # the ground truth through the codec
-      teacher_forced=tf,  # {modality: {split: row}}, see p3sim_jax/eval/diagnostics.py
-      psnr_warp_bgfill_from_frame0=float(psnr(warp.rgb, gt)),
-      depth_abs_rel=(
-        float(np.median(np.abs(out.depth[0] - clip.depth[t])[clip.depth[t] > 0] / clip.depth[t][clip.depth[t] > 0]))
-        if clip.depth is not None
-        else None
-      ),
-      evidence=dict(out.prompt.counts),
-      layout=vars(out.prompt.layout).copy(),
-      memory_frames=run.memory.frames,
-      seconds=time.time() - t0,
-      timings={k: round(v, 3) for k, v in out.timings.items()},
-    )
-    records.append(rec)
-    log.info(
-      "step %d/%d (frame %d): PSNR %.2f dB (warp from frame 0: %.2f dB, codec ceiling %.2f dB), "
-      "teacher-forced RGB NLL/value of the truth %.3f (copy prior %.3f, chance %.3f), acc %.3f (copy %.3f), "
-      "%d/%d depth patches from Gamma, %.1f s, ETA %.0f s",
-      i + 1,
-      len(targets),
-      t,
-      rec["psnr"],
-      rec["psnr_warp_bgfill_from_frame0"],
-      rec["psnr_rgb_codec_ceiling"],
-      tf["rgb"]["all"]["model_nll"],
-      tf["rgb"]["all"]["copy_nll"],
-      tf["rgb"]["all"]["chance_nll"],
-      tf["rgb"]["all"]["model_acc"],
-      tf["rgb"]["all"]["copy_acc"],
-      out.prompt.counts["depth_sparse"],
-      sim.vocab.num_patches,
-      rec["seconds"],
-      rec["seconds"] * (len(targets) - i - 1),
-    )
-    c = out.conditioning
-    rows.append(
-      dict(
-        source=source.rgb,
-        sparse_depth=c.depth,
-        sparse_valid=c.depth_valid,
-        flow=c.flow,
-        flow_valid=c.flow_valid,
-        prediction=out.rgb[0],
-        pred_depth=out.depth[0],
-        target=gt,
-        label=f"step {i + 1}: frame {prev} -> {t}   PSNR {rec['psnr']:.2f} dB",
-      )
-    )
-    if len(out.rgb) > 1:  # the distribution over futures of this step
-      sample_strip(out.rgb, gt, os.path.join(out_dir, f"samples_step{i + 1}.png"), rec["psnr_samples"])
-    prev = t
-  png = rollout_strip(rows, os.path.join(out_dir, "rollout.png"))
+
+def _finish(config, sim, ckpt_step, traj: _Trajectory) -> dict:
+  """Write a finished trajectory's rollout.png and metrics.json; its summary."""
+  import numpy as np
+
+  from p3sim_jax.simulator.figures import rollout_strip
+
+  records = traj.records
+  png = rollout_strip(traj.rows, os.path.join(traj.out_dir, "rollout.png"))
   summary = dict(
-    clip=clip_name,
+    clip=traj.clip_name,
     workdir=os.path.abspath(config.workdir),
     checkpoint_step=ckpt_step,
     codecs={m: getattr(c, "identity", repr(c)) for m, c in sim.codecs.items()},
@@ -230,11 +266,83 @@ def rollout(config, out_dir: str) -> dict:
     tf_depth_nll=_series(records, "depth", "model_nll"),
     copy_depth_nll=_series(records, "depth", "copy_nll"),
     png=png,
-    seconds=time.time() - t_start,
+    seconds=time.time() - traj.t_start,
   )
-  with open(os.path.join(out_dir, "metrics.json"), "w") as f:
+  if traj.future:
+    summary["future"] = traj.future
+  with open(os.path.join(traj.out_dir, "metrics.json"), "w") as f:
     json.dump(dict(summary=summary, steps=records), f, indent=1, default=str)
   return summary
+
+
+def _rollout_clips(config) -> list:
+  """[(clip, name)]: config.clip.count held-out clips from config.clip.index (or the clip at clip.path)."""
+  count = int(config.clip.get("count", 1))
+  if count < 1:
+    raise ValueError(f"clip.count must be >= 1, got {count}")
+  if config.clip.path:
+    if count != 1:
+      raise ValueError("clip.path names one clip: clip.count must be 1")
+    return [load_rollout_clip(config)]
+  out = []
+  for k in range(count):
+    c = config.copy_and_resolve_references()
+    with c.unlocked():
+      c.clip.index = int(config.clip.index) + k
+    out.append(load_rollout_clip(c))
+  return out
+
+
+def rollout(config, out_dir: str) -> dict:
+  """Roll out config.clip.count clips x config.rollout.futures independent futures each,
+  config.batch_items trajectories per batched simulator step (in lockstep). One trajectory
+  writes into out_dir and returns its summary; several write into out_dir/<clip>[_future<f>]
+  (each when it is done) and return {"trajectories": [summaries], ...}."""
+  import numpy as np
+
+  from p3sim_jax.simulator.rollout import step_rollouts
+  from p3sim_jax.simulator.teacher_forcing import TeacherForcer
+
+  t_start = time.time()
+  sim, ckpt_step = build_simulator(config)
+  futures, batch = int(config.rollout.get("futures", 1)), int(config.get("batch_items", 1))
+  if futures < 1 or batch < 1:
+    raise ValueError(f"rollout.futures and batch_items must be >= 1, got {futures} and {batch}")
+  clips = _rollout_clips(config)
+  single = len(clips) == 1 and futures == 1
+  os.makedirs(out_dir, exist_ok=True)
+  trajectories = []
+  for clip, name in clips:
+    for f in range(futures):
+      sub = out_dir if single else os.path.join(out_dir, name if futures == 1 else f"{name}_future{f}")
+      os.makedirs(sub, exist_ok=True)
+      trajectories.append(_Trajectory(sim, clip, name, config, f, sub))
+  forcer = TeacherForcer.from_sampler(sim.sampler)  # one extra forward pass per step
+  samples = int(config.rollout.samples)
+  summaries = []
+  for g in range(0, len(trajectories), batch):
+    group = trajectories[g : g + batch]
+    while True:
+      live = [tr for tr in group if not tr.done]
+      if not live:
+        break
+      t0 = time.time()
+      poses, motions, keys = zip(*(tr.next_step() for tr in live))
+      outs = step_rollouts([tr.run for tr in live], poses, motions, keys, num_samples=samples, pad_to=len(group))
+      seconds = (time.time() - t0) / len(live)  # the batch's wall time, shared
+      for tr, out in zip(live, outs):
+        _record_step(sim, forcer, tr, out, seconds)
+    summaries += [_finish(config, sim, ckpt_step, tr) for tr in group]
+  if single:
+    return summaries[0]
+  return dict(
+    trajectories=summaries,
+    clips=[n for _, n in clips],
+    futures=futures,
+    batch_items=batch,
+    psnr_median=float(np.median([x for s in summaries for x in s["psnr"]])),
+    seconds=time.time() - t_start,
+  )
 
 
 def p3sim_predictor(config=None, workdir: str | None = None, **unused):

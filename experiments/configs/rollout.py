@@ -35,15 +35,21 @@ def get_config() -> ConfigDict:
   # The clip to roll out: an existing clip directory, or a held-out synthetic clip of one
   # benchmark case (nvs: camera moves; object: objects move; joint: both), motions and
   # cameras from its ground truth.
-  c.clip = ConfigDict(dict(path="", case="joint", index=0, frames=5))
+  # count: roll out clips index, index + 1, ... of the case (held-out clips only).
+  c.clip = ConfigDict(dict(path="", case="joint", index=0, frames=5, count=1))
   c.rollout = ConfigDict(
     dict(
       steps=4,  # predicted frames (clip frames stride, 2*stride, ...)
       stride=1,
       samples=1,  # samples per step (the first is integrated and continued)
+      futures=1,  # independent rollouts of each clip (future f draws from seed + f)
       seed=0,
     )
   )
+  # Trajectories (clips x futures) stepped together, one batched simulator step each
+  # (Simulator.step_many: one sampler call, rows split over the mesh). The evaluation
+  # runner's batch is experiments/configs/evaluate.py's batch_items.
+  c.batch_items = 8
   c.out = ""  # default: WORKDIR/rollout_<case>_<index>
   # evaluation predictor: sample key = f(seed, item); diagnostics: teacher-forced NLL of each
   # item's truth beside the copy prior (one extra forward pass per item)
