@@ -19,11 +19,14 @@ the timed pass: Gamma (the memory's geometrize; --conditioning=frame: geometrize
 latest frame), memory (integrating each prediction and frame 0), encode, prefill, decode (the sampler's loop), decode of codes (the codecs and the
 code grids), labels, sampler host work (plans, sequences), the rest (checks, prompts).
 items_per_s = items / wall time of the timed pass; frames_per_s = predicted frames
-(items x steps x samples) / that time.
+(items x steps x samples) / that time; items_per_cpu_s = items / this process's CPU time in
+that pass (on a CPU shared with other processes the wall-time figures move with their load;
+CPU time much less).
 
 The last stdout line is one JSON object: per config and B the figures and the breakdown, and
 items_per_s_b1, items_per_s_b8 and batch_speedup_8 = items_per_s_b8 / items_per_s_b1 of the
-small config (of the last config given when small is not among them), all from this run.
+small config (of the last config given when small is not among them), all from this run,
+and batch_speedup_8_cpu_time, the same ratio in items per CPU second.
 The CPU may be shared with other processes: the 1-minute load average is recorded at the start
 and the end.
 """
@@ -143,12 +146,16 @@ def bench_config(name: str, clips, batches, steps: int, samples: int) -> dict:
     with CompileCounter() as warm:
       warm_s, _ = run_pass(sim, clips, b, steps, samples)
     with CompileCounter() as timed:
+      c0 = time.process_time()
       wall, parts = run_pass(sim, clips, b, steps, samples)
+      cpu = time.process_time() - c0
     n = len(clips)
     row = dict(
       items_per_s=n / wall,
       frames_per_s=n * steps * samples / wall,
       seconds=wall,
+      cpu_seconds=cpu,  # this process's CPU time (all threads): less sensitive to other processes' load
+      items_per_cpu_s=n / cpu,
       warmup_seconds=warm_s,
       warmup_compiles=warm.count,
       compiles_after_warmup=timed.count,
@@ -157,7 +164,7 @@ def bench_config(name: str, clips, batches, steps: int, samples: int) -> dict:
     out["by_batch"][b] = row
     print(
       f"{name} B={b}: {row['items_per_s']:.3f} items/s, {row['frames_per_s']:.3f} frames/s "
-      f"({n} items x {steps} step(s) x {samples} sample(s) in {wall:.1f}s; warm-up {warm_s:.1f}s, "
+      f"({n} items x {steps} step(s) x {samples} sample(s) in {wall:.1f}s, {cpu:.1f} CPU s; warm-up {warm_s:.1f}s, "
       f"{warm.count} compilations; {timed.count} after it)"
     )
     print("  breakdown (s): " + ", ".join(f"{k} {row['breakdown_s'][k]:.2f}" for k in PARTS), flush=True)
@@ -195,6 +202,7 @@ def main(argv):
     result["items_per_s_b8"] = round(rows[8]["items_per_s"], 4)
   if 1 in rows and 8 in rows:
     result["batch_speedup_8"] = round(rows[8]["items_per_s"] / rows[1]["items_per_s"], 2)
+    result["batch_speedup_8_cpu_time"] = round(rows[8]["items_per_cpu_s"] / rows[1]["items_per_cpu_s"], 2)
   result["compiles_after_warmup"] = sum(
     r["compiles_after_warmup"] for c in per_config.values() for r in c["by_batch"].values()
   )
