@@ -8,8 +8,8 @@ marching cubes on its own nodes (block + 1 per axis, shared with its neighbours)
 cubes is cell-local, so the blocks together give the triangles of one pass over the whole
 grid: the same faces, wound the same way (front faces towards positive values, as
 isosurface.free_space_boundary), with float32 vertices rounded at grid scale as that pass
-does (they agree to the last bit or two). Only the vertex list differs: a vertex on a block
-seam appears once per block. An update compares the new field with the previous one and
+does (they agree to the last bit or two). A vertex on a block seam is computed once per
+block and welded (the vertex order differs from one pass's). An update compares the new field with the previous one and
 reruns only the blocks with a changed node, so a view that carves a few percent of a grid
 pays for a few of its blocks, not the whole grid.
 """
@@ -116,4 +116,8 @@ class BlockIsosurface:
     offsets = np.cumsum([0] + [len(v) for v, _ in parts[:-1]])
     verts = np.concatenate([v for v, _ in parts])
     faces = np.concatenate([f + np.int32(o) for (_, f), o in zip(parts, offsets)])
-    return verts, faces
+    # A seam vertex comes once from each block that shares it, at exactly the same (float32-
+    # rounded) point: weld them, so the mesh is connected across seams as one pass's is (a
+    # mesh written and read back, which merges them, keeps its vertex count).
+    verts, inverse = np.unique(verts, axis=0, return_inverse=True)
+    return verts, inverse.reshape(-1).astype(np.int32)[faces]
