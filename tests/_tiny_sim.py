@@ -24,30 +24,34 @@ def simulate_config(task: str = "nvs", out: str = "") -> ConfigDict:
   return c
 
 
+def micro_psi(vocab, seed: int = 0):
+  """The simulator tests' Psi: one layer of width 32 (fp32, plain attention), random weights."""
+  from p3sim_jax.model import PsiConfig, init_psi
+
+  cfg = PsiConfig(
+    vocab_size=vocab.vocab_size,
+    num_token_types=vocab.num_token_types,
+    d_model=32,
+    num_layers=1,
+    num_heads=2,
+    head_dim=16,
+    mlp_dim=64,
+    attention="xla",
+    remat="none",
+    compute_dtype="float32",
+  )
+  return init_psi(cfg, seed=seed)
+
+
 @functools.cache
 def tiny_simulator():
   from data_pipeline.reference_codec import ReferenceCodec
-  from p3sim_jax.model import PsiConfig, init_psi
   from p3sim_jax.sequence import Vocabulary
   from p3sim_jax.simulator import Simulator, SimulatorConfig
 
   c = simulate_config()
   vocab = Vocabulary.from_config(c.pretrain.sequence)
-  psi = init_psi(
-    PsiConfig(
-      vocab_size=vocab.vocab_size,
-      num_token_types=vocab.num_token_types,
-      d_model=32,
-      num_layers=1,
-      num_heads=2,
-      head_dim=16,
-      mlp_dim=64,
-      attention="xla",
-      remat="none",
-      compute_dtype="float32",
-    ),
-    seed=0,
-  )
+  psi = micro_psi(vocab)
   codecs = {m: ReferenceCodec(m, s.n_codes, s.codebook_size, 16) for m, s in vocab.specs.items()}
   # Buckets that hold every prompt of these tests (at most ~400 tokens, ~200 values): one shape.
   return Simulator.from_model(

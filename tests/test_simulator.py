@@ -12,6 +12,7 @@ loading, and clear ValueErrors for bad inputs.
 import jax
 import numpy as np
 import pytest
+from _tiny_sim import micro_psi
 from flax import nnx
 
 from data_pipeline.synthetic import SyntheticConfig, generate_clip
@@ -19,7 +20,6 @@ from geometry import MemoryConfig
 from geometry.conditioning import HIT_SURFACE
 from p3sim_jax.eval.items import PredictorInput
 from p3sim_jax.eval.synthetic import CASE_OVERRIDES
-from p3sim_jax.model import PsiConfig, init_psi
 from p3sim_jax.sequence import Vocabulary, parse
 from p3sim_jax.simulator import Simulator, SimulatorConfig, check_frame
 from p3sim_jax.simulator.predictor import SimulatorPredictor
@@ -68,21 +68,7 @@ def codecs():
 
 @pytest.fixture(scope="module")
 def sim(codecs):
-  psi = init_psi(
-    PsiConfig(
-      vocab_size=VOCAB.vocab_size,
-      num_token_types=VOCAB.num_token_types,
-      d_model=32,
-      num_layers=1,
-      num_heads=2,
-      head_dim=16,
-      mlp_dim=64,
-      attention="xla",
-      remat="none",
-      compute_dtype="float32",
-    ),
-    seed=0,
-  )
+  psi = micro_psi(VOCAB)
   cfg = SimulatorConfig(memory=MemoryConfig(resolution=32))
   # Buckets large enough that every prompt here (at most 384 tokens, 96 values) compiles to one shape.
   return Simulator.from_model(psi, VOCAB, codecs, cfg, length_bucket=512, step_bucket=128, prefill_chunk=512)

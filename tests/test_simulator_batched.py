@@ -11,13 +11,13 @@ per-prompt keys of the sampler, and that after a warm-up no batch of mixed evide
 import jax
 import numpy as np
 import pytest
+from _tiny_sim import micro_psi
 from ml_collections import ConfigDict
 from test_simulator import VOCAB, random_codec
 
 from data_pipeline.synthetic import SyntheticConfig, generate_clip
 from geometry import MemoryConfig
 from p3sim_jax.eval.synthetic import CASE_OVERRIDES
-from p3sim_jax.model import PsiConfig, init_psi
 from p3sim_jax.simulator import Simulator, SimulatorConfig, StepItem, check_frame
 from p3sim_jax.simulator.compiles import CompileCounter
 from p3sim_jax.train import sharding as sharding_lib
@@ -34,21 +34,7 @@ def sim():
     "depth": random_codec("depth", 2, 2),
     "flow": ReferenceCodec("flow", 2, VOCAB.specs["flow"].codebook_size, 16),
   }
-  psi = init_psi(
-    PsiConfig(
-      vocab_size=VOCAB.vocab_size,
-      num_token_types=VOCAB.num_token_types,
-      d_model=32,
-      num_layers=1,
-      num_heads=2,
-      head_dim=16,
-      mlp_dim=64,
-      attention="xla",
-      remat="none",
-      compute_dtype="float32",
-    ),
-    seed=0,
-  )
+  psi = micro_psi(VOCAB)
   mesh = sharding_lib.make_mesh(ConfigDict(dict(data=2, fsdp=-1, tensor=1)))
   cfg = SimulatorConfig(memory=MemoryConfig(resolution=32), conditioning="frame")
   return Simulator.from_model(psi, VOCAB, codecs, cfg, mesh=mesh, length_bucket=512, step_bucket=128, prefill_chunk=512)
