@@ -101,15 +101,13 @@ def run(
   for an absent TPU (experiments.plan). defer_signals: SIGTERM/SIGINT from here on are recorded
   for the training loop's PreemptionWatch instead of raising (p3sim_jax/train/preemption.py
   says why); the entry point must not import JAX before this call."""
-  if defer_signals:
-    from p3sim_jax.train import preemption
+  from p3sim_jax.train import preemption  # JAX-free
 
+  if defer_signals:
     preemption.defer_signals()
 
   def set_up_then_main(argv):
     if defer_signals:  # the set-up may re-execute the process, which would forget a recorded signal
-      from p3sim_jax.train import preemption
-
       preemption.exit_if_signalled_during_start_up()
     process_setup.configure(
       cpu_devices=None if cpu_devices is None else cpu_devices.value, tpu_compile_only=tpu_compile_only

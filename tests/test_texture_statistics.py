@@ -81,3 +81,12 @@ def test_pattern_subsets_are_validated_and_set_the_texture_statistics():
   edgy = np.concatenate([np.asarray(c.rgb, np.float32) for c in sharp])
   assert high_frequency_share(edgy) > 1.5 * high_frequency_share(flat)  # measured: 0.097 vs 0.055
   assert spectral_slope(edgy) > spectral_slope(flat) + 0.2  # -2.23 vs -2.72
+
+
+def test_statistics_from_a_given_spectrum_equal_those_from_the_frames():
+  from p3sim_jax.eval.image_statistics import radial_power_spectrum
+
+  frames = _power_law_noise(1.5, size=64, n=2)
+  spectrum = radial_power_spectrum(frames)
+  assert spectral_slope(None, spectrum=spectrum) == spectral_slope(frames)
+  assert high_frequency_share(None, spectrum=spectrum) == high_frequency_share(frames)

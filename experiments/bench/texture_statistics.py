@@ -89,15 +89,15 @@ def main(argv):
   for name, patterns in SETS.items():
     t0 = time.time()
     frames = render_set(patterns, size)
+    spectra[name] = spectrum = radial_power_spectrum(frames)  # one FFT pass serves both statistics
     r = dict(
       set=name,
-      spectral_slope=spectral_slope(frames),
-      high_frequency_share=high_frequency_share(frames),
+      spectral_slope=spectral_slope(None, spectrum=spectrum),
+      high_frequency_share=high_frequency_share(None, spectrum=spectrum),
       **ceiling(codec, frames, lpips),
     )
     rows.append(r)
     examples[name] = (frames[0], reconstruct(codec, frames[:1])[0])
-    spectra[name] = radial_power_spectrum(frames)
     print(
       f"{name:9s} slope {r['spectral_slope']:6.2f}  HF share {r['high_frequency_share']:.4f}  "
       f"codec PSNR {r['psnr']:6.2f} dB  LPIPS {r['lpips']:.4f}  ({r['frames']} frames, {time.time() - t0:.0f} s)",

@@ -34,17 +34,19 @@ def radial_power_spectrum(frames: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
   return np.arange(1, n_bins + 1) / size, total / np.maximum(count, 1)
 
 
-def spectral_slope(frames: np.ndarray, band: tuple[float, float] = (1 / 32, 0.4)) -> float:
-  """Least-squares slope of log power against log frequency inside `band` (cycles/pixel)."""
-  f, p = radial_power_spectrum(frames)
+def spectral_slope(frames: np.ndarray | None, band: tuple[float, float] = (1 / 32, 0.4), *, spectrum=None) -> float:
+  """Least-squares slope of log power against log frequency inside `band` (cycles/pixel), of
+  `frames`, or of their radial_power_spectrum when it is given (frames then None)."""
+  f, p = spectrum if spectrum is not None else radial_power_spectrum(frames)
   sel = (f >= band[0]) & (f <= band[1]) & (p > 0)
   if sel.sum() < 3:
     raise ValueError(f"band {band} holds fewer than 3 frequency bins at this size")
   return float(np.polyfit(np.log(f[sel]), np.log(p[sel]), 1)[0])
 
 
-def high_frequency_share(frames: np.ndarray, cutoff: float = 0.25) -> float:
-  """Fraction of the (ring-summed) luminance power above `cutoff` cycles/pixel."""
-  f, p = radial_power_spectrum(frames)
+def high_frequency_share(frames: np.ndarray | None, cutoff: float = 0.25, *, spectrum=None) -> float:
+  """Fraction of the (ring-summed) luminance power above `cutoff` cycles/pixel (of `frames`, or
+  of their given radial_power_spectrum)."""
+  f, p = spectrum if spectrum is not None else radial_power_spectrum(frames)
   energy = p * f  # ring power ~ mean power x circumference
   return float(energy[f > cutoff].sum() / max(energy.sum(), 1e-30))
