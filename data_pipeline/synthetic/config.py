@@ -4,6 +4,8 @@ from __future__ import annotations
 
 import dataclasses
 
+from data_pipeline.synthetic.textures import PATTERNS, check_patterns
+
 TRAJECTORIES = ("static", "pan", "dolly", "orbit", "mixed")
 # Clip families simulated with MuJoCo (families.py); "procedural" (scene.py) is the scripted one.
 PHYSICS_FAMILIES = ("collision", "drop", "agents", "deformable")
@@ -27,7 +29,7 @@ class SyntheticConfig:
   supersample: int = 2
   # Texture patterns surfaces and objects draw from (textures.PATTERNS: checker, noise,
   # stripes, gradient); a subset isolates one texture statistic (experiments.bench.texture_statistics).
-  patterns: tuple[str, ...] = ("checker", "noise", "stripes", "gradient")
+  patterns: tuple[str, ...] = PATTERNS
   znear: float = 0.05
   zfar: float = 50.0
 
@@ -36,8 +38,6 @@ class SyntheticConfig:
       raise ValueError(f"size must be in [16, 1024], got {self.size}")
     if not 1 <= self.supersample <= 8:
       raise ValueError(f"supersample must be in [1, 8], got {self.supersample}")
-    from data_pipeline.synthetic.textures import check_patterns
-
     object.__setattr__(self, "patterns", check_patterns(self.patterns))
     if self.frames < 2:
       raise ValueError(f"frames must be >= 2 (flow needs two), got {self.frames}")

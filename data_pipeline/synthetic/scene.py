@@ -97,7 +97,8 @@ def _room(rng: np.random.Generator, patterns: tuple[str, ...] = textures.PATTERN
   for name, corners in quads.items():
     corners = np.asarray(corners, dtype=np.float64)
     mesh = _quad(corners, uv_scale=rng.uniform(1.0, 3.0))
-    # (the floor's coin is drawn whatever the patterns, so the rest of the scene is the same)
+    # (the floor's coin is drawn whatever the patterns: with all of them, the draws stay those
+    # of earlier versions, so the default world's clips are unchanged)
     checker_floor = name == "floor" and rng.uniform() < 0.5
     pattern = "checker" if checker_floor and "checker" in patterns else None
     surfaces.append(RoomSurface(mesh, textures.texture_image(rng, 128, pattern, patterns)))  # tiles repeat
