@@ -35,7 +35,7 @@ QS_P3SIM = --predictor p3sim --config.p3sim_workdir=$(WORKDIR)/psi --config.p3si
 	--config.p3sim_sampling=greedy $(foreach c,$(CODECS),--config.p3sim_codecs.$(c))
 
 quickstart: setup
-	$(PY) -m experiments.make_synthetic --out $(WORKDIR)/clips --clips 240 --contact-sheet $(WORKDIR)/contact_sheet.png \
+	$(PY) -m experiments.make_synthetic --out $(WORKDIR)/clips --clips 240 --workers 0 --contact-sheet $(WORKDIR)/contact_sheet.png \
 		--families $(QS_FAMILIES)
 	$(PY) -m experiments.make_synthetic --out $(WORKDIR)/heldout_clips --clips 16 --seed 5000000 --families $(QS_FAMILIES)
 	$(PY) -m experiments.geometry_demo --out $(WORKDIR)/geometry_demo.png
@@ -81,7 +81,7 @@ world-eval:
 		$(foreach c,$(WORLD_CODECS),--config.p3sim_codecs.$(c)) --out $(WORLD_RUN)/eval_p3sim
 
 $(WORLD)/clips/.done:
-	$(PY) -m experiments.make_synthetic --out $(WORLD)/clips --clips 2400 --seed 0 --contact-sheet $(WORLD)/contact_sheet.png
+	$(PY) -m experiments.make_synthetic --out $(WORLD)/clips --clips 2400 --seed 0 --workers 0 --contact-sheet $(WORLD)/contact_sheet.png
 	touch $@
 $(WORLD)/heldout_clips/.done:
 	$(PY) -m experiments.make_synthetic --out $(WORLD)/heldout_clips --clips 64 --seed 5000000

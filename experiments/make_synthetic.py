@@ -5,11 +5,15 @@
         [--families procedural,collision,drop,agents,deformable]
 
 Clips already on disk are skipped (writes are atomic), so an interrupted run resumes.
+`--workers N` renders N clips at a time in separate processes (each clip depends only on
+its seed, so the clips are the same for any N).
 """
 
 from __future__ import annotations
 
+import functools
 import json
+import multiprocessing
 import os
 import time
 
@@ -35,6 +39,7 @@ def _define_flags() -> None:
     ("seed", flags.DEFINE_integer, "Seed of the first clip (config: seed)."),
     ("contact-sheet", flags.DEFINE_string, "Write a PNG contact sheet here (config: contact_sheet)."),
     ("families", flags.DEFINE_string, "Comma list of clip families, round-robin (config: families)."),
+    ("workers", flags.DEFINE_integer, "Processes rendering clips at once (config: workers; 0: one per CPU)."),
   ):
     _FLAGS[name] = kind(name, None, help_text)
 
@@ -61,6 +66,13 @@ def make_clip(family: str, seed: int, world: SyntheticConfig, name: str):
   return generate_physics_clip(seed, family, world, name=name)
 
 
+def write_clip(task: tuple[str, str, int], world: SyntheticConfig, out: str) -> int:
+  """Generate and save one clip (a worker's unit of work); returns its frame count."""
+  name, family, seed = task
+  save_clip(make_clip(family, seed, world, name), os.path.join(out, name))
+  return world.frames
+
+
 def main(argv):
   del argv
   config = _FLAGS["config"].value
@@ -73,12 +85,17 @@ def main(argv):
       ("seed", _FLAGS["seed"].value),
       ("contact_sheet", _FLAGS["contact-sheet"].value),
       ("families", _FLAGS["families"].value),
+      ("workers", _FLAGS["workers"].value),
     ]:
       cli.set_if_given(config, dotted, value)
   if isinstance(config.clips, bool) or not isinstance(config.clips, int) or config.clips < 1:
     raise SystemExit(f"error: --clips must be a positive integer, got {config.clips!r}")
   if not config.out:
     raise SystemExit("error: --out (or config.out) is required")
+  workers = config.get("workers", 1)
+  if isinstance(workers, bool) or not isinstance(workers, int) or workers < 0:
+    raise SystemExit(f"error: --workers must be an integer >= 0, got {workers!r}")
+  workers = workers or os.cpu_count() or 1
   world = config.world.to_dict()
   world["patterns"] = tuple(p.strip() for p in str(world.get("patterns", "")).split(",") if p.strip())
   world = SyntheticConfig(**world)
@@ -89,9 +106,15 @@ def main(argv):
   logging.info("%d clips requested, %d already on disk", len(names), len(names) - len(todo))
 
   start, frames = time.perf_counter(), 0
-  for name, family, seed in tqdm(todo, desc="clips", unit="clip"):
-    save_clip(make_clip(family, seed, world, name), os.path.join(config.out, name))
-    frames += world.frames
+  write = functools.partial(write_clip, world=world, out=config.out)
+  if workers == 1 or len(todo) <= 1:
+    for task in tqdm(todo, desc="clips", unit="clip"):
+      frames += write(task)
+  else:
+    # spawn, not fork: the parent may hold an OpenGL context, which a forked child must not share
+    with multiprocessing.get_context("spawn").Pool(min(workers, len(todo))) as pool:
+      for n in tqdm(pool.imap_unordered(write, todo), total=len(todo), desc="clips", unit="clip"):
+        frames += n
   elapsed = time.perf_counter() - start
   if config.contact_sheet:
     # At least one clip of every family requested.

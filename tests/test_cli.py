@@ -52,6 +52,23 @@ def test_make_synthetic_overrides_resume_and_sheet(tmp_path):
   np.testing.assert_array_equal(again.rgb, clips[0].rgb)
 
 
+def test_make_synthetic_workers_write_the_same_clips_as_one_process(tmp_path):
+  from data_pipeline.clip_format import list_clips, load_clip
+
+  common = ["--clips", "3", "--size", "32", "--frames", "2", "--seed", "7", "--config.world.max_objects=2"]
+  for workers in (1, 2):
+    r = _run("--out", str(tmp_path / f"w{workers}"), "--workers", str(workers), *common)
+    assert r.returncode == 0, r.stderr
+    assert json.loads(r.stdout.strip().splitlines()[-1])["clips"] == 3
+  one, two = ([load_clip(p) for p in list_clips(str(tmp_path / f"w{w}"))] for w in (1, 2))
+  assert [c.name for c in one] == [c.name for c in two] == [f"synthetic_{s:06d}" for s in (7, 8, 9)]
+  for a, b in zip(one, two):
+    np.testing.assert_array_equal(a.rgb, b.rgb)
+    np.testing.assert_array_equal(a.depth, b.depth)
+  r = _run("--out", str(tmp_path / "bad"), "--workers", "-1", *common)
+  assert r.returncode != 0 and "--workers must be an integer >= 0" in r.stderr
+
+
 def test_unknown_field_and_wrong_type_fail_clearly(tmp_path):
   r = _run("--out", str(tmp_path), "--config.world.bogus=3")
   assert r.returncode != 0 and "unknown config field 'bogus'" in r.stderr

@@ -13,6 +13,9 @@ def get_config() -> ConfigDict:
   # Comma list of clip families, assigned round-robin by clip index: "procedural" (scripted
   # motion, scene.py) and the MuJoCo ones (families.py): collision, drop, agents, deformable.
   c.families = "procedural"
+  # Processes rendering clips at once (0: one per CPU). Clips depend only on their seeds, so
+  # the output is the same for any count.
+  c.workers = 1
   c.world = ConfigDict()
   c.world.size = 128
   c.world.frames = 8
