@@ -211,7 +211,7 @@ def main(argv) -> None:
     dict(flops=x, eval=_load(p, "aggregate.json"), diagnose=_load(diags[x], "diagnose.json") if x in diags else None)
     for x, p in evals.items()
   ]
-  refs = [_load(getattr(f, "value"), "aggregate.json") for f in (_COPY, _WARP, _CEILING)]
+  refs = [_load(f.value, "aggregate.json") for f in (_COPY, _WARP, _CEILING)]
   rep = report(runs, *refs)
   os.makedirs(_OUT.value, exist_ok=True)
   md = markdown(rep)
