@@ -1,21 +1,21 @@
 """Issue #13's targets for a world_cpu Psi, per benchmark case, and the budget each would need.
 
-    python -m experiments.world_targets --out runs/world/targets \
-        --p3sim=8.8e13=runs/world/psi_s_375/eval_p3sim --p3sim=3.5e14=runs/world/psi_s/eval_p3sim \
-        --diagnose=8.8e13=runs/world/psi_s_375/diagnose --diagnose=3.5e14=runs/world/psi_s/diagnose \
-        --copy_source=runs/world/eval_copy_source --warp_bgfill=runs/world/eval_warp_bgfill \
-        --codec_ceiling=runs/world/eval_codec_ceiling
+    python -m experiments.world_targets --run runs/world/psi_s_375 --run runs/world/psi_s \
+        --refs runs/world --out runs/world/targets
 
-Inputs are `experiments.evaluate --out` directories (aggregate.json, by case) and
-`experiments.diagnose` directories (diagnose.json), each p3sim one tagged with the training
-FLOPs of its model. The targets, per case (nvs, object, joint):
+Each --run is a pretraining workdir that `make world-eval` has scored: RUN/eval_p3sim_greedy
+(`experiments.evaluate --out`, --eval_name to pick another) and, where present, RUN/diagnose
+(`experiments.diagnose`). Its training FLOPs are its model's FLOPs per step (the PaLM formula,
+as the scaling study) times its latest checkpoint's step. --refs holds the references'
+evaluations: eval_copy_source, eval_warp_bgfill and eval_codec_ceiling (the RGB codec's
+reconstruction of the true targets). The targets, per case (nvs, object, joint):
   psnr            p3sim's PSNR above copy_source's
   lpips           p3sim's LPIPS below copy_source's
   covisible_psnr  p3sim's covisible PSNR within 2 dB of the RGB codec's ceiling on those pixels
   disoccluded     p3sim's disoccluded PSNR at least warp_bgfill's
   rgb_nll         p3sim's teacher-forced NLL of the target RGB values below the copy prior's
 A target's *margin* is how far p3sim is on the right side of it (positive: met). Where one is
-not met at the largest budget, the margin is fitted as a line in log2(FLOPs) over the budgets
+not met at the largest budget, the margin is fitted as a line in log2(FLOPs) over the runs
 given (its slope is the gain per doubling of compute) and the budget where the line crosses
 zero is reported: an extrapolation of the local slope, not a promise. Two cases get no
 budget: a margin that does not improve with compute, and a target that the codec's own
@@ -174,51 +174,59 @@ def write_png(rep: dict, path: str) -> None:
   plt.close(fig)
 
 
-def _load(path: str, name: str) -> dict:
-  f = os.path.join(path, name)
-  if not os.path.isfile(f):
-    raise FileNotFoundError(
-      f"{f}: not found (an experiments.{'diagnose' if 'diag' in name else 'evaluate'} --out dir?)"
-    )
-  with open(f) as fh:
+def _load(path: str) -> dict:
+  if not os.path.isfile(path):
+    raise FileNotFoundError(f"{path}: not found (run make world-eval, or experiments.evaluate/diagnose --out)")
+  with open(path) as fh:
     d = json.load(fh)
-  d["_path"] = f
+  d["_path"] = path
   return d
 
 
-def _tagged(values: list[str], flag: str) -> dict[float, str]:
-  out = {}
-  for v in values:
-    flops, sep, path = v.partition("=")
-    try:
-      out[float(flops)] = path
-    except ValueError:
-      sep = ""
-    if not sep or not path:
-      raise ValueError(f"--{flag}={v!r}: expected FLOPS=DIR, e.g. 3.5e14=runs/world/psi_s/eval_p3sim")
-  return out
+def run_flops(workdir: str) -> float:
+  """Training FLOPs of a pretraining run: FLOPs per step of its model x its latest checkpoint step."""
+  from ml_collections import ConfigDict
+
+  from p3sim_jax.model import PsiConfig
+  from p3sim_jax.train import flops, run_config
+
+  full = ConfigDict(_load(os.path.join(workdir, run_config.FILE))["full"])
+  ckpts = os.path.join(workdir, "checkpoints")
+  steps = [int(d) for d in os.listdir(ckpts) if d.isdigit()] if os.path.isdir(ckpts) else []
+  if not steps:
+    raise FileNotFoundError(f"{ckpts}: no checkpoint")
+  per_step = flops.flops_per_step(
+    PsiConfig.from_config(full.model), int(full.data.global_batch), int(full.sequence.length)
+  )
+  return per_step * max(steps)
 
 
 def main(argv) -> None:
   del argv
-  evals = _tagged(_P3SIM.value, "p3sim")
-  diags = _tagged(_DIAGNOSE.value, "diagnose")
-  if not evals:
-    raise SystemExit("error: at least one --p3sim=FLOPS=DIR")
-  if set(diags) - set(evals):
-    raise SystemExit(f"error: --diagnose budgets {sorted(set(diags) - set(evals))} have no --p3sim run")
-  runs = [
-    dict(flops=x, eval=_load(p, "aggregate.json"), diagnose=_load(diags[x], "diagnose.json") if x in diags else None)
-    for x, p in evals.items()
+  if not _RUN.value:
+    raise SystemExit("error: at least one --run=WORKDIR")
+  runs = []
+  for wd in _RUN.value:
+    diag = os.path.join(wd, "diagnose", "diagnose.json")
+    runs.append(
+      dict(
+        workdir=wd,
+        flops=run_flops(wd),
+        eval=_load(os.path.join(wd, _EVAL_NAME.value, "aggregate.json")),
+        diagnose=_load(diag) if os.path.isfile(diag) else None,
+      )
+    )
+  refs = [
+    _load(os.path.join(_REFS.value, f"eval_{n}", "aggregate.json"))
+    for n in ("copy_source", "warp_bgfill", "codec_ceiling")
   ]
-  refs = [_load(f.value, "aggregate.json") for f in (_COPY, _WARP, _CEILING)]
   rep = report(runs, *refs)
   os.makedirs(_OUT.value, exist_ok=True)
   md = markdown(rep)
   with open(os.path.join(_OUT.value, "targets.md"), "w") as f:
     f.write(md)
   with open(os.path.join(_OUT.value, "targets.json"), "w") as f:
-    json.dump(rep, f, indent=1)
+    json.dump(dict(runs={r["workdir"]: r["flops"] for r in runs}, targets=rep), f, indent=1)
   write_png(rep, os.path.join(_OUT.value, "targets.png"))
   print(md)
   print(json.dumps({case: {t: r["met"] for t, r in rows.items()} for case, rows in rep.items()}))
@@ -227,12 +235,8 @@ def main(argv) -> None:
 if __name__ == "__main__":
   from absl import app, flags
 
-  _P3SIM = flags.DEFINE_multi_string("p3sim", [], "FLOPS=DIR: an experiments.evaluate --out dir of the p3sim predictor")
-  _DIAGNOSE = flags.DEFINE_multi_string("diagnose", [], "FLOPS=DIR: an experiments.diagnose --out dir, same budgets")
-  _COPY = flags.DEFINE_string("copy_source", None, "experiments.evaluate --out dir of copy_source", required=True)
-  _WARP = flags.DEFINE_string("warp_bgfill", None, "experiments.evaluate --out dir of warp_bgfill", required=True)
-  _CEILING = flags.DEFINE_string(
-    "codec_ceiling", None, "experiments.evaluate --out dir of the codec ceiling", required=True
-  )
+  _RUN = flags.DEFINE_multi_string("run", [], "a pretraining workdir scored by make world-eval (repeat per budget)")
+  _EVAL_NAME = flags.DEFINE_string("eval_name", "eval_p3sim_greedy", "the p3sim evaluation's directory in each run")
+  _REFS = flags.DEFINE_string("refs", "runs/world", "holds eval_copy_source, eval_warp_bgfill, eval_codec_ceiling")
   _OUT = flags.DEFINE_string("out", "runs/world/targets", "where targets.{json,md,png} go")
   app.run(main)

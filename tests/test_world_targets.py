@@ -76,3 +76,22 @@ def test_report_needs_no_budget_for_a_target_the_codec_ceiling_fails():
   assert nvs["covisible_psnr"]["budget_needed"] == pytest.approx(2e14 * 2 ** (0.5 / 0.7), rel=1e-6)
   md = wt.markdown(rep)
   assert "not through this codec" in md and "doublings" in md
+
+
+def test_run_flops_is_flops_per_step_times_the_latest_checkpoint(tmp_path):
+  import json
+
+  from experiments.configs import tiny
+  from p3sim_jax.model import PsiConfig
+  from p3sim_jax.train import flops
+
+  c = tiny.get_config()
+  (tmp_path / "config.json").write_text(json.dumps({"model": {}, "full": c.to_dict()}))
+  for d in ("100", "300", "300.orbax-checkpoint-tmp-1"):
+    (tmp_path / "checkpoints" / d).mkdir(parents=True)
+  per_step = flops.flops_per_step(PsiConfig.from_config(c.model), c.data.global_batch, c.sequence.length)
+  assert wt.run_flops(str(tmp_path)) == pytest.approx(300 * per_step)
+  with pytest.raises(FileNotFoundError, match="no checkpoint"):
+    (tmp_path / "empty").mkdir()
+    (tmp_path / "empty" / "config.json").write_text(json.dumps({"full": c.to_dict()}))
+    wt.run_flops(str(tmp_path / "empty"))
