@@ -70,15 +70,25 @@ world-study: setup $(WORLD)/store/index.json $(WORLD)/heldout_store/index.json
 	$(PY) -m experiments.scaling --workdir $(WORLD)/study \
 		--override=data.store=$(WORLD)/store --override=heldout.store=$(WORLD)/heldout_store
 
+# The benchmark (24 items, 128 px) for WORLD_RUN: the references once per WORLD (copy_source,
+# warp_bgfill, the RGB codec's ceiling), then p3sim sampled greedily (the best setting for
+# the small model; README), the teacher-forced diagnostics and the table of issue #13's targets.
+WORLD_DIAG_CODECS = $(foreach c,$(WORLD_CODECS),--config.codecs.$(c))
 world-eval:
-	$(PY) -m experiments.evaluate --benchmark synthetic --data $(WORLD)/eval_data \
-		--predictor copy_source --out $(WORLD_RUN)/eval_copy_source
-	$(PY) -m experiments.evaluate --benchmark synthetic --data $(WORLD)/eval_data \
-		--predictor warp_bgfill --out $(WORLD_RUN)/eval_warp_bgfill
+	$(foreach p,copy_source warp_bgfill,$(PY) -m experiments.evaluate --benchmark synthetic --data $(WORLD)/eval_data \
+		--predictor $(p) --out $(WORLD)/eval_$(p) &&) true
+	test -f $(WORLD)/eval_codec_ceiling/aggregate.json || ( \
+		$(PY) -m experiments.bench.codec_ceiling --codec $(WORLD)/hlq_rgb/codec --clips $(WORLD)/heldout_clips \
+			--benchmark_data $(WORLD)/eval_data --benchmark_out $(WORLD)/codec_ceiling_predictions && \
+		$(PY) -m experiments.evaluate --benchmark synthetic --data $(WORLD)/eval_data \
+			--predictions $(WORLD)/codec_ceiling_predictions --out $(WORLD)/eval_codec_ceiling )
 	$(PY) -m experiments.evaluate --benchmark synthetic --data $(WORLD)/eval_data \
 		--predictor p3sim --config.p3sim_workdir=$(WORLD_RUN) \
-		--config.p3sim_config=experiments/configs/rollout_world.py:$(SIZE) \
-		$(foreach c,$(WORLD_CODECS),--config.p3sim_codecs.$(c)) --out $(WORLD_RUN)/eval_p3sim
+		--config.p3sim_config=experiments/configs/rollout_world.py:$(SIZE) --config.p3sim_sampling=greedy \
+		$(foreach c,$(WORLD_CODECS),--config.p3sim_codecs.$(c)) --out $(WORLD_RUN)/eval_p3sim_greedy
+	$(PY) -m experiments.diagnose --config.workdir=$(WORLD_RUN) --config.clips=$(WORLD)/eval_data \
+		$(WORLD_DIAG_CODECS) --config.out=$(WORLD_RUN)/diagnose
+	$(PY) -m experiments.world_targets --run $(WORLD_RUN) --refs $(WORLD) --out $(WORLD_RUN)/targets
 
 $(WORLD)/clips/.done:
 	$(PY) -m experiments.make_synthetic --out $(WORLD)/clips --clips 2400 --seed 0 --workers 0 --contact-sheet $(WORLD)/contact_sheet.png
