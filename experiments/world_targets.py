@@ -146,6 +146,8 @@ def markdown(rep: dict) -> str:
         need = "met"
       elif r["bounded_by_codec"]:
         need = "not through this codec (its ceiling fails it)"
+      elif r["slope_per_doubling"] is None:
+        need = "one budget: no slope to extrapolate"
       elif r["budget_needed"] is None:
         need = "not on this curve (no gain with compute)"
       else:

@@ -76,6 +76,8 @@ def test_report_needs_no_budget_for_a_target_the_codec_ceiling_fails():
   assert nvs["covisible_psnr"]["budget_needed"] == pytest.approx(2e14 * 2 ** (0.5 / 0.7), rel=1e-6)
   md = wt.markdown(rep)
   assert "not through this codec" in md and "doublings" in md
+  one = wt.markdown(wt.report(runs[1:], copy, warp, ceiling))
+  assert "one budget: no slope to extrapolate" in one and "no gain with compute" not in one
 
 
 def test_run_flops_is_flops_per_step_times_the_latest_checkpoint(tmp_path):
