@@ -7,7 +7,7 @@ import pytest
 from _psi_helpers import micro_batch, micro_cfg
 from flax import nnx
 
-from p3sim_jax.model import Psi, PsiConfig, init_psi
+from p3sim_jax.model import Psi, PsiConfig, init_psi, kv_cache
 from p3sim_jax.model.rotary import apply_rotary, rotary_tables
 
 
@@ -84,14 +84,15 @@ def test_cached_forward_with_a_position_per_row_equals_the_uncached_forward(mode
   per row at the row's own position but advances rows by 1 or 2 (the rest is overwritten)."""
   model, b = model_and_batch
   params = nnx.state(model, nnx.Param)
-  graph = nnx.graphdef(nnx.eval_shape(lambda: Psi(micro_cfg(scan_layers=scan_layers), rngs=nnx.Rngs(1))))
+  cfg = micro_cfg(scan_layers=scan_layers)
+  graph = nnx.graphdef(nnx.eval_shape(lambda: Psi(cfg, rngs=nnx.Rngs(1))))
   tok, pos, mod = b["tokens"], b["positions"], b["modality"]
   full = np.asarray(forward(params, tok, pos, mod))
   prefill = jax.jit(lambda p, t, q, o, c: nnx.merge(graph, p)(t, q, o, cache=c, cache_index=0))
   step = jax.jit(lambda p, t, q, o, c, i: nnx.merge(graph, p)(t, q, o, cache=c, cache_index=i))
   rows, w = tok.shape[0], 2
   index = np.array([3, 8, 12, 20])
-  logits, cache = prefill(params, tok[:, :20], pos[:, :20], mod[:, :20], model.init_cache(rows, 40))
+  logits, cache = prefill(params, tok[:, :20], pos[:, :20], mod[:, :20], kv_cache.init(cfg, rows, 40))
   np.testing.assert_allclose(np.asarray(logits), full[:, :20], atol=1e-4, rtol=0)
   advance = np.array([1, 2, 1, 2])
   for _ in range(5):
@@ -101,6 +102,30 @@ def test_cached_forward_with_a_position_per_row_equals_the_uncached_forward(mode
     want = _at(full, span)
     np.testing.assert_allclose(np.asarray(logits), want, atol=1e-4, rtol=0)
     index = index + advance
+
+
+def test_unrolled_layers_cache_holds_what_the_scanned_layers_cache_holds(model_and_batch):
+  """One buffer per layer (scan_layers False) against the stacked cache of the layer scan,
+  after a prefill and a step with a write position per row; a cache of the other layout is refused."""
+  model, b = model_and_batch
+  params = nnx.state(model, nnx.Param)
+  tok, pos, mod = b["tokens"], b["positions"], b["modality"]
+  rows = tok.shape[0]
+  index = jnp.asarray([3, 8, 12, 20], jnp.int32)
+  caches = {}
+  for scan in (True, False):
+    cfg = micro_cfg(scan_layers=scan)
+    graph = nnx.graphdef(nnx.eval_shape(lambda cfg=cfg: Psi(cfg, rngs=nnx.Rngs(1))))
+    call = jax.jit(lambda p, t, q, o, c, i, g=graph: nnx.merge(g, p).hidden(t, q, o, c, i)[1])
+    cache = call(params, tok[:, :20], pos[:, :20], mod[:, :20], kv_cache.init(cfg, rows, 40), 0)
+    caches[scan] = call(params, tok[:, 20:22], pos[:, 20:22], mod[:, 20:22], cache, index)
+    other = kv_cache.init(micro_cfg(scan_layers=not scan), rows, 40)
+    with pytest.raises(ValueError, match="the layout init_cache gives"):
+      call(params, tok[:, :2], pos[:, :2], mod[:, :2], other, index)
+  for stacked, layers in zip(caches[True], caches[False]):
+    assert isinstance(layers, tuple) and len(layers) == stacked.shape[0]
+    # the scanned and the unrolled forward passes round differently (XLA fuses them apart)
+    np.testing.assert_allclose(np.stack([np.asarray(x) for x in layers]), np.asarray(stacked), atol=1e-5, rtol=0)
 
 
 def _loss_and_grads(model, b):

@@ -2,10 +2,12 @@
 
 Row b's W new tokens sit at absolute indices cache_index[b] + [0, W). Each query attends to
 the cached keys at indices < cache_index[b] and causally to the W new keys; one softmax
-over both. The cache is read-only here (the caller writes the new keys/values after all
-layers) and laid out (B, KV, S, hd) per layer, so a decode step is two batched matmuls
-over each layer's cache with no copy, transpose or cast of it. Keys past a row's real end
-hold stale or padding entries; the mask hides them and a later write overwrites them.
+over both. The cache is only read here, and only below each row's index: the caller may
+already have written the new keys/values there (Psi's layers do, in place, before they
+attend), which changes nothing computed. It is laid out (B, KV, S, hd) per layer, so a
+decode step is two batched matmuls over each layer's cache with no copy, transpose or cast
+of it. Keys past a row's real end hold stale or padding entries; the mask hides them and a
+later write overwrites them.
 """
 
 from __future__ import annotations

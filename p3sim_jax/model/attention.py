@@ -6,22 +6,25 @@ num_kv_heads < num_heads):
 The kernel that computes the softmax attention is PsiConfig.attention, run by
 p3sim_jax.kernels (which also owns the projections' backend-specific forms).
 
-With a KV cache (the sampler): `cache` is this layer's (k, v), each (B, KV, S, hd), read
-only, and `cache_index` says how many tokens each row has in it, (B,) int32, or the Python
-int 0 (statically empty: plain causal attention over the new tokens with the "xla" kernel,
-the sampler's prefill, which never needs a backward pass; no cache read). The new
-tokens attend to their row's cached keys and causally to each other; the layer returns
-their (k, v), which the caller writes into the cache after the last layer (model/kv_cache.py).
+With a KV cache (the sampler): `cache` is this layer's (k, v), each (B, KV, S, hd), and
+`cache_index` says how many tokens each row has in it, (B,) int32, or the Python int 0
+(statically empty: plain causal attention over the new tokens with the "xla" kernel, the
+sampler's prefill, which never needs a backward pass; no cache read). The layer writes the
+new tokens' (k, v) into the cache at the row's index (model/kv_cache.py) and then attends
+over it: to the row's cached keys below the index and causally to the new keys, which it
+takes from the new tokens themselves (so the write does not change what is computed; writing
+first lets XLA update the buffer in place). It returns the updated layer cache.
 """
 
 from __future__ import annotations
 
 import math
 
+import jax.numpy as jnp
 from flax import nnx
 
 from p3sim_jax import kernels
-from p3sim_jax.model import logical
+from p3sim_jax.model import kv_cache, logical
 from p3sim_jax.model.config import PsiConfig
 from p3sim_jax.model.layers import param, project
 from p3sim_jax.model.rotary import apply_rotary
@@ -39,7 +42,7 @@ class Attention(nnx.Module):
     self.cfg = cfg
 
   def __call__(self, x, rope, cache=None, cache_index=None):
-    """x (B, L, d) -> (out (B, L, d), this layer's new (k, v) when a cache is given, else None)."""
+    """x (B, L, d) -> (out (B, L, d), this layer's updated cache (k, v) when one is given, else None)."""
     cfg, dt = self.cfg, self.cfg.dtype
     q, k, v = kernels.qkv_projection(x, self.wq[...], self.wk[...], self.wv[...], dt)
     q = logical.constrain(apply_rotary(q, rope), ("batch", "length", "act_heads", None))
@@ -48,8 +51,10 @@ class Attention(nnx.Module):
     if cache is None:
       out = kernels.causal_attention(q, k, v, cfg.attention, chunk=cfg.attention_chunk, splash_block=cfg.splash_block)
     elif isinstance(cache_index, int) and cache_index == 0:
+      cache = kv_cache.write(*cache, k, v, jnp.zeros(x.shape[:1], jnp.int32))
       out = kernels.causal_attention(q, k, v, "xla", chunk=cfg.attention_chunk, splash_block=cfg.splash_block)
     else:
+      cache = kv_cache.write(*cache, k, v, cache_index)
       out = kernels.cached_attention(q, k, v, *cache, cache_index)
     out = logical.constrain(out.astype(dt), ("batch", "length", "act_heads", None))
-    return project(out, self.wo[...], "blhk,hkd->bld", dt, "out_proj"), (None if cache is None else (k, v))
+    return project(out, self.wo[...], "blhk,hkd->bld", dt, "out_proj"), cache

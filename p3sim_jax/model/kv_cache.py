@@ -1,44 +1,64 @@
-"""Psi's KV cache: the keys and values of every layer, (k, v), each
-(num_layers, batch, kv_heads, max_len, head_dim).
+"""Psi's KV cache: the keys and values of every layer, (k, v).
 
-Psi.hidden reads a layer's slice (batch, kv_heads, max_len, head_dim) inside the layer loop
-without writing it, and writes the new tokens' keys/values of all layers once, after the
-loop (`write`). That layout and that order make a decode step two batched matmuls per
-layer over the cache with no copy of it (kernels/cached_attention.py); the dtype is
-kernels.cached_attention.cache_dtype's.
+Two layouts, one per way Psi runs its layers (PsiConfig.scan_layers):
+- scan_layers: k and v are each one array (num_layers, batch, kv_heads, max_len, head_dim),
+  which the layer scan walks;
+- unrolled layers: k and v are each a tuple of num_layers arrays (batch, kv_heads, max_len,
+  head_dim), one buffer per layer.
+
+Each layer writes its new tokens' keys/values into its own (batch, kv_heads, max_len,
+head_dim) cache (`write`) and then attends to it (kernels/cached_attention.py: two batched
+matmuls over the layer's cache, no copy, transpose or cast of it). With one buffer per layer
+the write is in place and the matmuls read that buffer: a decode step moves the cache once,
+in the attention's reads (a slice of a stacked cache is a copy of it on XLA:CPU, and a
+write into it after the layer loop cost two more copies of the whole cache per step). The
+dtype is kernels.cached_attention.cache_dtype's.
 """
 
 from __future__ import annotations
 
+import jax
 import jax.numpy as jnp
 
 from p3sim_jax.kernels.cached_attention import cache_dtype
 from p3sim_jax.model.config import PsiConfig
 from p3sim_jax.model.logical import constrain
 
-AXES = ("layers", "batch", "act_kv_heads", "length", None)
+LAYER_AXES = ("batch", "act_kv_heads", "length", None)
+AXES = ("layers", *LAYER_AXES)
 
 
 def init(cfg: PsiConfig, batch: int, max_len: int, dtype=None):
-  """An empty cache (k, v) for `batch` rows of up to `max_len` tokens."""
-  shape = (cfg.num_layers, batch, cfg.kv_heads, max_len, cfg.head_dim)
+  """An empty cache (k, v) for `batch` rows of up to `max_len` tokens, in cfg's layout."""
+  shape = (batch, cfg.kv_heads, max_len, cfg.head_dim)
   dt = dtype or cache_dtype(cfg.dtype)
-  return constrain_axes((jnp.zeros(shape, dt), jnp.zeros(shape, dt)))
+  if cfg.scan_layers:
+    return constrain_axes(tuple(jnp.zeros((cfg.num_layers, *shape), dt) for _ in range(2)))
+  return constrain_axes(tuple(tuple(jnp.zeros(shape, dt) for _ in range(cfg.num_layers)) for _ in range(2)))
 
 
 def constrain_axes(cache):
   """The cache sharded by the active logical-axis rules (a no-op without them)."""
-  return tuple(constrain(c, AXES) for c in cache)
+  return jax.tree.map(lambda c: constrain(c, AXES[-c.ndim :]), cache)
 
 
-def write(cache, k_new, v_new, cache_index):
-  """k_new/v_new (L, B, W, KV, hd) into the cache at row b's indices cache_index[b] + [0, W)
-  (indices past the cache's end are dropped)."""
-  _, b, w, _, _ = k_new.shape
+def repeat_rows(cache, repeats: int):
+  """Every row `repeats` times in a row (row-major: r -> r * repeats + [0, repeats))."""
+  return constrain_axes(jax.tree.map(lambda c: jnp.repeat(c, repeats, axis=c.ndim - 4), cache))
+
+
+def layer(cache, i: int):
+  """Layer i's (k, v), each (batch, kv_heads, max_len, head_dim), of an unrolled-layout cache."""
+  return cache[0][i], cache[1][i]
+
+
+def write(k_cache, v_cache, k_new, v_new, cache_index):
+  """One layer: k_new/v_new (B, W, KV, hd) into k_cache/v_cache (B, KV, S, hd) at row b's
+  indices cache_index[b] + [0, W) (indices past the cache's end are dropped)."""
+  b, w = k_new.shape[:2]
   rows = jnp.arange(b)[:, None]
   idx = cache_index[:, None] + jnp.arange(w, dtype=jnp.int32)[None, :]  # (B, W)
-  ck, cv = cache
-  # advanced indices (rows, idx) around a slice: the update is laid out (B, W, L, KV, hd)
-  ck = ck.at[:, rows, :, idx].set(k_new.transpose(1, 2, 0, 3, 4).astype(ck.dtype), mode="drop")
-  cv = cv.at[:, rows, :, idx].set(v_new.transpose(1, 2, 0, 3, 4).astype(cv.dtype), mode="drop")
-  return constrain_axes((ck, cv))
+  # advanced indices (rows, idx) around a slice: the update is laid out (B, W, KV, hd), as k_new
+  k_cache = k_cache.at[rows, :, idx].set(k_new.astype(k_cache.dtype), mode="drop")
+  v_cache = v_cache.at[rows, :, idx].set(v_new.astype(v_cache.dtype), mode="drop")
+  return constrain(k_cache, LAYER_AXES), constrain(v_cache, LAYER_AXES)

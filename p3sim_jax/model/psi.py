@@ -10,7 +10,8 @@ lax.scan over them (one block compiled once), otherwise a Python loop over slice
 parameters, so checkpoints are interchangeable). The remat policy wraps one block.
 
 The same forward pass serves sampling: `hidden(..., cache, cache_index)` runs the blocks
-over new tokens that attend to a KV cache (model/kv_cache.py), with a write position per row.
+over new tokens that attend to a KV cache (model/kv_cache.py; its layout follows
+scan_layers), with a write position per row.
 The backend-specific forms of the projections and attention are p3sim_jax.kernels'.
 """
 
@@ -50,11 +51,11 @@ class Block(nnx.Module):
     self.mlp = MLP(cfg, rngs, stack)
 
   def __call__(self, x, rope, cache=None, cache_index=None):
-    """x (B, L, d) -> (x, the new tokens' (k, v) with a cache, else None); cache as in Attention."""
-    a, new_kv = self.attn(self.attn_norm(x), rope, cache, cache_index)
+    """x (B, L, d) -> (x, the updated layer cache with a cache, else None); cache as in Attention."""
+    a, cache = self.attn(self.attn_norm(x), rope, cache, cache_index)
     x = constrain(x + a, ACT)
     x = constrain(x + self.mlp(self.mlp_norm(x)), ACT)
-    return x, new_kv
+    return x, cache
 
 
 class Psi(nnx.Module):
@@ -98,12 +99,16 @@ class Psi(nnx.Module):
     _check_inputs(tokens, positions, modality, cfg)
     x = self.embed(tokens, positions, modality)
     rope = self.rotary(positions)
-    index = layer_index = None
+    layer_index = None
     if cache is not None:
       if cache_index is None:
         raise ValueError("hidden: a cache needs cache_index (tokens already in it per row, or 0)")
-      index = jnp.broadcast_to(jnp.asarray(cache_index, jnp.int32), tokens.shape[:1])
-      layer_index = 0 if isinstance(cache_index, int) and cache_index == 0 else index
+      layer_index = (
+        0
+        if isinstance(cache_index, int) and cache_index == 0
+        else jnp.broadcast_to(jnp.asarray(cache_index, jnp.int32), tokens.shape[:1])
+      )
+      _check_cache_layout(cache, cfg)
     graph, stacked = nnx.split(self.blocks)
 
     def body(x, layer):
@@ -113,14 +118,15 @@ class Psi(nnx.Module):
     if cfg.remat != "none" and cache is None:  # a cached pass (sampling) is never differentiated
       body = jax.checkpoint(body, policy=remat_policy(cfg.remat), prevent_cse=not cfg.scan_layers)
     if cfg.scan_layers:
-      x, new_kv = jax.lax.scan(body, x, (stacked, cache))
+      x, new_cache = jax.lax.scan(body, x, (stacked, cache))
     else:
-      outs = []
+      layers = []
       for i in range(cfg.num_layers):
-        x, kv = body(x, jax.tree.map(lambda a, i=i: a[i], (stacked, cache)))
-        outs.append(kv)
-      new_kv = jax.tree.map(lambda *a: jnp.stack(a), *outs)
-    new_cache = None if cache is None else kv_cache.write(cache, *new_kv, index)
+        layer_cache = None if cache is None else kv_cache.layer(cache, i)
+        x, layer_cache = body(x, (jax.tree.map(lambda a, i=i: a[i], stacked), layer_cache))
+        layers.append(layer_cache)
+      new_cache = None if cache is None else tuple(tuple(c[j] for c in layers) for j in range(2))
+    new_cache = None if cache is None else kv_cache.constrain_axes(new_cache)
     return self.final_norm(x), new_cache
 
   def logits(self, h):
@@ -147,6 +153,18 @@ def _check_inputs(tokens, positions, modality, cfg: PsiConfig):
   for name, a in (("tokens", tokens), ("positions", positions), ("modality", modality)):
     if not jnp.issubdtype(a.dtype, jnp.integer):
       raise TypeError(f"{name} must be an integer array, got {a.dtype}")
+
+
+def _check_cache_layout(cache, cfg: PsiConfig):
+  """The cache must be in the layout init_cache gives for cfg.scan_layers (model/kv_cache.py)."""
+  want = "one (L, B, KV, S, hd) array" if cfg.scan_layers else f"a tuple of {cfg.num_layers} (B, KV, S, hd) arrays"
+  for part in cache if isinstance(cache, tuple) and len(cache) == 2 else [None]:
+    if cfg.scan_layers:
+      ok = getattr(part, "ndim", None) == 5
+    else:
+      ok = isinstance(part, tuple) and len(part) == cfg.num_layers and all(getattr(a, "ndim", None) == 4 for a in part)
+    if not ok:
+      raise ValueError(f"hidden: the cache must be (k, v), each {want} (the layout init_cache gives for this config)")
 
 
 def init_psi(cfg: PsiConfig, seed: int = 0) -> Psi:

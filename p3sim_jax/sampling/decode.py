@@ -26,6 +26,7 @@ from p3sim_jax.sequence import PAD_ID
 
 class DecodeState(NamedTuple):
   cache: tuple  # Psi's KV cache (model/kv_cache.py): (k, v), each (num_layers, R, kv_heads, max_len, head_dim)
+  #   or, with unrolled layers, a tuple of num_layers (R, kv_heads, max_len, head_dim) arrays
   length: jax.Array  # int32 (R,) tokens written per row
   hidden: jax.Array  # (R, d_model) final-normed hidden state of each row's last token
 
@@ -93,9 +94,8 @@ def repeat_rows(state: DecodeState, num_samples: int) -> DecodeState:
   """Each row's state num_samples times (prompt-major): S futures share one prefill."""
   if num_samples == 1:
     return state
-  cache = kv_cache.constrain_axes(tuple(jnp.repeat(c, num_samples, axis=1) for c in state.cache))
   return DecodeState(
-    cache,
+    kv_cache.repeat_rows(state.cache, num_samples),
     jnp.repeat(state.length, num_samples, axis=0),
     constrain(jnp.repeat(state.hidden, num_samples, axis=0), ("batch", "act_embed")),
   )
