@@ -339,3 +339,43 @@ def test_rollout_steps_and_evaluation_items_carry_the_teacher_forced_numbers(sim
   assert rec["metrics"]["tf_rgb_nll"] == pytest.approx(table["rgb"]["all"]["model_nll"])
   assert rec["metrics"]["copy_rgb_disoccluded_nll"] == pytest.approx(table["rgb"]["disoccluded"]["copy_nll"])
   assert agg["tf_rgb_nll"] == pytest.approx(rec["metrics"]["tf_rgb_nll"]) and "tf_depth_acc" in agg
+
+
+def test_batched_diagnostics_equal_one_item_at_a_time(sim, tmp_path):
+  """diagnostics_many (one teacher-forced call for a batch, which the runner makes with
+  batch_items > 1) gives each item the numbers diagnostics gives it alone (up to the float
+  rounding of the longer padded batch), and the batched evaluation records them."""
+  from data_pipeline.clip_format import load_clip
+  from p3sim_jax.eval.items import ItemError
+  from p3sim_jax.eval.runner import evaluate
+  from p3sim_jax.eval.synthetic import SyntheticBenchmark
+  from p3sim_jax.simulator.predictor import SimulatorPredictor
+
+  root = tmp_path / "bench"
+  for i, case in enumerate(("joint", "nvs")):
+    clip = generate_clip(20 + i, SyntheticConfig(size=SIZE, frames=4, **CASE_OVERRIDES[case]))
+    save_clip(clip, str(root / case / f"c{i}"))
+  bench = SyntheticBenchmark(str(root), load_clip, target_frames=(3,))
+  items = [bench.load(name) for name in bench.item_names()]
+  predictor = SimulatorPredictor(sim)
+  alone = []
+  for item in items:
+    predictor.predict(item.request())
+    alone.append(predictor.diagnostics(item))
+  predictor.predict_many([item.request() for item in items], pad_to=2)
+  together = predictor.diagnostics_many(items)
+  for a, t in zip(alone, together):
+    assert a["detail"]["true_depth"] == t["detail"]["true_depth"]
+    assert a["metrics"].keys() == t["metrics"].keys()
+    for k in a["metrics"]:
+      assert t["metrics"][k] == pytest.approx(a["metrics"][k], rel=1e-4, abs=1e-5), k
+  # an item not just predicted fails alone, not its batch
+  predictor.predict(items[0].request())
+  first, second = predictor.diagnostics_many(items)
+  assert isinstance(second, ItemError) and first["metrics"].keys() == alone[0]["metrics"].keys()
+
+  agg = evaluate(bench, str(tmp_path / "eval"), lambda item, pred: {"psnr": 0.0}, predictor=predictor, batch_items=2)
+  recs = {r["name"]: r for r in map(json.loads, (tmp_path / "eval" / "items.jsonl").read_text().splitlines())}
+  for item, a in zip(items, alone):
+    assert recs[item.name]["metrics"]["tf_rgb_nll"] == pytest.approx(a["metrics"]["tf_rgb_nll"], rel=1e-4)
+  assert agg["items"] == 2 and "tf_rgb_nll" in agg

@@ -4,8 +4,9 @@ Writes into `out_dir`:
   run.json         what was evaluated (a resumed run must match it)
   items.jsonl      one JSON object per scored item (appended as each batch of `batch_items` is
                    done: resumable); with a predictor that has a `diagnostics(item)` hook (p3sim:
-                   teacher-forced NLL of the truth, p3sim_jax/eval/diagnostics.py), its metrics
-                   and a "diagnostics" field
+                   teacher-forced NLL of the truth, p3sim_jax/eval/diagnostics.py; one call per
+                   batch through `diagnostics_many(items)` where it has that), its metrics and a
+                   "diagnostics" field
   failures.jsonl   items that were missing or corrupt, by name, with the error
   aggregate.json   means over scored items of the per-item values (PSNR too, as the public
                    benchmarks average it); undefined values (NaN) are skipped and the number
@@ -108,18 +109,38 @@ def aggregate(records: list[dict], failures: dict[str, str], run: dict) -> dict:
   return _clean(agg)
 
 
-def _add_diagnostics(rec: dict, predictor, item) -> None:
-  """A predictor's optional `diagnostics(item)` hook, called after `predict(item.request())` with
-  the whole item (ground truth included): {"metrics": {name: float}, "detail": JSON} joins the
-  record (metrics averaged in the aggregate like the others). A failing hook never costs the item."""
-  try:
-    extra = predictor.diagnostics(item) or {}
+def _add_diagnostics(scored: list, predictor) -> None:
+  """A predictor's optional diagnostics, called after the batch's predictions with the whole
+  items (ground truth included); scored: [(record, item)]. `diagnostics_many(items)` (one
+  teacher-forced call for the batch) where the predictor has it and the batch has several
+  items, else `diagnostics(item)` per item: {"metrics": {name: float}, "detail": JSON} joins
+  the record (metrics averaged in the aggregate like the others). A failing hook never costs
+  the item."""
+  items = [item for _, item in scored]
+  many = getattr(predictor, "diagnostics_many", None)
+  if callable(many) and len(items) > 1:
+    try:
+      extras = list(many(items))
+      if len(extras) != len(items):
+        raise RuntimeError(f"{predictor.name}.diagnostics_many returned {len(extras)} results for {len(items)} items")
+    except Exception as e:
+      extras = [e] * len(items)
+  else:
+    extras = []
+    for item in items:
+      try:
+        extras.append(predictor.diagnostics(item))
+      except Exception as e:
+        extras.append(e)
+  for (rec, item), extra in zip(scored, extras):
+    if isinstance(extra, Exception):
+      rec["diagnostics_error"] = f"{type(extra).__name__}: {extra}"
+      log.warning("item %s: diagnostics failed: %s", item.name, rec["diagnostics_error"])
+      continue
+    extra = extra or {}
     rec["metrics"].update(extra.get("metrics", {}))
     if "detail" in extra:
       rec["diagnostics"] = extra["detail"]
-  except Exception as e:
-    rec["diagnostics_error"] = f"{type(e).__name__}: {e}"
-    log.warning("item %s: diagnostics failed: %s", item.name, rec["diagnostics_error"])
 
 
 def _predict(predictor, items: list, batch: int) -> list:
@@ -222,6 +243,7 @@ def evaluate(
           log.warning("item %s failed: %s", name, failures[name])
       if predictor is not None and loaded:
         preds = _predict(predictor, [item for _, item, _ in loaded], batch)
+      scored = []  # (record, item), written once the batch's diagnostics are in
       for k, (name, item, rel) in enumerate(loaded):
         try:
           if predictor is not None:
@@ -238,13 +260,14 @@ def evaluate(
           failures[name] = f"{type(e).__name__}: {e}"
           log.warning("item %s failed: %s", name, failures[name])
           continue
-        rec = {"name": name, "group": item.meta.get("group"), "prediction": rel, "metrics": metrics}
-        if predictor is not None and callable(getattr(predictor, "diagnostics", None)):
-          _add_diagnostics(rec, predictor, item)
+        scored.append(({"name": name, "group": item.meta.get("group"), "prediction": rel, "metrics": metrics}, item))
+      if predictor is not None and callable(getattr(predictor, "diagnostics", None)) and scored:
+        _add_diagnostics(scored, predictor)
+      for rec, _ in scored:
         rec = _clean(rec)
         items_f.write(json.dumps(rec) + "\n")
-        items_f.flush()
-        done[name] = rec
+        done[rec["name"]] = rec
+      items_f.flush()
       progress.update(len(chunk))
     progress.close()
 

@@ -149,27 +149,53 @@ class SimulatorPredictor:
 
   def diagnostics(self, item) -> dict | None:
     """{"metrics": flat scalars, "detail": the step's table} for the item just predicted."""
+    [out] = self.diagnostics_many([item])
+    if isinstance(out, Exception):
+      raise out
+    return out
+
+  def diagnostics_many(self, items: Sequence) -> list:
+    """`diagnostics` of several items just predicted, teacher-forced in one model call: per item
+    its dict, None (not diagnosed) or the Exception it failed with (that item only). The call
+    pads the prompts to the longest one, so the numbers equal one-at-a-time calls' up to
+    float rounding."""
     from p3sim_jax.eval.diagnostics import StepInput, diagnose_steps, flat_metrics, step_table
     from p3sim_jax.simulator.teacher_forcing import TeacherForcer
 
     if not self.diagnose:
-      return None
-    if item.name not in self._last:
-      raise ItemError(f"item {item.name!r}: diagnostics(item) must follow predict() of the same item")
-    out = self._last.pop(item.name)
-    if out is None:  # the partial-dynamics pathway: its prompt is not the step prompt scored here
-      return None
+      return [None] * len(items)
     sim, n = self.simulator, self.simulator.image_size
-    H, W = item.target_rgb.shape[:2]
-    resize = (lambda x: resize_nearest(x, n, n)) if (H, W) != (n, n) else (lambda x: x)
-    rgb = resize_rgb(item.target_rgb, n, n) if (H, W) != (n, n) else item.target_rgb
-    depth = None if item.target_depth is None else resize(item.target_depth).astype(np.float32)
-    cov = item.regions.get("covisible")
-    cov = None if cov is None else resize(cov).astype(bool)
+    out: list = [None] * len(items)
+    steps = []  # (index, StepInput, true depth given)
+    for i, item in enumerate(items):
+      try:
+        if item.name not in self._last:
+          raise ItemError(f"item {item.name!r}: diagnostics(item) must follow predict() of the same item")
+        res = self._last.pop(item.name)
+        if res is None:  # the partial-dynamics pathway: its prompt is not the step prompt scored here
+          continue
+        H, W = item.target_rgb.shape[:2]
+        resize = (lambda x: resize_nearest(x, n, n)) if (H, W) != (n, n) else (lambda x: x)
+        rgb = resize_rgb(item.target_rgb, n, n) if (H, W) != (n, n) else item.target_rgb
+        depth = None if item.target_depth is None else resize(item.target_depth).astype(np.float32)
+        cov = item.regions.get("covisible")
+        cov = None if cov is None else resize(cov).astype(bool)
+        # Without the true depth, the sampled depth stands in so RGB is scored after the same sequence.
+        step = StepInput.from_prepared(res, rgb, depth, cov, depth_fill=res.depth_codes[0], name=item.name)
+        steps.append((i, step, depth is not None))
+      except Exception as e:  # that item fails, not the others
+        out[i] = e
+    if not steps:
+      return out
     if self._forcer is None:
       self._forcer = TeacherForcer.from_sampler(sim.sampler)
-    # Without the true depth, the sampled depth stands in so RGB is scored after the same sequence.
-    step = StepInput.from_prepared(out, rgb, depth, cov, depth_fill=out.depth_codes[0], name=item.name)
-    [d] = diagnose_steps(self._forcer, sim.vocab, sim.codecs, [step])
-    table = step_table(sim.vocab, d)
-    return {"metrics": flat_metrics(table), "detail": {"teacher_forced": table, "true_depth": depth is not None}}
+    try:
+      diagnosed = diagnose_steps(self._forcer, sim.vocab, sim.codecs, [s for _, s, _ in steps])
+    except Exception as e:
+      for i, _, _ in steps:
+        out[i] = e
+      return out
+    for (i, _, true_depth), d in zip(steps, diagnosed):
+      table = step_table(sim.vocab, d)
+      out[i] = {"metrics": flat_metrics(table), "detail": {"teacher_forced": table, "true_depth": true_depth}}
+    return out
