@@ -111,7 +111,7 @@ def test_every_kernel_computes_the_xla_paths_function():
 
 @pytest.mark.parametrize("dtype", [jnp.float32, jnp.bfloat16])
 def test_cached_attention_ignores_the_new_tokens_written_into_the_cache_at_the_index(dtype):
-  """Psi's layers write the new tokens' keys/values into the cache before they attend over it
+  """Psi's unrolled layers write the new tokens' keys/values into the cache before they attend over it
   (in place); the attention takes the new keys from its arguments and the cache only below each
   row's index, so it computes exactly what it computes over the cache without them."""
   from p3sim_jax.kernels import cache_dtype, cached_attention
@@ -125,7 +125,7 @@ def test_cached_attention_ignores_the_new_tokens_written_into_the_cache_at_the_i
   k_cache, v_cache = (jax.random.normal(k, (b, kv, s, hd)).astype(cdt) for k in keys[3:])
   index = jnp.asarray([0, 7, s - 1], jnp.int32)  # the last row's second new token falls past the end
   before = jax.jit(cached_attention)(q, k_new, v_new, k_cache, v_cache, index)
-  k_written, v_written = kv_cache.write(k_cache, v_cache, k_new, v_new, index)
+  k_written, v_written = kv_cache.write_layer(k_cache, v_cache, k_new, v_new, index)
   after = jax.jit(cached_attention)(q, k_new, v_new, k_written, v_written, index)
   np.testing.assert_array_equal(np.asarray(after), np.asarray(before))
   # and the write put every new token where the row's index says (the one past the end dropped)

@@ -2,17 +2,18 @@
 
 Two layouts, one per way Psi runs its layers (PsiConfig.scan_layers):
 - scan_layers: k and v are each one array (num_layers, batch, kv_heads, max_len, head_dim),
-  which the layer scan walks;
+  which the layer scan walks; the new tokens' keys/values of all layers are written once,
+  after the scan (`write`). XLA keeps the scan's slices and that write free of cache copies.
 - unrolled layers: k and v are each a tuple of num_layers arrays (batch, kv_heads, max_len,
-  head_dim), one buffer per layer.
+  head_dim), one buffer per layer. Each layer writes its new tokens into its own buffer
+  (`write_layer`) and then attends over it: the write is in place and the attention's matmuls
+  read that buffer, so a decode step moves the cache once, in the attention's reads. (A stacked
+  cache here cost a copy of every layer's slice, which XLA:CPU materialises for the matmuls,
+  and two copies of the whole cache around the write after the loop, per step.)
 
-Each layer writes its new tokens' keys/values into its own (batch, kv_heads, max_len,
-head_dim) cache (`write`) and then attends to it (kernels/cached_attention.py: two batched
-matmuls over the layer's cache, no copy, transpose or cast of it). With one buffer per layer
-the write is in place and the matmuls read that buffer: a decode step moves the cache once,
-in the attention's reads (a slice of a stacked cache is a copy of it on XLA:CPU, and a
-write into it after the layer loop cost two more copies of the whole cache per step). The
-dtype is kernels.cached_attention.cache_dtype's.
+The attention (kernels/cached_attention.py) is two batched matmuls over a layer's (batch,
+kv_heads, max_len, head_dim) cache, with no copy, transpose or cast of it; the dtype is
+kernels.cached_attention.cache_dtype's.
 """
 
 from __future__ import annotations
@@ -52,12 +53,27 @@ def layer(cache, i: int):
   return cache[0][i], cache[1][i]
 
 
-def write(k_cache, v_cache, k_new, v_new, cache_index):
+def _spans(cache_index, b: int, w: int):
+  rows = jnp.arange(b)[:, None]
+  return rows, cache_index[:, None] + jnp.arange(w, dtype=jnp.int32)[None, :]  # (B, 1), (B, W)
+
+
+def write(cache, k_new, v_new, cache_index):
+  """Stacked layout: k_new/v_new (L, B, W, KV, hd) into the cache at row b's indices
+  cache_index[b] + [0, W) (indices past the cache's end are dropped)."""
+  _, b, w, _, _ = k_new.shape
+  rows, idx = _spans(cache_index, b, w)
+  ck, cv = cache
+  # advanced indices (rows, idx) around a slice: the update is laid out (B, W, L, KV, hd)
+  ck = ck.at[:, rows, :, idx].set(k_new.transpose(1, 2, 0, 3, 4).astype(ck.dtype), mode="drop")
+  cv = cv.at[:, rows, :, idx].set(v_new.transpose(1, 2, 0, 3, 4).astype(cv.dtype), mode="drop")
+  return constrain_axes((ck, cv))
+
+
+def write_layer(k_cache, v_cache, k_new, v_new, cache_index):
   """One layer: k_new/v_new (B, W, KV, hd) into k_cache/v_cache (B, KV, S, hd) at row b's
   indices cache_index[b] + [0, W) (indices past the cache's end are dropped)."""
-  b, w = k_new.shape[:2]
-  rows = jnp.arange(b)[:, None]
-  idx = cache_index[:, None] + jnp.arange(w, dtype=jnp.int32)[None, :]  # (B, W)
+  rows, idx = _spans(cache_index, *k_new.shape[:2])
   # advanced indices (rows, idx) around a slice: the update is laid out (B, W, KV, hd), as k_new
   k_cache = k_cache.at[rows, :, idx].set(k_new.astype(k_cache.dtype), mode="drop")
   v_cache = v_cache.at[rows, :, idx].set(v_new.astype(v_cache.dtype), mode="drop")

@@ -50,9 +50,9 @@ class Block(nnx.Module):
     self.mlp_norm = RMSNorm(cfg.d_model, cfg, stack)
     self.mlp = MLP(cfg, rngs, stack)
 
-  def __call__(self, x, rope, cache=None, cache_index=None):
-    """x (B, L, d) -> (x, the updated layer cache with a cache, else None); cache as in Attention."""
-    a, cache = self.attn(self.attn_norm(x), rope, cache, cache_index)
+  def __call__(self, x, rope, cache=None, cache_index=None, write_cache=False):
+    """x (B, L, d) -> (x, what Attention returns for the cache: None without one); as in Attention."""
+    a, cache = self.attn(self.attn_norm(x), rope, cache, cache_index, write_cache)
     x = constrain(x + a, ACT)
     x = constrain(x + self.mlp(self.mlp_norm(x)), ACT)
     return x, cache
@@ -99,34 +99,33 @@ class Psi(nnx.Module):
     _check_inputs(tokens, positions, modality, cfg)
     x = self.embed(tokens, positions, modality)
     rope = self.rotary(positions)
-    layer_index = None
+    index = layer_index = None
     if cache is not None:
       if cache_index is None:
         raise ValueError("hidden: a cache needs cache_index (tokens already in it per row, or 0)")
-      layer_index = (
-        0
-        if isinstance(cache_index, int) and cache_index == 0
-        else jnp.broadcast_to(jnp.asarray(cache_index, jnp.int32), tokens.shape[:1])
-      )
       _check_cache_layout(cache, cfg)
+      index = jnp.broadcast_to(jnp.asarray(cache_index, jnp.int32), tokens.shape[:1])
+      layer_index = 0 if isinstance(cache_index, int) and cache_index == 0 else index
     graph, stacked = nnx.split(self.blocks)
 
     def body(x, layer):
       state, layer_cache = layer
-      return nnx.merge(graph, state)(x, rope, layer_cache, layer_index)
+      return nnx.merge(graph, state)(x, rope, layer_cache, layer_index, write_cache=not cfg.scan_layers)
 
     if cfg.remat != "none" and cache is None:  # a cached pass (sampling) is never differentiated
       body = jax.checkpoint(body, policy=remat_policy(cfg.remat), prevent_cse=not cfg.scan_layers)
-    if cfg.scan_layers:
-      x, new_cache = jax.lax.scan(body, x, (stacked, cache))
-    else:
+    if cfg.scan_layers:  # the layers read the stacked cache; their new (k, v) are written after the scan
+      x, new_kv = jax.lax.scan(body, x, (stacked, cache))
+      new_cache = None if cache is None else kv_cache.write(cache, *new_kv, index)
+    else:  # each layer writes its new (k, v) into its own buffer (in place) and returns it
       layers = []
       for i in range(cfg.num_layers):
         layer_cache = None if cache is None else kv_cache.layer(cache, i)
         x, layer_cache = body(x, (jax.tree.map(lambda a, i=i: a[i], stacked), layer_cache))
         layers.append(layer_cache)
-      new_cache = None if cache is None else tuple(tuple(c[j] for c in layers) for j in range(2))
-    new_cache = None if cache is None else kv_cache.constrain_axes(new_cache)
+      new_cache = (
+        None if cache is None else kv_cache.constrain_axes(tuple(tuple(c[j] for c in layers) for j in range(2)))
+      )
     return self.final_norm(x), new_cache
 
   def logits(self, h):
