@@ -4,6 +4,7 @@ test module)."""
 
 from __future__ import annotations
 
+import dataclasses
 import functools
 
 from ml_collections import ConfigDict
@@ -24,8 +25,9 @@ def simulate_config(task: str = "nvs", out: str = "") -> ConfigDict:
   return c
 
 
-def micro_psi(vocab, seed: int = 0):
-  """The simulator tests' Psi: one layer of width 32 (fp32, plain attention), random weights."""
+def micro_psi(vocab, seed: int = 0, **overrides):
+  """The simulator tests' Psi: one layer of width 32 (fp32, plain attention), random weights;
+  `overrides` replace PsiConfig fields (e.g. unrolled layers, which keep one cache per layer)."""
   from p3sim_jax.model import PsiConfig, init_psi
 
   cfg = PsiConfig(
@@ -40,7 +42,7 @@ def micro_psi(vocab, seed: int = 0):
     remat="none",
     compute_dtype="float32",
   )
-  return init_psi(cfg, seed=seed)
+  return init_psi(dataclasses.replace(cfg, **overrides), seed=seed)
 
 
 @functools.cache

@@ -25,8 +25,7 @@ from p3sim_jax.train import sharding as sharding_lib
 SIZE = VOCAB.image_size
 
 
-@pytest.fixture(scope="module")
-def sim():
+def make_simulator(**psi_overrides):
   from data_pipeline.reference_codec import ReferenceCodec
 
   codecs = {
@@ -34,10 +33,15 @@ def sim():
     "depth": random_codec("depth", 2, 2),
     "flow": ReferenceCodec("flow", 2, VOCAB.specs["flow"].codebook_size, 16),
   }
-  psi = micro_psi(VOCAB)
+  psi = micro_psi(VOCAB, **psi_overrides)
   mesh = sharding_lib.make_mesh(ConfigDict(dict(data=2, fsdp=-1, tensor=1)))
   cfg = SimulatorConfig(memory=MemoryConfig(resolution=32), conditioning="frame")
   return Simulator.from_model(psi, VOCAB, codecs, cfg, mesh=mesh, length_bucket=512, step_bucket=128, prefill_chunk=512)
+
+
+@pytest.fixture(scope="module")
+def sim():
+  return make_simulator()
 
 
 @pytest.fixture(scope="module")
@@ -104,6 +108,15 @@ def test_batch_equals_separate_steps(sim, batch8):
   assert len({(o.prompt.counts["flow"], o.prompt.counts["depth_sparse"]) for o in outs}) >= 2
   assert len({o.rgb_codes.tobytes() for o in outs}) == len(outs)
   assert all(o.timings["batch"] == 8 for o in outs) and all(s.timings["batch"] == 1 for s in singles)
+
+
+def test_batch_equals_separate_steps_with_unrolled_layers(clips):
+  # unrolled layers keep one KV buffer per layer, written in place before each layer attends
+  # (the small config's decode path); scanned layers write after the scan (the fixture's)
+  sim = make_simulator(num_layers=2, scan_layers=False)
+  items = items_of(clips, PAIRS, 10)
+  for got, want in zip(sim.step_many(items), one_by_one(sim, items)):
+    assert_same_step(got, want)
 
 
 def test_padded_batch_with_samples_equals_separate_steps(sim, clips):
