@@ -18,6 +18,7 @@ Writes into `out_dir`:
 
 from __future__ import annotations
 
+import functools
 import json
 import logging
 import math
@@ -118,20 +119,8 @@ def _add_diagnostics(scored: list, predictor) -> None:
   the item."""
   items = [item for _, item in scored]
   many = getattr(predictor, "diagnostics_many", None)
-  if callable(many) and len(items) > 1:
-    try:
-      extras = list(many(items))
-      if len(extras) != len(items):
-        raise RuntimeError(f"{predictor.name}.diagnostics_many returned {len(extras)} results for {len(items)} items")
-    except Exception as e:
-      extras = [e] * len(items)
-  else:
-    extras = []
-    for item in items:
-      try:
-        extras.append(predictor.diagnostics(item))
-      except Exception as e:
-        extras.append(e)
+  many = many if callable(many) and len(items) > 1 else None
+  extras = _batched_or_each(many, predictor.diagnostics, items, f"{predictor.name}.diagnostics_many")
   for (rec, item), extra in zip(scored, extras):
     if isinstance(extra, Exception):
       rec["diagnostics_error"] = f"{type(extra).__name__}: {extra}"
@@ -148,18 +137,27 @@ def _predict(predictor, items: list, batch: int) -> list:
   `predict_many(requests, pad_to=batch)` gets the whole batch in one call (p3sim: one batched
   simulator step); otherwise `predict` runs per item."""
   requests = [item.request() for item in items]
-  if batch > 1 and callable(getattr(predictor, "predict_many", None)):
+  many = getattr(predictor, "predict_many", None)
+  many = functools.partial(many, pad_to=batch) if batch > 1 and callable(many) else None
+  return _batched_or_each(many, predictor.predict, requests, f"{predictor.name}.predict_many")
+
+
+def _batched_or_each(many, one, args: list, what: str) -> list:
+  """`many(args)` in one call when given, else `one(arg)` per argument: each result, or the
+  Exception it raised. A failing batched call (or one returning the wrong number of
+  results) fails every item of it, each reported by name; a failing single call only its own."""
+  if many is not None:
     try:
-      preds = list(predictor.predict_many(requests, pad_to=batch))
-    except Exception as e:  # the whole call failed: every item of it, each reported by name
-      return [e] * len(items)
-    if len(preds) != len(items):
-      raise RuntimeError(f"{predictor.name}.predict_many returned {len(preds)} predictions for {len(items)} items")
-    return preds
+      out = list(many(args))
+      if len(out) != len(args):
+        raise RuntimeError(f"{what} returned {len(out)} results for {len(args)} items")
+    except Exception as e:
+      return [e] * len(args)
+    return out
   out = []
-  for request in requests:
+  for a in args:
     try:
-      out.append(predictor.predict(request))
+      out.append(one(a))
     except Exception as e:
       out.append(e)
   return out
