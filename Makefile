@@ -60,9 +60,10 @@ WORLD ?= runs/world
 SIZE ?= s
 WORLD_CODECS = rgb=$(WORLD)/hlq_rgb/codec depth=$(WORLD)/hlq_depth/codec flow=$(WORLD)/hlq_flow/codec
 WORLD_CFG = experiments/configs/world_cpu.py
+# Every checkpoint is kept (15 x 18 MB for `s`): the budget curve branches from steps 300 and 600 (README).
 world-cpu: setup $(WORLD)/store/index.json $(WORLD)/heldout_store/index.json
 	$(PY) -m experiments.pretrain --config $(WORLD_CFG):$(SIZE) --workdir $(WORLD)/psi_$(SIZE) --cpu_devices=1 \
-		--config.data.store=$(WORLD)/store --config.heldout.store=$(WORLD)/heldout_store
+		--config.data.store=$(WORLD)/store --config.heldout.store=$(WORLD)/heldout_store --config.checkpoint.keep=20
 	$(MAKE) --no-print-directory world-eval WORLD_RUN=$(WORLD)/psi_$(SIZE)
 
 # The scaling study (sizes s, m, l x 3 FLOP budgets) on the same stores.
