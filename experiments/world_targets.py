@@ -59,7 +59,7 @@ def budget_to_reach_zero(flops, margins) -> float | None:
   flops, margins = np.asarray(flops, np.float64)[order], np.asarray(margins, np.float64)[order]
   if margins[-1] >= 0:
     return float(flops[-1])
-  if flops.size < 2:
+  if np.unique(flops).size < 2:  # no slope (fit_per_doubling's condition)
     return None
   a, b = fit_per_doubling(flops, margins)
   if b <= 0:
@@ -190,17 +190,17 @@ def run_flops(workdir: str) -> float:
   from ml_collections import ConfigDict
 
   from p3sim_jax.model import PsiConfig
+  from p3sim_jax.simulator.loading import latest_step
   from p3sim_jax.train import flops, run_config
 
   full = ConfigDict(_load(os.path.join(workdir, run_config.FILE))["full"])
-  ckpts = os.path.join(workdir, "checkpoints")
-  steps = [int(d) for d in os.listdir(ckpts) if d.isdigit()] if os.path.isdir(ckpts) else []
-  if not steps:
-    raise FileNotFoundError(f"{ckpts}: no checkpoint")
+  step = latest_step(workdir)
+  if not step:
+    raise FileNotFoundError(f"{os.path.join(workdir, 'checkpoints')}: no checkpoint")
   per_step = flops.flops_per_step(
     PsiConfig.from_config(full.model), int(full.data.global_batch), int(full.sequence.length)
   )
-  return per_step * max(steps)
+  return per_step * step
 
 
 def main(argv) -> None:

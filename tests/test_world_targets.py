@@ -24,6 +24,7 @@ def test_budget_to_reach_zero_extrapolates_the_local_slope():
   assert wt.budget_to_reach_zero(xs, [-1.0, -1.5, -2.0]) is None  # worse with compute
   assert wt.budget_to_reach_zero(xs, [-1.0, -0.5, 0.1]) == 1e14  # met at the largest
   assert wt.budget_to_reach_zero([1e14], [-1.0]) is None  # one budget: no slope
+  assert wt.budget_to_reach_zero([1e14, 1e14], [-2.0, -1.0]) is None  # nor two runs at one budget
   assert wt.budget_to_reach_zero(xs[::-1], ms[::-1]) == pytest.approx(1.6e15, rel=1e-9)  # any order
 
 
