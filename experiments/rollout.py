@@ -63,8 +63,28 @@ def build_simulator(config):
   sim_cfg = SimulatorConfig.from_config(config.simulator)
   vocab = Vocabulary.from_config(config.pretrain.sequence)
   codecs = load_codecs(dict(config.codecs), config.pretrain.sequence, make_reference=ReferenceCodec)
-  model, step = load_psi(config.pretrain, config.workdir, config.step or None)
-  return Simulator.from_model(model, vocab, codecs, sim_cfg), step
+  mesh, rules = sampler_mesh(config)
+  model, step = load_psi(config.pretrain, config.workdir, config.step or None, mesh=mesh)
+  return Simulator.from_model(model, vocab, codecs, sim_cfg, mesh=mesh, rules=rules), step
+
+
+def sampler_mesh(config):
+  """(mesh, logical-axis rules) the simulator samples under: config.sampler_mesh over this
+  process's devices (the rollout config's default when absent), the run's own rules."""
+  import math
+
+  import jax
+
+  from experiments.configs.rollout import sampler_mesh as default_mesh
+  from p3sim_jax.train import sharding as sharding_lib
+
+  mesh_cfg = config.get("sampler_mesh", None) or default_mesh()
+  devices = jax.local_devices()
+  sizes = [int(mesh_cfg[a]) for a in sharding_lib.MESH_AXES]
+  if -1 not in sizes and 0 < math.prod(sizes) <= len(devices):
+    devices = devices[: math.prod(sizes)]  # a mesh without -1 may use fewer devices (data=1: one)
+  mesh = sharding_lib.make_mesh(mesh_cfg, devices)
+  return mesh, sharding_lib.rules_from_config(config.pretrain)
 
 
 def load_rollout_clip(config):

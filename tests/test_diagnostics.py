@@ -139,6 +139,7 @@ def _diagnose_config(workdir, clips="", out=""):
   c.workdir, c.clips, c.out = workdir, clips, out
   c.simulator.memory.resolution = 32
   c.simulator.length_bucket, c.simulator.step_bucket, c.simulator.prefill_chunk = 512, 128, 512
+  c.sampler_mesh.data = 1  # one device: the mesh path has its own test (8 simulated devices share 2 cores)
   return c
 
 
@@ -257,6 +258,40 @@ def test_a_target_equal_to_its_source_is_copied_exactly(sim, forcer, clip):
   assert t["rgb"]["all"]["copy_acc"] == 1.0 and t["rgb"]["all"]["copy_nll"] == 0.0
   assert "covisible" not in t["rgb"]  # no ground-truth covisibility given: no such split
   assert t["rgb"]["all"]["carried"] > 0.9
+
+
+def test_sampler_mesh_splits_teacher_forced_prompts_over_the_devices_with_the_same_scores(sim, forcer, clip):
+  import jax
+
+  from experiments.configs import rollout as rollout_config
+  from experiments.rollout import sampler_mesh
+  from p3sim_jax.simulator.teacher_forcing import TeacherForcer
+  from p3sim_jax.train.sharding import ShardingConfigError
+
+  c = rollout_config.get_config()
+  mesh, rules = sampler_mesh(c)  # default: rows over every device, Psi replicated
+  assert dict(mesh.shape) == {"data": len(jax.local_devices()), "fsdp": 1, "tensor": 1} and len(mesh.devices.flat) == 8
+  c.sampler_mesh.update(dict(data=2, fsdp=-1))
+  assert dict(sampler_mesh(c)[0].shape) == {"data": 2, "fsdp": 4, "tensor": 1}
+  c.sampler_mesh.update(dict(data=3, fsdp=-1))
+  with pytest.raises(ShardingConfigError, match="not divisible by 3"):
+    sampler_mesh(c)
+  sharded = TeacherForcer(sim.sampler.graphdef, sim.sampler.params, mesh=mesh, rules=rules)
+  src = _source(sim, clip)
+  prompts = [sim.prepare(src, clip.poses[t % 4], clip.motions(0, t % 4), key=t).prompt for t in range(8)]
+  answers = [
+    {
+      "rgb": np.full((G, G, sim.vocab.specs["rgb"].n_codes), t, np.int32),
+      "depth": np.full((G, G, sim.vocab.specs["depth"].n_codes), t, np.int32),
+    }
+    for t in range(8)
+  ]
+  expect = forcer.score(sim.vocab, prompts, answers)
+  got = sharded.score(sim.vocab, prompts, answers)  # 8 prompts: one per device
+  for e, g in zip(expect, got):
+    np.testing.assert_array_equal(g.true, e.true)
+    np.testing.assert_allclose(g.nll, e.nll, atol=1e-5)
+    np.testing.assert_allclose(g.nll_vocab, e.nll_vocab, atol=1e-5)
 
 
 def test_diagnose_entry_point_writes_table_png_and_json(workdir, tmp_path, capsys):

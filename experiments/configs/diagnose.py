@@ -32,6 +32,7 @@ def get_config() -> ConfigDict:
   # the benchmark's target_frames), plus every adjacent pair (t, t + 1) when `adjacent`.
   c.pairs = ConfigDict(dict(source=0, targets=(3, -1), adjacent=True))
   c.batch = 8  # step prompts per forward pass
+  c.sampler_mesh = rollout_config.sampler_mesh()  # rows split over data x fsdp
   c.seed = 0  # patch orders: key = f(seed, pair name), as the evaluation predictor
   c.out = ""  # default: WORKDIR/diagnose
   return c

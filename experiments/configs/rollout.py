@@ -23,6 +23,16 @@ def simulator_config() -> ConfigDict:
   return ConfigDict(d)
 
 
+def sampler_mesh() -> ConfigDict:
+  """The sampler's (data, fsdp, tensor) mesh over this process's devices (one -1: the rest).
+
+  Rows (items x futures) split over data x fsdp. The default replicates Psi on every device
+  and splits rows over all of them: no gather of parameters per decode step. A model too
+  large for one device shards its parameters instead (fsdp=-1, data=1), as in training.
+  """
+  return ConfigDict(dict(data=-1, fsdp=1, tensor=1))
+
+
 def get_config() -> ConfigDict:
   c = ConfigDict()
   c.pretrain = tiny.get_config()
@@ -50,6 +60,7 @@ def get_config() -> ConfigDict:
   # (Simulator.step_many: one sampler call, rows split over the mesh). The evaluation
   # runner's batch is experiments/configs/evaluate.py's batch_items.
   c.batch_items = 8
+  c.sampler_mesh = sampler_mesh()
   c.out = ""  # default: WORKDIR/rollout_<case>_<index>
   # evaluation predictor: sample key = f(seed, item); diagnostics: teacher-forced NLL of each
   # item's truth beside the copy prior (one extra forward pass per item)

@@ -20,6 +20,7 @@ def get_config() -> ConfigDict:
   c.step = 0  # checkpoint step; 0 = latest
   c.codecs = base.codecs
   c.simulator = base.simulator
+  c.sampler_mesh = base.sampler_mesh
   c.task = "collision"  # nvs | rigid | joint | deformable | collision | agents | amodal | scene | object
   c.index = 0  # which held-out synthetic clip of the task's family
   c.frames = 4  # clip frames (the rollout predicts frames 1..steps)

@@ -82,6 +82,13 @@ def _cast_matrices(params, dtype):
   return jax.tree_util.tree_map_with_path(cast, params)
 
 
+def place_params(cfg, params, mesh: Mesh, rules=sharding_lib.RULES):
+  """Psi's parameters (a pure dict) placed on `mesh` with the training shardings of `rules`."""
+  abstract = nnx.state(nnx.eval_shape(lambda: Psi(cfg, rngs=nnx.Rngs(0))), nnx.Param)
+  specs = sharding_lib.param_specs(abstract, mesh, tuple(rules))
+  return jax.device_put(params, sharding_lib.to_shardings(specs, mesh))
+
+
 class _Progress:
   """Host side of the decode loop's progress callback: one log line per step reached (the
   callback may fire once per device under a mesh), with the rate and an ETA."""
@@ -164,9 +171,7 @@ class Sampler:
     if min(self.length_bucket, self.step_bucket, self.prefill_chunk) < 1:
       raise ValueError("length_bucket, step_bucket and prefill_chunk must be >= 1")
     if mesh is not None:
-      abstract = nnx.state(nnx.eval_shape(lambda: Psi(self.cfg, rngs=nnx.Rngs(0))), nnx.Param)
-      specs = sharding_lib.param_specs(abstract, mesh, self.rules)
-      params = jax.device_put(params, sharding_lib.to_shardings(specs, mesh))
+      params = place_params(self.cfg, params, mesh, self.rules)
     if cast_params is None:
       cast_params = backend.platform(mesh) != "cpu"
     if cast_params:
