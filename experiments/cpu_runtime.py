@@ -65,3 +65,14 @@ def configure() -> None:
   sys.stdout.flush()
   sys.stderr.flush()
   os.execve(sys.executable, sys.orig_argv, env)
+
+
+def force_host_devices(count: int) -> None:
+  """Make the CPU backend expose `count` devices (XLA's forced host platform device count), so
+  a mesh can split rows over the host's cores. XLA reads XLA_FLAGS when the backend starts:
+  call this before the first JAX computation. count <= 0 leaves the setting alone."""
+  if count <= 0:
+    return
+  flag = "--xla_force_host_platform_device_count"
+  kept = [f for f in os.environ.get("XLA_FLAGS", "").split() if not f.startswith(flag)]
+  os.environ["XLA_FLAGS"] = " ".join([*kept, f"{flag}={int(count)}"])

@@ -42,7 +42,7 @@ import time
 import jax
 from absl import flags
 
-from experiments import cli
+from experiments import cli, cpu_runtime
 
 _CONFIGS = flags.DEFINE_list("configs", ["tiny", "small"], "Model configs (experiments/configs/NAME.py).")
 _ITEMS = flags.DEFINE_integer("items", 8, "Items (rollouts) per pass.")
@@ -53,6 +53,7 @@ _CONDITIONING = flags.DEFINE_enum(
   "conditioning", "memory", ["memory", "frame"], "Gamma from the scene memory (rollouts) or from the latest frame."
 )
 _COMPUTE_DTYPE = flags.DEFINE_string("compute_dtype", "", "Sampler compute dtype ('' = the model config's).")
+_HOST_DEVICES = flags.DEFINE_integer("host_devices", 0, "CPU host devices to split rows over (0: as the process has).")
 
 log = logging.getLogger("bench.rollout")
 PARTS = ("gamma", "memory", "encode", "prefill", "decode", "decode_codes", "labels", "sampler_host", "other")
@@ -64,6 +65,7 @@ def build_simulator(name: str):
   from p3sim_jax.model import PsiConfig, init_psi
   from p3sim_jax.sequence import Vocabulary
   from p3sim_jax.simulator import Simulator, SimulatorConfig
+  from p3sim_jax.train import sharding as sharding_lib
 
   config = cli.load_config_file(cli.config_path(name))
   if int(config.sequence.image_size) != 128:
@@ -80,6 +82,9 @@ def build_simulator(name: str):
   kw = dict(length_bucket=128, step_bucket=128)
   if _COMPUTE_DTYPE.value:
     kw["compute_dtype"] = _COMPUTE_DTYPE.value
+  devices = jax.local_devices()
+  if len(devices) > 1:  # rows over every device, Psi replicated: the rollout config's sampler_mesh
+    kw["mesh"] = sharding_lib.make_mesh(dict(data=len(devices), fsdp=1, tensor=1), devices)
   return Simulator.from_model(init_psi(cfg, seed=0), vocab, codecs, sim_cfg, **kw), cfg.param_count()
 
 
@@ -173,6 +178,7 @@ def bench_config(name: str, clips, batches, steps: int, samples: int) -> dict:
 
 def main(argv):
   del argv
+  cpu_runtime.force_host_devices(_HOST_DEVICES.value)  # before the backend starts
   logging.getLogger().setLevel(logging.INFO)
   batches = [int(b) for b in _BATCHES.value]
   steps, samples = _STEPS.value, _SAMPLES.value
@@ -189,6 +195,7 @@ def main(argv):
     "image_size": 128,
     "codecs": "reference",
     "conditioning": _CONDITIONING.value,
+    "devices": len(jax.local_devices()),
   }
   clips = make_clips(_ITEMS.value, steps + 1)
   per_config = {name: bench_config(name, clips, batches, steps, samples) for name in _CONFIGS.value}
