@@ -22,8 +22,9 @@ The rollout benchmark (experiments.bench.rollout) adds what does not batch (Gamm
 memory) on top.
 
 --host_devices N (CPU): run on N host devices (XLA's forced host platform device count),
-the rows split over them as the sampler splits them over a mesh's data axis; a row count
-that does not divide N is replicated. The last stdout line is one JSON object.
+the rows split over them as the sampler splits them over a mesh's data axis (a row count
+that does not divide N is replicated), or with --split heads, the heads, MLP and vocabulary
+over a tensor axis (every row on every device). The last stdout line is one JSON object.
 """
 
 from __future__ import annotations
@@ -44,7 +45,8 @@ _FILL = flags.DEFINE_integer("fill", 800, "Tokens in the cache at the first step
 _STEPS = flags.DEFINE_integer("steps", 128, "Decode steps per timed loop.")
 _REPEATS = flags.DEFINE_integer("repeats", 3, "Timed loops per measurement (median).")
 _SETTINGS = flags.DEFINE_enum("settings", "paper", ["paper", "greedy"], "Sampling settings (greedy: no top-k/top-p).")
-_HOST_DEVICES = flags.DEFINE_integer("host_devices", 0, "CPU host devices to split rows over (0: as the process has).")
+_HOST_DEVICES = flags.DEFINE_integer("host_devices", 0, "CPU host devices (0: as the process has).")
+_SPLIT = flags.DEFINE_enum("split", "rows", ["rows", "heads"], "Over several devices: rows (data) or heads (tensor).")
 
 log = logging.getLogger("bench.decode_step")
 SHORT_CONTEXT = 128
@@ -141,7 +143,9 @@ def build_sampler(name: str):
     dict(config.model.to_dict(), vocab_size=vocab.vocab_size, num_token_types=vocab.num_token_types)
   )
   devices = jax.local_devices()
-  mesh = sharding_lib.make_mesh(dict(data=len(devices), fsdp=1, tensor=1), devices) if len(devices) > 1 else None
+  n = len(devices)
+  shape = dict(data=n, fsdp=1, tensor=1) if _SPLIT.value == "rows" else dict(data=1, fsdp=1, tensor=n)
+  mesh = sharding_lib.make_mesh(shape, devices) if n > 1 else None
   return Sampler.from_model(init_psi(cfg, seed=0), mesh=mesh, progress_every=0), cfg
 
 
@@ -198,6 +202,7 @@ def main(argv) -> None:
     "fill": _FILL.value,
     "steps": _STEPS.value,
     "settings": _SETTINGS.value,
+    "split": _SPLIT.value,
     "load_avg_1min_start": round(load0, 2),
     "per_config": {},
   }
