@@ -154,7 +154,7 @@ def plan_case(
   from jax.sharding import NamedSharding
   from jax.sharding import PartitionSpec as P
 
-  from p3sim_jax.model import Psi, logical
+  from p3sim_jax.model import Psi
   from p3sim_jax.sampling import decode as decode_lib
   from p3sim_jax.sampling import filters
   from p3sim_jax.sampling import sampler as sampler_lib
@@ -180,11 +180,6 @@ def plan_case(
   shardings = nnx.to_pure_dict(shardings) if not isinstance(shardings, dict) else shardings
   params = jax.tree.map(lambda x, s: jax.ShapeDtypeStruct(x.shape, x.dtype, sharding=s), cast, shardings)
 
-  def rules_for(r):  # as Sampler._rules_for: rows that do not split over the batch axes replicate
-    if r % (mesh.shape["data"] * mesh.shape["fsdp"]) == 0:
-      return rules
-    return tuple(("batch", None) if name == "batch" else (name, t) for name, t in rules)
-
   replicated = NamedSharding(mesh, P())
 
   def spec(shape, dtype=jnp.int32):
@@ -208,9 +203,9 @@ def plan_case(
 
   def prefill(params, a):
     model = nnx.merge(graphdef, params)
-    with logical.axis_rules(mesh, rules_for(1)):
+    with sampler_lib.rows_context(mesh, rules, 1):
       state = decode_lib.prefill(model, a, cache_len=cache_len, chunk=chunk)
-    with logical.axis_rules(mesh, rules_for(rows)):
+    with sampler_lib.rows_context(mesh, rules, rows):
       return decode_lib.repeat_rows(state, num_samples)
 
   settings = filters.settings_arrays(filters.PAPER, rows)
@@ -220,7 +215,7 @@ def plan_case(
 
   def decode(params, state, a, keys, st):
     model = nnx.merge(graphdef, params)
-    with logical.axis_rules(mesh, rules_for(rows)):
+    with sampler_lib.rows_context(mesh, rules, rows):
       return decode_lib.decode(model, state, a, keys, st, k_cap=k_cap, value_width=width, return_logits=False)
 
   platform = mesh.devices.flat[0].platform

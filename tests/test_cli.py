@@ -108,8 +108,7 @@ def test_force_host_devices_gives_the_backend_that_many_cpu_devices_and_replaces
     "import os; from experiments import cpu_runtime; cpu_runtime.force_host_devices(3); import jax; "
     "print(len(jax.devices()), os.environ['XLA_FLAGS'])"
   )
-  env = dict(os.environ, JAX_PLATFORMS="cpu")
-  env["XLA_FLAGS"] = "--xla_force_host_platform_device_count=8"
+  env = dict(os.environ, JAX_PLATFORMS="cpu", XLA_FLAGS="--xla_force_host_platform_device_count=8")
   r = subprocess.run([sys.executable, "-c", code], env=env, cwd=ROOT, capture_output=True, text=True, timeout=120)
   assert r.returncode == 0, r.stderr
   count, flags_after = r.stdout.split(" ", 1)

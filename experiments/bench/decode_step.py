@@ -30,7 +30,6 @@ over a tensor axis (every row on every device). The last stdout line is one JSON
 from __future__ import annotations
 
 import json
-import logging
 import os
 import time
 
@@ -48,7 +47,6 @@ _SETTINGS = flags.DEFINE_enum("settings", "paper", ["paper", "greedy"], "Samplin
 _HOST_DEVICES = flags.DEFINE_integer("host_devices", 0, "CPU host devices (0: as the process has).")
 _SPLIT = flags.DEFINE_enum("split", "rows", ["rows", "heads"], "Over several devices: rows (data) or heads (tensor).")
 
-log = logging.getLogger("bench.decode_step")
 SHORT_CONTEXT = 128
 
 
@@ -77,16 +75,17 @@ def _arrays(rows: int, steps: int, fill: int, value_lo: int, width: int):
 
 def time_decode(sampler, rows: int, context: int, fill: int, steps: int, repeats: int) -> dict:
   """Median wall and CPU milliseconds per decode step of `sampler`'s model at `rows` rows."""
-  import contextlib
+  import functools
 
   import jax
   import jax.numpy as jnp
   import numpy as np
   from flax import nnx
 
-  from p3sim_jax.model import kv_cache, logical
+  from p3sim_jax.model import kv_cache
   from p3sim_jax.sampling import GREEDY, PAPER, filters
   from p3sim_jax.sampling import decode as decode_lib
+  from p3sim_jax.sampling.sampler import rows_context
 
   cfg = sampler.cfg
   width = min(1000, cfg.vocab_size // 2)
@@ -94,9 +93,7 @@ def time_decode(sampler, rows: int, context: int, fill: int, steps: int, repeats
   settings = filters.settings_arrays(GREEDY if _SETTINGS.value == "greedy" else PAPER, rows)
   k_cap = filters.candidate_cap(settings, width)
   keys = jax.vmap(lambda i: jax.random.fold_in(jax.random.key(0), i))(jnp.arange(rows))
-  shards = 1 if sampler.mesh is None else sampler.mesh.shape["data"] * sampler.mesh.shape["fsdp"]
-  split = sampler.mesh is not None and rows % shards == 0
-  ctx = (lambda: logical.axis_rules(sampler.mesh, sampler.rules)) if split else contextlib.nullcontext
+  ctx = functools.partial(rows_context, sampler.mesh, sampler.rules, rows)  # as the sampler runs `rows` rows
 
   def fresh_state(params):
     model = nnx.merge(sampler.graphdef, params)
@@ -167,13 +164,15 @@ def bench_config(name: str, rows_list, context: int, fill: int, steps: int, repe
       step_cpu_ms=full["cpu_ms"],
       short_step_ms=short["ms"],
       attention_ms_per_row=attention_ms / r,
-      attention_gib_per_s=(r * cache_bytes / 2**30) / max(attention_ms / 1e3, 1e-9),
+      # None where the cache attention is below the timing noise (a tiny model's short cache)
+      attention_gib_per_s=(r * cache_bytes / 2**30) / (attention_ms / 1e3) if attention_ms > 0 else None,
     )
+    rate = "n/a" if row["attention_gib_per_s"] is None else f"{row['attention_gib_per_s']:.1f} GiB/s"
     out["by_rows"][str(r)] = row
     print(
       f"{name} R={r}: step {row['step_ms']:.1f} ms ({row['step_cpu_ms']:.1f} CPU ms), "
       f"short cache {row['short_step_ms']:.1f} ms; cache attention {row['attention_ms_per_row']:.2f} ms "
-      f"per row ({out['cache_mib_per_row']:.0f} MiB per row at {row['attention_gib_per_s']:.1f} GiB/s)",
+      f"per row ({out['cache_mib_per_row']:.0f} MiB per row at {rate})",
       flush=True,
     )
   one = out["by_rows"].get("1")

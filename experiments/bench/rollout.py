@@ -83,8 +83,8 @@ def build_simulator(name: str):
   if _COMPUTE_DTYPE.value:
     kw["compute_dtype"] = _COMPUTE_DTYPE.value
   devices = jax.local_devices()
-  if len(devices) > 1:  # rows over every device, Psi replicated: the rollout config's sampler_mesh
-    kw["mesh"] = sharding_lib.make_mesh(dict(data=len(devices), fsdp=1, tensor=1), devices)
+  if len(devices) > 1:  # rows over every device, Psi replicated
+    kw["mesh"] = sharding_lib.make_mesh(rollout_config.sampler_mesh(), devices)
   return Simulator.from_model(init_psi(cfg, seed=0), vocab, codecs, sim_cfg, **kw), cfg.param_count()
 
 

@@ -89,6 +89,23 @@ def place_params(cfg, params, mesh: Mesh, rules=sharding_lib.RULES):
   return jax.device_put(params, sharding_lib.to_shardings(specs, mesh))
 
 
+def rules_for_rows(mesh: Mesh | None, rules, rows: int):
+  """The logical-axis rules for a call of `rows` rows on `mesh`: `rules` when the rows split
+  over its batch shards (data x fsdp), else the same with the batch replicated; None without
+  a mesh."""
+  if mesh is None:
+    return None
+  if rows % (mesh.shape["data"] * mesh.shape["fsdp"]) == 0:
+    return tuple(rules)
+  return tuple(("batch", None) if name == "batch" else (name, t) for name, t in rules)
+
+
+def rows_context(mesh: Mesh | None, rules, rows: int):
+  """A context that runs a call of `rows` rows under rules_for_rows (a no-op without a mesh)."""
+  rules = rules_for_rows(mesh, rules, rows) if rules is not None else None
+  return contextlib.nullcontext() if rules is None else logical.axis_rules(mesh, rules)
+
+
 class _Progress:
   """Host side of the decode loop's progress callback: one log line per step reached (the
   callback may fire once per device under a mesh), with the rate and an ETA."""
@@ -196,18 +213,10 @@ class Sampler:
 
   # ---- compiled halves ----------------------------------------------------------------------
   def _rules_for(self, rows: int):
-    if self.mesh is None:
-      return None
-    shards = self.mesh.shape["data"] * self.mesh.shape["fsdp"]
-    if rows % shards == 0:
-      return self.rules
-    return tuple(("batch", None) if name == "batch" else (name, t) for name, t in self.rules)
+    return rules_for_rows(self.mesh, self.rules, rows)
 
   def _ctx(self, rows: int):
-    rules = self._rules_for(rows)
-    if rules is None:
-      return contextlib.nullcontext()
-    return logical.axis_rules(self.mesh, rules)
+    return rows_context(self.mesh, self.rules, rows)
 
   def _prefill_impl(self, params, arrays, *, cache_len, chunk, num_samples):
     model = nnx.merge(self.graphdef, params)

@@ -18,7 +18,6 @@ vocabulary of 200k ids at 4096 tokens stays within a few hundred MB.
 
 from __future__ import annotations
 
-import contextlib
 import dataclasses
 
 import jax
@@ -26,8 +25,7 @@ import jax.numpy as jnp
 import numpy as np
 from flax import nnx
 
-from p3sim_jax.model import logical
-from p3sim_jax.sampling.sampler import place_params
+from p3sim_jax.sampling.sampler import place_params, rows_context
 from p3sim_jax.sequence import Vocabulary
 from p3sim_jax.simulator.prompt import StepPrompt
 
@@ -84,7 +82,8 @@ class TeacherForcer:
     self.cfg = nnx.merge(graphdef, params).cfg
     self.length_bucket, self.value_bucket = int(length_bucket), int(value_bucket)
     # mesh/rules (a sampler's): prompts split over the batch shards (data x fsdp) when their
-    # number divides them, as the sampler's rows do; otherwise every device scores them all.
+    # number divides them, as the sampler's rows do; otherwise every device scores them all
+    # (sampling.sampler.rows_context, the sampler's own rule).
     self.mesh, self.rules = mesh, None if rules is None else tuple(rules)
     if mesh is not None and self.rules is not None:
       self.params = place_params(self.cfg, params, mesh, self.rules)  # a no-op for a sampler's own
@@ -101,11 +100,6 @@ class TeacherForcer:
     kw.setdefault("mesh", sampler.mesh)
     kw.setdefault("rules", sampler.rules)
     return cls(sampler.graphdef, sampler.params, **kw)
-
-  def _ctx(self, rows: int):
-    if self.mesh is None or self.rules is None or rows % (self.mesh.shape["data"] * self.mesh.shape["fsdp"]):
-      return contextlib.nullcontext()
-    return logical.axis_rules(self.mesh, self.rules)
 
   def _score_impl(self, params, tokens, positions, modality, at, lo, hi, target, *, chunk):
     model = nnx.merge(self.graphdef, params)
@@ -179,7 +173,7 @@ class TeacherForcer:
       tok[b, :n], pos[b, :n], mod[b, :n] = r["tokens"], r["positions"], r["modality"]
       at[b, :k], lo[b, :k], hi[b, :k] = r["at"], r["lo"], r["hi"]
       tgt[b, :k] = r["tokens"][r["at"] + 1]
-    with self._ctx(B):
+    with rows_context(self.mesh, self.rules, B):
       nll, nll_vocab, correct = jax.device_get(self._fn(self.params, tok, pos, mod, at, lo, hi, tgt, chunk=chunk))
     out = []
     for b, r in enumerate(rows):
