@@ -59,6 +59,11 @@ def data_config(*, store: str = "runs/quickstart/store", global_batch: int = 16,
       # experiments.preprocess: also store flow over 2..flow_gaps frames (clips whose geometry
       # gives it); modes with flow then draw their gaps from the regimes below, up to this.
       flow_gaps=1,
+      # Target-RGB evidence rendered by Gamma (data_pipeline/rgb_render.py): experiments.
+      # preprocess stores it over gaps 1..flow_gaps, and modes with an `rgb_evidence`
+      # (source slot, target slot) pair give Psi those codes on the patches Gamma renders
+      # reliably, as the simulator's rgb_evidence="geometry" prompt does.
+      rgb_evidence=False,
       worker_count=2,  # grain worker processes per host (0: in the main process)
       worker_buffer_size=2,  # batches each worker prefetches
       read_threads=2,  # threads per worker reading and building examples

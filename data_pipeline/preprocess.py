@@ -26,7 +26,7 @@ import numpy as np
 
 from data_pipeline import clip_format
 from data_pipeline.store_integrity import missing_shards, verify_clip
-from data_pipeline.token_store import StoreWriter, flow_array, make_plan
+from data_pipeline.token_store import RENDER, StoreWriter, flow_array, make_plan, render_array
 
 log = logging.getLogger(__name__)
 
@@ -171,10 +171,18 @@ def check_codecs(codecs: Mapping[str, Codec], seq_cfg) -> None:
 
 
 def encode_clip(
-  clip: clip_format.Clip, codecs: Mapping[str, Codec], image_size: int, max_frames: int, batch: int, flow_gaps: int = 1
+  clip: clip_format.Clip,
+  codecs: Mapping[str, Codec],
+  image_size: int,
+  max_frames: int,
+  batch: int,
+  flow_gaps: int = 1,
+  rgb_render: bool = False,
 ) -> tuple[dict[str, np.ndarray], int, bool]:
   """The per-clip work of every engine (this loop, data_pipeline.distributed): fit, encode.
 
+  rgb_render: also Gamma's render of frame t into t + g for g = 1..flow_gaps, through the RGB
+  codec (data_pipeline/rgb_render.py), where the clip's geometry gives it.
   Returns ({store array: codes}, frames kept, whether the clip was truncated to max_frames).
   """
   arrays = fit_clip(clip, image_size)
@@ -191,20 +199,32 @@ def encode_clip(
     gaps.setdefault(1, arrays["flow"][: t - 1])
     for g, f in gaps.items():
       codes[flow_array(g)] = encode_frames(codecs["flow"], f, batch)
+  if rgb_render and arrays["depth"] is not None and t > 1:
+    from data_pipeline.rgb_render import render_codes, render_pairs
+
+    renders = render_pairs(clip, arrays["rgb"][:t], arrays["depth"][:t], t, flow_gaps, codecs["rgb"].patch)
+    for g, (image, valid) in renders.items():
+      codes[render_array(g)] = render_codes(image, valid, lambda x: encode_frames(codecs["rgb"], x, batch))
   return codes, t, truncated
 
 
-def store_plan(names: list[str], codecs: Mapping[str, Codec], seq_cfg, max_frames: int, flow_gaps: int = 1) -> dict:
+def store_plan(
+  names: list[str], codecs: Mapping[str, Codec], seq_cfg, max_frames: int, flow_gaps: int = 1, rgb_render: bool = False
+) -> dict:
   """The store's plan.json for these clips and codecs (every engine writes the same store)."""
+  modalities = {
+    m: {"n_codes": c.n_codes, "codebook_size": c.codebook_size, "codec": c.identity} for m, c in codecs.items()
+  }
+  if rgb_render:
+    rgb = codecs["rgb"]
+    modalities[RENDER] = {"n_codes": rgb.n_codes + 1, "codebook_size": rgb.codebook_size, "codec": rgb.identity}
   return make_plan(
     image_size=seq_cfg.image_size,
     patch_size=seq_cfg.patch_size,
     max_frames=max_frames,
     clip_names=names,
-    flow_gaps=flow_gaps if "flow" in codecs else 1,
-    modalities={
-      m: {"n_codes": c.n_codes, "codebook_size": c.codebook_size, "codec": c.identity} for m, c in codecs.items()
-    },
+    flow_gaps=flow_gaps if "flow" in codecs or rgb_render else 1,
+    modalities=modalities,
   )
 
 
@@ -268,8 +288,10 @@ def preprocess(
   batch: int = 16,
   progress: Callable | None = None,
   flow_gaps: int = 1,
+  rgb_render: bool = False,
 ) -> Summary:
-  """flow_gaps: G > 1 also stores flow over 2..G frames where a clip's geometry gives it."""
+  """flow_gaps: G > 1 also stores flow over 2..G frames where a clip's geometry gives it.
+  rgb_render: also store Gamma's rendered RGB codes over gaps 1..G (data_pipeline.rgb_render)."""
   check_codecs(codecs, seq_cfg)
   i, n = shard
   if not 0 <= i < n:
@@ -285,7 +307,7 @@ def preprocess(
     max_frames = max(frames.values())
   if max_frames < 1:
     raise ValueError(f"max_frames must be >= 1, got {max_frames}")
-  plan = store_plan(names, codecs, seq_cfg, max_frames, flow_gaps)
+  plan = store_plan(names, codecs, seq_cfg, max_frames, flow_gaps, rgb_render)
   writer = StoreWriter(out, plan)
   mine = list(range(i, len(paths), n))
   summary = Summary(planned=len(paths), assigned=len(mine))
@@ -329,7 +351,7 @@ def preprocess(
       if bar:
         bar.update(1)
       continue
-    codes, t, truncated = encode_clip(clip, codecs, seq_cfg.image_size, max_frames, batch, flow_gaps)
+    codes, t, truncated = encode_clip(clip, codecs, seq_cfg.image_size, max_frames, batch, flow_gaps, rgb_render)
     summary.truncated += int(truncated)
     writer.write_clip(name, codes)
     summary.written += 1

@@ -45,6 +45,12 @@ class Mode:
   # Per slot: probability that its depth segment comes before its RGB (None: the recipe's
   # depth_before_rgb_prob for every slot). Lets a mode fix the simulator's exact layout.
   depth_before_rgb: tuple[float, ...] | None = None
+  # (source slot, target slot): the target's RGB patches that Gamma renders reliably from the
+  # source frame are given as evidence (the store's rendered codes, unsupervised, just before
+  # the target slot's depth and RGB), the other patches stay supervised targets: the
+  # simulator's rgb_evidence="geometry" prompt (training_sequences.SequenceBuilder). Used
+  # only when the recipe's rgb_evidence is on and the store holds renders for the gap.
+  rgb_evidence: tuple[int, int] | None = None
 
 
 @dataclasses.dataclass(frozen=True)
@@ -97,10 +103,28 @@ class SequenceRecipe:
   """Parsed and validated `data.modes` / `data.regimes` for one sequence length."""
 
   def __init__(
-    self, vocab: Vocabulary, modes: list[Mode], regimes: list[Regime], length: int, depth_before_rgb_prob: float = 0.5
+    self,
+    vocab: Vocabulary,
+    modes: list[Mode],
+    regimes: list[Regime],
+    length: int,
+    depth_before_rgb_prob: float = 0.5,
+    rgb_evidence: bool = False,
   ):
     self.vocab, self.length = vocab, int(length)
     self.depth_before_rgb_prob = float(depth_before_rgb_prob)
+    self.rgb_evidence = bool(rgb_evidence)
+    for m in modes:
+      if m.rgb_evidence is not None:
+        src, tgt = m.rgb_evidence
+        if not (0 <= src < tgt < min(m.frames)) or "rgb" not in m.modalities:
+          raise ValueError(
+            f"mode {m.name}: rgb_evidence {m.rgb_evidence} must be (source, target) slots with "
+            f"0 <= source < target < {min(m.frames)} frames, in a mode with rgb"
+          )
+        if m.keep.get(f"rgb_{tgt}", m.keep["rgb_rest"]) != (1.0, 1.0):
+          raise ValueError(f"mode {m.name}: rgb_evidence needs every RGB patch of slot {tgt} kept (keep.rgb_{tgt}=(1, 1))")
+    self.modes = {m.name: m for m in modes}
     self.regimes = [r for r in regimes if r.prob > 0]
     if not self.regimes:
       raise ValueError("data.regimes: at least one regime needs prob > 0")
@@ -162,9 +186,20 @@ class SequenceRecipe:
         order = tuple(float(x) for x in order)
         if len(order) < max(int(f) for f in m.frames) or not all(0.0 <= x <= 1.0 for x in order):
           raise ValueError(f"mode {name} depth_before_rgb: one probability in [0, 1] per slot, got {order}")
-      modes.append(Mode(name, float(m.prob), _modalities(m.modalities), tuple(int(f) for f in m.frames), keep, order))
+      evidence = m.get("rgb_evidence", None)
+      evidence = None if evidence is None else (int(evidence[0]), int(evidence[1]))
+      modes.append(
+        Mode(name, float(m.prob), _modalities(m.modalities), tuple(int(f) for f in m.frames), keep, order, evidence)
+      )
     regimes = [Regime(name, float(r.prob), (int(r.gap[0]), int(r.gap[1]))) for name, r in d.regimes.items()]
-    return cls(vocab, modes, regimes, length or config.sequence.length, d.depth_before_rgb_prob)
+    return cls(
+      vocab,
+      modes,
+      regimes,
+      length or config.sequence.length,
+      d.depth_before_rgb_prob,
+      rgb_evidence=bool(d.get("rgb_evidence", False)),
+    )
 
   def _structure(self, m: Mode, f: int) -> Structure:
     p = self.vocab.num_patches

@@ -33,9 +33,10 @@ def index_problem(index: Any) -> str | None:
     return f"'clips.row' must index 'clip_names' (0..{len(names) - 1})"
   if not all(isinstance(t, int) and t > 0 for t in clips["frames"]):
     return "'clips.frames' must be positive integers"
-  gaps = clips.get("flow_gaps")
-  if gaps is not None and (
-    not isinstance(gaps, list) or len(gaps) != len(clips["row"]) or not all(isinstance(g, int) for g in gaps)
-  ):
-    return "'clips.flow_gaps' must be one integer per clip"
+  for key in ("flow_gaps", "render_gaps"):
+    gaps = clips.get(key)
+    if gaps is not None and (
+      not isinstance(gaps, list) or len(gaps) != len(clips["row"]) or not all(isinstance(g, int) for g in gaps)
+    ):
+      return f"'clips.{key}' must be one integer per clip"
   return None

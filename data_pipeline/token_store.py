@@ -13,6 +13,11 @@ Layout under STORE (a local path or any tensorstore kvstore URL, e.g. gs://bucke
                           frames, g = 2..G: (num_clips, frames - g, ...), t -> t+g at frame t.
                           A clip whose geometry cannot give it (data_pipeline.pair_flow) has
                           fewer gaps; index.json's clips.flow_gaps says how many.
+  codes/rgb_render@<g>/   (only when the plan has the "rgb_render" modality) the RGB codes of
+                          frame t rendered into frame t+g by Gamma, g = 1..G (data_pipeline.
+                          rgb_render): (num_clips, frames - g, Hp, Wp, n_rgb + 1), the last
+                          channel 1 where Gamma renders the patch reliably (the simulator's
+                          rgb evidence), else 0. clips.render_gaps says how many gaps a clip has.
   complete/<row>.json     written after a clip's arrays: {name, row, frames, modalities,
                           digests}. A clip without it is not in the store (a killed write
                           is redone).
@@ -61,21 +66,42 @@ def code_dtype(codebook_size: int) -> str:
   return "uint16" if codebook_size <= 1 << 16 else "int32"
 
 
+RENDER = "rgb_render"  # the store "modality" of Gamma's rendered RGB codes (+ a validity channel)
+GAPPED = ("flow", RENDER)  # arrays per frame gap g, stored at the pair's first frame
+
+
 def flow_array(gap: int) -> str:
   """Name of the store array holding flow over `gap` frames ("flow" for adjacent frames)."""
   return "flow" if int(gap) == 1 else f"flow@{int(gap)}"
+
+
+def render_array(gap: int) -> str:
+  """Name of the store array holding frame t's RGB rendered into frame t + `gap` (codes + valid)."""
+  return f"{RENDER}@{int(gap)}"
+
+
+def gap_array(modality: str, gap: int) -> str:
+  return flow_array(gap) if modality == "flow" else render_array(gap)
 
 
 def stored_arrays(modalities: Mapping[str, Mapping[str, Any]]) -> dict[str, tuple[str, int]]:
   """{array name: (modality, frames fewer than the clip)} for a plan's modalities."""
   out = {}
   for m, spec in modalities.items():
-    if m == "flow":
+    if m in GAPPED:
       for g in range(1, int(spec.get("gaps", 1)) + 1):
-        out[flow_array(g)] = (m, g)
+        out[gap_array(m, g)] = (m, g)
     else:
       out[m] = (m, 0)
   return out
+
+
+def clip_gaps(codes: Mapping[str, Any], modality: str) -> int:
+  """How many gaps 1..k of a gapped modality a clip's arrays hold (0: none)."""
+  k = 0
+  while gap_array(modality, k + 1) in codes:
+    k += 1
+  return k
 
 
 def codes_digest(codes: np.ndarray, dtype: str) -> str:
@@ -165,9 +191,11 @@ def make_plan(
   modalities: Mapping[str, Mapping[str, Any]],
   flow_gaps: int = 1,
 ) -> dict:
-  """modalities: {m: {"n_codes", "codebook_size", "codec"}} for every modality stored.
+  """modalities: {m: {"n_codes", "codebook_size", "codec"}} for every modality stored
+  ("rgb_render": n_codes is the RGB codec's + 1, the validity channel).
 
-  flow_gaps: G > 1 also stores flow over 2..G frames (codes/flow@g, see the module doc).
+  flow_gaps: G > 1 also stores flow over 2..G frames (codes/flow@g, see the module doc);
+  rgb_render is stored over gaps 1..G.
   """
   flow_gaps = int(flow_gaps)
   if not 1 <= flow_gaps < max(int(max_frames), 2):
@@ -192,6 +220,8 @@ def make_plan(
   }
   if flow_gaps > 1 and "flow" in plan["modalities"]:
     plan["modalities"]["flow"]["gaps"] = flow_gaps
+  if RENDER in plan["modalities"]:
+    plan["modalities"][RENDER]["gaps"] = flow_gaps
   return plan
 
 
@@ -252,11 +282,10 @@ class StoreWriter:
     unknown = sorted(set(codes) - set(self.layout))
     if unknown:
       raise StoreError(f"clip {name!r}: arrays {unknown} are not in the store's plan ({sorted(self.layout)})")
-    gaps = 0
-    while flow_array(gaps + 1) in codes:
-      gaps += 1
-    if sum(1 for a in codes if self.layout[a][0] == "flow") != gaps:
-      raise StoreError(f"clip {name!r}: flow gaps must be 1..k without holes, got {sorted(codes)}")
+    gaps = {m: clip_gaps(codes, m) for m in GAPPED}
+    for m in GAPPED:
+      if sum(1 for a in codes if self.layout[a][0] == m) != gaps[m]:
+        raise StoreError(f"clip {name!r}: {m} gaps must be 1..k without holes, got {sorted(codes)}")
     frames = int(codes["rgb"].shape[0])
     futures, digests = [], {}
     for a, c in codes.items():
@@ -276,8 +305,10 @@ class StoreWriter:
       f.result()
     mods = sorted({self.layout[a][0] for a in codes})
     record = {"name": name, "row": row, "frames": frames, "modalities": mods, "digests": digests}
-    if gaps > 1:
-      record["flow_gaps"] = gaps
+    if gaps["flow"] > 1:
+      record["flow_gaps"] = gaps["flow"]
+    if gaps[RENDER]:
+      record["render_gaps"] = gaps[RENDER]
     self.kv.write_json(f"complete/{row:09d}.json", record)
     self.kv.delete(f"bad/{row:09d}.json")
 
@@ -312,6 +343,8 @@ def write_index(kv: _Kv, plan: dict, records: Sequence[dict], bad: Sequence[str]
   }
   if "gaps" in plan["modalities"].get("flow", {}):
     index["clips"]["flow_gaps"] = [int(r.get("flow_gaps", int("flow" in r["modalities"]))) for r in records]
+  if RENDER in plan["modalities"]:
+    index["clips"]["render_gaps"] = [int(r.get("render_gaps", 0)) for r in records]
   kv.write_json("index.json", index)
 
 
@@ -347,6 +380,8 @@ class TokenStore:
     # Longest flow gap stored per clip (0: no flow; 1: adjacent frames only).
     has_flow = self.has.get("flow", np.zeros(len(self.rows), bool))
     self.flow_gaps = np.asarray(clips.get("flow_gaps", has_flow.astype(np.int64)), np.int64)
+    # Longest gap of Gamma's rendered RGB per clip (0: none, e.g. a store built without it).
+    self.render_gaps = np.asarray(clips.get("render_gaps", np.zeros(len(self.rows), np.int64)), np.int64)
     self.layout = stored_arrays(self.modalities)
     self.names = [index["clip_names"][r] for r in self.rows]
     self._arrays = None
@@ -379,6 +414,11 @@ class TokenStore:
         )
     if "rgb" not in self.modalities:
       problems.append("store has no rgb codes")
+    render, rgb = self.modalities.get(RENDER), self.modalities.get("rgb")
+    if render is not None and rgb is not None and (
+      (render["n_codes"], render["codebook_size"]) != (rgb["n_codes"] + 1, rgb["codebook_size"])
+    ):
+      problems.append(f"{RENDER} has {render['n_codes']} channels x {render['codebook_size']}, rgb needs n_codes + 1")
     if problems:
       raise StoreError(f"token store {self.path} does not fit the sequence config: " + "; ".join(problems))
 

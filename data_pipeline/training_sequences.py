@@ -10,7 +10,7 @@ from __future__ import annotations
 import numpy as np
 
 from data_pipeline.sequence_recipe import Plan, SequenceRecipe
-from data_pipeline.token_store import TokenStore, flow_array
+from data_pipeline.token_store import TokenStore, flow_array, render_array
 from p3sim_jax.sequence.serialize import serialize_blocks
 
 
@@ -26,6 +26,13 @@ class SequenceBuilder:
   def __init__(self, store: TokenStore, recipe: SequenceRecipe, seed: int, *, with_index: bool = False):
     store.check_compatible(recipe.vocab)
     self.store, self.recipe, self.seed, self.with_index = store, recipe, int(seed), with_index
+    wants = [m.name for m in recipe.modes.values() if m.rgb_evidence is not None and m.prob > 0]
+    if recipe.rgb_evidence and wants and not (len(store) and store.render_gaps.max() > 0):
+      raise ValueError(
+        f"data.rgb_evidence is on and modes {wants} take rendered target-RGB evidence, but the token store "
+        f"{store.path} holds no rgb_render arrays: rebuild it with experiments.preprocess and "
+        f"--config.data.rgb_evidence=True (or train with --config.data.rgb_evidence=False)"
+      )
     self.vocab = recipe.vocab
     # Per clip: which modalities it has, as a bitmask (3M clips must not cost 3M dicts).
     mods = list(store.modalities)
@@ -46,6 +53,20 @@ class SequenceBuilder:
       rng, int(self.store.frames[clip]), self._has_of_mask[int(self._mask[clip])], int(self.store.flow_gaps[clip])
     )
 
+  def rgb_evidence_pair(self, plan: Plan, clip: int) -> tuple[int, int, int] | None:
+    """(source slot, target slot, gap) of the plan's rendered target-RGB evidence, or None
+    (the recipe's rgb_evidence is off, the mode has none, or the store has no render for the gap)."""
+    mode = self.recipe.modes.get(plan.mode)
+    if not self.recipe.rgb_evidence or mode is None or mode.rgb_evidence is None:
+      return None
+    src, tgt = mode.rgb_evidence
+    if tgt >= len(plan.frames):
+      return None
+    gap = int(plan.frames[tgt]) - int(plan.frames[src])
+    if not 1 <= gap <= int(self.store.render_gaps[clip]):
+      return None
+    return src, tgt, gap
+
   def build(self, plan: Plan, clip: int) -> dict[str, np.ndarray]:
     v = self.vocab
     # One store read per array (modality, or flow over one gap), covering every frame it needs.
@@ -56,25 +77,39 @@ class SequenceBuilder:
         need.setdefault(a, [])
         if f not in need[a]:
           need[a].append(f)
+    evidence = self.rgb_evidence_pair(plan, clip)
+    if evidence is not None:
+      src, _, gap = evidence
+      need[render_array(gap)] = [int(plan.frames[src])]
     names = list(need)
     grids = dict(zip(names, self.store.read([(a, clip, need[a]) for a in names])))
 
-    n = int(plan.counts.sum())
-    modality = np.empty(n, np.int64)
-    slot = np.empty(n, np.int64)
-    patch = np.concatenate(plan.patches) if n else np.zeros(0, np.int64)
-    codes = np.zeros((n, v.max_codes), np.int64)
-    sup = np.empty(n, bool)
-    o = 0
+    # Segments as (modality, slot, patch indices, codes (k, n), supervised), in sequence order.
+    segments = []
     for (m, t), k, idx in zip(plan.segments, plan.counts, plan.patches):
       if not k:
         continue
       a, f = _array_and_frame(plan, m, t)
       g = grids[a][need[a].index(f)].reshape(v.num_patches, -1)
+      segments.append((m, t, idx, g[idx], t >= v.unsupervised_slots))
+    if evidence is not None:
+      render = grids[render_array(evidence[2])][0].reshape(v.num_patches, -1)
+      segments = with_rgb_evidence(segments, evidence[1], render)
+
+    n = int(plan.counts.sum())
+    modality = np.empty(n, np.int64)
+    slot = np.empty(n, np.int64)
+    patch = np.empty(n, np.int64)
+    codes = np.zeros((n, v.max_codes), np.int64)
+    sup = np.empty(n, bool)
+    o = 0
+    for m, t, idx, c, supervised in segments:
+      k = len(idx)
       modality[o : o + k] = v.modality_index[m]
       slot[o : o + k] = t
-      codes[o : o + k, : g.shape[1]] = g[idx]
-      sup[o : o + k] = t >= v.unsupervised_slots
+      patch[o : o + k] = idx
+      codes[o : o + k, : c.shape[1]] = c
+      sup[o : o + k] = supervised
       o += k
     seq = serialize_blocks(v, modality, slot, patch, codes, sup, check=False)
     out = {"tokens": seq.tokens, "positions": seq.positions, "modality": seq.modality, "loss_weights": seq.loss_weights}
@@ -89,6 +124,28 @@ class SequenceBuilder:
     if self.with_index:
       out["example_index"] = np.int32(global_index % (1 << 31))
     return out
+
+
+def with_rgb_evidence(segments: list, target: int, render: np.ndarray) -> list:
+  """Split the target slot's RGB segment by Gamma's render (P, n_rgb + 1: codes, valid):
+  its patches that the render covers reliably become an unsupervised evidence segment with
+  the rendered codes, placed before the target slot's depth and RGB (after its flow), as the
+  simulator's prompt has it (rgb_sparse, then depth, then the RGB queries); the others stay
+  supervised targets with their true codes, in their order. The token count is unchanged."""
+  out, where, rendered = [], None, None
+  for seg in segments:
+    m, t, idx, codes, supervised = seg
+    if where is None and t == target and m != "flow":
+      where = len(out)
+    if m == "rgb" and t == target:
+      valid = render[idx, -1] == 1
+      rendered = ("rgb", t, idx[valid], render[idx[valid], :-1], False)
+      seg = ("rgb", t, idx[~valid], codes[~valid], supervised)
+    out.append(seg)
+  if rendered is None or not len(rendered[2]):
+    return segments
+  out.insert(where, rendered)
+  return [s for s in out if len(s[2])]
 
 
 def _array_and_frame(plan: Plan, modality: str, slot: int) -> tuple[str, int]:

@@ -100,6 +100,7 @@ def main(argv):
     batch=BATCH.value,
     progress=tqdm,
     flow_gaps=int(config.data.get("flow_gaps", 1)),
+    rgb_render=bool(config.data.get("rgb_evidence", False)),
   )
   d = summary.as_dict()
   verified = f" ({d['verified']} verified)" if VERIFY.value else ""

@@ -47,6 +47,7 @@ def main(argv):
     max_frames=single.MAX_FRAMES.value,
     batch=single.BATCH.value,
     flow_gaps=int(config.data.get("flow_gaps", 1)),
+    rgb_render=bool(config.data.get("rgb_evidence", False)),
     address=ADDRESS.value,
     progress=tqdm,
   )

@@ -86,7 +86,7 @@ class EncodeClips:
         else:
           o = self.opts
           codes, frames, truncated = encode_clip(
-            clip, self.codecs, o["image_size"], o["max_frames"], o["batch"], o["flow_gaps"]
+            clip, self.codecs, o["image_size"], o["max_frames"], o["batch"], o["flow_gaps"], o["rgb_render"]
           )
           self.writer.write_clip(name, codes)
       for k, v in zip(out, (row, name, status, frames, truncated, reason)):
@@ -106,6 +106,7 @@ def preprocess_ray(
   max_frames: int | None = None,
   batch: int = 16,
   flow_gaps: int = 1,
+  rgb_render: bool = False,
   address: str | None = None,
   progress: Callable | None = None,
 ) -> RaySummary:
@@ -129,7 +130,7 @@ def preprocess_ray(
     if not readable:
       raise BadClipError(f"no readable clips under {clips_dir}")
     max_frames = max(readable.values())
-  plan = store_plan(names, codecs, seq_cfg, max_frames, flow_gaps)
+  plan = store_plan(names, codecs, seq_cfg, max_frames, flow_gaps, rgb_render)
   writer = StoreWriter(out, plan)
   done = writer.completed_rows()
   todo = [r for r in range(len(paths)) if r not in done]
@@ -141,7 +142,7 @@ def preprocess_ray(
       ray.init(address=address, include_dashboard=False, log_to_driver=False, **kw)
     ctx = ray.data.DataContext.get_current()
     ctx.enable_progress_bars = False  # ours below counts clips, not blocks
-    opts = {"image_size": seq_cfg.image_size, "max_frames": max_frames, "batch": batch, "flow_gaps": flow_gaps}
+    opts = {"image_size": seq_cfg.image_size, "max_frames": max_frames, "batch": batch, "flow_gaps": flow_gaps, "rgb_render": rgb_render}
     items = [{"row": r, "path": os.path.abspath(paths[r]), "name": names[r]} for r in todo]
     ds = ray.data.from_items(items, override_num_blocks=max(1, -(-len(items) // clips_per_batch)))
     ds = ds.map_batches(

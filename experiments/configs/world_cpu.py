@@ -44,6 +44,9 @@ def data_modes() -> dict:
       frames=(4,),
       keep=dict(keep(), rgb_0=FULL, depth_0=FULL, flow_1=(0.05, 1.0), depth_1=FULL, rgb_1=FULL),
       depth_before_rgb=(0.0, 1.0, 0.5, 0.5),  # the simulator's order: I0 D0 | F D1 I1
+      # With data.rgb_evidence: I1's patches Gamma renders from frame 0 are evidence (their
+      # rendered codes), the rest are targets: I0 D0 | F [I1 rendered] D1 [I1 holes].
+      rgb_evidence=(0, 1),
     ),
     # I_anchor | I_t-1 D_t-1 | F D_t I_t | one more slot: a rollout step after the first.
     anchor_step=dict(
@@ -62,6 +65,7 @@ def data_modes() -> dict:
         rgb_2=FULL,
       ),
       depth_before_rgb=(0.5, 0.0, 1.0, 0.5),
+      rgb_evidence=(1, 2),
     ),
     rgb_depth_flow=dict(prob=0.2, modalities="rgb,depth,flow", frames=(4,), keep=keep()),
     # (no RGB-video mode: with depth capped at 25% no 4-frame sequence fills 2048 tokens)
@@ -81,6 +85,9 @@ def get_config(size: str = "s") -> ConfigDict:
   base.set_sequence(c, image_size=128, length=2048, codebook_size=1000)
   c.data = cs.data_config(store="runs/world/store", global_batch=8)
   c.data.update(dict(source="pipeline", final_seq_len=0, final_seq_len_steps=0, worker_count=1, flow_gaps=7))
+  # Target-RGB evidence rendered by Gamma in sim_step / anchor_step (README "Target RGB from
+  # the geometry"); False trains the paper's pathway, where Psi sees no target RGB.
+  c.data.rgb_evidence = True
   c.data.synthetic = base.get_config().data.synthetic
   c.data.modes = data_modes()
   c.data.regimes = dict(

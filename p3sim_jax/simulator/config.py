@@ -9,6 +9,8 @@ from typing import Any
 from geometry import GeometrizerConfig, MemoryConfig
 
 CONDITIONING = ("memory", "frame")
+RGB_EVIDENCE = ("none", "geometry")
+COMPOSITE = ("none", "covisible")
 
 
 def sampling_preset(name: str) -> dict:
@@ -49,6 +51,17 @@ class SimulatorConfig:
   # Where Gamma's exact sparse depth is valid, the output depth keeps it instead of its
   # codec reconstruction (the memory then fuses exact geometry there).
   paste_evidence_depth: bool = True
+  # Target-RGB evidence (README "Target RGB from the geometry"). "none": the paper's pathway,
+  # Psi draws every target RGB patch. "geometry": Gamma renders the source pixels into the
+  # target through the same surfaces and z-test as the sparse depth (the scene memory: from
+  # every frame seen so far), and the RGB codes of the patches it renders reliably are
+  # evidence (rgb_sparse); Psi draws only the others, the disoccluded and uncertain ones.
+  rgb_evidence: str = "none"
+  # Readout, beyond the paper. "none": Psi's decoded frame. "covisible": Gamma's rendered
+  # pixels where it marks RGB valid, Psi's elsewhere, blended over `composite_blend` pixels
+  # inside the rendered region's edge (composite.py).
+  composite: str = "none"
+  composite_blend: float = 2.0
   # "memory": Gamma from the persistent scene memory (every frame so far); "frame": from
   # the latest frame alone (geometry.geometrize).
   conditioning: str = "memory"
@@ -62,10 +75,21 @@ class SimulatorConfig:
   def __post_init__(self):
     if self.conditioning not in CONDITIONING:
       raise ValueError(f"conditioning must be one of {CONDITIONING}, got {self.conditioning!r}")
+    if self.rgb_evidence not in RGB_EVIDENCE:
+      raise ValueError(f"rgb_evidence must be one of {RGB_EVIDENCE}, got {self.rgb_evidence!r}")
+    if self.composite not in COMPOSITE:
+      raise ValueError(f"composite must be one of {COMPOSITE}, got {self.composite!r}")
+    if not self.composite_blend >= 0:
+      raise ValueError(f"composite_blend must be >= 0 pixels, got {self.composite_blend}")
     if not (self.use_flow or self.use_sparse_depth):
       raise ValueError("a step needs some geometric evidence: use_flow or use_sparse_depth")
     if not 0 < self.top_p <= 1:
       raise ValueError(f"top_p must be in (0, 1], got {self.top_p}")
+
+  @property
+  def renders_rgb(self) -> bool:
+    """Gamma (and the scene memory) must carry colour: for evidence or for the composite."""
+    return self.rgb_evidence != "none" or self.composite != "none"
 
   def sampling(self):
     from p3sim_jax.sampling import SamplingSettings

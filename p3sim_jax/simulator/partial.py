@@ -34,6 +34,7 @@ from geometry.conditioning import HIT_SURFACE
 from p3sim_jax.sampling import SampleResult
 from p3sim_jax.sampling.keys import as_key
 from p3sim_jax.sequence import Prompt, Segment, build_prompt
+from p3sim_jax.simulator.composite import composite, composite_weight
 from p3sim_jax.simulator.frame import Frame, check_frame
 from p3sim_jax.simulator.prompt import SlotLayout
 from p3sim_jax.simulator.simulator import Simulator
@@ -125,13 +126,27 @@ class PartialPrompt:
   flow_query: np.ndarray  # (G, G) bool: flow patches Psi samples
   depth_query: np.ndarray
   counts: dict
+  rgb_evidence: np.ndarray | None = None  # (G, G) bool: target-RGB patches given (Gamma's render)
 
 
 def partial_prompt(
-  vocab, rng, layout, *, rgb, depth, flow, flow_ev, depth_sparse, depth_ev, sample_flow: bool, context_keep=None
+  vocab,
+  rng,
+  layout,
+  *,
+  rgb,
+  depth,
+  flow,
+  flow_ev,
+  depth_sparse,
+  depth_ev,
+  sample_flow: bool,
+  context_keep=None,
+  rgb_sparse=None,
+  rgb_ev=None,
 ):
-  """Evidence I_src, [D_src] (context_keep patches), F (flow_ev), D_tgt^sp (depth_ev);
-  queries F (rest), D_tgt (rest), I_tgt (all)."""
+  """Evidence I_src, [D_src] (context_keep patches), F (flow_ev), [I_tgt^sp (rgb_ev)], D_tgt^sp
+  (depth_ev); queries F (rest), D_tgt (rest), I_tgt (all, or the patches rgb_ev lacks)."""
   p = vocab.num_patches
   perm = lambda: rng.permutation(p)
   ctx, tgt = layout.context, layout.target
@@ -143,10 +158,15 @@ def partial_prompt(
   depth_q = ~depth_ev
   if flow_ev.any():
     evidence.append(Segment("flow", tgt, flow, order=perm(), keep=flow_ev))
+  rgb_given = rgb_sparse is not None and np.asarray(rgb_ev, bool).any()
+  if rgb_given:
+    evidence.append(Segment("rgb", tgt, rgb_sparse, order=perm(), keep=np.asarray(rgb_ev, bool)))
   if depth_ev.any():
     evidence.append(Segment("depth", tgt, depth_sparse, order=perm(), keep=depth_ev))
   queries = [Segment(m, tgt, order=perm(), keep=k) for m, k in (("flow", flow_q), ("depth", depth_q)) if k.any()]
-  queries.append(Segment("rgb", tgt, order=perm()))
+  rgb_q = ~np.asarray(rgb_ev, bool) if rgb_given else np.ones((vocab.grid, vocab.grid), bool)
+  if rgb_q.any():
+    queries.append(Segment("rgb", tgt, order=perm(), keep=None if rgb_q.all() else rgb_q))
   counts = {
     "rgb_context": p if shown is None else int(shown.sum()),
     "depth_context": 0 if depth is None else (p if shown is None else int(shown.sum())),
@@ -154,9 +174,12 @@ def partial_prompt(
     "depth_sparse": int(depth_ev.sum()),
     "flow_query": int(flow_q.sum()),
     "depth_query": int(depth_q.sum()),
-    "rgb_query": p,
+    "rgb_sparse": int(np.asarray(rgb_ev, bool).sum()) if rgb_given else 0,
+    "rgb_query": int(rgb_q.sum()),
   }
-  return PartialPrompt(build_prompt(vocab, evidence, queries), layout, flow_ev, depth_ev, flow_q, depth_q, counts)
+  rgb_given_mask = np.asarray(rgb_ev, bool) if rgb_given else np.zeros_like(rgb_q)
+  prompt = build_prompt(vocab, evidence, queries)
+  return PartialPrompt(prompt, layout, flow_ev, depth_ev, flow_q, depth_q, counts, rgb_given_mask)
 
 
 @dataclasses.dataclass
@@ -234,10 +257,16 @@ class PartialDynamics:
     flow, flow_known, point_patches = point_flow(source, target_pose, cond, points, patch)
     flow_ev = flow_known.reshape(g, patch, g, patch).all(axis=(1, 3)) | point_patches
     depth_ev = cond.patch_valid(patch, "depth")
+    cfg = sim.config
+    if cfg.renders_rgb and cond.rgb is None:
+      raise ValueError(f"rgb_evidence={cfg.rgb_evidence!r} / composite={cfg.composite!r} need Gamma's rendered RGB")
+    # Gamma renders colour only where motion is known (labels in `known`), as it does depth.
+    rgb_ev = cond.patch_valid(patch, "rgb") if cfg.rgb_evidence == "geometry" else None
     t["geometry"] = time.perf_counter() - t0
 
     t0 = time.perf_counter()
-    rgb_codes = sim._encode("rgb", source.rgb[None])[0]
+    rgb_all = sim._encode("rgb", np.stack([source.rgb] + ([cond.rgb] if rgb_ev is not None else [])))
+    rgb_codes = rgb_all[0]
     depth_codes = sim._encode("depth", np.stack([source.depth, cond.depth])[..., None])
     flow_codes = sim._encode("flow", flow[None])[0]
     t["encode"] = time.perf_counter() - t0
@@ -253,6 +282,8 @@ class PartialDynamics:
       depth_ev=depth_ev,
       sample_flow=self.sample_flow if sample_flow is None else bool(sample_flow),
       context_keep=context_keep,
+      rgb_sparse=rgb_all[1] if rgb_ev is not None else None,
+      rgb_ev=rgb_ev,
     )
     t0 = time.perf_counter()
     res = sim.sampler.sample(pp.prompt, sample_key, sim.config.sampling(), num_samples=int(num_samples))
@@ -261,6 +292,8 @@ class PartialDynamics:
     t0 = time.perf_counter()
     tgt = layout.target
     rgb = np.clip(sim._decode("rgb", res.code_grid(vocab, "rgb", tgt)), 0, 1).astype(np.float32)
+    if cfg.composite == "covisible":
+      rgb = composite(rgb, cond.rgb, composite_weight(cond.rgb_valid, cfg.composite_blend))
     dgrid = res.code_grid(vocab, "depth", tgt)
     depth = sim._decode("depth", np.maximum(dgrid, 0))[..., 0]
     hole = np.repeat(np.repeat(~np.all(dgrid >= 0, -1), patch, 1), patch, 2)

@@ -5,13 +5,16 @@ Evidence, in this order (each segment's patches in a random order):
   I_src      rgb, context slot, every patch
   D_src      depth, context slot, every patch
   F_src->tgt flow into the target slot, only the patches Gamma marks valid
+  [I_tgt^sp  rgb, target slot, the patches Gamma renders reliably] (rgb_evidence="geometry")
   D_tgt^sp   depth, target slot, only the patches Gamma marks valid
 Queries (pointers the sampler writes, values it draws):
   D_tgt      depth, target slot, the patches D_tgt^sp lacks     D_1 ~ Psi(I_0, D_0, F, D_1^sparse)
-  I_tgt      rgb, target slot, every patch                      I_1 ~ Psi(I_0, D_0, F, D_1)
+  I_tgt      rgb, target slot, every patch I_tgt^sp lacks       I_1 ~ Psi(I_0, D_0, F, D_1)
 Because decoding is autoregressive, every RGB value is drawn after (and conditioned on)
 the whole target depth. The layout follows the training sequences: flow sits between the
-frames it connects and a frame's depth precedes its RGB (data_pipeline.training_sequences).
+frames it connects and a frame's depth precedes its RGB (data_pipeline.training_sequences);
+the rendered RGB evidence sits where those sequences put it, after the flow and before the
+target depth (data_pipeline.training_sequences.with_rgb_evidence).
 """
 
 from __future__ import annotations
@@ -52,6 +55,7 @@ class StepPrompt:
   rgb_query: np.ndarray  # (G, G) bool: target-RGB patches Psi samples
   counts: dict  # patches per segment name (see `segments`)
   segments: list  # [(name, modality, slot, n_patches, "evidence" | "query")] in order
+  rgb_evidence: np.ndarray | None = None  # (G, G) bool: target-RGB patches given (Gamma's render)
 
 
 def step_prompt(
@@ -67,13 +71,23 @@ def step_prompt(
   flow_valid: np.ndarray,
   rgb_anchor: np.ndarray | None = None,
   sample_depth: bool = True,
+  rgb_sparse: np.ndarray | None = None,
+  rgb_valid: np.ndarray | None = None,
 ) -> StepPrompt:
   """Code grids (G, G, n_codes) int and patch masks (G, G) bool -> the step's prompt.
 
-  depth_sparse / flow None: that evidence is left out (its mask is ignored).
+  depth_sparse / flow / rgb_sparse None: that evidence is left out (its mask is ignored).
+  rgb_sparse: the RGB codes of Gamma's render of the source into the target, given on the
+  rgb_valid patches; the RGB queries are the other patches (evidence and queries partition
+  the grid).
   """
   g, p = vocab.grid, vocab.num_patches
-  for name, mask in (("depth_valid", depth_valid), ("flow_valid", flow_valid)):
+  if rgb_sparse is not None and rgb_valid is None:
+    raise ValueError("rgb_sparse needs its rgb_valid patch mask")
+  masks = [("depth_valid", depth_valid), ("flow_valid", flow_valid)]
+  if rgb_sparse is not None:
+    masks.append(("rgb_valid", rgb_valid))
+  for name, mask in masks:
     if np.asarray(mask).shape != (g, g) or np.asarray(mask).dtype != bool:
       raise ValueError(
         f"{name} must be a ({g}, {g}) bool patch mask, got {np.asarray(mask).dtype} {np.asarray(mask).shape}"
@@ -82,8 +96,9 @@ def step_prompt(
     raise ValueError("rgb_anchor must be given exactly when the layout has an anchor slot")
   depth_ev = np.asarray(depth_valid, bool) if depth_sparse is not None else np.zeros((g, g), bool)
   flow_ev = np.asarray(flow_valid, bool) if flow is not None else np.zeros((g, g), bool)
+  rgb_ev = np.asarray(rgb_valid, bool) if rgb_sparse is not None else np.zeros((g, g), bool)
   depth_q = ~depth_ev if sample_depth else np.zeros((g, g), bool)
-  rgb_q = np.ones((g, g), bool)
+  rgb_q = ~rgb_ev
   perm = lambda: rng.permutation(p)
 
   evidence, queries, segments = [], [], []
@@ -101,6 +116,8 @@ def step_prompt(
   add("depth_context", Segment("depth", layout.context, depth_context, order=perm()), "evidence")
   if flow is not None:
     add("flow", Segment("flow", layout.target, flow, order=perm(), keep=flow_ev), "evidence")
+  if rgb_sparse is not None:
+    add("rgb_sparse", Segment("rgb", layout.target, rgb_sparse, order=perm(), keep=rgb_ev), "evidence")
   if depth_sparse is not None:
     add("depth_sparse", Segment("depth", layout.target, depth_sparse, order=perm(), keep=depth_ev), "evidence")
   add("depth_query", Segment("depth", layout.target, order=perm(), keep=depth_q), "query")
@@ -108,7 +125,16 @@ def step_prompt(
   prompt = build_prompt(vocab, evidence, queries)
   counts = {
     name: 0
-    for name in ("rgb_anchor", "rgb_context", "depth_context", "flow", "depth_sparse", "depth_query", "rgb_query")
+    for name in (
+      "rgb_anchor",
+      "rgb_context",
+      "depth_context",
+      "flow",
+      "rgb_sparse",
+      "depth_sparse",
+      "depth_query",
+      "rgb_query",
+    )
   }
   counts.update({name: n for name, _, _, n, _ in segments})
-  return StepPrompt(prompt, layout, depth_ev, flow_ev, depth_q, rgb_q, counts, segments)
+  return StepPrompt(prompt, layout, depth_ev, flow_ev, depth_q, rgb_q, counts, segments, rgb_ev)

@@ -31,7 +31,10 @@ class Rollout:
       first.rgb, first.depth, first.K, first.pose, first.seg, size=simulator.image_size, name="first frame"
     )
     self.memory = SceneMemory(cfg.memory)
-    self.memory.integrate(first.depth, first.K, first.pose, first.seg, None)
+    # The memory keeps colour per fused surface when the step renders RGB (evidence or
+    # composite): Gamma then colours a target from every frame seen so far.
+    self._rgb = cfg.renders_rgb
+    self.memory.integrate(first.depth, first.K, first.pose, first.seg, None, rgb=first.rgb if self._rgb else None)
     self.frames: list[Frame] = [first]
     self.results = []
 
@@ -53,7 +56,9 @@ class Rollout:
   def accept(self, item: StepItem, out, keep: int = 0) -> None:
     """Continue with sample `keep` of the step `item` predicted: into the memory and the frames."""
     frame = Frame(out.rgb[keep], out.depth[keep], item.source.K, item.target_pose, out.seg)
-    self.memory.integrate(frame.depth, frame.K, frame.pose, frame.seg, item.motions)
+    self.memory.integrate(
+      frame.depth, frame.K, frame.pose, frame.seg, item.motions, rgb=frame.rgb if self._rgb else None
+    )
     self.frames.append(frame)
     self.results.append(out)
 

@@ -11,10 +11,13 @@ over the mesh's batch axes) and runs each codec once per modality over the whole
 i gets what `step` gives it with the same key (the same draws; floats to rounding).
 
 A step (see prompt.py for the exact token layout):
-  1. Gamma: flow F_{src->tgt}, sparse target depth D^sparse and their per-patch validity.
-  2. The codecs encode I_src, D_src, F (valid patches), D^sparse (valid patches).
-  3. Psi samples the missing target-depth patches, then every target RGB patch.
-  4. The codecs decode the drawn codes; target labels come from the moved geometry.
+  1. Gamma: flow F_{src->tgt}, sparse target depth D^sparse and their per-patch validity
+     (rgb_evidence="geometry": also the source pixels rendered into the target, I^sparse).
+  2. The codecs encode I_src, D_src, F (valid patches), [I^sparse (valid patches)], D^sparse
+     (valid patches).
+  3. Psi samples the missing target-depth patches, then every target RGB patch not given.
+  4. The codecs decode the drawn codes; target labels come from the moved geometry
+     (composite="covisible": Gamma's rendered pixels replace Psi's where it sees, composite.py).
 """
 
 from __future__ import annotations
@@ -32,6 +35,7 @@ from geometry import Conditioning, geometrize, validation
 from p3sim_jax.sampling import Sampler, SampleResult
 from p3sim_jax.sampling.keys import as_key
 from p3sim_jax.sequence import Vocabulary
+from p3sim_jax.simulator.composite import composite, composite_weight
 from p3sim_jax.simulator.config import SimulatorConfig
 from p3sim_jax.simulator.frame import Frame, check_frame, check_motions
 from p3sim_jax.simulator.labels import target_labels
@@ -166,9 +170,17 @@ class Simulator:
     return check_frame(rgb, depth, K, pose, seg, size=self.image_size, name=name)
 
   def condition(self, source: Frame, target_pose, motions=None) -> Conditioning:
-    """Gamma from one frame (geometry.geometrize)."""
+    """Gamma from one frame (geometry.geometrize); with the source's colour rendered into the
+    target when the config's RGB evidence or composite needs it."""
     return geometrize(
-      source.depth, source.K, source.pose, target_pose, seg=source.seg, motions=motions, config=self.config.geometrizer
+      source.depth,
+      source.K,
+      source.pose,
+      target_pose,
+      seg=source.seg,
+      motions=motions,
+      config=self.config.geometrizer,
+      rgb=source.rgb if self.config.renders_rgb else None,
     )
 
   def _encode(self, modality: str, x: np.ndarray) -> np.ndarray:
@@ -234,6 +246,11 @@ class Simulator:
     cond = item.conditioning
     if cond is not None and cond.depth.shape != source.size:
       raise ValueError(f"conditioning is {cond.depth.shape}, the source frame {source.size}")
+    if cond is not None and self.config.renders_rgb and cond.rgb is None:
+      raise ValueError(
+        f"rgb_evidence={self.config.rgb_evidence!r} / composite={self.config.composite!r} need a conditioning "
+        "with Gamma's rendered RGB (geometrize(..., rgb=...) or a SceneMemory integrated with rgb)"
+      )
     return source, target_pose, motions, anchor_rgb, cond, as_key(item.key)
 
   def _check_items(self, items: Sequence[StepItem]) -> list:
@@ -262,8 +279,13 @@ class Simulator:
       geometry_s.append(time.perf_counter() - t0)
 
     t0 = time.perf_counter()
-    rgb_frames = [np.stack([s.rgb] if a is None else [a, s.rgb]) for (s, _, _, a, _, _) in checked]
-    rgbs = self._encode_many("rgb", rgb_frames, rows)
+    # Per item: [anchor,] source[, Gamma's render of the source into the target].
+    evidence = cfg.rgb_evidence == "geometry"
+    rgb_frames = [
+      np.stack(([] if a is None else [a]) + [s.rgb] + ([c.rgb] if evidence else []))
+      for (s, _, _, a, _, _), c in zip(checked, conds)
+    ]
+    rgbs = self._encode_many("rgb", rgb_frames, rows * (1 + int(evidence)))
     depth_frames = 1 + int(cfg.use_sparse_depth)
     depths = self._encode_many(
       "depth",
@@ -283,7 +305,7 @@ class Simulator:
         vocab,
         rng,
         SlotLayout.for_step(vocab, anchor_rgb is not None),
-        rgb_context=rgb_codes[-1],
+        rgb_context=rgb_codes[-2] if evidence else rgb_codes[-1],
         depth_context=depth_codes[0],
         depth_sparse=depth_codes[1] if cfg.use_sparse_depth else None,
         depth_valid=cond.patch_valid(patch, "depth"),
@@ -291,6 +313,8 @@ class Simulator:
         flow_valid=cond.patch_valid(patch, "flow"),
         rgb_anchor=rgb_codes[0] if anchor_rgb is not None else None,
         sample_depth=cfg.sample_depth,
+        rgb_sparse=rgb_codes[-1] if evidence else None,
+        rgb_valid=cond.patch_valid(patch, "rgb") if evidence else None,
       )
       out.append(PreparedStep(source, target_pose, motions, cond, sp, sample_key, dict(geometry=g_s, encode=encode_s)))
     return out
@@ -359,13 +383,16 @@ class Simulator:
       depth = np.where(hole, 0.0, depth[..., 0]).astype(np.float32)  # patches neither given nor sampled
       if cfg.paste_evidence_depth and cfg.use_sparse_depth:
         depth = np.where(cond.depth_valid[None], cond.depth[None], depth).astype(np.float32)
+      rgb = np.clip(rgb, 0, 1).astype(np.float32)
+      if cfg.composite == "covisible":
+        rgb = composite(rgb, cond.rgb, composite_weight(cond.rgb_valid, cfg.composite_blend))
       t0 = time.perf_counter()
       seg = target_labels(cond, prep.source, prep.target_pose, prep.motions)
       t["labels"] = time.perf_counter() - t0
       t["batch"] = b
       outs.append(
         StepResult(
-          np.clip(rgb, 0, 1).astype(np.float32),
+          rgb,
           depth,
           seg,
           prep.target_pose,
@@ -379,14 +406,15 @@ class Simulator:
       )
     counts = [p.prompt.counts for p in preps]
     log.info(
-      "%d step(s) (%d prompts): %s flow / %s sparse-depth evidence patches, %s depth + %d rgb queried, "
+      "%d step(s) (%d prompts): %s flow / %s sparse-depth / %s rendered-rgb evidence patches, %s depth + %s rgb queried, "
       "%d sample(s); geometry %.2fs, encode %.2fs, sample %.2fs, decode %.2fs",
       b,
       padded,
       [c["flow"] for c in counts],
       [c["depth_sparse"] for c in counts],
+      [c["rgb_sparse"] for c in counts],
       [c["depth_query"] for c in counts],
-      counts[0]["rgb_query"],
+      [c["rgb_query"] for c in counts],
       num_samples,
       sum(p.timings["geometry"] for p in preps),
       preps[0].timings["encode"],

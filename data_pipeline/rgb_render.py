@@ -1,0 +1,101 @@
+"""Target-RGB evidence for training, made the way the simulator makes it at rollout time.
+
+At simulation time Gamma renders the source frame's pixels into the target view through the
+source depth's surfaces and z-test (geometry.geometrize(..., rgb=)), and the prompt gives Psi
+the RGB codes of that render on the patches Gamma renders reliably (`rgb_sparse`,
+p3sim_jax/simulator/prompt.py). The training sequences must show Psi the same evidence,
+artefacts included -- never the true target codes. So preprocessing renders, for every pair
+(t, t + g) of a clip with g = 1..G, frame t into frame t + g with the clip's own depth,
+poses and object motions, encodes the render with the RGB codec, and stores the codes with
+one more channel, the patch's validity (token store array rgb_render@g).
+
+Why the store keeps them rather than the loader rendering them: a render is a Gamma call
+(meshes, undersurface, an OpenGL pass) plus an RGB-codec encode, tens of milliseconds each;
+at a few thousand training sequences per minute a loader would need a GPU codec and many
+cores per host, while the store pays it once per pair (data_pipeline/preprocess.py times it;
+README "Target RGB from the geometry" has the figures).
+
+A clip can give renders when it has depth, poses and intrinsics, and either object poses
+(labels without a pose -- a cloth -- have unknown motion and get no RGB, as in the
+simulator) or `static=True` (the camera alone moves).
+"""
+
+from __future__ import annotations
+
+import numpy as np
+
+from geometry import GeometrizerConfig, geometrize
+
+
+def can_render(clip, static: bool = False) -> bool:
+  if clip.depth is None or clip.poses is None or clip.K is None:
+    return False
+  return clip.object_poses is not None or static
+
+
+def fit_intrinsics(K: np.ndarray, shape: tuple[int, int], size: int) -> np.ndarray:
+  """K of the centre square crop resized to size x size (pixel centres at integers,
+  docs/design.md §3), as data_pipeline.preprocess.fit_clip crops and resizes the frames."""
+  h, w = shape
+  s = min(h, w)
+  top, left = (h - s) // 2, (w - s) // 2
+  scale = size / s
+  K = np.array(K, np.float64)
+  out = K.copy()
+  out[0, 0], out[1, 1] = K[0, 0] * scale, K[1, 1] * scale
+  out[0, 2] = (K[0, 2] - left + 0.5) * scale - 0.5
+  out[1, 2] = (K[1, 2] - top + 0.5) * scale - 0.5
+  return out
+
+
+def _fit_nearest(x: np.ndarray, size: int) -> np.ndarray:
+  """(T, H, W) -> (T, size, size): centre square crop, nearest-neighbour resize."""
+  h, w = x.shape[1:3]
+  s = min(h, w)
+  top, left = (h - s) // 2, (w - s) // 2
+  x = x[:, top : top + s, left : left + s]
+  if s == size:
+    return x
+  idx = np.minimum(((np.arange(size) + 0.5) * (s / size)).astype(np.int64), s - 1)
+  return x[:, idx][:, :, idx]
+
+
+def render_pairs(
+  clip,
+  rgb: np.ndarray,
+  depth: np.ndarray,
+  frames: int,
+  max_gap: int,
+  patch: int,
+  config: GeometrizerConfig | None = None,
+  static: bool = False,
+) -> dict[int, tuple[np.ndarray, np.ndarray]]:
+  """{g: (rendered rgb (frames - g, S, S, 3) float32, patch validity (frames - g, S/p, S/p) bool)}
+  for g = 1..max_gap: frame t rendered into frame t + g by Gamma, at the store's size S.
+
+  rgb, depth: the clip's frames already fitted to S x S (preprocess.fit_clip); the clip's K,
+  labels and poses are fitted here the same way. Empty for a clip that cannot give renders.
+  """
+  if not can_render(clip, static):
+    return {}
+  cfg = config or GeometrizerConfig()
+  size = rgb.shape[1]
+  K = fit_intrinsics(clip.K, clip.size, size)
+  seg = _fit_nearest(clip.seg, size) if clip.seg is not None else np.zeros((frames, size, size), np.int32)
+  out = {g: ([], []) for g in range(1, min(int(max_gap), frames - 1) + 1)}
+  for t in range(frames - 1):
+    d = np.where(np.isfinite(depth[t]), depth[t], 0.0).astype(np.float32)
+    targets = [t + g for g in out if t + g < frames]
+    for u in targets:
+      motions = None if clip.object_poses is None else clip.motions(t, u)
+      cond = geometrize(d, K, clip.poses[t], clip.poses[u], seg[t], motions, config=cfg, rgb=rgb[t])
+      out[u - t][0].append(cond.rgb)
+      out[u - t][1].append(cond.patch_valid(patch, "rgb"))
+  return {g: (np.stack(r), np.stack(v)) for g, (r, v) in out.items() if r}
+
+
+def render_codes(rendered: np.ndarray, valid: np.ndarray, encode) -> np.ndarray:
+  """(n, S, S, 3) renders and (n, G, G) validity -> (n, G, G, n_codes + 1) store codes: the
+  RGB codec's codes of the render, then 1 where the patch is valid (0 elsewhere)."""
+  codes = np.asarray(encode(rendered), np.int64)
+  return np.concatenate([codes, np.asarray(valid, np.int64)[..., None]], axis=-1)

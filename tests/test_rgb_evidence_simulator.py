@@ -1,0 +1,166 @@
+"""The simulator with target-RGB evidence from Gamma and the covisible composite (issue #23).
+
+On the shared tiny untrained Psi (64 px, reference codecs; tests/_tiny_sim.py): the prompt's
+rgb_sparse segment holds the RGB codec's codes of Gamma's render exactly on the patches Gamma
+renders reliably and the RGB queries are the others (disjoint, covering); rgb_evidence="none"
+gives the paper's prompt bit for bit; the composite takes Gamma's pixels where it sees and
+Psi's elsewhere; rollouts and partial dynamics use the same evidence.
+"""
+
+import _tiny_sim
+import numpy as np
+import pytest
+
+from data_pipeline.synthetic import SyntheticConfig, generate_clip
+from p3sim_jax.eval.synthetic import CASE_OVERRIDES
+from p3sim_jax.sequence import parse
+from p3sim_jax.simulator import Simulator, SimulatorConfig, check_frame
+from p3sim_jax.simulator.composite import composite, composite_weight
+from p3sim_jax.simulator.partial import PartialDynamics
+from p3sim_jax.simulator.prompt import SlotLayout, step_prompt
+
+SIZE = _tiny_sim.SIZE
+
+
+def _sim(**fields) -> Simulator:
+  base = _tiny_sim.tiny_simulator()  # one compiled sampler for every variant
+  cfg = SimulatorConfig(**{**base.config.__dict__, **fields})
+  return Simulator(base.sampler, base.vocab, base.codecs, cfg)
+
+
+@pytest.fixture(scope="module")
+def clip():
+  return generate_clip(7, SyntheticConfig(size=SIZE, frames=3, **CASE_OVERRIDES["joint"]))
+
+
+@pytest.fixture(scope="module")
+def first(clip):
+  return check_frame(clip.rgb[0], clip.depth[0], clip.K, clip.poses[0], clip.seg[0])
+
+
+@pytest.fixture(scope="module")
+def steps(clip, first):
+  args = (first, clip.poses[1], clip.motions(0, 1))
+  return {
+    name: _sim(**fields).step(*args, key=5)
+    for name, fields in {
+      "paper": {},
+      "evidence": dict(rgb_evidence="geometry"),
+      "composite": dict(composite="covisible"),
+      "full": dict(rgb_evidence="geometry", composite="covisible"),
+    }.items()
+  }
+
+
+def test_rgb_evidence_is_the_render_on_valid_patches_and_queries_the_rest(steps):
+  out = steps["evidence"]
+  sim = _tiny_sim.tiny_simulator()
+  vocab, cond, sp = sim.vocab, out.conditioning, out.prompt
+  valid = cond.patch_valid(16, "rgb")
+  assert 0 < valid.sum() < vocab.num_patches  # camera and objects move: a partial render
+  np.testing.assert_array_equal(sp.rgb_evidence, valid)
+  assert not (sp.rgb_evidence & sp.rgb_query).any() and (sp.rgb_evidence | sp.rgb_query).all()
+  assert sp.counts["rgb_sparse"] == valid.sum() and sp.counts["rgb_query"] == vocab.num_patches - valid.sum()
+  ev = parse(vocab, sp.prompt.evidence.tokens)
+  np.testing.assert_array_equal(ev.present[("rgb", 1)], valid)
+  want = np.asarray(sim.codecs["rgb"].encode(cond.rgb[None]))[0]
+  np.testing.assert_array_equal(ev.codes[("rgb", 1)][valid], want[valid])
+  # The output's codes keep the evidence where it was given.
+  np.testing.assert_array_equal(out.rgb_codes[0][valid], want[valid])
+  # Segment order: the render sits after the flow and before the target depth.
+  names = [s[0] for s in sp.segments]
+  assert names.index("flow") < names.index("rgb_sparse") < names.index("depth_sparse")
+  # Only valid pixels of known motion are coloured.
+  assert cond.rgb_valid.sum() > 0 and not cond.rgb[~cond.rgb_valid].any()
+  assert not (cond.rgb_valid & ~cond.depth_valid).any()
+
+
+def test_none_is_the_paper_prompt_bit_for_bit(steps, clip, first):
+  out = steps["paper"]
+  assert out.conditioning.rgb is None and out.prompt.counts["rgb_sparse"] == 0
+  assert out.prompt.rgb_query.all() and not out.prompt.rgb_evidence.any()
+  # step_prompt without the new arguments (the paper's call) gives the same tokens.
+  sim = _tiny_sim.tiny_simulator()
+  prep = sim.prepare(first, clip.poses[1], clip.motions(0, 1), key=5)
+  np.testing.assert_array_equal(prep.prompt.prompt.evidence.tokens, out.prompt.prompt.evidence.tokens)
+  np.testing.assert_array_equal(prep.prompt.prompt.query.tokens, out.prompt.prompt.query.tokens)
+  vocab, cond = sim.vocab, prep.conditioning
+  codes = lambda m, x: np.asarray(sim.codecs[m].encode(np.asarray(x, np.float32)))
+  rng = lambda: np.random.default_rng(0)
+  kw = dict(
+    rgb_context=codes("rgb", first.rgb[None])[0],
+    depth_context=codes("depth", first.depth[None, ..., None])[0],
+    depth_sparse=codes("depth", cond.depth[None, ..., None])[0],
+    depth_valid=cond.patch_valid(16, "depth"),
+    flow=codes("flow", cond.flow[None])[0],
+    flow_valid=cond.patch_valid(16, "flow"),
+  )
+  layout = SlotLayout.for_step(vocab, False)
+  a = step_prompt(vocab, rng(), layout, **kw)
+  b = step_prompt(vocab, rng(), layout, **kw, rgb_sparse=None, rgb_valid=None)
+  np.testing.assert_array_equal(a.prompt.evidence.tokens, b.prompt.evidence.tokens)
+  np.testing.assert_array_equal(a.prompt.query.tokens, b.prompt.query.tokens)
+
+
+def test_composite_takes_gammas_pixels_where_it_sees_and_psis_elsewhere(steps):
+  paper, comp = steps["paper"], steps["composite"]
+  cond = comp.conditioning
+  # Same prompt as the paper pathway (the composite changes only the readout): same samples.
+  np.testing.assert_array_equal(paper.rgb_codes, comp.rgb_codes)
+  w = composite_weight(cond.rgb_valid, 2.0)
+  inner, outside = w == 1, ~cond.rgb_valid
+  assert inner.any() and outside.any()
+  np.testing.assert_allclose(comp.rgb[0][inner], cond.rgb[inner], atol=1e-6)
+  np.testing.assert_array_equal(comp.rgb[0][outside], paper.rgb[0][outside])
+  seam = (w > 0) & (w < 1)
+  assert seam.any()
+  lo = np.minimum(paper.rgb[0], cond.rgb)[seam] - 1e-6
+  hi = np.maximum(paper.rgb[0], cond.rgb)[seam] + 1e-6
+  assert np.all((comp.rgb[0][seam] >= lo) & (comp.rgb[0][seam] <= hi))
+
+
+def test_composite_weight_ramps_inside_the_valid_region():
+  valid = np.zeros((9, 9), bool)
+  valid[:, 3:] = True
+  w = composite_weight(valid, blend=2.0)
+  assert (w[:, :3] == 0).all() and (w[:, 6:] == 1).all()
+  np.testing.assert_allclose(w[0, 3:6], [1 / 3, 2 / 3, 1.0], atol=1e-6)
+  np.testing.assert_array_equal(composite_weight(valid, 0.0), valid.astype(np.float32))
+  out = composite(np.zeros((2, 9, 9, 3)), np.ones((9, 9, 3)), w)
+  assert out.shape == (2, 9, 9, 3)
+  np.testing.assert_allclose(out[1, ..., 0], w)
+
+
+def test_rollout_memory_colours_targets_from_every_frame(clip, first):
+  sim = _sim(rgb_evidence="geometry", composite="covisible")
+  run = sim.start(first)
+  out1 = run.step(clip.poses[1], clip.motions(0, 1), key=1)
+  out2 = run.step(clip.poses[2], clip.motions(1, 2), key=2)
+  assert out1.conditioning.rgb is not None and out2.conditioning.rgb is not None
+  assert out2.prompt.counts["rgb_sparse"] == out2.conditioning.patch_valid(16, "rgb").sum()
+  assert out2.prompt.counts["rgb_anchor"] == sim.vocab.num_patches  # the anchored three-slot step
+  assert run.memory.frames == 3
+
+
+def test_partial_dynamics_uses_the_evidence_where_motion_is_known(clip, first):
+  pd = PartialDynamics(_sim(rgb_evidence="geometry"))
+  known = {0: np.eye(4)}  # only the background's motion is given
+  out = pd.step(first, clip.poses[1], known, key=0)
+  cond, pp = out.conditioning, out.prompt
+  valid = cond.patch_valid(16, "rgb")
+  np.testing.assert_array_equal(pp.rgb_evidence, valid)
+  assert pp.counts["rgb_sparse"] + pp.counts["rgb_query"] == pd.sim.vocab.num_patches
+  # Objects of unknown motion get no colour.
+  objects = np.isin(cond.hit_label, [l for l in np.unique(first.seg) if l != 0])
+  assert not cond.rgb_valid[objects].any()
+
+
+def test_bad_settings_are_clear_errors(clip, first):
+  with pytest.raises(ValueError, match="rgb_evidence"):
+    SimulatorConfig(rgb_evidence="pixels")
+  with pytest.raises(ValueError, match="composite"):
+    SimulatorConfig(composite="all")
+  sim = _sim(rgb_evidence="geometry")
+  no_rgb = _tiny_sim.tiny_simulator().condition(first, clip.poses[1], clip.motions(0, 1))
+  with pytest.raises(ValueError, match="rendered RGB"):
+    sim.step(first, clip.poses[1], clip.motions(0, 1), conditioning=no_rgb)

@@ -1,0 +1,175 @@
+"""Training sequences with target-RGB evidence rendered by Gamma (issue #23, item 3).
+
+A token store built with data.rgb_evidence holds, per gap g, frame t's RGB rendered into
+frame t + g by Gamma through the RGB codec, plus a validity channel (rgb_render@g). The
+sim_step-style mode then gives Psi those rendered codes on the valid patches of the target
+slot (unsupervised evidence, after the flow and before the target depth, where the
+simulator's prompt puts rgb_sparse), and supervises the true codes on the other patches.
+"""
+
+import numpy as np
+import pytest
+from ml_collections import ConfigDict
+
+from data_pipeline.clip_format import load_clip, save_clip
+from data_pipeline.preprocess import fit_clip, preprocess
+from data_pipeline.sequence_recipe import SequenceRecipe
+from data_pipeline.synthetic import SyntheticConfig, generate_clip
+from data_pipeline.testing import reference_codecs, tiny_config
+from data_pipeline.token_store import TokenStore
+from data_pipeline.training_sequences import SequenceBuilder, with_rgb_evidence
+from geometry import geometrize
+from p3sim_jax.sequence import Vocabulary
+
+SIZE, FRAMES, GAPS = 64, 4, 2
+FULL = (1.0, 1.0)
+
+
+def _config(store: str, rgb_evidence: bool) -> ConfigDict:
+  # One simulator-shaped mode, I0 D0 | F01 [I1 rendered] D1 [I1 rest]: 16 patches a frame,
+  # 80 + 48 + 16 x 3 + 48 + 80 = 304 tokens, every segment full.
+  c = tiny_config(store, image_size=SIZE, length=304)
+  keep = dict(rgb_first=FULL, rgb_rest=FULL, depth_first=FULL, depth_rest=FULL, flow=FULL)
+  c.data.modes = dict(
+    sim_step=dict(
+      prob=1.0, modalities="rgb,depth,flow", frames=(2,), keep=keep, depth_before_rgb=(0.0, 1.0), rgb_evidence=(0, 1)
+    )
+  )
+  c.data.regimes = dict(near=dict(prob=1.0, gap=(1, GAPS)))
+  c.data.flow_gaps = GAPS
+  c.data.rgb_evidence = rgb_evidence
+  return c
+
+
+@pytest.fixture(scope="module")
+def stores(tmp_path_factory):
+  root = tmp_path_factory.mktemp("rgb_evidence")
+  for seed in (3, 4):
+    save_clip(generate_clip(seed, SyntheticConfig(size=SIZE, frames=FRAMES)), str(root / "clips" / f"clip_{seed}"))
+  c = _config("", True)
+  codecs = reference_codecs(c.sequence)
+  with_render = preprocess(
+    str(root / "clips"), str(root / "with"), codecs, c.sequence, flow_gaps=GAPS, rgb_render=True
+  )
+  without = preprocess(str(root / "clips"), str(root / "without"), codecs, c.sequence, flow_gaps=GAPS)
+  assert with_render.written == without.written == 2
+  return root, codecs
+
+
+def _blocks(vocab: Vocabulary, out: dict):
+  """[(modality, slot, patch, supervised, value ids)] of a built sequence, in order."""
+  tokens, pos, types, w = out["tokens"], out["positions"], out["modality"], out["loss_weights"]
+  blocks, i = [], 0
+  while i < len(tokens):
+    m = vocab.modalities[(int(types[i]) - 1) // 2]
+    n = vocab.specs[m].n_codes
+    patch = int(pos[i, 1]) * vocab.grid + int(pos[i, 0])
+    blocks.append((m, int(pos[i, 2]), patch, bool(w[i + 1 : i + 1 + n].all()), tokens[i + 1 : i + 1 + n]))
+    assert not w[i + 1 : i + 1 + n].any() or w[i + 1 : i + 1 + n].all()
+    i += 1 + n
+  return blocks
+
+
+def test_store_holds_gammas_render_through_the_codec(stores):
+  root, codecs = stores
+  store = TokenStore(str(root / "with"))
+  assert store.render_gaps.tolist() == [GAPS, GAPS]
+  clip = load_clip(str(root / "clips" / store.names[0]))
+  arrays = fit_clip(clip, SIZE)
+  t0, g = 1, 2
+  cond = geometrize(
+    arrays["depth"][t0], clip.K, clip.poses[t0], clip.poses[t0 + g], clip.seg[t0], clip.motions(t0, t0 + g),
+    rgb=arrays["rgb"][t0],
+  )
+  [stored] = store.read([(f"rgb_render@{g}", 0, [t0])])
+  valid = cond.patch_valid(16, "rgb")
+  assert 0 < valid.sum() < valid.size  # the camera and objects move: some patches, not all
+  np.testing.assert_array_equal(stored[0, ..., -1], valid.astype(stored.dtype))
+  np.testing.assert_array_equal(stored[0, ..., :-1], codecs["rgb"].encode(cond.rgb[None])[0])
+
+
+def test_sequences_give_rendered_codes_as_evidence_and_supervise_the_rest(stores):
+  root, _ = stores
+  c = _config(str(root / "with"), True)
+  recipe = SequenceRecipe.from_config(c)
+  store = TokenStore(str(root / "with"))
+  builder = SequenceBuilder(store, recipe, seed=0)
+  vocab = recipe.vocab
+  seen_evidence = 0
+  for index in range(6):
+    clip = index % 2
+    plan = builder.plan(0, index, clip)
+    out = builder.build(plan, clip)
+    assert len(out["tokens"]) == 304
+    blocks = _blocks(vocab, out)
+    src, tgt, gap = builder.rgb_evidence_pair(plan, clip)
+    [render] = store.read([(f"rgb_render@{gap}", clip, [int(plan.frames[src])])])
+    render = render[0].reshape(vocab.num_patches, -1)
+    valid = np.flatnonzero(render[:, -1] == 1)
+    target_rgb = [(i, b) for i, b in enumerate(blocks) if b[0] == "rgb" and b[1] == tgt]
+    given = [(i, b) for i, b in target_rgb if not b[3]]
+    drawn = [(i, b) for i, b in target_rgb if b[3]]
+    # Evidence = exactly the valid patches, with the rendered codes; targets = the others.
+    assert sorted(b[2] for _, b in given) == sorted(valid.tolist())
+    assert sorted(b[2] for _, b in given + drawn) == list(range(vocab.num_patches))
+    for _, b in given:
+      want = vocab.np_value_base[vocab.modality_index["rgb"], :4] + render[b[2], :4]
+      np.testing.assert_array_equal(b[4], want)
+    # Order: flow into the target, the rendered RGB, the target depth, the RGB holes.
+    kinds = [("ev" if not b[3] else b[0]) for b in blocks if b[1] == tgt]
+    first = {k: kinds.index(k) for k in set(kinds)}
+    if given:
+      assert first["flow"] < first["ev"] < first["depth"]
+      assert max(i for i, _ in given) < min(i for i, b in enumerate(blocks) if b[0] == "depth" and b[1] == tgt)
+    if drawn:
+      assert min(i for i, _ in drawn) > max(i for i, b in enumerate(blocks) if b[0] == "depth" and b[1] == tgt)
+    seen_evidence += len(given)
+  assert seen_evidence > 0
+
+
+def test_without_rgb_evidence_sequences_are_unchanged(stores):
+  # The paper pathway's training data: bit-identical whether or not the store holds renders.
+  root, _ = stores
+  a = SequenceBuilder(TokenStore(str(root / "with")), SequenceRecipe.from_config(_config("", False)), seed=0)
+  b = SequenceBuilder(TokenStore(str(root / "without")), SequenceRecipe.from_config(_config("", False)), seed=0)
+  for index in range(4):
+    pa, pb = a.plan(0, index, index % 2), b.plan(0, index, index % 2)
+    oa, ob = a.build(pa, index % 2), b.build(pb, index % 2)
+    for k in oa:
+      np.testing.assert_array_equal(oa[k], ob[k])
+
+
+def test_rgb_evidence_without_renders_in_the_store_is_a_clear_error(stores):
+  root, _ = stores
+  with pytest.raises(ValueError, match="no rgb_render arrays"):
+    SequenceBuilder(TokenStore(str(root / "without")), SequenceRecipe.from_config(_config("", True)), seed=0)
+
+
+def test_with_rgb_evidence_split_keeps_every_patch_once():
+  n = 4
+  idx = np.array([3, 0, 2, 1])
+  render = np.zeros((4, n + 1), np.int64)
+  render[:, :n] = 7
+  render[[0, 2], -1] = 1
+  segments = [
+    ("rgb", 0, np.arange(4), np.zeros((4, n)), False),
+    ("flow", 1, np.arange(4), np.zeros((4, 2)), True),
+    ("depth", 1, np.arange(4), np.zeros((4, 2)), True),
+    ("rgb", 1, idx, np.ones((4, n)), True),
+  ]
+  out = with_rgb_evidence(segments, 1, render)
+  assert [(s[0], s[1], s[4]) for s in out] == [
+    ("rgb", 0, False), ("flow", 1, True), ("rgb", 1, False), ("depth", 1, True), ("rgb", 1, True)
+  ]
+  assert out[2][2].tolist() == [0, 2] and (out[2][3] == 7).all()  # rendered codes, plan order
+  assert out[4][2].tolist() == [3, 1] and (out[4][3] == 1).all()  # true codes on the others
+  # No valid patch: the segments are returned as they were.
+  render[:, -1] = 0
+  assert with_rgb_evidence(segments, 1, render) is segments
+
+
+def test_mode_rgb_evidence_needs_a_full_target_rgb_segment():
+  c = _config("", True)
+  c.data.modes.sim_step.keep.rgb_rest = (0.5, 1.0)
+  with pytest.raises(ValueError, match="every RGB patch"):
+    SequenceRecipe.from_config(c)
