@@ -24,7 +24,8 @@ from __future__ import annotations
 
 import numpy as np
 
-from geometry import GeometrizerConfig, geometrize
+from geometry import GeometrizerConfig
+from geometry.geometrizer import geometrize_targets
 
 
 def can_render(clip, static: bool = False) -> bool:
@@ -86,9 +87,12 @@ def render_pairs(
   for t in range(frames - 1):
     d = np.where(np.isfinite(depth[t]), depth[t], 0.0).astype(np.float32)
     targets = [t + g for g in out if t + g < frames]
-    for u in targets:
-      motions = None if clip.object_poses is None else clip.motions(t, u)
-      cond = geometrize(d, K, clip.poses[t], clip.poses[u], seg[t], motions, config=cfg, rgb=rgb[t])
+    motions = [None if clip.object_poses is None else clip.motions(t, u) for u in targets]
+    # Frame t's geometry is built once for all its targets; the flow is not needed here.
+    conds = geometrize_targets(
+      d, K, clip.poses[t], [(clip.poses[u], m) for u, m in zip(targets, motions)], seg[t], cfg, rgb[t], flow=False
+    )
+    for u, cond in zip(targets, conds):
       out[u - t][0].append(cond.rgb)
       out[u - t][1].append(cond.patch_valid(patch, "rgb"))
   return {g: (np.stack(r), np.stack(v)) for g, (r, v) in out.items() if r}
@@ -97,5 +101,6 @@ def render_pairs(
 def render_codes(rendered: np.ndarray, valid: np.ndarray, encode) -> np.ndarray:
   """(n, S, S, 3) renders and (n, G, G) validity -> (n, G, G, n_codes + 1) store codes: the
   RGB codec's codes of the render, then 1 where the patch is valid (0 elsewhere)."""
-  codes = np.asarray(encode(rendered), np.int64)
+  # Interpolated colours may exceed [0, 1] by float rounding; the codecs refuse that.
+  codes = np.asarray(encode(np.clip(rendered, 0.0, 1.0)), np.int64)
   return np.concatenate([codes, np.asarray(valid, np.int64)[..., None]], axis=-1)

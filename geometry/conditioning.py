@@ -26,6 +26,9 @@ class Conditioning:
 
   `flow` lives on the *source* grid (target = source + flow); `depth` on the target grid.
   `hit_kind` / `hit_label` say what the target ray hit first (diagnostics and pictures).
+  `rgb` / `rgb_valid` (only when the source colours were given, else None): the source
+  colours carried to the target grid through the same surfaces and z-test as `depth`
+  (geometry/colour.py); rgb_valid is a subset of depth_valid.
   """
 
   flow: np.ndarray  # (H, W, 2) float32, (dx, dy) pixels, 0 where invalid
@@ -34,16 +37,47 @@ class Conditioning:
   depth_valid: np.ndarray  # (H, W) bool
   hit_kind: np.ndarray  # (H, W) int8, HIT_* codes
   hit_label: np.ndarray  # (H, W) int64 label of the first hit (-1 if none)
+  rgb: np.ndarray | None = None  # (H, W, 3) float32 target colour from the source, 0 where invalid
+  rgb_valid: np.ndarray | None = None  # (H, W) bool
 
-  def patch_valid(self, patch: int, which: str = "depth") -> np.ndarray:
-    """(H/patch, W/patch) bool: true where every pixel of the patch is valid."""
-    valid = {"depth": self.depth_valid, "flow": self.flow_valid}.get(which)
-    if valid is None:
-      raise ValueError(f"which must be 'depth' or 'flow', got {which!r}")
+  def patch_valid(self, patch: int, which: str = "depth", max_depth_jump: float = 0.05) -> np.ndarray:
+    """(H/patch, W/patch) bool: true where every pixel of the patch is valid.
+
+    which="rgb": every pixel rgb_valid and no depth discontinuity inside the patch: the
+    target depth of horizontally or vertically adjacent pixels of the patch differs by at
+    most max_depth_jump x the smaller of the two (the patch was rendered reliably)."""
+    if which not in ("depth", "flow", "rgb"):
+      raise ValueError(f"which must be 'depth', 'flow' or 'rgb', got {which!r}")
+    if which == "rgb" and self.rgb_valid is None:
+      raise ValueError("patch_valid(which='rgb'): this conditioning has no rgb (geometrize was called without rgb)")
+    valid = {"depth": self.depth_valid, "flow": self.flow_valid, "rgb": self.rgb_valid}[which]
     h, w = valid.shape
     if not isinstance(patch, (int, np.integer)) or patch <= 0 or h % patch or w % patch:
       raise ValueError(f"patch must be a positive integer dividing the image size {(h, w)}, got {patch!r}")
+    if which == "rgb":
+      jump = float(max_depth_jump)
+      if not np.isfinite(jump) or jump < 0:
+        raise ValueError(f"max_depth_jump must be a finite number >= 0, got {max_depth_jump!r}")
+      valid = valid & ~_depth_jumps(self.depth, patch, jump)
     return valid.reshape(h // patch, patch, w // patch, patch).all(axis=(1, 3))
+
+
+def _depth_jumps(depth: np.ndarray, patch: int, jump: float) -> np.ndarray:
+  """(H, W) bool: the pixel and its right or lower neighbour in the same patch differ in
+  depth by more than `jump` x the smaller of the two."""
+  d = depth.astype(np.float64)
+  out = np.zeros(d.shape, bool)
+  for axis in (0, 1):
+    a = d[:-1] if axis == 0 else d[:, :-1]
+    b = d[1:] if axis == 0 else d[:, 1:]
+    bad = np.abs(a - b) > jump * np.minimum(a, b)
+    inside = (np.arange(a.shape[axis]) % patch) != patch - 1  # the pair does not straddle patches
+    bad &= inside[:, None] if axis == 0 else inside[None, :]
+    if axis == 0:
+      out[:-1] |= bad
+    else:
+      out[:, :-1] |= bad
+  return out
 
 
 @dataclasses.dataclass

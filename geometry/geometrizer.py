@@ -18,6 +18,7 @@ import numpy as np
 
 from geometry import frustum_mesh, frustum_volume, validation
 from geometry.camera import backproject
+from geometry.colour import ColourView, render_colour
 from geometry.conditioning import (
   BACKGROUND,
   Conditioning,
@@ -148,16 +149,37 @@ def frame_geometry(
   return FrameGeometry(depth, valid, seg, K, pose, cfg, points).objects(motions)
 
 
+# Sparse target RGB (geometry/colour.py): a target point takes the colour of the source
+# triangle it projects into only if that triangle's depth there agrees with the point's
+# within COLOUR_DEPTH_TOL x depth + epsilon (in Gamma it lies on that very triangle: the
+# test only guards float rounding at triangle borders).
+COLOUR_DEPTH_TOL = 0.02
+
+
 def geometrize(
-  depth, K, pose, target_pose, seg=None, motions=None, config: GeometrizerConfig | None = None
+  depth, K, pose, target_pose, seg=None, motions=None, config: GeometrizerConfig | None = None, rgb=None
 ) -> Conditioning:
-  """Gamma(D, K, P_src, P_tgt, {T_o}) -> Conditioning (flow, flow_valid, depth, depth_valid).
+  """Gamma(D, K, P_src, P_tgt, {T_o}) -> Conditioning (flow, flow_valid, depth, depth_valid,
+  and with `rgb` also rgb, rgb_valid).
 
   depth: (H, W) float z-depth, 0 or non-finite = no measurement. K: (3, 3). pose,
   target_pose: (4, 4) world-from-camera (OpenCV axes). seg: (H, W) int labels (None = all 0).
   motions: None (static) or {label: (4, 4) world-frame SE(3) source -> target}; a label
   missing from it has unknown motion (no flow, no depth where it is hit first).
+  rgb: None or the source image (H, W, 3) float in [0, 1]; then cond.rgb is its colour on
+  the target grid through the same surfaces and z-test as cond.depth, cond.rgb_valid
+  (a subset of depth_valid) where that was found (geometry/colour.py).
   """
+  [cond] = geometrize_targets(depth, K, pose, [(target_pose, motions)], seg, config, rgb)
+  return cond
+
+
+def geometrize_targets(
+  depth, K, pose, targets, seg=None, config: GeometrizerConfig | None = None, rgb=None, flow: bool = True
+) -> list[Conditioning]:
+  """`geometrize` of one source frame for several targets [(target_pose, motions)], the frame's
+  geometry (surfaces, undersurface, colour view) built once: what the token store's per-pair
+  renders ask (data_pipeline/rgb_render.py). flow=False leaves the flow out (zeros, invalid)."""
   cfg = config or GeometrizerConfig()
   if not isinstance(cfg, GeometrizerConfig):
     raise ValueError(
@@ -166,15 +188,41 @@ def geometrize(
   depth, valid = validation.check_depth(depth)
   K = validation.check_intrinsics(K)
   pose = validation.check_se3("pose", pose)
-  target_pose = validation.check_se3("target_pose", target_pose)
   seg = validation.check_seg(seg, depth.shape)
-  motions = validation.check_motions(motions)
-  pose, target_pose, motions = to_local_frame(pose, target_pose, motions)
-  points = backproject(depth, K, pose)
-  objects = frame_geometry(depth, valid, seg, K, pose, motions, cfg, points)
-  sparse, sparse_valid, kind, label = render_sparse_depth(objects, motions, K, target_pose, depth.shape)
-  flow, flow_valid = reproject_flow(depth, valid, seg, K, pose, target_pose, motions, points)
-  return validation.check_conditioning(Conditioning(flow, flow_valid, sparse, sparse_valid, kind, label))
+  if rgb is not None:
+    rgb = validation.check_rgb(rgb, depth.shape)
+  checked = [(validation.check_se3("target_pose", t), validation.check_motions(m)) for t, m in targets]
+  geometry = view = None
+  out = []
+  for target_pose, motions in checked:
+    local_pose, target_pose, motions = to_local_frame(pose, target_pose, motions)
+    if geometry is None:  # the local frame depends on the source pose only: built once
+      points = backproject(depth, K, local_pose)
+      geometry = FrameGeometry(depth, valid, seg, K, local_pose, cfg, points)
+      if rgb is not None:
+        view = ColourView.build(rgb, depth, geometry.surfaces, K, local_pose)
+    objects = geometry.objects(motions)
+    sparse, sparse_valid, kind, label = render_sparse_depth(objects, motions, K, target_pose, depth.shape)
+    if flow:
+      flow_px, flow_valid = reproject_flow(depth, valid, seg, K, local_pose, target_pose, motions, points)
+    else:
+      flow_px, flow_valid = np.zeros(depth.shape + (2,), np.float32), np.zeros(depth.shape, bool)
+    colour = colour_valid = None
+    if view is not None:
+
+      def back(_, label, motions=motions):  # target-time world -> source-time world: the inverse motion
+        m = motion_of(label, motions)
+        return None if m is None else np.linalg.inv(m)
+
+      colour, colour_valid = render_colour(
+        sparse, sparse_valid, label, K, target_pose, [view], back, COLOUR_DEPTH_TOL, cfg.epsilon
+      )
+    out.append(
+      validation.check_conditioning(
+        Conditioning(flow_px, flow_valid, sparse, sparse_valid, kind, label, colour, colour_valid)
+      )
+    )
+  return out
 
 
 def to_local_frame(pose: np.ndarray, target_pose: np.ndarray, motions):

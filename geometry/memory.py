@@ -2,8 +2,9 @@
 in one world frame, moved by object motions and carved by every new depth map.
 
     memory = SceneMemory()                       # grid bounds from the first frame
-    memory.integrate(depth, K, pose, seg, motions)   # motions: previous frame -> this one
+    memory.integrate(depth, K, pose, seg, motions, rgb=None)   # motions: previous frame -> this one
     cond = memory.geometrize(target_pose, motions)   # Gamma({D_0..D_t}, K, P, {T})
+    cond.rgb, cond.rgb_valid                         # when frames came with rgb
     memory.surface_points(label)                     # (N, 3) fused surface, world
     memory.query(t)                                  # the scene as it was at frame t
 
@@ -13,6 +14,13 @@ fragments; where a new frame sees a stored surface again the `policy` decides: o
 overwrite) or preserve (keep the old, add only what is new). Occupancy: see occupancy.py.
 An object whose motion is unknown when a frame arrives is forgotten and rebuilt from that
 frame on (its stored geometry is somewhere we do not know).
+
+Colour: a frame integrated with `rgb` keeps its image, the depth its surface triangles were
+built from and which triangles it kept (colour.ColourView, about 24 bytes per pixel).
+geometrize colours each depth-valid target pixel from the most recent frame that saw its
+point (the point lies on a triangle that frame kept, at that frame's depth), moving it back
+to that frame by the object's motions since; an object forgotten for unknown motion has no
+colour from the frames before (geometry/colour.py).
 """
 
 from __future__ import annotations
@@ -24,6 +32,7 @@ import numpy as np
 
 from geometry import validation
 from geometry.camera import backproject, project, transform_points, world_to_camera
+from geometry.colour import ColourView, render_colour
 from geometry.conditioning import (
   BACKGROUND,
   Conditioning,
@@ -141,6 +150,7 @@ class SceneMemory:
     self._last = None
     self._last_geometry: FrameGeometry | None = None  # the last frame's exact geometry
     self._scene: list[ObjectGeometry] = []  # every object's meshes, world, now (see integrate)
+    self._views: list[ColourView | None] = []  # per frame: its colour (None: integrated without rgb)
 
   # ------------------------------------------------------------------ state
   @property
@@ -156,15 +166,18 @@ class SceneMemory:
       raise ValueError(f"label {label} is not in the memory (labels: {self.labels})")
 
   # -------------------------------------------------------------- integrate
-  def integrate(self, depth, K, pose, seg=None, motions=None) -> None:
+  def integrate(self, depth, K, pose, seg=None, motions=None, rgb=None) -> None:
     """Transport stored geometry by `motions` (previous frame -> this one; None = static),
-    carve every volume with this depth and fuse this frame's surfaces."""
+    carve every volume with this depth and fuse this frame's surfaces. `rgb`: None or the
+    frame's image (H, W, 3) float in [0, 1], kept as the colour of its surfaces."""
     cfg = self.config
     depth, valid = validation.check_depth(depth)
     K = validation.check_intrinsics(K)
     pose = validation.check_se3("pose", pose)
     seg = validation.check_seg(seg, depth.shape)
     motions = validation.check_motions(motions)
+    if rgb is not None:
+      rgb = validation.check_rgb(rgb, depth.shape)
     if self._last is not None and depth.shape != self._last["depth"].shape:
       raise ValueError(f"depth shape {depth.shape} differs from the memory's frames {self._last['depth'].shape}")
     frame = self.frames
@@ -184,7 +197,11 @@ class SceneMemory:
           mask = valid & (seg == label)
         obj.extent = max(obj.extent, extent)
       obj.volume.carve(prepared, K, pose, cfg.epsilon, cfg.truncation_voxels * obj.volume.voxel, near, mask, obj.extent)
-    self._fuse_surfaces(depth, valid, seg, K, pose, frame)
+    fused_depth, new = self._fuse_surfaces(depth, valid, seg, K, pose, frame)
+    view = None
+    if rgb is not None and new:
+      view = ColourView.build(np.array(rgb, np.float32), fused_depth, new, K, pose)
+    self._views.append(view)
     self._poses.append(pose)
     self._Ks.append(K)
     self._to_current.append({label: np.eye(4) for label in self._objects})
@@ -207,6 +224,10 @@ class SceneMemory:
         del self._objects[label]
         for entry in self._to_current:
           entry[label] = None
+        # A frame's colour is kept while some object it saw can still be placed.
+        for f, view in enumerate(self._views):
+          if view is not None and all(self._to_current[f].get(l) is None for l in view.labels):
+            self._views[f] = None
         continue
       if not np.allclose(transform, np.eye(4), atol=1e-12):
         self._objects[label].transport(transform)
@@ -242,7 +263,8 @@ class SceneMemory:
       volume = VoxelVolume(lo - pad, hi + pad, res, claim_all=False)
       self._objects[label] = _Object(label, volume, extent)
 
-  def _fuse_surfaces(self, depth, valid, seg, K, pose, frame) -> None:
+  def _fuse_surfaces(self, depth, valid, seg, K, pose, frame):
+    """Fuse this frame's surfaces; returns (the depth they were built from, {label: SurfaceMesh})."""
     cfg = self.config
     if cfg.policy in ("refine", "preserve") and frame > 0:
       stored = self._splat_stored(K, pose, depth.shape, seg)
@@ -267,6 +289,7 @@ class SceneMemory:
       obj.fragments = [f for f in obj.fragments if len(f.faces)]
       if len(faces):
         obj.fragments.append(_Fragment(mesh.vertices, faces, frame))
+    return depth, new
 
   def _reobserved(self, frag, covered, depth, K, pose) -> np.ndarray:
     """(F,) stored faces whose centroid lies on this frame's surface of the same label:
@@ -337,7 +360,35 @@ class SceneMemory:
       )
     else:  # flow lives on the source grid; another size has none
       flow, flow_valid = np.zeros(shape + (2,), np.float32), np.zeros(shape, bool)
-    return validation.check_conditioning(Conditioning(flow, flow_valid, sparse, sparse_valid, kind, label))
+    colour = colour_valid = None
+    if any(v is not None for v in self._views):
+      colour, colour_valid = self._colour(sparse, sparse_valid, label, K, target_pose, motions)
+    return validation.check_conditioning(
+      Conditioning(flow, flow_valid, sparse, sparse_valid, kind, label, colour, colour_valid)
+    )
+
+  def _colour(self, depth, depth_valid, hit_label, K, target_pose, motions):
+    """Target colours from the frames integrated with rgb, the most recent first."""
+    frames = [f for f in range(self.frames - 1, -1, -1) if self._views[f] is not None]
+
+    def back(i, label):  # target -> now (last frame) -> frame f, in world coordinates
+      to_target, to_now = motion_of(label, motions), self._to_current[frames[i]].get(label)
+      if to_target is None or to_now is None:
+        return None
+      return np.linalg.inv(to_target @ to_now)
+
+    cfg = self.config
+    return render_colour(
+      depth,
+      depth_valid,
+      hit_label,
+      K,
+      target_pose,
+      [self._views[f] for f in frames],
+      back,
+      cfg.reobserved_tol,
+      cfg.epsilon,
+    )
 
   def surface_points(self, label: int | None = None) -> np.ndarray:
     """(N, 3) fused surface points (world, current frame) of one object or all."""

@@ -138,6 +138,17 @@ def check_depth(depth, name: str = "depth") -> tuple[np.ndarray, np.ndarray]:
   return np.where(valid, d, np.float32(0)), valid
 
 
+def check_rgb(rgb, shape: tuple[int, int], name: str = "rgb") -> np.ndarray:
+  """(H, W, 3) float32 image in [0, 1] on the depth's grid `shape`."""
+  x = np.asarray(rgb)
+  if x.shape != (*tuple(shape), 3):
+    raise ValueError(f"{name} must be (H, W, 3) with the depth's (H, W) = {tuple(shape)}, got shape {x.shape}")
+  problem = rgb_problem(x)
+  if problem:
+    raise ValueError(f"{name} {problem}")
+  return x.astype(np.float32, copy=False)
+
+
 def check_image_shape(shape, name: str = "shape") -> tuple[int, int]:
   """(H, W) of an image to render: two integers >= 2."""
   try:
@@ -185,6 +196,17 @@ def check_positive(name: str, value: float) -> float:
 def check_conditioning(cond):
   """Gamma's output: non-finite flow or depth where it is marked valid means the inputs
   overflowed float arithmetic (e.g. K with fx = 1e300): an error, never a valid NaN/inf."""
+  if (cond.rgb is None) != (cond.rgb_valid is None):
+    raise ValueError("Conditioning.rgb and rgb_valid must both be None or both be arrays")
+  if cond.rgb is not None:
+    shape = cond.depth_valid.shape
+    if cond.rgb.shape != shape + (3,) or cond.rgb.dtype != np.float32:
+      raise ValueError(f"Conditioning.rgb must be {shape + (3,)} float32, got {cond.rgb.shape} {cond.rgb.dtype}")
+    if cond.rgb_valid.shape != shape or cond.rgb_valid.dtype != np.bool_:
+      raise ValueError(f"Conditioning.rgb_valid must be {shape} bool, got {cond.rgb_valid.shape} {cond.rgb_valid.dtype}")
+    bad_rgb = cond.rgb_valid & ~np.all(np.isfinite(cond.rgb), axis=-1)
+    if bad_rgb.any():
+      raise ValueError(f"geometrize produced non-finite colours at {int(bad_rgb.sum())} valid rgb pixels")
   bad_flow = cond.flow_valid & ~np.all(np.isfinite(cond.flow), axis=-1)
   bad_depth = cond.depth_valid & ~(np.isfinite(cond.depth) & (cond.depth > 0))
   if bad_flow.any() or bad_depth.any():

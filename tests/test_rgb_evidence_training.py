@@ -173,3 +173,19 @@ def test_mode_rgb_evidence_needs_a_full_target_rgb_segment():
   c.data.modes.sim_step.keep.rgb_rest = (0.5, 1.0)
   with pytest.raises(ValueError, match="every RGB patch"):
     SequenceRecipe.from_config(c)
+
+
+def test_geometrize_targets_equals_geometrize_per_target():
+  # The store's renders build a frame's geometry once for all its targets: same output.
+  from geometry.geometrizer import geometrize_targets
+
+  clip = generate_clip(5, SyntheticConfig(size=SIZE, frames=FRAMES))
+  targets = [(clip.poses[u], clip.motions(0, u)) for u in (1, 3)]
+  many = geometrize_targets(clip.depth[0], clip.K, clip.poses[0], targets, clip.seg[0], rgb=clip.rgb[0])
+  quick = geometrize_targets(clip.depth[0], clip.K, clip.poses[0], targets, clip.seg[0], rgb=clip.rgb[0], flow=False)
+  for (pose, motions), a, b in zip(targets, many, quick):
+    one = geometrize(clip.depth[0], clip.K, clip.poses[0], pose, clip.seg[0], motions, rgb=clip.rgb[0])
+    for field in ("flow", "flow_valid", "depth", "depth_valid", "hit_kind", "hit_label", "rgb", "rgb_valid"):
+      np.testing.assert_array_equal(getattr(a, field), getattr(one, field), err_msg=field)
+    np.testing.assert_array_equal(b.rgb, one.rgb)
+    assert not b.flow_valid.any() and not b.flow.any()

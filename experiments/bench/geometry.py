@@ -9,7 +9,10 @@ of the later ones. Then Gamma from the memory against Gamma from one frame, as a
 calls them: after integrating frame t, `memory.geometrize` for frame t + 1's camera and the
 motions t -> t + 1 (its first call after the integrate, and repeated calls), and
 `geometrize` from frame t alone for the same target and motions, on the same step of the
-same run; medians over the steps t >= 1 (the memory holds at least two frames). Wall and
+same run; medians over the steps t >= 1 (the memory holds at least two frames). Sparse
+target RGB: `geometrize(..., rgb=...)` timed alternately with the call without it (same
+inputs, same run), and a second memory integrated with the frames' rgb beside the first
+(integrate and memory.geometrize with colour against without, same steps). Wall and
 CPU (process) seconds are both reported, with the load average: on a shared machine wall
 time includes waiting for a core.
 
@@ -20,6 +23,10 @@ synthetic world's renderer (depth and labels as a pipeline would pass them).
 Last stdout line: one JSON object with keys
   geometrize_s_<size>, geometrize_cpu_s_<size>       median seconds per call
   geometrize_breakdown_s_<size>                       {surfaces, undersurfaces, render, flow}
+  geometrize_rgb_s_<size>, geometrize_rgb_cpu_s_<size>   the same call with rgb (timed alternately
+                                                      with geometrize_plain_s_<size>, without it)
+  rgb_overhead_<size>                                 geometrize_rgb_s / geometrize_plain_s (wall)
+  rgb_overhead_cpu_<size>                             the same for CPU seconds
   integrate_first_s_<size>, integrate_s_<size>, integrate_cpu_s_<size>   (later frames: median)
   memory_geometrize_s_<size>, memory_geometrize_cpu_s_<size>   Gamma from the memory, first
                                                       call after each integrate (median over steps)
@@ -27,6 +34,9 @@ Last stdout line: one JSON object with keys
   one_frame_geometrize_s_<size>, one_frame_geometrize_cpu_s_<size>   Gamma from frame t alone
   memory_geometrize_ratio_<size>, memory_geometrize_cpu_ratio_<size>  memory / one frame
   memory_grids_<size>                                 the grids' shapes (background first)
+  integrate_rgb_s_<size>, memory_geometrize_rgb_s_<size>   the memory integrated with rgb (medians)
+  memory_rgb_overhead_<size>                          memory_geometrize_rgb_s / memory_geometrize_s
+  memory_colour_mb_<size>                             colour kept by the rgb memory after all frames
   load_average                                        1-minute load when the run ended
   accuracy_<case> (with --accuracy)                   medians of geometry.groundtruth.evaluate
   accuracy_static_memory / _last_frame_only           Gamma from mu (3 views) vs from the last view
@@ -84,13 +94,26 @@ def _scene(size, frames):
 
 
 def _frames(scene):
-  """(depth, seg, pose) of every frame, from the synthetic world's own renderer."""
+  """(depth, seg, pose, rgb) of every frame, from the synthetic world's own renderer."""
   renderer = SceneRenderer(scene)
   out = []
   for t in range(scene.config.frames):
-    _, depth, seg = renderer.render(t)
-    out.append((depth, seg.astype(np.int32), scene.camera_poses[t]))
+    rgb, depth, seg = renderer.render(t)
+    out.append((depth, seg.astype(np.int32), scene.camera_poses[t], rgb))
   return out
+
+
+def _timed_pair(fa, fb, repeats):
+  """Medians of (wall a, cpu a, wall b, cpu b), the two called alternately."""
+  rows = []
+  for _ in range(repeats):
+    row = []
+    for fn in (fa, fb):
+      w0, c0 = time.perf_counter(), time.process_time()
+      fn()
+      row += [time.perf_counter() - w0, time.process_time() - c0]
+    rows.append(row)
+  return tuple(float(v) for v in np.median(np.asarray(rows), axis=0))
 
 
 def _motions(scene, t0, t1):
@@ -103,12 +126,16 @@ def _motions(scene, t0, t1):
 def bench_size(size: int, repeats: int) -> dict:
   scene = _scene(size, _FRAMES.value)
   frames = _frames(scene)
-  depth, seg, pose = frames[0]
+  depth, seg, pose, rgb = frames[0]
   target, motions = scene.camera_poses[2], _motions(scene, 0, 2)
   K = scene.K
   call = lambda: geometrize(depth, K, pose, target, seg, motions)
+  call_rgb = lambda: geometrize(depth, K, pose, target, seg, motions, rgb=rgb)
   call()  # warm-up: GL context, shaders
+  call_rgb()
   wall, cpu = _timed(call, repeats)
+  plain_wall, plain_cpu, rgb_wall, rgb_cpu = _timed_pair(call, call_rgb, repeats)
+  rgb_overhead = rgb_wall / plain_wall
   cfg, valid = GeometrizerConfig(), depth > 0
   parts = {
     "surfaces": lambda: surface_meshes(backproject(depth, K, pose), valid, seg, pose[:3, 3]),
@@ -125,11 +152,22 @@ def bench_size(size: int, repeats: int) -> dict:
     f"(median of {repeats}); {n_faces} triangles; " + ", ".join(f"{k} {v * 1e3:.0f} ms" for k, v in breakdown.items()),
     flush=True,
   )
+  print(
+    f"{size}x{size} geometrize with rgb {rgb_wall:.3f} s wall, {rgb_cpu:.3f} s CPU; without {plain_wall:.3f} s "
+    f"wall, {plain_cpu:.3f} s CPU (alternated, medians of {repeats}): overhead x{rgb_overhead:.3f}",
+    flush=True,
+  )
 
   memory = SceneMemory(resolution=_RESOLUTION.value)
+  memory_rgb = SceneMemory(resolution=_RESOLUTION.value)
+  rgb_rows = {"integrate": [], "memory": []}
   first, later, later_cpu = None, [], []
   rows = {k: [] for k in ("memory", "memory_cpu", "again", "one_frame", "one_frame_cpu")}
-  for t, (d, s, P) in enumerate(frames):
+  for t, (d, s, P, image) in enumerate(frames):
+    w0 = time.perf_counter()
+    memory_rgb.integrate(d, K, P, s, None if t == 0 else _motions(scene, t - 1, t), rgb=image)
+    if t > 0:
+      rgb_rows["integrate"].append(time.perf_counter() - w0)
     w0, c0 = time.perf_counter(), time.process_time()
     memory.integrate(d, K, P, s, None if t == 0 else _motions(scene, t - 1, t))
     w, c = time.perf_counter() - w0, time.process_time() - c0
@@ -145,6 +183,9 @@ def bench_size(size: int, repeats: int) -> dict:
     memory.geometrize(step_target, step_motions)  # what a rollout step pays after its integrate
     rows["memory"].append(time.perf_counter() - w0)
     rows["memory_cpu"].append(time.process_time() - c0)
+    w0 = time.perf_counter()
+    memory_rgb.geometrize(step_target, step_motions)
+    rgb_rows["memory"].append(time.perf_counter() - w0)
     again = functools.partial(memory.geometrize, step_target, step_motions)
     rows["again"].append(_timed(again, repeats)[0])
     one_wall, one_cpu = _timed(functools.partial(geometrize, d, K, P, step_target, s, step_motions), repeats)
@@ -153,6 +194,8 @@ def bench_size(size: int, repeats: int) -> dict:
   grids = {l: memory.hidden_volume(l).shape for l in memory.labels}
   med = {k: float(np.median(v)) for k, v in rows.items()}
   ratio, ratio_cpu = med["memory"] / med["one_frame"], med["memory_cpu"] / med["one_frame_cpu"]
+  rgb_med = {k: float(np.median(v)) for k, v in rgb_rows.items()}
+  colour_mb = sum(v.nbytes for v in memory_rgb._views if v is not None) / 2**20
   print(
     f"{size}x{size} SceneMemory.integrate ({len(grids)} grids, longest side {_RESOLUTION.value}): first frame "
     f"{first:.3f} s, later frames {np.median(later):.3f} s wall, {np.median(later_cpu):.3f} s CPU "
@@ -164,6 +207,12 @@ def bench_size(size: int, repeats: int) -> dict:
     f"{med['memory_cpu']:.3f} s CPU, repeated {med['again']:.3f} s; one-frame geometrize "
     f"{med['one_frame']:.3f} s wall, {med['one_frame_cpu']:.3f} s CPU; ratio {ratio:.2f} wall, "
     f"{ratio_cpu:.2f} CPU (medians over {len(rows['memory'])} steps)",
+    flush=True,
+  )
+  print(
+    f"{size}x{size} with rgb: integrate {rgb_med['integrate']:.3f} s, memory.geometrize {rgb_med['memory']:.3f} s "
+    f"(x{rgb_med['memory'] / med['memory']:.3f} the memory without rgb); colour kept: {colour_mb:.1f} MiB "
+    f"for {len(frames)} frames",
     flush=True,
   )
   return {
@@ -181,6 +230,15 @@ def bench_size(size: int, repeats: int) -> dict:
     f"memory_geometrize_ratio_{size}": round(ratio, 3),
     f"memory_geometrize_cpu_ratio_{size}": round(ratio_cpu, 3),
     f"memory_grids_{size}": [list(g) for g in grids.values()],
+    f"geometrize_plain_s_{size}": round(plain_wall, 4),
+    f"geometrize_rgb_s_{size}": round(rgb_wall, 4),
+    f"geometrize_rgb_cpu_s_{size}": round(rgb_cpu, 4),
+    f"rgb_overhead_{size}": round(rgb_overhead, 3),
+    f"rgb_overhead_cpu_{size}": round(rgb_cpu / plain_cpu, 3),
+    f"integrate_rgb_s_{size}": round(rgb_med["integrate"], 4),
+    f"memory_geometrize_rgb_s_{size}": round(rgb_med["memory"], 4),
+    f"memory_rgb_overhead_{size}": round(rgb_med["memory"] / med["memory"], 3),
+    f"memory_colour_mb_{size}": round(colour_mb, 2),
   }
 
 
