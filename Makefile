@@ -9,7 +9,7 @@ WORKDIR ?= runs/quickstart
 # override with `make quickstart PYOPENGL_PLATFORM=egl`.
 export PYOPENGL_PLATFORM ?= osmesa
 
-.PHONY: setup quickstart test lint format clean world-cpu world-study plan-env
+.PHONY: setup quickstart quickstart-rows test lint format clean world-cpu world-study plan-env
 setup: $(VENV)/.installed
 
 $(VENV)/.installed: setup.py constraints.txt scripts/system_deps.sh
@@ -34,16 +34,21 @@ QS_RUN = --workdir $(WORKDIR)/psi --config.pretrain.data.store=$(WORKDIR)/store 
 QS_P3SIM = --predictor p3sim --config.p3sim_workdir=$(WORKDIR)/psi --config.p3sim_config=$(QS_CFG):rollout \
 	--config.p3sim_sampling=greedy $(foreach c,$(CODECS),--config.p3sim_codecs.$(c))
 
+# Clips -> token store in two processes (shards 0/2 and 1/2; the last to finish writes the
+# index): the stores hold Gamma's per-pair RGB renders (data.rgb_evidence), which dominate.
+QS_PREPROCESS = $(PY) -m experiments.preprocess --config $(QS_CFG) --clips $(WORKDIR)/$(1) --out $(WORKDIR)/$(2) \
+	$(foreach c,$(CODECS),--codec $(c)) --shard 0/2 $(3) & pid=$$!; \
+	$(PY) -m experiments.preprocess --config $(QS_CFG) --clips $(WORKDIR)/$(1) --out $(WORKDIR)/$(2) \
+	$(foreach c,$(CODECS),--codec $(c)) --shard 1/2 $(3) && wait $$pid
+
 quickstart: setup
 	$(PY) -m experiments.make_synthetic --out $(WORKDIR)/clips --clips 240 --workers 0 --contact-sheet $(WORKDIR)/contact_sheet.png \
 		--families $(QS_FAMILIES)
 	$(PY) -m experiments.make_synthetic --out $(WORKDIR)/heldout_clips --clips 16 --seed 5000000 --families $(QS_FAMILIES)
 	$(PY) -m experiments.geometry_demo --out $(WORKDIR)/geometry_demo.png
 	$(MAKE) --no-print-directory $(foreach m,rgb depth flow,$(WORKDIR)/hlq_$(m)/summary.json)
-	$(PY) -m experiments.preprocess --config $(QS_CFG) --clips $(WORKDIR)/heldout_clips --out $(WORKDIR)/heldout_store \
-		$(foreach c,$(CODECS),--codec $(c))
-	$(PY) -m experiments.preprocess --config $(QS_CFG) --clips $(WORKDIR)/clips --out $(WORKDIR)/store \
-		$(foreach c,$(CODECS),--codec $(c)) --sequence-figure $(WORKDIR)/sequences.png
+	$(call QS_PREPROCESS,heldout_clips,heldout_store,)
+	$(call QS_PREPROCESS,clips,store,--sequence-figure $(WORKDIR)/sequences.png)
 	$(PY) -m experiments.pretrain --config $(QS_CFG) --workdir $(WORKDIR)/psi --cpu_devices=1 $(QS_STORES)
 	$(PY) -m experiments.rollout --config $(QS_CFG):rollout $(QS_RUN) --out $(WORKDIR)/rollout \
 		--config.rollout.steps=3 --config.simulator.greedy=True
@@ -52,6 +57,28 @@ quickstart: setup
 		--config.synthetic.clips_per_case=2 --predictor $(p) --out $(WORKDIR)/eval_$(p) &&) true
 	$(PY) -m experiments.evaluate --benchmark synthetic --data $(WORKDIR)/eval_data \
 		--config.synthetic.clips_per_case=2 $(QS_P3SIM) --out $(WORKDIR)/eval_p3sim
+
+# The target-RGB rows of README "Target RGB from the geometry" on the quickstart's benchmark:
+# a second Psi trained on the paper's data (no rendered RGB evidence in its sequences), then
+# each (evidence, composite) setting, the RGB codec's ceiling and the table (rgb_rows/).
+QS_ROW = $(PY) -m experiments.evaluate --benchmark synthetic --data $(WORKDIR)/eval_data \
+	--config.synthetic.clips_per_case=2 --predictor p3sim --config.p3sim_config=$(QS_CFG):rollout \
+	--config.p3sim_sampling=greedy $(foreach c,$(CODECS),--config.p3sim_codecs.$(c))
+QS_ROWS = paper:psi_paper:none:none evidence_only:psi_paper:geometry:none \
+	evidence_training:psi:geometry:none composite_only:psi_paper:none:covisible full:psi:geometry:covisible
+quickstart-rows: quickstart
+	$(PY) -m experiments.pretrain --config $(QS_CFG) --workdir $(WORKDIR)/psi_paper --cpu_devices=1 $(QS_STORES) \
+		--config.data.rgb_evidence=False
+	$(foreach r,$(QS_ROWS),$(QS_ROW) --config.p3sim_workdir=$(WORKDIR)/$(word 2,$(subst :, ,$(r))) \
+		--config.p3sim_rgb_evidence=$(word 3,$(subst :, ,$(r))) --config.p3sim_composite=$(word 4,$(subst :, ,$(r))) \
+		--out $(WORKDIR)/rows/$(word 1,$(subst :, ,$(r))) &&) true
+	test -f $(WORKDIR)/eval_codec_ceiling/aggregate.json || ( \
+		$(PY) -m experiments.bench.codec_ceiling --codec $(WORKDIR)/hlq_rgb/codec --clips $(WORKDIR)/heldout_clips \
+			--benchmark_data $(WORKDIR)/eval_data --benchmark_out $(WORKDIR)/codec_ceiling_predictions && \
+		$(PY) -m experiments.evaluate --benchmark synthetic --data $(WORKDIR)/eval_data --config.synthetic.clips_per_case=2 \
+			--predictions $(WORKDIR)/codec_ceiling_predictions --out $(WORKDIR)/eval_codec_ceiling )
+	$(PY) -m experiments.rgb_rows $(foreach r,$(QS_ROWS),--row $(word 1,$(subst :, ,$(r)))=$(WORKDIR)/rows/$(word 1,$(subst :, ,$(r)))) \
+		$(foreach p,copy_source warp_bgfill codec_ceiling,--ref $(p)=$(WORKDIR)/eval_$(p)) --out $(WORKDIR)/rgb_rows
 
 # The reference recipe (README "A Psi that learns the world"): 2,400 synthetic clips, codecs,
 # token stores with flow over 1-7 frames, Psi (experiments/configs/world_cpu.py, SIZE=s),
@@ -87,7 +114,7 @@ world-eval:
 		--predictor p3sim --config.p3sim_workdir=$(WORLD_RUN) \
 		--config.p3sim_config=experiments/configs/rollout_world.py:$(SIZE) --config.p3sim_sampling=greedy \
 		$(foreach c,$(WORLD_CODECS),--config.p3sim_codecs.$(c)) --out $(WORLD_RUN)/eval_p3sim_greedy
-	$(PY) -m experiments.diagnose --config.workdir=$(WORLD_RUN) --config.clips=$(WORLD)/eval_data \
+	$(PY) -m experiments.diagnose --config.workdir=$(WORLD_RUN) --config.clips=$(WORLD)/eval_data --config.simulator.rgb_evidence=geometry \
 		$(WORLD_DIAG_CODECS) --config.out=$(WORLD_RUN)/diagnose
 	$(PY) -m experiments.world_targets --run $(WORLD_RUN) --refs $(WORLD) --out $(WORLD_RUN)/targets
 

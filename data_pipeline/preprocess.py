@@ -58,6 +58,10 @@ class Summary:
   frames: int = 0
   seconds: float = 0.0
   index_written: bool = False
+  # rgb_render: Gamma's renders (source frame -> target frame pairs) and their seconds
+  render_pairs: int = 0
+  render_s: float = 0.0
+  render_encode_s: float = 0.0
 
   def as_dict(self):
     d = dataclasses.asdict(self)
@@ -178,11 +182,13 @@ def encode_clip(
   batch: int,
   flow_gaps: int = 1,
   rgb_render: bool = False,
+  timings: dict | None = None,
 ) -> tuple[dict[str, np.ndarray], int, bool]:
   """The per-clip work of every engine (this loop, data_pipeline.distributed): fit, encode.
 
   rgb_render: also Gamma's render of frame t into t + g for g = 1..flow_gaps, through the RGB
-  codec (data_pipeline/rgb_render.py), where the clip's geometry gives it.
+  codec (data_pipeline/rgb_render.py), where the clip's geometry gives it. timings: a dict
+  that accumulates render_s (Gamma), render_encode_s (the codec) and render_pairs.
   Returns ({store array: codes}, frames kept, whether the clip was truncated to max_frames).
   """
   arrays = fit_clip(clip, image_size)
@@ -202,9 +208,15 @@ def encode_clip(
   if rgb_render and arrays["depth"] is not None and t > 1:
     from data_pipeline.rgb_render import render_codes, render_pairs
 
+    t0 = time.perf_counter()
     renders = render_pairs(clip, arrays["rgb"][:t], arrays["depth"][:t], t, flow_gaps, codecs["rgb"].patch)
+    t1 = time.perf_counter()
     for g, (image, valid) in renders.items():
       codes[render_array(g)] = render_codes(image, valid, lambda x: encode_frames(codecs["rgb"], x, batch))
+    if timings is not None:
+      timings["render_s"] = timings.get("render_s", 0.0) + t1 - t0
+      timings["render_encode_s"] = timings.get("render_encode_s", 0.0) + time.perf_counter() - t1
+      timings["render_pairs"] = timings.get("render_pairs", 0) + sum(len(v) for v, _ in renders.values())
   return codes, t, truncated
 
 
@@ -351,7 +363,13 @@ def preprocess(
       if bar:
         bar.update(1)
       continue
-    codes, t, truncated = encode_clip(clip, codecs, seq_cfg.image_size, max_frames, batch, flow_gaps, rgb_render)
+    timings: dict = {}
+    codes, t, truncated = encode_clip(
+      clip, codecs, seq_cfg.image_size, max_frames, batch, flow_gaps, rgb_render, timings
+    )
+    summary.render_pairs += int(timings.get("render_pairs", 0))
+    summary.render_s += timings.get("render_s", 0.0)
+    summary.render_encode_s += timings.get("render_encode_s", 0.0)
     summary.truncated += int(truncated)
     writer.write_clip(name, codes)
     summary.written += 1

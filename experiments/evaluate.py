@@ -164,6 +164,10 @@ def main(argv) -> None:
         from p3sim_jax.simulator.config import sampling_preset
 
         sim_config.simulator.update(sampling_preset(config.p3sim_sampling))
+      if config.p3sim_rgb_evidence:
+        sim_config.simulator.rgb_evidence = config.p3sim_rgb_evidence
+      if config.p3sim_composite:
+        sim_config.simulator.composite = config.p3sim_composite
     predictor = p3sim_predictor(config=sim_config, workdir=config.p3sim_workdir or None)
   elif config.predictor:
     predictor = make_predictor(config.predictor)

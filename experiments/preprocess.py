@@ -110,6 +110,12 @@ def main(argv):
     f"{len(d['repaired'])} damaged and rewritten{verified}; "
     f"index {'written' if d['index_written'] else 'pending other shards'}"
   )
+  if d["render_pairs"]:
+    print(
+      f"rgb_render: {d['render_pairs']} pairs rendered by Gamma in {d['render_s']:.1f} s "
+      f"({1e3 * d['render_s'] / d['render_pairs']:.1f} ms per pair), encoded in {d['render_encode_s']:.1f} s "
+      f"({1e3 * d['render_encode_s'] / d['render_pairs']:.1f} ms per pair); the whole run {d['seconds']:.1f} s"
+    )
   if FIGURE.value and summary.index_written:
     from data_pipeline.sequence_figure import write_sequence_figure
     from data_pipeline.sequence_recipe import SequenceRecipe

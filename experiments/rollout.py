@@ -223,7 +223,7 @@ def _record_step(sim, forcer, traj: _Trajectory, out, seconds: float) -> dict:
   log.info(
     "%s step %d/%d (frame %d): PSNR %.2f dB (warp from frame 0: %.2f dB, codec ceiling %.2f dB), "
     "teacher-forced RGB NLL/value of the truth %.3f (copy prior %.3f, chance %.3f), acc %.3f (copy %.3f), "
-    "%d/%d depth patches from Gamma, %.1f s",
+    "%d/%d depth and %d/%d RGB patches from Gamma, %.1f s",
     traj.clip_name if not traj.future else f"{traj.clip_name} future {traj.future}",
     i + 1,
     len(traj.targets),
@@ -231,12 +231,11 @@ def _record_step(sim, forcer, traj: _Trajectory, out, seconds: float) -> dict:
     rec["psnr"],
     rec["psnr_warp_bgfill_from_frame0"],
     rec["psnr_rgb_codec_ceiling"],
-    tf["rgb"]["all"]["model_nll"],
-    tf["rgb"]["all"]["copy_nll"],
-    tf["rgb"]["all"]["chance_nll"],
-    tf["rgb"]["all"]["model_acc"],
-    tf["rgb"]["all"]["copy_acc"],
+    *(tf.get("rgb", {}).get("all", {}).get(k, float("nan")) for k in ("model_nll", "copy_nll", "chance_nll")),
+    *(tf.get("rgb", {}).get("all", {}).get(k, float("nan")) for k in ("model_acc", "copy_acc")),
     out.prompt.counts["depth_sparse"],
+    sim.vocab.num_patches,
+    out.prompt.counts["rgb_sparse"],
     sim.vocab.num_patches,
     rec["seconds"],
   )
@@ -248,6 +247,7 @@ def _record_step(sim, forcer, traj: _Trajectory, out, seconds: float) -> dict:
       sparse_valid=c.depth_valid,
       flow=c.flow,
       flow_valid=c.flow_valid,
+      rendered_rgb=c.rgb,
       prediction=out.rgb[0],
       pred_depth=out.depth[0],
       target=gt,

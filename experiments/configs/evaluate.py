@@ -19,6 +19,11 @@ def get_config() -> ConfigDict:
   # Sampling for --predictor p3sim: "" = the rollout config's (the paper's settings), or a
   # preset of p3sim_jax.simulator.config.sampling_preset: "paper", "greedy", "t0.5", ...
   c.p3sim_sampling = ""
+  # Target-RGB evidence and readout for --predictor p3sim ("" = the rollout config's):
+  # rgb_evidence "none" (the paper's pathway) | "geometry"; composite "none" | "covisible"
+  # (README "Target RGB from the geometry").
+  c.p3sim_rgb_evidence = ""
+  c.p3sim_composite = ""
   c.predictions = ""  # or: a folder of predicted images in the benchmark's layout
   c.out = "runs/eval"
   c.views = 1  # SEVA: train_test_split_{views}.json (1 = single-view setting)

@@ -59,4 +59,5 @@ def get_config(stage: str | None = None) -> ConfigDict:
   c.pretrain = pretrain_config()
   c.workdir = f"{ROOT}/psi"
   c.codecs.update(_codecs())
+  c.simulator.update(world_cpu.BEST_SIMULATOR)
   return c

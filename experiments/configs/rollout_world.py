@@ -17,4 +17,5 @@ def get_config(size: str = "s"):
     dict(rgb="runs/world/hlq_rgb/codec", depth="runs/world/hlq_depth/codec", flow="runs/world/hlq_flow/codec")
   )
   c.clip.frames = 8
+  c.simulator.update(world_cpu.BEST_SIMULATOR)
   return c

@@ -31,6 +31,11 @@ SIZES = {
 }
 FULL = (1.0, 1.0)
 NONE = (0.0, 0.0)
+# The simulator setting of the rollout / evaluation configs of this recipe (quickstart.py,
+# rollout_world.py): Gamma's rendered target RGB as evidence (the model trains with it,
+# data.rgb_evidence) and the covisible composite readout; README "Target RGB from the
+# geometry" measures each against the paper's pathway (rgb_evidence="none", composite="none").
+BEST_SIMULATOR = dict(rgb_evidence="geometry", composite="covisible")
 
 
 def data_modes() -> dict:

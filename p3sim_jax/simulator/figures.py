@@ -46,17 +46,20 @@ def flow_image(flow: np.ndarray, valid: np.ndarray, max_norm: float | None = Non
 
 def rollout_strip(rows: list[dict], path: str, scale: int = 2) -> str:
   """rows: per step {source, sparse_depth, sparse_valid, flow, flow_valid, prediction,
-  pred_depth, target (may be None), label (str)} -> PNG at `path`."""
+  pred_depth, target (may be None), label (str)} -> PNG at `path`. Rows with `rendered_rgb`
+  (Gamma's target RGB, 0 where it renders nothing) get a "Gamma RGB" column after the flow."""
   if not rows:
     raise ValueError("rollout_strip: no rows")
+  rendered = any(r.get("rendered_rgb") is not None for r in rows)
+  columns = COLUMNS[:3] + ("Gamma RGB",) + COLUMNS[3:] if rendered else COLUMNS
   h, w = rows[0]["source"].shape[:2]
   all_d = np.concatenate([np.ravel(r["pred_depth"][r["pred_depth"] > 0]) for r in rows] + [np.ones(1)])
   lo, hi = float(np.percentile(all_d, 1)), float(np.percentile(all_d, 99))
   head, pad, gap = 14, 2, 4
   tw, th = w * scale, h * scale
-  canvas = Image.new("RGB", (len(COLUMNS) * (tw + pad) + pad, head + len(rows) * (th + head + gap)), "white")
+  canvas = Image.new("RGB", (len(columns) * (tw + pad) + pad, head + len(rows) * (th + head + gap)), "white")
   draw = ImageDraw.Draw(canvas)
-  for c, name in enumerate(COLUMNS):
+  for c, name in enumerate(columns):
     draw.text((pad + c * (tw + pad) + 2, 1), name, fill=(0, 0, 0))
   for r, row in enumerate(rows):
     y = head + r * (th + head + gap)
@@ -65,6 +68,11 @@ def rollout_strip(rows: list[dict], path: str, scale: int = 2) -> str:
       row["source"],
       depth_image(row["sparse_depth"], row["sparse_valid"], lo, hi),
       flow_image(row["flow"], row["flow_valid"]),
+    ]
+    if rendered:
+      r_rgb = row.get("rendered_rgb")
+      tiles.append(np.zeros((h, w, 3), np.float32) if r_rgb is None else r_rgb)
+    tiles += [
       row["prediction"],
       depth_image(row["pred_depth"], None, lo, hi),
       row["target"] if row.get("target") is not None else np.zeros((h, w, 3), np.float32),

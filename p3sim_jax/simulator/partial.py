@@ -265,7 +265,7 @@ class PartialDynamics:
     t["geometry"] = time.perf_counter() - t0
 
     t0 = time.perf_counter()
-    rgb_all = sim._encode("rgb", np.stack([source.rgb] + ([cond.rgb] if rgb_ev is not None else [])))
+    rgb_all = sim._encode("rgb", np.stack([source.rgb] + ([np.clip(cond.rgb, 0.0, 1.0)] if rgb_ev is not None else [])))
     rgb_codes = rgb_all[0]
     depth_codes = sim._encode("depth", np.stack([source.depth, cond.depth])[..., None])
     flow_codes = sim._encode("flow", flow[None])[0]

@@ -282,7 +282,7 @@ class Simulator:
     # Per item: [anchor,] source[, Gamma's render of the source into the target].
     evidence = cfg.rgb_evidence == "geometry"
     rgb_frames = [
-      np.stack(([] if a is None else [a]) + [s.rgb] + ([c.rgb] if evidence else []))
+      np.stack(([] if a is None else [a]) + [s.rgb] + ([np.clip(c.rgb, 0.0, 1.0)] if evidence else []))
       for (s, _, _, a, _, _), c in zip(checked, conds)
     ]
     rgbs = self._encode_many("rgb", rgb_frames, rows * (1 + int(evidence)))
