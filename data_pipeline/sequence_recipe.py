@@ -123,7 +123,9 @@ class SequenceRecipe:
             f"0 <= source < target < {min(m.frames)} frames, in a mode with rgb"
           )
         if m.keep.get(f"rgb_{tgt}", m.keep["rgb_rest"]) != (1.0, 1.0):
-          raise ValueError(f"mode {m.name}: rgb_evidence needs every RGB patch of slot {tgt} kept (keep.rgb_{tgt}=(1, 1))")
+          raise ValueError(
+            f"mode {m.name}: rgb_evidence needs every RGB patch of slot {tgt} kept (keep.rgb_{tgt}=(1, 1))"
+          )
     self.modes = {m.name: m for m in modes}
     self.regimes = [r for r in regimes if r.prob > 0]
     if not self.regimes:

@@ -16,7 +16,10 @@ from data_pipeline.token_store import RENDER, StoreWriter, codes_digest
 
 def clip_arrays(record: Mapping[str, Any], layout: Mapping[str, tuple[str, int]]) -> dict[str, int]:
   """{array: frames stored} of one clip, from its completion record (empty arrays left out)."""
-  gaps = {"flow": int(record.get("flow_gaps", int("flow" in record["modalities"]))), RENDER: int(record.get("render_gaps", 0))}
+  gaps = {
+    "flow": int(record.get("flow_gaps", int("flow" in record["modalities"]))),
+    RENDER: int(record.get("render_gaps", 0)),
+  }
   out = {}
   for a, (m, fewer) in layout.items():
     held = m in record["modalities"] and (m not in gaps or fewer <= gaps[m])

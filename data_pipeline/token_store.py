@@ -415,8 +415,10 @@ class TokenStore:
     if "rgb" not in self.modalities:
       problems.append("store has no rgb codes")
     render, rgb = self.modalities.get(RENDER), self.modalities.get("rgb")
-    if render is not None and rgb is not None and (
-      (render["n_codes"], render["codebook_size"]) != (rgb["n_codes"] + 1, rgb["codebook_size"])
+    if (
+      render is not None
+      and rgb is not None
+      and ((render["n_codes"], render["codebook_size"]) != (rgb["n_codes"] + 1, rgb["codebook_size"]))
     ):
       problems.append(f"{RENDER} has {render['n_codes']} channels x {render['codebook_size']}, rgb needs n_codes + 1")
     if problems:

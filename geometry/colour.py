@@ -21,7 +21,7 @@ import dataclasses
 
 import numpy as np
 
-from geometry.camera import pixel_rays, project, rotate
+from geometry.camera import pixel_rays, rotate
 from geometry.surface import SurfaceMesh
 
 _RGB_ROW = np.dtype((np.void, 12))  # one float32 RGB pixel as a single item
@@ -232,7 +232,9 @@ def render_colour(
       A = camera_from_world @ back @ target_pose  # target camera -> view camera
       cam[start:end] = rotate(cam_t[start:end], A[:3, :3]) + A[:3, 3]
     seen, colour = sample_view(view, cam, labels, rel_tol, abs_tol)
-    out_rgb[todo[seen]] = np.ascontiguousarray(colour).view(_RGB_ROW).reshape(-1)  # rows of 12 bytes: a 1-D scatter (rgb[pixels] = is slower)
+    out_rgb[todo[seen]] = (
+      np.ascontiguousarray(colour).view(_RGB_ROW).reshape(-1)
+    )  # rows of 12 bytes: a 1-D scatter (rgb[pixels] = is slower)
     out_valid[todo[seen]] = True
     keep = np.ones(len(todo), bool)
     keep[seen] = False

@@ -203,7 +203,9 @@ def check_conditioning(cond):
     if cond.rgb.shape != shape + (3,) or cond.rgb.dtype != np.float32:
       raise ValueError(f"Conditioning.rgb must be {shape + (3,)} float32, got {cond.rgb.shape} {cond.rgb.dtype}")
     if cond.rgb_valid.shape != shape or cond.rgb_valid.dtype != np.bool_:
-      raise ValueError(f"Conditioning.rgb_valid must be {shape} bool, got {cond.rgb_valid.shape} {cond.rgb_valid.dtype}")
+      raise ValueError(
+        f"Conditioning.rgb_valid must be {shape} bool, got {cond.rgb_valid.shape} {cond.rgb_valid.dtype}"
+      )
     bad_rgb = cond.rgb_valid & ~np.all(np.isfinite(cond.rgb), axis=-1)
     if bad_rgb.any():
       raise ValueError(f"geometrize produced non-finite colours at {int(bad_rgb.sum())} valid rgb pixels")

@@ -48,9 +48,7 @@ def stores(tmp_path_factory):
     save_clip(generate_clip(seed, SyntheticConfig(size=SIZE, frames=FRAMES)), str(root / "clips" / f"clip_{seed}"))
   c = _config("", True)
   codecs = reference_codecs(c.sequence)
-  with_render = preprocess(
-    str(root / "clips"), str(root / "with"), codecs, c.sequence, flow_gaps=GAPS, rgb_render=True
-  )
+  with_render = preprocess(str(root / "clips"), str(root / "with"), codecs, c.sequence, flow_gaps=GAPS, rgb_render=True)
   without = preprocess(str(root / "clips"), str(root / "without"), codecs, c.sequence, flow_gaps=GAPS)
   assert with_render.written == without.written == 2
   return root, codecs
@@ -78,7 +76,12 @@ def test_store_holds_gammas_render_through_the_codec(stores):
   arrays = fit_clip(clip, SIZE)
   t0, g = 1, 2
   cond = geometrize(
-    arrays["depth"][t0], clip.K, clip.poses[t0], clip.poses[t0 + g], clip.seg[t0], clip.motions(t0, t0 + g),
+    arrays["depth"][t0],
+    clip.K,
+    clip.poses[t0],
+    clip.poses[t0 + g],
+    clip.seg[t0],
+    clip.motions(t0, t0 + g),
     rgb=arrays["rgb"][t0],
   )
   [stored] = store.read([(f"rgb_render@{g}", 0, [t0])])
@@ -159,7 +162,11 @@ def test_with_rgb_evidence_split_keeps_every_patch_once():
   ]
   out = with_rgb_evidence(segments, 1, render)
   assert [(s[0], s[1], s[4]) for s in out] == [
-    ("rgb", 0, False), ("flow", 1, True), ("rgb", 1, False), ("depth", 1, True), ("rgb", 1, True)
+    ("rgb", 0, False),
+    ("flow", 1, True),
+    ("rgb", 1, False),
+    ("depth", 1, True),
+    ("rgb", 1, True),
   ]
   assert out[2][2].tolist() == [0, 2] and (out[2][3] == 7).all()  # rendered codes, plan order
   assert out[4][2].tolist() == [3, 1] and (out[4][3] == 1).all()  # true codes on the others

@@ -142,7 +142,13 @@ def preprocess_ray(
       ray.init(address=address, include_dashboard=False, log_to_driver=False, **kw)
     ctx = ray.data.DataContext.get_current()
     ctx.enable_progress_bars = False  # ours below counts clips, not blocks
-    opts = {"image_size": seq_cfg.image_size, "max_frames": max_frames, "batch": batch, "flow_gaps": flow_gaps, "rgb_render": rgb_render}
+    opts = {
+      "image_size": seq_cfg.image_size,
+      "max_frames": max_frames,
+      "batch": batch,
+      "flow_gaps": flow_gaps,
+      "rgb_render": rgb_render,
+    }
     items = [{"row": r, "path": os.path.abspath(paths[r]), "name": names[r]} for r in todo]
     ds = ray.data.from_items(items, override_num_blocks=max(1, -(-len(items) // clips_per_batch)))
     ds = ds.map_batches(
