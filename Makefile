@@ -26,7 +26,7 @@ $(VENV)/.installed: setup.py constraints.txt scripts/system_deps.sh
 QS_CFG = experiments/configs/quickstart.py
 QS_FAMILIES = procedural,collision,procedural,drop,procedural,agents,procedural,deformable
 HLQ_QUICK = --config.data.clips_dir=$(WORKDIR)/clips "--config.model.levels=(8,5,5,5)" \
-	--config.train.steps=600 --config.train.max_minutes=4
+	--config.train.steps=600
 CODECS = rgb=$(WORKDIR)/hlq_rgb/codec depth=$(WORKDIR)/hlq_depth/codec flow=$(WORKDIR)/hlq_flow/codec
 QS_STORES = --config.data.store=$(WORKDIR)/store --config.heldout.store=$(WORKDIR)/heldout_store
 QS_RUN = --workdir $(WORKDIR)/psi --config.pretrain.data.store=$(WORKDIR)/store \

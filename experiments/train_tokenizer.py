@@ -139,6 +139,81 @@ def _check_resume_config(workdir: str, cfg) -> None:
     )
 
 
+PLAN_FILE = "step_plan.json"
+
+
+def measure_step_seconds(step_fn, params, opt_state, source, batch_size: int, perceptual_params, repeats: int) -> float:
+  """Median wall seconds of one train step (batch sampling included), after a warm-up step
+  that compiles. Runs on copies of the state and puts the data source's state back, so the
+  run itself is unchanged by the measurement."""
+  import jax
+  import jax.numpy as jnp
+  import numpy as np
+
+  data_state = source.get_state()
+  p, o = jax.tree.map(jnp.copy, (params, opt_state))  # the step donates its inputs
+  times = []
+  try:
+    for i in range(repeats + 1):
+      t0 = time.perf_counter()
+      p, o, terms = step_fn(p, o, source.sample(batch_size), perceptual_params, np.float32(0.0))
+      jax.block_until_ready(terms["loss/total"])
+      if i:  # the first one compiled
+        times.append(time.perf_counter() - t0)
+  finally:
+    source.set_state(data_state)
+  return float(np.median(times))
+
+
+def plan_steps(config, workdir: str, step_fn, params, opt_state, source, perceptual_params) -> tuple[int, dict]:
+  """-> (the number of steps of the run, how it was chosen).
+
+  The learning-rate schedule follows steps, so a codec is a function of its config and data
+  alone. With train.max_minutes > 0 the wall-time budget picks the step count once, before
+  training: it times train.budget_probe_steps steps and takes as many as fit (at most
+  train.steps). The choice is written to WORKDIR/step_plan.json and reused on resume (same
+  max_minutes and cap), so a resumed run finishes the schedule it started.
+  """
+  t = config.train
+  cap = int(t.steps)
+  if isinstance(t.steps, bool) or cap < 1:
+    raise ValueError(f"train.steps must be a positive integer, got {t.steps!r}")
+  minutes = float(t.max_minutes or 0.0)
+  if minutes <= 0:
+    return cap, {"by": "train.steps", "steps": cap}
+  path = os.path.join(workdir, PLAN_FILE)
+  if os.path.exists(path):
+    with open(path) as f:
+      plan = json.load(f)
+    if plan.get("max_minutes") == minutes and plan.get("cap") == cap:
+      logging.info("step plan from %s: %d steps (budget %.3g min, measured before)", path, plan["steps"], minutes)
+      return int(plan["steps"]), plan
+    logging.warning("%s was made for another budget or cap (%s); planning again", path, plan)
+  repeats = max(1, int(t.get("budget_probe_steps", 5)))
+  seconds = measure_step_seconds(step_fn, params, opt_state, source, t.batch_size, perceptual_params, repeats)
+  steps = int(max(1, min(cap, (60.0 * minutes) // max(seconds, 1e-9))))
+  plan = {
+    "by": "train.max_minutes",
+    "steps": steps,
+    "max_minutes": minutes,
+    "cap": cap,
+    "measured_step_seconds": seconds,
+    "probe_steps": repeats,
+  }
+  with open(path, "w") as f:
+    json.dump(plan, f, indent=1)
+  logging.info(
+    "step plan: %d steps (%.3fs per step measured over %d steps; budget %.3g min, cap %d)%s",
+    steps,
+    seconds,
+    repeats,
+    minutes,
+    cap,
+    "" if steps < cap else ": the cap is the limit",
+  )
+  return steps, plan
+
+
 def train(config) -> dict:
   """Train, evaluate and export; returns the final summary (also in summary.json)."""
   import jax
@@ -186,6 +261,7 @@ def train(config) -> dict:
   step_fn = make_train_step(cfg, loss_cfg, graphdef, tx, mesh, distance, t.weight_decay)
   eval_fn = make_eval_fn(cfg, graphdef)
 
+  total_steps, plan = plan_steps(config, workdir, step_fn, params, opt_state, sampler, perceptual_params)
   t0 = time.time()
   manager = ocp.CheckpointManager(
     os.path.join(workdir, "checkpoints"), options=ocp.CheckpointManagerOptions(max_to_keep=1, create=True)
@@ -198,7 +274,7 @@ def train(config) -> dict:
       start, args=ocp.args.Composite(state=ocp.args.StandardRestore(abstract), sampler=ocp.args.JsonRestore())
     )
     params, opt_state = jax.device_put((restored.state["params"], restored.state["opt"]), replicated)
-    sampler.restore(restored.sampler["rng"])
+    sampler.set_state(restored.sampler["rng"])
     elapsed_before = restored.sampler["train_seconds"]
     logging.info("resumed from step %d", start)
 
@@ -207,18 +283,13 @@ def train(config) -> dict:
       step,
       args=ocp.args.Composite(
         state=ocp.args.StandardSave({"params": params, "opt": opt_state}),
-        sampler=ocp.args.JsonSave({"rng": sampler.state(), "train_seconds": elapsed()}),
+        sampler=ocp.args.JsonSave({"rng": sampler.get_state(), "train_seconds": elapsed()}),
       ),
       force=True,
     )
 
   def elapsed():
     return elapsed_before + time.time() - t0
-
-  def progress(step):
-    """Fraction of the run done: by steps, or by wall time when max_minutes bounds it."""
-    p = step / t.steps
-    return max(p, elapsed() / (60 * t.max_minutes)) if t.max_minutes else p
 
   metrics_path = os.path.join(workdir, "metrics.jsonl")
   history = []
@@ -241,22 +312,23 @@ def train(config) -> dict:
   acc, steps_done = {}, 0
   unchecked, last_saved = None, start or None  # NaN guard: (step, terms) not yet checked
   stopped_early = False
-  bar = tqdm(range(start, t.steps), initial=start, total=t.steps, desc=f"hlq {cfg.modality}")
+  stop_reason = ""
+  bar = tqdm(range(start, total_steps), initial=start, total=total_steps, desc=f"hlq {cfg.modality}")
   for step in bar:
     batch = sampler.sample(t.batch_size)
-    lr = learning_rate(progress(step), step, t.lr, t.warmup)
+    lr = learning_rate(step / total_steps, step, t.lr, t.warmup)
     params, opt_state, terms = step_fn(params, opt_state, batch, perceptual_params, np.float32(lr))
     steps_done += 1
     done = step + 1
     if unchecked is not None:  # the previous step (done by now: no stall)
       check_finite(*unchecked, last_saved)
     unchecked = (done, terms)
-    if done % t.checkpoint_every == 0 or done == t.steps:
+    if done % t.checkpoint_every == 0 or done == total_steps:
       check_finite(done, terms, last_saved)
     for k, v in terms.items():
       if k != "finite":
         acc[k] = acc.get(k, 0.0) + v
-    if done % t.log_every == 0 or done == t.steps:
+    if done % t.log_every == 0 or done == total_steps:
       n = max(1, (done - start) % t.log_every or t.log_every)
       rec = {k: float(v) / n for k, v in acc.items()}
       rate = steps_done / (time.time() - t0)
@@ -265,7 +337,7 @@ def train(config) -> dict:
           "split": "train",
           "step": done,
           "lr": lr,
-          "progress": progress(done),
+          "progress": done / total_steps,
           "seconds": elapsed(),
           "steps_per_s": rate,
           **rec,
@@ -278,21 +350,21 @@ def train(config) -> dict:
         rec["loss/total"],
         rec["loss/recon"],
         rate,
-        (t.steps - done) / rate,
+        (total_steps - done) / rate,
       )
       acc = {}
     if done % t.checkpoint_every == 0:
       save(done)
       last_saved = done
-    if done % t.eval_every == 0 and done != t.steps:
+    if done % t.eval_every == 0 and done != total_steps:
       run_eval(done)
-    if t.max_minutes and elapsed() > 60 * t.max_minutes:
-      logging.warning(
-        "stopping at step %d of %d: train.max_minutes=%s reached (the lr schedule followed wall time)",
-        done,
-        t.steps,
-        t.max_minutes,
+    hard = float(t.get("stop_after_minutes", 0.0) or 0.0)
+    if hard and elapsed() > 60 * hard and done != total_steps:
+      stop_reason = (
+        f"stopped at step {done} of {total_steps}: train.stop_after_minutes={hard} reached; the lr schedule "
+        f"follows steps, so this codec is not annealed (rerun to resume to step {total_steps})"
       )
+      logging.warning("%s", stop_reason)
       stopped_early = True
       break
   final_step = start + steps_done
@@ -323,6 +395,9 @@ def train(config) -> dict:
     "step": final_step,
     "train_seconds": train_seconds,
     "stopped_early": stopped_early,
+    "stop_reason": stop_reason,
+    "planned_steps": total_steps,
+    "step_plan": plan,
     "codec_dir": os.path.abspath(codec_dir),
     "identity": identity,
     "heldout": scalars,

@@ -182,3 +182,71 @@ def test_non_finite_step_is_flagged_and_stops_codec_training(setup):
   assert not bool(terms["finite"])
   with pytest.raises(NonFiniteError, match="codec step 2 .*newest checkpoint is step 1"):
     check_finite(2, terms, 1)
+
+
+def _tiny_rgb_config(workdir, clips_dir, steps=3):
+  from experiments.configs.hlq_rgb import get_config
+
+  config = get_config("quick")
+  config.workdir = str(workdir)
+  config.model.update(TINY)
+  config.data.clips_dir, config.data.crop = clips_dir, 16
+  config.train.update(
+    steps=steps,
+    batch_size=8,
+    warmup=1,
+    log_every=1,
+    eval_every=100,
+    checkpoint_every=100,
+    eval_batch_size=2,
+    image_frames=1,
+    max_minutes=0.0,
+  )
+  return config
+
+
+def _codec_arrays(summary):
+  with np.load(os.path.join(summary["codec_dir"], "params.npz")) as f:
+    return {k: f[k] for k in f.files}
+
+
+def test_two_runs_of_one_config_are_bit_identical_and_a_budget_only_picks_steps(tmp_path, clips_dir):
+  from experiments.train_tokenizer import PLAN_FILE, train
+
+  a = train(_tiny_rgb_config(tmp_path / "a", clips_dir))
+  b = train(_tiny_rgb_config(tmp_path / "b", clips_dir))
+  assert a["step_plan"] == {"by": "train.steps", "steps": 3} and a["planned_steps"] == 3
+  wa, wb = _codec_arrays(a), _codec_arrays(b)
+  assert wa.keys() == wb.keys()
+  for k in wa:
+    np.testing.assert_array_equal(wa[k], wb[k], err_msg=k)
+  assert a["identity"] == b["identity"]
+
+  # A generous wall-time budget: the probe times steps, then the cap (3) is the limit. The
+  # probe must not move the data order or the state: the codec equals the step-based run's.
+  config = _tiny_rgb_config(tmp_path / "c", clips_dir)
+  config.train.max_minutes, config.train.budget_probe_steps = 600.0, 2
+  c = train(config)
+  plan = c["step_plan"]
+  assert plan["by"] == "train.max_minutes" and plan["steps"] == 3 and plan["measured_step_seconds"] > 0
+  with open(tmp_path / "c" / PLAN_FILE) as f:
+    assert json.load(f) == plan
+  assert c["identity"] == a["identity"]
+
+  # A tiny budget picks fewer steps than the cap, and records it; a rerun reuses the plan.
+  config = _tiny_rgb_config(tmp_path / "d", clips_dir, steps=1000)
+  config.train.max_minutes, config.train.budget_probe_steps = 1e-4, 1  # 6 ms: one step
+  d = train(config)
+  assert d["step_plan"]["steps"] == 1 and d["step"] == 1 and not d["stopped_early"]
+  again = train(config)
+  assert again["step_plan"] == d["step_plan"] and again["step"] == 1
+
+
+def test_stop_after_minutes_stops_early_and_says_so(tmp_path, clips_dir):
+  from experiments.train_tokenizer import train
+
+  config = _tiny_rgb_config(tmp_path / "run", clips_dir, steps=50)
+  config.train.stop_after_minutes = 1e-6
+  s = train(config)
+  assert s["stopped_early"] and s["step"] == 1 and s["planned_steps"] == 50
+  assert "not annealed" in s["stop_reason"]

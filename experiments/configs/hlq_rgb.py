@@ -4,7 +4,7 @@
   python -m experiments.train_tokenizer --config experiments/configs/hlq_rgb.py:quick
 
 `base_config(modality)` is shared by hlq_depth.py and hlq_flow.py. Variants:
-  (none)  the default CPU run (~30 min on this 2-core machine when it is not shared)
+  (none)  the default CPU run (3000 steps, ~30 min on this 2-core machine when it is not shared)
   quick   a few minutes: a smaller net, fewer clips and steps (the README's quickstart)
 """
 
@@ -72,9 +72,10 @@ def base_config(modality: str, variant: str | None = None) -> ConfigDict:
 
   c.train = ConfigDict(
     dict(
-      # steps is a cap: on a 2-core CPU the 30-minute bound below ends the run first (the
-      # schedule decays on whichever fraction is larger, so a time-bound run still anneals).
-      steps=20000,
+      # The run is `steps` steps and the lr schedule follows steps alone, so the same config
+      # and data give the same codec bit for bit whatever the machine's load. 3000 steps are
+      # about 30 minutes on this 2-core CPU (0.4-0.6 s per step).
+      steps=3000,
       batch_size=16,
       lr=2e-3,
       warmup=100,
@@ -84,11 +85,17 @@ def base_config(modality: str, variant: str | None = None) -> ConfigDict:
       eval_every=500,
       checkpoint_every=500,
       eval_batch_size=16,
-      max_minutes=30.0,  # > 0: also bound the run by wall time: the lr schedule
-      # follows max(step/steps, time/max_minutes); stop at 1
-      image_frames=4,
+      # > 0: a wall-time budget that picks the number of steps once, before training (it
+      # times budget_probe_steps steps; `steps` stays the cap) and records the choice in
+      # WORKDIR/step_plan.json and summary.json; a resumed run reuses it.
+      max_minutes=0.0,
+      budget_probe_steps=5,
+      # > 0: stop at the first step boundary past this many minutes (checkpointed, resumable;
+      # the schedule is not annealed then, and summary.json says so).
+      stop_after_minutes=0.0,
+      image_frames=4,  # held-out frames in the reconstruction image
     )
-  )  # held-out frames in the reconstruction image
+  )
 
   if variant == "quick":
     c.workdir = f"runs/hlq_{modality}_quick"
@@ -97,7 +104,6 @@ def base_config(modality: str, variant: str | None = None) -> ConfigDict:
     c.data.train_clips, c.data.heldout_clips = 12, 2
     c.train.steps, c.train.batch_size, c.train.warmup = 200, 8, 20
     c.train.eval_every = c.train.checkpoint_every = 100
-    c.train.max_minutes = 10.0
     c.loss.perceptual_weight = 0.0
   elif variant not in (None, ""):
     raise ValueError(f"unknown variant {variant!r} (use nothing or 'quick')")

@@ -32,14 +32,15 @@ def data_mesh(devices=None) -> Mesh:
 
 
 def make_optimizer(b1: float = 0.9, b2: float = 0.99, clip: float = 1.0):
-  """Clipped Adam without a learning rate: the step scales by the lr it is given, so the
-  host can follow a schedule over *progress* (steps or wall time, whichever is further)."""
+  """Clipped Adam without a learning rate: the step scales by the lr it is given (the host
+  computes it from the step: `learning_rate(step / total_steps, step, ...)`)."""
   return optax.chain(optax.clip_by_global_norm(clip), optax.scale_by_adam(b1=b1, b2=b2))
 
 
 def learning_rate(progress: float, step: int, peak: float, warmup: int, final_fraction: float = 0.05) -> float:
   """Linear warmup over `warmup` steps, then cosine from peak to final_fraction * peak
-  as progress goes 0 -> 1."""
+  as progress = step / total_steps goes 0 -> 1. A function of the step alone (never of wall
+  time), so a run's codec does not depend on the machine's load."""
   warm = min(1.0, (step + 1) / max(1, warmup))
   p = min(max(progress, 0.0), 1.0)
   cos = final_fraction + (1 - final_fraction) * 0.5 * (1 + np.cos(np.pi * p))
@@ -184,11 +185,13 @@ class FrameSampler:
     self.modality, self.x, self.mask, self.flip, self.crop = modality, x, mask, flip, crop
     self.rng = np.random.default_rng(seed)
 
-  def state(self) -> dict:
+  def get_state(self) -> dict:
     return self.rng.bit_generator.state
 
-  def restore(self, state: dict) -> None:
+  def set_state(self, state: dict) -> None:
     self.rng.bit_generator.state = state
+
+  state, restore = get_state, set_state  # older names
 
   def sample(self, batch_size: int) -> dict[str, np.ndarray]:
     idx = self.rng.integers(0, len(self.x), batch_size)
