@@ -115,6 +115,92 @@ def load_splits(config):
   return out
 
 
+def data_sources(config) -> dict[str, float]:
+  """The training sources and their weights: data.mix ('images=0.8,clips=0.2'), or by
+  default images alone when data.images is set, else clips (clips_dir, or synthetic clips)."""
+  from p3sim_jax.tokenizer.train import parse_mix
+
+  d = config.data
+  mix = parse_mix(d.get("mix", ""))
+  if not mix:
+    mix = {"images": 1.0} if d.get("images", "") else {"clips": 1.0}
+  unknown = set(mix) - {"images", "clips"}
+  if unknown:
+    raise ValueError(f"data.mix names unknown sources {sorted(unknown)} (images, clips)")
+  if "images" in mix and not d.get("images", ""):
+    raise ValueError("data.mix uses images but data.images is empty")
+  if "images" in mix and config.model.modality != "rgb":
+    raise ValueError(f"image datasets train the rgb codec only (this is {config.model.modality!r})")
+  return mix
+
+
+def build_data(config):
+  """-> (training source, (heldout x, heldout mask), facts for the summary).
+
+  The source has sample(batch_size) -> {"x", "mask"}, get_state(), set_state(state). Images
+  (data.images: a folder, a file list or ArrayRecord shards) give random resized crops of the
+  training size (data.crop, else data.size) from this host's share; clips give random crops
+  of in-memory frames. The held-out frames are the clips' held-out split and/or centre crops
+  of data.image_heldout held-out images (joined when they have one size)."""
+  from p3sim_jax.tokenizer.train import FrameSampler, MixedSource
+
+  d, mix = config.data, data_sources(config)
+  sources, heldout, facts = {}, [], {}
+  if "clips" in mix:
+    splits = load_splits(config)
+    sources["clips"] = FrameSampler(config.model.modality, *splits["train"], seed=config.seed, flip=d.flip, crop=d.crop)
+    heldout.append(splits["heldout"])
+    facts["train_frames"] = int(len(splits["train"][0]))
+  if "images" in mix:
+    from data_pipeline.images import ImageSource
+
+    images = ImageSource(d.images, heldout=int(d.image_heldout), seed=config.seed)
+    n_held = len(images.heldout_index)
+    sources["images"] = images.train_stream(
+      int(d.crop or d.size),
+      config.seed,
+      scale=tuple(d.image_scale),
+      ratio=tuple(d.image_ratio),
+      threads=int(d.image_threads),
+    )
+    if n_held:
+      heldout.insert(0, images.heldout(int(d.size)))
+    facts.update(train_images=int(len(images.train_index)), image_source=images.kind)
+    logging.info(
+      "images: %d training (this host: %d), %d held-out, from %s (%s)",
+      len(images.train_index),
+      len(images.train_index[jax_process_slice()]),
+      n_held,
+      d.images,
+      images.kind,
+    )
+  if not heldout:
+    raise ValueError("no held-out frames: give data.images more than one image, or clips")
+  shapes = {h[0].shape[1:] for h in heldout}
+  if len(shapes) > 1:
+    logging.warning("held-out frames of several sizes %s: evaluating on the first source's only", sorted(shapes))
+    heldout = heldout[:1]
+  import numpy as np
+
+  held = tuple(np.concatenate([h[i] for h in heldout]) for i in (0, 1))
+  facts["heldout_frames"] = int(len(held[0]))
+  source = sources[next(iter(sources))] if len(sources) == 1 else MixedSource(sources, mix, config.seed)
+  facts["mix"] = mix
+  return source, held, facts
+
+
+def bad_images(source) -> list[str]:
+  """The unreadable images a source (or a mixture's image source) has skipped so far."""
+  source = getattr(source, "sources", {}).get("images", source)
+  return sorted(getattr(source, "bad_files", ()))
+
+
+def jax_process_slice() -> slice:
+  import jax
+
+  return slice(jax.process_index(), None, jax.process_count())
+
+
 # --- training --------------------------------------------------------------------------
 def hlq_config(config):
   from p3sim_jax.tokenizer import HLQConfig
@@ -224,7 +310,6 @@ def train(config) -> dict:
   from p3sim_jax.tokenizer import LossConfig, save_codec
   from p3sim_jax.tokenizer.perceptual import load_feature_network
   from p3sim_jax.tokenizer.train import (
-    FrameSampler,
     check_finite,
     data_mesh,
     evaluate_split,
@@ -247,8 +332,7 @@ def train(config) -> dict:
   n_dev = mesh.devices.size
   if t.batch_size % n_dev:
     raise ValueError(f"train.batch_size {t.batch_size} must be a multiple of the {n_dev} devices")
-  data = load_splits(config)
-  sampler = FrameSampler(cfg.modality, *data["train"], seed=config.seed, flip=config.data.flip, crop=config.data.crop)
+  sampler, heldout, data_facts = build_data(config)
   graphdef, params = init_model(cfg, config.seed)
   tx = make_optimizer(clip=t.grad_clip)
   opt_state = tx.init(params)
@@ -274,7 +358,7 @@ def train(config) -> dict:
       start, args=ocp.args.Composite(state=ocp.args.StandardRestore(abstract), sampler=ocp.args.JsonRestore())
     )
     params, opt_state = jax.device_put((restored.state["params"], restored.state["opt"]), replicated)
-    sampler.set_state(restored.sampler["rng"])
+    sampler.set_state(restored.sampler["data"] if "data" in restored.sampler else restored.sampler["rng"])
     elapsed_before = restored.sampler["train_seconds"]
     logging.info("resumed from step %d", start)
 
@@ -283,7 +367,7 @@ def train(config) -> dict:
       step,
       args=ocp.args.Composite(
         state=ocp.args.StandardSave({"params": params, "opt": opt_state}),
-        sampler=ocp.args.JsonSave({"rng": sampler.get_state(), "train_seconds": elapsed()}),
+        sampler=ocp.args.JsonSave({"data": sampler.get_state(), "train_seconds": elapsed()}),
       ),
       force=True,
     )
@@ -304,7 +388,7 @@ def train(config) -> dict:
 
   def run_eval(step):
     te = time.time()
-    scalars, _ = evaluate_split(eval_fn, params, *data["heldout"], t.eval_batch_size)
+    scalars, _ = evaluate_split(eval_fn, params, *heldout, t.eval_batch_size)
     log({"split": "heldout", "step": step, **scalars})
     logging.info("step %d held-out %s (%.1fs)", step, {k: round(v, 4) for k, v in scalars.items()}, time.time() - te)
     return scalars
@@ -341,6 +425,7 @@ def train(config) -> dict:
           "seconds": elapsed(),
           "steps_per_s": rate,
           **rec,
+          **({"bad_images": len(bad_images(sampler))} if "images" in data_facts["mix"] else {}),
         }
       )
       bar.set_postfix(loss=f"{rec['loss/total']:.4f}", rate=f"{rate:.2f}/s")
@@ -379,8 +464,8 @@ def train(config) -> dict:
   codec_dir = config.codec_dir or os.path.join(workdir, "codec")
   identity = save_codec(codec_dir, cfg, params, meta={"step": final_step, "heldout": scalars, "workdir": workdir})
 
-  _, first = evaluate_split(eval_fn, params, *[a[: t.image_frames] for a in data["heldout"]], t.image_frames)
-  x = data["heldout"][0][: t.image_frames]
+  _, first = evaluate_split(eval_fn, params, *[a[: t.image_frames] for a in heldout], t.image_frames)
+  x = heldout[0][: t.image_frames]
   metric = {"rgb": "psnr", "depth": "abs_rel", "flow": "epe"}[cfg.modality]
   save_reconstruction_grid(
     os.path.join(workdir, "reconstructions.png"),
@@ -401,8 +486,8 @@ def train(config) -> dict:
     "codec_dir": os.path.abspath(codec_dir),
     "identity": identity,
     "heldout": scalars,
-    "train_frames": int(len(data["train"][0])),
-    "heldout_frames": int(len(data["heldout"][0])),
+    **data_facts,
+    "bad_images": bad_images(sampler),
   }
   with open(os.path.join(workdir, "summary.json"), "w") as f:
     json.dump(summary, f, indent=1)

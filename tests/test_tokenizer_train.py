@@ -250,3 +250,56 @@ def test_stop_after_minutes_stops_early_and_says_so(tmp_path, clips_dir):
   s = train(config)
   assert s["stopped_early"] and s["step"] == 1 and s["planned_steps"] == 50
   assert "not annealed" in s["stop_reason"]
+
+
+@pytest.fixture(scope="module")
+def image_dir(tmp_path_factory):
+  from PIL import Image
+
+  root = tmp_path_factory.mktemp("photos")
+  rng = np.random.default_rng(0)
+  for i in range(10):
+    h, w = 40 + 2 * i, 48
+    yy, xx = np.mgrid[:h, :w] / 48.0
+    x = np.stack([np.sin(5 * xx + i), np.cos(4 * yy), xx * yy], -1) * 0.4 + 0.5 + rng.normal(0, 0.03, (h, w, 3))
+    Image.fromarray(np.clip(x * 255, 0, 255).astype(np.uint8)).save(root / f"{i}.jpg")
+  (root / "broken.jpg").write_bytes(b"\xff\xd8 truncated")
+  return str(root)
+
+
+def _tiny_image_config(workdir, image_dir, steps=4):
+  config = _tiny_rgb_config(workdir, "", steps)
+  config.data.update(images=image_dir, size=32, crop=16, image_heldout=2, image_threads=2)
+  config.train.checkpoint_every = 2
+  return config
+
+
+def test_trains_from_an_image_folder_and_resumes_bit_exact_with_the_data_order(tmp_path, image_dir):
+  from experiments.train_tokenizer import train
+
+  straight = train(_tiny_image_config(tmp_path / "a", image_dir))
+  assert straight["train_images"] == 9 and straight["heldout_frames"] == 2 and straight["image_source"] == "files"
+  assert [os.path.basename(p) for p in straight["bad_images"]] == ["broken.jpg"]
+  with open(tmp_path / "a" / "metrics.jsonl") as f:
+    assert [json.loads(l).get("bad_images") for l in f if '"train"' in l][-1] == 1
+  config = _tiny_image_config(tmp_path / "b", image_dir)
+  config.train.stop_after_minutes = 1e-6  # interrupted after step 1 (checkpointed)
+  assert train(config)["step"] == 1
+  config.train.stop_after_minutes = 0.0
+  resumed = train(config)  # steps 2-4 from the checkpoint: weights, optimizer and the image order
+  assert resumed["step"] == 4 and resumed["identity"] == straight["identity"]
+  for k, v in _codec_arrays(straight).items():
+    np.testing.assert_array_equal(_codec_arrays(resumed)[k], v, err_msg=k)
+
+
+def test_a_mixture_of_images_and_clips_is_one_config_field(tmp_path, image_dir, clips_dir):
+  from experiments.train_tokenizer import train
+
+  config = _tiny_image_config(tmp_path / "mix", image_dir, steps=2)
+  config.data.update(clips_dir=clips_dir, mix="images=0.5,clips=0.5")
+  s = train(config)
+  assert s["mix"] == {"images": 0.5, "clips": 0.5} and s["train_frames"] == 4 and s["train_images"] == 9
+  assert s["heldout_frames"] == 2 + 2  # the clips' held-out frames and the held-out images
+  config.data.mix = "images=1,video=1"
+  with pytest.raises(ValueError, match="unknown sources"):
+    train(config)

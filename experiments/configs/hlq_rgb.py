@@ -55,6 +55,14 @@ def base_config(modality: str, variant: str | None = None) -> ConfigDict:
   c.data = ConfigDict(
     dict(
       clips_dir="",  # "" = generate synthetic clips (cached in cache_dir)
+      # rgb: an image dataset (a folder such as ImageNet's train/, a file list, or ArrayRecord
+      # shards from experiments.pack_images); alone it replaces the clips (see mix)
+      images="",
+      image_heldout=64,  # images set aside for evaluation (centre crops at `size`)
+      image_scale=(0.25, 1.0),  # random resized crops to `crop` (else `size`): area fraction
+      image_ratio=(0.75, 1.3333),  # and aspect-ratio range
+      image_threads=2,  # grain's reading threads (the order does not depend on them)
+      mix="",  # "images=0.8,clips=0.2": per-row source weights ("" = images if given, else clips)
       heldout_fraction=0.125,  # with clips_dir: seeded split of the listed clips
       max_clips=0,  # with clips_dir: use a seeded subset of this many clips (0 = all)
       flow_gaps=1,  # flow: also frames t -> t+g for g = 2..flow_gaps (as data.flow_gaps stores them)

@@ -208,3 +208,45 @@ class FrameSampler:
       if self.modality == "flow":
         x[flip, ..., 0] *= -1.0  # mirrored columns: dx changes sign
     return {"x": x, "mask": mask}
+
+
+class MixedSource:
+  """Training batches drawn from several sources by weight (data.mix): per batch, the row
+  counts are multinomial(batch_size, weights) from a seeded generator, the rows of each source
+  come in the order of `sources`. Each source has sample(n), get_state(), set_state(state);
+  the state is the generator's and every source's, so a resumed run draws the same batches."""
+
+  def __init__(self, sources: dict, weights: dict[str, float], seed: int):
+    if set(sources) != set(weights) or not sources:
+      raise ValueError(f"mixture weights {weights} do not name the sources {sorted(sources)}")
+    total = float(sum(weights.values()))
+    if total <= 0 or any(w < 0 for w in weights.values()):
+      raise ValueError(f"mixture weights must be >= 0 and not all 0, got {weights}")
+    self.names = list(sources)
+    self.sources, self.p = sources, np.asarray([weights[n] / total for n in self.names])
+    self.rng = np.random.default_rng([seed, 0x313])
+
+  def sample(self, batch_size: int) -> dict[str, np.ndarray]:
+    counts = self.rng.multinomial(batch_size, self.p)
+    parts = [self.sources[n].sample(int(k)) for n, k in zip(self.names, counts) if k]
+    return {key: np.concatenate([b[key] for b in parts]) for key in ("x", "mask")}
+
+  def get_state(self) -> dict:
+    return {"rng": self.rng.bit_generator.state, "sources": {n: s.get_state() for n, s in self.sources.items()}}
+
+  def set_state(self, state: dict) -> None:
+    self.rng.bit_generator.state = state["rng"]
+    for n, s in self.sources.items():
+      s.set_state(state["sources"][n])
+
+
+def parse_mix(spec: str) -> dict[str, float]:
+  """'images=0.8,clips=0.2' -> {'images': 0.8, 'clips': 0.2}."""
+  out = {}
+  for part in filter(None, (p.strip() for p in spec.split(","))):
+    name, _, w = part.partition("=")
+    try:
+      out[name.strip()] = float(w) if w else 1.0
+    except ValueError:
+      raise ValueError(f"data.mix {spec!r}: weight {w!r} of {name!r} is not a number") from None
+  return out
