@@ -81,29 +81,53 @@ def _crop_box(w: int, h: int, rng: np.random.Generator, scale, ratio):
   return (w - c) // 2, (h - c) // 2, c, c
 
 
+_REDUCED = {1: None, 2: "IMREAD_REDUCED_COLOR_2", 4: "IMREAD_REDUCED_COLOR_4", 8: "IMREAD_REDUCED_COLOR_8"}
+
+
+def _decode_cv2(data: bytes, fmt: str, reduce: int):
+  """OpenCV's decode (faster than PIL's), RGB, at 1/reduce of the size (JPEG), or None where it
+  cannot vouch for the file: a JPEG without its end marker (OpenCV would return the truncated
+  image), a format it does not read. The caller falls back to PIL, which raises on bad data."""
+  import cv2
+
+  if fmt == "JPEG" and data.rstrip(b"\x00")[-2:] != b"\xff\xd9":
+    return None
+  flag = getattr(cv2, _REDUCED[reduce]) if reduce > 1 else cv2.IMREAD_COLOR
+  x = cv2.imdecode(np.frombuffer(data, np.uint8), flag | cv2.IMREAD_IGNORE_ORIENTATION)
+  return None if x is None else x
+
+
 def decode_crop(data: bytes, size: int, rng: np.random.Generator | None, scale=(0.25, 1.0), ratio=(3 / 4, 4 / 3)):
   """-> (size, size, 3) uint8: a random resized crop (rng given; with a flip by a coin) or the
-  largest centred square (rng None), resized with PIL's antialiased bilinear filter. JPEGs are
-  decoded at the smallest DCT scale that keeps the crop at >= size pixels. Raises on a bad file."""
+  largest centred square (rng None). JPEGs are decoded (OpenCV) at the smallest DCT scale
+  (1/2, 1/4, 1/8) that keeps the crop at >= size pixels, so the remaining resize is below 2x
+  and bilinear (area averaging beyond 2x). Raises on a corrupt or truncated file."""
+  import cv2
   from PIL import Image
 
-  img = Image.open(io.BytesIO(data))
+  img = Image.open(io.BytesIO(data))  # reads the header only: size and format
   w, h = img.size
   if rng is None:
     c = min(w, h)
     x0, y0, cw, ch = (w - c) // 2, (h - c) // 2, c, c
   else:
     x0, y0, cw, ch = _crop_box(w, h, rng, scale, ratio)
+  reduce = 1
   if img.format == "JPEG":
-    k = max(1.0, min(cw, ch) / size)
-    img.draft("RGB", (math.ceil(w / k), math.ceil(h / k)))
-  sx, sy = img.size[0] / w, img.size[1] / h
-  img = img.convert("RGB")  # decodes: truncated or corrupt data raises here
-  box = (x0 * sx, y0 * sy, (x0 + cw) * sx, (y0 + ch) * sy)
-  out = np.asarray(img.resize((size, size), Image.BILINEAR, box=box, reducing_gap=None))
-  if rng is not None and rng.random() < 0.5:
-    out = out[:, ::-1]
-  return np.ascontiguousarray(out)
+    while reduce < 8 and min(cw, ch) / (2 * reduce) >= size:
+      reduce *= 2
+  x = _decode_cv2(data, img.format, reduce) if img.format in ("JPEG", "PNG", "WEBP", "BMP") else None
+  if x is None:  # PIL: raises on truncated or corrupt data
+    x, reduce = np.asarray(img.convert("RGB"))[..., ::-1], 1
+  ry, rx = x.shape[0] / h, x.shape[1] / w
+  y1, y2 = int(round(y0 * ry)), max(int(round((y0 + ch) * ry)), int(round(y0 * ry)) + 1)
+  x1, x2 = int(round(x0 * rx)), max(int(round((x0 + cw) * rx)), int(round(x0 * rx)) + 1)
+  crop = x[y1:y2, x1:x2]
+  # bilinear below 2x (a JPEG's DCT scale leaves at most that), area averaging above (antialiased)
+  far = min(crop.shape[:2]) >= 2 * size
+  out = cv2.resize(crop, (size, size), interpolation=cv2.INTER_AREA if far else cv2.INTER_LINEAR)
+  out = out[:, ::-1] if rng is not None and rng.random() < 0.5 else out
+  return np.ascontiguousarray(out[..., ::-1])  # BGR -> RGB
 
 
 class ImageSource:
