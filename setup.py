@@ -39,6 +39,12 @@ setup(
     # real video in (data_pipeline.convert / estimators): decoding, DIS optical flow,
     # undistortion and intrinsics re-sampling
     "opencv-python-headless>=5.1",
+    # image datasets for the tokenizers (data_pipeline/images): ArrayRecord shards (grain's own
+    # reader; grain depends on it, named here because we write the shards too)
+    "array-record>=0.10.0",
+    # DINOv2 perceptual loss (p3sim_jax/tokenizer/dinov2.py): reads a transformers
+    # save_pretrained checkpoint's model.safetensors without torch
+    "safetensors>=0.8.0",
   ],
   extras_require={
     "tpu": ["jax[tpu]>=0.10.2"],
@@ -55,6 +61,19 @@ setup(
     "physics": ["mujoco>=4.0.1", "embreex>=4.4"],
     # setuptools >= 70.1 builds wheels without the `wheel` package: tests/test_wheel.py builds
     # one offline (--no-build-isolation) with the environment's setuptools.
-    "dev": ["pytest>=8.0", "pytest-xdist>=3.5", "embreex>=4.4", "ruff>=0.17.5", "mujoco>=4.0.1", "setuptools>=70.1"],
+    # torch + transformers (CPU build 2.13.0+cpu from the wheel cache, ~1-2.5 min to install
+    # here): tests/test_dinov2.py checks the JAX DINOv2 against transformers' model (skipped
+    # without them). scikit-learn: its two sample photos join scikit-image's in the image benches.
+    "dev": [
+      "pytest>=8.0",
+      "pytest-xdist>=3.5",
+      "embreex>=4.4",
+      "ruff>=0.17.5",
+      "mujoco>=4.0.1",
+      "setuptools>=70.1",
+      "torch>=2.13.0",
+      "transformers>=5.27",
+      "scikit-learn>=1.9",
+    ],
   },
 )

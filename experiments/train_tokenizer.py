@@ -210,6 +210,22 @@ def hlq_config(config):
   )
 
 
+def loss_config(config):
+  """LossConfig from config.loss; loss.perceptual ('dinov2:DIR', 'lpips', 'lpips_alexnet:PATH')
+  names the perceptual network and its checkpoint (it overrides perceptual_network and
+  perceptual_checkpoint; "" keeps them: LPIPS AlexNet by default)."""
+  from p3sim_jax.tokenizer import LossConfig
+  from p3sim_jax.tokenizer.perceptual import parse_perceptual
+
+  d = config.loss.to_dict()
+  spec = d.pop("perceptual", "")
+  if spec:
+    if not d.get("perceptual_weight", 0.0) > 0:
+      raise ValueError(f"loss.perceptual={spec!r} is set but loss.perceptual_weight is {d.get('perceptual_weight')}")
+    d["perceptual_network"], d["perceptual_checkpoint"] = parse_perceptual(spec)
+  return LossConfig(**d)
+
+
 def _check_resume_config(workdir: str, cfg) -> None:
   from p3sim_jax.tokenizer import HLQConfig
 
@@ -307,7 +323,7 @@ def train(config) -> dict:
   import orbax.checkpoint as ocp
   from tqdm import tqdm
 
-  from p3sim_jax.tokenizer import LossConfig, save_codec
+  from p3sim_jax.tokenizer import save_codec
   from p3sim_jax.tokenizer.perceptual import load_feature_network
   from p3sim_jax.tokenizer.train import (
     check_finite,
@@ -321,7 +337,7 @@ def train(config) -> dict:
   )
   from p3sim_jax.tokenizer.visualize import save_curves, save_reconstruction_grid
 
-  cfg, loss_cfg, t = hlq_config(config), LossConfig(**config.loss.to_dict()), config.train
+  cfg, loss_cfg, t = hlq_config(config), loss_config(config), config.train
   workdir = os.path.abspath(config.workdir)
   os.makedirs(workdir, exist_ok=True)
   _check_resume_config(workdir, cfg)

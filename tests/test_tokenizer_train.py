@@ -303,3 +303,20 @@ def test_a_mixture_of_images_and_clips_is_one_config_field(tmp_path, image_dir, 
   config.data.mix = "images=1,video=1"
   with pytest.raises(ValueError, match="unknown sources"):
     train(config)
+
+
+def test_loss_perceptual_names_the_network():
+  from experiments.configs.hlq_rgb import get_config
+  from experiments.train_tokenizer import loss_config
+
+  config = get_config()
+  assert loss_config(config).perceptual_network == "lpips_alexnet"  # the default
+  config.loss.perceptual = "dinov2:/ckpt/dinov2-small"
+  lc = loss_config(config)
+  assert (lc.perceptual_network, lc.perceptual_checkpoint) == ("dinov2", "/ckpt/dinov2-small")
+  config.loss.perceptual = "vgg:/x"
+  with pytest.raises(ValueError, match="unknown perceptual network 'vgg'"):
+    loss_config(config)
+  config.loss.perceptual, config.loss.perceptual_weight = "dinov2:/x", 0.0
+  with pytest.raises(ValueError, match="perceptual_weight is 0.0"):
+    loss_config(config)

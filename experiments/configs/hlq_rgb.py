@@ -45,6 +45,9 @@ def base_config(modality: str, variant: str | None = None) -> ConfigDict:
       recon="l2" if modality == "flow" else "l1",
       coarse_weight=1e-2,
       perceptual_weight=0.1 if modality == "rgb" else 0.0,
+      # "dinov2:DIR" (a local transformers save_pretrained DINOv2, as the paper), "lpips" or
+      # "lpips_alexnet:PATH"; "" = perceptual_network / perceptual_checkpoint (LPIPS AlexNet)
+      perceptual="",
       perceptual_network="lpips_alexnet",
       perceptual_checkpoint="",
       relative_weight=1.0 if modality == "depth" else 0.0,

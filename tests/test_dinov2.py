@@ -1,0 +1,98 @@
+"""DINOv2 in JAX (p3sim_jax/tokenizer/dinov2.py) against transformers' torch model.
+
+A randomly initialised small DINOv2 is saved with save_pretrained (nothing downloaded); its
+JAX hidden states must equal torch's to float tolerance, at the checkpoint's own grid and at
+other (non-square) grids, where the position embeddings are interpolated bicubically."""
+
+import jax
+import jax.numpy as jnp
+import numpy as np
+import pytest
+
+torch = pytest.importorskip("torch")
+transformers = pytest.importorskip("transformers")
+
+
+@pytest.fixture(scope="module")
+def checkpoint(tmp_path_factory):
+  cfg = transformers.Dinov2Config(
+    hidden_size=32,
+    num_hidden_layers=5,
+    num_attention_heads=4,
+    mlp_ratio=2,
+    image_size=56,
+    patch_size=14,
+    layerscale_value=0.5,
+  )
+  torch.manual_seed(0)
+  model = transformers.Dinov2Model(cfg).eval()
+  with torch.no_grad():  # random values everywhere (norm scales, layer scales, biases, [CLS])
+    for p in model.parameters():
+      p.copy_(torch.randn_like(p) * (0.3 if p.ndim > 1 else 0.2) + (1.0 if p.ndim == 1 and p.shape[0] == 32 else 0.0))
+  path = tmp_path_factory.mktemp("dinov2") / "tiny"
+  model.save_pretrained(str(path))
+  return str(path), model
+
+
+@pytest.mark.parametrize("hw", [(56, 56), (84, 112), (28, 42)])
+def test_hidden_states_equal_the_torch_reference(checkpoint, hw):
+  from p3sim_jax.tokenizer.dinov2 import final_norm, hidden_states, load_dinov2
+
+  path, model = checkpoint
+  rng = np.random.default_rng(hw[0])
+  pixels = rng.normal(0, 1, (2, *hw, 3)).astype(np.float32)
+  with torch.no_grad():
+    out = model(torch.from_numpy(pixels.transpose(0, 3, 1, 2)), output_hidden_states=True)
+  facts, params = load_dinov2(path)
+  ours = jax.jit(lambda p, x: hidden_states(facts, p, x))(params, jnp.asarray(pixels))
+  assert len(ours) == len(out.hidden_states) == 6
+  for i, (a, b) in enumerate(zip(ours, out.hidden_states)):
+    np.testing.assert_allclose(np.asarray(a), b.numpy(), rtol=1e-4, atol=1e-4, err_msg=f"hidden state {i}")
+  np.testing.assert_allclose(
+    np.asarray(final_norm(facts, params, ours[-1])), out.last_hidden_state.numpy(), rtol=1e-4, atol=1e-4
+  )
+
+
+def test_bicubic_matrix_is_torch_interpolate():
+  from p3sim_jax.tokenizer.dinov2 import bicubic_matrix
+
+  x = np.random.default_rng(0).normal(0, 1, (1, 3, 5, 7)).astype(np.float32)
+  want = torch.nn.functional.interpolate(torch.from_numpy(x), size=(9, 4), mode="bicubic", align_corners=False)
+  got = np.einsum("yi,xj,bcij->bcyx", bicubic_matrix(5, 9), bicubic_matrix(7, 4), x)
+  np.testing.assert_allclose(got, want.numpy(), rtol=1e-5, atol=1e-5)
+
+
+def test_dinov2_perceptual_distance_in_a_jitted_train_step(checkpoint):
+  from flax import nnx
+
+  from p3sim_jax.tokenizer import HLQConfig, LossConfig
+  from p3sim_jax.tokenizer.codec import abstract_model
+  from p3sim_jax.tokenizer.perceptual import load_feature_network, parse_perceptual
+  from p3sim_jax.tokenizer.train import data_mesh, make_optimizer, make_train_step
+
+  path, _ = checkpoint
+  name, ckpt = parse_perceptual(f"dinov2:{path}")
+  assert (name, ckpt) == ("dinov2", path) and parse_perceptual("lpips") == ("lpips_alexnet", "")
+  params, distance = load_feature_network(name, ckpt)
+  rng = np.random.default_rng(0)
+  a = rng.uniform(-1, 1, (2, 32, 32, 3)).astype(np.float32)
+  d = jax.jit(distance)(params, a, np.clip(a + rng.normal(0, 0.3, a.shape), -1, 1).astype(np.float32))
+  assert d.shape == (2,) and np.all(np.asarray(d) > 0)
+  assert float(jnp.max(jnp.abs(distance(params, a, a)))) < 1e-6
+  with pytest.raises(FileNotFoundError, match="does not exist"):
+    load_feature_network("dinov2", "/nonexistent/dinov2")
+  with pytest.raises(ValueError, match="nothing is downloaded"):
+    load_feature_network("dinov2", "")
+
+  tiny = dict(encoder_widths=(8, 16, 16), encoder_hidden=16, decoder_grid_width=16, decoder_widths=(8, 8))
+  cfg = HLQConfig(modality="rgb", coarse_hidden=8, compute_dtype="float32", **tiny)
+  graphdef, _ = nnx.split(abstract_model(cfg))
+  from p3sim_jax.tokenizer.train import init_model
+
+  _, p = init_model(cfg, 0)
+  tx = make_optimizer()
+  loss = LossConfig(perceptual_weight=0.1, perceptual_network="dinov2", perceptual_checkpoint=path)
+  step = make_train_step(cfg, loss, graphdef, tx, data_mesh(jax.devices()[:1]), distance)
+  batch = {"x": (a + 1) / 2, "mask": np.ones((2, 32, 32, 1), np.float32)}
+  _, _, terms = step(p, tx.init(p), batch, params, np.float32(1e-3))
+  assert bool(terms["finite"]) and float(terms["loss/perceptual"]) > 0
