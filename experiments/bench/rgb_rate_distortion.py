@@ -166,6 +166,7 @@ def save_curves(path: str, results: dict) -> None:
 
   matplotlib.use("Agg")
   import matplotlib.pyplot as plt
+  import matplotlib.ticker
 
   keys = list(results)
   metrics = ["psnr"] + (["lpips"] if "lpips" in results[keys[0]]["jpeg"][0] else [])
@@ -183,11 +184,14 @@ def save_curves(path: str, results: dict) -> None:
           if r["size"] in a:
             ax.plot([a["bpp"]], [a[r["size"]]], "kx", ms=8, label=f"{name} (ImageNet, published)")
       ax.set_xscale("log")
+      ax.xaxis.set_minor_formatter(matplotlib.ticker.NullFormatter())
+      ax.xaxis.set_major_formatter(matplotlib.ticker.FormatStrFormatter("%g"))
+      ax.set_xticks([0.1, 0.2, 0.5, 1, 2, 4])
       ax.set_xlabel("bits per pixel (file size, headers included)")
       ax.set_ylabel({"psnr": "PSNR (dB)", "lpips": "LPIPS (lower is better)"}[m])
       ax.set_title(f"{r['set']} {r['size']} px ({r['frames']} frames)")
       ax.grid(alpha=0.3, which="both")
-      if row == 0 and col == 0:
+      if row == 0 and (col == 0 or r["set"] == "photos"):
         ax.legend(fontsize=7)
   fig.tight_layout()
   fig.savefig(path, dpi=110)
