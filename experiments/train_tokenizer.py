@@ -115,6 +115,92 @@ def load_splits(config):
   return out
 
 
+def data_sources(config) -> dict[str, float]:
+  """The training sources and their weights: data.mix ('images=0.8,clips=0.2'), or by
+  default images alone when data.images is set, else clips (clips_dir, or synthetic clips)."""
+  from p3sim_jax.tokenizer.train import parse_mix
+
+  d = config.data
+  mix = parse_mix(d.get("mix", ""))
+  if not mix:
+    mix = {"images": 1.0} if d.get("images", "") else {"clips": 1.0}
+  unknown = set(mix) - {"images", "clips"}
+  if unknown:
+    raise ValueError(f"data.mix names unknown sources {sorted(unknown)} (images, clips)")
+  if "images" in mix and not d.get("images", ""):
+    raise ValueError("data.mix uses images but data.images is empty")
+  if "images" in mix and config.model.modality != "rgb":
+    raise ValueError(f"image datasets train the rgb codec only (this is {config.model.modality!r})")
+  return mix
+
+
+def build_data(config):
+  """-> (training source, (heldout x, heldout mask), facts for the summary).
+
+  The source has sample(batch_size) -> {"x", "mask"}, get_state(), set_state(state). Images
+  (data.images: a folder, a file list or ArrayRecord shards) give random resized crops of the
+  training size (data.crop, else data.size) from this host's share; clips give random crops
+  of in-memory frames. The held-out frames are the clips' held-out split and/or centre crops
+  of data.image_heldout held-out images (joined when they have one size)."""
+  from p3sim_jax.tokenizer.train import FrameSampler, MixedSource
+
+  d, mix = config.data, data_sources(config)
+  sources, heldout, facts = {}, [], {}
+  if "clips" in mix:
+    splits = load_splits(config)
+    sources["clips"] = FrameSampler(config.model.modality, *splits["train"], seed=config.seed, flip=d.flip, crop=d.crop)
+    heldout.append(splits["heldout"])
+    facts["train_frames"] = int(len(splits["train"][0]))
+  if "images" in mix:
+    from data_pipeline.images import ImageSource
+
+    images = ImageSource(d.images, heldout=int(d.image_heldout), seed=config.seed)
+    n_held = len(images.heldout_index)
+    sources["images"] = images.train_stream(
+      int(d.crop or d.size),
+      config.seed,
+      scale=tuple(d.image_scale),
+      ratio=tuple(d.image_ratio),
+      threads=int(d.image_threads),
+    )
+    if n_held:
+      heldout.insert(0, images.heldout(int(d.size)))
+    facts.update(train_images=int(len(images.train_index)), image_source=images.kind)
+    logging.info(
+      "images: %d training (this host: %d), %d held-out, from %s (%s)",
+      len(images.train_index),
+      len(images.train_index[jax_process_slice()]),
+      n_held,
+      d.images,
+      images.kind,
+    )
+  if not heldout:
+    raise ValueError("no held-out frames: give data.images more than one image, or clips")
+  shapes = {h[0].shape[1:] for h in heldout}
+  if len(shapes) > 1:
+    logging.warning("held-out frames of several sizes %s: evaluating on the first source's only", sorted(shapes))
+    heldout = heldout[:1]
+  import numpy as np
+
+  held = tuple(np.concatenate([h[i] for h in heldout]) for i in (0, 1))
+  facts["heldout_frames"] = int(len(held[0]))
+  source = sources[next(iter(sources))] if len(sources) == 1 else MixedSource(sources, mix, config.seed)
+  facts["mix"] = mix
+  return source, held, facts
+
+
+def bad_images(source) -> list[str]:
+  """The unreadable images a source (or a mixture's image source) has skipped so far."""
+  source = getattr(source, "sources", {}).get("images", source)
+  return sorted(getattr(source, "bad_files", ()))
+
+
+def jax_process_slice() -> slice:
+  import jax
+
+  return slice(jax.process_index(), None, jax.process_count())
+
+
 # --- training --------------------------------------------------------------------------
 def hlq_config(config):
   from p3sim_jax.tokenizer import HLQConfig
@@ -122,6 +208,22 @@ def hlq_config(config):
   return HLQConfig.from_dict(
     {k: tuple(v) if isinstance(v, (list, tuple)) else v for k, v in config.model.to_dict().items()}
   )
+
+
+def loss_config(config):
+  """LossConfig from config.loss; loss.perceptual ('dinov2:DIR', 'lpips', 'lpips_alexnet:PATH')
+  names the perceptual network and its checkpoint (it overrides perceptual_network and
+  perceptual_checkpoint; "" keeps them: LPIPS AlexNet by default)."""
+  from p3sim_jax.tokenizer import LossConfig
+  from p3sim_jax.tokenizer.perceptual import parse_perceptual
+
+  d = config.loss.to_dict()
+  spec = d.pop("perceptual", "")
+  if spec:
+    if not d.get("perceptual_weight", 0.0) > 0:
+      raise ValueError(f"loss.perceptual={spec!r} is set but loss.perceptual_weight is {d.get('perceptual_weight')}")
+    d["perceptual_network"], d["perceptual_checkpoint"] = parse_perceptual(spec)
+  return LossConfig(**d)
 
 
 def _check_resume_config(workdir: str, cfg) -> None:
@@ -139,6 +241,81 @@ def _check_resume_config(workdir: str, cfg) -> None:
     )
 
 
+PLAN_FILE = "step_plan.json"
+
+
+def measure_step_seconds(step_fn, params, opt_state, source, batch_size: int, perceptual_params, repeats: int) -> float:
+  """Median wall seconds of one train step (batch sampling included), after a warm-up step
+  that compiles. Runs on copies of the state and puts the data source's state back, so the
+  run itself is unchanged by the measurement."""
+  import jax
+  import jax.numpy as jnp
+  import numpy as np
+
+  data_state = source.get_state()
+  p, o = jax.tree.map(jnp.copy, (params, opt_state))  # the step donates its inputs
+  times = []
+  try:
+    for i in range(repeats + 1):
+      t0 = time.perf_counter()
+      p, o, terms = step_fn(p, o, source.sample(batch_size), perceptual_params, np.float32(0.0))
+      jax.block_until_ready(terms["loss/total"])
+      if i:  # the first one compiled
+        times.append(time.perf_counter() - t0)
+  finally:
+    source.set_state(data_state)
+  return float(np.median(times))
+
+
+def plan_steps(config, workdir: str, step_fn, params, opt_state, source, perceptual_params) -> tuple[int, dict]:
+  """-> (the number of steps of the run, how it was chosen).
+
+  The learning-rate schedule follows steps, so a codec is a function of its config and data
+  alone. With train.max_minutes > 0 the wall-time budget picks the step count once, before
+  training: it times train.budget_probe_steps steps and takes as many as fit (at most
+  train.steps). The choice is written to WORKDIR/step_plan.json and reused on resume (same
+  max_minutes and cap), so a resumed run finishes the schedule it started.
+  """
+  t = config.train
+  cap = int(t.steps)
+  if isinstance(t.steps, bool) or cap < 1:
+    raise ValueError(f"train.steps must be a positive integer, got {t.steps!r}")
+  minutes = float(t.max_minutes or 0.0)
+  if minutes <= 0:
+    return cap, {"by": "train.steps", "steps": cap}
+  path = os.path.join(workdir, PLAN_FILE)
+  if os.path.exists(path):
+    with open(path) as f:
+      plan = json.load(f)
+    if plan.get("max_minutes") == minutes and plan.get("cap") == cap:
+      logging.info("step plan from %s: %d steps (budget %.3g min, measured before)", path, plan["steps"], minutes)
+      return int(plan["steps"]), plan
+    logging.warning("%s was made for another budget or cap (%s); planning again", path, plan)
+  repeats = max(1, int(t.get("budget_probe_steps", 5)))
+  seconds = measure_step_seconds(step_fn, params, opt_state, source, t.batch_size, perceptual_params, repeats)
+  steps = int(max(1, min(cap, (60.0 * minutes) // max(seconds, 1e-9))))
+  plan = {
+    "by": "train.max_minutes",
+    "steps": steps,
+    "max_minutes": minutes,
+    "cap": cap,
+    "measured_step_seconds": seconds,
+    "probe_steps": repeats,
+  }
+  with open(path, "w") as f:
+    json.dump(plan, f, indent=1)
+  logging.info(
+    "step plan: %d steps (%.3fs per step measured over %d steps; budget %.3g min, cap %d)%s",
+    steps,
+    seconds,
+    repeats,
+    minutes,
+    cap,
+    "" if steps < cap else ": the cap is the limit",
+  )
+  return steps, plan
+
+
 def train(config) -> dict:
   """Train, evaluate and export; returns the final summary (also in summary.json)."""
   import jax
@@ -146,10 +323,9 @@ def train(config) -> dict:
   import orbax.checkpoint as ocp
   from tqdm import tqdm
 
-  from p3sim_jax.tokenizer import LossConfig, save_codec
+  from p3sim_jax.tokenizer import save_codec
   from p3sim_jax.tokenizer.perceptual import load_feature_network
   from p3sim_jax.tokenizer.train import (
-    FrameSampler,
     check_finite,
     data_mesh,
     evaluate_split,
@@ -161,7 +337,7 @@ def train(config) -> dict:
   )
   from p3sim_jax.tokenizer.visualize import save_curves, save_reconstruction_grid
 
-  cfg, loss_cfg, t = hlq_config(config), LossConfig(**config.loss.to_dict()), config.train
+  cfg, loss_cfg, t = hlq_config(config), loss_config(config), config.train
   workdir = os.path.abspath(config.workdir)
   os.makedirs(workdir, exist_ok=True)
   _check_resume_config(workdir, cfg)
@@ -172,8 +348,7 @@ def train(config) -> dict:
   n_dev = mesh.devices.size
   if t.batch_size % n_dev:
     raise ValueError(f"train.batch_size {t.batch_size} must be a multiple of the {n_dev} devices")
-  data = load_splits(config)
-  sampler = FrameSampler(cfg.modality, *data["train"], seed=config.seed, flip=config.data.flip, crop=config.data.crop)
+  sampler, heldout, data_facts = build_data(config)
   graphdef, params = init_model(cfg, config.seed)
   tx = make_optimizer(clip=t.grad_clip)
   opt_state = tx.init(params)
@@ -186,6 +361,7 @@ def train(config) -> dict:
   step_fn = make_train_step(cfg, loss_cfg, graphdef, tx, mesh, distance, t.weight_decay)
   eval_fn = make_eval_fn(cfg, graphdef)
 
+  total_steps, plan = plan_steps(config, workdir, step_fn, params, opt_state, sampler, perceptual_params)
   t0 = time.time()
   manager = ocp.CheckpointManager(
     os.path.join(workdir, "checkpoints"), options=ocp.CheckpointManagerOptions(max_to_keep=1, create=True)
@@ -198,7 +374,7 @@ def train(config) -> dict:
       start, args=ocp.args.Composite(state=ocp.args.StandardRestore(abstract), sampler=ocp.args.JsonRestore())
     )
     params, opt_state = jax.device_put((restored.state["params"], restored.state["opt"]), replicated)
-    sampler.restore(restored.sampler["rng"])
+    sampler.set_state(restored.sampler["data"] if "data" in restored.sampler else restored.sampler["rng"])
     elapsed_before = restored.sampler["train_seconds"]
     logging.info("resumed from step %d", start)
 
@@ -207,18 +383,13 @@ def train(config) -> dict:
       step,
       args=ocp.args.Composite(
         state=ocp.args.StandardSave({"params": params, "opt": opt_state}),
-        sampler=ocp.args.JsonSave({"rng": sampler.state(), "train_seconds": elapsed()}),
+        sampler=ocp.args.JsonSave({"data": sampler.get_state(), "train_seconds": elapsed()}),
       ),
       force=True,
     )
 
   def elapsed():
     return elapsed_before + time.time() - t0
-
-  def progress(step):
-    """Fraction of the run done: by steps, or by wall time when max_minutes bounds it."""
-    p = step / t.steps
-    return max(p, elapsed() / (60 * t.max_minutes)) if t.max_minutes else p
 
   metrics_path = os.path.join(workdir, "metrics.jsonl")
   history = []
@@ -233,7 +404,7 @@ def train(config) -> dict:
 
   def run_eval(step):
     te = time.time()
-    scalars, _ = evaluate_split(eval_fn, params, *data["heldout"], t.eval_batch_size)
+    scalars, _ = evaluate_split(eval_fn, params, *heldout, t.eval_batch_size)
     log({"split": "heldout", "step": step, **scalars})
     logging.info("step %d held-out %s (%.1fs)", step, {k: round(v, 4) for k, v in scalars.items()}, time.time() - te)
     return scalars
@@ -241,22 +412,23 @@ def train(config) -> dict:
   acc, steps_done = {}, 0
   unchecked, last_saved = None, start or None  # NaN guard: (step, terms) not yet checked
   stopped_early = False
-  bar = tqdm(range(start, t.steps), initial=start, total=t.steps, desc=f"hlq {cfg.modality}")
+  stop_reason = ""
+  bar = tqdm(range(start, total_steps), initial=start, total=total_steps, desc=f"hlq {cfg.modality}")
   for step in bar:
     batch = sampler.sample(t.batch_size)
-    lr = learning_rate(progress(step), step, t.lr, t.warmup)
+    lr = learning_rate(step / total_steps, step, t.lr, t.warmup)
     params, opt_state, terms = step_fn(params, opt_state, batch, perceptual_params, np.float32(lr))
     steps_done += 1
     done = step + 1
     if unchecked is not None:  # the previous step (done by now: no stall)
       check_finite(*unchecked, last_saved)
     unchecked = (done, terms)
-    if done % t.checkpoint_every == 0 or done == t.steps:
+    if done % t.checkpoint_every == 0 or done == total_steps:
       check_finite(done, terms, last_saved)
     for k, v in terms.items():
       if k != "finite":
         acc[k] = acc.get(k, 0.0) + v
-    if done % t.log_every == 0 or done == t.steps:
+    if done % t.log_every == 0 or done == total_steps:
       n = max(1, (done - start) % t.log_every or t.log_every)
       rec = {k: float(v) / n for k, v in acc.items()}
       rate = steps_done / (time.time() - t0)
@@ -265,10 +437,11 @@ def train(config) -> dict:
           "split": "train",
           "step": done,
           "lr": lr,
-          "progress": progress(done),
+          "progress": done / total_steps,
           "seconds": elapsed(),
           "steps_per_s": rate,
           **rec,
+          **({"bad_images": len(bad_images(sampler))} if "images" in data_facts["mix"] else {}),
         }
       )
       bar.set_postfix(loss=f"{rec['loss/total']:.4f}", rate=f"{rate:.2f}/s")
@@ -278,21 +451,21 @@ def train(config) -> dict:
         rec["loss/total"],
         rec["loss/recon"],
         rate,
-        (t.steps - done) / rate,
+        (total_steps - done) / rate,
       )
       acc = {}
     if done % t.checkpoint_every == 0:
       save(done)
       last_saved = done
-    if done % t.eval_every == 0 and done != t.steps:
+    if done % t.eval_every == 0 and done != total_steps:
       run_eval(done)
-    if t.max_minutes and elapsed() > 60 * t.max_minutes:
-      logging.warning(
-        "stopping at step %d of %d: train.max_minutes=%s reached (the lr schedule followed wall time)",
-        done,
-        t.steps,
-        t.max_minutes,
+    hard = float(t.get("stop_after_minutes", 0.0) or 0.0)
+    if hard and elapsed() > 60 * hard and done != total_steps:
+      stop_reason = (
+        f"stopped at step {done} of {total_steps}: train.stop_after_minutes={hard} reached; the lr schedule "
+        f"follows steps, so this codec is not annealed (rerun to resume to step {total_steps})"
       )
+      logging.warning("%s", stop_reason)
       stopped_early = True
       break
   final_step = start + steps_done
@@ -307,8 +480,8 @@ def train(config) -> dict:
   codec_dir = config.codec_dir or os.path.join(workdir, "codec")
   identity = save_codec(codec_dir, cfg, params, meta={"step": final_step, "heldout": scalars, "workdir": workdir})
 
-  _, first = evaluate_split(eval_fn, params, *[a[: t.image_frames] for a in data["heldout"]], t.image_frames)
-  x = data["heldout"][0][: t.image_frames]
+  _, first = evaluate_split(eval_fn, params, *[a[: t.image_frames] for a in heldout], t.image_frames)
+  x = heldout[0][: t.image_frames]
   metric = {"rgb": "psnr", "depth": "abs_rel", "flow": "epe"}[cfg.modality]
   save_reconstruction_grid(
     os.path.join(workdir, "reconstructions.png"),
@@ -323,11 +496,14 @@ def train(config) -> dict:
     "step": final_step,
     "train_seconds": train_seconds,
     "stopped_early": stopped_early,
+    "stop_reason": stop_reason,
+    "planned_steps": total_steps,
+    "step_plan": plan,
     "codec_dir": os.path.abspath(codec_dir),
     "identity": identity,
     "heldout": scalars,
-    "train_frames": int(len(data["train"][0])),
-    "heldout_frames": int(len(data["heldout"][0])),
+    **data_facts,
+    "bad_images": bad_images(sampler),
   }
   with open(os.path.join(workdir, "summary.json"), "w") as f:
     json.dump(summary, f, indent=1)

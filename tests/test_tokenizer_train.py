@@ -182,3 +182,141 @@ def test_non_finite_step_is_flagged_and_stops_codec_training(setup):
   assert not bool(terms["finite"])
   with pytest.raises(NonFiniteError, match="codec step 2 .*newest checkpoint is step 1"):
     check_finite(2, terms, 1)
+
+
+def _tiny_rgb_config(workdir, clips_dir, steps=3):
+  from experiments.configs.hlq_rgb import get_config
+
+  config = get_config("quick")
+  config.workdir = str(workdir)
+  config.model.update(TINY)
+  config.data.clips_dir, config.data.crop = clips_dir, 16
+  config.train.update(
+    steps=steps,
+    batch_size=8,
+    warmup=1,
+    log_every=1,
+    eval_every=100,
+    checkpoint_every=100,
+    eval_batch_size=2,
+    image_frames=1,
+    max_minutes=0.0,
+  )
+  return config
+
+
+def _codec_arrays(summary):
+  with np.load(os.path.join(summary["codec_dir"], "params.npz")) as f:
+    return {k: f[k] for k in f.files}
+
+
+def test_two_runs_of_one_config_are_bit_identical_and_a_budget_only_picks_steps(tmp_path, clips_dir):
+  from experiments.train_tokenizer import PLAN_FILE, train
+
+  a = train(_tiny_rgb_config(tmp_path / "a", clips_dir))
+  b = train(_tiny_rgb_config(tmp_path / "b", clips_dir))
+  assert a["step_plan"] == {"by": "train.steps", "steps": 3} and a["planned_steps"] == 3
+  wa, wb = _codec_arrays(a), _codec_arrays(b)
+  assert wa.keys() == wb.keys()
+  for k in wa:
+    np.testing.assert_array_equal(wa[k], wb[k], err_msg=k)
+  assert a["identity"] == b["identity"]
+
+  # A generous wall-time budget: the probe times steps, then the cap (3) is the limit. The
+  # probe must not move the data order or the state: the codec equals the step-based run's.
+  config = _tiny_rgb_config(tmp_path / "c", clips_dir)
+  config.train.max_minutes, config.train.budget_probe_steps = 600.0, 2
+  c = train(config)
+  plan = c["step_plan"]
+  assert plan["by"] == "train.max_minutes" and plan["steps"] == 3 and plan["measured_step_seconds"] > 0
+  with open(tmp_path / "c" / PLAN_FILE) as f:
+    assert json.load(f) == plan
+  assert c["identity"] == a["identity"]
+
+  # A tiny budget picks fewer steps than the cap, and records it; a rerun reuses the plan.
+  config = _tiny_rgb_config(tmp_path / "d", clips_dir, steps=1000)
+  config.train.max_minutes, config.train.budget_probe_steps = 1e-4, 1  # 6 ms: one step
+  d = train(config)
+  assert d["step_plan"]["steps"] == 1 and d["step"] == 1 and not d["stopped_early"]
+  again = train(config)
+  assert again["step_plan"] == d["step_plan"] and again["step"] == 1
+
+
+def test_stop_after_minutes_stops_early_and_says_so(tmp_path, clips_dir):
+  from experiments.train_tokenizer import train
+
+  config = _tiny_rgb_config(tmp_path / "run", clips_dir, steps=50)
+  config.train.stop_after_minutes = 1e-6
+  s = train(config)
+  assert s["stopped_early"] and s["step"] == 1 and s["planned_steps"] == 50
+  assert "not annealed" in s["stop_reason"]
+
+
+@pytest.fixture(scope="module")
+def image_dir(tmp_path_factory):
+  from PIL import Image
+
+  root = tmp_path_factory.mktemp("photos")
+  rng = np.random.default_rng(0)
+  for i in range(10):
+    h, w = 40 + 2 * i, 48
+    yy, xx = np.mgrid[:h, :w] / 48.0
+    x = np.stack([np.sin(5 * xx + i), np.cos(4 * yy), xx * yy], -1) * 0.4 + 0.5 + rng.normal(0, 0.03, (h, w, 3))
+    Image.fromarray(np.clip(x * 255, 0, 255).astype(np.uint8)).save(root / f"{i}.jpg")
+  (root / "broken.jpg").write_bytes(b"\xff\xd8 truncated")
+  return str(root)
+
+
+def _tiny_image_config(workdir, image_dir, steps=4):
+  config = _tiny_rgb_config(workdir, "", steps)
+  config.data.update(images=image_dir, size=32, crop=16, image_heldout=2, image_threads=2)
+  config.train.checkpoint_every = 2
+  return config
+
+
+def test_trains_from_an_image_folder_and_resumes_bit_exact_with_the_data_order(tmp_path, image_dir):
+  from experiments.train_tokenizer import train
+
+  straight = train(_tiny_image_config(tmp_path / "a", image_dir))
+  assert straight["train_images"] == 9 and straight["heldout_frames"] == 2 and straight["image_source"] == "files"
+  assert [os.path.basename(p) for p in straight["bad_images"]] == ["broken.jpg"]
+  with open(tmp_path / "a" / "metrics.jsonl") as f:
+    assert [json.loads(l).get("bad_images") for l in f if '"train"' in l][-1] == 1
+  config = _tiny_image_config(tmp_path / "b", image_dir)
+  config.train.stop_after_minutes = 1e-6  # interrupted after step 1 (checkpointed)
+  assert train(config)["step"] == 1
+  config.train.stop_after_minutes = 0.0
+  resumed = train(config)  # steps 2-4 from the checkpoint: weights, optimizer and the image order
+  assert resumed["step"] == 4 and resumed["identity"] == straight["identity"]
+  for k, v in _codec_arrays(straight).items():
+    np.testing.assert_array_equal(_codec_arrays(resumed)[k], v, err_msg=k)
+
+
+def test_a_mixture_of_images_and_clips_is_one_config_field(tmp_path, image_dir, clips_dir):
+  from experiments.train_tokenizer import train
+
+  config = _tiny_image_config(tmp_path / "mix", image_dir, steps=2)
+  config.data.update(clips_dir=clips_dir, mix="images=0.5,clips=0.5")
+  s = train(config)
+  assert s["mix"] == {"images": 0.5, "clips": 0.5} and s["train_frames"] == 4 and s["train_images"] == 9
+  assert s["heldout_frames"] == 2 + 2  # the clips' held-out frames and the held-out images
+  config.data.mix = "images=1,video=1"
+  with pytest.raises(ValueError, match="unknown sources"):
+    train(config)
+
+
+def test_loss_perceptual_names_the_network():
+  from experiments.configs.hlq_rgb import get_config
+  from experiments.train_tokenizer import loss_config
+
+  config = get_config()
+  assert loss_config(config).perceptual_network == "lpips_alexnet"  # the default
+  config.loss.perceptual = "dinov2:/ckpt/dinov2-small"
+  lc = loss_config(config)
+  assert (lc.perceptual_network, lc.perceptual_checkpoint) == ("dinov2", "/ckpt/dinov2-small")
+  config.loss.perceptual = "vgg:/x"
+  with pytest.raises(ValueError, match="unknown perceptual network 'vgg'"):
+    loss_config(config)
+  config.loss.perceptual, config.loss.perceptual_weight = "dinov2:/x", 0.0
+  with pytest.raises(ValueError, match="perceptual_weight is 0.0"):
+    loss_config(config)
