@@ -49,6 +49,15 @@ def keep_caps(
   return dict(rgb_first=rgb_first, rgb_rest=rgb_rest, depth_first=depth_first, depth_rest=depth_rest, flow=flow)
 
 
+def rgb_render_rule(data) -> dict | bool:
+  """experiments.preprocess's rgb_render argument from a data section: False, or the rule's fields."""
+  if not data.get("rgb_evidence", False):
+    return False
+  from geometry import EvidenceRule
+
+  return EvidenceRule.from_fields(data.get("rgb_gap_px", 1), data.get("rgb_depth_jump", 0.0)).as_dict()
+
+
 def data_config(*, store: str = "runs/quickstart/store", global_batch: int = 16, seed: int = 0) -> ConfigDict:
   return ConfigDict(
     dict(
@@ -64,6 +73,11 @@ def data_config(*, store: str = "runs/quickstart/store", global_batch: int = 16,
       # (source slot, target slot) pair give Psi those codes on the patches Gamma renders
       # reliably, as the simulator's rgb_evidence="geometry" prompt does.
       rgb_evidence=False,
+      # The evidence rule the renders are stored under (geometry.EvidenceRule; the simulator's
+      # rgb_gap_px / rgb_depth_jump must match): gaps up to 2 x rgb_gap_px pixels closed,
+      # rgb_depth_jump > 0 refuses patches with a larger relative depth step.
+      rgb_gap_px=1,
+      rgb_depth_jump=0.0,
       worker_count=2,  # grain worker processes per host (0: in the main process)
       worker_buffer_size=2,  # batches each worker prefetches
       read_threads=2,  # threads per worker reading and building examples

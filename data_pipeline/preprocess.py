@@ -181,13 +181,14 @@ def encode_clip(
   max_frames: int,
   batch: int,
   flow_gaps: int = 1,
-  rgb_render: bool = False,
+  rgb_render: bool | dict = False,
   timings: dict | None = None,
 ) -> tuple[dict[str, np.ndarray], int, bool]:
   """The per-clip work of every engine (this loop, data_pipeline.distributed): fit, encode.
 
   rgb_render: also Gamma's render of frame t into t + g for g = 1..flow_gaps, through the RGB
-  codec (data_pipeline/rgb_render.py), where the clip's geometry gives it. timings: a dict
+  codec (data_pipeline/rgb_render.py), where the clip's geometry gives it; a dict is the
+  evidence rule's fields (geometry.EvidenceRule: gap_px, max_depth_jump; True: the default). timings: a dict
   that accumulates render_s (Gamma), render_encode_s (the codec) and render_pairs.
   Returns ({store array: codes}, frames kept, whether the clip was truncated to max_frames).
   """
@@ -207,9 +208,11 @@ def encode_clip(
       codes[flow_array(g)] = encode_frames(codecs["flow"], f, batch)
   if rgb_render and arrays["depth"] is not None and t > 1:
     from data_pipeline.rgb_render import render_codes, render_pairs
+    from geometry import EvidenceRule
 
     t0 = time.perf_counter()
-    renders = render_pairs(clip, arrays["rgb"][:t], arrays["depth"][:t], t, flow_gaps, codecs["rgb"].patch)
+    rule = EvidenceRule(**rgb_render) if isinstance(rgb_render, dict) else EvidenceRule()
+    renders = render_pairs(clip, arrays["rgb"][:t], arrays["depth"][:t], t, flow_gaps, codecs["rgb"].patch, rule=rule)
     t1 = time.perf_counter()
     for g, (image, valid) in renders.items():
       codes[render_array(g)] = render_codes(image, valid, lambda x: encode_frames(codecs["rgb"], x, batch))
@@ -228,8 +231,17 @@ def store_plan(
     m: {"n_codes": c.n_codes, "codebook_size": c.codebook_size, "codec": c.identity} for m, c in codecs.items()
   }
   if rgb_render:
+    from geometry import EvidenceRule
+
     rgb = codecs["rgb"]
-    modalities[RENDER] = {"n_codes": rgb.n_codes + 1, "codebook_size": rgb.codebook_size, "codec": rgb.identity}
+    rule = EvidenceRule(**rgb_render) if isinstance(rgb_render, dict) else EvidenceRule()
+    # The rule is part of the plan: a store rendered under another rule does not match.
+    modalities[RENDER] = {
+      "n_codes": rgb.n_codes + 1,
+      "codebook_size": rgb.codebook_size,
+      "codec": rgb.identity,
+      "rule": rule.as_dict(),
+    }
   return make_plan(
     image_size=seq_cfg.image_size,
     patch_size=seq_cfg.patch_size,
@@ -300,7 +312,7 @@ def preprocess(
   batch: int = 16,
   progress: Callable | None = None,
   flow_gaps: int = 1,
-  rgb_render: bool = False,
+  rgb_render: bool | dict = False,
 ) -> Summary:
   """flow_gaps: G > 1 also stores flow over 2..G frames where a clip's geometry gives it.
   rgb_render: also store Gamma's rendered RGB codes over gaps 1..G (data_pipeline.rgb_render)."""

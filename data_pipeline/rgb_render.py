@@ -24,7 +24,7 @@ from __future__ import annotations
 
 import numpy as np
 
-from geometry import GeometrizerConfig
+from geometry import EvidenceRule, GeometrizerConfig, rgb_evidence
 from geometry.geometrizer import geometrize_targets
 
 
@@ -70,9 +70,11 @@ def render_pairs(
   patch: int,
   config: GeometrizerConfig | None = None,
   static: bool = False,
+  rule: EvidenceRule = EvidenceRule(),
 ) -> dict[int, tuple[np.ndarray, np.ndarray]]:
-  """{g: (rendered rgb (frames - g, S, S, 3) float32, patch validity (frames - g, S/p, S/p) bool)}
-  for g = 1..max_gap: frame t rendered into frame t + g by Gamma, at the store's size S.
+  """{g: (evidence image (frames - g, S, S, 3) float32, evidence patches (frames - g, S/p, S/p)
+  bool)} for g = 1..max_gap: frame t rendered into frame t + g by Gamma, at the store's size S,
+  under the simulator's evidence rule (geometry.rgb_evidence).
 
   rgb, depth: the clip's frames already fitted to S x S (preprocess.fit_clip); the clip's K,
   labels and poses are fitted here the same way. Empty for a clip that cannot give renders.
@@ -93,8 +95,9 @@ def render_pairs(
       d, K, clip.poses[t], [(clip.poses[u], m) for u, m in zip(targets, motions)], seg[t], cfg, rgb[t], flow=False
     )
     for u, cond in zip(targets, conds):
-      out[u - t][0].append(cond.rgb)
-      out[u - t][1].append(cond.patch_valid(patch, "rgb"))
+      ev = rgb_evidence(cond, patch, rule)
+      out[u - t][0].append(ev.image)
+      out[u - t][1].append(ev.patches)
   return {g: (np.stack(r), np.stack(v)) for g, (r, v) in out.items() if r}
 
 

@@ -213,6 +213,7 @@ def make_plan(
         "codebook_size": int(v["codebook_size"]),
         "codec": str(v["codec"]),
         "dtype": code_dtype(int(v["codebook_size"])),
+        **({"rule": dict(v["rule"])} if "rule" in v else {}),
       }
       for m, v in modalities.items()
     },

@@ -20,6 +20,7 @@ import logging
 from absl import flags
 from tqdm import tqdm
 
+from data_pipeline.config_sections import rgb_render_rule
 from experiments import cli
 
 CONFIG = cli.define_config("data_cpu")
@@ -100,7 +101,7 @@ def main(argv):
     batch=BATCH.value,
     progress=tqdm,
     flow_gaps=int(config.data.get("flow_gaps", 1)),
-    rgb_render=bool(config.data.get("rgb_evidence", False)),
+    rgb_render=rgb_render_rule(config.data),
   )
   d = summary.as_dict()
   verified = f" ({d['verified']} verified)" if VERIFY.value else ""

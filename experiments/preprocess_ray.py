@@ -19,6 +19,7 @@ import logging
 from absl import flags
 from tqdm import tqdm
 
+from data_pipeline.config_sections import rgb_render_rule
 from experiments import cli
 from experiments import preprocess as single  # its flags (--clips, --out, --codec, ...) and codec specs
 
@@ -47,7 +48,7 @@ def main(argv):
     max_frames=single.MAX_FRAMES.value,
     batch=single.BATCH.value,
     flow_gaps=int(config.data.get("flow_gaps", 1)),
-    rgb_render=bool(config.data.get("rgb_evidence", False)),
+    rgb_render=rgb_render_rule(config.data),
     address=ADDRESS.value,
     progress=tqdm,
   )

@@ -12,6 +12,7 @@ import numpy as np
 import pytest
 
 from data_pipeline.synthetic import SyntheticConfig, generate_clip
+from geometry import rgb_evidence
 from p3sim_jax.eval.synthetic import CASE_OVERRIDES
 from p3sim_jax.sequence import parse
 from p3sim_jax.simulator import Simulator, SimulatorConfig, check_frame
@@ -56,15 +57,17 @@ def test_rgb_evidence_is_the_render_on_valid_patches_and_queries_the_rest(steps)
   out = steps["evidence"]
   sim = _tiny_sim.tiny_simulator()
   vocab, cond, sp = sim.vocab, out.conditioning, out.prompt
-  valid = cond.patch_valid(16, "rgb")
+  ev = rgb_evidence(cond, 16, SimulatorConfig().evidence_rule())
+  valid = ev.patches
+  assert valid.sum() >= cond.patch_valid(16, "rgb").sum()  # closing silhouette gaps only adds patches
   assert 0 < valid.sum() < vocab.num_patches  # camera and objects move: a partial render
   np.testing.assert_array_equal(sp.rgb_evidence, valid)
   assert not (sp.rgb_evidence & sp.rgb_query).any() and (sp.rgb_evidence | sp.rgb_query).all()
   assert sp.counts["rgb_sparse"] == valid.sum() and sp.counts["rgb_query"] == vocab.num_patches - valid.sum()
-  ev = parse(vocab, sp.prompt.evidence.tokens)
-  np.testing.assert_array_equal(ev.present[("rgb", 1)], valid)
-  want = np.asarray(sim.codecs["rgb"].encode(cond.rgb[None]))[0]
-  np.testing.assert_array_equal(ev.codes[("rgb", 1)][valid], want[valid])
+  np.testing.assert_array_equal(parse(vocab, sp.prompt.evidence.tokens).present[("rgb", 1)], valid)
+  want = np.asarray(sim.codecs["rgb"].encode(ev.image[None]))[0]
+  parsed = parse(vocab, sp.prompt.evidence.tokens)
+  np.testing.assert_array_equal(parsed.codes[("rgb", 1)][valid], want[valid])
   # The output's codes keep the evidence where it was given.
   np.testing.assert_array_equal(out.rgb_codes[0][valid], want[valid])
   # Segment order: the render sits after the flow and before the target depth.
@@ -107,15 +110,18 @@ def test_composite_takes_gammas_pixels_where_it_sees_and_psis_elsewhere(steps):
   cond = comp.conditioning
   # Same prompt as the paper pathway (the composite changes only the readout): same samples.
   np.testing.assert_array_equal(paper.rgb_codes, comp.rgb_codes)
-  w = composite_weight(cond.rgb_valid, 2.0)
-  inner, outside = w == 1, ~cond.rgb_valid
+  ev = rgb_evidence(cond, 16, SimulatorConfig().evidence_rule())
+  assert (ev.pixels >= cond.rgb_valid).all()
+  np.testing.assert_array_equal(ev.image[cond.rgb_valid], cond.rgb[cond.rgb_valid])
+  w = composite_weight(ev.pixels, SimulatorConfig().composite_blend)
+  inner, outside = w == 1, ~ev.pixels
   assert inner.any() and outside.any()
-  np.testing.assert_allclose(comp.rgb[0][inner], cond.rgb[inner], atol=1e-6)
+  np.testing.assert_allclose(comp.rgb[0][inner], ev.image[inner], atol=1e-6)
   np.testing.assert_array_equal(comp.rgb[0][outside], paper.rgb[0][outside])
   seam = (w > 0) & (w < 1)
   assert seam.any()
-  lo = np.minimum(paper.rgb[0], cond.rgb)[seam] - 1e-6
-  hi = np.maximum(paper.rgb[0], cond.rgb)[seam] + 1e-6
+  lo = np.minimum(paper.rgb[0], ev.image)[seam] - 1e-6
+  hi = np.maximum(paper.rgb[0], ev.image)[seam] + 1e-6
   assert np.all((comp.rgb[0][seam] >= lo) & (comp.rgb[0][seam] <= hi))
 
 
@@ -137,7 +143,8 @@ def test_rollout_memory_colours_targets_from_every_frame(clip, first):
   out1 = run.step(clip.poses[1], clip.motions(0, 1), key=1)
   out2 = run.step(clip.poses[2], clip.motions(1, 2), key=2)
   assert out1.conditioning.rgb is not None and out2.conditioning.rgb is not None
-  assert out2.prompt.counts["rgb_sparse"] == out2.conditioning.patch_valid(16, "rgb").sum()
+  rule = sim.config.evidence_rule()
+  assert out2.prompt.counts["rgb_sparse"] == rgb_evidence(out2.conditioning, 16, rule).patches.sum()
   assert out2.prompt.counts["rgb_anchor"] == sim.vocab.num_patches  # the anchored three-slot step
   assert run.memory.frames == 3
 
@@ -147,7 +154,7 @@ def test_partial_dynamics_uses_the_evidence_where_motion_is_known(clip, first):
   known = {0: np.eye(4)}  # only the background's motion is given
   out = pd.step(first, clip.poses[1], known, key=0)
   cond, pp = out.conditioning, out.prompt
-  valid = cond.patch_valid(16, "rgb")
+  valid = rgb_evidence(cond, 16, pd.sim.config.evidence_rule()).patches
   np.testing.assert_array_equal(pp.rgb_evidence, valid)
   assert pp.counts["rgb_sparse"] + pp.counts["rgb_query"] == pd.sim.vocab.num_patches
   # Objects of unknown motion get no colour.
@@ -164,3 +171,37 @@ def test_bad_settings_are_clear_errors(clip, first):
   no_rgb = _tiny_sim.tiny_simulator().condition(first, clip.poses[1], clip.motions(0, 1))
   with pytest.raises(ValueError, match="rendered RGB"):
     sim.step(first, clip.poses[1], clip.motions(0, 1), conditioning=no_rgb)
+
+
+def test_evidence_rule_closes_silhouette_gaps_only():
+  from geometry import Conditioning, EvidenceRule
+
+  h = w = 32
+  valid = np.ones((h, w), bool)
+  valid[:, 15] = False  # a one-pixel gap (a silhouette)
+  valid[20:, 20:] = False  # a large hole (disocclusion)
+  rgb = np.where(valid[..., None], 0.5, 0.0).astype(np.float32)
+  depth = np.where(valid, 2.0, 0.0).astype(np.float32)
+  depth[:, 16:] = 3.0 * valid[:, 16:]  # a depth step at the gap
+  cond = Conditioning(
+    np.zeros((h, w, 2), np.float32),
+    np.zeros((h, w), bool),
+    depth,
+    valid,
+    np.zeros((h, w), np.int8),
+    np.zeros((h, w), np.int64),
+    rgb,
+    valid,
+  )
+  ev = rgb_evidence(cond, 16, EvidenceRule(gap_px=1))
+  assert ev.pixels[:, 15].all() and not ev.pixels[21:, 21:].any()  # the gap closes, the hole stays
+  assert ev.patches.tolist() == [[True, True], [True, False]]
+  np.testing.assert_allclose(ev.image[:10, 15], 0.5)  # the gap takes its neighbours' colour
+  # The paper-strict rule: every pixel coloured, no depth step (Conditioning.patch_valid's).
+  strict = rgb_evidence(cond, 16, EvidenceRule(gap_px=0, max_depth_jump=0.05))
+  np.testing.assert_array_equal(strict.patches, cond.patch_valid(16, "rgb"))
+  assert strict.patches.tolist() == [[False, True], [False, False]]  # the gap's patches are out
+  # With a depth-step test, a step inside a patch refuses it even when every pixel is coloured.
+  depth[:, 4:] = depth[:, 4:] * 1.5
+  stepped = rgb_evidence(cond, 16, EvidenceRule(gap_px=1, max_depth_jump=0.05))
+  assert not stepped.patches[:, 0].any() and stepped.patches[0, 1]

@@ -18,7 +18,7 @@ from data_pipeline.synthetic import SyntheticConfig, generate_clip
 from data_pipeline.testing import reference_codecs, tiny_config
 from data_pipeline.token_store import TokenStore
 from data_pipeline.training_sequences import SequenceBuilder, with_rgb_evidence
-from geometry import geometrize
+from geometry import EvidenceRule, geometrize, rgb_evidence
 from p3sim_jax.sequence import Vocabulary
 
 SIZE, FRAMES, GAPS = 64, 4, 2
@@ -85,10 +85,13 @@ def test_store_holds_gammas_render_through_the_codec(stores):
     rgb=arrays["rgb"][t0],
   )
   [stored] = store.read([(f"rgb_render@{g}", 0, [t0])])
-  valid = cond.patch_valid(16, "rgb")
+  ev = rgb_evidence(cond, 16, EvidenceRule())  # the default rule, the simulator's
+  valid = ev.patches
   assert 0 < valid.sum() < valid.size  # the camera and objects move: some patches, not all
   np.testing.assert_array_equal(stored[0, ..., -1], valid.astype(stored.dtype))
-  np.testing.assert_array_equal(stored[0, ..., :-1], codecs["rgb"].encode(cond.rgb[None])[0])
+  np.testing.assert_array_equal(stored[0, ..., :-1], codecs["rgb"].encode(ev.image[None])[0])
+  # The rule is part of the store's plan (a store rendered under another rule does not match).
+  assert store.modalities["rgb_render"]["rule"] == EvidenceRule().as_dict()
 
 
 def test_sequences_give_rendered_codes_as_evidence_and_supervise_the_rest(stores):

@@ -57,11 +57,18 @@ class SimulatorConfig:
   # every frame seen so far), and the RGB codes of the patches it renders reliably are
   # evidence (rgb_sparse); Psi draws only the others, the disoccluded and uncertain ones.
   rgb_evidence: str = "none"
+  # Which rendered pixels and patches are evidence (geometry.rgb_evidence.EvidenceRule): gaps
+  # of Gamma's coloured pixels up to 2 x rgb_gap_px wide (silhouettes) closed with their
+  # nearest colours; rgb_depth_jump > 0 also refuses patches with a larger relative depth
+  # step. Must equal the rule the training store was rendered with (data.rgb_gap_px,
+  # data.rgb_depth_jump; README "Target RGB from the geometry" measures the choice).
+  rgb_gap_px: int = 1
+  rgb_depth_jump: float = 0.0
   # Readout, beyond the paper. "none": Psi's decoded frame. "covisible": Gamma's rendered
   # pixels where it marks RGB valid, Psi's elsewhere, blended over `composite_blend` pixels
   # inside the rendered region's edge (composite.py).
   composite: str = "none"
-  composite_blend: float = 2.0
+  composite_blend: float = 1.0
   # "memory": Gamma from the persistent scene memory (every frame so far); "frame": from
   # the latest frame alone (geometry.geometrize).
   conditioning: str = "memory"
@@ -79,12 +86,18 @@ class SimulatorConfig:
       raise ValueError(f"rgb_evidence must be one of {RGB_EVIDENCE}, got {self.rgb_evidence!r}")
     if self.composite not in COMPOSITE:
       raise ValueError(f"composite must be one of {COMPOSITE}, got {self.composite!r}")
+    self.evidence_rule()  # validates rgb_gap_px / rgb_depth_jump
     if not self.composite_blend >= 0:
       raise ValueError(f"composite_blend must be >= 0 pixels, got {self.composite_blend}")
     if not (self.use_flow or self.use_sparse_depth):
       raise ValueError("a step needs some geometric evidence: use_flow or use_sparse_depth")
     if not 0 < self.top_p <= 1:
       raise ValueError(f"top_p must be in (0, 1], got {self.top_p}")
+
+  def evidence_rule(self):
+    from geometry import EvidenceRule
+
+    return EvidenceRule.from_fields(self.rgb_gap_px, self.rgb_depth_jump)
 
   @property
   def renders_rgb(self) -> bool:

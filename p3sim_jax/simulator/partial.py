@@ -29,7 +29,7 @@ import time
 import jax
 import numpy as np
 
-from geometry import Conditioning, validation
+from geometry import Conditioning, rgb_evidence, validation
 from geometry.conditioning import HIT_SURFACE
 from p3sim_jax.sampling import SampleResult
 from p3sim_jax.sampling.keys import as_key
@@ -261,11 +261,12 @@ class PartialDynamics:
     if cfg.renders_rgb and cond.rgb is None:
       raise ValueError(f"rgb_evidence={cfg.rgb_evidence!r} / composite={cfg.composite!r} need Gamma's rendered RGB")
     # Gamma renders colour only where motion is known (labels in `known`), as it does depth.
-    rgb_ev = cond.patch_valid(patch, "rgb") if cfg.rgb_evidence == "geometry" else None
+    ev = rgb_evidence(cond, patch, cfg.evidence_rule()) if cfg.renders_rgb else None
+    rgb_ev = ev.patches if cfg.rgb_evidence == "geometry" else None
     t["geometry"] = time.perf_counter() - t0
 
     t0 = time.perf_counter()
-    rgb_all = sim._encode("rgb", np.stack([source.rgb] + ([np.clip(cond.rgb, 0.0, 1.0)] if rgb_ev is not None else [])))
+    rgb_all = sim._encode("rgb", np.stack([source.rgb] + ([ev.image] if rgb_ev is not None else [])))
     rgb_codes = rgb_all[0]
     depth_codes = sim._encode("depth", np.stack([source.depth, cond.depth])[..., None])
     flow_codes = sim._encode("flow", flow[None])[0]
@@ -293,7 +294,7 @@ class PartialDynamics:
     tgt = layout.target
     rgb = np.clip(sim._decode("rgb", res.code_grid(vocab, "rgb", tgt)), 0, 1).astype(np.float32)
     if cfg.composite == "covisible":
-      rgb = composite(rgb, cond.rgb, composite_weight(cond.rgb_valid, cfg.composite_blend))
+      rgb = composite(rgb, ev.image, composite_weight(ev.pixels, cfg.composite_blend))
     dgrid = res.code_grid(vocab, "depth", tgt)
     depth = sim._decode("depth", np.maximum(dgrid, 0))[..., 0]
     hole = np.repeat(np.repeat(~np.all(dgrid >= 0, -1), patch, 1), patch, 2)

@@ -31,7 +31,7 @@ from typing import Any
 import jax
 import numpy as np
 
-from geometry import Conditioning, geometrize, validation
+from geometry import Conditioning, geometrize, rgb_evidence, validation
 from p3sim_jax.sampling import Sampler, SampleResult
 from p3sim_jax.sampling.keys import as_key
 from p3sim_jax.sequence import Vocabulary
@@ -281,9 +281,10 @@ class Simulator:
     t0 = time.perf_counter()
     # Per item: [anchor,] source[, Gamma's render of the source into the target].
     evidence = cfg.rgb_evidence == "geometry"
+    renders = [rgb_evidence(c, vocab.patch_size, cfg.evidence_rule()) if evidence else None for c in conds]
     rgb_frames = [
-      np.stack(([] if a is None else [a]) + [s.rgb] + ([np.clip(c.rgb, 0.0, 1.0)] if evidence else []))
-      for (s, _, _, a, _, _), c in zip(checked, conds)
+      np.stack(([] if a is None else [a]) + [s.rgb] + ([ev.image] if evidence else []))
+      for (s, _, _, a, _, _), ev in zip(checked, renders)
     ]
     rgbs = self._encode_many("rgb", rgb_frames, rows * (1 + int(evidence)))
     depth_frames = 1 + int(cfg.use_sparse_depth)
@@ -296,8 +297,8 @@ class Simulator:
     encode_s = time.perf_counter() - t0
 
     out, patch = [], vocab.patch_size
-    for (source, target_pose, motions, anchor_rgb, _, key), cond, rgb_codes, depth_codes, flow_codes, g_s in zip(
-      checked, conds, rgbs, depths, flows, geometry_s
+    for (source, target_pose, motions, anchor_rgb, _, key), cond, ev, rgb_codes, depth_codes, flow_codes, g_s in zip(
+      checked, conds, renders, rgbs, depths, flows, geometry_s
     ):
       order_key, sample_key = jax.random.split(key)
       rng = np.random.default_rng(np.asarray(jax.random.key_data(order_key)).astype(np.uint32))
@@ -314,7 +315,7 @@ class Simulator:
         rgb_anchor=rgb_codes[0] if anchor_rgb is not None else None,
         sample_depth=cfg.sample_depth,
         rgb_sparse=rgb_codes[-1] if evidence else None,
-        rgb_valid=cond.patch_valid(patch, "rgb") if evidence else None,
+        rgb_valid=ev.patches if evidence else None,
       )
       out.append(PreparedStep(source, target_pose, motions, cond, sp, sample_key, dict(geometry=g_s, encode=encode_s)))
     return out
@@ -385,7 +386,8 @@ class Simulator:
         depth = np.where(cond.depth_valid[None], cond.depth[None], depth).astype(np.float32)
       rgb = np.clip(rgb, 0, 1).astype(np.float32)
       if cfg.composite == "covisible":
-        rgb = composite(rgb, cond.rgb, composite_weight(cond.rgb_valid, cfg.composite_blend))
+        ev = rgb_evidence(cond, patch, cfg.evidence_rule())
+        rgb = composite(rgb, ev.image, composite_weight(ev.pixels, cfg.composite_blend))
       t0 = time.perf_counter()
       seg = target_labels(cond, prep.source, prep.target_pose, prep.motions)
       t["labels"] = time.perf_counter() - t0
