@@ -58,27 +58,30 @@ quickstart: setup
 	$(PY) -m experiments.evaluate --benchmark synthetic --data $(WORKDIR)/eval_data \
 		--config.synthetic.clips_per_case=2 $(QS_P3SIM) --out $(WORKDIR)/eval_p3sim
 
-# The target-RGB rows of README "Target RGB from the geometry" on the quickstart's benchmark:
-# a second Psi trained on the paper's data (no rendered RGB evidence in its sequences), then
-# each (evidence, composite) setting, the RGB codec's ceiling and the table (rgb_rows/).
-QS_ROW = $(PY) -m experiments.evaluate --benchmark synthetic --data $(WORKDIR)/eval_data \
-	--config.synthetic.clips_per_case=2 --predictor p3sim --config.p3sim_config=$(QS_CFG):rollout \
+# The target-RGB rows of README "Target RGB from the geometry" on the quickstart's benchmark
+# plus its partial-dynamics cases (collision, deformable): a second Psi trained on the paper's
+# data (no rendered RGB evidence in its sequences), the references, the RGB codec's ceiling,
+# each (evidence, composite) setting and the table with a picture (rgb_rows/).
+QS_ROWS_EVAL = $(PY) -m experiments.evaluate --benchmark synthetic --data $(WORKDIR)/eval_data \
+	--config.synthetic.clips_per_case=2 --config.synthetic.partial_cases=collision,deformable
+QS_ROW = $(QS_ROWS_EVAL) --predictor p3sim --config.p3sim_config=$(QS_CFG):rollout \
 	--config.p3sim_sampling=greedy $(foreach c,$(CODECS),--config.p3sim_codecs.$(c))
 QS_ROWS = paper:psi_paper:none:none evidence_only:psi_paper:geometry:none \
 	evidence_training:psi:geometry:none composite_only:psi_paper:none:covisible full:psi:geometry:covisible
+row = $(word $(1),$(subst :, ,$(2)))
 quickstart-rows: quickstart
 	$(PY) -m experiments.pretrain --config $(QS_CFG) --workdir $(WORKDIR)/psi_paper --cpu_devices=1 $(QS_STORES) \
 		--config.data.rgb_evidence=False
-	$(foreach r,$(QS_ROWS),$(QS_ROW) --config.p3sim_workdir=$(WORKDIR)/$(word 2,$(subst :, ,$(r))) \
-		--config.p3sim_rgb_evidence=$(word 3,$(subst :, ,$(r))) --config.p3sim_composite=$(word 4,$(subst :, ,$(r))) \
-		--out $(WORKDIR)/rows/$(word 1,$(subst :, ,$(r))) &&) true
-	test -f $(WORKDIR)/eval_codec_ceiling/aggregate.json || ( \
+	$(foreach p,copy_source warp_bgfill,$(QS_ROWS_EVAL) --predictor $(p) --out $(WORKDIR)/rows/$(p) &&) true
+	test -f $(WORKDIR)/rows/codec_ceiling/aggregate.json || ( \
 		$(PY) -m experiments.bench.codec_ceiling --codec $(WORKDIR)/hlq_rgb/codec --clips $(WORKDIR)/heldout_clips \
-			--benchmark_data $(WORKDIR)/eval_data --benchmark_out $(WORKDIR)/codec_ceiling_predictions && \
-		$(PY) -m experiments.evaluate --benchmark synthetic --data $(WORKDIR)/eval_data --config.synthetic.clips_per_case=2 \
-			--predictions $(WORKDIR)/codec_ceiling_predictions --out $(WORKDIR)/eval_codec_ceiling )
-	$(PY) -m experiments.rgb_rows $(foreach r,$(QS_ROWS),--row $(word 1,$(subst :, ,$(r)))=$(WORKDIR)/rows/$(word 1,$(subst :, ,$(r)))) \
-		$(foreach p,copy_source warp_bgfill codec_ceiling,--ref $(p)=$(WORKDIR)/eval_$(p)) --out $(WORKDIR)/rgb_rows
+			--benchmark_data $(WORKDIR)/eval_data --benchmark_out $(WORKDIR)/rows/codec_ceiling_predictions && \
+		$(QS_ROWS_EVAL) --predictions $(WORKDIR)/rows/codec_ceiling_predictions --out $(WORKDIR)/rows/codec_ceiling )
+	$(foreach r,$(QS_ROWS),$(QS_ROW) --config.p3sim_workdir=$(WORKDIR)/$(call row,2,$(r)) \
+		--config.p3sim_rgb_evidence=$(call row,3,$(r)) --config.p3sim_composite=$(call row,4,$(r)) \
+		--out $(WORKDIR)/rows/$(call row,1,$(r)) &&) true
+	$(PY) -m experiments.rgb_rows $(foreach r,$(QS_ROWS),--row $(call row,1,$(r))=$(WORKDIR)/rows/$(call row,1,$(r))) \
+		$(foreach p,copy_source warp_bgfill codec_ceiling,--ref $(p)=$(WORKDIR)/rows/$(p)) --out $(WORKDIR)/rgb_rows
 
 # The reference recipe (README "A Psi that learns the world"): 2,400 synthetic clips, codecs,
 # token stores with flow over 1-7 frames, Psi (experiments/configs/world_cpu.py, SIZE=s),

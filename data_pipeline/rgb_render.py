@@ -70,7 +70,7 @@ def render_pairs(
   patch: int,
   config: GeometrizerConfig | None = None,
   static: bool = False,
-  rule: EvidenceRule = EvidenceRule(),
+  rule: EvidenceRule | None = None,
 ) -> dict[int, tuple[np.ndarray, np.ndarray]]:
   """{g: (evidence image (frames - g, S, S, 3) float32, evidence patches (frames - g, S/p, S/p)
   bool)} for g = 1..max_gap: frame t rendered into frame t + g by Gamma, at the store's size S,
@@ -82,6 +82,7 @@ def render_pairs(
   if not can_render(clip, static):
     return {}
   cfg = config or GeometrizerConfig()
+  rule = rule or EvidenceRule()
   size = rgb.shape[1]
   K = fit_intrinsics(clip.K, clip.size, size)
   seg = _fit_nearest(clip.seg, size) if clip.seg is not None else np.zeros((frames, size, size), np.int32)
