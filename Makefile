@@ -128,22 +128,24 @@ $(WORLD)/heldout_clips/.done:
 	$(PY) -m experiments.make_synthetic --out $(WORLD)/heldout_clips --clips 64 --seed 5000000
 	touch $@
 # Codecs on a seeded subset of the training clips; the flow codec also sees flow over 2-7 frames.
+# Fixed step counts (no wall-time budget): the same clips give the same codecs whatever the load.
 $(WORLD)/hlq_rgb/summary.json: $(WORLD)/clips/.done
 	$(PY) -m experiments.train_tokenizer --config experiments/configs/hlq_rgb.py --config.workdir=$(WORLD)/hlq_rgb \
 		--config.data.clips_dir=$(WORLD)/clips --config.data.max_clips=300 "--config.model.levels=(8,5,5,5)" \
-		--config.train.steps=1200 --config.train.max_minutes=25
+		--config.train.steps=1200
 $(WORLD)/hlq_depth/summary.json: $(WORLD)/clips/.done
 	$(PY) -m experiments.train_tokenizer --config experiments/configs/hlq_depth.py:quick --config.workdir=$(WORLD)/hlq_depth \
 		--config.data.clips_dir=$(WORLD)/clips --config.data.max_clips=200 "--config.model.levels=(8,5,5,5)" \
-		--config.train.steps=800 --config.train.max_minutes=8
+		--config.train.steps=800
 $(WORLD)/hlq_flow/summary.json: $(WORLD)/clips/.done
 	$(PY) -m experiments.train_tokenizer --config experiments/configs/hlq_flow.py:quick --config.workdir=$(WORLD)/hlq_flow \
 		--config.data.clips_dir=$(WORLD)/clips --config.data.max_clips=150 --config.data.flow_gaps=7 \
-		"--config.model.levels=(8,5,5,5)" --config.train.steps=800 --config.train.max_minutes=8
+		"--config.model.levels=(8,5,5,5)" --config.train.steps=800
 $(WORLD)/%/index.json: $(WORLD)/hlq_rgb/summary.json $(WORLD)/hlq_depth/summary.json $(WORLD)/hlq_flow/summary.json \
 		$(WORLD)/clips/.done $(WORLD)/heldout_clips/.done
-	$(PY) -m experiments.preprocess --config $(WORLD_CFG) --clips $(WORLD)/$(if $(filter heldout_store,$*),heldout_clips,clips) \
-		--out $(WORLD)/$* $(foreach c,$(WORLD_CODECS),--codec $(c))
+	$(foreach i,0 1,$(PY) -m experiments.preprocess --config $(WORLD_CFG) --shard $(i)/2 \
+		--clips $(WORLD)/$(if $(filter heldout_store,$*),heldout_clips,clips) \
+		--out $(WORLD)/$* $(foreach c,$(WORLD_CODECS),--codec $(c)) $(if $(filter 0,$(i)),& pid=$$!;,&& wait $$pid))
 
 # Small HLQ tokenizers on the quickstart clips (reused once trained: summary.json is written last);
 # the flow codec also sees flow over 2-7 frames (the store holds them: quickstart.py's data.flow_gaps).

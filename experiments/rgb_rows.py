@@ -71,48 +71,55 @@ def markdown(t: dict) -> str:
   return "\n".join(lines) + "\n"
 
 
-def _prediction_images(path: str) -> dict[str, str]:
-  root = os.path.join(path, "predictions")
-  out = {}
-  for d, _, files in os.walk(root):
-    for f in files:
-      if f.endswith(".png"):
-        out[os.path.relpath(os.path.join(d, f), root)] = os.path.join(d, f)
-  return out
+def _predictions_dir(path: str) -> str:
+  """Where an evaluation's predicted images are: its predictions/ or the folder it scored."""
+  with open(os.path.join(path, "run.json")) as f:
+    source = json.load(f).get("source", "")
+  return source.split(":", 1)[1] if source.startswith("predictions:") else os.path.join(path, "predictions")
 
 
-def write_png(rows: list[tuple[str, str]], path: str, per_case: int) -> None:
+def write_png(rows: list[tuple[str, str]], path: str, per_case: int) -> str | None:
+  """For the first `per_case` items of each case: source, every row's prediction, target."""
   import matplotlib
 
   matplotlib.use("Agg")
   import matplotlib.pyplot as plt
 
+  from data_pipeline.clip_format import load_clip
   from p3sim_jax.eval.image_io import read_rgb
+  from p3sim_jax.eval.synthetic import SyntheticBenchmark
 
-  images = [(name, _prediction_images(p)) for name, p in rows]
-  common = sorted(set.intersection(*(set(i) for _, i in images))) if images else []
+  with open(os.path.join(rows[0][1], "run.json")) as f:
+    run = json.load(f)
+  bench = SyntheticBenchmark(run["data"], load_clip, tuple(run["target_frames"]))
+  dirs = [(name, _predictions_dir(p)) for name, p in rows]
   picked, seen = [], {}
-  for key in common:
-    case = key.split(os.sep)[0]
-    if seen.get(case, 0) < per_case:
-      picked.append(key)
+  for item in bench.item_names():
+    case = item.split("/")[0]
+    files = [os.path.join(d, bench.prediction_file(item)) for _, d in dirs]
+    if seen.get(case, 0) < per_case and all(os.path.isfile(f) for f in files):
+      picked.append((item, files))
       seen[case] = seen.get(case, 0) + 1
   if not picked:
-    return
-  fig, axes = plt.subplots(len(picked), len(images), figsize=(2.2 * len(images), 2.3 * len(picked)), squeeze=False)
-  for i, key in enumerate(picked):
-    for j, (name, imgs) in enumerate(images):
+    return None
+  cols = ["source"] + [n for n, _ in dirs] + ["target"]
+  fig, axes = plt.subplots(len(picked), len(cols), figsize=(1.9 * len(cols), 2.0 * len(picked)), squeeze=False)
+  for i, (item, files) in enumerate(picked):
+    ev = bench.load(item)
+    tiles = [ev.inputs.source_rgb[0]] + [read_rgb(f) for f in files] + [ev.target_rgb]
+    for j, tile in enumerate(tiles):
       ax = axes[i, j]
-      ax.imshow(np.clip(read_rgb(imgs[key]), 0, 1))
+      ax.imshow(np.clip(tile, 0, 1))
       ax.set_xticks([])
       ax.set_yticks([])
       if i == 0:
-        ax.set_title(name, fontsize=8)
+        ax.set_title(cols[j], fontsize=8)
       if j == 0:
-        ax.set_ylabel(key.split(os.sep)[0], fontsize=8)
+        ax.set_ylabel(item.split("/")[0], fontsize=8)
   fig.tight_layout()
   fig.savefig(path, dpi=90)
   plt.close(fig)
+  return path
 
 
 def main(_):
@@ -128,7 +135,9 @@ def main(_):
   with open(os.path.join(OUT.value, "rows.md"), "w") as f:
     f.write(md)
   # The picture: the references' predictions beside the rows' (the codec ceiling's too).
-  write_png(rows + refs, os.path.join(OUT.value, "rows.png"), ITEMS.value)
+  png = write_png(rows + refs, os.path.join(OUT.value, "rows.png"), ITEMS.value)
+  if png:
+    print(f"wrote {png}")
   print(md)
   print(json.dumps({"out": OUT.value, "rows": [n for n, _ in rows], "refs": [n for n, _ in refs]}))
 

@@ -38,14 +38,16 @@ INTENDED = {
 # The 7B now has the stand-in source's settings too (read only with data.source="synthetic_tokens").
 # Every config has data.rgb_evidence (Gamma's rendered target RGB in the training sequences);
 # the world_cpu recipe (and the quickstart built on it) turns it on for its simulator modes.
+_RULE = {"data.rgb_gap_px": 1, "data.rgb_depth_jump": 0.0}
 _RGB_EVIDENCE = {
+  **_RULE,
   "data.rgb_evidence": True,
   "data.modes.sim_step.rgb_evidence": [0, 1],
   "data.modes.anchor_step.rgb_evidence": [1, 2],
 }
 ADDED = {
-  "p3sim_7b_v5e256": {"data.synthetic": {"codebook": 64, "frames": 3, "grid": 4}, "data.rgb_evidence": False},
-  **{spec: {"data.rgb_evidence": False} for spec in ("tiny", "small")},
+  "p3sim_7b_v5e256": {"data.synthetic": {"codebook": 64, "frames": 3, "grid": 4}, "data.rgb_evidence": False, **_RULE},
+  **{spec: {"data.rgb_evidence": False, **_RULE} for spec in ("tiny", "small")},
   **{spec: _RGB_EVIDENCE for spec in ("world_cpu:s", "world_cpu:m", "world_cpu:l", "world_cpu:gpu", "quickstart")},
 }
 

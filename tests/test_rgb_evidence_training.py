@@ -199,3 +199,14 @@ def test_geometrize_targets_equals_geometrize_per_target():
       np.testing.assert_array_equal(getattr(a, field), getattr(one, field), err_msg=field)
     np.testing.assert_array_equal(b.rgb, one.rgb)
     assert not b.flow_valid.any() and not b.flow.any()
+
+
+@pytest.mark.parametrize("spec", ["quickstart.py:rollout", "quickstart.py:simulate", "rollout_world.py:s"])
+def test_simulator_evidence_rule_matches_the_training_store(spec):
+  # The simulator must cut evidence exactly as the store's renders were cut for training.
+  from experiments import cli
+
+  c = cli.load_config_file(f"experiments/configs/{spec}")
+  d, s = c.pretrain.data, c.simulator
+  assert d.rgb_evidence and s.rgb_evidence == "geometry" and s.composite == "covisible"
+  assert (s.rgb_gap_px, s.rgb_depth_jump) == (d.rgb_gap_px, d.rgb_depth_jump)
