@@ -205,3 +205,31 @@ def test_evidence_rule_closes_silhouette_gaps_only():
   depth[:, 4:] = depth[:, 4:] * 1.5
   stepped = rgb_evidence(cond, 16, EvidenceRule(gap_px=1, max_depth_jump=0.05))
   assert not stepped.patches[:, 0].any() and stepped.patches[0, 1]
+
+
+def test_amodal_completion_gives_the_rest_of_the_view_as_evidence(first):
+  from p3sim_jax.simulator.amodal import amodal_step
+
+  pd = PartialDynamics(_sim(rgb_evidence="geometry", composite="covisible"))
+  label = int(np.bincount(first.seg.ravel())[1:].argmax() + 1)  # the largest object
+  out = amodal_step(pd, first, label, key=2)
+  g = pd.sim.vocab.grid
+  touching = out.removed.reshape(g, 16, g, 16).any(axis=(1, 3))
+  ev = out.step.prompt.rgb_evidence
+  # Same view: every patch off the object is given; none showing the object is.
+  assert ev.any() and not (ev & touching).any()
+  # The composite keeps the source where Gamma re-renders it; what was behind the object is Psi's.
+  rendered = rgb_evidence(out.step.conditioning, 16, pd.sim.config.evidence_rule()).pixels
+  assert not (rendered & out.removed).any()
+
+
+def test_multi_view_predictor_colours_from_every_view(clip):
+  from p3sim_jax.eval.items import PredictorInput
+  from p3sim_jax.simulator.predictor import SimulatorPredictor
+
+  sim = _sim(rgb_evidence="geometry", composite="covisible")
+  inp = PredictorInput(
+    "static/a", clip.rgb[:2], clip.poses[:2], clip.K, clip.poses[2], clip.depth[:2], clip.seg[0], None
+  )
+  pred = SimulatorPredictor(sim).predict(inp)  # the memory of both views, with their colour
+  assert pred.rgb.shape == clip.rgb[0].shape and np.isfinite(pred.rgb).all()

@@ -86,8 +86,10 @@ class SimulatorPredictor:
     cond = None
     if V > 1 and inputs.motions is None:  # static scene: every view's geometry, view 0 last (its flow)
       memory = SceneMemory(sim.config.memory)
+      colour = sim.config.renders_rgb  # the memory colours the target from every view (evidence / composite)
       for v in list(range(1, V)) + [0]:
-        memory.integrate(depth[v], K, inputs.source_poses[v], seg if v == 0 else None, None)
+        rgb_v = rgb[v] if colour else None
+        memory.integrate(depth[v], K, inputs.source_poses[v], seg if v == 0 else None, None, rgb=rgb_v)
       cond = memory.geometrize(inputs.target_pose, inputs.motions)
     key = (self.seed * 1_000_003 + zlib.crc32(inputs.name.encode())) % (1 << 31)
     return source, K, s, cond, key
