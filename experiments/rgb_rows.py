@@ -22,11 +22,6 @@ from absl import app, flags
 
 from experiments import cli
 
-ROW = flags.DEFINE_multi_string("row", [], "NAME=EVAL_DIR of a p3sim setting, in table order.")
-REF = flags.DEFINE_multi_string("ref", [], "NAME=EVAL_DIR of a reference (copy_source, warp_bgfill, codec_ceiling).")
-OUT = flags.DEFINE_string("out", "runs/quickstart/rgb_rows", "Output folder.")
-ITEMS = flags.DEFINE_integer("items", 1, "Items per case in rows.png.")
-
 COLUMNS = ("psnr", "lpips", "covisible_psnr", "disoccluded_psnr")
 DIAGNOSTICS = ("tf_rgb_nll", "tf_rgb_acc", "tf_rgb_disoccluded_nll", "copy_rgb_disoccluded_nll")
 
@@ -123,24 +118,30 @@ def write_png(rows: list[tuple[str, str]], path: str, per_case: int) -> str | No
 
 
 def main(_):
-  rows, refs = _named(ROW.value), _named(REF.value)
+  FLAGS = flags.FLAGS
+  rows, refs = _named(FLAGS.row), _named(FLAGS.ref)
   if not rows:
     raise app.UsageError("give at least one --row NAME=EVAL_DIR")
   aggs = [(n, load(p)) for n, p in rows + refs]
   t = table(aggs)
-  os.makedirs(OUT.value, exist_ok=True)
-  with open(os.path.join(OUT.value, "rows.json"), "w") as f:
+  os.makedirs(FLAGS.out, exist_ok=True)
+  with open(os.path.join(FLAGS.out, "rows.json"), "w") as f:
     json.dump(t, f, indent=1, sort_keys=True)
   md = markdown(t)
-  with open(os.path.join(OUT.value, "rows.md"), "w") as f:
+  with open(os.path.join(FLAGS.out, "rows.md"), "w") as f:
     f.write(md)
   # The picture: the references' predictions beside the rows' (the codec ceiling's too).
-  png = write_png(rows + refs, os.path.join(OUT.value, "rows.png"), ITEMS.value)
+  png = write_png(rows + refs, os.path.join(FLAGS.out, "rows.png"), FLAGS.items)
   if png:
     print(f"wrote {png}")
   print(md)
-  print(json.dumps({"out": OUT.value, "rows": [n for n, _ in rows], "refs": [n for n, _ in refs]}))
+  print(json.dumps({"out": FLAGS.out, "rows": [n for n, _ in rows], "refs": [n for n, _ in refs]}))
 
 
 if __name__ == "__main__":
+  # Flags only when run (importing an entry point changes nothing: docs/design.md §2).
+  flags.DEFINE_multi_string("row", [], "NAME=EVAL_DIR of a p3sim setting, in table order.")
+  flags.DEFINE_multi_string("ref", [], "NAME=EVAL_DIR of a reference (copy_source, warp_bgfill, codec_ceiling).")
+  flags.DEFINE_string("out", "runs/quickstart/rgb_rows", "Output folder.")
+  flags.DEFINE_integer("items", 1, "Items per case in rows.png.")
   cli.run(main)

@@ -210,3 +210,25 @@ def test_simulator_evidence_rule_matches_the_training_store(spec):
   d, s = c.pretrain.data, c.simulator
   assert d.rgb_evidence and s.rgb_evidence == "geometry" and s.composite == "covisible"
   assert (s.rgb_gap_px, s.rgb_depth_jump) == (d.rgb_gap_px, d.rgb_depth_jump)
+
+
+def test_rgb_rows_table_reads_each_rows_aggregate(tmp_path):
+  import json
+
+  from experiments import rgb_rows
+
+  aggs = []
+  for name, psnr in (("paper", 17.0), ("full", 21.5)):
+    agg = {"psnr": psnr, "lpips": 0.5, "by_group": {"nvs": {"psnr": psnr + 1, "covisible_psnr": 30.0}}}
+    (tmp_path / name).mkdir()
+    (tmp_path / name / "aggregate.json").write_text(json.dumps(agg))
+    aggs.append((name, rgb_rows.load(str(tmp_path / name))))
+  t = rgb_rows.table(aggs)
+  assert t["all"]["full"] == {"psnr": 21.5, "lpips": 0.5}
+  assert t["nvs"]["paper"] == {"psnr": 18.0, "covisible_psnr": 30.0}
+  md = rgb_rows.markdown(t)
+  assert "| full | 21.500 | 0.500 |" in md and "**nvs**" in md
+  with pytest.raises(ValueError, match="NAME=EVAL_DIR"):
+    rgb_rows._named(["no-equals-sign"])
+  with pytest.raises(ValueError, match="no aggregate.json"):
+    rgb_rows._named([f"x={tmp_path}"])
