@@ -15,7 +15,9 @@ The data is what the simulator asks of Psi (experiments/configs/common_sequence.
 generic recipe): 128 px, 2048-token sequences (so the simulator's whole step prompt fits:
 1216 tokens for the two-slot step, 1536 with the anchor frame), flow stored over 1-7 frames
 (data.flow_gaps: the benchmark jumps 3 and 7 frames), and two modes that reproduce the
-simulator's prompts slot for slot (`sim_step`, `anchor_step`), beside the generic ones.
+simulator's prompts slot for slot (`sim_step`, `anchor_step`), beside the generic ones; with
+data.rgb_evidence (on) those two give Psi Gamma's rendered target RGB on the patches it renders
+reliably, as the simulator's rgb_evidence="geometry" does (README "Target RGB from the geometry").
 """
 
 from ml_collections import ConfigDict
