@@ -96,13 +96,7 @@ def fit_clip(clip: clip_format.Clip, size: int) -> dict[str, np.ndarray | None]:
   rgb, depth, flow = crop(rgb), crop(depth), crop(flow)
   scale = size / s
   out = {"rgb": resize(rgb, (rgb.shape[0], size, size, 3), order=1, anti_aliasing=scale < 1).astype(np.float32)}
-  out["depth"] = (
-    None
-    if depth is None
-    else resize(depth, (depth.shape[0], size, size), order=0, anti_aliasing=False, preserve_range=True).astype(
-      np.float32
-    )
-  )
+  out["depth"] = None if depth is None else fit_nearest(depth, size)
   out["flow"] = (
     None
     if flow is None
@@ -111,6 +105,20 @@ def fit_clip(clip: clip_format.Clip, size: int) -> dict[str, np.ndarray | None]:
     ).astype(np.float32)
   )
   return out
+
+
+def fit_nearest(x: np.ndarray, size: int) -> np.ndarray:
+  """(T, H, W) depth or labels -> (T, size, size) in their dtype: the centre square crop, then
+  a nearest-neighbour resize, as fit_clip fits a clip's depth (labels must match it pixel for pixel)."""
+  h, w = x.shape[1:3]
+  s = min(h, w)
+  top, left = (h - s) // 2, (w - s) // 2
+  x = x[:, top : top + s, left : left + s]
+  if s == size:
+    return x
+  from skimage.transform import resize
+
+  return resize(x, (x.shape[0], size, size), order=0, anti_aliasing=False, preserve_range=True).astype(x.dtype)
 
 
 def fit_flow(flow: np.ndarray, valid: np.ndarray | None, size: int) -> np.ndarray:
@@ -189,7 +197,7 @@ def encode_clip(
   rgb_render: also Gamma's render of frame t into t + g for g = 1..flow_gaps, through the RGB
   codec (data_pipeline/rgb_render.py), where the clip's geometry gives it; a dict is the
   evidence rule's fields (geometry.EvidenceRule: gap_px, max_depth_jump; True: the default). timings: a dict
-  that accumulates render_s (Gamma), render_encode_s (the codec) and render_pairs.
+  that accumulates render_s / render_cpu_s (Gamma, wall / CPU), render_encode_s (the codec) and render_pairs.
   Returns ({store array: codes}, frames kept, whether the clip was truncated to max_frames).
   """
   arrays = fit_clip(clip, image_size)
@@ -208,19 +216,29 @@ def encode_clip(
       codes[flow_array(g)] = encode_frames(codecs["flow"], f, batch)
   if rgb_render and arrays["depth"] is not None and t > 1:
     from data_pipeline.rgb_render import render_codes, render_pairs
-    from geometry import EvidenceRule
 
-    t0 = time.perf_counter()
-    rule = EvidenceRule(**rgb_render) if isinstance(rgb_render, dict) else EvidenceRule()
+    t0, c0 = time.perf_counter(), time.process_time()
+    rule = _render_rule(rgb_render)
     renders = render_pairs(clip, arrays["rgb"][:t], arrays["depth"][:t], t, flow_gaps, codecs["rgb"].patch, rule=rule)
-    t1 = time.perf_counter()
+    t1, c1 = time.perf_counter(), time.process_time()
     for g, (image, valid) in renders.items():
       codes[render_array(g)] = render_codes(image, valid, lambda x: encode_frames(codecs["rgb"], x, batch))
     if timings is not None:
-      timings["render_s"] = timings.get("render_s", 0.0) + t1 - t0
-      timings["render_encode_s"] = timings.get("render_encode_s", 0.0) + time.perf_counter() - t1
-      timings["render_pairs"] = timings.get("render_pairs", 0) + sum(len(v) for v, _ in renders.values())
+      for key, value in (
+        ("render_s", t1 - t0),
+        ("render_cpu_s", c1 - c0),
+        ("render_encode_s", time.perf_counter() - t1),
+        ("render_pairs", sum(len(v) for v, _ in renders.values())),
+      ):
+        timings[key] = timings.get(key, 0) + value
   return codes, t, truncated
+
+
+def _render_rule(rgb_render: bool | dict):
+  """The evidence rule of an `rgb_render` argument: its fields (a dict), or the default."""
+  from geometry import EvidenceRule
+
+  return EvidenceRule(**rgb_render) if isinstance(rgb_render, dict) else EvidenceRule()
 
 
 def store_plan(
@@ -231,16 +249,13 @@ def store_plan(
     m: {"n_codes": c.n_codes, "codebook_size": c.codebook_size, "codec": c.identity} for m, c in codecs.items()
   }
   if rgb_render:
-    from geometry import EvidenceRule
-
     rgb = codecs["rgb"]
-    rule = EvidenceRule(**rgb_render) if isinstance(rgb_render, dict) else EvidenceRule()
     # The rule is part of the plan: a store rendered under another rule does not match.
     modalities[RENDER] = {
       "n_codes": rgb.n_codes + 1,
       "codebook_size": rgb.codebook_size,
       "codec": rgb.identity,
-      "rule": rule.as_dict(),
+      "rule": _render_rule(rgb_render).as_dict(),
     }
   return make_plan(
     image_size=seq_cfg.image_size,

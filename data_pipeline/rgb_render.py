@@ -24,8 +24,10 @@ from __future__ import annotations
 
 import numpy as np
 
+from data_pipeline.preprocess import fit_nearest
 from geometry import EvidenceRule, GeometrizerConfig, rgb_evidence
 from geometry.geometrizer import geometrize_targets
+from p3sim_jax.eval.image_io import scale_intrinsics
 
 
 def can_render(clip, static: bool = False) -> bool:
@@ -35,30 +37,14 @@ def can_render(clip, static: bool = False) -> bool:
 
 
 def fit_intrinsics(K: np.ndarray, shape: tuple[int, int], size: int) -> np.ndarray:
-  """K of the centre square crop resized to size x size (pixel centres at integers,
-  docs/design.md §3), as data_pipeline.preprocess.fit_clip crops and resizes the frames."""
+  """K of the centre square crop resized to size x size, as data_pipeline.preprocess.fit_clip
+  crops and resizes the frames: the crop moves the principal point, the resize scales it."""
   h, w = shape
   s = min(h, w)
-  top, left = (h - s) // 2, (w - s) // 2
-  scale = size / s
   K = np.array(K, np.float64)
-  out = K.copy()
-  out[0, 0], out[1, 1] = K[0, 0] * scale, K[1, 1] * scale
-  out[0, 2] = (K[0, 2] - left + 0.5) * scale - 0.5
-  out[1, 2] = (K[1, 2] - top + 0.5) * scale - 0.5
-  return out
-
-
-def _fit_nearest(x: np.ndarray, size: int) -> np.ndarray:
-  """(T, H, W) -> (T, size, size): centre square crop, nearest-neighbour resize."""
-  h, w = x.shape[1:3]
-  s = min(h, w)
-  top, left = (h - s) // 2, (w - s) // 2
-  x = x[:, top : top + s, left : left + s]
-  if s == size:
-    return x
-  idx = np.minimum(((np.arange(size) + 0.5) * (s / size)).astype(np.int64), s - 1)
-  return x[:, idx][:, :, idx]
+  K[0, 2] -= (w - s) // 2
+  K[1, 2] -= (h - s) // 2
+  return scale_intrinsics(K, size / s, size / s)
 
 
 def render_pairs(
@@ -85,7 +71,7 @@ def render_pairs(
   rule = rule or EvidenceRule()
   size = rgb.shape[1]
   K = fit_intrinsics(clip.K, clip.size, size)
-  seg = _fit_nearest(clip.seg, size) if clip.seg is not None else np.zeros((frames, size, size), np.int32)
+  seg = fit_nearest(clip.seg, size) if clip.seg is not None else np.zeros((frames, size, size), np.int32)
   out = {g: ([], []) for g in range(1, min(int(max_gap), frames - 1) + 1)}
   for t in range(frames - 1):
     d = np.where(np.isfinite(depth[t]), depth[t], 0.0).astype(np.float32)

@@ -232,3 +232,21 @@ def test_rgb_rows_table_reads_each_rows_aggregate(tmp_path):
     rgb_rows._named(["no-equals-sign"])
   with pytest.raises(ValueError, match="no aggregate.json"):
     rgb_rows._named([f"x={tmp_path}"])
+
+
+def test_renders_fit_intrinsics_and_labels_as_the_frames_are_fitted():
+  # A non-square clip: K and the labels must follow fit_clip's crop and resize exactly.
+  from data_pipeline.preprocess import fit_nearest
+  from data_pipeline.rgb_render import fit_intrinsics
+
+  K = np.array([[50.0, 0, 47.5], [0, 50.0, 31.5], [0, 0, 1]])
+  fitted = fit_intrinsics(K, (64, 96), 32)
+  point = np.array([0.3, -0.2, 2.0])
+  uv = (K @ point)[:2] / point[2]
+  uv_fit = (fitted @ point)[:2] / point[2]
+  # Crop 16 columns off the left, then halve: pixel centres map by (x + 0.5) * s - 0.5.
+  np.testing.assert_allclose(uv_fit, [(uv[0] - 16 + 0.5) * 0.5 - 0.5, (uv[1] + 0.5) * 0.5 - 0.5])
+  depth = np.arange(64 * 96, dtype=np.float32).reshape(1, 64, 96)
+  labels = depth.astype(np.int32)
+  np.testing.assert_array_equal(fit_nearest(labels, 32), fit_nearest(depth, 32).astype(np.int32))
+  assert fit_nearest(labels, 32).dtype == np.int32

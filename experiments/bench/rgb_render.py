@@ -36,36 +36,33 @@ flags.DEFINE_integer("repeats", 3, "loader timing runs per setting")
 FLAGS = flags.FLAGS
 
 
-def _cpu() -> float:
-  return time.process_time()
-
-
 def store_side(config, clips_dir: str, n: int, codec) -> dict:
+  """The renders' cost as experiments.preprocess pays it (preprocess.encode_clip's timings)."""
   from data_pipeline import clip_format
-  from data_pipeline.preprocess import encode_frames, fit_clip
-  from data_pipeline.rgb_render import render_codes, render_pairs
+  from data_pipeline.config_sections import rgb_render_rule
+  from data_pipeline.preprocess import encode_clip
 
-  size, gaps = config.sequence.image_size, int(config.data.flow_gaps)
-  paths = clip_format.list_clip_dirs(clips_dir)[:n]
-  pairs, render_s, render_cpu, encode_s = 0, 0.0, 0.0, 0.0
-  for p in paths:
+  with config.unlocked():
+    config.data.rgb_evidence = True
+  timings: dict = {}
+  for p in clip_format.list_clip_dirs(clips_dir)[:n]:
     clip = clip_format.load_clip(p)
-    arrays = fit_clip(clip, size)
-    t = arrays["rgb"].shape[0]
-    w0, c0 = time.perf_counter(), _cpu()
-    renders = render_pairs(clip, arrays["rgb"], arrays["depth"], t, gaps, config.sequence.patch_size)
-    render_s += time.perf_counter() - w0
-    render_cpu += _cpu() - c0
-    w0 = time.perf_counter()
-    for image, valid in renders.values():
-      render_codes(image, valid, lambda x: encode_frames(codec, x, 16))
-    encode_s += time.perf_counter() - w0
-    pairs += sum(len(v) for v, _ in renders.values())
+    encode_clip(
+      clip,
+      {"rgb": codec},
+      config.sequence.image_size,
+      clip.num_frames,
+      16,
+      int(config.data.flow_gaps),
+      rgb_render_rule(config.data),
+      timings,
+    )
+  pairs = max(int(timings.get("render_pairs", 0)), 1)
   return dict(
-    render_pairs=pairs,
-    render_ms_per_pair=1e3 * render_s / max(pairs, 1),
-    render_cpu_ms_per_pair=1e3 * render_cpu / max(pairs, 1),
-    encode_ms_per_pair=1e3 * encode_s / max(pairs, 1),
+    render_pairs=int(timings.get("render_pairs", 0)),
+    render_ms_per_pair=1e3 * timings.get("render_s", 0.0) / pairs,
+    render_cpu_ms_per_pair=1e3 * timings.get("render_cpu_s", 0.0) / pairs,
+    encode_ms_per_pair=1e3 * timings.get("render_encode_s", 0.0) / pairs,
   )
 
 
@@ -83,13 +80,13 @@ def loader_side(config, store_path: str, examples: int, repeats: int) -> dict:
     n = len(builder.usable_clips)
     rates, with_evidence = [], 0
     for r in range(repeats):
-      c0 = _cpu()
+      c0 = time.process_time()
       for i in range(examples):
         clip = int(builder.usable_clips[i % n])
         plan = builder.plan(r, i, clip)
         builder.build(plan, clip)
         with_evidence += builder.rgb_evidence_pair(plan, clip) is not None
-      rates.append(examples / max(_cpu() - c0, 1e-9))
+      rates.append(examples / max(time.process_time() - c0, 1e-9))
     key = "on" if on else "off"
     out[f"sequences_per_cpu_s_evidence_{key}"] = statistics.median(rates)
     out[f"share_with_evidence_{key}"] = with_evidence / (examples * repeats)
