@@ -1,6 +1,6 @@
 """One tiny random-weight simulator (64 px, reference codecs) shared by the partial-dynamics,
-amodal and experiments.simulate tests, so the sampler compiles once per test session (not a
-test module)."""
+amodal and experiments.simulate tests, so the sampler compiles once per test session, and
+the simulator tests' joint-case clip (not a test module)."""
 
 from __future__ import annotations
 
@@ -59,3 +59,19 @@ def tiny_simulator():
   return Simulator.from_model(
     psi, vocab, codecs, SimulatorConfig.from_config(c.simulator), length_bucket=512, step_bucket=256
   )
+
+
+@functools.cache
+def joint_clip():
+  """A 3-frame joint-case clip at SIZE (seed 7): the camera and the objects move."""
+  from data_pipeline.synthetic import SyntheticConfig, generate_clip
+  from p3sim_jax.eval.synthetic import CASE_OVERRIDES
+
+  return generate_clip(7, SyntheticConfig(size=SIZE, frames=3, **CASE_OVERRIDES["joint"]))
+
+
+def first_frame(clip):
+  """The clip's frame 0 as the simulator's checked source Frame."""
+  from p3sim_jax.simulator import check_frame
+
+  return check_frame(clip.rgb[0], clip.depth[0], clip.K, clip.poses[0], clip.seg[0])

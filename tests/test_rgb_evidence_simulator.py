@@ -11,11 +11,9 @@ import _tiny_sim
 import numpy as np
 import pytest
 
-from data_pipeline.synthetic import SyntheticConfig, generate_clip
 from geometry import rgb_evidence
-from p3sim_jax.eval.synthetic import CASE_OVERRIDES
 from p3sim_jax.sequence import parse
-from p3sim_jax.simulator import Simulator, SimulatorConfig, check_frame
+from p3sim_jax.simulator import Simulator, SimulatorConfig
 from p3sim_jax.simulator.composite import composite, composite_weight
 from p3sim_jax.simulator.partial import PartialDynamics
 from p3sim_jax.simulator.prompt import SlotLayout, step_prompt
@@ -31,12 +29,12 @@ def _sim(**fields) -> Simulator:
 
 @pytest.fixture(scope="module")
 def clip():
-  return generate_clip(7, SyntheticConfig(size=SIZE, frames=3, **CASE_OVERRIDES["joint"]))
+  return _tiny_sim.joint_clip()
 
 
 @pytest.fixture(scope="module")
 def first(clip):
-  return check_frame(clip.rgb[0], clip.depth[0], clip.K, clip.poses[0], clip.seg[0])
+  return _tiny_sim.first_frame(clip)
 
 
 @pytest.fixture(scope="module")

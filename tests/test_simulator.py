@@ -9,19 +9,18 @@ labels follow Gamma's first hits, the evaluation predictor (with resampling), ch
 loading, and clear ValueErrors for bad inputs.
 """
 
+import _tiny_sim
 import jax
 import numpy as np
 import pytest
 from _tiny_sim import micro_psi
 from flax import nnx
 
-from data_pipeline.synthetic import SyntheticConfig, generate_clip
 from geometry import MemoryConfig
 from geometry.conditioning import HIT_SURFACE
 from p3sim_jax.eval.items import PredictorInput
-from p3sim_jax.eval.synthetic import CASE_OVERRIDES
 from p3sim_jax.sequence import Vocabulary, parse
-from p3sim_jax.simulator import Simulator, SimulatorConfig, check_frame
+from p3sim_jax.simulator import Simulator, SimulatorConfig
 from p3sim_jax.simulator.predictor import SimulatorPredictor
 from p3sim_jax.tokenizer import HLQ, Codec, HLQConfig
 
@@ -76,12 +75,12 @@ def sim(codecs):
 
 @pytest.fixture(scope="module")
 def clip():
-  return generate_clip(7, SyntheticConfig(size=SIZE, frames=3, **CASE_OVERRIDES["joint"]))
+  return _tiny_sim.joint_clip()
 
 
 @pytest.fixture(scope="module")
 def first(clip):
-  return check_frame(clip.rgb[0], clip.depth[0], clip.K, clip.poses[0], clip.seg[0])
+  return _tiny_sim.first_frame(clip)
 
 
 @pytest.fixture(scope="module")

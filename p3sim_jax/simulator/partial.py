@@ -37,7 +37,7 @@ from p3sim_jax.sequence import Prompt, Segment, build_prompt
 from p3sim_jax.simulator.composite import composite, composite_weight
 from p3sim_jax.simulator.frame import Frame, check_frame
 from p3sim_jax.simulator.prompt import SlotLayout
-from p3sim_jax.simulator.simulator import Simulator
+from p3sim_jax.simulator.simulator import Simulator, check_rendered_rgb
 
 
 @dataclasses.dataclass(frozen=True)
@@ -158,13 +158,13 @@ def partial_prompt(
   depth_q = ~depth_ev
   if flow_ev.any():
     evidence.append(Segment("flow", tgt, flow, order=perm(), keep=flow_ev))
-  rgb_given = rgb_sparse is not None and np.asarray(rgb_ev, bool).any()
-  if rgb_given:
-    evidence.append(Segment("rgb", tgt, rgb_sparse, order=perm(), keep=np.asarray(rgb_ev, bool)))
+  rgb_ev = np.zeros((vocab.grid, vocab.grid), bool) if rgb_sparse is None else np.asarray(rgb_ev, bool)
+  if rgb_ev.any():
+    evidence.append(Segment("rgb", tgt, rgb_sparse, order=perm(), keep=rgb_ev))
   if depth_ev.any():
     evidence.append(Segment("depth", tgt, depth_sparse, order=perm(), keep=depth_ev))
   queries = [Segment(m, tgt, order=perm(), keep=k) for m, k in (("flow", flow_q), ("depth", depth_q)) if k.any()]
-  rgb_q = ~np.asarray(rgb_ev, bool) if rgb_given else np.ones((vocab.grid, vocab.grid), bool)
+  rgb_q = ~rgb_ev
   if rgb_q.any():
     queries.append(Segment("rgb", tgt, order=perm(), keep=None if rgb_q.all() else rgb_q))
   counts = {
@@ -174,12 +174,11 @@ def partial_prompt(
     "depth_sparse": int(depth_ev.sum()),
     "flow_query": int(flow_q.sum()),
     "depth_query": int(depth_q.sum()),
-    "rgb_sparse": int(np.asarray(rgb_ev, bool).sum()) if rgb_given else 0,
+    "rgb_sparse": int(rgb_ev.sum()),
     "rgb_query": int(rgb_q.sum()),
   }
-  rgb_given_mask = np.asarray(rgb_ev, bool) if rgb_given else np.zeros_like(rgb_q)
   prompt = build_prompt(vocab, evidence, queries)
-  return PartialPrompt(prompt, layout, flow_ev, depth_ev, flow_q, depth_q, counts, rgb_given_mask)
+  return PartialPrompt(prompt, layout, flow_ev, depth_ev, flow_q, depth_q, counts, rgb_ev)
 
 
 @dataclasses.dataclass
@@ -258,8 +257,7 @@ class PartialDynamics:
     flow_ev = flow_known.reshape(g, patch, g, patch).all(axis=(1, 3)) | point_patches
     depth_ev = cond.patch_valid(patch, "depth")
     cfg = sim.config
-    if cfg.renders_rgb and cond.rgb is None:
-      raise ValueError(f"rgb_evidence={cfg.rgb_evidence!r} / composite={cfg.composite!r} need Gamma's rendered RGB")
+    check_rendered_rgb(cfg, cond)
     # Gamma renders colour only where motion is known (labels in `known`), as it does depth.
     ev = rgb_evidence(cond, patch, cfg.evidence_rule()) if cfg.renders_rgb else None
     rgb_ev = ev.patches if cfg.rgb_evidence == "geometry" else None

@@ -31,12 +31,14 @@ class Rollout:
       first.rgb, first.depth, first.K, first.pose, first.seg, size=simulator.image_size, name="first frame"
     )
     self.memory = SceneMemory(cfg.memory)
-    # The memory keeps colour per fused surface when the step renders RGB (evidence or
-    # composite): Gamma then colours a target from every frame seen so far.
-    self._rgb = cfg.renders_rgb
-    self.memory.integrate(first.depth, first.K, first.pose, first.seg, None, rgb=first.rgb if self._rgb else None)
+    self.memory.integrate(first.depth, first.K, first.pose, first.seg, None, rgb=self._colour(first))
     self.frames: list[Frame] = [first]
     self.results = []
+
+  def _colour(self, frame: Frame):
+    """The frame's colour for the memory when the step renders RGB (evidence or composite):
+    the memory keeps colour per fused surface, so Gamma colours a target from every frame so far."""
+    return frame.rgb if self.simulator.config.renders_rgb else None
 
   @property
   def uses_anchor(self) -> bool:
@@ -56,9 +58,7 @@ class Rollout:
   def accept(self, item: StepItem, out, keep: int = 0) -> None:
     """Continue with sample `keep` of the step `item` predicted: into the memory and the frames."""
     frame = Frame(out.rgb[keep], out.depth[keep], item.source.K, item.target_pose, out.seg)
-    self.memory.integrate(
-      frame.depth, frame.K, frame.pose, frame.seg, item.motions, rgb=frame.rgb if self._rgb else None
-    )
+    self.memory.integrate(frame.depth, frame.K, frame.pose, frame.seg, item.motions, rgb=self._colour(frame))
     self.frames.append(frame)
     self.results.append(out)
 

@@ -31,7 +31,7 @@ from typing import Any
 import jax
 import numpy as np
 
-from geometry import Conditioning, geometrize, rgb_evidence, validation
+from geometry import Conditioning, RgbEvidence, geometrize, rgb_evidence, validation
 from p3sim_jax.sampling import Sampler, SampleResult
 from p3sim_jax.sampling.keys import as_key
 from p3sim_jax.sequence import Vocabulary
@@ -88,6 +88,18 @@ class PreparedStep:
   prompt: StepPrompt
   sample_key: jax.Array  # the key `step` samples with
   timings: dict  # seconds: geometry (this step), encode (its whole batch)
+  # Gamma's RGB under the config's evidence rule, when the step renders RGB (its prompt's
+  # rgb_sparse and the composite readout both use it)
+  rgb_evidence: RgbEvidence | None = None
+
+
+def check_rendered_rgb(config: SimulatorConfig, cond: Conditioning) -> None:
+  """A conditioning must carry Gamma's RGB when the config's evidence or composite uses it."""
+  if config.renders_rgb and cond.rgb is None:
+    raise ValueError(
+      f"rgb_evidence={config.rgb_evidence!r} / composite={config.composite!r} need a conditioning "
+      "with Gamma's rendered RGB (geometrize(..., rgb=...) or a SceneMemory integrated with rgb)"
+    )
 
 
 def check_codecs(codecs: Mapping, vocab: Vocabulary, need: tuple[str, ...]) -> dict:
@@ -246,11 +258,8 @@ class Simulator:
     cond = item.conditioning
     if cond is not None and cond.depth.shape != source.size:
       raise ValueError(f"conditioning is {cond.depth.shape}, the source frame {source.size}")
-    if cond is not None and self.config.renders_rgb and cond.rgb is None:
-      raise ValueError(
-        f"rgb_evidence={self.config.rgb_evidence!r} / composite={self.config.composite!r} need a conditioning "
-        "with Gamma's rendered RGB (geometrize(..., rgb=...) or a SceneMemory integrated with rgb)"
-      )
+    if cond is not None:
+      check_rendered_rgb(self.config, cond)
     return source, target_pose, motions, anchor_rgb, cond, as_key(item.key)
 
   def _check_items(self, items: Sequence[StepItem]) -> list:
@@ -281,7 +290,7 @@ class Simulator:
     t0 = time.perf_counter()
     # Per item: [anchor,] source[, Gamma's render of the source into the target].
     evidence = cfg.rgb_evidence == "geometry"
-    renders = [rgb_evidence(c, vocab.patch_size, cfg.evidence_rule()) if evidence else None for c in conds]
+    renders = [rgb_evidence(c, vocab.patch_size, cfg.evidence_rule()) if cfg.renders_rgb else None for c in conds]
     rgb_frames = [
       np.stack(([] if a is None else [a]) + [s.rgb] + ([ev.image] if evidence else []))
       for (s, _, _, a, _, _), ev in zip(checked, renders)
@@ -317,7 +326,8 @@ class Simulator:
         rgb_sparse=rgb_codes[-1] if evidence else None,
         rgb_valid=ev.patches if evidence else None,
       )
-      out.append(PreparedStep(source, target_pose, motions, cond, sp, sample_key, dict(geometry=g_s, encode=encode_s)))
+      timings = dict(geometry=g_s, encode=encode_s)
+      out.append(PreparedStep(source, target_pose, motions, cond, sp, sample_key, timings, ev))
     return out
 
   def step(
@@ -386,7 +396,7 @@ class Simulator:
         depth = np.where(cond.depth_valid[None], cond.depth[None], depth).astype(np.float32)
       rgb = np.clip(rgb, 0, 1).astype(np.float32)
       if cfg.composite == "covisible":
-        ev = rgb_evidence(cond, patch, cfg.evidence_rule())
+        ev = prep.rgb_evidence
         rgb = composite(rgb, ev.image, composite_weight(ev.pixels, cfg.composite_blend))
       t0 = time.perf_counter()
       seg = target_labels(cond, prep.source, prep.target_pose, prep.motions)
