@@ -29,27 +29,12 @@ from p3sim_jax.train import heldout as heldout_lib
 from p3sim_jax.train import schedule as schedule_lib
 from p3sim_jax.train import sharding as sharding_lib
 from p3sim_jax.train.checkpoint import Checkpointer, check_keep
+from p3sim_jax.train.finite import NonFiniteError, check_finite
 from p3sim_jax.train.metrics import MetricsWriter
 from p3sim_jax.train.preemption import PreemptionWatch
 from p3sim_jax.train.state import TrainSetup, build
 from p3sim_jax.train.step import jit_train_step
 from p3sim_jax.train.workdir_lock import WorkdirLock
-
-
-class NonFiniteError(FloatingPointError):
-  """A train step produced a NaN or infinite loss, gradient norm or parameter norm."""
-
-
-def check_finite(step: int, metrics: dict, last_saved: int | None) -> None:
-  """Raise NonFiniteError naming the step unless metrics["finite"] (fetches one scalar)."""
-  if bool(metrics["finite"]):
-    return
-  m = jax.device_get(metrics)
-  values = ", ".join(f"{k}={float(m[k]):.4g}" for k in ("loss", "grad_norm", "param_norm", "lr") if k in m)
-  raise NonFiniteError(
-    f"step {step} is not finite ({values}); stopped without saving this state. "
-    + (f"The newest checkpoint is step {last_saved}." if last_saved else "No checkpoint was saved.")
-  )
 
 
 def check_run_settings(config) -> None:

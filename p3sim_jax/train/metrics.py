@@ -1,6 +1,10 @@
 """Metrics: metrics.jsonl (one object per logged step), TensorBoard event files
 (tensorboardX), a progress log line with rate and ETA, and loss_curve.png at the end.
 
+Psi's pretraining and the tokenizer's training both write through it. The tokenizer names its
+loss "loss/total" (`loss_key`), also writes held-out rows (`progress=False`: no progress line)
+and draws its own curves.png from `rows()` instead of loss_curve.png (`loss_curve=False`).
+
 The workdir may be local or a bucket (gs://...; etils.epath, which orbax already uses). Object
 stores cannot append, so metrics.jsonl is kept in memory and rewritten whole on a remote
 workdir (it is small: one line per logged step); a local one is appended to."""
@@ -22,8 +26,18 @@ def is_remote(path: str) -> bool:
 
 
 class MetricsWriter:
-  def __init__(self, workdir: str, *, total_steps: int, start_step: int = 0, enabled: bool = True):
+  def __init__(
+    self,
+    workdir: str,
+    *,
+    total_steps: int,
+    start_step: int = 0,
+    enabled: bool = True,
+    loss_key: str = "loss",
+    loss_curve: bool = True,
+  ):
     self.workdir, self.total, self.enabled = workdir, int(total_steps), enabled
+    self.loss_key, self.loss_curve = loss_key, loss_curve
     self.path = epath.Path(workdir) / "metrics.jsonl"
     self._t0, self._s0 = time.time(), start_step
     self._tb = None
@@ -42,7 +56,12 @@ class MetricsWriter:
       return []
     return [l + "\n" for l in self.path.read_text().splitlines() if l.strip() and json.loads(l)["step"] <= step]
 
-  def write(self, step: int, scalars: dict) -> None:
+  def rows(self) -> list[dict]:
+    """Every row of this run so far (those kept from before a resume included)."""
+    return [json.loads(l) for l in self._lines]
+
+  def write(self, step: int, scalars: dict, *, progress: bool = True) -> None:
+    """One row at `step`; progress=False leaves out the progress log line (an evaluation row)."""
     if not self.enabled:
       return
     row = {"step": int(step)}
@@ -59,6 +78,8 @@ class MetricsWriter:
     for k, v in row.items():
       if k != "step" and isinstance(v, float) and math.isfinite(v):
         self._tb.add_scalar(k, v, step)
+    if not progress:
+      return
     done = step - self._s0
     rate = done / max(time.time() - self._t0, 1e-9)
     eta = (self.total - step) / rate if rate > 0 else float("inf")
@@ -66,10 +87,11 @@ class MetricsWriter:
       f" {k}={row[k]:.4g}" for k in ("lr", "grad_norm", "tokens_per_s", "mfu") if k in row and isinstance(row[k], float)
     )
     logging.info(
-      "step %d/%d loss=%.4f%s | %.2f steps/s, ETA %s",
+      "step %d/%d %s=%.4f%s | %.2f steps/s, ETA %s",
       step,
       self.total,
-      row.get("loss", float("nan")),
+      self.loss_key,
+      row.get(self.loss_key, float("nan")),
       extra,
       rate,
       _fmt_eta(eta),
@@ -80,6 +102,8 @@ class MetricsWriter:
       return None
     self._tb.flush()
     self._tb.close()
+    if not self.loss_curve:
+      return None
     return plot_loss_curve(str(self.path), str(epath.Path(self.workdir) / "loss_curve.png"))
 
 

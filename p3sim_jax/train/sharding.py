@@ -6,6 +6,11 @@ weight matrix is split over "fsdp" along its embed dimension (ZeRO-3 / FSDP: XLA
 a layer's weights for its matmuls and reduce-scatters its gradients), heads / mlp / vocab go
 over "tensor", and the batch goes over ("data", "fsdp"). A config sets its own rules in
 config.mesh.logical_axis_rules (experiments/configs/base.py); `rules_from_config` reads them.
+
+Models whose parameters carry no logical names (the HLQ tokenizer's convolutions) get them
+from their shapes (`width_param_specs`): each weight's widest channel dimension that divides
+evenly is named "embed", so the same rules shard it over "fsdp" (FSDP) when the mesh has an
+fsdp axis, and replicate it (data parallel) when it does not.
 """
 
 from __future__ import annotations
@@ -16,6 +21,7 @@ from typing import Any
 
 import jax
 import numpy as np
+import optax
 from flax import nnx
 from jax.experimental import mesh_utils
 from jax.sharding import Mesh, NamedSharding
@@ -81,6 +87,47 @@ def param_specs(abstract_state, mesh: Mesh, rules=RULES):
   return jax.tree.map(lambda n: logical_to_spec(n, rules, mesh), names, is_leaf=lambda x: isinstance(x, tuple))
 
 
+def width_param_specs(shapes, mesh: Mesh, rules=RULES, *, min_size: int = 0, name: str = "embed"):
+  """PartitionSpecs (a tree like `shapes`) for parameters without logical names.
+
+  A weight's candidate dimensions are its last two (a conv kernel's input and output
+  channels, a dense kernel's input and output features, a bias's only one): the widest of
+  them that divides by the mesh axes `name` maps to under `rules` is named `name` (the
+  output side on a tie), the rest stay replicated. Weights of fewer than `min_size` elements
+  are replicated whole: sharding them saves a few bytes per device and costs a collective
+  each step."""
+  rules = dict(rules)
+  target = rules.get(name)
+  axes = () if target is None else ((target,) if isinstance(target, str) else tuple(target))
+  shards = math.prod(mesh.shape[a] for a in axes)
+
+  def spec(s):
+    shape = tuple(s.shape)
+    if shards <= 1 or math.prod(shape) < max(int(min_size), 1):
+      return P()
+    candidates = [d for d in range(max(len(shape) - 2, 0), len(shape)) if shape[d] % shards == 0]
+    if not candidates:
+      return P()
+    chosen = max(candidates, key=lambda d: (shape[d], d))
+    return logical_to_spec([name if d == chosen else None for d in range(len(shape))], rules, mesh)
+
+  return jax.tree.map(spec, shapes)
+
+
+def optimizer_specs(optimizer, abstract_opt_state, param_specs):
+  """The optimizer state's PartitionSpecs: each per-parameter array (Adam's moments) as its
+  parameter, everything else (step counts) replicated."""
+
+  return optax.tree_map_params(
+    optimizer,
+    lambda _, s: s,
+    abstract_opt_state,
+    param_specs,
+    transform_non_params=lambda _: P(),
+    is_leaf=lambda x: isinstance(x, P),
+  )
+
+
 def to_shardings(specs, mesh: Mesh):
   return jax.tree.map(lambda s: NamedSharding(mesh, s), specs, is_leaf=lambda x: isinstance(x, P))
 
@@ -101,7 +148,7 @@ def check_divisible(shapes, specs, mesh: Mesh, what: str = "parameter") -> None:
     raise ShardingConfigError(f"{what}s do not shard evenly: " + "; ".join(problems[:8]))
 
 
-def check_batch(global_batch: int, microbatches: int, mesh: Mesh) -> None:
+def check_batch(global_batch: int, microbatches: int, mesh: Mesh, unit: str = "sequences") -> None:
   """The global batch must split into microbatches that each split over (data, fsdp)."""
   shards = mesh.shape["data"] * mesh.shape["fsdp"]
   if microbatches < 1 or global_batch % microbatches:
@@ -109,7 +156,7 @@ def check_batch(global_batch: int, microbatches: int, mesh: Mesh) -> None:
   micro = global_batch // microbatches
   if micro % shards:
     raise ShardingConfigError(
-      f"microbatch of {micro} sequences (global batch {global_batch} / {microbatches} "
+      f"microbatch of {micro} {unit} (global batch {global_batch} / {microbatches} "
       f"microbatches) is not divisible by data*fsdp = {mesh.shape['data']}*"
       f"{mesh.shape['fsdp']} = {shards} batch shards"
     )

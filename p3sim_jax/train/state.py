@@ -67,9 +67,7 @@ def build(config, mesh: Mesh, rules=None) -> TrainSetup:
   sharding_lib.check_divisible(nnx.to_pure_dict(abstract_params), p_specs, mesh)
   abs_pure = nnx.to_pure_dict(abstract_params)
   abs_opt = jax.eval_shape(opt.init, abs_pure)
-  opt_specs = optax.tree_map_params(
-    opt, lambda _, s: s, abs_opt, p_specs, transform_non_params=lambda _: P(), is_leaf=lambda x: isinstance(x, P)
-  )
+  opt_specs = sharding_lib.optimizer_specs(opt, abs_opt, p_specs)
   specs = {"step": P(), "params": p_specs, "opt_state": opt_specs}
   shardings = sharding_lib.to_shardings(specs, mesh)
   return TrainSetup(model_cfg, graphdef, abstract_params, opt, mesh, tuple(rules), specs, shardings)
