@@ -14,6 +14,7 @@ permutation. Data-parallel over all devices (axis "data"). Writes to the workdir
 
 from __future__ import annotations
 
+import functools
 import json
 import os
 import time
@@ -148,7 +149,9 @@ def build_data(config):
   sources, heldout, facts = {}, [], {}
   if "clips" in mix:
     splits = load_splits(config)
-    sources["clips"] = FrameSampler(config.model.modality, *splits["train"], seed=config.seed, flip=d.flip, crop=d.crop)
+    sources["clips"] = FrameSampler(
+      config.model.modality, *splits["train"], seed=_process_seed(config.seed), flip=d.flip, crop=d.crop
+    )
     heldout.append(splits["heldout"])
     facts["train_frames"] = int(len(splits["train"][0]))
   if "images" in mix:
@@ -189,6 +192,14 @@ def build_data(config):
   return source, held, facts
 
 
+def _process_seed(seed: int):
+  """The clip sampler's seed on this process: the config's on one process (so a one-host run
+  draws what it always drew), one per process on several (each host draws its own rows)."""
+  import jax
+
+  return seed if jax.process_count() == 1 else [seed, jax.process_index()]
+
+
 def bad_images(source) -> list[str]:
   """The unreadable images a source (or a mixture's image source) has skipped so far."""
   source = getattr(source, "sources", {}).get("images", source)
@@ -226,25 +237,94 @@ def loss_config(config):
   return LossConfig(**d)
 
 
-def _check_resume_config(workdir: str, cfg) -> None:
-  from p3sim_jax.tokenizer import HLQConfig
+def perceptual_network(config):
+  """(params, distance_fn) of the loss's perceptual network, or (None, None) without one."""
+  loss_cfg = loss_config(config)
+  if loss_cfg.perceptual_weight <= 0:
+    return None, None
+  return _feature_network(loss_cfg.perceptual_network, loss_cfg.perceptual_checkpoint)
 
-  path = os.path.join(workdir, "config.json")
-  if not os.path.exists(path):
-    return
-  with open(path) as f:
-    saved = HLQConfig.from_dict(json.load(f)["model"])
-  if saved != cfg:
-    diffs = ", ".join(f"{k}: checkpoint {a!r} vs config {b!r}" for k, (a, b) in saved.diff(cfg).items())
-    raise ValueError(
-      f"workdir {workdir!r} holds a checkpoint of another model config ({diffs}); use a fresh --config.workdir"
-    )
+
+@functools.lru_cache(maxsize=4)
+def _feature_network(name: str, checkpoint: str):
+  # one load per process: the same distance function keeps build_setup's cache (and the
+  # compiled step) for a second run of the config
+  from p3sim_jax.tokenizer.perceptual import load_feature_network
+
+  return load_feature_network(name, checkpoint)
+
+
+def check_run_settings(config) -> None:
+  """Settings that would do nothing, divide by zero or lose checkpoints fail before anything runs."""
+  import numpy as np
+
+  from p3sim_jax.train.checkpoint import check_keep
+
+  t = config.train
+  for key in ("steps", "batch_size", "log_every", "eval_every", "eval_batch_size"):
+    v = t[key]
+    if isinstance(v, bool) or not isinstance(v, int) or v < 1:
+      raise ValueError(f"train.{key} must be a positive integer, got {v!r}")
+  if not np.isfinite(float(t.lr)) or t.lr <= 0:
+    raise ValueError(f"train.lr must be a positive finite number, got {t.lr!r}")
+  check_keep(config.checkpoint.keep)
+
+
+def make_setup(config, mesh, distance_fn=None):
+  """The TokenizerSetup of `config` on `mesh` (sharding_lib.make_mesh(config.mesh)): the
+  model, loss and optimizer, sharded by config.mesh's logical-axis rules. Raises
+  ShardingConfigError for a config that cannot shard (a batch that does not split over
+  data x fsdp, a tensor axis, weights that do not divide)."""
+  from p3sim_jax.tokenizer.train import build_setup, check_batch
+  from p3sim_jax.train import sharding as sharding_lib
+
+  t = config.train
+  check_batch(t.batch_size, mesh)
+  return build_setup(
+    hlq_config(config),
+    loss_config(config),
+    mesh,
+    rules=sharding_lib.rules_from_config(config),
+    grad_clip=t.grad_clip,
+    weight_decay=t.weight_decay,
+    distance_fn=distance_fn,
+    fsdp_min_size=int(config.mesh.get("fsdp_min_size", 0)),
+  )
+
+
+class RunState:
+  """The checkpoint's data item: beside the train state, the training source's iterator state
+  (images: grain's iterator and the files skipped; clips: the sampler's generator; a mixture:
+  its generator and every source's), the training seconds so far (train.stop_after_minutes
+  counts across resumes) and the step plan the run follows. The shared Checkpointer saves it
+  through grain's handler, one file per process."""
+
+  def __init__(self, source):
+    self.source, self.seconds_before, self.plan = source, 0.0, None
+    self._t0 = None
+
+  def start_clock(self) -> None:
+    self._t0 = time.time()
+
+  def elapsed(self) -> float:
+    return self.seconds_before + (time.time() - self._t0 if self._t0 is not None else 0.0)
+
+  def get_state(self) -> dict:
+    return {"source": self.source.get_state(), "train_seconds": self.elapsed(), "step_plan": self.plan}
+
+  def set_state(self, state: dict) -> None:
+    self.source.set_state(state["source"])
+    self.seconds_before, self.plan = float(state["train_seconds"]), state.get("step_plan")
+
+  def start_prefetch(self) -> None:
+    if hasattr(self.source, "start_prefetch"):
+      self.source.start_prefetch()
 
 
 PLAN_FILE = "step_plan.json"
 
 
-def measure_step_seconds(step_fn, params, opt_state, source, batch_size: int, perceptual_params, repeats: int) -> float:
+def measure_step_seconds(setup, state, source, local_batch: int, perceptual_params, repeats: int) -> float:
   """Median wall seconds of one train step (batch sampling included), after a warm-up step
   that compiles. Runs on copies of the state and puts the data source's state back, so the
   run itself is unchanged by the measurement."""
@@ -253,12 +333,12 @@ def measure_step_seconds(step_fn, params, opt_state, source, batch_size: int, pe
   import numpy as np
 
   data_state = source.get_state()
-  p, o = jax.tree.map(jnp.copy, (params, opt_state))  # the step donates its inputs
+  s = jax.tree.map(jnp.copy, state)  # the step donates its input
   times = []
   try:
     for i in range(repeats + 1):
       t0 = time.perf_counter()
-      p, o, terms = step_fn(p, o, source.sample(batch_size), perceptual_params, np.float32(0.0))
+      s, terms = setup.train_step(s, setup.global_batch(source.sample(local_batch)), perceptual_params, np.float32(0.0))
       jax.block_until_ready(terms["loss/total"])
       if i:  # the first one compiled
         times.append(time.perf_counter() - t0)
@@ -267,32 +347,33 @@ def measure_step_seconds(step_fn, params, opt_state, source, batch_size: int, pe
   return float(np.median(times))
 
 
-def plan_steps(config, workdir: str, step_fn, params, opt_state, source, perceptual_params) -> tuple[int, dict]:
+def plan_steps(config, workdir: str, measure, recorded: dict | None = None) -> tuple[int, dict]:
   """-> (the number of steps of the run, how it was chosen).
 
   The learning-rate schedule follows steps, so a codec is a function of its config and data
   alone. With train.max_minutes > 0 the wall-time budget picks the step count once, before
-  training: it times train.budget_probe_steps steps and takes as many as fit (at most
-  train.steps). The choice is written to WORKDIR/step_plan.json and reused on resume (same
-  max_minutes and cap), so a resumed run finishes the schedule it started.
+  training: measure(repeats) times train.budget_probe_steps steps, and the run takes as many
+  as fit (at most train.steps). The choice is written to WORKDIR/step_plan.json and into every
+  checkpoint (`recorded`, the resumed checkpoint's), and reused on resume (same max_minutes and
+  cap), so a resumed run finishes the schedule it started.
   """
   t = config.train
   cap = int(t.steps)
-  if isinstance(t.steps, bool) or cap < 1:
-    raise ValueError(f"train.steps must be a positive integer, got {t.steps!r}")
   minutes = float(t.max_minutes or 0.0)
   if minutes <= 0:
     return cap, {"by": "train.steps", "steps": cap}
   path = os.path.join(workdir, PLAN_FILE)
-  if os.path.exists(path):
-    with open(path) as f:
-      plan = json.load(f)
-    if plan.get("max_minutes") == minutes and plan.get("cap") == cap:
-      logging.info("step plan from %s: %d steps (budget %.3g min, measured before)", path, plan["steps"], minutes)
+  reusable = lambda plan: plan.get("max_minutes") == minutes and plan.get("cap") == cap
+  for plan, where in ((_read_json(path), path), (recorded, "the checkpoint")):
+    if plan is None:
+      continue
+    if reusable(plan):
+      logging.info("step plan from %s: %d steps (budget %.3g min, measured before)", where, plan["steps"], minutes)
+      _write_json(path, plan)
       return int(plan["steps"]), plan
-    logging.warning("%s was made for another budget or cap (%s); planning again", path, plan)
+    logging.warning("the step plan in %s was made for another budget or cap (%s); planning again", where, plan)
   repeats = max(1, int(t.get("budget_probe_steps", 5)))
-  seconds = measure_step_seconds(step_fn, params, opt_state, source, t.batch_size, perceptual_params, repeats)
+  seconds = measure(repeats)
   steps = int(max(1, min(cap, (60.0 * minutes) // max(seconds, 1e-9))))
   plan = {
     "by": "train.max_minutes",
@@ -302,8 +383,7 @@ def plan_steps(config, workdir: str, step_fn, params, opt_state, source, percept
     "measured_step_seconds": seconds,
     "probe_steps": repeats,
   }
-  with open(path, "w") as f:
-    json.dump(plan, f, indent=1)
+  _write_json(path, plan)
   logging.info(
     "step plan: %d steps (%.3fs per step measured over %d steps; budget %.3g min, cap %d)%s",
     steps,
@@ -316,209 +396,251 @@ def plan_steps(config, workdir: str, step_fn, params, opt_state, source, percept
   return steps, plan
 
 
+def _read_json(path: str):
+  if not os.path.exists(path):
+    return None
+  with open(path) as f:
+    return json.load(f)
+
+
+def _write_json(path: str, obj) -> None:
+  import jax
+
+  if jax.process_index() == 0:
+    with open(path, "w") as f:
+      json.dump(obj, f, indent=1)
+
+
 def train(config) -> dict:
-  """Train, evaluate and export; returns the final summary (also in summary.json)."""
+  """Train, evaluate and export; returns the final summary (also in summary.json).
+
+  On Psi's training stack (p3sim_jax/train/): the workdir is locked for the run
+  (WorkdirLockedError for a second one); checkpoints are the shared Checkpointer's (async,
+  the newest checkpoint.keep kept, a resume falls back to the newest one that restores) with
+  the data state beside the train state; SIGTERM, SIGINT or a preemption notice checkpoints
+  and returns {"preempted": True, ...} without exporting; a NaN or infinite step raises
+  NonFiniteError and is never saved; metrics go through the MetricsWriter."""
+  from p3sim_jax.train import sharding as sharding_lib
+  from p3sim_jax.train.preemption import PreemptionWatch
+  from p3sim_jax.train.workdir_lock import WorkdirLock
+
+  check_run_settings(config)
+  mesh = sharding_lib.make_mesh(config.mesh)
+  perceptual_params, distance = perceptual_network(config)
+  setup = make_setup(config, mesh, distance)
+  workdir = os.path.abspath(config.workdir)
+  with WorkdirLock(workdir):
+    watch = PreemptionWatch()  # before anything slow: a signal while the data loads also stops the run
+    try:
+      if watch.signalled:  # during start-up (cli.run's defer_signals): nothing trained, nothing to save
+        logging.warning("%s received before training began: exiting without training", watch.signalled)
+        return {"preempted": True, "step": None, "workdir": workdir}
+      return _train_locked(config, workdir, setup, perceptual_params, watch)
+    finally:
+      watch.restore()
+
+
+def _train_locked(config, workdir: str, setup, perceptual_params, watch) -> dict:
   import jax
   import numpy as np
-  import orbax.checkpoint as ocp
-  from tqdm import tqdm
 
   from p3sim_jax.tokenizer import save_codec
-  from p3sim_jax.tokenizer.perceptual import load_feature_network
-  from p3sim_jax.tokenizer.train import (
-    check_finite,
-    data_mesh,
-    evaluate_split,
-    init_model,
-    learning_rate,
-    make_eval_fn,
-    make_optimizer,
-    make_train_step,
-  )
+  from p3sim_jax.tokenizer.train import FINITE_KEYS, evaluate_split, learning_rate
   from p3sim_jax.tokenizer.visualize import save_curves, save_reconstruction_grid
+  from p3sim_jax.train import run_config
+  from p3sim_jax.train.checkpoint import Checkpointer
+  from p3sim_jax.train.finite import NonFiniteError, check_finite
+  from p3sim_jax.train.metrics import MetricsWriter
 
-  cfg, loss_cfg, t = hlq_config(config), loss_config(config), config.train
-  workdir = os.path.abspath(config.workdir)
-  os.makedirs(workdir, exist_ok=True)
-  _check_resume_config(workdir, cfg)
-  with open(os.path.join(workdir, "config.json"), "w") as f:
-    json.dump({"model": cfg.to_dict(), "full": json.loads(config.to_json_best_effort())}, f, indent=1)
-
-  mesh = data_mesh()
-  n_dev = mesh.devices.size
-  if t.batch_size % n_dev:
-    raise ValueError(f"train.batch_size {t.batch_size} must be a multiple of the {n_dev} devices")
-  sampler, heldout, data_facts = build_data(config)
-  graphdef, params = init_model(cfg, config.seed)
-  tx = make_optimizer(clip=t.grad_clip)
-  opt_state = tx.init(params)
-  replicated = jax.sharding.NamedSharding(mesh, jax.sharding.PartitionSpec())
-  params, opt_state = jax.device_put((params, opt_state), replicated)  # one compile, not two
-  perceptual_params, distance = (None, None)
-  if loss_cfg.perceptual_weight > 0:
-    perceptual_params, distance = load_feature_network(loss_cfg.perceptual_network, loss_cfg.perceptual_checkpoint)
-    perceptual_params = jax.device_put(perceptual_params, replicated)
-  step_fn = make_train_step(cfg, loss_cfg, graphdef, tx, mesh, distance, t.weight_decay)
-  eval_fn = make_eval_fn(cfg, graphdef)
-
-  total_steps, plan = plan_steps(config, workdir, step_fn, params, opt_state, sampler, perceptual_params)
-  t0 = time.time()
-  manager = ocp.CheckpointManager(
-    os.path.join(workdir, "checkpoints"), options=ocp.CheckpointManagerOptions(max_to_keep=1, create=True)
+  cfg, t, mesh = setup.cfg, config.train, setup.mesh
+  primary = jax.process_index() == 0
+  local_batch = int(t.batch_size) // jax.process_count()
+  logging.info(
+    "mesh %s (parameters %s); batch %d, %d per process",
+    dict(mesh.shape),
+    "sharded over fsdp" if setup.params_sharded else "replicated",
+    t.batch_size,
+    local_batch,
   )
-  start, elapsed_before = 0, 0.0
-  if manager.latest_step() is not None:
-    start = manager.latest_step()
-    abstract = jax.tree.map(ocp.utils.to_shape_dtype_struct, {"params": params, "opt": opt_state})
-    restored = manager.restore(
-      start, args=ocp.args.Composite(state=ocp.args.StandardRestore(abstract), sampler=ocp.args.JsonRestore())
-    )
-    params, opt_state = jax.device_put((restored.state["params"], restored.state["opt"]), replicated)
-    sampler.set_state(restored.sampler["data"] if "data" in restored.sampler else restored.sampler["rng"])
-    elapsed_before = restored.sampler["train_seconds"]
-    logging.info("resumed from step %d", start)
+  ckpt = Checkpointer(
+    os.path.join(workdir, "checkpoints"),
+    keep=config.checkpoint.keep,
+    every=config.checkpoint.every,
+    async_save=config.checkpoint.async_save,
+  )
+  start = ckpt.latest_step() or 0
+  if start:  # before restoring (another model's checkpoint fails as an opaque shape error) and loading data
+    run_config.check_same_model(workdir, cfg.to_dict(), "config")
+  sampler, heldout, data_facts = build_data(config)
+  run = RunState(sampler)
+  perceptual_params = setup.put_replicated(perceptual_params)
+  if start:
+    restored = ckpt.restore_latest(setup.abstract_state(), run, primary=primary)
+    start = restored[0] if restored else 0
+  if start:
+    state = restored[1]
+    logging.info("resumed from step %d (%s)", start, ckpt.directory)
+  else:
+    state = setup.init_state(int(config.seed))
+  if primary:
+    run_config.save(workdir, config)
 
-  def save(step):
-    manager.save(
-      step,
-      args=ocp.args.Composite(
-        state=ocp.args.StandardSave({"params": params, "opt": opt_state}),
-        sampler=ocp.args.JsonSave({"data": sampler.get_state(), "train_seconds": elapsed()}),
-      ),
-      force=True,
-    )
+  def measure(repeats):
+    return measure_step_seconds(setup, state, sampler, local_batch, perceptual_params, repeats)
 
-  def elapsed():
-    return elapsed_before + time.time() - t0
-
-  metrics_path = os.path.join(workdir, "metrics.jsonl")
-  history = []
-  if os.path.exists(metrics_path) and start:
-    with open(metrics_path) as f:
-      history = [h for h in map(json.loads, f) if h["step"] <= start]
-
-  def log(record):
-    history.append(record)
-    with open(metrics_path, "w") as f:
-      f.writelines(json.dumps(h) + "\n" for h in history)
+  total_steps, run.plan = plan_steps(config, workdir, measure, run.plan if start else None)
+  if start > total_steps:
+    logging.warning("the checkpoint is at step %d, past this run's %d steps: exporting it as it is", start, total_steps)
+  writer = MetricsWriter(
+    workdir, total_steps=total_steps, start_step=start, enabled=primary, loss_key="loss/total", loss_curve=False
+  )
+  images = "images" in data_facts["mix"]
 
   def run_eval(step):
     te = time.time()
-    scalars, _ = evaluate_split(eval_fn, params, *heldout, t.eval_batch_size)
-    log({"split": "heldout", "step": step, **scalars})
+    scalars, _ = evaluate_split(setup.eval_fn, state["params"], *heldout, t.eval_batch_size)
+    writer.write(step, {"split": "heldout", **scalars}, progress=False)
     logging.info("step %d held-out %s (%.1fs)", step, {k: round(v, 4) for k, v in scalars.items()}, time.time() - te)
     return scalars
 
-  acc, steps_done = {}, 0
-  unchecked, last_saved = None, start or None  # NaN guard: (step, terms) not yet checked
-  stopped_early = False
-  stop_reason = ""
-  bar = tqdm(range(start, total_steps), initial=start, total=total_steps, desc=f"hlq {cfg.modality}")
-  for step in bar:
-    batch = sampler.sample(t.batch_size)
+  last_saved = start or None
+  unchecked = None  # (step, terms) whose finite flag is not yet read: one step behind
+
+  def guard(step, terms):
+    try:
+      check_finite(step, terms, last_saved, keys=FINITE_KEYS)
+    except NonFiniteError:
+      ckpt.close()  # finishes the earlier (finite) saves
+      writer.close()
+      raise
+
+  acc, done, preempted, stop_reason = {}, start, False, ""
+  hard = float(t.get("stop_after_minutes", 0.0) or 0.0)
+  run.start_clock()
+  t_rate = time.time()
+  for step in range(start, total_steps):
+    batch = setup.global_batch(sampler.sample(local_batch))
     lr = learning_rate(step / total_steps, step, t.lr, t.warmup)
-    params, opt_state, terms = step_fn(params, opt_state, batch, perceptual_params, np.float32(lr))
-    steps_done += 1
+    state, terms = setup.train_step(state, batch, perceptual_params, np.float32(lr))
     done = step + 1
-    if unchecked is not None:  # the previous step (done by now: no stall)
-      check_finite(*unchecked, last_saved)
+    if unchecked is not None:  # the previous step: done by now, so this read does not stall
+      guard(*unchecked)
     unchecked = (done, terms)
-    if done % t.checkpoint_every == 0 or done == total_steps:
-      check_finite(done, terms, last_saved)
+    if ckpt.due(done) or done == total_steps:
+      guard(done, terms)
     for k, v in terms.items():
       if k != "finite":
         acc[k] = acc.get(k, 0.0) + v
     if done % t.log_every == 0 or done == total_steps:
       n = max(1, (done - start) % t.log_every or t.log_every)
       rec = {k: float(v) / n for k, v in acc.items()}
-      rate = steps_done / (time.time() - t0)
-      log(
+      writer.write(
+        done,
         {
           "split": "train",
-          "step": done,
           "lr": lr,
           "progress": done / total_steps,
-          "seconds": elapsed(),
-          "steps_per_s": rate,
+          "seconds": run.elapsed(),
+          "steps_per_s": (done - start) / max(time.time() - t_rate, 1e-9),
           **rec,
-          **({"bad_images": len(bad_images(sampler))} if "images" in data_facts["mix"] else {}),
-        }
-      )
-      bar.set_postfix(loss=f"{rec['loss/total']:.4f}", rate=f"{rate:.2f}/s")
-      logging.info(
-        "step %d loss %.5f recon %.5f (%.2f steps/s, ETA %.0fs)",
-        done,
-        rec["loss/total"],
-        rec["loss/recon"],
-        rate,
-        (total_steps - done) / rate,
+          **({"bad_images": len(bad_images(sampler))} if images else {}),
+        },
       )
       acc = {}
-    if done % t.checkpoint_every == 0:
-      save(done)
+    if ckpt.save(done, state, run):
       last_saved = done
     if done % t.eval_every == 0 and done != total_steps:
       run_eval(done)
-    hard = float(t.get("stop_after_minutes", 0.0) or 0.0)
-    if hard and elapsed() > 60 * hard and done != total_steps:
+    if watch.should_stop(done) or ckpt.reached_preemption(done):
+      logging.warning("preemption (%s): checkpointing step %d and exiting", watch.signalled or "notice", done)
+      guard(done, terms)
+      ckpt.save(done, state, run, force=True)
+      preempted = True
+      break
+    if hard and run.elapsed() > 60 * hard and done != total_steps:
       stop_reason = (
         f"stopped at step {done} of {total_steps}: train.stop_after_minutes={hard} reached; the lr schedule "
         f"follows steps, so this codec is not annealed (rerun to resume to step {total_steps})"
       )
       logging.warning("%s", stop_reason)
-      stopped_early = True
       break
-  final_step = start + steps_done
   if unchecked is not None:
-    check_finite(*unchecked, last_saved)
-  train_seconds = elapsed()
-  if steps_done and manager.latest_step() != final_step:
-    save(final_step)
-  manager.wait_until_finished()
-  scalars = run_eval(final_step)
+    guard(*unchecked)
+  train_seconds = run.elapsed()
+  if done > start and ckpt.latest_step() != done:
+    ckpt.save(done, state, run, force=True)
+  ckpt.close()
+  if preempted:  # no export, no summary.json: the run is not finished (make reruns it)
+    writer.close()
+    return {"preempted": True, "step": done, "planned_steps": total_steps, "workdir": workdir}
 
+  scalars = run_eval(done)
   codec_dir = config.codec_dir or os.path.join(workdir, "codec")
-  identity = save_codec(codec_dir, cfg, params, meta={"step": final_step, "heldout": scalars, "workdir": workdir})
-
-  _, first = evaluate_split(eval_fn, params, *[a[: t.image_frames] for a in heldout], t.image_frames)
-  x = heldout[0][: t.image_frames]
-  metric = {"rgb": "psnr", "depth": "abs_rel", "flow": "epe"}[cfg.modality]
-  save_reconstruction_grid(
-    os.path.join(workdir, "reconstructions.png"),
-    cfg.modality,
-    {"input": x, "full": first["recon"], "coarse only": first["coarse"]},
-    title=f"HLQ {cfg.modality}, step {final_step}: held-out {metric} {scalars[metric]:.4g} "
-    f"(coarse only {scalars['coarse_' + metric]:.4g})",
-  )
-  save_curves(os.path.join(workdir, "curves.png"), history, keys_eval=(metric, "coarse_" + metric))
+  params = setup.params_state(jax.device_get(state["params"]) if jax.process_count() == 1 else _gather(state))
+  _, first = evaluate_split(setup.eval_fn, state["params"], *[a[: t.image_frames] for a in heldout], t.image_frames)
+  history = writer.rows()
+  writer.close()
+  identity = None
+  if primary:
+    identity = save_codec(codec_dir, cfg, params, meta={"step": done, "heldout": scalars, "workdir": workdir})
+    x = heldout[0][: t.image_frames]
+    metric = {"rgb": "psnr", "depth": "abs_rel", "flow": "epe"}[cfg.modality]
+    save_reconstruction_grid(
+      os.path.join(workdir, "reconstructions.png"),
+      cfg.modality,
+      {"input": x, "full": first["recon"], "coarse only": first["coarse"]},
+      title=f"HLQ {cfg.modality}, step {done}: held-out {metric} {scalars[metric]:.4g} "
+      f"(coarse only {scalars['coarse_' + metric]:.4g})",
+    )
+    save_curves(os.path.join(workdir, "curves.png"), history, keys_eval=(metric, "coarse_" + metric))
   summary = {
     "modality": cfg.modality,
-    "step": final_step,
+    "step": done,
     "train_seconds": train_seconds,
-    "stopped_early": stopped_early,
+    "stopped_early": bool(stop_reason),
     "stop_reason": stop_reason,
     "planned_steps": total_steps,
-    "step_plan": plan,
+    "step_plan": run.plan,
     "codec_dir": os.path.abspath(codec_dir),
     "identity": identity,
     "heldout": scalars,
     **data_facts,
     "bad_images": bad_images(sampler),
+    "mesh": dict(mesh.shape),
+    "preempted": False,
   }
-  with open(os.path.join(workdir, "summary.json"), "w") as f:
-    json.dump(summary, f, indent=1)
+  if primary:
+    with open(os.path.join(workdir, "summary.json"), "w") as f:
+      json.dump(summary, f, indent=1)
   logging.info("summary %s", summary)
-  print(json.dumps(summary))
   return summary
+
+
+def _gather(state):
+  """The parameters on every process as host arrays (multi-process: the shards of the others)."""
+  from jax.experimental import multihost_utils
+
+  return multihost_utils.process_allgather(state["params"], tiled=True)
 
 
 def main(argv):
   del argv
+  from p3sim_jax.train.finite import NonFiniteError
+  from p3sim_jax.train.workdir_lock import WorkdirLockedError
+
   config = _FLAGS["config"].value
   cli.set_if_given(config, "workdir", _FLAGS["workdir"].value)
-  train(config)
+  try:
+    summary = train(config)
+  except (WorkdirLockedError, NonFiniteError) as e:  # expected outcomes: a message, not a traceback
+    logging.error("%s", e)
+    raise SystemExit(f"error: {e}") from None
+  except KeyboardInterrupt:  # Ctrl-C before training began (train() itself saves and returns)
+    logging.warning("interrupted before training started: nothing to save")
+    raise SystemExit(130) from None
+  print(json.dumps(summary))
 
 
 if __name__ == "__main__":
   _define_flags()
-  cli.run(main)
+  cli.run(main, defer_signals=True)  # JAX is imported only in main: a signal from here on is kept

@@ -63,12 +63,10 @@ def test_bicubic_matrix_is_torch_interpolate():
 
 
 def test_dinov2_perceptual_distance_in_a_jitted_train_step(checkpoint):
-  from flax import nnx
-
   from p3sim_jax.tokenizer import HLQConfig, LossConfig
-  from p3sim_jax.tokenizer.codec import abstract_model
   from p3sim_jax.tokenizer.perceptual import load_feature_network, parse_perceptual
-  from p3sim_jax.tokenizer.train import data_mesh, make_optimizer, make_train_step
+  from p3sim_jax.tokenizer.train import build_setup
+  from p3sim_jax.train.sharding import make_mesh
 
   path, _ = checkpoint
   name, ckpt = parse_perceptual(f"dinov2:{path}")
@@ -86,13 +84,9 @@ def test_dinov2_perceptual_distance_in_a_jitted_train_step(checkpoint):
 
   tiny = dict(encoder_widths=(8, 16, 16), encoder_hidden=16, decoder_grid_width=16, decoder_widths=(8, 8))
   cfg = HLQConfig(modality="rgb", coarse_hidden=8, compute_dtype="float32", **tiny)
-  graphdef, _ = nnx.split(abstract_model(cfg))
-  from p3sim_jax.tokenizer.train import init_model
-
-  _, p = init_model(cfg, 0)
-  tx = make_optimizer()
   loss = LossConfig(perceptual_weight=0.1, perceptual_network="dinov2", perceptual_checkpoint=path)
-  step = make_train_step(cfg, loss, graphdef, tx, data_mesh(jax.devices()[:1]), distance)
+  mesh = make_mesh(dict(data=1, fsdp=1, tensor=1), jax.devices()[:1])
+  setup = build_setup(cfg, loss, mesh, distance_fn=distance)
   batch = {"x": (a + 1) / 2, "mask": np.ones((2, 32, 32, 1), np.float32)}
-  _, _, terms = step(p, tx.init(p), batch, params, np.float32(1e-3))
+  _, terms = setup.train_step(setup.init_state(0), batch, params, np.float32(1e-3))
   assert bool(terms["finite"]) and float(terms["loss/perceptual"]) > 0

@@ -6,9 +6,18 @@
 `base_config(modality)` is shared by hlq_depth.py and hlq_flow.py. Variants:
   (none)  the default CPU run (3000 steps, ~30 min on this 2-core machine when it is not shared)
   quick   a few minutes: a smaller net, fewer clips and steps (the README's quickstart)
+  v5e     (RGB only) the paper's settings on a TPU v5e-8: batch 512 of 256 px random resized
+          crops from an image dataset, the default networks, 4 codes of (8,8,8,5,5,5), l1 +
+          DINOv2; data parallel over the 8 chips. `python -m experiments.plan --config
+          experiments/configs/hlq_rgb.py:v5e` compiles its step ahead of time (docs/tokenizers.md)
+
+Training runs on Psi's stack (p3sim_jax/train/): `mesh` is the same (data, fsdp, tensor) mesh and
+logical-axis rules as experiments/configs/base.py's, `checkpoint` the same orbax Checkpointer.
 """
 
 from ml_collections import ConfigDict
+
+V5E_HBM_BYTES = int(15.75 * 2**30)  # what libtpu lets a v5e chip's program use (of its 16 GiB)
 
 N_CODES = {"rgb": 4, "depth": 2, "flow": 2}
 
@@ -94,7 +103,6 @@ def base_config(modality: str, variant: str | None = None) -> ConfigDict:
       grad_clip=1.0,
       log_every=50,
       eval_every=500,
-      checkpoint_every=500,
       eval_batch_size=16,
       # > 0: a wall-time budget that picks the number of steps once, before training (it
       # times budget_probe_steps steps; `steps` stays the cap) and records the choice in
@@ -108,17 +116,62 @@ def base_config(modality: str, variant: str | None = None) -> ConfigDict:
     )
   )
 
+  # Device mesh (p3sim_jax/train/sharding.py, as Psi's): sizes of the (data, fsdp, tensor) axes,
+  # one of them -1 (all remaining devices). The batch goes over (data, fsdp) by the "batch"
+  # rule. The HLQ's weights carry no logical names: each one's widest channel dimension that
+  # divides is named "embed", which the "embed" rule sends to fsdp, so fsdp > 1 shards the
+  # parameters and optimizer state (FSDP, for large decoders) and fsdp = 1 replicates them
+  # (data parallel). Weights of fewer than fsdp_min_size elements stay replicated. The network
+  # has no tensor-parallel layers (tensor must be 1).
+  c.mesh = ConfigDict(
+    dict(
+      data=-1,
+      fsdp=1,
+      tensor=1,
+      fsdp_min_size=2**14,
+      logical_axis_rules=dict(batch=("data", "fsdp"), embed="fsdp"),
+    )
+  )
+  # Orbax checkpoints in WORKDIR/checkpoints (p3sim_jax/train/checkpoint.py): every `every`
+  # steps and at the end, the newest `keep` kept (a resume falls back to an older one that
+  # restores), written in the background when async_save; the data state is saved beside.
+  c.checkpoint = ConfigDict(dict(every=500, keep=3, async_save=True))
+
   if variant == "quick":
     c.workdir = f"runs/hlq_{modality}_quick"
     c.model.encoder_widths, c.model.encoder_blocks = (32, 64, 96), (1, 1, 0)
     c.model.decoder_grid_width, c.model.decoder_widths = 128, (64, 32)
     c.data.train_clips, c.data.heldout_clips = 12, 2
     c.train.steps, c.train.batch_size, c.train.warmup = 200, 8, 20
-    c.train.eval_every = c.train.checkpoint_every = 100
+    c.train.eval_every = c.checkpoint.every = 100
     c.loss.perceptual_weight = 0.0
+  elif variant == "v5e":
+    if modality != "rgb":
+      raise ValueError(f"the v5e variant is the RGB codec's (image datasets, DINOv2), not {modality!r}'s")
+    set_v5e(c)
   elif variant not in (None, ""):
-    raise ValueError(f"unknown variant {variant!r} (use nothing or 'quick')")
+    raise ValueError(f"unknown variant {variant!r} (use nothing, 'quick' or 'v5e')")
   return c
+
+
+def set_v5e(c: ConfigDict) -> None:
+  """The paper's RGB quantizer run on a TPU v5e-8 (docs/tokenizers.md has its plan)."""
+  c.workdir = "runs/hlq_rgb_v5e"
+  # ArrayRecord shards (experiments.pack_images) on the TPU VM's disk: ImageNet's train set
+  c.data.update(images="/mnt/data/imagenet_ar", size=256, crop=0, image_heldout=64, image_threads=32)
+  c.loss.perceptual = "dinov2:/mnt/data/dinov2-small"  # a transformers save_pretrained copy
+  # Not tuned: the paper trains until convergence and gives no schedule for the quantizers.
+  c.train.update(steps=100_000, batch_size=512, lr=1e-3, warmup=2_000, log_every=100, eval_every=5_000)
+  c.train.eval_batch_size = 64
+  c.checkpoint.every = 2_000
+  c.mesh.update(data=-1, fsdp=1)  # data parallel: 1.5M parameters fit every chip many times over
+  # experiments.plan: the topology compiled for, the HBM per chip the plan is checked against,
+  # the peak FLOP/s of a chip (0.0: the chip table's, by the topology's device kind), and the
+  # DINOv2 the plan assumes when loss.perceptual's directory is not on this host (its
+  # published architecture: shapes only, no weights are needed to compile)
+  c.plan = ConfigDict(
+    dict(topology="v5e:2x4", hbm_bytes=V5E_HBM_BYTES, peak_flops_per_device=0.0, perceptual_architecture="small")
+  )
 
 
 def get_config(variant: str | None = None) -> ConfigDict:

@@ -1,16 +1,26 @@
-"""HLQ training pieces: optimizer, data-parallel train step, evaluation, batch sampling.
+"""HLQ training pieces: the sharded setup and train step, the optimizer and its schedule,
+evaluation, batch sampling.
 
-Functional NNX: the model is split once into (graphdef, params); the jitted step merges
-them, so params and optimizer state are plain pytrees that orbax saves directly.
-Data parallelism: a 1-D mesh over all devices, axis "data"; the batch is sharded on its
-leading axis, parameters and optimizer state are replicated, XLA inserts the gradient
-all-reduce.
+The tokenizer trains on Psi's stack (p3sim_jax/train/): the ("data", "fsdp", "tensor") mesh of
+`sharding.make_mesh(config.mesh)` and its logical-axis rules. The batch is split over
+("data", "fsdp") by the "batch" rule. The parameters carry no logical names of their own;
+`sharding.width_param_specs` names each weight's widest channel dimension "embed", which the
+rules send to "fsdp". So with fsdp = 1 (the default) parameters and optimizer state are
+replicated (data parallel: XLA all-reduces the gradients), and with fsdp > 1 they are split
+over that axis (FSDP: XLA all-gathers a layer's weights for its convolutions and
+reduce-scatters their gradients). The network has no tensor-parallel layers.
+
+Functional NNX: the model is split once into (graphdef, params); the state is a plain pytree
+{"params": pure dict, "opt_state": optax state}, which orbax saves directly. The learning
+rate is an input of the step, computed on the host from the step number alone.
 """
 
 from __future__ import annotations
 
+import dataclasses
 import functools
 from collections.abc import Callable
+from typing import Any
 
 import jax
 import jax.numpy as jnp
@@ -20,15 +30,15 @@ from flax import nnx
 from jax.sharding import Mesh, NamedSharding
 from jax.sharding import PartitionSpec as P
 
+from p3sim_jax.tokenizer.codec import abstract_model
 from p3sim_jax.tokenizer.config import HLQConfig
 from p3sim_jax.tokenizer.hlq import HLQ
 from p3sim_jax.tokenizer.losses import LossConfig, abs_rel, end_point_error, hlq_loss, psnr
 from p3sim_jax.tokenizer.modality import from_model, to_model
+from p3sim_jax.train import sharding as sharding_lib
 
-
-def data_mesh(devices=None) -> Mesh:
-  devices = np.asarray(devices if devices is not None else jax.devices())
-  return Mesh(devices.reshape(-1), ("data",))
+# What the NaN guard's message shows (p3sim_jax.train.finite.check_finite)
+FINITE_KEYS = ("loss/total", "grad_norm", "param_norm")
 
 
 def make_optimizer(b1: float = 0.9, b2: float = 0.99, clip: float = 1.0):
@@ -48,10 +58,11 @@ def learning_rate(progress: float, step: int, peak: float, warmup: int, final_fr
 
 
 def init_model(cfg: HLQConfig, seed: int):
-  """-> (graphdef, params): the HLQ split into its static graph and its parameters.
+  """-> (graphdef, params): the HLQ split into its static graph and its parameters (an
+  nnx.State on the default device; the codec benches build a Codec from it).
 
   Initialised inside one jit (eager init runs hundreds of tiny ops, slow on a busy CPU)."""
-  graphdef, _ = nnx.split(nnx.eval_shape(lambda: HLQ(cfg, rngs=nnx.Rngs(0))))
+  graphdef, _ = nnx.split(abstract_model(cfg))
   return graphdef, _jitted_init(cfg)(jax.random.key(seed))
 
 
@@ -60,21 +71,17 @@ def _jitted_init(cfg: HLQConfig):
   return jax.jit(lambda key: nnx.state(HLQ(cfg, rngs=nnx.Rngs(key))))
 
 
-def make_train_step(
-  cfg: HLQConfig,
-  loss_cfg: LossConfig,
-  graphdef,
-  tx,
-  mesh: Mesh,
-  distance_fn: Callable | None = None,
-  weight_decay: float = 0.0,
-):
-  """-> step(params, opt_state, batch, perceptual_params, lr) -> (params, opt_state, metrics).
+def _init_params(cfg: HLQConfig, key) -> dict:
+  """The parameters as a pure dict: the same values as init_model's (one key, one init)."""
+  return nnx.to_pure_dict(nnx.state(HLQ(cfg, rngs=nnx.Rngs(key))))
 
-  batch = {"x": (B, H, W, C) user units, "mask": (B, H, W, 1) float}; B % devices == 0.
-  """
-  replicated = NamedSharding(mesh, P())
-  sharded = NamedSharding(mesh, P("data"))
+
+def make_step_fn(cfg: HLQConfig, loss_cfg: LossConfig, graphdef, tx, distance_fn=None, weight_decay: float = 0.0):
+  """-> step(state, batch, perceptual_params, lr) -> (state, terms), not jitted.
+
+  state = {"params", "opt_state"}; batch = {"x": (B, H, W, C) user units, "mask": (B, H, W, 1)}.
+  terms: the loss terms, grad_norm, param_norm and "finite" (the NaN guard's flag: this
+  step's loss and gradient, and the parameters it produced)."""
 
   def loss_fn(params, batch, perceptual_params):
     model = nnx.merge(graphdef, params)
@@ -83,39 +90,161 @@ def make_train_step(
     perceptual = (perceptual_params, distance_fn) if distance_fn is not None else None
     return hlq_loss(cfg, loss_cfg, out, x_model, batch["mask"], perceptual)
 
-  def step(params, opt_state, batch, perceptual_params, lr):
+  def step(state, batch, perceptual_params, lr):
+    params = state["params"]
     (_, terms), grads = jax.value_and_grad(loss_fn, has_aux=True)(params, batch, perceptual_params)
-    updates, opt_state = tx.update(grads, opt_state, params)
+    updates, opt_state = tx.update(grads, state["opt_state"], params)
     params = jax.tree.map(lambda p, u: p - lr * (u + weight_decay * p), params, updates)
-    terms["grad_norm"] = optax.global_norm(grads)
-    # NaN guard (checked by the caller, one step behind): this step's loss and gradient, and
-    # the parameters it produced.
+    terms["grad_norm"] = optax.tree.norm(grads)
+    terms["param_norm"] = optax.tree.norm(params)
     terms["finite"] = (
-      jnp.isfinite(terms["loss/total"]) & jnp.isfinite(terms["grad_norm"]) & jnp.isfinite(optax.global_norm(params))
+      jnp.isfinite(terms["loss/total"]) & jnp.isfinite(terms["grad_norm"]) & jnp.isfinite(terms["param_norm"])
     )
-    return params, opt_state, terms
+    return {"params": params, "opt_state": opt_state}, terms
 
-  return jax.jit(
-    step,
-    in_shardings=(replicated, replicated, sharded, replicated, replicated),
-    out_shardings=(replicated, replicated, replicated),
-    donate_argnums=(0, 1),
+  return step
+
+
+@dataclasses.dataclass(eq=False)
+class TokenizerSetup:
+  """What is fixed for a tokenizer run: model, loss, optimizer, mesh, rules and the shardings."""
+
+  cfg: HLQConfig
+  loss_cfg: LossConfig
+  graphdef: Any
+  optimizer: optax.GradientTransformation
+  mesh: Mesh
+  rules: tuple
+  abstract_params: Any  # pure dict of ShapeDtypeStructs
+  state_specs: Any  # {"params": PartitionSpecs, "opt_state": PartitionSpecs}
+  state_shardings: Any
+  batch_sharding: NamedSharding  # (B, H, W, C): B over the "batch" rule's axes
+  replicated: NamedSharding
+  distance_fn: Callable | None
+  weight_decay: float
+
+  @functools.cached_property
+  def train_step(self):
+    """jit(step) with explicit shardings, the state donated; one per setup (build_setup
+    caches setups, so runs of one config in a process share the compiled step)."""
+    step = make_step_fn(self.cfg, self.loss_cfg, self.graphdef, self.optimizer, self.distance_fn, self.weight_decay)
+    batch = {"x": self.batch_sharding, "mask": self.batch_sharding}
+    return jax.jit(
+      step,
+      in_shardings=(self.state_shardings, batch, self.replicated, self.replicated),
+      out_shardings=(self.state_shardings, self.replicated),
+      donate_argnums=(0,),
+    )
+
+  @property
+  def params_sharded(self) -> bool:
+    """Whether any parameter is split over the mesh (FSDP) rather than replicated."""
+    return any(len(s) for s in jax.tree.leaves(self.state_specs["params"], is_leaf=lambda x: isinstance(x, P)))
+
+  @functools.cached_property
+  def eval_fn(self):
+    return make_eval_fn(self.cfg, self.graphdef)
+
+  def _init_fn(self, key):
+    params = _init_params(self.cfg, key)
+    return {"params": params, "opt_state": self.optimizer.init(params)}
+
+  @functools.cached_property
+  def _jitted_init(self):
+    return jax.jit(self._init_fn, out_shardings=self.state_shardings)
+
+  def init_state(self, seed: int):
+    """The initial state, made directly in its sharded layout."""
+    return self._jitted_init(jax.random.key(seed))
+
+  def abstract_state(self):
+    """ShapeDtypeStructs with shardings: the restore target and the ahead-of-time input."""
+    shapes = jax.eval_shape(self._init_fn, jax.random.key(0))
+    return jax.tree.map(lambda s, sh: jax.ShapeDtypeStruct(s.shape, s.dtype, sharding=sh), shapes, self.state_shardings)
+
+  def abstract_batch(self, batch_size: int, height: int, width: int) -> dict:
+    c = self.cfg.channels
+    return {
+      "x": jax.ShapeDtypeStruct((batch_size, height, width, c), jnp.float32, sharding=self.batch_sharding),
+      "mask": jax.ShapeDtypeStruct((batch_size, height, width, 1), jnp.float32, sharding=self.batch_sharding),
+    }
+
+  def global_batch(self, local: dict) -> dict:
+    """This process's rows (host arrays) -> the global batch, sharded over the batch axes."""
+    return {k: jax.make_array_from_process_local_data(self.batch_sharding, np.asarray(v)) for k, v in local.items()}
+
+  def put_replicated(self, tree):
+    return None if tree is None else jax.device_put(tree, self.replicated)
+
+  def params_state(self, params) -> nnx.State:
+    """Pure-dict parameters (device or host) -> the nnx.State a Codec and save_codec take."""
+    state = nnx.state(abstract_model(self.cfg))
+    nnx.replace_by_pure_dict(state, params)
+    return state
+
+
+def build_setup(
+  cfg: HLQConfig,
+  loss_cfg: LossConfig,
+  mesh: Mesh,
+  *,
+  rules=sharding_lib.RULES,
+  grad_clip: float = 1.0,
+  weight_decay: float = 0.0,
+  distance_fn: Callable | None = None,
+  fsdp_min_size: int = 0,
+) -> TokenizerSetup:
+  """The setup of one tokenizer run on `mesh` (sharding_lib.make_mesh(config.mesh)).
+
+  Raises ShardingConfigError for a mesh the tokenizer cannot use (a tensor axis) or rules
+  that do not shard its parameters evenly. Cached: a second run of the same config in one
+  process reuses the compiled step."""
+  return _build_setup(
+    cfg, loss_cfg, mesh, tuple(rules), float(grad_clip), float(weight_decay), distance_fn, int(fsdp_min_size)
   )
 
 
-class NonFiniteError(FloatingPointError):
-  """A codec train step produced a NaN or infinite loss, gradient norm or parameter norm."""
-
-
-def check_finite(step: int, terms: dict, last_saved: int | None) -> None:
-  """Raise NonFiniteError naming the step unless terms["finite"] (fetches one scalar)."""
-  if bool(terms["finite"]):
-    return
-  values = ", ".join(f"{k}={float(terms[k]):.4g}" for k in ("loss/total", "grad_norm") if k in terms)
-  raise NonFiniteError(
-    f"codec step {step} is not finite ({values}); stopped without saving this state. "
-    + (f"The newest checkpoint is step {last_saved}." if last_saved else "No checkpoint was saved.")
+@functools.lru_cache(maxsize=4)
+def _build_setup(cfg, loss_cfg, mesh, rules, grad_clip, weight_decay, distance_fn, fsdp_min_size) -> TokenizerSetup:
+  if mesh.shape["tensor"] != 1:
+    raise sharding_lib.ShardingConfigError(
+      f"mesh {dict(mesh.shape)}: the HLQ tokenizer has no tensor-parallel layers; set mesh.tensor=1 "
+      f"(mesh.data for data parallelism, mesh.fsdp to shard its parameters)"
+    )
+  graphdef, abstract = nnx.split(abstract_model(cfg))
+  abstract_params = nnx.to_pure_dict(abstract)
+  tx = make_optimizer(clip=grad_clip)
+  p_specs = sharding_lib.width_param_specs(abstract_params, mesh, rules, min_size=fsdp_min_size)
+  sharding_lib.check_divisible(abstract_params, p_specs, mesh)
+  opt_specs = sharding_lib.optimizer_specs(tx, jax.eval_shape(tx.init, abstract_params), p_specs)
+  specs = {"params": p_specs, "opt_state": opt_specs}
+  return TokenizerSetup(
+    cfg=cfg,
+    loss_cfg=loss_cfg,
+    graphdef=graphdef,
+    optimizer=tx,
+    mesh=mesh,
+    rules=rules,
+    abstract_params=abstract_params,
+    state_specs=specs,
+    state_shardings=sharding_lib.to_shardings(specs, mesh),
+    batch_sharding=sharding_lib.batch_sharding(mesh, rules),
+    replicated=NamedSharding(mesh, P()),
+    distance_fn=distance_fn,
+    weight_decay=weight_decay,
   )
+
+
+def check_batch(batch_size: int, mesh: Mesh) -> None:
+  """train.batch_size must split over the batch axes (data x fsdp) and over the processes."""
+  try:
+    sharding_lib.check_batch(int(batch_size), 1, mesh, unit="images")
+  except sharding_lib.ShardingConfigError as e:
+    raise sharding_lib.ShardingConfigError(f"train.batch_size={batch_size} cannot shard: {e}") from None
+  if batch_size % jax.process_count():
+    raise sharding_lib.ShardingConfigError(
+      f"train.batch_size={batch_size} is not divisible by the {jax.process_count()} processes"
+    )
 
 
 def make_eval_fn(cfg: HLQConfig, graphdef):
