@@ -76,14 +76,28 @@ def _init_params(cfg: HLQConfig, key) -> dict:
   return nnx.to_pure_dict(nnx.state(HLQ(cfg, rngs=nnx.Rngs(key))))
 
 
-def make_step_fn(cfg: HLQConfig, loss_cfg: LossConfig, graphdef, tx, distance_fn=None, weight_decay: float = 0.0):
+def make_step_fn(
+  cfg: HLQConfig,
+  loss_cfg: LossConfig,
+  graphdef,
+  tx,
+  distance_fn=None,
+  weight_decay: float = 0.0,
+  gather: NamedSharding | None = None,
+):
   """-> step(state, batch, perceptual_params, lr) -> (state, terms), not jitted.
 
   state = {"params", "opt_state"}; batch = {"x": (B, H, W, C) user units, "mask": (B, H, W, 1)}.
   terms: the loss terms, grad_norm, param_norm and "finite" (the NaN guard's flag: this
-  step's loss and gradient, and the parameters it produced)."""
+  step's loss and gradient, and the parameters it produced).
+  gather: with FSDP, the replicated sharding the forward pass gathers the weights to (its
+  transpose reduce-scatters the gradients back to the weights' shards). Without it XLA
+  propagates a weight's channel sharding into the activations, which are split over the
+  batch, and falls back to replicating them whole ("involuntary full rematerialization")."""
 
   def loss_fn(params, batch, perceptual_params):
+    if gather is not None:
+      params = jax.tree.map(lambda p: jax.lax.with_sharding_constraint(p, gather), params)
     model = nnx.merge(graphdef, params)
     x_model = to_model(cfg, batch["x"])
     out = model(x_model)
@@ -127,7 +141,10 @@ class TokenizerSetup:
   def train_step(self):
     """jit(step) with explicit shardings, the state donated; one per setup (build_setup
     caches setups, so runs of one config in a process share the compiled step)."""
-    step = make_step_fn(self.cfg, self.loss_cfg, self.graphdef, self.optimizer, self.distance_fn, self.weight_decay)
+    gather = self.replicated if self.params_sharded else None  # data parallel: nothing to gather
+    step = make_step_fn(
+      self.cfg, self.loss_cfg, self.graphdef, self.optimizer, self.distance_fn, self.weight_decay, gather
+    )
     batch = {"x": self.batch_sharding, "mask": self.batch_sharding}
     return jax.jit(
       step,
