@@ -90,3 +90,48 @@ def test_dinov2_perceptual_distance_in_a_jitted_train_step(checkpoint):
   batch = {"x": (a + 1) / 2, "mask": np.ones((2, 32, 32, 1), np.float32)}
   _, terms = setup.train_step(setup.init_state(0), batch, params, np.float32(1e-3))
   assert bool(terms["finite"]) and float(terms["loss/perceptual"]) > 0
+
+
+def test_shapes_without_weights_are_those_of_the_checkpoint(checkpoint):
+  """experiments.plan compiles with build_abstract's shapes (a config.json or a published
+  architecture, no weights): they must be what build loads."""
+  from p3sim_jax.tokenizer.dinov2 import ARCHITECTURES, build, build_abstract, param_shapes
+
+  path, _ = checkpoint
+  params, _ = build(path)
+  shapes, distance = build_abstract(path)
+  assert {k: s.shape for k, s in shapes.items()} == {k: tuple(v.shape) for k, v in params.items()}
+  rng = np.random.default_rng(1)
+  a, b = (rng.uniform(-1, 1, (1, 32, 32, 3)).astype(np.float32) for _ in range(2))
+  assert jax.eval_shape(distance, shapes, a, b).shape == (1,)
+  small = build_abstract("small")[0]
+  assert small["encoder.layer.11.mlp.fc1.weight"].shape == (1536, 384)
+  assert small["embeddings.position_embeddings"].shape == (1, 1 + 37 * 37, 384)  # 518 px / 14
+  assert param_shapes({**ARCHITECTURES["small"], "image_size": 518}) == {k: s.shape for k, s in small.items()}
+
+
+def test_the_distance_with_remat_has_the_same_value_and_gradient(checkpoint):
+  """The training distance recomputes each block in the backward pass and runs the target
+  through the network on its own: its value and gradient are those of one plain joint pass."""
+  from p3sim_jax.tokenizer.dinov2 import final_norm, hidden_states, load_dinov2, make_distance, to_pixels
+
+  path, _ = checkpoint
+  facts, params = load_dinov2(path)
+  params = {k: jnp.asarray(v) for k, v in params.items()}
+  rng = np.random.default_rng(2)
+  x, y = (rng.uniform(-1, 1, (2, 32, 48, 3)).astype(np.float32) for _ in range(2))
+
+  def joint(x):  # both images in one pass, every activation kept
+    total = 0.0
+    for s in hidden_states(facts, params, to_pixels(jnp.concatenate([x, y]), facts["patch"]))[-4:]:
+      f = final_norm(facts, params, s)[:, 1:]
+      fx, fy = jnp.split(f / (jnp.sqrt(jnp.sum(f * f, -1, keepdims=True)) + 1e-10), 2)
+      total = total + jnp.mean(jnp.sum((fx - fy) ** 2, -1), axis=1)
+    return jnp.sum(total)
+
+  want = jax.jit(jax.value_and_grad(joint))(x)
+  for remat in (False, True):
+    got = jax.jit(jax.value_and_grad(lambda x, r=remat: jnp.sum(make_distance(facts, 4, remat=r)(params, x, y))))(x)
+    np.testing.assert_allclose(float(got[0]), float(want[0]), rtol=1e-5)
+    np.testing.assert_allclose(np.asarray(got[1]), np.asarray(want[1]), rtol=1e-4, atol=1e-7)
+  assert float(jnp.max(jnp.abs(want[1]))) > 0

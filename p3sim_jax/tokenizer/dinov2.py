@@ -65,19 +65,77 @@ def load_dinov2(path: str) -> tuple[dict, dict]:
       for a, b in _ALIASES.items():
         k = k.replace(a, b)
       params[k] = np.asarray(v, np.float32)
-  facts = {
-    "hidden": int(cfg["hidden_size"]),
-    "layers": int(cfg["num_hidden_layers"]),
-    "heads": int(cfg["num_attention_heads"]),
-    "patch": int(cfg["patch_size"]),
-    "eps": float(cfg.get("layer_norm_eps", 1e-6)),
-  }
+  facts = config_facts(cfg)
   needed = ["embeddings.cls_token", "embeddings.position_embeddings", "embeddings.patch_embeddings.projection.weight"]
   needed += [f"encoder.layer.{facts['layers'] - 1}.mlp.fc2.weight", "layernorm.weight"]
   missing = [k for k in needed if k not in params]
   if missing:
     raise ValueError(f"{path!r} is not a DINOv2 checkpoint; missing {missing}")
   return facts, params
+
+
+def config_facts(cfg: dict) -> dict:
+  """What the forward pass needs from a DINOv2 config.json."""
+  return {
+    "hidden": int(cfg["hidden_size"]),
+    "layers": int(cfg["num_hidden_layers"]),
+    "heads": int(cfg["num_attention_heads"]),
+    "patch": int(cfg["patch_size"]),
+    "eps": float(cfg.get("layer_norm_eps", 1e-6)),
+  }
+
+
+# The published ViT/14 DINOv2s (facebook/dinov2-{small,base,large}'s config.json: MLP ratio 4,
+# position embeddings for 518 px). experiments.plan compiles with these shapes when no
+# checkpoint is on the planning host: an ahead-of-time compile needs no weights.
+ARCHITECTURES = {
+  "small": {"hidden_size": 384, "num_hidden_layers": 12, "num_attention_heads": 6},
+  "base": {"hidden_size": 768, "num_hidden_layers": 12, "num_attention_heads": 12},
+  "large": {"hidden_size": 1024, "num_hidden_layers": 24, "num_attention_heads": 16},
+}
+_HUB_DEFAULTS = {"patch_size": 14, "image_size": 518, "mlp_ratio": 4, "layer_norm_eps": 1e-6, "num_channels": 3}
+
+
+def param_shapes(cfg: dict) -> dict[str, tuple[int, ...]]:
+  """The shapes of the parameters `build` loads (hub-style names, no mask token) for a
+  config.json; missing fields take transformers' Dinov2Config defaults."""
+  d, p = int(cfg["hidden_size"]), int(cfg.get("patch_size", 14))
+  mlp = int(d * cfg.get("mlp_ratio", 4))
+  n = int(cfg.get("image_size", 224)) // p
+  shapes = {
+    "embeddings.cls_token": (1, 1, d),
+    "embeddings.position_embeddings": (1, 1 + n * n, d),
+    "embeddings.patch_embeddings.projection.weight": (d, int(cfg.get("num_channels", 3)), p, p),
+    "embeddings.patch_embeddings.projection.bias": (d,),
+    "layernorm.weight": (d,),
+    "layernorm.bias": (d,),
+  }
+  for i in range(int(cfg["num_hidden_layers"])):
+    L = f"encoder.layer.{i}"
+    for name in ("norm1", "norm2"):
+      shapes[f"{L}.{name}.weight"] = shapes[f"{L}.{name}.bias"] = (d,)
+    for name in ("attention.attention.query", "attention.attention.key", "attention.attention.value"):
+      shapes[f"{L}.{name}.weight"], shapes[f"{L}.{name}.bias"] = (d, d), (d,)
+    shapes[f"{L}.attention.output.dense.weight"], shapes[f"{L}.attention.output.dense.bias"] = (d, d), (d,)
+    shapes[f"{L}.layer_scale1.lambda1"] = shapes[f"{L}.layer_scale2.lambda1"] = (d,)
+    shapes[f"{L}.mlp.fc1.weight"], shapes[f"{L}.mlp.fc1.bias"] = (mlp, d), (mlp,)
+    shapes[f"{L}.mlp.fc2.weight"], shapes[f"{L}.mlp.fc2.bias"] = (d, mlp), (d,)
+  return shapes
+
+
+def build_abstract(spec: str):
+  """(parameter ShapeDtypeStructs, distance_fn) of a DINOv2 without its weights: `spec` is a
+  checkpoint directory (only its config.json is read) or a name in ARCHITECTURES."""
+  if spec in ARCHITECTURES:
+    cfg = {**_HUB_DEFAULTS, **ARCHITECTURES[spec]}
+  elif os.path.isfile(os.path.join(spec, "config.json")):
+    with open(os.path.join(spec, "config.json")) as f:
+      cfg = json.load(f)
+  else:
+    raise FileNotFoundError(f"{spec!r} is neither a DINOv2 checkpoint directory nor one of {sorted(ARCHITECTURES)}")
+  facts = config_facts(cfg)
+  shapes = {k: jax.ShapeDtypeStruct(v, jnp.float32) for k, v in param_shapes(cfg).items()}
+  return shapes, make_distance(facts, min(LAYERS, facts["layers"]))
 
 
 def _cubic(t: np.ndarray, a: float = -0.75) -> np.ndarray:
@@ -114,12 +172,33 @@ def _linear(x, params, name):
   return x @ params[f"{name}.weight"].T + params[f"{name}.bias"]
 
 
-def hidden_states(facts: dict, params: dict, pixels) -> list[jax.Array]:
+def _block(facts: dict, params: dict, x):
+  """One pre-norm block; params holds this layer's weights, named without the layer prefix."""
+  b, _, d = x.shape
+  heads, eps = facts["heads"], facts["eps"]
+  hd = d // heads
+  y = _layer_norm(x, params["norm1.weight"], params["norm1.bias"], eps)
+  q, k, v = (
+    _linear(y, params, f"attention.attention.{t}").reshape(b, -1, heads, hd) for t in ("query", "key", "value")
+  )
+  att = jax.nn.softmax(jnp.einsum("bqhd,bkhd->bhqk", q, k) * hd**-0.5, -1)
+  y = jnp.einsum("bhqk,bkhd->bqhd", att, v).reshape(b, -1, d)
+  x = x + _linear(y, params, "attention.output.dense") * params["layer_scale1.lambda1"]
+  y = _layer_norm(x, params["norm2.weight"], params["norm2.bias"], eps)
+  y = _linear(jax.nn.gelu(_linear(y, params, "mlp.fc1"), approximate=False), params, "mlp.fc2")
+  return x + y * params["layer_scale2.lambda1"]
+
+
+def hidden_states(facts: dict, params: dict, pixels, remat: bool = False) -> list[jax.Array]:
   """transformers' Dinov2Model(pixel_values, output_hidden_states=True).hidden_states for
   pixels (B, H, W, 3), ImageNet-normalised, H and W multiples of the patch: the embeddings
-  and every block's output (before the final LayerNorm), each (B, 1 + h*w, hidden)."""
+  and every block's output (before the final LayerNorm), each (B, 1 + h*w, hidden).
+
+  remat: the backward pass recomputes each block from its input instead of keeping its
+  activations (the (B, heads, L, L) attention probabilities above all): at 256 px crops,
+  L = 1025 tokens, these are 6 x 1025^2 x 4 bytes = 25 MB per image per block for ViT-S."""
   b, H, W, _ = pixels.shape
-  p, d, heads = facts["patch"], facts["hidden"], facts["heads"]
+  p, d = facts["patch"], facts["hidden"]
   h, w = H // p, W // p
   if h * p != H or w * p != W:
     raise ValueError(f"DINOv2 input {H}x{W} is not a multiple of its patch {p}")
@@ -137,19 +216,12 @@ def hidden_states(facts: dict, params: dict, pixels) -> list[jax.Array]:
   cls = jnp.broadcast_to(params["embeddings.cls_token"].reshape(1, 1, d), (b, 1, d))
   x = jnp.concatenate([cls, x], 1) + pos
   states = [x]
-  eps, hd = facts["eps"], d // heads
+  block = functools.partial(_block, facts)
+  if remat:
+    block = jax.checkpoint(block)
   for i in range(facts["layers"]):
-    L = f"encoder.layer.{i}"
-    y = _layer_norm(x, params[f"{L}.norm1.weight"], params[f"{L}.norm1.bias"], eps)
-    q, k, v = (
-      _linear(y, params, f"{L}.attention.attention.{t}").reshape(b, -1, heads, hd) for t in ("query", "key", "value")
-    )
-    att = jax.nn.softmax(jnp.einsum("bqhd,bkhd->bhqk", q, k) * hd**-0.5, -1)
-    y = jnp.einsum("bhqk,bkhd->bqhd", att, v).reshape(b, -1, d)
-    x = x + _linear(y, params, f"{L}.attention.output.dense") * params[f"{L}.layer_scale1.lambda1"]
-    y = _layer_norm(x, params[f"{L}.norm2.weight"], params[f"{L}.norm2.bias"], eps)
-    y = _linear(jax.nn.gelu(_linear(y, params, f"{L}.mlp.fc1"), approximate=False), params, f"{L}.mlp.fc2")
-    x = x + y * params[f"{L}.layer_scale2.lambda1"]
+    prefix = f"encoder.layer.{i}."
+    x = block({k[len(prefix) :]: v for k, v in params.items() if k.startswith(prefix)}, x)
     states.append(x)
   return states
 
@@ -167,14 +239,23 @@ def to_pixels(x, patch: int, stride: int = STRIDE):
   return (x - MEAN) / STD
 
 
-def make_distance(facts: dict, layers: int = LAYERS, stride: int = STRIDE):
-  def distance(params, x, y):
-    both = to_pixels(jnp.concatenate([x, y], 0), facts["patch"], stride)
-    total = 0.0
-    for s in hidden_states(facts, params, both)[-layers:]:
+def make_distance(facts: dict, layers: int = LAYERS, stride: int = STRIDE, remat: bool = True):
+  """distance(params, x, y) -> (B,), the perceptual loss's: x the reconstruction (differentiated),
+  y the target. The two go through the network separately: the target's pass has no gradient,
+  so it keeps nothing for the backward pass (one joint pass of both kept the target's
+  activations too, and its backward pass computed their unused gradient). remat: see
+  hidden_states."""
+
+  def features(params, x):
+    out = []
+    for s in hidden_states(facts, params, to_pixels(x, facts["patch"], stride), remat=remat)[-layers:]:
       f = final_norm(facts, params, s)[:, 1:]
-      f = f / (jnp.sqrt(jnp.sum(f * f, -1, keepdims=True)) + 1e-10)
-      fx, fy = jnp.split(f, 2, axis=0)
+      out.append(f / (jnp.sqrt(jnp.sum(f * f, -1, keepdims=True)) + 1e-10))
+    return out
+
+  def distance(params, x, y):
+    total = 0.0
+    for fx, fy in zip(features(params, x), features(params, y)):
       total = total + jnp.mean(jnp.sum((fx - fy) ** 2, -1), axis=1)
     return total
 
