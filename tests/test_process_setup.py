@@ -55,7 +55,7 @@ from absl import flags
 before, argv = dict(os.environ), list(sys.argv)
 import experiments.pretrain, experiments.rollout, experiments.cli
 flags_defined = sorted(f for f in flags.FLAGS if f.startswith(("config", "workdir", "cpu_devices")))
-import experiments.plan  # (defines its flags at import, but sets no environment variable)
+import experiments.plan  # (sets no environment variable, defines no flag)
 print(json.dumps(dict(env=[k for k in set(before) | set(os.environ) if before.get(k) != os.environ.get(k)],
                       flags=flags_defined)))
 """
