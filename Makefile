@@ -149,9 +149,11 @@ $(WORLD)/%/index.json: $(WORLD)/hlq_rgb/summary.json $(WORLD)/hlq_depth/summary.
 
 # Small HLQ tokenizers on the quickstart clips (reused once trained: summary.json is written last);
 # the flow codec also sees flow over 2-7 frames (the store holds them: quickstart.py's data.flow_gaps).
+# The RGB codec's LPIPS term makes a step 1.9x as long, so it runs 300 steps in the time of 600.
 $(WORKDIR)/hlq_%/summary.json:
 	$(PY) -m experiments.train_tokenizer --config experiments/configs/hlq_$*.py:quick \
-		--config.workdir=$(WORKDIR)/hlq_$* $(HLQ_QUICK) $(if $(filter flow,$*),--config.data.flow_gaps=7)
+		--config.workdir=$(WORKDIR)/hlq_$* $(HLQ_QUICK) $(if $(filter flow,$*),--config.data.flow_gaps=7) \
+		$(if $(filter rgb,$*),--config.train.steps=300)
 
 # The TPU plan (experiments.plan) needs libtpu, which must not share the CPU environment:
 # with libtpu installed, jax's profiler loads libtpu's plugin (a segfault in CPU profiles) and

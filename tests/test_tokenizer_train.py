@@ -190,6 +190,7 @@ def _tiny_rgb_config(workdir, clips_dir, steps=3):
   config = get_config("quick")
   config.workdir = str(workdir)
   config.model.update(TINY)
+  config.loss.perceptual_weight = 0.0  # AlexNet needs more than these 16 px crops
   config.data.clips_dir, config.data.crop = clips_dir, 16
   config.train.update(
     steps=steps,

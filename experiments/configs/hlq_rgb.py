@@ -5,7 +5,7 @@
 
 `base_config(modality)` is shared by hlq_depth.py and hlq_flow.py. Variants:
   (none)  the default CPU run (3000 steps, ~30 min on this 2-core machine when it is not shared)
-  quick   a few minutes: a smaller net, fewer clips and steps (the README's quickstart)
+  quick   a few minutes: a smaller net, fewer clips and steps (the README's quickstart; RGB keeps LPIPS)
 """
 
 from ml_collections import ConfigDict
@@ -115,7 +115,10 @@ def base_config(modality: str, variant: str | None = None) -> ConfigDict:
     c.data.train_clips, c.data.heldout_clips = 12, 2
     c.train.steps, c.train.batch_size, c.train.warmup = 200, 8, 20
     c.train.eval_every = c.train.checkpoint_every = 100
-    c.loss.perceptual_weight = 0.0
+    # RGB keeps the LPIPS term (weight 0.1): on the quickstart's held-out frames it takes the
+    # codec's LPIPS from 0.46 to 0.36 at equal training time (docs/tokenizers.md).
+    if modality != "rgb":
+      c.loss.perceptual_weight = 0.0
   elif variant not in (None, ""):
     raise ValueError(f"unknown variant {variant!r} (use nothing or 'quick')")
   return c

@@ -101,12 +101,18 @@ def _alexnet_features(params, x):
 
 
 def lpips_alexnet_distance(params, x, y):
-  """LPIPS distance per image, (B,), for x, y (B, H, W, 3) in [-1, 1]."""
-  both = (jnp.concatenate([x, y], 0) - _SHIFT) / _SCALE
+  """LPIPS distance per image, (B,), for x, y (B, H, W, 3) in [-1, 1].
+
+  x and y go through AlexNet separately, not as one concatenated batch: a loss that
+  differentiates only through x (the target under stop_gradient) then runs the convs'
+  backward pass on x alone, which halves the perceptual term's cost in a train step."""
+
+  def unit_features(images):
+    for f in _alexnet_features(params, (images - _SHIFT) / _SCALE):
+      yield f / (jnp.sqrt(jnp.sum(f * f, -1, keepdims=True)) + 1e-10)
+
   total = 0.0
-  for i, f in enumerate(_alexnet_features(params, both)):
-    f = f / (jnp.sqrt(jnp.sum(f * f, -1, keepdims=True)) + 1e-10)
-    fx, fy = jnp.split(f, 2, axis=0)
+  for i, (fx, fy) in enumerate(zip(unit_features(x), unit_features(y))):
     lin = params[f"NetLinLayer_{i}/Conv_0/kernel"][0, 0, :, 0]  # (channels,)
     total = total + jnp.mean(jnp.sum((fx - fy) ** 2 * lin, -1), axis=(1, 2))
   return total
