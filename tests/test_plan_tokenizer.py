@@ -22,7 +22,7 @@ TINY = dict(
   coarse_hidden=8,
   compute_dtype="float32",
 )
-BATCH, CROP, PEAK = 16, 16, 1e12
+BATCH, CROP, PEAK = 16, 32, 1e12  # AlexNet (LPIPS) needs crops of 32 px or more
 
 
 def _config(fsdp: int):
