@@ -468,26 +468,15 @@ def _train_locked(config, workdir: str, setup, perceptual_params, watch) -> dict
     t.batch_size,
     local_batch,
   )
-  ckpt = Checkpointer(
-    os.path.join(workdir, "checkpoints"),
-    keep=config.checkpoint.keep,
-    every=config.checkpoint.every,
-    async_save=config.checkpoint.async_save,
-  )
-  start = ckpt.latest_step() or 0
-  if start:  # before restoring (another model's checkpoint fails as an opaque shape error) and loading data
+  ckpt = Checkpointer.in_workdir(workdir, config.checkpoint)
+  if (
+    ckpt.latest_step()
+  ):  # before restoring (another model's checkpoint fails as an opaque shape error) and loading data
     run_config.check_same_model(workdir, cfg.to_dict(), "config")
   sampler, heldout, data_facts = build_data(config)
   run = RunState(sampler)
   perceptual_params = setup.put_replicated(perceptual_params)
-  if start:
-    restored = ckpt.restore_latest(setup.abstract_state(), run, primary=primary)
-    start = restored[0] if restored else 0
-  if start:
-    state = restored[1]
-    logging.info("resumed from step %d (%s)", start, ckpt.directory)
-  else:
-    state = setup.init_state(int(config.seed))
+  start, state = ckpt.restore_or_init(setup, run, config.seed, primary=primary)
   if primary:
     run_config.save(workdir, config)
 

@@ -63,8 +63,28 @@ class Checkpointer:
     self.manager = ocp.CheckpointManager(directory, options=options)
     self.directory = directory
 
+  @classmethod
+  def in_workdir(cls, workdir: str, checkpoint_cfg) -> Checkpointer:
+    """The checkpointer of a training workdir (WORKDIR/checkpoints), from a config's
+    `checkpoint` block (keep, every, async_save): Psi's and the tokenizers' alike."""
+    return cls(
+      os.path.join(workdir, "checkpoints"),
+      keep=checkpoint_cfg.keep,
+      every=checkpoint_cfg.every,
+      async_save=checkpoint_cfg.async_save,
+    )
+
   def latest_step(self) -> int | None:
     return self.manager.latest_step()
+
+  def restore_or_init(self, setup, source, seed: int, *, primary: bool = True) -> tuple[int, object]:
+    """(start step, train state): the newest checkpoint that restores (`source` set to its
+    saved iterator state), else step 0 and `setup.init_state(seed)`."""
+    restored = self.restore_latest(setup.abstract_state(), source, primary=primary) if self.latest_step() else None
+    if restored:
+      logging.info("resumed from step %d (%s)", restored[0], self.directory)
+      return restored
+    return 0, setup.init_state(int(seed))
 
   def due(self, step: int) -> bool:
     """Whether save(step) (not forced) writes a checkpoint."""

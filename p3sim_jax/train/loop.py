@@ -17,7 +17,6 @@ from __future__ import annotations
 
 import json
 import logging
-import os
 import time
 
 import jax
@@ -167,22 +166,10 @@ def _train_locked(config, workdir: str, source, mesh, watch: PreemptionWatch, he
     gb,
   )
 
-  ckpt = Checkpointer(
-    os.path.join(workdir, "checkpoints"),
-    keep=config.checkpoint.keep,
-    every=config.checkpoint.every,
-    async_save=config.checkpoint.async_save,
-  )
-  start = ckpt.latest_step() or 0
-  if start:
+  ckpt = Checkpointer.in_workdir(workdir, config.checkpoint)
+  if ckpt.latest_step():
     run_config.check_same_model(workdir, config.model, "--config")
-    restored = ckpt.restore_latest(setup.abstract_state(), source, primary=primary)
-    start = restored[0] if restored else 0
-  if start:
-    state = restored[1]
-    logging.info("resumed from step %d (%s)", start, ckpt.directory)
-  else:
-    state = setup.init_state(int(config.seed))
+  start, state = ckpt.restore_or_init(setup, source, config.seed, primary=primary)
   if primary:  # after the check: it compares against the saved one
     run_config.save(workdir, config)
   steps = int(config.train.steps)
