@@ -62,6 +62,17 @@ def _hbm_oom_bytes(msg: str) -> dict:
   return {}
 
 
+def _compile_or_report(lowered, res: dict):
+  """The compiled program, or None with the failure (CompileTimeHbmOom and friends: what it
+  wanted) recorded in `res`."""
+  try:
+    return lowered.compile()
+  except Exception as e:
+    msg = str(e)
+    res.update(compiled=False, error=msg.splitlines()[0][:400], fits_hbm=False, **_hbm_oom_bytes(msg))
+    return None
+
+
 def compile_phase(config, setup, seq_len: int, micro: int) -> dict:
   from p3sim_jax.train import chips
   from p3sim_jax.train import flops as flops_lib
@@ -92,11 +103,8 @@ def compile_phase(config, setup, seq_len: int, micro: int) -> dict:
     "analytic_model_flops_per_step": analytic,
     "analytic_model_flops_per_step_palm": analytic_palm,
   }
-  try:
-    compiled = lowered.compile()
-  except Exception as e:  # CompileTimeHbmOom and friends: report what it wanted
-    msg = str(e)
-    res.update(compiled=False, error=msg.splitlines()[0][:400], fits_hbm=False, **_hbm_oom_bytes(msg))
+  compiled = _compile_or_report(lowered, res)
+  if compiled is None:
     return res
   res["compile_s"] = round(time.time() - t1, 1)
   from p3sim_jax.train.memory_analysis import per_device_bytes
@@ -203,11 +211,8 @@ def plan_tokenizer(config, mesh) -> dict:
   lowered = setup.train_step.lower(state, setup.abstract_batch(gb, size, size), perceptual_args, lr)
   t1 = time.time()
   logging.info("tokenizer step lowered in %.1fs; compiling for %d %s devices...", t1 - t0, n, kind)
-  try:
-    compiled = lowered.compile()
-  except Exception as e:  # CompileTimeHbmOom and friends: report what it wanted
-    msg = str(e)
-    res.update(compiled=False, error=msg.splitlines()[0][:400], fits_hbm=False, **_hbm_oom_bytes(msg))
+  compiled = _compile_or_report(lowered, res)
+  if compiled is None:
     return res
   per_device = per_device_bytes(compiled)
   cost = compiled.cost_analysis()

@@ -3,6 +3,7 @@ runs, lowered from abstract inputs and compiled ahead of time (plan_tokenizer), 
 FSDP; the memory it reports must be the arrays the step takes. The libtpu compile of the v5e config
 for a TPU topology is the entry point's job (docs/tokenizers.md has its figures), not a test's."""
 
+import _tiny_codec
 import jax
 import numpy as np
 import pytest
@@ -13,15 +14,7 @@ from experiments.configs.hlq_rgb import get_config
 from experiments.train_tokenizer import make_setup
 from p3sim_jax.train.sharding import make_mesh
 
-TINY = dict(
-  encoder_widths=(8, 16, 16),
-  encoder_blocks=(1, 1, 0),
-  encoder_hidden=16,
-  decoder_grid_width=16,
-  decoder_widths=(8, 8),
-  coarse_hidden=8,
-  compute_dtype="float32",
-)
+TINY = _tiny_codec.TINY_HLQ
 BATCH, CROP, PEAK = 16, 32, 1e12  # AlexNet (LPIPS) needs crops of 32 px or more
 
 

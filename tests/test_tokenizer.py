@@ -4,6 +4,7 @@ import dataclasses
 import json
 import os
 
+import _tiny_codec
 import jax
 import jax.numpy as jnp
 import numpy as np
@@ -14,15 +15,7 @@ from p3sim_jax.tokenizer import Codec, CodecError, HLQConfig, haar_dwt, haar_idw
 from p3sim_jax.tokenizer.codec import abstract_model
 from p3sim_jax.tokenizer.modality import from_model, to_model
 
-TINY = dict(
-  encoder_widths=(8, 16, 16),
-  encoder_blocks=(1, 1, 0),
-  encoder_hidden=16,
-  decoder_grid_width=16,
-  decoder_widths=(8, 8),
-  coarse_hidden=8,
-  compute_dtype="float32",
-)
+TINY = _tiny_codec.TINY_HLQ
 
 
 def tiny(modality="rgb", **kw):

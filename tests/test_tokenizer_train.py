@@ -8,6 +8,7 @@ import os
 import shutil
 import signal
 
+import _tiny_codec
 import jax
 import numpy as np
 import optax
@@ -18,15 +19,7 @@ from p3sim_jax.tokenizer import HLQConfig, LossConfig, load_codec
 from p3sim_jax.tokenizer.train import FrameSampler, build_setup, learning_rate, make_step_fn
 from p3sim_jax.train.sharding import ShardingConfigError, make_mesh
 
-TINY = dict(
-  encoder_widths=(8, 16, 16),
-  encoder_blocks=(1, 1, 0),
-  encoder_hidden=16,
-  decoder_grid_width=16,
-  decoder_widths=(8, 8),
-  coarse_hidden=8,
-  compute_dtype="float32",
-)
+TINY = _tiny_codec.TINY_HLQ
 
 
 def numpy_params(cfg, seed=0):
