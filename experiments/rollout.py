@@ -179,7 +179,7 @@ def _record_step(sim, forcer, traj: _Trajectory, out, seconds: float) -> dict:
   """Score step i of a trajectory (PSNR, the warp baseline, the teacher-forced table) and keep its figure row."""
   import numpy as np
 
-  from p3sim_jax.eval.forward_warp import forward_warp
+  from geometry.forward_warp import forward_warp
   from p3sim_jax.eval.image_metrics import psnr
   from p3sim_jax.simulator.figures import sample_strip
 

@@ -3,7 +3,7 @@
 import numpy as np
 import pytest
 
-from p3sim_jax.eval.forward_warp import forward_warp
+from geometry.forward_warp import forward_warp
 from p3sim_jax.eval.image_io import resize_short_side_and_center_crop
 from p3sim_jax.eval.poses import PoseError, check_se3, opengl_to_opencv
 from p3sim_jax.eval.synthetic import covisibility

@@ -20,7 +20,7 @@ from typing import Protocol
 
 import numpy as np
 
-from p3sim_jax.eval.forward_warp import forward_warp
+from geometry.forward_warp import forward_warp
 from p3sim_jax.eval.items import ItemError, Prediction, PredictorInput
 
 

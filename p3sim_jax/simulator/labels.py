@@ -11,7 +11,7 @@ from __future__ import annotations
 import numpy as np
 
 from geometry.conditioning import HIT_SURFACE, HIT_UNKNOWN_SURFACE, Conditioning
-from p3sim_jax.eval.forward_warp import forward_warp
+from geometry.forward_warp import forward_warp
 from p3sim_jax.simulator.frame import Frame
 
 
