@@ -46,9 +46,9 @@ log = logging.getLogger("evaluate")
 def ensure_synthetic_benchmark(root: str, cfg) -> None:
   """Generate the held-out synthetic clips that are not there yet (deterministic seeds)."""
   from data_pipeline.clip_format import is_clip_dir, save_clip
-  from data_pipeline.synthetic import SyntheticConfig, generate_clip
-  from p3sim_jax.eval.partial_cases import PARTIAL_CASES, partial_heldout_seed
-  from p3sim_jax.eval.synthetic import CASE_OVERRIDES, CASES, heldout_seed
+  from data_pipeline.synthetic.heldout import heldout_clip
+  from p3sim_jax.eval.partial_cases import PARTIAL_CASES
+  from p3sim_jax.eval.synthetic import CASES
 
   partial = [c.strip() for c in str(cfg.get("partial_cases", "")).split(",") if c.strip()]
   bad = [c for c in partial if c not in PARTIAL_CASES]
@@ -62,17 +62,7 @@ def ensure_synthetic_benchmark(root: str, cfg) -> None:
   ]
   t0 = time.time()
   for k, (case, i) in enumerate(todo):
-    if case in PARTIAL_CASES:
-      from data_pipeline.synthetic.physics_clip import generate_physics_clip
-
-      clip = generate_physics_clip(
-        partial_heldout_seed(case, i), case, SyntheticConfig(size=cfg.size, frames=cfg.frames)
-      )
-    else:
-      clip = generate_clip(
-        heldout_seed(case, i), SyntheticConfig(size=cfg.size, frames=cfg.frames, **CASE_OVERRIDES[case])
-      )
-    save_clip(clip, os.path.join(root, case, f"clip_{i:03d}"))
+    save_clip(heldout_clip(case, i, cfg.size, cfg.frames), os.path.join(root, case, f"clip_{i:03d}"))
     rate = (k + 1) / (time.time() - t0)
     log.info(
       "synthetic benchmark: clip %d/%d (%s) %.2f clips/s, ETA %.0f s",

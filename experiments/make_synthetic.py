@@ -22,7 +22,7 @@ from tqdm import tqdm
 
 from data_pipeline.clip_format import is_clip_dir, load_clip, save_clip
 from data_pipeline.synthetic import SyntheticConfig, generate_clip
-from data_pipeline.synthetic.config import PHYSICS_FAMILIES
+from data_pipeline.synthetic.config import CLIP_FAMILIES
 from data_pipeline.visualize import write_contact_sheet
 from experiments import cli
 
@@ -47,7 +47,7 @@ def _define_flags() -> None:
 def clip_names(families: str, seed: int, clips: int) -> list[tuple[str, str, int]]:
   """[(name, family, seed)] of clip i = seed + i, family i mod len(families)."""
   fams = [f.strip() for f in families.split(",") if f.strip()]
-  known = ("procedural",) + PHYSICS_FAMILIES
+  known = CLIP_FAMILIES
   bad = [f for f in fams if f not in known]
   if bad or not fams:
     raise ValueError(f"families {families!r}: a comma list of {known}")
@@ -59,11 +59,7 @@ def clip_names(families: str, seed: int, clips: int) -> list[tuple[str, str, int
 
 
 def make_clip(family: str, seed: int, world: SyntheticConfig, name: str):
-  if family == "procedural":
-    return generate_clip(seed, world, name=name)
-  from data_pipeline.synthetic.physics_clip import generate_physics_clip
-
-  return generate_physics_clip(seed, family, world, name=name)
+  return generate_clip(seed, world, family=family, name=name)
 
 
 def write_clip(task: tuple[str, str, int], world: SyntheticConfig, out: str) -> int:

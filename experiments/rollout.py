@@ -89,19 +89,19 @@ def sampler_mesh(config):
 
 def load_rollout_clip(config):
   from data_pipeline.clip_format import load_clip
-  from data_pipeline.synthetic import SyntheticConfig, generate_clip
-  from p3sim_jax.eval.synthetic import CASE_OVERRIDES, heldout_seed
+  from data_pipeline.synthetic.heldout import heldout_clip, heldout_seed
+  from p3sim_jax.eval.synthetic import CASES
 
   c = config.clip
   if c.path:
     return load_clip(c.path), os.path.basename(os.path.normpath(c.path))
-  if c.case not in CASE_OVERRIDES:
-    raise ValueError(f"clip.case must be one of {sorted(CASE_OVERRIDES)}, got {c.case!r}")
+  if c.case not in CASES:
+    raise ValueError(f"clip.case must be one of {sorted(CASES)}, got {c.case!r}")
   size = int(config.pretrain.sequence.image_size)
   frames = max(int(c.frames), 1 + int(config.rollout.steps) * int(config.rollout.stride))
   seed = heldout_seed(c.case, int(c.index))
   log.info("generating held-out synthetic clip (%s, seed %d, %d px, %d frames)", c.case, seed, size, frames)
-  clip = generate_clip(seed, SyntheticConfig(size=size, frames=frames, **CASE_OVERRIDES[c.case]))
+  clip = heldout_clip(c.case, int(c.index), size, frames)
   return clip, f"{c.case}_{int(c.index):03d}"
 
 

@@ -31,39 +31,31 @@ from absl import flags
 
 from experiments import cli
 
+# Each task's clips: held-out case "simulate/<task>" (data_pipeline.synthetic.heldout.HELDOUT_CASES).
 TASKS = ("nvs", "rigid", "joint", "deformable", "collision", "agents", "amodal", "scene", "object")
-# task -> (clip family, procedural benchmark case for its SyntheticConfig overrides)
-TASK_SOURCE = {
-  "nvs": ("procedural", "nvs"),
-  "rigid": ("procedural", "object"),
-  "joint": ("procedural", "joint"),
-  "scene": ("procedural", "nvs"),
-  "object": ("procedural", "nvs"),
-  "amodal": ("procedural", "nvs"),
-  "collision": ("collision", None),
-  "agents": ("agents", None),
-  "deformable": ("deformable", None),
-}
-SEED_BASE = 30_000_000  # far from training seeds and from the benchmark's held-out ones
 log = logging.getLogger("simulate")
 
 
 def task_seed(task: str, index: int) -> int:
-  return SEED_BASE + 1000 * TASKS.index(task) + int(index)
+  from data_pipeline.synthetic.heldout import heldout_seed
+
+  return heldout_seed(f"simulate/{task}", index)
+
+
+def task_family(task: str) -> str:
+  from data_pipeline.synthetic.heldout import HELDOUT_CASES
+
+  return HELDOUT_CASES[f"simulate/{task}"].family
 
 
 def task_clip(task: str, index: int, size: int, frames: int):
   """(clip, renderer_without(label) -> (rgb, depth, seg) of frame 0 without that object | None)."""
-  from data_pipeline.synthetic import SyntheticConfig, generate_clip
-  from p3sim_jax.eval.synthetic import CASE_OVERRIDES
+  from data_pipeline.synthetic.heldout import heldout_clip, heldout_config
 
-  family, case = TASK_SOURCE[task]
-  seed = task_seed(task, index)
-  if family != "procedural":
-    from data_pipeline.synthetic.physics_clip import generate_physics_clip
-
-    return generate_physics_clip(seed, family, SyntheticConfig(size=size, frames=frames)), None
-  cfg = SyntheticConfig(size=size, frames=frames, **CASE_OVERRIDES[case])
+  case = f"simulate/{task}"
+  clip = heldout_clip(case, index, size, frames)
+  if task_family(task) != "procedural":
+    return clip, None
 
   def without(label):  # the truth behind a removed object: the same scene rendered without it
     import dataclasses
@@ -71,11 +63,11 @@ def task_clip(task: str, index: int, size: int, frames: int):
     from data_pipeline.synthetic.render import SceneRenderer
     from data_pipeline.synthetic.scene import sample_scene
 
-    scene = sample_scene(seed, cfg)
+    scene = sample_scene(task_seed(task, index), heldout_config(case, size, frames))
     scene = dataclasses.replace(scene, objects=[o for o in scene.objects if o.label != label])
     return SceneRenderer(scene).render(0)
 
-  return generate_clip(seed, cfg), without
+  return clip, without
 
 
 def _vector(text: str, n: int, what: str) -> np.ndarray:
@@ -175,7 +167,7 @@ def run_task(config, out_dir: str) -> dict:
     "task": task,
     "clip": clip_name,
     "clip_seed": seed,
-    "family": TASK_SOURCE[task][0] if seed is not None else "input",
+    "family": task_family(task) if seed is not None else "input",
     "sample_seed": int(config.seed),
     "samples": int(config.samples),
     "checkpoint_step": ckpt,

@@ -65,7 +65,7 @@ def tiny_simulator():
 def joint_clip():
   """A 3-frame joint-case clip at SIZE (seed 7): the camera and the objects move."""
   from data_pipeline.synthetic import SyntheticConfig, generate_clip
-  from p3sim_jax.eval.synthetic import CASE_OVERRIDES
+  from data_pipeline.synthetic.heldout import CASE_OVERRIDES
 
   return generate_clip(7, SyntheticConfig(size=SIZE, frames=3, **CASE_OVERRIDES["joint"]))
 

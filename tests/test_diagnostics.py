@@ -14,8 +14,9 @@ import pytest
 
 from data_pipeline.clip_format import save_clip
 from data_pipeline.synthetic import SyntheticConfig, generate_clip
+from data_pipeline.synthetic.heldout import CASE_OVERRIDES
 from p3sim_jax.eval.copy_prior import carry_sources, copy_prior, fit_eps, log_prob
-from p3sim_jax.eval.synthetic import CASE_OVERRIDES, covisibility
+from p3sim_jax.eval.synthetic import covisibility
 
 SIZE, PATCH, CODEBOOK = 64, 16, 64
 G = SIZE // PATCH

@@ -7,8 +7,7 @@ import _tiny_sim
 import numpy as np
 import pytest
 
-from data_pipeline.synthetic import SyntheticConfig
-from data_pipeline.synthetic.physics_clip import generate_physics_clip
+from data_pipeline.synthetic import SyntheticConfig, generate_clip
 from geometry.conditioning import HIT_SURFACE
 from p3sim_jax.sequence import parse
 from p3sim_jax.simulator import check_frame
@@ -30,7 +29,7 @@ def vocab(pd):
 
 @pytest.fixture(scope="module")
 def clip():
-  return generate_physics_clip(4, "collision", SyntheticConfig(size=SIZE, frames=3))
+  return generate_clip(4, SyntheticConfig(size=SIZE, frames=3), family="collision")
 
 
 @pytest.fixture(scope="module")

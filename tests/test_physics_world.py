@@ -7,9 +7,8 @@ import pytest
 import trimesh
 
 from data_pipeline.clip_format import validate
-from data_pipeline.synthetic import SyntheticConfig
+from data_pipeline.synthetic import SyntheticConfig, generate_clip
 from data_pipeline.synthetic.families import FAMILIES, sample_physics_scene
-from data_pipeline.synthetic.physics_clip import generate_physics_clip
 from experiments.make_synthetic import clip_names
 
 SIZE = 64
@@ -19,7 +18,7 @@ SEED = 2
 
 @pytest.fixture(scope="module")
 def clips():
-  return {f: (generate_physics_clip(SEED, f, CFG), sample_physics_scene(SEED, f, CFG)) for f in FAMILIES}
+  return {f: (generate_clip(SEED, CFG, family=f), sample_physics_scene(SEED, f, CFG)) for f in FAMILIES}
 
 
 def _rays(K, pose, rows, cols):
@@ -143,7 +142,7 @@ def test_physics_does_what_each_family_says():
 
 def test_deterministic_by_seed_and_family(clips):
   clip, _ = clips["collision"]
-  again = generate_physics_clip(SEED, "collision", CFG)
+  again = generate_clip(SEED, CFG, family="collision")
   for field in ("rgb", "depth", "seg", "flow", "flow_valid", "poses", "object_poses"):
     np.testing.assert_array_equal(getattr(again, field), getattr(clip, field), err_msg=field)
   assert not np.array_equal(clips["drop"][0].rgb, clip.rgb)

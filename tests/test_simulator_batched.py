@@ -16,8 +16,8 @@ from ml_collections import ConfigDict
 from test_simulator import VOCAB, random_codec
 
 from data_pipeline.synthetic import SyntheticConfig, generate_clip
+from data_pipeline.synthetic.heldout import CASE_OVERRIDES
 from geometry import MemoryConfig
-from p3sim_jax.eval.synthetic import CASE_OVERRIDES
 from p3sim_jax.simulator import Simulator, SimulatorConfig, StepItem, check_frame
 from p3sim_jax.simulator.compiles import CompileCounter
 from p3sim_jax.train import sharding as sharding_lib

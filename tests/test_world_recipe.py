@@ -5,17 +5,17 @@ import numpy as np
 import pytest
 
 from data_pipeline.sequence_recipe import SequenceRecipe
+from data_pipeline.synthetic.heldout import CLIPS_PER_CASE, HELDOUT_CASES
 from experiments.configs import world_cpu
-from p3sim_jax.eval.synthetic import CASES, HELDOUT_SEED_BASE, heldout_seed
 
 
 def _ranges(c):
   w = c.world
-  bench = (HELDOUT_SEED_BASE, heldout_seed(CASES[-1], 999) + 1)
+  cases = {f"case {name}": (case.seed, case.seed + CLIPS_PER_CASE) for name, case in HELDOUT_CASES.items()}
   return {
     "train": (w.train_seed, w.train_seed + w.train_clips),
     "heldout": (w.heldout_seed, w.heldout_seed + w.heldout_clips),
-    "benchmark": bench,
+    **cases,
   }
 
 

@@ -9,6 +9,7 @@ from data_pipeline.synthetic.textures import PATTERNS, check_patterns
 TRAJECTORIES = ("static", "pan", "dolly", "orbit", "mixed")
 # Clip families simulated with MuJoCo (families.py); "procedural" (scene.py) is the scripted one.
 PHYSICS_FAMILIES = ("collision", "drop", "agents", "deformable")
+CLIP_FAMILIES = ("procedural",) + PHYSICS_FAMILIES  # generate_clip's `family`
 
 
 @dataclasses.dataclass(frozen=True)

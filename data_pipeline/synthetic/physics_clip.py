@@ -1,4 +1,4 @@
-"""generate_physics_clip(seed, family, cfg): a simulated PhysicsScene rendered into a Clip.
+"""What a simulated PhysicsScene adds to generate_clip: the cloth's render, flow and meta.
 
 Rendering is render.py's SceneRenderer (rigid objects follow their simulated poses); a
 cloth adds one draw call whose mesh is replaced every frame. Flow is exact: rigid pixels
@@ -10,10 +10,8 @@ from __future__ import annotations
 
 import numpy as np
 
-from data_pipeline.clip_format import Clip
-from data_pipeline.synthetic.config import SyntheticConfig
 from data_pipeline.synthetic.deformable import cloth_moved_points
-from data_pipeline.synthetic.families import FAMILIES, FRAME_DT, TIMESTEP, PhysicsScene, sample_physics_scene
+from data_pipeline.synthetic.families import FRAME_DT, TIMESTEP, PhysicsScene
 from data_pipeline.synthetic.flow import backproject, flow_from_moved_points, pixel_grid
 from data_pipeline.synthetic.render import SceneRenderer, _primitive_from_arrays
 
@@ -69,20 +67,13 @@ def physics_flow(scene: PhysicsScene, t: int, depth, seg):
   return flow_from_moved_points(moved, depth[t], seg[t], depth[t + 1], seg[t + 1], K, pose1)
 
 
-def generate_physics_clip(seed: int, family: str, cfg: SyntheticConfig = SyntheticConfig(), name=None) -> Clip:
-  scene = sample_physics_scene(seed, family, cfg)
-  renderer = PhysicsRenderer(scene)
-  frames = [renderer.render(t) for t in range(cfg.frames)]
-  rgb, depth, seg = (np.stack(x) for x in zip(*frames))
-  labels = scene.labels
-  object_poses = (
-    np.stack([scene.object_poses(t) for t in range(cfg.frames)]) if len(labels) else np.zeros((cfg.frames, 0, 4, 4))
-  )
+def physics_meta(scene: PhysicsScene, name: str | None) -> dict:
+  family, labels = scene.family, scene.labels
   meta = {
-    "name": name or f"{family}_{seed:06d}",
+    "name": name or f"{family}_{scene.seed:06d}",
     "source": "synthetic",
     "family": family,
-    "seed": int(seed),
+    "seed": int(scene.seed),
     "trajectory": scene.trajectory,
     "shapes": [o.shape for o in scene.objects],
     "driven": list(scene.driven),  # labels whose motion a task gives (pushed / grasped / our agent)
@@ -97,20 +88,7 @@ def generate_physics_clip(seed: int, family: str, cfg: SyntheticConfig = Synthet
       "vertex": int(scene.cloth.grasp_vertex),
       "points": np.round(scene.cloth.grasp_points, 6).tolist(),  # (T, 3) world, per frame
     }
-  clip = Clip(
-    rgb=rgb,
-    depth=depth,
-    seg=seg,
-    K=scene.K,
-    poses=scene.camera_poses,
-    object_poses=object_poses,
-    object_labels=labels,
-    meta=meta,
-  )
-  flows = [physics_flow(scene, t, depth, seg) for t in range(cfg.frames - 1)]
-  clip.flow = np.stack([f for f, _ in flows])
-  clip.flow_valid = np.stack([v for _, v in flows])
-  return clip
+  return meta
 
 
-__all__ = ["FAMILIES", "PhysicsRenderer", "generate_physics_clip", "physics_flow", "clip_motions"]
+__all__ = ["PhysicsRenderer", "clip_motions", "physics_flow", "physics_meta"]

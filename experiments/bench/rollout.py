@@ -89,14 +89,10 @@ def build_simulator(name: str):
 
 
 def make_clips(n: int, frames: int, size: int = 128) -> list:
-  from data_pipeline.synthetic import SyntheticConfig, generate_clip
-  from p3sim_jax.eval.synthetic import CASE_OVERRIDES, CASES, heldout_seed
+  from data_pipeline.synthetic.heldout import heldout_clip
+  from p3sim_jax.eval.synthetic import CASES
 
-  cases = [CASES[i % len(CASES)] for i in range(n)]
-  return [
-    generate_clip(heldout_seed(c, i), SyntheticConfig(size=size, frames=frames, **CASE_OVERRIDES[c]))
-    for i, c in enumerate(cases)
-  ]
+  return [heldout_clip(CASES[i % len(CASES)], i, size, frames) for i in range(n)]
 
 
 def run_pass(sim, clips, batch: int, steps: int, samples: int) -> tuple[float, dict]:

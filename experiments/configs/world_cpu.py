@@ -107,7 +107,7 @@ def get_config(size: str = "s") -> ConfigDict:
   c.plan.topology = "v5e:2x2"
   # The clips behind the two stores (make world-cpu): seeds [train_seed, train_seed + train_clips)
   # for training, [heldout_seed, ...) for the held-out loss; both far from the synthetic
-  # benchmark's seeds (p3sim_jax.eval.synthetic.HELDOUT_SEED_BASE). tests/test_world_recipe.py
+  # held-out cases' seeds (data_pipeline.synthetic.heldout.HELDOUT_CASES). tests/test_world_recipe.py
   # checks that no range overlaps another.
   c.world = ConfigDict(dict(train_seed=0, train_clips=2400, heldout_seed=5_000_000, heldout_clips=64, frames=8))
   if size == "gpu":  # MFU against the GPU's entry in the chip table (train.chip="auto")

@@ -22,13 +22,8 @@ from p3sim_jax.eval.benchmark import BenchmarkError
 from p3sim_jax.eval.items import EvalItem, PredictorInput, validate_item
 from p3sim_jax.eval.partial_scores import undriven_region
 
-PARTIAL_CASES = ("collision", "deformable")  # case name = the clip family
-# Held-out seeds, disjoint from the known-dynamics cases' (synthetic.heldout_seed).
-PARTIAL_SEED_BASE = 10_500_000
-
-
-def partial_heldout_seed(case: str, index: int) -> int:
-  return PARTIAL_SEED_BASE + 1000 * PARTIAL_CASES.index(case) + int(index)
+# Case name = the clip family; their clips: data_pipeline.synthetic.heldout.HELDOUT_CASES.
+PARTIAL_CASES = ("collision", "deformable")
 
 
 def grasp_prompt(clip, t0: int, t1: int):

@@ -24,21 +24,7 @@ import numpy as np
 from p3sim_jax.eval.benchmark import BenchmarkError
 from p3sim_jax.eval.items import EvalItem, PredictorInput, validate_item
 
-CASES = ("nvs", "object", "joint")
-# SyntheticConfig overrides per case; trajectory_probs in the order
-# ("static", "pan", "dolly", "orbit", "mixed") of data_pipeline.synthetic.config.TRAJECTORIES.
-CASE_OVERRIDES = {
-  "nvs": {"static_object_prob": 1.0, "trajectory_probs": (0.0, 0.25, 0.25, 0.25, 0.25)},
-  "object": {"static_object_prob": 0.0, "trajectory_probs": (1.0, 0.0, 0.0, 0.0, 0.0)},
-  "joint": {"static_object_prob": 0.0, "trajectory_probs": (0.0, 0.25, 0.25, 0.25, 0.25)},
-}
-# Held-out seeds: case c, clip i uses HELDOUT_SEED_BASE + 1000 * case_index + i, far from
-# the small seeds training data is generated from.
-HELDOUT_SEED_BASE = 10_000_000
-
-
-def heldout_seed(case: str, index: int) -> int:
-  return HELDOUT_SEED_BASE + 1000 * CASES.index(case) + index
+CASES = ("nvs", "object", "joint")  # their clips: data_pipeline.synthetic.heldout.HELDOUT_CASES
 
 
 def _is_identity(m: np.ndarray, atol: float = 1e-6) -> bool:
