@@ -4,9 +4,10 @@ from __future__ import annotations
 
 import numpy as np
 
-from data_pipeline.synthetic.config import TRAJECTORIES
+from data_pipeline.synthetic.config import TRAJECTORIES, SyntheticConfig
 
 WORLD_UP = np.array([0.0, 0.0, 1.0])
+SCENE_CENTRE = np.array([0.0, 0.0, 0.4])  # cameras look at the object cluster around here
 
 
 def intrinsics(size: int, fov_deg: float) -> np.ndarray:
@@ -67,3 +68,21 @@ def sample_trajectory(rng: np.random.Generator, frames: int, probs, centre: np.n
       target = target0 + drift * t
     poses.append(look_at(eye, target))
   return kind, np.stack(poses)
+
+
+def sample_view(rng: np.random.Generator, cfg: SyntheticConfig, zoom: float | None = None) -> dict:
+  """A clip's view: {trajectory, camera_poses (T, 4, 4), K, light_direction (3,) unit, light_intensity},
+  the SyntheticScene fields of that name. zoom: camera positions pulled towards SCENE_CENTRE by
+  this factor (same view directions); None leaves them as sampled."""
+  kind, poses = sample_trajectory(rng, cfg.frames, cfg.trajectory_probs, SCENE_CENTRE)
+  if zoom is not None:
+    poses[:, :3, 3] = SCENE_CENTRE + zoom * (poses[:, :3, 3] - SCENE_CENTRE)
+  K = intrinsics(cfg.size, rng.uniform(*cfg.fov_deg))
+  light = np.array([rng.uniform(-0.5, 0.5), rng.uniform(-0.5, 0.5), -1.0])
+  return {
+    "trajectory": kind,
+    "camera_poses": poses,
+    "K": K,
+    "light_direction": light / np.linalg.norm(light),
+    "light_intensity": float(rng.uniform(2.0, 4.0)),
+  }

@@ -20,12 +20,12 @@ import dataclasses
 import numpy as np
 import trimesh
 
-from data_pipeline.synthetic import textures
-from data_pipeline.synthetic.cameras import intrinsics, sample_trajectory
+from data_pipeline.synthetic.cameras import sample_view
 from data_pipeline.synthetic.config import PHYSICS_FAMILIES, SyntheticConfig
 from data_pipeline.synthetic.deformable import Cloth, make_cloth
 from data_pipeline.synthetic.physics import ClothSpec, RigidBody, cloth_rest_vertices, simulate
-from data_pipeline.synthetic.scene import _VERTEX_SPACING, SyntheticScene, _room
+from data_pipeline.synthetic.placement import free_spot, resting_pose
+from data_pipeline.synthetic.scene import SyntheticScene, _room, vertex_coloured
 
 FAMILIES = PHYSICS_FAMILIES
 FRAME_DT = 1.0 / 20.0  # seconds between frames (objects move at most ~0.15 m per frame)
@@ -78,19 +78,7 @@ def _rigid(
     mesh, size = trimesh.creation.capsule(radius=r, height=2 * hl, count=[24, 24]), (r, hl)
   else:
     raise ValueError(f"unknown shape {shape!r}")
-  vertices, faces = trimesh.remesh.subdivide_to_size(mesh.vertices, mesh.faces, max_edge=_VERTEX_SPACING * 3)
-  mesh = trimesh.Trimesh(vertices, faces, process=True)
-  colours = textures.pattern_field(rng, mesh.vertices, choices=patterns)
-  rgba = np.concatenate([np.round(colours * 255), np.full((len(colours), 1), 255)], axis=1)
-  mesh.visual = trimesh.visual.ColorVisuals(mesh, vertex_colors=rgba.astype(np.uint8))
-  return mesh, size
-
-
-def _resting(mesh: trimesh.Trimesh, R: np.ndarray, xy, lift: float = 0.0) -> np.ndarray:
-  pose = np.eye(4)
-  pose[:3, :3] = R
-  pose[:3, 3] = [xy[0], xy[1], -(mesh.vertices @ R.T)[:, 2].min() + lift]
-  return pose
+  return vertex_coloured(rng, mesh, patterns), size
 
 
 def _yaw(angle: float) -> np.ndarray:
@@ -100,15 +88,6 @@ def _yaw(angle: float) -> np.ndarray:
 def _random_rotation(rng: np.random.Generator) -> np.ndarray:
   q = rng.normal(size=4)
   return trimesh.transformations.quaternion_matrix(q / np.linalg.norm(q))[:3, :3]
-
-
-def _free_spot(rng, footprints, radius, spread, centre=(0.0, 0.0)) -> np.ndarray:
-  """Rejection-sample a floor position whose bounding circle is clear of the others."""
-  for _ in range(100):
-    xy = np.asarray(centre) + rng.uniform(-spread, spread, size=2)
-    if all(np.linalg.norm(xy - c) > radius + r + 0.02 for c, r in footprints):
-      return xy
-  return xy
 
 
 def _count(rng, cfg: SyntheticConfig, lo: int, hi: int) -> int:
@@ -126,9 +105,9 @@ def _collision(rng, cfg):
   for i in range(1, n):  # the struck cluster, upright on the floor
     mesh, size = meshes[i]
     radius = float(np.linalg.norm(mesh.vertices[:, :2], axis=1).max())
-    xy = _free_spot(rng, footprints, radius, 0.8)
+    xy = free_spot(rng, footprints, radius, 0.8)
     footprints.append((xy, radius))
-    bodies[i] = RigidBody(f"body{i + 1}", shapes[i], size, _resting(mesh, _yaw(rng.uniform(0, 2 * np.pi)), xy))
+    bodies[i] = RigidBody(f"body{i + 1}", shapes[i], size, resting_pose(mesh, _yaw(rng.uniform(0, 2 * np.pi)), xy))
   mesh, size = meshes[0]
   radius = float(np.linalg.norm(mesh.vertices[:, :2], axis=1).max())
   target_xy, target_r = footprints[int(rng.integers(len(footprints)))]
@@ -141,7 +120,7 @@ def _collision(rng, cfg):
   speed = rng.uniform(1.8, 3.0)
   velocity = np.concatenate([-d * speed, [0.0], rng.normal(scale=1.0, size=3)])
   bodies[0] = RigidBody(  # low friction: it slides (or rolls) into the cluster within a few frames
-    "body1", shapes[0], size, _resting(mesh, _yaw(heading), xy), velocity0=velocity, friction=0.3, priority=1
+    "body1", shapes[0], size, resting_pose(mesh, _yaw(heading), xy), velocity0=velocity, friction=0.3, priority=1
   )
   return shapes, meshes, bodies, None, {"warmup_frames": 0}, (1,)
 
@@ -159,9 +138,9 @@ def _drop(rng, cfg):
       xy = below[0] + rng.normal(scale=0.08, size=2)
       lift = below[2] + rng.uniform(0.02, 0.15)
     else:  # onto the floor, from a low height (it lands within a few frames)
-      xy = _free_spot(rng, [(p[0], p[1]) for p in placed], radius, 0.7)
+      xy = free_spot(rng, [(p[0], p[1]) for p in placed], radius, 0.7)
       lift = rng.uniform(0.05, 0.35)
-    pose = _resting(mesh, R, xy, lift=lift)
+    pose = resting_pose(mesh, R, xy, lift=lift)
     spin = np.concatenate([np.zeros(3), rng.normal(scale=2.0, size=3)])
     bodies.append(RigidBody(f"body{i + 1}", shapes[i], size, pose, velocity0=spin))
     placed.append((xy, radius, lift + float(np.ptp((mesh.vertices @ R.T)[:, 2]))))
@@ -200,9 +179,9 @@ def _agents(rng, cfg):
   bodies, footprints = [], []
   for i, (mesh, size) in enumerate(meshes):
     radius = float(np.linalg.norm(mesh.vertices[:, :2], axis=1).max())
-    xy = _free_spot(rng, footprints, radius, 1.0)
+    xy = free_spot(rng, footprints, radius, 1.0)
     footprints.append((xy, radius))
-    bodies.append(RigidBody(f"body{i + 1}", shapes[i], size, _resting(mesh, _yaw(rng.uniform(0, 2 * np.pi)), xy)))
+    bodies.append(RigidBody(f"body{i + 1}", shapes[i], size, resting_pose(mesh, _yaw(rng.uniform(0, 2 * np.pi)), xy)))
   controller = _AgentController(int(rng.integers(2**31)), n, cfg.frames)
   return shapes, meshes, bodies, None, {"warmup_frames": 0, "controller": controller}, (1,)
 
@@ -230,7 +209,7 @@ def _deformable(rng, cfg):
     mesh, size = _rigid(rng, "box", rng.uniform(0.2, 0.3), cfg.patterns)
     shapes.append("box")
     meshes.append((mesh, size))
-    bodies.append(RigidBody("body1", "box", size, _resting(mesh, _yaw(rng.uniform(0, 2 * np.pi)), (0.0, 0.0))))
+    bodies.append(RigidBody("body1", "box", size, resting_pose(mesh, _yaw(rng.uniform(0, 2 * np.pi)), (0.0, 0.0))))
     base = float(np.ptp(mesh.vertices[:, 2])) + 0.03
     footprints.append((np.zeros(2), 0.1))
   for _ in range(n):
@@ -241,7 +220,7 @@ def _deformable(rng, cfg):
     xy = (cloth_half + radius + rng.uniform(0.05, 0.4)) * np.array([np.cos(heading), np.sin(heading)])
     shapes.append(shape)
     meshes.append((mesh, size))
-    bodies.append(RigidBody(f"body{len(bodies) + 1}", shape, size, _resting(mesh, _yaw(heading), xy)))
+    bodies.append(RigidBody(f"body{len(bodies) + 1}", shape, size, resting_pose(mesh, _yaw(heading), xy)))
   c = CLOTH_GRID
   edge = [0, c - 1, c * (c - 1), c * c - 1, c // 2, c * (c // 2)]  # corners and edge midpoints
   grasp = int(edge[rng.integers(len(edge))])
@@ -294,21 +273,12 @@ def sample_physics_scene(seed: int, family: str, cfg: SyntheticConfig = Syntheti
       grasp_vertex=cloth_spec.grasp_vertex,
       grasp_targets=result.grasp_targets,
     )
-  centre = np.array([0.0, 0.0, 0.4])
-  kind, poses = sample_trajectory(rng, cfg.frames, cfg.trajectory_probs, centre)
-  poses[:, :3, 3] = centre + CAMERA_ZOOM * (poses[:, :3, 3] - centre)  # same view directions, nearer the action
-  K = intrinsics(cfg.size, rng.uniform(*cfg.fov_deg))
-  light = np.array([rng.uniform(-0.5, 0.5), rng.uniform(-0.5, 0.5), -1.0])
   return PhysicsScene(
     seed=seed,
     config=cfg,
     room=room,
     objects=objects,
-    K=K,
-    camera_poses=poses,
-    trajectory=kind,
-    light_direction=light / np.linalg.norm(light),
-    light_intensity=float(rng.uniform(2.0, 4.0)),
+    **sample_view(rng, cfg, zoom=CAMERA_ZOOM),
     family=family,
     driven=tuple(int(d) for d in driven),
     cloth=cloth,

@@ -12,8 +12,9 @@ import numpy as np
 import trimesh
 
 from data_pipeline.synthetic import textures
-from data_pipeline.synthetic.cameras import intrinsics, sample_trajectory
+from data_pipeline.synthetic.cameras import sample_view
 from data_pipeline.synthetic.config import SyntheticConfig
+from data_pipeline.synthetic.placement import free_spot, resting_pose
 
 SHAPES = ("box", "sphere", "cylinder", "capsule", "cone", "torus")
 _VERTEX_SPACING = 0.04  # objects are subdivided so vertex-colour patterns have detail
@@ -126,6 +127,11 @@ def _primitive(rng: np.random.Generator, shape: str, patterns: tuple[str, ...] =
     )
   else:
     raise ValueError(f"unknown shape {shape!r}")
+  return vertex_coloured(rng, mesh, patterns)
+
+
+def vertex_coloured(rng: np.random.Generator, mesh: trimesh.Trimesh, patterns: tuple[str, ...]) -> trimesh.Trimesh:
+  """The mesh subdivided (so vertex-colour patterns have detail) and coloured with a pattern."""
   vertices, faces = trimesh.remesh.subdivide_to_size(mesh.vertices, mesh.faces, max_edge=_VERTEX_SPACING * 3)
   mesh = trimesh.Trimesh(vertices, faces, process=True)
   colours = textures.pattern_field(rng, mesh.vertices, choices=patterns)
@@ -145,15 +151,10 @@ def _place_objects(rng: np.random.Generator, cfg: SyntheticConfig) -> list[Scene
     if shape in ("torus", "cylinder", "capsule") and rng.uniform() < 0.4:  # some lie on their side
       yaw = yaw @ trimesh.transformations.rotation_matrix(np.pi / 2, [1, 0, 0])
     radius = float(np.linalg.norm(mesh.vertices, axis=1).max())
-    # Rejection-sample a spot on the floor whose bounding circle is free.
-    for _ in range(50):
-      xy = rng.uniform(-1.4, 1.4, size=2)
-      if all(np.linalg.norm(xy - c) > radius + r for c, r in footprints):
-        break
+    # (no margin and 50 tries: the draws of earlier versions, so the procedural clips stay the same)
+    xy = free_spot(rng, footprints, radius, 1.4, margin=0.0, tries=50)
     footprints.append((xy, radius))
-    lowest = (mesh.vertices @ yaw[:3, :3].T)[:, 2].min()
-    pose0 = yaw.copy()
-    pose0[:3, 3] = [xy[0], xy[1], -lowest]
+    pose0 = resting_pose(mesh, yaw[:3, :3], xy)
     moving = rng.uniform() >= cfg.static_object_prob
     velocity, spin_axis, spin_rate = np.zeros(3), np.array([0.0, 0.0, 1.0]), 0.0
     if moving:
@@ -174,18 +175,4 @@ def sample_scene(seed: int, cfg: SyntheticConfig = SyntheticConfig()) -> Synthet
   rng = np.random.default_rng(seed)
   room = _room(rng, cfg.patterns)
   objects = _place_objects(rng, cfg)
-  centre = np.array([0.0, 0.0, 0.4])
-  kind, poses = sample_trajectory(rng, cfg.frames, cfg.trajectory_probs, centre)
-  K = intrinsics(cfg.size, rng.uniform(*cfg.fov_deg))
-  light = np.array([rng.uniform(-0.5, 0.5), rng.uniform(-0.5, 0.5), -1.0])
-  return SyntheticScene(
-    seed=seed,
-    config=cfg,
-    room=room,
-    objects=objects,
-    K=K,
-    camera_poses=poses,
-    trajectory=kind,
-    light_direction=light / np.linalg.norm(light),
-    light_intensity=float(rng.uniform(2.0, 4.0)),
-  )
+  return SyntheticScene(seed=seed, config=cfg, room=room, objects=objects, **sample_view(rng, cfg))
