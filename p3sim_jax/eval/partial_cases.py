@@ -19,7 +19,8 @@ from __future__ import annotations
 import numpy as np
 
 from p3sim_jax.eval.benchmark import BenchmarkError
-from p3sim_jax.eval.items import EvalItem, PredictorInput, validate_item
+from p3sim_jax.eval.clip_item import clip_item
+from p3sim_jax.eval.items import EvalItem
 from p3sim_jax.eval.partial_scores import undriven_region
 
 # Case name = the clip family; their clips: data_pipeline.synthetic.heldout.HELDOUT_CASES.
@@ -58,36 +59,22 @@ def partial_item_from_clip(clip, case: str, source_frame: int, target_frame: int
   present = {int(v) for v in np.unique(seg0)} | {int(v) for v in np.unique(seg1)}
   undriven = tuple(sorted(present - set(motions)))
   region = undriven_region(seg0, seg1, undriven)
-  inputs = PredictorInput(
-    name=f"{case}/{clip_name}/t{t0}-{t1}",
-    source_rgb=clip.rgb[t0][None].astype(np.float32),
-    source_poses=clip.poses[t0][None],
-    K=np.asarray(clip.K, np.float64),
-    target_pose=clip.poses[t1],
-    source_depth=clip.depth[t0][None].astype(np.float32),
-    source_seg=seg0,
+  return clip_item(
+    clip,
+    case,
+    clip_name,
+    t0,
+    t1,
+    seg0=seg0,
+    seg1=seg1,
     motions=motions,
     points=points,
     point_displacements=displacements,
-  )
-  return validate_item(
-    EvalItem(
-      inputs=inputs,
-      target_rgb=clip.rgb[t1].astype(np.float32),
-      prediction_file=f"{case}/{clip_name}/{t1:03d}.png",
-      target_seg=seg1,
-      edit_labels=undriven,  # edit adherence: where the undriven objects end up
-      regions={"undriven": region},
-      target_depth=clip.depth[t1].astype(np.float32),
-      meta={
-        "case": case,
-        "group": case,
-        "clip": clip_name,
-        "source_frame": t0,
-        "target_frame": t1,
-        "given_labels": sorted(motions),
-        "undriven_labels": list(undriven),
-        "undriven_fraction": float(region.mean()),
-      },
-    )
+    edit_labels=undriven,  # edit adherence: where the undriven objects end up
+    regions={"undriven": region},
+    meta={
+      "given_labels": sorted(motions),
+      "undriven_labels": list(undriven),
+      "undriven_fraction": float(region.mean()),
+    },
   )

@@ -22,7 +22,8 @@ from collections.abc import Callable
 import numpy as np
 
 from p3sim_jax.eval.benchmark import BenchmarkError
-from p3sim_jax.eval.items import EvalItem, PredictorInput, validate_item
+from p3sim_jax.eval.clip_item import clip_item
+from p3sim_jax.eval.items import EvalItem
 
 CASES = ("nvs", "object", "joint")  # their clips: data_pipeline.synthetic.heldout.HELDOUT_CASES
 
@@ -92,35 +93,18 @@ def item_from_clip(clip, case: str, source_frame: int, target_frame: int, clip_n
       if l != 0 and not _is_identity(m) and seg0 is not None and np.any(seg0 == l)
     )
   )
-  name = f"{case}/{clip_name}/t{t0}-{t1}"
-  inputs = PredictorInput(
-    name=name,
-    source_rgb=clip.rgb[t0][None].astype(np.float32),
-    source_poses=clip.poses[t0][None],
-    K=K,
-    target_pose=clip.poses[t1],
-    source_depth=clip.depth[t0][None].astype(np.float32),
-    source_seg=seg0,
+  return clip_item(
+    clip,
+    case,
+    clip_name,
+    t0,
+    t1,
+    seg0=seg0,
+    seg1=seg1,
     motions=motions,
-  )
-  return validate_item(
-    EvalItem(
-      inputs=inputs,
-      target_rgb=clip.rgb[t1].astype(np.float32),
-      prediction_file=f"{case}/{clip_name}/{t1:03d}.png",
-      target_seg=seg1,
-      edit_labels=edited,
-      regions={"covisible": cov, "disoccluded": ~cov},
-      target_depth=clip.depth[t1].astype(np.float32),
-      meta={
-        "case": case,
-        "group": case,
-        "clip": clip_name,
-        "source_frame": t0,
-        "target_frame": t1,
-        "covisible_fraction": float(cov.mean()),
-      },
-    )
+    edit_labels=edited,
+    regions={"covisible": cov, "disoccluded": ~cov},
+    meta={"covisible_fraction": float(cov.mean())},
   )
 
 
