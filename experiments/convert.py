@@ -62,7 +62,8 @@ def main(argv):
   d = summary.as_dict()
   print(
     f"convert {FORMAT.value}: {d['converted']} sequences -> {d['clips']} clips ({d['frames']} frames, "
-    f"{d['clips_per_s']:.2f} clips/s), {d['skipped_done']} already done, {d['bad_count']} bad"
+    f"{d['clips_per_s']:.2f} clips/s), {d['skipped_done']} already done, {d['bad_count']} bad, "
+    f"{d['short_count']} too short for a clip"
   )
   print(json.dumps(d, sort_keys=True))
 

@@ -2,17 +2,22 @@
 
 Streaming: a sequence's frames are decoded one window at a time (`frames_per_clip` frames
 after taking every `frame_stride`-th), turned into a clip and written; only that window is
-ever in memory. A trailing window shorter than `frames_per_clip` is dropped.
+ever in memory. A trailing window shorter than `frames_per_clip` is dropped; a sequence too
+short for a single clip is named in the summary (`short`) and not marked done.
 
 All or nothing per sequence: when a frame or row of a sequence turns out bad, the clips
 already written for it are removed, the sequence is named in the summary (or the run stops,
 without skip_bad), and a marker `.converted/<sequence>.json` is written only after every
 clip of a sequence is in place, so a rerun skips finished sequences and redoes the rest.
+The marker records the settings that shape the clips (`CLIP_SETTINGS` and the format): a
+rerun with other settings into the same folder is an error naming the setting, never a
+silent skip of sequences whose clips were made differently.
 """
 
 from __future__ import annotations
 
 import dataclasses
+import itertools
 import json
 import logging
 import os
@@ -30,6 +35,7 @@ from data_pipeline.estimators import ClipEstimators, complete_clip
 log = logging.getLogger(__name__)
 MARKERS = ".converted"
 SUMMARY = "convert_summary.json"
+CLIP_SETTINGS = ("size", "frames_per_clip", "frame_stride")  # ConvertConfig fields the clips depend on
 
 
 @dataclasses.dataclass(frozen=True)
@@ -49,6 +55,10 @@ class ConvertConfig:
       raise ValueError(f"frame_stride must be >= 1, got {self.frame_stride}")
 
 
+class ShortSequence(ConvertError):
+  """A sequence with too few frames for one clip: reported, not marked done, not bad input."""
+
+
 @dataclasses.dataclass
 class ConvertSummary:
   format: str = ""
@@ -58,11 +68,13 @@ class ConvertSummary:
   clips: int = 0
   frames: int = 0
   bad: dict[str, str] = dataclasses.field(default_factory=dict)  # sequence -> reason
+  short: dict[str, str] = dataclasses.field(default_factory=dict)  # sequence -> why it gave no clip
   seconds: float = 0.0
 
   def as_dict(self) -> dict:
     d = dataclasses.asdict(self)
     d["bad_count"] = len(self.bad)
+    d["short_count"] = len(self.short)
     d["clips_per_s"] = self.clips / self.seconds if self.seconds else 0.0
     return d
 
@@ -123,14 +135,37 @@ class ClipWriter:
   def _marker(self, seq: str) -> str:
     return os.path.join(self.out, MARKERS, f"{seq}.json")
 
+  def settings(self) -> dict:
+    return {"format": self.fmt, **{k: getattr(self.cfg, k) for k in CLIP_SETTINGS}}
+
   def is_done(self, seq: str) -> bool:
-    return os.path.isfile(self._marker(seq))
+    """Whether `seq` was converted; ConvertError if it was, with other settings."""
+    path = self._marker(seq)
+    if not os.path.isfile(path):
+      return False
+    try:
+      with open(path) as f:
+        made_with = json.load(f).get("settings")
+    except (OSError, ValueError) as e:
+      raise ConvertError(f"{path}: unreadable marker of a converted sequence: {e}") from e
+    if not isinstance(made_with, dict):
+      raise ConvertError(f"{path}: the marker does not record the settings its clips were made with")
+    for k, v in self.settings().items():
+      if made_with.get(k) != v:
+        raise ConvertError(
+          f"{self.out}: sequence {seq!r} was converted with {k}={made_with.get(k)!r}, this run has {k}={v!r} "
+          f"(convert into another folder, or remove {path} and its clips)"
+        )
+    return True
 
   def write_sequence(self, seq: SourceSequence) -> dict[str, int]:
-    """Write every clip of `seq` ({name: frames}); on any error remove them again and re-raise."""
+    """Write every clip of `seq` ({name: frames}); on any error remove them again and re-raise.
+    ShortSequence when the sequence is too short for one clip (nothing written, no marker)."""
     written: dict[str, int] = {}
+    seen = itertools.count()  # source frames iterated (next(seen) afterwards: their number)
+    frames = (ref for ref, _ in zip(seq.frames(), seen))
     try:
-      for w, window in enumerate(windows(seq.frames(), self.cfg.frames_per_clip, self.cfg.frame_stride)):
+      for w, window in enumerate(windows(frames, self.cfg.frames_per_clip, self.cfg.frame_stride)):
         name = f"{seq.name}_{w:04d}"
         clip = assemble_clip(window, self.cfg.size, name, dict(seq.meta, dataset=self.fmt, sequence=seq.name))
         clip = complete_clip(clip, self.est)
@@ -140,7 +175,10 @@ class ClipWriter:
       for name in written:
         shutil.rmtree(os.path.join(self.out, name), ignore_errors=True)
       raise
-    _write_json(self._marker(seq.name), {"sequence": seq.name, "clips": written})
+    if not written:
+      need = max(self.cfg.frames_per_clip, 2)
+      raise ShortSequence(f"{next(seen)} frames (frame_stride {self.cfg.frame_stride}) give no clip of {need} frames")
+    _write_json(self._marker(seq.name), {"sequence": seq.name, "clips": written, "settings": self.settings()})
     return written
 
   def run(self, sequences: Iterable[SourceSequence], progress: Callable | None = None) -> ConvertSummary:
@@ -156,6 +194,9 @@ class ClipWriter:
       else:
         try:
           clips = self.write_sequence(seq)
+        except ShortSequence as e:
+          log.warning("sequence %s gives no clip: %s", seq.name, e)
+          summary.short[seq.name] = str(e)
         except (ConvertError, ClipFormatError, ValueError) as e:
           if not self.cfg.skip_bad:
             raise ConvertError(f"sequence {seq.name!r}: {e}") from e

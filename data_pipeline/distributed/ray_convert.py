@@ -19,14 +19,14 @@ from collections.abc import Callable
 import numpy as np
 
 from data_pipeline.convert import FORMATS, ConvertError
-from data_pipeline.convert.writer import SUMMARY, ClipWriter, ConvertConfig, ConvertSummary, _write_json
+from data_pipeline.convert.writer import SUMMARY, ClipWriter, ConvertConfig, ConvertSummary, ShortSequence, _write_json
 from data_pipeline.estimators import ClipEstimators
 
 log = logging.getLogger(__name__)
 
 
 class ConvertSequences:
-  """Ray Data UDF (one actor per worker): rows {sequence} -> {name, status, clips, frames, reason}."""
+  """Ray Data UDF (one actor per worker): rows {sequence} -> {name, status (converted, skipped, short, bad), clips, frames, reason}."""
 
   def __init__(self, fmt: str, out: str, cfg: ConvertConfig, estimator_specs: dict):
     self.writer = ClipWriter(out, cfg, ClipEstimators.from_specs(**estimator_specs), fmt)
@@ -40,6 +40,8 @@ class ConvertSequences:
       else:
         try:
           clips = self.writer.write_sequence(seq)
+        except ShortSequence as e:  # nothing written, not marked done
+          status, reason = "short", str(e)
         except ValueError as e:  # ConvertError, ClipFormatError, EstimationError: named, rolled back
           status, reason = "bad", f"{type(e).__name__}: {e}"
       for k, v in zip(out, (seq.name, status, len(clips), sum(clips.values()), reason)):
@@ -96,6 +98,9 @@ def convert_ray(
         summary.frames += int(rec["frames"])
       elif status == "skipped":
         summary.skipped_done += 1
+      elif status == "short":
+        log.warning("sequence %s gives no clip: %s", name, rec["reason"])
+        summary.short[name] = str(rec["reason"])
       else:
         summary.bad[name] = str(rec["reason"])
       if bar is not None:
