@@ -3,6 +3,7 @@
 import gzip
 import json
 import os
+import shutil
 
 import numpy as np
 import pytest
@@ -16,7 +17,7 @@ from _convert_fixtures import (
 )
 from PIL import Image
 
-from data_pipeline.clip_format import list_clips
+from data_pipeline.clip_format import list_clips, load_clip
 from data_pipeline.convert import ConvertConfig, ConvertError, convert
 
 pytest.importorskip("cv2")
@@ -57,13 +58,71 @@ def test_re10k_short_row_and_non_rigid_pose(tmp_path):
     convert("re10k", str(tmp_path / "src"), str(tmp_path / "out"), CFG)
 
 
-def test_re10k_row_count_differs_from_frames(tmp_path):
+def test_re10k_row_without_its_image_names_the_line(tmp_path):
   cam = write_re10k(str(tmp_path / "src"))
   frames = str(tmp_path / "src" / "frames" / "seq_a")
-  os.remove(os.path.join(frames, sorted(os.listdir(frames))[2]))
-  with pytest.raises(ConvertError, match="6 camera rows but 5 frames"):
+  os.remove(os.path.join(frames, sorted(os.listdir(frames))[4]))  # in the second clip
+  out = str(tmp_path / "out")
+  with pytest.raises(ConvertError, match=rf"{cam}:6: no frame 1133464\.\* .*\(1 of 6 camera rows have no image\)"):
+    convert("re10k", str(tmp_path / "src"), out, CFG)
+  assert list_clips(out) == []  # found before the first clip is written
+
+
+def test_re10k_more_images_than_rows_uses_the_rows_timestamps(tmp_path):
+  # All of a video's frames extracted, the camera file naming some: the rows pick theirs.
+  write_re10k(str(tmp_path / "src"))
+  frames = str(tmp_path / "src" / "frames" / "seq_a")
+  first = os.path.join(frames, sorted(os.listdir(frames))[0])
+  for ts in (999000, 1016683, 1500000):  # before, between and after the rows' timestamps
+    shutil.copy(first, os.path.join(frames, f"{ts}.png"))
+  s = convert("re10k", str(tmp_path / "src"), str(tmp_path / "out"), CFG)
+  assert s.converted == 1 and s.clips == 2
+  clips = [load_clip(p) for p in list_clips(str(tmp_path / "out"))]
+  stamps = [ts for c in clips for ts in c.meta["timestamp_us"]]
+  assert stamps == [1000000 + 33366 * i for i in range(6)]
+
+
+def test_re10k_png_and_jpg_of_one_timestamp_is_an_error(tmp_path):
+  write_re10k(str(tmp_path / "src"))
+  frames = str(tmp_path / "src" / "frames" / "seq_a")
+  Image.open(os.path.join(frames, "1033366.png")).save(os.path.join(frames, "1033366.jpg"))
+  with pytest.raises(ConvertError, match=r"two images of timestamp 1033366: 1033366\.jpg and 1033366\.png"):
     convert("re10k", str(tmp_path / "src"), str(tmp_path / "out"), CFG)
-  assert os.path.exists(cam)
+
+
+def test_sequence_too_short_for_a_clip_is_named_and_not_marked_done(tmp_path):
+  src, out = str(tmp_path / "src"), str(tmp_path / "out")
+  write_re10k(src, "long")
+  write_re10k(src, "short", n=2)
+  for _ in range(2):  # a rerun tries it again: it was never marked done
+    s = convert("re10k", src, out, CFG)
+    assert s.converted + s.skipped_done == 1 and s.bad == {}
+    assert list(s.short) == ["train__short"] and "2 frames" in s.short["train__short"]
+  assert s.skipped_done == 1 and not os.path.exists(os.path.join(out, ".converted", "train__short.json"))
+  with open(os.path.join(out, "convert_summary.json")) as f:
+    assert json.load(f)["short_count"] == 1
+
+
+def test_rerun_with_other_clip_settings_is_an_error_naming_the_setting(tmp_path):
+  src, out = str(tmp_path / "src"), str(tmp_path / "out")
+  write_re10k(src)
+  convert("re10k", src, out, CFG)
+  with pytest.raises(
+    ConvertError, match=r"'train__seq_a' was converted with frames_per_clip=3, this run has frames_per_clip=2"
+  ):
+    convert("re10k", src, out, ConvertConfig(size=32, frames_per_clip=2))
+  with pytest.raises(ConvertError, match="size=32, this run has size=48"):
+    convert("re10k", src, out, ConvertConfig(size=48, frames_per_clip=3, skip_bad=True))  # not a bad sequence
+  assert convert("re10k", src, out, ConvertConfig(size=32, frames_per_clip=3, max_sequences=5)).skipped_done == 1
+  marker = os.path.join(out, ".converted", "train__seq_a.json")
+  with open(marker) as f:
+    made = json.load(f)
+  assert made["settings"] == {"format": "re10k", "size": 32, "frames_per_clip": 3, "frame_stride": 1}
+  del made["settings"]  # a marker that does not say how its clips were made is not trusted
+  with open(marker, "w") as f:
+    json.dump(made, f)
+  with pytest.raises(ConvertError, match="does not record the settings"):
+    convert("re10k", src, out, CFG)
 
 
 def test_truncated_frame_names_the_file_and_writes_nothing(tmp_path):

@@ -6,6 +6,10 @@ Layout (the public release's camera files; frames extracted by timestamp):
         timestamp_us fx fy cx cy k1 k2 r00 r01 r02 t0 r10 r11 r12 t1 r20 r21 r22 t2
     SRC/frames/<sequence>/<timestamp_us>.{png,jpg}   (or --frames_dir/<sequence>/...)
 
+The frames folder may hold more images than the camera file has rows (commonly every frame of
+the video is extracted): the rows' timestamps pick the frames. A row without its image, or a
+timestamp with two images (a .png and a .jpg), is an error.
+
 Intrinsics are normalised by the image width / height (cx = 0.5 is the centre, measured from
 the image corner); the 3x4 matrix is camera-from-world with OpenCV axes (as in ORB-SLAM,
 which produced them). Here: K in pixels of each frame with centres at integers
@@ -82,9 +86,13 @@ def _frame_files(frames_dir: str) -> dict[int, str]:
   if not os.path.isdir(frames_dir):
     raise ConvertError(f"{frames_dir}: frames folder not found")
   out = {}
-  for f in os.listdir(frames_dir):
+  for f in sorted(os.listdir(frames_dir)):
     stem, ext = os.path.splitext(f)
     if ext.lower() in IMAGE_EXTS and stem.isdigit():
+      if int(stem) in out:
+        raise ConvertError(
+          f"{frames_dir}: two images of timestamp {int(stem)}: {os.path.basename(out[int(stem)])} and {f}"
+        )
       out[int(stem)] = os.path.join(frames_dir, f)
   return out
 
@@ -92,14 +100,16 @@ def _frame_files(frames_dir: str) -> dict[int, str]:
 def _frames(camera_file: str, frames_dir: str) -> Iterator[LazyFrame]:
   rows = parse_camera_file(camera_file)
   files = _frame_files(frames_dir)
-  if len(files) != len(rows):
+  # Checked before the first frame is yielded: a missing image never costs written clips.
+  missing = [row for row in rows if row["timestamp"] not in files]
+  if missing:
+    row = missing[0]
     raise ConvertError(
-      f"{camera_file}: {len(rows)} camera rows but {len(files)} frames in {frames_dir} (row count differs from frames)"
+      f"{where(camera_file, row['line'])}: no frame {row['timestamp']}.* in {frames_dir} "
+      f"({len(missing)} of {len(rows)} camera rows have no image)"
     )
   for i, row in enumerate(rows):
-    path = files.get(row["timestamp"])
-    if path is None:
-      raise ConvertError(f"{where(camera_file, row['line'])}: no frame {row['timestamp']}.* in {frames_dir}")
+    path = files[row["timestamp"]]
 
     def load(row=row, path=path) -> RawFrame:
       rgb = read_image(path)
