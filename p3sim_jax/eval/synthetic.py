@@ -22,23 +22,10 @@ from collections.abc import Callable
 import numpy as np
 
 from p3sim_jax.eval.benchmark import BenchmarkError
-from p3sim_jax.eval.items import EvalItem, PredictorInput, validate_item
+from p3sim_jax.eval.clip_item import clip_item
+from p3sim_jax.eval.items import EvalItem
 
-CASES = ("nvs", "object", "joint")
-# SyntheticConfig overrides per case; trajectory_probs in the order
-# ("static", "pan", "dolly", "orbit", "mixed") of data_pipeline.synthetic.config.TRAJECTORIES.
-CASE_OVERRIDES = {
-  "nvs": {"static_object_prob": 1.0, "trajectory_probs": (0.0, 0.25, 0.25, 0.25, 0.25)},
-  "object": {"static_object_prob": 0.0, "trajectory_probs": (1.0, 0.0, 0.0, 0.0, 0.0)},
-  "joint": {"static_object_prob": 0.0, "trajectory_probs": (0.0, 0.25, 0.25, 0.25, 0.25)},
-}
-# Held-out seeds: case c, clip i uses HELDOUT_SEED_BASE + 1000 * case_index + i, far from
-# the small seeds training data is generated from.
-HELDOUT_SEED_BASE = 10_000_000
-
-
-def heldout_seed(case: str, index: int) -> int:
-  return HELDOUT_SEED_BASE + 1000 * CASES.index(case) + index
+CASES = ("nvs", "object", "joint")  # their clips: data_pipeline.synthetic.heldout.HELDOUT_CASES
 
 
 def _is_identity(m: np.ndarray, atol: float = 1e-6) -> bool:
@@ -106,35 +93,18 @@ def item_from_clip(clip, case: str, source_frame: int, target_frame: int, clip_n
       if l != 0 and not _is_identity(m) and seg0 is not None and np.any(seg0 == l)
     )
   )
-  name = f"{case}/{clip_name}/t{t0}-{t1}"
-  inputs = PredictorInput(
-    name=name,
-    source_rgb=clip.rgb[t0][None].astype(np.float32),
-    source_poses=clip.poses[t0][None],
-    K=K,
-    target_pose=clip.poses[t1],
-    source_depth=clip.depth[t0][None].astype(np.float32),
-    source_seg=seg0,
+  return clip_item(
+    clip,
+    case,
+    clip_name,
+    t0,
+    t1,
+    seg0=seg0,
+    seg1=seg1,
     motions=motions,
-  )
-  return validate_item(
-    EvalItem(
-      inputs=inputs,
-      target_rgb=clip.rgb[t1].astype(np.float32),
-      prediction_file=f"{case}/{clip_name}/{t1:03d}.png",
-      target_seg=seg1,
-      edit_labels=edited,
-      regions={"covisible": cov, "disoccluded": ~cov},
-      target_depth=clip.depth[t1].astype(np.float32),
-      meta={
-        "case": case,
-        "group": case,
-        "clip": clip_name,
-        "source_frame": t0,
-        "target_frame": t1,
-        "covisible_fraction": float(cov.mean()),
-      },
-    )
+    edit_labels=edited,
+    regions={"covisible": cov, "disoccluded": ~cov},
+    meta={"covisible_fraction": float(cov.mean())},
   )
 
 
