@@ -102,7 +102,8 @@ def user_scene(inp, size: int):
   """A UserScene from config.input (validated: shapes, labels, points, deformables)."""
   from experiments.simulate_tasks import UserScene
   from p3sim_jax.simulator import check_frame
-  from p3sim_jax.simulator.partial import PointPrompt, check_known, check_points
+  from p3sim_jax.simulator.partial import check_known, check_points
+  from p3sim_jax.simulator.types import PointPrompt
 
   rgb = _load(inp.rgb, "rgb")
   depth = _load(inp.depth, "depth") if inp.depth else None

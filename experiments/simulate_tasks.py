@@ -19,8 +19,8 @@ import numpy as np
 from p3sim_jax.eval.partial_scores import undriven_scores
 from p3sim_jax.simulator import check_frame
 from p3sim_jax.simulator.amodal import amodal_step, object_centre, orbit_poses
-from p3sim_jax.simulator.partial import PointPrompt
 from p3sim_jax.simulator.task_figures import depth_tile, flow_tile, labels_tile, outline, panel_grid, write_animation
+from p3sim_jax.simulator.types import PointPrompt
 
 
 @dataclasses.dataclass

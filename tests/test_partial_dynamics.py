@@ -11,9 +11,10 @@ from data_pipeline.synthetic import SyntheticConfig
 from data_pipeline.synthetic.physics_clip import generate_physics_clip
 from geometry.conditioning import HIT_SURFACE
 from p3sim_jax.sequence import parse
-from p3sim_jax.simulator import check_frame
+from p3sim_jax.simulator import PartialItem, check_frame
 from p3sim_jax.simulator.amodal import amodal_step, orbit_poses
-from p3sim_jax.simulator.partial import PartialDynamics, PointPrompt, splat_labels
+from p3sim_jax.simulator.partial import PartialDynamics, splat_labels
+from p3sim_jax.simulator.types import PointPrompt
 
 SIZE = _tiny_sim.SIZE
 
@@ -80,7 +81,7 @@ def test_sampled_flow_decodes_and_given_flow_is_exact(step, pd, vocab):
   )
   grid = s.code_grid(vocab, "flow", 1)
   assert np.all(grid >= 0)  # evidence + sampled: every patch
-  decoded = pd.sim._decode("flow", grid)
+  decoded = pd.sim.decode("flow", grid)
   free = ~step.flow_known
   np.testing.assert_allclose(step.flow[:, free], decoded[:, free], atol=1e-6)
   assert (
@@ -96,6 +97,31 @@ def test_same_key_same_future(pd, clip, src, step):
   other = pd.step(src, clip.poses[1], known, key=6)  # another future
   assert not np.array_equal(other.rgb, step.rgb) and not np.array_equal(other.flow, step.flow)
   np.testing.assert_array_equal(other.flow[:, step.flow_known], step.flow[:, step.flow_known])  # the given part stays
+
+
+def test_batch_equals_separate_steps(pd, clip, src, step):
+  # known object motion; unknown object motion with a point prompt (each sampled on its own
+  # with the same key in the fixture and below): one sampler call, each item as its single step
+  known = {0: np.eye(4), 1: clip.motions(0, 1)[1]}
+  yx = np.argwhere(src.seg == 1)[0]
+  points = PointPrompt(np.array([[yx[1], yx[0]]], np.float64), np.array([[0.05, 0.0, 0.0]]))
+  items = [PartialItem(src, clip.poses[1], known, key=5), PartialItem(src, clip.poses[2], {}, points, key=8)]
+  outs = pd.step_many(items)
+  singles = [step, pd.step(src, clip.poses[2], {}, points, key=8)]
+  for got, want in zip(outs, singles, strict=True):
+    np.testing.assert_array_equal(got.samples.tokens, want.samples.tokens)
+    np.testing.assert_array_equal(got.prompt.prompt.evidence.tokens, want.prompt.prompt.evidence.tokens)
+    np.testing.assert_allclose(got.samples.logprobs, want.samples.logprobs, rtol=1e-6, atol=1e-6)
+    # the codecs' floats of a 2-frame batch and of 1 may round differently in the last bit
+    np.testing.assert_allclose(got.rgb, want.rgb, rtol=1e-6, atol=1e-6)
+    np.testing.assert_allclose(got.depth, want.depth, rtol=1e-5, atol=1e-6)
+    np.testing.assert_allclose(got.flow, want.flow, rtol=1e-5, atol=1e-5)
+    np.testing.assert_array_equal(got.flow_known, want.flow_known)
+    np.testing.assert_array_equal(got.seg, want.seg)
+    assert got.timings["batch"] == 2 and want.timings["batch"] == 1
+  assert outs[0].samples.tokens.tobytes() != outs[1].samples.tokens.tobytes()
+  with pytest.raises(ValueError, match="item 1 of the batch: .*not in the source labels"):
+    pd.step_many([items[0], PartialItem(src, clip.poses[1], {99: np.eye(4)})])
 
 
 def test_point_prompt_moves_its_patch(pd, clip, src):

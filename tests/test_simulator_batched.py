@@ -18,6 +18,7 @@ from test_simulator import VOCAB, random_codec
 from data_pipeline.synthetic import SyntheticConfig, generate_clip
 from geometry import MemoryConfig
 from p3sim_jax.eval.synthetic import CASE_OVERRIDES
+from p3sim_jax.sampling.sampler import rules_for_rows
 from p3sim_jax.simulator import Simulator, SimulatorConfig, StepItem, check_frame
 from p3sim_jax.simulator.compiles import CompileCounter
 from p3sim_jax.train import sharding as sharding_lib
@@ -99,7 +100,10 @@ def batch8(sim, clips):
 
 def test_batch_equals_separate_steps(sim, batch8):
   items, outs = batch8
-  assert dict(sim.sampler._rules_for(8))["batch"] == ("data", "fsdp")  # the 8 rows split over the mesh
+  assert dict(rules_for_rows(sim.sampler.mesh, sim.sampler.rules, 8))["batch"] == (
+    "data",
+    "fsdp",
+  )  # the 8 rows split over the mesh
   singles = one_by_one(sim, items)
   for got, want in zip(outs, singles):
     assert_same_step(got, want)

@@ -23,7 +23,8 @@ import dataclasses
 import numpy as np
 
 from p3sim_jax.simulator.frame import Frame, check_frame
-from p3sim_jax.simulator.partial import PartialDynamics, PartialStepResult
+from p3sim_jax.simulator.partial import PartialDynamics
+from p3sim_jax.simulator.types import PartialStepResult
 
 
 @dataclasses.dataclass

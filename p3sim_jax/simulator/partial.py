@@ -14,6 +14,11 @@ thinks the rest moves), the missing target depth, and every target RGB patch.
     out = pd.step(src, target_pose, known={0: I, 3: M}, points=PointPrompt(xy, d), key=0, num_samples=4)
     out.flow (S, H, W, 2) decoded (exact where given), out.seg (S, H, W) labels moved by it,
     out.flow_known / out.prompt.flow_evidence: where motion was given (pixels / patches)
+    outs = pd.step_many([PartialItem(src_a, pose_a, known_a, key=1), PartialItem(src_b, pose_b, key=2)])
+
+A batch of B steps (`step_many`) samples every item's prompt in one sampler call and runs each
+codec once per modality, with the Simulator's own pieces (key split, codecs, batch padding,
+decoded fields); item i gets what `step` gives it with the same key.
 
 A point prompt fixes the flow of its 16x16 patch: the patch's pixels whose motion Gamma
 does not know take the point's 3D displacement (the patch moves locally with the contact),
@@ -23,27 +28,22 @@ target patch. The known-dynamics pathway (Simulator.step, Rollout) is untouched.
 
 from __future__ import annotations
 
-import dataclasses
 import time
+from collections.abc import Sequence
 
 import jax
 import numpy as np
 
 from geometry import Conditioning, rgb_evidence, validation
 from geometry.conditioning import HIT_SURFACE
-from p3sim_jax.sampling import SampleResult
 from p3sim_jax.sampling.keys import as_key
-from p3sim_jax.sequence import Prompt, Segment, build_prompt
+from p3sim_jax.sequence import Segment, build_prompt
 from p3sim_jax.simulator.composite import composite, composite_weight
+from p3sim_jax.simulator.fill import fill_decoded
 from p3sim_jax.simulator.frame import Frame, check_frame
 from p3sim_jax.simulator.prompt import SlotLayout
-from p3sim_jax.simulator.simulator import Simulator, check_rendered_rgb
-
-
-@dataclasses.dataclass(frozen=True)
-class PointPrompt:
-  pixels: np.ndarray  # (N, 2) float (x, y) source pixel coordinates (x = column)
-  displacements: np.ndarray  # (N, 3) world-frame 3D displacement, source -> target
+from p3sim_jax.simulator.simulator import Simulator, check_rendered_rgb, split_step_key
+from p3sim_jax.simulator.types import PartialItem, PartialPrompt, PartialStepResult, PointPrompt
 
 
 def check_points(points: PointPrompt | None, source: Frame) -> PointPrompt | None:
@@ -117,18 +117,6 @@ def splat_labels(seg: np.ndarray, depth: np.ndarray, flow: np.ndarray) -> np.nda
   return out
 
 
-@dataclasses.dataclass
-class PartialPrompt:
-  prompt: Prompt
-  layout: SlotLayout
-  flow_evidence: np.ndarray  # (G, G) bool: flow patches given (known motion or point prompts)
-  depth_evidence: np.ndarray  # (G, G) bool
-  flow_query: np.ndarray  # (G, G) bool: flow patches Psi samples
-  depth_query: np.ndarray
-  counts: dict
-  rgb_evidence: np.ndarray | None = None  # (G, G) bool: target-RGB patches given (Gamma's render)
-
-
 def partial_prompt(
   vocab,
   rng,
@@ -181,27 +169,6 @@ def partial_prompt(
   return PartialPrompt(prompt, layout, flow_ev, depth_ev, flow_q, depth_q, counts, rgb_ev)
 
 
-@dataclasses.dataclass
-class PartialStepResult:
-  rgb: np.ndarray  # (S, H, W, 3)
-  depth: np.ndarray  # (S, H, W)
-  flow: np.ndarray  # (S, H, W, 2) source grid: given where flow_known, sampled elsewhere
-  seg: np.ndarray | None  # (S, H, W) target labels (source labels moved by each sample's flow)
-  flow_known: np.ndarray  # (H, W) bool: pixels whose motion was given
-  conditioning: Conditioning  # Gamma's output for the known motions (before the point prompts)
-  prompt: PartialPrompt
-  known: dict  # the motions that were given (background included)
-  points: PointPrompt | None
-  target_pose: np.ndarray
-  samples: SampleResult
-  timings: dict
-
-  def frame(self, sample: int = 0, K=None) -> Frame:
-    return Frame(
-      self.rgb[sample], self.depth[sample], K, self.target_pose, None if self.seg is None else self.seg[sample]
-    )
-
-
 class PartialDynamics:
   """The partial-dynamics pathway on a Simulator's sampler, vocabulary and codecs."""
 
@@ -232,84 +199,140 @@ class PartialDynamics:
     shown (default all; amodal completion hides the removed object's). conditioning: Gamma's
     output when the caller made it. sample_flow: query the flow of the other patches (default:
     the instance's)."""
-    sim, vocab = self.sim, self.sim.vocab
+    item = PartialItem(
+      source, target_pose, known, points, key, tuple(deformable), context_keep, conditioning, sample_flow
+    )
+    return self.step_many([item], num_samples=num_samples)[0]
+
+  def _check_item(self, item: PartialItem):
+    sim = self.sim
+    if not isinstance(item, PartialItem):
+      raise ValueError(f"items must be PartialItems, got {type(item).__name__}")
+    source = item.source
     if not isinstance(source, Frame):
       raise ValueError(f"source must be a Frame (Simulator.frame builds one), got {type(source).__name__}")
     source = check_frame(source.rgb, source.depth, source.K, source.pose, source.seg, size=sim.image_size)
-    target_pose = validation.check_se3("target_pose", target_pose)
-    known = check_known(known, source, deformable)
-    points = check_points(points, source)
-    if int(num_samples) < 1:
-      raise ValueError(f"num_samples must be >= 1, got {num_samples}")
-    layout = SlotLayout.for_step(vocab, False)
-    order_key, sample_key = jax.random.split(as_key(key))
-    rng = np.random.default_rng(np.asarray(jax.random.key_data(order_key)).astype(np.uint32))
-    t = {}
-    t0 = time.perf_counter()
-    cond = conditioning if conditioning is not None else sim.condition(source, target_pose, known)
-    if cond.depth.shape != source.size:
+    target_pose = validation.check_se3("target_pose", item.target_pose)
+    known = check_known(item.known, source, item.deformable)
+    points = check_points(item.points, source)
+    g = sim.vocab.grid
+    keep = item.context_keep
+    if keep is not None and (np.shape(keep) != (g, g) or np.asarray(keep).dtype != bool):
+      raise ValueError(f"context_keep must be a ({g}, {g}) bool patch mask, got {np.shape(keep)}")
+    cond = item.conditioning
+    if cond is not None and cond.depth.shape != source.size:
       raise ValueError(f"conditioning is {cond.depth.shape}, the source frame {source.size}")
-    g = vocab.grid
-    if context_keep is not None and (np.shape(context_keep) != (g, g) or np.asarray(context_keep).dtype != bool):
-      raise ValueError(f"context_keep must be a ({g}, {g}) bool patch mask, got {np.shape(context_keep)}")
-    patch = vocab.patch_size
-    flow, flow_known, point_patches = point_flow(source, target_pose, cond, points, patch)
-    flow_ev = flow_known.reshape(g, patch, g, patch).all(axis=(1, 3)) | point_patches
-    depth_ev = cond.patch_valid(patch, "depth")
-    cfg = sim.config
-    check_rendered_rgb(cfg, cond)
-    # Gamma renders colour only where motion is known (labels in `known`), as it does depth.
-    ev = rgb_evidence(cond, patch, cfg.evidence_rule()) if cfg.renders_rgb else None
-    rgb_ev = ev.patches if cfg.rgb_evidence == "geometry" else None
-    t["geometry"] = time.perf_counter() - t0
+    if cond is not None:
+      check_rendered_rgb(sim.config, cond)
+    return source, target_pose, known, points, as_key(item.key)
+
+  def _check_items(self, items: Sequence[PartialItem]) -> list:
+    if not items:
+      raise ValueError("no items to step")
+    out = []
+    for i, item in enumerate(items):
+      try:
+        out.append(self._check_item(item))
+      except (ValueError, TypeError) as e:
+        if len(items) == 1:
+          raise
+        raise (TypeError if isinstance(e, TypeError) else ValueError)(f"item {i} of the batch: {e}") from e
+    return out
+
+  def step_many(
+    self, items: Sequence[PartialItem], *, num_samples: int = 1, pad_to: int | None = None
+  ) -> list[PartialStepResult]:
+    """`step` for B items at once: one sampler call for all B * num_samples rows, each codec
+    once per modality. Item i's PartialStepResult equals `step` of it with the same key.
+    pad_to: as Simulator.step_many (a shorter batch reuses the compiled shapes of a full one)."""
+    sim, vocab, cfg = self.sim, self.sim.vocab, self.sim.config
+    num_samples = int(num_samples)
+    items = list(items)
+    checked = self._check_items(items)
+    b = len(items)
+    padded = sim.padded_batch(b, num_samples, pad_to)
+    layout = SlotLayout.for_step(vocab, False)
+    patch, g = vocab.patch_size, vocab.grid
+    evidence = cfg.rgb_evidence == "geometry"
+
+    geo = []  # per item: (cond, flow, flow_known, flow_ev, depth_ev, rgb evidence, seconds)
+    for item, (source, target_pose, known, points, _) in zip(items, checked):
+      t0 = time.perf_counter()
+      cond = item.conditioning if item.conditioning is not None else sim.condition(source, target_pose, known)
+      flow, flow_known, point_patches = point_flow(source, target_pose, cond, points, patch)
+      flow_ev = flow_known.reshape(g, patch, g, patch).all(axis=(1, 3)) | point_patches
+      check_rendered_rgb(cfg, cond)
+      # Gamma renders colour only where motion is known (labels in `known`), as it does depth.
+      ev = rgb_evidence(cond, patch, cfg.evidence_rule()) if cfg.renders_rgb else None
+      geo.append((cond, flow, flow_known, flow_ev, cond.patch_valid(patch, "depth"), ev, time.perf_counter() - t0))
 
     t0 = time.perf_counter()
-    rgb_all = sim._encode("rgb", np.stack([source.rgb] + ([ev.image] if rgb_ev is not None else [])))
-    rgb_codes = rgb_all[0]
-    depth_codes = sim._encode("depth", np.stack([source.depth, cond.depth])[..., None])
-    flow_codes = sim._encode("flow", flow[None])[0]
-    t["encode"] = time.perf_counter() - t0
-    pp = partial_prompt(
-      vocab,
-      rng,
-      layout,
-      rgb=rgb_codes,
-      depth=depth_codes[0] if self.source_depth else None,
-      flow=flow_codes,
-      flow_ev=flow_ev,
-      depth_sparse=depth_codes[1],
-      depth_ev=depth_ev,
-      sample_flow=self.sample_flow if sample_flow is None else bool(sample_flow),
-      context_keep=context_keep,
-      rgb_sparse=rgb_all[1] if rgb_ev is not None else None,
-      rgb_ev=rgb_ev,
+    rgbs = sim.encode_many(
+      "rgb",
+      [np.stack([s.rgb] + ([ev.image] if evidence else [])) for (s, *_), (*_, ev, _) in zip(checked, geo)],
+      padded * (1 + int(evidence)),
     )
-    t0 = time.perf_counter()
-    res = sim.sampler.sample(pp.prompt, sample_key, sim.config.sampling(), num_samples=int(num_samples))
-    t["sample"] = time.perf_counter() - t0
+    depths = sim.encode_many(
+      "depth", [np.stack([s.depth, c.depth])[..., None] for (s, *_), (c, *_) in zip(checked, geo)], padded * 2
+    )
+    flows = sim.encode_many("flow", [flow[None] for _, flow, *_ in geo], padded)
+    encode_s = time.perf_counter() - t0
+
+    prompts, keys = [], []
+    for item, (*_, key), (_, _, _, flow_ev, depth_ev, ev, _), rgb_codes, depth_codes, flow_codes in zip(
+      items, checked, geo, rgbs, depths, flows
+    ):
+      rng, sample_key = split_step_key(key)
+      prompts.append(
+        partial_prompt(
+          vocab,
+          rng,
+          layout,
+          rgb=rgb_codes[0],
+          depth=depth_codes[0] if self.source_depth else None,
+          flow=flow_codes[0],
+          flow_ev=flow_ev,
+          depth_sparse=depth_codes[1],
+          depth_ev=depth_ev,
+          sample_flow=self.sample_flow if item.sample_flow is None else bool(item.sample_flow),
+          context_keep=item.context_keep,
+          rgb_sparse=rgb_codes[1] if evidence else None,
+          rgb_ev=ev.patches if evidence else None,
+        )
+      )
+      keys.append(sample_key)
+    parts, sample_s = sim.sample_batch([pp.prompt for pp in prompts], keys, num_samples=num_samples, padded=padded)
 
     t0 = time.perf_counter()
-    tgt = layout.target
-    rgb = np.clip(sim._decode("rgb", res.code_grid(vocab, "rgb", tgt)), 0, 1).astype(np.float32)
-    if cfg.composite == "covisible":
-      rgb = composite(rgb, ev.image, composite_weight(ev.pixels, cfg.composite_blend))
-    dgrid = res.code_grid(vocab, "depth", tgt)
-    depth = sim._decode("depth", np.maximum(dgrid, 0))[..., 0]
-    hole = np.repeat(np.repeat(~np.all(dgrid >= 0, -1), patch, 1), patch, 2)
-    depth = np.where(hole, 0.0, depth)
-    depth = np.where(cond.depth_valid[None], cond.depth[None], depth).astype(np.float32)  # exact where given
-    fgrid = res.code_grid(vocab, "flow", tgt)
-    pred_flow = sim._decode("flow", np.maximum(fgrid, 0))
-    fhole = np.repeat(np.repeat(~np.all(fgrid >= 0, -1), patch, 1), patch, 2)
-    pred_flow = np.where(fhole[..., None], 0.0, pred_flow)
-    pred_flow = np.where(flow_known[None, ..., None], flow[None], pred_flow).astype(np.float32)
-    t["decode"] = time.perf_counter() - t0
-    seg = None
-    if source.seg is not None:
-      seg = np.stack([splat_labels(source.seg, source.depth, f) for f in pred_flow])
-      hit = (cond.hit_kind == HIT_SURFACE) & (cond.hit_label >= 0)
-      seg[:, hit] = cond.hit_label[hit]
-    return PartialStepResult(rgb, depth, pred_flow, seg, flow_known, cond, pp, known, points, target_pose, res, t)
+    tgt, rows = layout.target, padded * num_samples
+    rgb_grids = [r.code_grid(vocab, "rgb", tgt) for r in parts]
+    depth_grids = [r.code_grid(vocab, "depth", tgt) for r in parts]
+    flow_grids = [r.code_grid(vocab, "flow", tgt) for r in parts]
+    rgbs = sim.decode_many("rgb", rgb_grids, rows)
+    depths = sim.decode_many("depth", [np.maximum(d, 0) for d in depth_grids], rows)
+    flows = sim.decode_many("flow", [np.maximum(f, 0) for f in flow_grids], rows)
+    decode_s = time.perf_counter() - t0
+
+    outs = []
+    for (source, target_pose, known, points, _), pp, part, geo_i, rgb, depth, dgrid, pred_flow, fgrid in zip(
+      checked, prompts, parts, geo, rgbs, depths, depth_grids, flows, flow_grids
+    ):
+      cond, flow, flow_known, _, _, ev, geometry_s = geo_i
+      rgb = np.clip(rgb, 0, 1).astype(np.float32)
+      if cfg.composite == "covisible":
+        rgb = composite(rgb, ev.image, composite_weight(ev.pixels, cfg.composite_blend))
+      depth = fill_decoded(depth, dgrid, patch, cond.depth[..., None], cond.depth_valid)[..., 0]  # exact where given
+      pred_flow = fill_decoded(pred_flow, fgrid, patch, flow, flow_known)
+      seg = None
+      if source.seg is not None:
+        seg = np.stack([splat_labels(source.seg, source.depth, f) for f in pred_flow])
+        hit = (cond.hit_kind == HIT_SURFACE) & (cond.hit_label >= 0)
+        seg[:, hit] = cond.hit_label[hit]
+      t = dict(geometry=geometry_s, encode=encode_s, sample=sample_s, decode=decode_s, batch=b)
+      outs.append(
+        PartialStepResult(rgb, depth, pred_flow, seg, flow_known, cond, pp, known, points, target_pose, part, t)
+      )
+    return outs
 
   def rollout(self, first: Frame, target_poses, known_per_step, points_per_step=None, *, deformable=(), key=0):
     """Chained steps, each from the previous prediction (sample 0); returns the step results."""

@@ -31,7 +31,7 @@ from geometry import SceneMemory
 from p3sim_jax.eval.image_io import resize_nearest, resize_rgb, scale_intrinsics
 from p3sim_jax.eval.items import ItemError, Prediction, PredictorInput
 from p3sim_jax.simulator.frame import check_frame
-from p3sim_jax.simulator.simulator import StepItem
+from p3sim_jax.simulator.types import StepItem
 
 
 def _is_partial(inputs: PredictorInput, seg) -> bool:
@@ -51,7 +51,8 @@ class SimulatorPredictor:
     self._forcer = None
 
   def _partial_step(self, source, inputs: PredictorInput, K, scale: float, key: int):
-    from p3sim_jax.simulator.partial import PartialDynamics, PointPrompt
+    from p3sim_jax.simulator.partial import PartialDynamics
+    from p3sim_jax.simulator.types import PointPrompt
 
     if self._partial is None:
       self._partial = PartialDynamics(self.simulator)

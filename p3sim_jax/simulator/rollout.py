@@ -20,7 +20,7 @@ import jax
 
 from geometry import SceneMemory, validation
 from p3sim_jax.simulator.frame import Frame, check_frame, check_motions
-from p3sim_jax.simulator.simulator import StepItem
+from p3sim_jax.simulator.types import StepItem
 
 
 class Rollout:

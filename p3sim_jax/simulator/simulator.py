@@ -26,71 +26,25 @@ import dataclasses
 import logging
 import time
 from collections.abc import Mapping, Sequence
-from typing import Any
 
 import jax
 import numpy as np
 
-from geometry import Conditioning, RgbEvidence, geometrize, rgb_evidence, validation
+from geometry import Conditioning, geometrize, rgb_evidence, validation
 from p3sim_jax.sampling import Sampler, SampleResult
 from p3sim_jax.sampling.keys import as_key
 from p3sim_jax.sequence import Vocabulary
 from p3sim_jax.simulator.composite import composite, composite_weight
 from p3sim_jax.simulator.config import SimulatorConfig
+from p3sim_jax.simulator.fill import fill_decoded
 from p3sim_jax.simulator.frame import Frame, check_frame, check_motions
 from p3sim_jax.simulator.labels import target_labels
-from p3sim_jax.simulator.prompt import SlotLayout, StepPrompt, step_prompt
+from p3sim_jax.simulator.prompt import SlotLayout, step_prompt
+from p3sim_jax.simulator.rollout import Rollout
+from p3sim_jax.simulator.types import PreparedStep, StepItem, StepResult
 
 log = logging.getLogger(__name__)
 CODEC_FIELDS = ("modality", "patch", "n_codes", "codebook_size", "encode", "decode")
-
-
-@dataclasses.dataclass
-class StepResult:
-  """One step's prediction. Sample-leading arrays have S = num_samples rows."""
-
-  rgb: np.ndarray  # (S, H, W, 3) float32 in [0, 1]
-  depth: np.ndarray  # (S, H, W) float32 z-depth (0 = none)
-  seg: np.ndarray | None  # (H, W) int32 target labels (None: the source had none)
-  target_pose: np.ndarray  # (4, 4)
-  conditioning: Conditioning  # Gamma's output for this step
-  prompt: StepPrompt  # the prompt, its layout, masks and per-segment patch counts
-  rgb_codes: np.ndarray  # (S, G, G, n_rgb) int32 sampled target RGB codes
-  depth_codes: np.ndarray  # (S, G, G, n_depth) int32 target depth codes (evidence + sampled)
-  samples: SampleResult  # the sampler's raw output for this step's rows (tokens, logprobs, timings)
-  timings: dict  # seconds: geometry, labels (this step); encode, sample, decode (its whole batch); batch (B)
-
-  def frame(self, sample: int = 0, K: np.ndarray | None = None) -> Frame:
-    """The predicted frame of one sample (the next step's source)."""
-    return Frame(self.rgb[sample], self.depth[sample], K, self.target_pose, self.seg)
-
-
-@dataclasses.dataclass(frozen=True)
-class StepItem:
-  """One step of a batch (`Simulator.step_many`): the arguments of `Simulator.step`."""
-
-  source: Frame
-  target_pose: np.ndarray
-  motions: dict | None = None
-  key: Any = 0  # int seed or scalar PRNG key
-  anchor_rgb: np.ndarray | None = None
-  conditioning: Conditioning | None = None
-
-
-@dataclasses.dataclass
-class PreparedStep:
-  """A step up to its prompt (`Simulator.prepare`): what `step` then samples."""
-
-  source: Frame  # the checked source frame
-  target_pose: np.ndarray  # (4, 4)
-  motions: dict | None
-  conditioning: Conditioning  # Gamma's output
-  prompt: StepPrompt
-  sample_key: jax.Array  # the key `step` samples with
-  timings: dict  # seconds: geometry (this step), encode (its whole batch)
-  # Gamma's RGB under the config's evidence rule, when the step renders RGB (its prompt's
-  # rgb_sparse and the composite readout both use it)
-  rgb_evidence: RgbEvidence | None = None
 
 
 def check_rendered_rgb(config: SimulatorConfig, cond: Conditioning) -> None:
@@ -123,6 +77,13 @@ def check_codecs(codecs: Mapping, vocab: Vocabulary, need: tuple[str, ...]) -> d
       )
     out[m] = c
   return out
+
+
+def split_step_key(key: jax.Array) -> tuple[np.random.Generator, jax.Array]:
+  """(the generator of the prompt's patch orders, the sampling key) of a step's PRNG key: the
+  same key gives the same prompt and the same samples, in every pathway."""
+  order_key, sample_key = jax.random.split(key)
+  return np.random.default_rng(np.asarray(jax.random.key_data(order_key)).astype(np.uint32)), sample_key
 
 
 def _pad_frames(x: np.ndarray, n: int) -> np.ndarray:
@@ -195,20 +156,23 @@ class Simulator:
       rgb=source.rgb if self.config.renders_rgb else None,
     )
 
-  def _encode(self, modality: str, x: np.ndarray) -> np.ndarray:
+  def encode(self, modality: str, x: np.ndarray) -> np.ndarray:
+    """(N, H, W, C) frames -> (N, G, G, n) int32 codes of the modality's codec."""
     return np.asarray(self.codecs[modality].encode(np.asarray(x, np.float32)), np.int32)
 
-  def _decode(self, modality: str, codes: np.ndarray) -> np.ndarray:
+  def decode(self, modality: str, codes: np.ndarray) -> np.ndarray:
+    """(N, G, G, n) codes -> (N, H, W, C) float32 values of the modality's codec."""
     return np.asarray(self.codecs[modality].decode(np.asarray(codes, np.int32)), np.float32)
 
-  def _encode_many(self, modality: str, stacks: Sequence[np.ndarray], min_frames: int = 0) -> list[np.ndarray]:
+  def encode_many(self, modality: str, stacks: Sequence[np.ndarray], min_frames: int = 0) -> list[np.ndarray]:
     """Per item (n_i, H, W, C) frames -> per item (n_i, G, G, n) codes, in one codec call of
     at least `min_frames` frames (zero frames pad it: a padded batch keeps the full one's shape)."""
-    codes = self._encode(modality, _pad_frames(np.concatenate(stacks), min_frames))
+    codes = self.encode(modality, _pad_frames(np.concatenate(stacks), min_frames))
     return np.split(codes, np.cumsum([len(s) for s in stacks]))[: len(stacks)]
 
-  def _decode_many(self, modality: str, grids: Sequence[np.ndarray], min_frames: int = 0) -> list[np.ndarray]:
-    values = self._decode(modality, _pad_frames(np.concatenate(grids), min_frames))
+  def decode_many(self, modality: str, grids: Sequence[np.ndarray], min_frames: int = 0) -> list[np.ndarray]:
+    """`decode` of per item code grids in one codec call of at least `min_frames` frames."""
+    values = self.decode(modality, _pad_frames(np.concatenate(grids), min_frames))
     return np.split(values, np.cumsum([len(g) for g in grids]))[: len(grids)]
 
   def batch_prompts(self, items: int, num_samples: int = 1) -> int:
@@ -222,6 +186,26 @@ class Simulator:
     while (b * num_samples) % shards:
       b += 1
     return b if b <= max(items, shards) else items  # no b <= shards fits: leave the rows replicated
+
+  def padded_batch(self, items: int, num_samples: int, pad_to: int | None = None) -> int:
+    """Prompts a batch of `items` steps is sampled as: at least `pad_to`, then `batch_prompts`."""
+    if num_samples < 1:
+      raise ValueError(f"num_samples must be >= 1, got {num_samples}")
+    if pad_to is not None and int(pad_to) < items:
+      raise ValueError(f"pad_to {pad_to} is smaller than the batch ({items} items)")
+    return self.batch_prompts(max(items, int(pad_to or 0)), num_samples)
+
+  def sample_batch(self, prompts: Sequence, keys: Sequence, *, num_samples: int, padded: int) -> tuple[list, float]:
+    """(per prompt SampleResult, seconds): one sampler call for every prompt's num_samples rows,
+    the batch padded to `padded` prompts by repeating the last (their rows dropped); prompt i
+    with keys[i] draws what a one-prompt call with that key draws."""
+    b = len(prompts)
+    prompts = list(prompts) + [prompts[-1]] * (padded - b)
+    keys = list(keys) + [keys[-1]] * (padded - b)
+    t0 = time.perf_counter()
+    result = self.sampler.sample(prompts, keys, self.config.sampling(), num_samples=num_samples)
+    seconds = time.perf_counter() - t0
+    return [_item_rows(result, i, num_samples) for i in range(b)], seconds
 
   # ------------------------------------------------------------------ step
   def prepare(
@@ -295,22 +279,21 @@ class Simulator:
       np.stack(([] if a is None else [a]) + [s.rgb] + ([ev.image] if evidence else []))
       for (s, _, _, a, _, _), ev in zip(checked, renders)
     ]
-    rgbs = self._encode_many("rgb", rgb_frames, rows * (1 + int(evidence)))
+    rgbs = self.encode_many("rgb", rgb_frames, rows * (1 + int(evidence)))
     depth_frames = 1 + int(cfg.use_sparse_depth)
-    depths = self._encode_many(
+    depths = self.encode_many(
       "depth",
       [np.stack([s.depth] + [c.depth] * (depth_frames - 1))[..., None] for (s, *_), c in zip(checked, conds)],
       rows * depth_frames,
     )
-    flows = self._encode_many("flow", [c.flow[None] for c in conds], rows) if cfg.use_flow else [None] * len(items)
+    flows = self.encode_many("flow", [c.flow[None] for c in conds], rows) if cfg.use_flow else [None] * len(items)
     encode_s = time.perf_counter() - t0
 
     out, patch = [], vocab.patch_size
     for (source, target_pose, motions, anchor_rgb, _, key), cond, ev, rgb_codes, depth_codes, flow_codes, g_s in zip(
       checked, conds, renders, rgbs, depths, flows, geometry_s
     ):
-      order_key, sample_key = jax.random.split(key)
-      rng = np.random.default_rng(np.asarray(jax.random.key_data(order_key)).astype(np.uint32))
+      rng, sample_key = split_step_key(key)
       sp = step_prompt(
         vocab,
         rng,
@@ -362,38 +345,29 @@ class Simulator:
     """
     cfg, vocab = self.config, self.vocab
     num_samples = int(num_samples)
-    if num_samples < 1:
-      raise ValueError(f"num_samples must be >= 1, got {num_samples}")
     items = list(items)
-    if pad_to is not None and int(pad_to) < len(items):
-      raise ValueError(f"pad_to {pad_to} is smaller than the batch ({len(items)} items)")
     b = len(items)
-    padded = self.batch_prompts(max(b, int(pad_to or 0)), num_samples)
+    padded = self.padded_batch(b, num_samples, pad_to)
     preps = self.prepare_many(items, pad_to=padded)
-    prompts = [p.prompt.prompt for p in preps] + [preps[-1].prompt.prompt] * (padded - b)
-    keys = [p.sample_key for p in preps] + [preps[-1].sample_key] * (padded - b)
-    t0 = time.perf_counter()
-    result = self.sampler.sample(prompts, keys, cfg.sampling(), num_samples=num_samples)
-    sample_s = time.perf_counter() - t0
+    parts, sample_s = self.sample_batch(
+      [p.prompt.prompt for p in preps], [p.sample_key for p in preps], num_samples=num_samples, padded=padded
+    )
 
     t0 = time.perf_counter()
-    parts = [_item_rows(result, i, num_samples) for i in range(b)]
     rgb_grids = [r.code_grid(vocab, "rgb", p.prompt.layout.target) for r, p in zip(parts, preps)]
     depth_grids = [r.code_grid(vocab, "depth", p.prompt.layout.target) for r, p in zip(parts, preps)]
     if any(np.any(g < 0) for g in rgb_grids):
       raise RuntimeError("the sampler left target RGB patches unanswered")  # every patch is queried
-    rgbs = self._decode_many("rgb", rgb_grids, padded * num_samples)
-    depths = self._decode_many("depth", [np.maximum(g, 0) for g in depth_grids], padded * num_samples)
+    rgbs = self.decode_many("rgb", rgb_grids, padded * num_samples)
+    depths = self.decode_many("depth", [np.maximum(g, 0) for g in depth_grids], padded * num_samples)
     decode_s = time.perf_counter() - t0
 
     outs, patch = [], vocab.patch_size
     for prep, part, rgb_grid, depth_grid, rgb, depth in zip(preps, parts, rgb_grids, depth_grids, rgbs, depths):
       cond, t = prep.conditioning, dict(prep.timings, sample=sample_s, decode=decode_s)
-      present = np.all(depth_grid >= 0, axis=-1)  # (S, G, G)
-      hole = np.repeat(np.repeat(~present, patch, axis=1), patch, axis=2)
-      depth = np.where(hole, 0.0, depth[..., 0]).astype(np.float32)  # patches neither given nor sampled
-      if cfg.paste_evidence_depth and cfg.use_sparse_depth:
-        depth = np.where(cond.depth_valid[None], cond.depth[None], depth).astype(np.float32)
+      paste = cfg.paste_evidence_depth and cfg.use_sparse_depth
+      given = (cond.depth[..., None], cond.depth_valid) if paste else (None, None)
+      depth = fill_decoded(depth, depth_grid, patch, *given)[..., 0]
       rgb = np.clip(rgb, 0, 1).astype(np.float32)
       if cfg.composite == "covisible":
         ev = prep.rgb_evidence
@@ -435,8 +409,6 @@ class Simulator:
     )
     return outs
 
-  def start(self, first: Frame):
+  def start(self, first: Frame) -> Rollout:
     """A multi-step rollout from an observed first frame (see rollout.py)."""
-    from p3sim_jax.simulator.rollout import Rollout
-
     return Rollout(self, first)
