@@ -147,9 +147,10 @@ def diagnose(config, out_dir: str) -> dict:
   from tqdm import tqdm
 
   from data_pipeline.clip_format import load_clip
-  from experiments.rollout import build_simulator
+  from data_pipeline.reference_codec import ReferenceCodec
   from p3sim_jax.eval.diagnostics import Tally, diagnose_steps, format_table, step_table
   from p3sim_jax.eval.diagnostics_figure import write_diagnostics_png
+  from p3sim_jax.simulator.build import build_simulator
   from p3sim_jax.simulator.teacher_forcing import TeacherForcer
 
   t_start = time.time()
@@ -157,7 +158,7 @@ def diagnose(config, out_dir: str) -> dict:
   with config.unlocked():
     config.pretrain = resolve_pretrain(config)
   clips = find_clips(config.clips, config.cases, int(config.max_clips))
-  sim, ckpt_step = build_simulator(config)
+  sim, ckpt_step = build_simulator(config, make_reference=ReferenceCodec)
   forcer = TeacherForcer.from_sampler(sim.sampler)
   tally = Tally(sim.vocab)
   multi_case = len({c for c, _ in clips}) > 1

@@ -153,7 +153,7 @@ def main(argv) -> None:
     run_info.update(target_frames=list(config.synthetic.target_frames))
   predictor = None
   if config.predictor == "p3sim":
-    from experiments.rollout import p3sim_predictor
+    from data_pipeline.reference_codec import ReferenceCodec
 
     sim_config = cli.load_config_file(config.p3sim_config or cli.config_path("rollout"))
     with sim_config.unlocked():
@@ -168,7 +168,9 @@ def main(argv) -> None:
         sim_config.simulator.rgb_evidence = config.p3sim_rgb_evidence
       if config.p3sim_composite:
         sim_config.simulator.composite = config.p3sim_composite
-    predictor = p3sim_predictor(config=sim_config, workdir=config.p3sim_workdir or None)
+    predictor = make_predictor(
+      "p3sim", config=sim_config, workdir=config.p3sim_workdir or None, make_reference=ReferenceCodec
+    )
   elif config.predictor:
     predictor = make_predictor(config.predictor)
   agg = evaluate(

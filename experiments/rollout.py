@@ -20,11 +20,9 @@ independent futures of each; --config.batch_items=B of them step together in one
 simulator step (Simulator.step_many). Each then writes the files above into
 --out/<clip>[_future<f>] when it is done, and the last line lists their summaries.
 
-This module also registers the evaluation predictor "p3sim" (p3sim_jax.eval.predictors):
+The same simulator is the evaluation predictor "p3sim" (p3sim_jax.simulator.predictor):
     python -m experiments.evaluate --benchmark synthetic --data runs/eval/synthetic_data \
-        --predictor experiments.rollout:p3sim_predictor --out runs/eval/synthetic_p3sim
-reads the rollout config from $P3SIM_CONFIG (default: configs/rollout.py) and the pretraining
-workdir from $P3SIM_WORKDIR (default: the config's workdir).
+        --predictor p3sim --config.p3sim_workdir=runs/tiny --out runs/eval/synthetic_p3sim
 """
 
 from __future__ import annotations
@@ -39,8 +37,8 @@ from absl import flags
 from experiments import cli
 from experiments.logging_filters import QuietLibraries
 
-CONFIG = None  # flags are defined only when run as a program: importing this module (the
-# evaluation runner does, for the predictor) must not clash with its --config
+CONFIG = None  # flags are defined only when run as a program: importing this module (tests
+# do) must not clash with another entry point's --config
 
 
 def _define_flags():
@@ -51,40 +49,6 @@ def _define_flags():
 
 
 log = logging.getLogger("rollout")
-
-
-def build_simulator(config):
-  """Simulator from a rollout config: Psi from config.workdir, codecs from config.codecs."""
-  from data_pipeline.reference_codec import ReferenceCodec
-  from p3sim_jax.sequence import Vocabulary
-  from p3sim_jax.simulator import Simulator, SimulatorConfig
-  from p3sim_jax.simulator.loading import load_codecs, load_psi
-
-  sim_cfg = SimulatorConfig.from_config(config.simulator)
-  vocab = Vocabulary.from_config(config.pretrain.sequence)
-  codecs = load_codecs(dict(config.codecs), config.pretrain.sequence, make_reference=ReferenceCodec)
-  mesh, rules = sampler_mesh(config)
-  model, step = load_psi(config.pretrain, config.workdir, config.step or None, mesh=mesh)
-  return Simulator.from_model(model, vocab, codecs, sim_cfg, mesh=mesh, rules=rules), step
-
-
-def sampler_mesh(config):
-  """(mesh, logical-axis rules) the simulator samples under: config.sampler_mesh over this
-  process's devices (the rollout config's default when absent), the run's own rules."""
-  import math
-
-  import jax
-
-  from experiments.configs.rollout import sampler_mesh as default_mesh
-  from p3sim_jax.train import sharding as sharding_lib
-
-  mesh_cfg = config.get("sampler_mesh", None) or default_mesh()
-  devices = jax.local_devices()
-  sizes = [int(mesh_cfg[a]) for a in sharding_lib.MESH_AXES]
-  if -1 not in sizes and 0 < math.prod(sizes) <= len(devices):
-    devices = devices[: math.prod(sizes)]  # a mesh without -1 may use fewer devices (data=1: one)
-  mesh = sharding_lib.make_mesh(mesh_cfg, devices)
-  return mesh, sharding_lib.rules_from_config(config.pretrain)
 
 
 def load_rollout_clip(config):
@@ -320,11 +284,13 @@ def rollout(config, out_dir: str) -> dict:
   (each when it is done) and return {"trajectories": [summaries], ...}."""
   import numpy as np
 
+  from data_pipeline.reference_codec import ReferenceCodec
+  from p3sim_jax.simulator.build import build_simulator
   from p3sim_jax.simulator.rollout import step_rollouts
   from p3sim_jax.simulator.teacher_forcing import TeacherForcer
 
   t_start = time.time()
-  sim, ckpt_step = build_simulator(config)
+  sim, ckpt_step = build_simulator(config, make_reference=ReferenceCodec)
   futures, batch = int(config.rollout.get("futures", 1)), int(config.get("batch_items", 1))
   if futures < 1 or batch < 1:
     raise ValueError(f"rollout.futures and batch_items must be >= 1, got {futures} and {batch}")
@@ -363,36 +329,6 @@ def rollout(config, out_dir: str) -> dict:
     psnr_median=float(np.median([x for s in summaries for x in s["psnr"]])),
     seconds=time.time() - t_start,
   )
-
-
-def p3sim_predictor(config=None, workdir: str | None = None, **unused):
-  """Evaluation predictor factory ("p3sim"): a rollout config (ConfigDict, a path, or
-  $P3SIM_CONFIG / configs/rollout.py) and a pretraining workdir ($P3SIM_WORKDIR)."""
-  from p3sim_jax.simulator.predictor import SimulatorPredictor
-
-  if unused:
-    raise TypeError(f"p3sim_predictor: unexpected arguments {sorted(unused)}")
-  if config is None or isinstance(config, str):
-    config = cli.load_config_file(config or os.environ.get("P3SIM_CONFIG") or cli.config_path("rollout"))
-  workdir = workdir or os.environ.get("P3SIM_WORKDIR")
-  if workdir:
-    config = config.copy_and_resolve_references()
-    with config.unlocked():
-      config.workdir = workdir
-  sim, step = build_simulator(config)
-  log.info("p3sim predictor: Psi step %d from %s", step, config.workdir)
-  return SimulatorPredictor(
-    sim, seed=int(config.predictor.seed), diagnose=bool(config.predictor.get("diagnostics", True))
-  )
-
-
-def _register():
-  from p3sim_jax.eval import predictors
-
-  predictors.register("p3sim", p3sim_predictor)
-
-
-_register()
 
 
 def main(argv) -> None:

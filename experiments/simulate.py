@@ -100,9 +100,9 @@ def _load(path: str, what: str):
 
 def user_scene(inp, size: int):
   """A UserScene from config.input (validated: shapes, labels, points, deformables)."""
-  from experiments.simulate_tasks import UserScene
   from p3sim_jax.simulator import check_frame
   from p3sim_jax.simulator.partial import check_known, check_points
+  from p3sim_jax.simulator.tasks import UserScene
   from p3sim_jax.simulator.types import PointPrompt
 
   rgb = _load(inp.rgb, "rgb")
@@ -135,8 +135,10 @@ def user_scene(inp, size: int):
 
 
 def run_task(config, out_dir: str) -> dict:
-  from experiments.rollout import build_simulator
-  from experiments.simulate_tasks import (
+  from data_pipeline.reference_codec import ReferenceCodec
+  from p3sim_jax.simulator.build import build_simulator
+  from p3sim_jax.simulator.partial import PartialDynamics
+  from p3sim_jax.simulator.tasks import (
     Context,
     amodal_task,
     known_dynamics,
@@ -144,7 +146,6 @@ def run_task(config, out_dir: str) -> dict:
     partial_task,
     scene_task,
   )
-  from p3sim_jax.simulator.partial import PartialDynamics
 
   task = config.task
   if task not in TASKS:
@@ -158,7 +159,7 @@ def run_task(config, out_dir: str) -> dict:
     frames = max(int(config.frames), int(config.steps) + 1)
     scene, without = task_clip(task, int(config.index), size, frames)
     clip_name, seed = scene.name, task_seed(task, int(config.index))
-  sim, ckpt = build_simulator(config)
+  sim, ckpt = build_simulator(config, make_reference=ReferenceCodec)
   pd = PartialDynamics(sim, source_depth=bool(config.source_depth))
   os.makedirs(out_dir, exist_ok=True)
   ctx = Context(sim, pd, out_dir, int(config.seed), int(config.samples), int(config.steps), config.mesh_format)

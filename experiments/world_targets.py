@@ -190,7 +190,7 @@ def run_flops(workdir: str) -> float:
   from ml_collections import ConfigDict
 
   from p3sim_jax.model import PsiConfig
-  from p3sim_jax.simulator.loading import latest_step
+  from p3sim_jax.simulator.build import latest_step
   from p3sim_jax.train import flops, run_config
 
   full = ConfigDict(_load(os.path.join(workdir, run_config.FILE))["full"])

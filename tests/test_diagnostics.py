@@ -145,12 +145,13 @@ def _diagnose_config(workdir, clips="", out=""):
 
 @pytest.fixture(scope="module")
 def sim(workdir):
+  from data_pipeline.reference_codec import ReferenceCodec
   from experiments.diagnose import resolve_pretrain
-  from experiments.rollout import build_simulator
+  from p3sim_jax.simulator.build import build_simulator
 
   c = _diagnose_config(workdir)
   c.pretrain = resolve_pretrain(c)  # the run's own config.json
-  sim, step = build_simulator(c)
+  sim, step = build_simulator(c, make_reference=ReferenceCodec)
   assert step == 7
   return sim
 
@@ -264,7 +265,7 @@ def test_sampler_mesh_splits_teacher_forced_prompts_over_the_devices_with_the_sa
   import jax
 
   from experiments.configs import rollout as rollout_config
-  from experiments.rollout import sampler_mesh
+  from p3sim_jax.simulator.build import sampler_mesh
   from p3sim_jax.simulator.teacher_forcing import TeacherForcer
   from p3sim_jax.train.sharding import ShardingConfigError
 
@@ -337,6 +338,7 @@ def test_rollout_steps_and_evaluation_items_carry_the_teacher_forced_numbers(sim
   from p3sim_jax.eval.items import ItemError
   from p3sim_jax.eval.runner import evaluate
   from p3sim_jax.eval.synthetic import SyntheticBenchmark
+  from p3sim_jax.simulator import build
   from p3sim_jax.simulator.predictor import SimulatorPredictor
 
   P, chance = G * G, np.log(CODEBOOK)
@@ -344,7 +346,7 @@ def test_rollout_steps_and_evaluation_items_carry_the_teacher_forced_numbers(sim
   c = rollout_config.get_config()
   c.clip.case, c.rollout.steps = "joint", 2
   c.pretrain.sequence = _pretrain_config().sequence
-  monkeypatch.setattr(rollout_mod, "build_simulator", lambda config: (sim, 7))  # the shared, compiled Psi
+  monkeypatch.setattr(build, "build_simulator", lambda config, **kw: (sim, 7))  # the shared, compiled Psi
   summary = rollout_mod.rollout(c, str(tmp_path / "rollout"))
   steps = json.loads((tmp_path / "rollout" / "metrics.json").read_text())["steps"]
   assert [s["layout"]["target"] for s in steps] == [1, 2]  # step 2: the anchored three-slot prompt

@@ -151,3 +151,33 @@ def test_editbench_edit_adherence_with_a_sam_stand_in(editbench, scorer, tmp_pat
   )
   # Discs of radius 2 centred 2.5 px apart (5 px at 64 -> 32): a small, non-zero overlap.
   assert agg["edit_adherence"] is not None and 0.0 < agg["edit_adherence"] < 0.3
+
+
+def test_p3sim_is_known_to_the_registry_without_importing_the_simulator(monkeypatch):
+  # eval sits below the simulator: listing the predictors imports none of it, and importing
+  # an entry point registers nothing (docs/design.md §2)
+  code = (
+    "import sys; from p3sim_jax.eval import predictors as p; names = p.available(); "
+    "assert 'p3sim' in names, names; assert not [m for m in sys.modules if m.startswith('p3sim_jax.simulator')]; "
+    "import experiments.rollout, experiments.evaluate; assert p.available() == names"
+  )
+  subprocess.run([sys.executable, "-c", code], check=True, cwd=os.path.dirname(os.path.dirname(__file__)))
+
+  from experiments.configs import rollout as rollout_config
+  from p3sim_jax.simulator import build
+  from p3sim_jax.simulator.predictor import SimulatorPredictor
+
+  seen = {}
+
+  def fake_build(config, *, make_reference=None):
+    seen.update(workdir=config.workdir, make_reference=make_reference)
+    return "the simulator", 3
+
+  monkeypatch.setattr(build, "build_simulator", fake_build)
+  c = rollout_config.get_config()
+  c.predictor.seed = 11
+  p = make_predictor("p3sim", config=c, workdir="runs/other", make_reference=len)
+  assert isinstance(p, SimulatorPredictor) and p.name == "p3sim" and p.simulator == "the simulator" and p.seed == 11
+  assert (
+    seen == {"workdir": "runs/other", "make_reference": len} and c.workdir == "runs/tiny"
+  )  # the caller's config kept

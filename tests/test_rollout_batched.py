@@ -11,12 +11,13 @@ import pytest
 
 import experiments.rollout as rollout_mod
 from experiments.configs import rollout as rollout_config
+from p3sim_jax.simulator import build
 
 
 @pytest.fixture()
 def patched(monkeypatch):
   sim = _tiny_sim.tiny_simulator()
-  monkeypatch.setattr(rollout_mod, "build_simulator", lambda config: (sim, 0))
+  monkeypatch.setattr(build, "build_simulator", lambda config, **kw: (sim, 0))
   return sim
 
 

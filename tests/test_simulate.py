@@ -28,9 +28,9 @@ def tiny_sim():
 
 @pytest.fixture()
 def patched(monkeypatch, tiny_sim):
-  import experiments.rollout as rollout
+  from p3sim_jax.simulator import build
 
-  monkeypatch.setattr(rollout, "build_simulator", lambda config: (tiny_sim, 0))
+  monkeypatch.setattr(build, "build_simulator", lambda config, **kw: (tiny_sim, 0))
   return tiny_sim
 
 

@@ -207,10 +207,11 @@ def test_bad_inputs_give_clear_errors(sim, clip, first, codecs):
     Simulator(sim.sampler, VOCAB, {"rgb": codecs["rgb"], "depth": codecs["depth"]})
 
 
-def test_load_psi_from_a_pretraining_checkpoint(tmp_path):
+def test_load_psi_restores_only_the_parameters_of_a_pretraining_checkpoint(tmp_path, monkeypatch):
   from _psi_helpers import micro_config
 
-  from p3sim_jax.simulator.loading import load_psi
+  from p3sim_jax.simulator.build import load_psi
+  from p3sim_jax.train import optimizer as optimizer_lib
   from p3sim_jax.train import sharding as sharding_lib
   from p3sim_jax.train.checkpoint import Checkpointer
   from p3sim_jax.train.state import build
@@ -223,13 +224,23 @@ def test_load_psi_from_a_pretraining_checkpoint(tmp_path):
     def get_state(self):
       return {"next_step": 0}
 
-  ckpt = Checkpointer(str(tmp_path / "checkpoints"), keep=1, every=1, async_save=False)
+  ckpt = Checkpointer(str(tmp_path / "checkpoints"), keep=0, every=1, async_save=False)
   ckpt.save(3, state, Source(), force=True)
+  # step 4: the same parameters beside an optimizer state no optimizer of the config has
+  # (a restore that read the Adam moments into the config's layout would fail on it)
+  ckpt.save(4, {**state, "opt_state": {"not_adam": np.zeros(7, np.float32)}}, Source(), force=True)
   ckpt.close()
-  model, step = load_psi(config, str(tmp_path))
-  assert step == 3
-  got = nnx.to_pure_dict(nnx.state(model, nnx.Param))
-  jax.tree.map(lambda a, b: np.testing.assert_array_equal(np.asarray(a), np.asarray(b)), got, state["params"])
+
+  def no_optimizer(*args, **kwargs):
+    raise AssertionError("load_psi built an optimizer")
+
+  monkeypatch.setattr(optimizer_lib, "make_optimizer", no_optimizer)
+  for want in (3, 4):
+    model, step = load_psi(config, str(tmp_path), want)
+    assert step == want
+    got = nnx.to_pure_dict(nnx.state(model, nnx.Param))
+    jax.tree.map(lambda a, b: np.testing.assert_array_equal(np.asarray(a), np.asarray(b)), got, state["params"])
+  assert load_psi(config, str(tmp_path))[1] == 4  # the latest
   with pytest.raises(FileNotFoundError, match="no checkpoints"):
     load_psi(config, str(tmp_path / "nowhere"))
 

@@ -129,21 +129,16 @@ def time_decode(sampler, rows: int, context: int, fill: int, steps: int, repeats
 def build_sampler(name: str):
   import jax
 
-  from p3sim_jax.model import PsiConfig, init_psi
   from p3sim_jax.sampling import Sampler
   from p3sim_jax.sequence import Vocabulary
-  from p3sim_jax.train import sharding as sharding_lib
+  from p3sim_jax.simulator.build import device_mesh, random_psi
 
   config = cli.load_config_file(cli.config_path(name))
-  vocab = Vocabulary.from_config(config.sequence)
-  cfg = PsiConfig.from_config(
-    dict(config.model.to_dict(), vocab_size=vocab.vocab_size, num_token_types=vocab.num_token_types)
-  )
-  devices = jax.local_devices()
-  n = len(devices)
+  model = random_psi(config.model, Vocabulary.from_config(config.sequence))
+  n = len(jax.local_devices())
   shape = dict(data=n, fsdp=1, tensor=1) if _SPLIT.value == "rows" else dict(data=1, fsdp=1, tensor=n)
-  mesh = sharding_lib.make_mesh(shape, devices) if n > 1 else None
-  return Sampler.from_model(init_psi(cfg, seed=0), mesh=mesh, progress_every=0), cfg
+  mesh = device_mesh(shape) if n > 1 else None
+  return Sampler.from_model(model, mesh=mesh, progress_every=0), model.cfg
 
 
 def bench_config(name: str, rows_list, context: int, fill: int, steps: int, repeats: int) -> dict:

@@ -62,10 +62,9 @@ PARTS = ("gamma", "memory", "encode", "prefill", "decode", "decode_codes", "labe
 def build_simulator(name: str):
   from data_pipeline.reference_codec import ReferenceCodec
   from experiments.configs import rollout as rollout_config
-  from p3sim_jax.model import PsiConfig, init_psi
   from p3sim_jax.sequence import Vocabulary
   from p3sim_jax.simulator import Simulator, SimulatorConfig
-  from p3sim_jax.train import sharding as sharding_lib
+  from p3sim_jax.simulator.build import device_mesh, random_psi
 
   config = cli.load_config_file(cli.config_path(name))
   if int(config.sequence.image_size) != 128:
@@ -73,19 +72,17 @@ def build_simulator(name: str):
       f"config {name}: the rollout bench runs at 128 px, the config's sequence is {config.sequence.image_size}"
     )
   vocab = Vocabulary.from_config(config.sequence)
-  cfg = PsiConfig.from_config(
-    dict(config.model.to_dict(), vocab_size=vocab.vocab_size, num_token_types=vocab.num_token_types)
-  )
+  model = random_psi(config.model, vocab)
+  cfg = model.cfg
   log.info("%s: d_model %d, %d layers, %.1fM parameters", name, cfg.d_model, cfg.num_layers, cfg.param_count() / 1e6)
   codecs = {m: ReferenceCodec(m, s.n_codes, s.codebook_size, vocab.patch_size) for m, s in vocab.specs.items()}
   sim_cfg = SimulatorConfig.from_config(dict(rollout_config.simulator_config(), conditioning=_CONDITIONING.value))
   kw = dict(length_bucket=128, step_bucket=128)
   if _COMPUTE_DTYPE.value:
     kw["compute_dtype"] = _COMPUTE_DTYPE.value
-  devices = jax.local_devices()
-  if len(devices) > 1:  # rows over every device, Psi replicated
-    kw["mesh"] = sharding_lib.make_mesh(rollout_config.sampler_mesh(), devices)
-  return Simulator.from_model(init_psi(cfg, seed=0), vocab, codecs, sim_cfg, **kw), cfg.param_count()
+  if len(jax.local_devices()) > 1:  # rows over every device, Psi replicated
+    kw["mesh"] = device_mesh()
+  return Simulator.from_model(model, vocab, codecs, sim_cfg, **kw), cfg.param_count()
 
 
 def make_clips(n: int, frames: int, size: int = 128) -> list:

@@ -38,9 +38,9 @@ import numpy as np
 from absl import flags
 
 from experiments import cli
-from p3sim_jax.model import PsiConfig, init_psi
 from p3sim_jax.sampling import PAPER, Sampler
 from p3sim_jax.sequence import Segment, Vocabulary, build_prompt
+from p3sim_jax.simulator.build import random_psi
 
 _CONFIG = cli.define_config("small")
 _REPEATS = flags.DEFINE_integer("repeats", 2, "Timed runs per figure (after one compile run).")
@@ -96,8 +96,8 @@ def long_prompt(vocab: Vocabulary, rng, query_patches: int):
 
 
 def model_for(config, vocab: Vocabulary):
-  d = dict(config.model.to_dict(), vocab_size=vocab.vocab_size, num_token_types=vocab.num_token_types)
-  cfg = PsiConfig.from_config(d)
+  model = random_psi(config.model, vocab)
+  cfg = model.cfg
   log.info(
     "model: d_model %d, %d layers, %.1fM parameters, vocab %d",
     cfg.d_model,
@@ -105,7 +105,7 @@ def model_for(config, vocab: Vocabulary):
     cfg.param_count() / 1e6,
     cfg.vocab_size,
   )
-  return init_psi(cfg, seed=0)
+  return model
 
 
 def median_runs(fn, repeats: int, label: str):

@@ -24,13 +24,11 @@ def simulator_config() -> ConfigDict:
 
 
 def sampler_mesh() -> ConfigDict:
-  """The sampler's (data, fsdp, tensor) mesh over this process's devices (one -1: the rest).
+  """The sampler's (data, fsdp, tensor) mesh over this process's devices (one -1: the rest):
+  p3sim_jax.simulator.build.DEFAULT_SAMPLER_MESH, which says why."""
+  from p3sim_jax.simulator.build import DEFAULT_SAMPLER_MESH
 
-  Rows (items x futures) split over data x fsdp. The default replicates Psi on every device
-  and splits rows over all of them: no gather of parameters per decode step. A model too
-  large for one device shards its parameters instead (fsdp=-1, data=1), as in training.
-  """
-  return ConfigDict(dict(data=-1, fsdp=1, tensor=1))
+  return ConfigDict(dict(DEFAULT_SAMPLER_MESH))
 
 
 def get_config() -> ConfigDict:

@@ -3,10 +3,12 @@
 A predictor maps a `PredictorInput` (source view(s), optional depth, K, source and target
 cameras, optional object labels and motions) to a `Prediction` (target rgb, and depth /
 labels when it has them). Anything with a `name` and a `predict(inputs)` method is one; the
-simulator becomes one more by registering a factory:
+simulator is one more, named here by its factory's module path and imported only when it is
+made (`make_predictor("p3sim", config=rollout_config, ...)`): eval sits below the simulator
+and never imports it. Others register a factory:
 
     from p3sim_jax.eval import predictors
-    predictors.register("p3sim", lambda **kw: SimulatorPredictor(**kw))
+    predictors.register("mine", lambda **kw: MyPredictor(**kw))
 
 A predictor may also have `predict_many(inputs, pad_to=B)` -> one Prediction (or the
 Exception that item raised) per input: the evaluation runner then hands it batches of
@@ -84,19 +86,24 @@ _REGISTRY: dict[str, Callable[..., Predictor]] = {
 }
 
 
+# Predictors of the packages above eval, as 'module:factory' (imported by make_predictor).
+_BY_PATH = {"p3sim": "p3sim_jax.simulator.predictor:p3sim_predictor"}
+
+
 def register(name: str, factory: Callable[..., Predictor]) -> None:
   """Make `--predictor NAME` build `factory(**kwargs)`."""
   _REGISTRY[name] = factory
 
 
 def available() -> list[str]:
-  return sorted(_REGISTRY)
+  return sorted(set(_REGISTRY) | set(_BY_PATH))
 
 
 def make_predictor(name: str, **kwargs) -> Predictor:
   """A registered predictor, or 'module.path:factory' for one defined elsewhere."""
   if name in _REGISTRY:
     return _REGISTRY[name](**kwargs)
+  name = _BY_PATH.get(name, name)
   if ":" in name:
     import importlib
 

@@ -1,7 +1,7 @@
 """The simulator as a predictor of the evaluation harness (docs/interfaces.md "## Evaluation").
 
     predictor = SimulatorPredictor(simulator)          # name "p3sim"
-    predictors.register("p3sim", factory)              # experiments/rollout.py registers one
+    predictor = make_predictor("p3sim", config=rollout_config, make_reference=ReferenceCodec)  # p3sim_predictor
 
 One step from source view 0 to the target camera: Gamma from view 0 (or, for a static
 scene with several views, from the scene memory after integrating every view, view 0
@@ -202,3 +202,22 @@ class SimulatorPredictor:
       table = step_table(sim.vocab, d)
       out[i] = {"metrics": flat_metrics(table), "detail": {"teacher_forced": table, "true_depth": true_depth}}
     return out
+
+
+def p3sim_predictor(config, *, workdir: str | None = None, make_reference=None) -> SimulatorPredictor:
+  """The evaluation predictor "p3sim" (p3sim_jax.eval.predictors names it): the simulator of a
+  rollout config (experiments/configs/rollout.py; build_simulator), Psi from `workdir` when
+  given, else the config's; make_reference: the reference codec's factory (build.load_codecs)."""
+  import logging
+
+  from p3sim_jax.simulator.build import build_simulator
+
+  if workdir:
+    config = config.copy_and_resolve_references()
+    with config.unlocked():
+      config.workdir = workdir
+  sim, step = build_simulator(config, make_reference=make_reference)
+  logging.getLogger(__name__).info("p3sim predictor: Psi step %d from %s", step, config.workdir)
+  return SimulatorPredictor(
+    sim, seed=int(config.predictor.seed), diagnose=bool(config.predictor.get("diagnostics", True))
+  )
