@@ -34,12 +34,10 @@ is one JSON object with every case, after a markdown table of them (the README's
 
 from __future__ import annotations
 
-import contextlib
 import json
 import logging
 import math
 import time
-from unittest import mock
 
 import numpy as np
 from absl import flags
@@ -106,20 +104,6 @@ def _tensor_split(sharding, mesh) -> int:
   return n
 
 
-@contextlib.contextmanager
-def _traced_for(platform: str):
-  """The sampler picks its cache dtype and attention operands by jax.default_backend() (bf16
-  on accelerators, f32 on CPU), which on this host says "cpu" even while tracing for a TPU
-  mesh: let it answer the mesh's platform while the programs are traced."""
-  import jax
-
-  if platform == jax.default_backend():
-    yield
-    return
-  with mock.patch.object(jax, "default_backend", return_value=platform):
-    yield
-
-
 def _bytes_accessed(compiled) -> float | None:
   cost = compiled.cost_analysis()
   cost = cost[0] if isinstance(cost, (list, tuple)) else cost
@@ -146,7 +130,9 @@ def plan_case(
 
   Uses p3sim_jax.sampling.decode's prefill, repeat_rows and decode, jitted as the Sampler jits
   them (parameters as arguments, the graph static, the logical-axis rules of the mesh), with
-  the Sampler's parameter dtypes (sampler._cast_matrices: matrices in the compute dtype).
+  the Sampler's parameter dtypes (sampler.cast_matrices: matrices in the compute dtype).
+  Traced under the mesh's logical-axis rules, so every backend choice (cache dtype, attention
+  operands; p3sim_jax.kernels.backend.platform) is the mesh's platform, not this host's.
   """
   import jax
   import jax.numpy as jnp
@@ -176,7 +162,7 @@ def plan_case(
   specs = sharding_lib.param_specs(abstract, mesh, rules)
   shardings = sharding_lib.to_shardings(specs, mesh)
   pure = nnx.to_pure_dict(abstract)
-  cast = jax.eval_shape(lambda p: sampler_lib._cast_matrices(p, model_cfg.dtype), pure)
+  cast = jax.eval_shape(lambda p: sampler_lib.cast_matrices(p, model_cfg.dtype), pure)
   shardings = nnx.to_pure_dict(shardings) if not isinstance(shardings, dict) else shardings
   params = jax.tree.map(lambda x, s: jax.ShapeDtypeStruct(x.shape, x.dtype, sharding=s), cast, shardings)
 
@@ -218,22 +204,16 @@ def plan_case(
     with sampler_lib.rows_context(mesh, rules, rows):
       return decode_lib.decode(model, state, a, keys, st, k_cap=k_cap, value_width=width, return_logits=False)
 
-  platform = mesh.devices.flat[0].platform
   t0 = time.time()
-  with _traced_for(platform):
-    prefill_lowered = jax.jit(prefill).lower(params, prefill_arrays)
-  prefill_c = prefill_lowered.compile()
+  prefill_c = jax.jit(prefill).lower(params, prefill_arrays).compile()
   t1 = time.time()
-  with _traced_for(platform):
-    state_out = jax.eval_shape(prefill, params, prefill_arrays)
+  state_out = jax.eval_shape(prefill, params, prefill_arrays)
   state = jax.tree.map(
     lambda x, s: jax.ShapeDtypeStruct(x.shape, x.dtype, sharding=s), state_out, prefill_c.output_shardings
   )
   keys = jax.eval_shape(lambda: jax.vmap(lambda i: jax.random.fold_in(jax.random.key(0), i))(jnp.arange(rows)))
   keys = jax.ShapeDtypeStruct(keys.shape, keys.dtype, sharding=replicated)
-  with _traced_for(platform):
-    decode_lowered = jax.jit(decode, donate_argnums=(1,)).lower(params, state, arrays, keys, settings_abstract)
-  decode_c = decode_lowered.compile()
+  decode_c = jax.jit(decode, donate_argnums=(1,)).lower(params, state, arrays, keys, settings_abstract).compile()
   t2 = time.time()
 
   leaves = jax.tree_util.tree_leaves_with_path(params)
@@ -308,7 +288,8 @@ def main(argv):
   from jax.experimental import topologies
 
   from p3sim_jax.sequence import Vocabulary
-  from p3sim_jax.train.state import build
+  from p3sim_jax.simulator.build import abstract_psi
+  from p3sim_jax.train import sharding as sharding_lib
 
   f = flags.FLAGS
   width = max(spec.codebook_size for spec in Vocabulary.from_config(config.sequence).specs.values())
@@ -316,12 +297,12 @@ def main(argv):
   for slice_name in f.slices:
     devices = list(topologies.get_topology_desc(topology_name=slice_name, platform="tpu").devices)
     mesh = serving_mesh(devices, f.layout, config.mesh)
-    setup = build(config, mesh)
+    model_cfg, graphdef, _ = abstract_psi(config, mesh)
     for length in map(int, f.lengths):
       for s in map(int, f.samples):
         r = plan_case(
-          setup.model_cfg,
-          setup.graphdef,
+          model_cfg,
+          graphdef,
           mesh,
           num_samples=s,
           context=length,
@@ -331,7 +312,7 @@ def main(argv):
           length_bucket=f.length_bucket,
           hbm_bytes=int(config.plan.hbm_bytes),
           hbm_bandwidth=f.hbm_bandwidth,
-          rules=setup.rules,
+          rules=sharding_lib.rules_from_config(config),
         )
         r.update(slice=slice_name, device_kind=devices[0].device_kind, layout=f.layout)
         logging.info("case %s", json.dumps(r))
@@ -343,7 +324,7 @@ def main(argv):
         )
         cases.append(r)
   print(markdown_table(cases))
-  print(json.dumps({"params": setup.model_cfg.param_count(), "layout": f.layout, "cases": cases}))
+  print(json.dumps({"params": model_cfg.param_count(), "layout": f.layout, "cases": cases}))
 
 
 if __name__ == "__main__":

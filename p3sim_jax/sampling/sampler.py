@@ -68,9 +68,11 @@ class SampleResult:
     return out
 
 
-def _cast_matrices(params, dtype):
+def cast_matrices(params, dtype):
   """Blocks' and head's weights -> dtype (they are only ever used cast to it); embeddings,
-  norms and biases stay as they are (they enter fp32 sums before any cast)."""
+  norms and biases stay as they are (they enter fp32 sums before any cast). The parameters
+  as a Sampler with cast_params stores them; under jax.eval_shape, their abstract serving
+  dtypes (experiments.plan_serving)."""
 
   def cast(path, x):
     names = [getattr(k, "key", None) for k in path]
@@ -192,7 +194,7 @@ class Sampler:
     if cast_params is None:
       cast_params = backend.platform(mesh) != "cpu"
     if cast_params:
-      params = _cast_matrices(params, self.cfg.dtype)
+      params = cast_matrices(params, self.cfg.dtype)
     self.params = params
     self._prefill = jax.jit(self._prefill_impl, static_argnames=("cache_len", "chunk", "num_samples"))
     self._decode = jax.jit(
