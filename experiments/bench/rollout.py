@@ -59,7 +59,7 @@ log = logging.getLogger("bench.rollout")
 PARTS = ("gamma", "memory", "encode", "prefill", "decode", "decode_codes", "labels", "sampler_host", "other")
 
 
-def build_simulator(name: str):
+def bench_simulator(name: str):
   from data_pipeline.reference_codec import ReferenceCodec
   from experiments.configs import rollout as rollout_config
   from p3sim_jax.sequence import Vocabulary
@@ -142,7 +142,7 @@ def run_pass(sim, clips, batch: int, steps: int, samples: int) -> tuple[float, d
 def bench_config(name: str, clips, batches, steps: int, samples: int) -> dict:
   from p3sim_jax.simulator.compiles import CompileCounter
 
-  sim, params = build_simulator(name)
+  sim, params = bench_simulator(name)
   out = {"parameters": params, "by_batch": {}}
   for b in batches:
     with CompileCounter() as warm:
