@@ -138,14 +138,7 @@ def run_task(config, out_dir: str) -> dict:
   from data_pipeline.reference_codec import ReferenceCodec
   from p3sim_jax.simulator.build import build_simulator
   from p3sim_jax.simulator.partial import PartialDynamics
-  from p3sim_jax.simulator.tasks import (
-    Context,
-    amodal_task,
-    known_dynamics,
-    object_task,
-    partial_task,
-    scene_task,
-  )
+  from p3sim_jax.simulator.tasks import Context, task_record
 
   task = config.task
   if task not in TASKS:
@@ -163,16 +156,7 @@ def run_task(config, out_dir: str) -> dict:
   pd = PartialDynamics(sim, source_depth=bool(config.source_depth))
   os.makedirs(out_dir, exist_ok=True)
   ctx = Context(sim, pd, out_dir, int(config.seed), int(config.samples), int(config.steps), config.mesh_format)
-  if task in ("nvs", "rigid", "joint"):
-    record = known_dynamics(ctx, scene, task)
-  elif task == "scene":
-    record = scene_task(ctx, scene)
-  elif task == "object":
-    record = object_task(ctx, scene)
-  elif task == "amodal":
-    record = amodal_task(ctx, scene, without)
-  else:
-    record = partial_task(ctx, scene, task)
+  record = task_record(ctx, task, scene, without)
   result = {
     "task": task,
     "clip": clip_name,

@@ -308,3 +308,16 @@ def amodal_task(ctx, scene, renderer_without=None) -> dict:
     rec["orbit"] += [dict(r, degrees=deg) for r in orbit_records]
   rec["files"] = _write(ctx, rows, [first.rgb] + [res.rgb[0]])
   return rec
+
+
+def task_record(ctx, task: str, scene, renderer_without=None) -> dict:
+  """The record of one task (experiments.simulate's TASKS) on its scene."""
+  if task in ("nvs", "rigid", "joint"):
+    return known_dynamics(ctx, scene, task)
+  if task == "scene":
+    return scene_task(ctx, scene)
+  if task == "object":
+    return object_task(ctx, scene)
+  if task == "amodal":
+    return amodal_task(ctx, scene, renderer_without)
+  return partial_task(ctx, scene, task)
