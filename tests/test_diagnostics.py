@@ -296,7 +296,8 @@ def test_sampler_mesh_splits_teacher_forced_prompts_over_the_devices_with_the_sa
 
 
 def test_diagnose_entry_point_writes_table_png_and_json(workdir, tmp_path, capsys):
-  from experiments.diagnose import diagnose, find_clips, step_pairs
+  from experiments.diagnose import diagnose, find_clips
+  from p3sim_jax.simulator.clip_diagnostics import step_pairs
 
   root = tmp_path / "bench"
   for case, seed in (("nvs", 12), ("joint", 11)):  # joint 11: 3 patches mostly disoccluded at t = 3
