@@ -92,9 +92,10 @@ def _load(path: str, what: str):
 
 def user_scene(inp, size: int):
   """A UserScene from config.input (validated: shapes, labels, points, deformables)."""
-  from experiments.simulate_tasks import UserScene
   from p3sim_jax.simulator import check_frame
-  from p3sim_jax.simulator.partial import PointPrompt, check_known, check_points
+  from p3sim_jax.simulator.partial import check_known, check_points
+  from p3sim_jax.simulator.tasks import UserScene
+  from p3sim_jax.simulator.types import PointPrompt
 
   rgb = _load(inp.rgb, "rgb")
   depth = _load(inp.depth, "depth") if inp.depth else None
@@ -126,16 +127,10 @@ def user_scene(inp, size: int):
 
 
 def run_task(config, out_dir: str) -> dict:
-  from experiments.rollout import build_simulator
-  from experiments.simulate_tasks import (
-    Context,
-    amodal_task,
-    known_dynamics,
-    object_task,
-    partial_task,
-    scene_task,
-  )
+  from data_pipeline.reference_codec import ReferenceCodec
+  from p3sim_jax.simulator.build import build_simulator
   from p3sim_jax.simulator.partial import PartialDynamics
+  from p3sim_jax.simulator.tasks import Context, task_record
 
   task = config.task
   if task not in TASKS:
@@ -149,20 +144,11 @@ def run_task(config, out_dir: str) -> dict:
     frames = max(int(config.frames), int(config.steps) + 1)
     scene, without = task_clip(task, int(config.index), size, frames)
     clip_name, seed = scene.name, task_seed(task, int(config.index))
-  sim, ckpt = build_simulator(config)
+  sim, ckpt = build_simulator(config, make_reference=ReferenceCodec)
   pd = PartialDynamics(sim, source_depth=bool(config.source_depth))
   os.makedirs(out_dir, exist_ok=True)
   ctx = Context(sim, pd, out_dir, int(config.seed), int(config.samples), int(config.steps), config.mesh_format)
-  if task in ("nvs", "rigid", "joint"):
-    record = known_dynamics(ctx, scene, task)
-  elif task == "scene":
-    record = scene_task(ctx, scene)
-  elif task == "object":
-    record = object_task(ctx, scene)
-  elif task == "amodal":
-    record = amodal_task(ctx, scene, without)
-  else:
-    record = partial_task(ctx, scene, task)
+  record = task_record(ctx, task, scene, without)
   result = {
     "task": task,
     "clip": clip_name,

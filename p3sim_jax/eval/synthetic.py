@@ -5,7 +5,7 @@ joint cases, scored separately on covisible and disoccluded target pixels.
 Layout: `ROOT/<case>/<clip>/` clip directories (data_pipeline's clip format). Each clip gives
 one item per target frame in `target_frames` (source = frame 0). This module never imports
 data_pipeline (p3sim_jax must not): the caller passes `load_clip` (and generates clips with
-the configs in `CASE_OVERRIDES`), see experiments/evaluate.py.
+data_pipeline.synthetic.heldout), see experiments/evaluate.py.
 
 Covisibility is exact: every target pixel is lifted with the target's true depth, moved back
 to the source time by the inverse motion of the object it belongs to, projected into the
