@@ -58,7 +58,7 @@ quickstart: setup
 	$(PY) -m experiments.evaluate --benchmark synthetic --data $(WORKDIR)/eval_data \
 		--config.synthetic.clips_per_case=2 $(QS_P3SIM) --out $(WORKDIR)/eval_p3sim
 
-# The target-RGB rows of README "Target RGB from the geometry" on the quickstart's benchmark
+# The target-RGB rows of docs/results.md §2 on the quickstart's benchmark
 # plus its partial-dynamics cases (collision, deformable): a second Psi trained on the paper's
 # data (no rendered RGB evidence in its sequences), the references, the RGB codec's ceiling,
 # each (evidence, composite) setting and the table with a picture (rgb_rows/).
@@ -83,14 +83,14 @@ quickstart-rows: quickstart
 	$(PY) -m experiments.rgb_rows $(foreach r,$(QS_ROWS),--row $(call row,1,$(r))=$(WORKDIR)/rows/$(call row,1,$(r))) \
 		$(foreach p,copy_source warp_bgfill codec_ceiling,--ref $(p)=$(WORKDIR)/rows/$(p)) --out $(WORKDIR)/rgb_rows
 
-# The reference recipe (README "A Psi that learns the world"): 2,400 synthetic clips, codecs,
+# The reference recipe (docs/results.md §3): 2,400 synthetic clips, codecs,
 # token stores with flow over 1-7 frames, Psi (experiments/configs/world_cpu.py, SIZE=s),
 # then the held-out benchmark and the diagnostics. Every stage resumes or skips what exists.
 WORLD ?= runs/world
 SIZE ?= s
 WORLD_CODECS = rgb=$(WORLD)/hlq_rgb/codec depth=$(WORLD)/hlq_depth/codec flow=$(WORLD)/hlq_flow/codec
 WORLD_CFG = experiments/configs/world_cpu.py
-# Every checkpoint is kept (15 x 18 MB for `s`): the budget curve branches from steps 300 and 600 (README).
+# Every checkpoint is kept (15 x 18 MB for `s`): the budget curve branches from steps 300 and 600 (docs/results.md §3.2).
 world-cpu: setup $(WORLD)/store/index.json $(WORLD)/heldout_store/index.json
 	$(PY) -m experiments.pretrain --config $(WORLD_CFG):$(SIZE) --workdir $(WORLD)/psi_$(SIZE) --cpu_devices=1 \
 		--config.data.store=$(WORLD)/store --config.heldout.store=$(WORLD)/heldout_store --config.checkpoint.keep=20
@@ -103,7 +103,7 @@ world-study: setup $(WORLD)/store/index.json $(WORLD)/heldout_store/index.json
 
 # The benchmark (24 items, 128 px) for WORLD_RUN: the references once per WORLD (copy_source,
 # warp_bgfill, the RGB codec's ceiling), then p3sim sampled greedily (the best setting for
-# the small model; README), the teacher-forced diagnostics and the table of issue #13's targets.
+# the small model; docs/results.md §3.4), the teacher-forced diagnostics and the table of issue #13's targets.
 WORLD_DIAG_CODECS = $(foreach c,$(WORLD_CODECS),--config.codecs.$(c))
 world-eval:
 	$(foreach p,copy_source warp_bgfill,$(PY) -m experiments.evaluate --benchmark synthetic --data $(WORLD)/eval_data \

@@ -13,7 +13,7 @@ Why the store keeps them rather than the loader rendering them: a render is a Ga
 (meshes, undersurface, an OpenGL pass) plus an RGB-codec encode, tens of milliseconds each;
 at a few thousand training sequences per minute a loader would need a GPU codec and many
 cores per host, while the store pays it once per pair (data_pipeline/preprocess.py times it;
-README "Target RGB from the geometry" has the figures).
+docs/results.md §2 has the figures).
 
 A clip can give renders when it has depth, poses and intrinsics, and either object poses
 (labels without a pose -- a cloth -- have unknown motion and get no RGB, as in the

@@ -29,7 +29,7 @@ The evidence is the context minus --query_tokens (default one 256 px RGB frame: 
 x (1 pointer + 4 values)), prefilled in chunks of at most --prefill_chunk as the sampler does.
 --layout tensor (default) splits heads, MLP and vocabulary over all chips of the slice, the
 usual serving layout; --layout fsdp keeps the training config's mesh. The last line printed
-is one JSON object with every case, after a markdown table of them (the README's).
+is one JSON object with every case, after a markdown table of them (docs/results.md §5).
 """
 
 from __future__ import annotations
@@ -264,7 +264,7 @@ def plan_case(
 
 
 def markdown_table(cases: list[dict]) -> str:
-  """The README's table of the cases (GiB per chip; the decode bound in ms per step)."""
+  """The table of the cases (docs/results.md §5) (GiB per chip; the decode bound in ms per step)."""
   rows = [
     "| slice | S | context | weights | KV cache | peak | fits | decode step >= | values/s <= | compiled step |",
     "|---|---|---|---|---|---|---|---|---|---|",

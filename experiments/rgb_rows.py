@@ -1,4 +1,4 @@
-"""The table of target-RGB settings (README "Target RGB from the geometry"): per benchmark case,
+"""The table of target-RGB settings (docs/results.md §2): per benchmark case,
 each row's PSNR, LPIPS, covisible / disoccluded PSNR and teacher-forced diagnostics, beside
 the references (copy_source, warp_bgfill, the RGB codec's ceiling), and one picture.
 

@@ -1,6 +1,7 @@
 """The repository is self-contained: no file points outside it (a parent directory's notes, a
-design document other than docs/design.md), every docs/*.md it names exists, every `docs/design.md §N` names a section of
-docs/design.md, and no library package imports the entry points (experiments)."""
+design document other than docs/design.md), every docs/*.md it names exists, every numbered
+section it cites ("design.md §2", "results.md §3.1") is a heading of that doc, and no library
+package imports the entry points (experiments)."""
 
 import ast
 import os
@@ -34,7 +35,13 @@ def _where(path, n):
 # Assembled, so that this file does not match itself.
 OUTSIDE = re.compile(r"\.\./" + "shared" + r"|\bshared/" + "DESIGN" + r"|\b" + "DESIGN" + r"\.md")
 DOC_LINK = re.compile(r"\bdocs/([\w-]+\.md)")
-SECTION = re.compile(r"design\.md §(\d+)")
+SECTION = re.compile(r"\b([\w-]+)\.md §(\d+(?:\.\d+)*)")  # <doc>.md §N or §N.M
+
+
+def _sections(doc: str) -> set:
+  """The numbered headings of one doc in docs/ ("## 3. Title", "### 3.1 Title")."""
+  with open(os.path.join(ROOT, "docs", doc)) as f:
+    return set(re.findall(r"^#{2,4} (\d+(?:\.\d+)*)\.? ", f.read(), flags=re.M))
 
 
 def test_nothing_points_outside_the_repository():
@@ -42,17 +49,19 @@ def test_nothing_points_outside_the_repository():
   assert not bad, "references to files outside the repository:\n" + "\n".join(bad)
 
 
-def test_named_docs_and_design_sections_exist():
-  with open(os.path.join(ROOT, "docs", "design.md")) as f:
-    sections = set(re.findall(r"^## (\d+)\. ", f.read(), flags=re.M))
-  assert {"3", "4", "5", "6"} <= sections
+def test_named_docs_and_their_sections_exist():
+  assert {"3", "4", "5", "6"} <= _sections("design.md")
+  assert {"2", "3.1"} <= _sections("results.md")
+  sections = {d: _sections(d) for d in os.listdir(os.path.join(ROOT, "docs")) if d.endswith(".md")}
   missing, bad_section = [], []
   for p in _files():
     for n, line in _lines(p):
       missing += [f"{_where(p, n)}: docs/{d}" for d in DOC_LINK.findall(line) if not os.path.exists(f"{ROOT}/docs/{d}")]
-      bad_section += [f"{_where(p, n)}: §{s}" for s in SECTION.findall(line) if s not in sections]
+      bad_section += [
+        f"{_where(p, n)}: {d}.md §{s}" for d, s in SECTION.findall(line) if s not in sections.get(f"{d}.md", {s})
+      ]
   assert not missing, "docs that do not exist:\n" + "\n".join(missing)
-  assert not bad_section, "docs/design.md has no such section:\n" + "\n".join(bad_section)
+  assert not bad_section, "no such section in docs/:\n" + "\n".join(bad_section)
 
 
 def test_library_code_never_imports_experiments():

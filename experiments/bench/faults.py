@@ -33,7 +33,7 @@ from absl import flags
 
 from experiments import cli
 
-flags.DEFINE_integer("faults", 21, "kills to inject (>= 20 for the claim in the README)")
+flags.DEFINE_integer("faults", 21, "kills to inject (>= 20 for the claim in docs/training.md §2)")
 flags.DEFINE_integer("steps", 12, "train.steps (the last third at the final sequence length)")
 flags.DEFINE_integer("seed", 0, "seed of the kill times and signals")
 flags.DEFINE_float("grace", 60.0, "seconds a SIGTERM/SIGINT'd run may take to save and exit")

@@ -21,7 +21,7 @@ def get_config() -> ConfigDict:
   c.p3sim_sampling = ""
   # Target-RGB evidence and readout for --predictor p3sim ("" = the rollout config's):
   # rgb_evidence "none" (the paper's pathway) | "geometry"; composite "none" | "covisible"
-  # (README "Target RGB from the geometry").
+  # (docs/results.md §2).
   c.p3sim_rgb_evidence = ""
   c.p3sim_composite = ""
   c.predictions = ""  # or: a folder of predicted images in the benchmark's layout

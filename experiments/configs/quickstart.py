@@ -4,7 +4,7 @@
     python -m experiments.rollout --config experiments/configs/quickstart.py:rollout --workdir runs/quickstart/psi
     python -m experiments.simulate --config experiments/configs/quickstart.py:simulate --workdir runs/quickstart/psi
 
-Why this model: the scaling study (README "A Psi that learns the world") found the smallest
+Why this model: the scaling study (docs/results.md §3) found the smallest
 size, world_cpu `s` (1.8M parameters), best at every budget this CPU affords, and found that
 fewer than ~2M training tokens leave the held-out RGB loss near chance. So the quickstart is
 the recipe itself (world_cpu.py:s: 128 px, 2048-token sequences with the simulator's own step
@@ -12,7 +12,7 @@ prompts, flow over 1-7 frames), cut to a budget that fits the quickstart's ~20 m
 `STEPS` steps of a smaller global batch (4 sequences: in this regime updates, not tokens per
 update, are what is scarce), on a few hundred clips, with a held-out loss on clips it never
 sees. Its stores hold Gamma's per-pair target-RGB renders and the simulator stages use them as
-evidence with the covisible composite (world_cpu.BEST_SIMULATOR; README "Target RGB from the
+evidence with the covisible composite (world_cpu.BEST_SIMULATOR; docs/results.md §2 "Target RGB from the
 geometry"; the paper's pathway: --config.simulator.rgb_evidence=none --config.simulator.composite=none).
 Stages:
   "" / "pretrain"  the pretraining config (experiments.pretrain, experiments.preprocess)

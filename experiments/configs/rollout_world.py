@@ -1,4 +1,4 @@
-"""Rollouts and the "p3sim" evaluation predictor for a world_cpu run (README "A Psi that learns
+"""Rollouts and the "p3sim" evaluation predictor for a world_cpu run (docs/results.md §3 "A Psi that learns
 the world"): the rollout config with world_cpu's model block and the recipe's codecs.
 
     python -m experiments.rollout --config experiments/configs/rollout_world.py:s --workdir runs/world/psi_s

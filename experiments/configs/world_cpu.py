@@ -1,5 +1,5 @@
 """The reference recipe: a Psi that learns the synthetic world on a 2-core CPU, and the same
-recipe scaled to one GPU (the scaling study of README "A Psi that learns the world").
+recipe scaled to one GPU (the scaling study of docs/results.md §3).
 
     make world-cpu                                   # clips, codecs, stores, Psi, evaluation
     python -m experiments.pretrain --config experiments/configs/world_cpu.py:s \
@@ -8,7 +8,7 @@ recipe scaled to one GPU (the scaling study of README "A Psi that learns the wor
 Variants are model sizes (one recipe, only the width and depth change): `s` (1.8M
 parameters, the default: the scaling study's best at every budget measured here), `m`
 (7.0M), `l` (18.2M), and `gpu` (98M, same data and code, for one GPU: `--cpu_devices=0`
-there). `experiments.scaling` trains s/m/l at several FLOP budgets (README table). The
+there). `experiments.scaling` trains s/m/l at several FLOP budgets (docs/results.md §3.1). The
 default 1,500 steps of `s` (3.5e14 FLOPs) take about 80 minutes on this 2-core CPU.
 
 The data is what the simulator asks of Psi (experiments/configs/common_sequence.py has the
@@ -17,7 +17,7 @@ generic recipe): 128 px, 2048-token sequences (so the simulator's whole step pro
 (data.flow_gaps: the benchmark jumps 3 and 7 frames), and two modes that reproduce the
 simulator's prompts slot for slot (`sim_step`, `anchor_step`), beside the generic ones; with
 data.rgb_evidence (on) those two give Psi Gamma's rendered target RGB on the patches it renders
-reliably, as the simulator's rgb_evidence="geometry" does (README "Target RGB from the geometry").
+reliably, as the simulator's rgb_evidence="geometry" does (docs/results.md §2).
 """
 
 from ml_collections import ConfigDict
@@ -35,7 +35,7 @@ FULL = (1.0, 1.0)
 NONE = (0.0, 0.0)
 # The simulator setting of the rollout / evaluation configs of this recipe (quickstart.py,
 # rollout_world.py): Gamma's rendered target RGB as evidence (the model trains with it,
-# data.rgb_evidence) and the covisible composite readout; README "Target RGB from the
+# data.rgb_evidence) and the covisible composite readout; docs/results.md §2 "Target RGB from the
 # geometry" measures each against the paper's pathway (rgb_evidence="none", composite="none").
 BEST_SIMULATOR = dict(rgb_evidence="geometry", composite="covisible")
 
@@ -92,7 +92,7 @@ def get_config(size: str = "s") -> ConfigDict:
   base.set_sequence(c, image_size=128, length=2048, codebook_size=1000)
   c.data = cs.data_config(store="runs/world/store", global_batch=8)
   c.data.update(dict(source="pipeline", final_seq_len=0, final_seq_len_steps=0, worker_count=1, flow_gaps=7))
-  # Target-RGB evidence rendered by Gamma in sim_step / anchor_step (README "Target RGB from
+  # Target-RGB evidence rendered by Gamma in sim_step / anchor_step (docs/results.md §2 "Target RGB from
   # the geometry"); False trains the paper's pathway, where Psi sees no target RGB.
   c.data.rgb_evidence = True
   c.data.synthetic = base.get_config().data.synthetic

@@ -51,7 +51,7 @@ class SimulatorConfig:
   # Where Gamma's exact sparse depth is valid, the output depth keeps it instead of its
   # codec reconstruction (the memory then fuses exact geometry there).
   paste_evidence_depth: bool = True
-  # Target-RGB evidence (README "Target RGB from the geometry"). "none": the paper's pathway,
+  # Target-RGB evidence (docs/results.md §2). "none": the paper's pathway,
   # Psi draws every target RGB patch. "geometry": Gamma renders the source pixels into the
   # target through the same surfaces and z-test as the sparse depth (the scene memory: from
   # every frame seen so far), and the RGB codes of the patches it renders reliably are
@@ -61,7 +61,7 @@ class SimulatorConfig:
   # of Gamma's coloured pixels up to 2 x rgb_gap_px wide (silhouettes) closed with their
   # nearest colours; rgb_depth_jump > 0 also refuses patches with a larger relative depth
   # step. Must equal the rule the training store was rendered with (data.rgb_gap_px,
-  # data.rgb_depth_jump; README "Target RGB from the geometry" measures the choice).
+  # data.rgb_depth_jump; docs/results.md §2 measures the choice).
   rgb_gap_px: int = 1
   rgb_depth_jump: float = 0.0
   # Readout, beyond the paper. "none": Psi's decoded frame. "covisible": Gamma's rendered
