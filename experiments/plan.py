@@ -176,6 +176,7 @@ def plan_tokenizer(config, mesh) -> dict:
   import numpy as np
 
   from experiments.train_tokenizer import make_setup
+  from p3sim_jax.parallel import batch_shards
   from p3sim_jax.train import chips
   from p3sim_jax.train.memory_analysis import per_device_bytes
 
@@ -197,7 +198,7 @@ def plan_tokenizer(config, mesh) -> dict:
     "device_kind": kind,
     "mesh": dict(mesh.shape),
     "global_batch": gb,
-    "batch_per_device": gb // (mesh.shape["data"] * mesh.shape["fsdp"]),
+    "batch_per_device": gb // batch_shards(mesh),
     "crop": size,
     "levels": list(setup.cfg.levels),
     "n_codes": setup.cfg.n_codes,
@@ -243,7 +244,7 @@ def main(argv):
   config = _FLAGS["config"].value
   from jax.experimental import topologies
 
-  from p3sim_jax.train import sharding as sharding_lib
+  from p3sim_jax import parallel as sharding_lib
   from p3sim_jax.train.loop import microbatches_for
   from p3sim_jax.train.state import build
 

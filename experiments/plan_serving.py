@@ -77,7 +77,7 @@ def prefill_chunking(n: int, prefill_chunk: int, bucket: int) -> tuple[int, int]
 
 def serving_mesh(devices, layout: str, mesh_cfg=None):
   """tensor: every chip on the tensor axis; fsdp: the config's (data, fsdp, tensor) mesh."""
-  from p3sim_jax.train import sharding as sharding_lib
+  from p3sim_jax import parallel as sharding_lib
 
   if layout == "tensor":
     mesh_cfg = dict(data=1, fsdp=1, tensor=-1)
@@ -154,12 +154,12 @@ def plan_case(
   from jax.sharding import NamedSharding
   from jax.sharding import PartitionSpec as P
 
+  from p3sim_jax import parallel as sharding_lib
   from p3sim_jax.model import Psi
   from p3sim_jax.sampling import decode as decode_lib
   from p3sim_jax.sampling import filters
   from p3sim_jax.sampling import sampler as sampler_lib
   from p3sim_jax.sampling.plan import DecodeArrays
-  from p3sim_jax.train import sharding as sharding_lib
 
   rules = tuple(sharding_lib.RULES if rules is None else rules)
   num_samples, context, query_tokens = int(num_samples), int(context), int(query_tokens)

@@ -41,7 +41,7 @@ def _define_flags():
 
 def make_source(config, mesh):
   """The data source named by config.data.source."""
-  from p3sim_jax.train import sharding as sharding_lib
+  from p3sim_jax import parallel as sharding_lib
 
   d = config.data
   sharding = sharding_lib.batch_sharding(mesh, sharding_lib.rules_from_config(config))
@@ -83,7 +83,7 @@ def make_heldout(config, mesh, source):
     raise ValueError("config.heldout needs data.source='pipeline' (held-out clips come from a token store)")
   from data_pipeline.loader import make_train_loader
   from data_pipeline.token_store import TokenStore
-  from p3sim_jax.train import sharding as sharding_lib
+  from p3sim_jax import parallel as sharding_lib
   from p3sim_jax.train.heldout import HeldoutSet, check_disjoint
 
   check_disjoint(TokenStore(str(config.data.store)).names, TokenStore(str(h.store)).names)
@@ -107,7 +107,7 @@ def main(argv):
       kwargs = dict(coordinator_address=COORD.value, num_processes=NPROC.value, process_id=PID.value)
     jax.distributed.initialize(**kwargs)
   config = CONFIG.value
-  from p3sim_jax.train import sharding as sharding_lib
+  from p3sim_jax import parallel as sharding_lib
   from p3sim_jax.train.loop import NonFiniteError, train
   from p3sim_jax.train.workdir_lock import WorkdirLockedError
 

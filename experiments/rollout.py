@@ -76,7 +76,7 @@ def sampler_mesh(config):
   import jax
 
   from experiments.configs.rollout import sampler_mesh as default_mesh
-  from p3sim_jax.train import sharding as sharding_lib
+  from p3sim_jax import parallel as sharding_lib
 
   mesh_cfg = config.get("sampler_mesh", None) or default_mesh()
   devices = jax.local_devices()

@@ -281,8 +281,8 @@ def make_setup(config, mesh, distance_fn=None):
   model, loss and optimizer, sharded by config.mesh's logical-axis rules. Raises
   ShardingConfigError for a config that cannot shard (a batch that does not split over
   data x fsdp, a tensor axis, weights that do not divide)."""
+  from p3sim_jax import parallel as sharding_lib
   from p3sim_jax.tokenizer.train import build_setup, check_batch
-  from p3sim_jax.train import sharding as sharding_lib
 
   t = config.train
   check_batch(t.batch_size, mesh)
@@ -426,7 +426,7 @@ def train(config) -> dict:
   the data state beside the train state; SIGTERM, SIGINT or a preemption notice checkpoints
   and returns {"preempted": True, ...} without exporting; a NaN or infinite step raises
   NonFiniteError and is never saved; metrics go through the MetricsWriter."""
-  from p3sim_jax.train import sharding as sharding_lib
+  from p3sim_jax import parallel as sharding_lib
   from p3sim_jax.train.preemption import PreemptionWatch
   from p3sim_jax.train.workdir_lock import WorkdirLock
 

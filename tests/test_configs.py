@@ -9,8 +9,8 @@ import os
 import pytest
 
 from experiments import cli
+from p3sim_jax import parallel as sharding_lib
 from p3sim_jax.train import chips
-from p3sim_jax.train import sharding as sharding_lib
 
 GOLDEN = os.path.join(os.path.dirname(os.path.abspath(__file__)), "golden", "model_configs_before_base.json")
 CONFIGS = (

@@ -20,7 +20,7 @@ def test_converted_co3d_clips_train_psi(tmp_path):
   from experiments.configs import common_sequence as cs
   from experiments.configs import tiny
   from experiments.pretrain import make_source
-  from p3sim_jax.train import sharding as sharding_lib
+  from p3sim_jax import parallel as sharding_lib
   from p3sim_jax.train.loop import train
 
   src = write_co3d(str(tmp_path / "co3d"), seqs=("1_a", "2_b"), n=8)

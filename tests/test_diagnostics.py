@@ -109,8 +109,8 @@ def _pretrain_config():
 @pytest.fixture(scope="module")
 def workdir(tmp_path_factory):
   """A pretraining workdir: one checkpoint of a random tiny Psi and the run's config.json."""
+  from p3sim_jax import parallel as sharding_lib
   from p3sim_jax.train import run_config
-  from p3sim_jax.train import sharding as sharding_lib
   from p3sim_jax.train.checkpoint import Checkpointer
   from p3sim_jax.train.state import build
 
@@ -265,8 +265,8 @@ def test_sampler_mesh_splits_teacher_forced_prompts_over_the_devices_with_the_sa
 
   from experiments.configs import rollout as rollout_config
   from experiments.rollout import sampler_mesh
+  from p3sim_jax.parallel import ShardingConfigError
   from p3sim_jax.simulator.teacher_forcing import TeacherForcer
-  from p3sim_jax.train.sharding import ShardingConfigError
 
   c = rollout_config.get_config()
   mesh, rules = sampler_mesh(c)  # default: rows over every device, Psi replicated

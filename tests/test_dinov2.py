@@ -63,10 +63,10 @@ def test_bicubic_matrix_is_torch_interpolate():
 
 
 def test_dinov2_perceptual_distance_in_a_jitted_train_step(checkpoint):
+  from p3sim_jax.parallel import make_mesh
   from p3sim_jax.tokenizer import HLQConfig, LossConfig
   from p3sim_jax.tokenizer.perceptual import load_feature_network, parse_perceptual
   from p3sim_jax.tokenizer.train import build_setup
-  from p3sim_jax.train.sharding import make_mesh
 
   path, _ = checkpoint
   name, ckpt = parse_perceptual(f"dinov2:{path}")

@@ -13,7 +13,7 @@ from data_pipeline.testing import fake_clip, reference_codecs, tiny_config
 from experiments.configs import common_sequence as cs
 from experiments.configs import tiny
 from experiments.pretrain import make_heldout, make_source
-from p3sim_jax.train import sharding as sharding_lib
+from p3sim_jax import parallel as sharding_lib
 from p3sim_jax.train.checkpoint import Checkpointer
 from p3sim_jax.train.heldout import evaluate
 from p3sim_jax.train.loop import _setup_and_steps, train

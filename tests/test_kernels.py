@@ -14,7 +14,7 @@ from jax.sharding import Mesh
 
 from p3sim_jax.kernels import attention as attn_lib
 from p3sim_jax.kernels import backend
-from p3sim_jax.model import logical
+from p3sim_jax.parallel import logical
 
 B, L, H, KV, HD = 2, 32, 4, 2, 16
 

@@ -12,7 +12,7 @@ from ml_collections import ConfigDict
 from experiments import plan
 from experiments.configs.hlq_rgb import get_config
 from experiments.train_tokenizer import make_setup
-from p3sim_jax.train.sharding import make_mesh
+from p3sim_jax.parallel import make_mesh
 
 TINY = _tiny_codec.TINY_HLQ
 BATCH, CROP, PEAK = 16, 32, 1e12  # AlexNet (LPIPS) needs crops of 32 px or more

@@ -11,7 +11,7 @@ import pytest
 from _psi_helpers import micro_config
 
 from experiments.pretrain import make_source
-from p3sim_jax.train import sharding as sharding_lib
+from p3sim_jax import parallel as sharding_lib
 from p3sim_jax.train.checkpoint import Checkpointer
 from p3sim_jax.train.loop import train
 from p3sim_jax.train.state import build

@@ -14,10 +14,10 @@ import pytest
 from flax import nnx
 from ml_collections import ConfigDict
 
+from p3sim_jax import parallel as sharding_lib
 from p3sim_jax.model import Psi, PsiConfig
 from p3sim_jax.sampling import GREEDY, PAPER, Sampler, SamplingSettings
 from p3sim_jax.sequence import Segment, Vocabulary, build_prompt, serialize
-from p3sim_jax.train import sharding as sharding_lib
 from p3sim_jax.train.loss import reference_cross_entropy, shift_targets
 from p3sim_jax.train.state import build
 

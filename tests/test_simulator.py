@@ -210,8 +210,8 @@ def test_bad_inputs_give_clear_errors(sim, clip, first, codecs):
 def test_load_psi_from_a_pretraining_checkpoint(tmp_path):
   from _psi_helpers import micro_config
 
+  from p3sim_jax import parallel as sharding_lib
   from p3sim_jax.simulator.loading import load_psi
-  from p3sim_jax.train import sharding as sharding_lib
   from p3sim_jax.train.checkpoint import Checkpointer
   from p3sim_jax.train.state import build
 

@@ -17,10 +17,10 @@ from test_simulator import VOCAB, random_codec
 
 from data_pipeline.synthetic import SyntheticConfig, generate_clip
 from geometry import MemoryConfig
+from p3sim_jax import parallel as sharding_lib
 from p3sim_jax.eval.synthetic import CASE_OVERRIDES
 from p3sim_jax.simulator import Simulator, SimulatorConfig, StepItem, check_frame
 from p3sim_jax.simulator.compiles import CompileCounter
-from p3sim_jax.train import sharding as sharding_lib
 
 SIZE = VOCAB.image_size
 

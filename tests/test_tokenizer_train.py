@@ -15,9 +15,9 @@ import optax
 import pytest
 from flax import nnx
 
+from p3sim_jax.parallel import ShardingConfigError, make_mesh
 from p3sim_jax.tokenizer import HLQConfig, LossConfig, load_codec
 from p3sim_jax.tokenizer.train import FrameSampler, build_setup, learning_rate, make_step_fn
-from p3sim_jax.train.sharding import ShardingConfigError, make_mesh
 
 TINY = _tiny_codec.TINY_HLQ
 

@@ -7,7 +7,7 @@ import pytest
 from _psi_helpers import micro_batch, micro_config
 from jax.sharding import Mesh
 
-from p3sim_jax.train import sharding as sharding_lib
+from p3sim_jax import parallel as sharding_lib
 from p3sim_jax.train.loss import chunked_cross_entropy, reference_cross_entropy, shift_targets
 from p3sim_jax.train.state import build
 from p3sim_jax.train.step import jit_train_step, make_loss_fn
@@ -27,7 +27,7 @@ def single():
 
 
 def _loss_and_grads(setup, params, batch):
-  from p3sim_jax.model import logical
+  from p3sim_jax.parallel import logical
 
   loss_fn = make_loss_fn(setup, z_loss=0.0, ce_chunk=16)
   t, w, ty = shift_targets(batch)

@@ -66,7 +66,7 @@ def _same_config_in_process():
 
 def test_two_processes_on_loopback_match_one_process(tmp_path):
   from experiments.pretrain import make_source
-  from p3sim_jax.train import sharding as sharding_lib
+  from p3sim_jax import parallel as sharding_lib
   from p3sim_jax.train.loop import train
 
   with socket.socket() as sock:  # a free port for the coordinator

@@ -129,10 +129,10 @@ def time_decode(sampler, rows: int, context: int, fill: int, steps: int, repeats
 def build_sampler(name: str):
   import jax
 
+  from p3sim_jax import parallel as sharding_lib
   from p3sim_jax.model import PsiConfig, init_psi
   from p3sim_jax.sampling import Sampler
   from p3sim_jax.sequence import Vocabulary
-  from p3sim_jax.train import sharding as sharding_lib
 
   config = cli.load_config_file(cli.config_path(name))
   vocab = Vocabulary.from_config(config.sequence)

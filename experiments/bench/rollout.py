@@ -62,10 +62,10 @@ PARTS = ("gamma", "memory", "encode", "prefill", "decode", "decode_codes", "labe
 def build_simulator(name: str):
   from data_pipeline.reference_codec import ReferenceCodec
   from experiments.configs import rollout as rollout_config
+  from p3sim_jax import parallel as sharding_lib
   from p3sim_jax.model import PsiConfig, init_psi
   from p3sim_jax.sequence import Vocabulary
   from p3sim_jax.simulator import Simulator, SimulatorConfig
-  from p3sim_jax.train import sharding as sharding_lib
 
   config = cli.load_config_file(cli.config_path(name))
   if int(config.sequence.image_size) != 128:

@@ -71,7 +71,7 @@ def matmul_peak(repeats: int = 5) -> dict:
 
 
 def _setup(config):
-  from p3sim_jax.train import sharding as sharding_lib
+  from p3sim_jax import parallel as sharding_lib
   from p3sim_jax.train.state import build
   from p3sim_jax.train.step import jit_train_step
   from p3sim_jax.train.synthetic_tokens import SyntheticTokenSource

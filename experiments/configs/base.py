@@ -140,6 +140,6 @@ def get_config() -> ConfigDict:
 
 
 def _default_rules() -> dict:
-  from p3sim_jax.train.axis_rules import RULES
+  from p3sim_jax.parallel.rules import RULES
 
   return dict(RULES)

@@ -34,7 +34,7 @@ import jax.numpy as jnp
 
 from p3sim_jax.kernels import backend
 from p3sim_jax.kernels.blockwise_attention import blockwise_causal_attention
-from p3sim_jax.model import logical
+from p3sim_jax.parallel import logical
 
 AUTO = {"tpu": "splash", "cpu": "blockwise", "gpu": "cudnn"}
 CUDNN_DTYPES = (jnp.bfloat16, jnp.float16)

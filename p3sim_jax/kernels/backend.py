@@ -5,7 +5,7 @@ projection takes the CPU matmul VJP, the KV cache's dtype, whether the sampler s
 weights) asks `platform()` and nothing else.
 
 The platform comes from the mesh the program is built on: the `mesh` argument, else the mesh
-of the active logical-axis rules (p3sim_jax.model.logical.axis_rules, which the train step,
+of the active logical-axis rules (p3sim_jax.parallel.logical.axis_rules, which the train step,
 the ahead-of-time plan and the sampler enter). That mesh may hold a TPU topology's abstract
 devices while the host is a CPU (experiments.plan compiles for v5e-256 on a CPU machine), so
 the platform must not be read from the process. With no mesh at all (a model called on its
@@ -18,7 +18,7 @@ from __future__ import annotations
 import jax
 from jax.sharding import Mesh
 
-from p3sim_jax.model import logical
+from p3sim_jax.parallel import logical
 
 
 def platform(mesh: Mesh | None = None) -> str:

@@ -26,10 +26,11 @@ import jax.numpy as jnp
 from flax import nnx
 
 from p3sim_jax import kernels
-from p3sim_jax.model import kv_cache, logical
+from p3sim_jax.model import kv_cache
 from p3sim_jax.model.config import PsiConfig
 from p3sim_jax.model.layers import param, project
 from p3sim_jax.model.rotary import apply_rotary
+from p3sim_jax.parallel import logical
 
 
 class Attention(nnx.Module):

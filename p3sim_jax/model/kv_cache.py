@@ -23,7 +23,7 @@ import jax.numpy as jnp
 
 from p3sim_jax.kernels.cached_attention import cache_dtype
 from p3sim_jax.model.config import PsiConfig
-from p3sim_jax.model.logical import constrain
+from p3sim_jax.parallel.logical import constrain
 
 LAYER_AXES = ("batch", "act_kv_heads", "length", None)
 AXES = ("layers", *LAYER_AXES)

@@ -20,7 +20,7 @@ from jax.ad_checkpoint import checkpoint_name
 
 from p3sim_jax.kernels.matmul import dense
 from p3sim_jax.model.config import PsiConfig
-from p3sim_jax.model.logical import constrain
+from p3sim_jax.parallel.logical import constrain
 
 LAYERS = "layers"
 

@@ -27,8 +27,8 @@ from p3sim_jax.model import kv_cache
 from p3sim_jax.model.attention import Attention
 from p3sim_jax.model.config import PsiConfig
 from p3sim_jax.model.layers import MLP, RMSNorm, param
-from p3sim_jax.model.logical import constrain
 from p3sim_jax.model.rotary import rotary_tables
+from p3sim_jax.parallel.logical import constrain
 
 ACT = ("batch", "length", "act_embed")
 

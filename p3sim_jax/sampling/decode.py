@@ -18,7 +18,7 @@ import jax
 import jax.numpy as jnp
 
 from p3sim_jax.model import Psi, kv_cache
-from p3sim_jax.model.logical import constrain
+from p3sim_jax.parallel.logical import constrain
 from p3sim_jax.sampling import filters
 from p3sim_jax.sampling.plan import SAMPLE, DecodeArrays
 from p3sim_jax.sequence import PAD_ID

@@ -26,13 +26,14 @@ import numpy as np
 from flax import nnx
 from jax.sharding import Mesh
 
+from p3sim_jax import parallel as sharding_lib
 from p3sim_jax.kernels import backend
-from p3sim_jax.model import Psi, logical
+from p3sim_jax.model import Psi
+from p3sim_jax.parallel import batch_shards, logical
 from p3sim_jax.sampling import decode as decode_lib
 from p3sim_jax.sampling import filters, plan
 from p3sim_jax.sampling.keys import as_key
 from p3sim_jax.sequence import Prompt, Vocabulary, parse
-from p3sim_jax.train import sharding as sharding_lib
 
 
 @dataclasses.dataclass
@@ -95,7 +96,7 @@ def rules_for_rows(mesh: Mesh | None, rules, rows: int):
   a mesh."""
   if mesh is None:
     return None
-  if rows % (mesh.shape["data"] * mesh.shape["fsdp"]) == 0:
+  if rows % batch_shards(mesh) == 0:
     return tuple(rules)
   return tuple(("batch", None) if name == "batch" else (name, t) for name, t in rules)
 

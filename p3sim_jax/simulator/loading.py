@@ -36,8 +36,8 @@ def load_psi(pretrain_config, workdir: str, step: int | None = None, *, mesh=Non
   """(Psi with the checkpoint's parameters, step). step None/0: the latest in WORKDIR/checkpoints."""
   import orbax.checkpoint as ocp
 
+  from p3sim_jax import parallel as sharding_lib
   from p3sim_jax.train import run_config
-  from p3sim_jax.train import sharding as sharding_lib
   from p3sim_jax.train.state import build
 
   directory = os.path.join(workdir, "checkpoints")

@@ -32,6 +32,7 @@ import jax
 import numpy as np
 
 from geometry import Conditioning, RgbEvidence, geometrize, rgb_evidence, validation
+from p3sim_jax.parallel import batch_shards
 from p3sim_jax.sampling import Sampler, SampleResult
 from p3sim_jax.sampling.keys import as_key
 from p3sim_jax.sequence import Vocabulary
@@ -217,7 +218,7 @@ class Simulator:
     mesh = self.sampler.mesh
     if mesh is None or items <= 1:
       return items
-    shards = mesh.shape["data"] * mesh.shape["fsdp"]
+    shards = batch_shards(mesh)
     b = items
     while (b * num_samples) % shards:
       b += 1

@@ -30,12 +30,12 @@ from flax import nnx
 from jax.sharding import Mesh, NamedSharding
 from jax.sharding import PartitionSpec as P
 
+from p3sim_jax import parallel as sharding_lib
 from p3sim_jax.tokenizer.codec import abstract_model
 from p3sim_jax.tokenizer.config import HLQConfig
 from p3sim_jax.tokenizer.hlq import HLQ
 from p3sim_jax.tokenizer.losses import LossConfig, abs_rel, end_point_error, hlq_loss, psnr
 from p3sim_jax.tokenizer.modality import from_model, to_model
-from p3sim_jax.train import sharding as sharding_lib
 
 # What the NaN guard's message shows (p3sim_jax.train.finite.check_finite)
 FINITE_KEYS = ("loss/total", "grad_norm", "param_norm")

@@ -14,7 +14,7 @@ from collections.abc import Callable, Iterator
 import jax
 import numpy as np
 
-from p3sim_jax.model import logical
+from p3sim_jax.parallel import logical
 from p3sim_jax.train.loss import shift_targets
 from p3sim_jax.train.state import TrainSetup
 from p3sim_jax.train.step import batch_shardings, make_loss_fn

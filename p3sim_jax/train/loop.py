@@ -22,11 +22,11 @@ import time
 import jax
 import numpy as np
 
+from p3sim_jax import parallel as sharding_lib
 from p3sim_jax.train import chips, run_config
 from p3sim_jax.train import flops as flops_lib
 from p3sim_jax.train import heldout as heldout_lib
 from p3sim_jax.train import schedule as schedule_lib
-from p3sim_jax.train import sharding as sharding_lib
 from p3sim_jax.train.checkpoint import Checkpointer, check_keep
 from p3sim_jax.train.finite import NonFiniteError, check_finite
 from p3sim_jax.train.metrics import MetricsWriter

@@ -22,7 +22,7 @@ import jax
 import jax.numpy as jnp
 
 from p3sim_jax.kernels.matmul import dense
-from p3sim_jax.model.logical import constrain
+from p3sim_jax.parallel.logical import constrain
 
 
 def shift_targets(batch):

@@ -19,9 +19,9 @@ from flax import nnx
 from jax.sharding import Mesh
 from jax.sharding import PartitionSpec as P
 
+from p3sim_jax import parallel as sharding_lib
 from p3sim_jax.model import Psi, PsiConfig
 from p3sim_jax.train import optimizer as optimizer_lib
-from p3sim_jax.train import sharding as sharding_lib
 
 
 @dataclasses.dataclass

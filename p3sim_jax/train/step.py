@@ -13,9 +13,9 @@ from flax import nnx
 from jax.sharding import NamedSharding
 from jax.sharding import PartitionSpec as P
 
-from p3sim_jax.model import logical
+from p3sim_jax import parallel as sharding_lib
+from p3sim_jax.parallel import logical
 from p3sim_jax.train import schedule as schedule_lib
-from p3sim_jax.train import sharding as sharding_lib
 from p3sim_jax.train.loss import chunked_cross_entropy, shift_targets
 from p3sim_jax.train.state import TrainSetup
 
