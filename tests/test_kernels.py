@@ -115,7 +115,7 @@ def test_cached_attention_ignores_the_new_tokens_written_into_the_cache_at_the_i
   (in place); the attention takes the new keys from its arguments and the cache only below each
   row's index, so it computes exactly what it computes over the cache without them."""
   from p3sim_jax.kernels import cache_dtype, cached_attention
-  from p3sim_jax.model import kv_cache
+  from p3sim_jax.model.kv_cache import LayerCache
 
   b, w, h, kv, hd, s = 3, 2, 4, 2, 16, 24
   keys = jax.random.split(jax.random.key(3), 5)
@@ -125,7 +125,8 @@ def test_cached_attention_ignores_the_new_tokens_written_into_the_cache_at_the_i
   k_cache, v_cache = (jax.random.normal(k, (b, kv, s, hd)).astype(cdt) for k in keys[3:])
   index = jnp.asarray([0, 7, s - 1], jnp.int32)  # the last row's second new token falls past the end
   before = jax.jit(cached_attention)(q, k_new, v_new, k_cache, v_cache, index)
-  k_written, v_written = kv_cache.write_layer(k_cache, v_cache, k_new, v_new, index)
+  written = LayerCache(k_cache, v_cache, in_place=True).write(k_new, v_new, index)
+  k_written, v_written = written.k, written.v
   after = jax.jit(cached_attention)(q, k_new, v_new, k_written, v_written, index)
   np.testing.assert_array_equal(np.asarray(after), np.asarray(before))
   # and the write put every new token where the row's index says (the one past the end dropped)

@@ -7,7 +7,7 @@ import pytest
 from _psi_helpers import micro_batch, micro_cfg
 from flax import nnx
 
-from p3sim_jax.model import Psi, PsiConfig, init_psi, kv_cache
+from p3sim_jax.model import KVCache, Psi, PsiConfig, init_psi
 from p3sim_jax.model.rotary import apply_rotary, rotary_tables
 
 
@@ -92,7 +92,7 @@ def test_cached_forward_with_a_position_per_row_equals_the_uncached_forward(mode
   step = jax.jit(lambda p, t, q, o, c, i: nnx.merge(graph, p)(t, q, o, cache=c, cache_index=i))
   rows, w = tok.shape[0], 2
   index = np.array([3, 8, 12, 20])
-  logits, cache = prefill(params, tok[:, :20], pos[:, :20], mod[:, :20], kv_cache.init(cfg, rows, 40))
+  logits, cache = prefill(params, tok[:, :20], pos[:, :20], mod[:, :20], KVCache.init(cfg, rows, 40))
   np.testing.assert_allclose(np.asarray(logits), full[:, :20], atol=1e-4, rtol=0)
   advance = np.array([1, 2, 1, 2])
   for _ in range(5):
@@ -117,15 +117,73 @@ def test_unrolled_layers_cache_holds_what_the_scanned_layers_cache_holds(model_a
     cfg = micro_cfg(scan_layers=scan)
     graph = nnx.graphdef(nnx.eval_shape(lambda cfg=cfg: Psi(cfg, rngs=nnx.Rngs(1))))
     call = jax.jit(lambda p, t, q, o, c, i, g=graph: nnx.merge(g, p).hidden(t, q, o, c, i)[1])
-    cache = call(params, tok[:, :20], pos[:, :20], mod[:, :20], kv_cache.init(cfg, rows, 40), 0)
+    cache = call(params, tok[:, :20], pos[:, :20], mod[:, :20], KVCache.init(cfg, rows, 40), 0)
     caches[scan] = call(params, tok[:, 20:22], pos[:, 20:22], mod[:, 20:22], cache, index)
-    other = kv_cache.init(micro_cfg(scan_layers=not scan), rows, 40)
+    other = KVCache.init(micro_cfg(scan_layers=not scan), rows, 40)
     with pytest.raises(ValueError, match="the layout init_cache gives"):
       call(params, tok[:, :2], pos[:, :2], mod[:, :2], other, index)
-  for stacked, layers in zip(caches[True], caches[False]):
+  assert caches[True].stacked and not caches[False].stacked
+  for stacked, layers in ((caches[True].k, caches[False].k), (caches[True].v, caches[False].v)):
     assert isinstance(layers, tuple) and len(layers) == stacked.shape[0]
     # the scanned and the unrolled forward passes round differently (XLA fuses them apart)
     np.testing.assert_allclose(np.stack([np.asarray(x) for x in layers]), np.asarray(stacked), atol=1e-5, rtol=0)
+
+
+@pytest.mark.parametrize("scan_layers", [True, False])
+def test_kv_cache_write_then_layer_reads_back_the_new_tokens(scan_layers):
+  """KVCache.write puts layer i's new tokens at each row's own index, layer(i) reads them
+  back, in either layout; writes past the end are dropped and the rest stays as it was."""
+  cfg = micro_cfg(scan_layers=scan_layers)
+  rows, s, w = 3, 10, 2
+  cache = KVCache.init(cfg, rows, s, jnp.float32)
+  assert cache.stacked == scan_layers and cache.num_layers == cfg.num_layers
+  keys = jax.random.split(jax.random.key(0), 2)
+  shape = (cfg.num_layers, rows, w, cfg.kv_heads, cfg.head_dim)
+  k_new, v_new = (jax.random.normal(k, shape) for k in keys)
+  index = jnp.asarray([0, 4, s - 1], jnp.int32)  # the last row's second token falls past the end
+  written = jax.jit(lambda c, k, v, i: c.write(k, v, i))(cache, k_new, v_new, index)
+  assert jax.tree.structure(written) == jax.tree.structure(cache)
+  for i in range(cfg.num_layers):
+    layer = written.layer(i)
+    assert layer.in_place == (not scan_layers) and layer.k.shape == (rows, cfg.kv_heads, s, cfg.head_dim)
+    for new, got in ((k_new, layer.k), (v_new, layer.v)):
+      expect = np.zeros(got.shape, np.float32)
+      for r in range(rows):
+        for j in range(w):
+          if index[r] + j < s:
+            expect[r, :, index[r] + j] = np.asarray(new[i, r, j])
+      np.testing.assert_array_equal(np.asarray(got), expect)
+
+
+def test_kv_cache_layer_writes_and_both_layouts_agree():
+  """A layer's own buffer takes its write (the unrolled layout), a stacked cache's slice does
+  not (the scan writes after the layers); with_layers rebuilds either layout, and both hold
+  the same after the same writes, carried through a lax.scan as a pytree."""
+  caches = {scan: KVCache.init(micro_cfg(scan_layers=scan), 2, 6, jnp.float32) for scan in (True, False)}
+  cfg = micro_cfg()
+  k_new = jnp.ones((2, 1, cfg.kv_heads, cfg.head_dim))
+  index = jnp.asarray([1, 3], jnp.int32)
+  stacked_slice = caches[True].layer(0)
+  assert stacked_slice.write(k_new, k_new, index) is stacked_slice
+  own = caches[False].layer(0).write(k_new, 2 * k_new, index)
+  for r in range(2):
+    np.testing.assert_array_equal(np.asarray(own.k[r, :, index[r]]), 1.0)
+    np.testing.assert_array_equal(np.asarray(own.v[r, :, index[r]]), 2.0)
+  assert float(own.k.sum()) == 2 * cfg.kv_heads * cfg.head_dim  # nothing else written
+
+  def step(c, x):
+    k = jnp.broadcast_to(x, (cfg.num_layers, 2, 1, cfg.kv_heads, cfg.head_dim))
+    return c.write(k, -k, index + x.astype(jnp.int32)), None
+
+  out = {scan: jax.lax.scan(step, c, jnp.arange(3.0))[0] for scan, c in caches.items()}
+  for i in range(cfg.num_layers):
+    for part in ("k", "v"):
+      np.testing.assert_array_equal(
+        np.asarray(getattr(out[True].layer(i), part)), np.asarray(getattr(out[False].layer(i), part))
+      )
+  rebuilt = out[True].with_layers([out[False].layer(i) for i in range(cfg.num_layers)])
+  assert rebuilt.stacked
+  np.testing.assert_array_equal(np.asarray(rebuilt.k), np.asarray(out[True].k))
 
 
 def _loss_and_grads(model, b):

@@ -82,7 +82,6 @@ def time_decode(sampler, rows: int, context: int, fill: int, steps: int, repeats
   import numpy as np
   from flax import nnx
 
-  from p3sim_jax.model import kv_cache
   from p3sim_jax.sampling import GREEDY, PAPER, filters
   from p3sim_jax.sampling import decode as decode_lib
   from p3sim_jax.sampling.sampler import rows_context
@@ -101,7 +100,7 @@ def time_decode(sampler, rows: int, context: int, fill: int, steps: int, repeats
       cache = jax.tree.map(
         lambda c: jax.random.normal(jax.random.key(1), c.shape, c.dtype), model.init_cache(rows, context)
       )
-      cache = kv_cache.constrain_axes(cache)
+      cache = cache.constrain()
       return decode_lib.DecodeState(cache, jnp.asarray(a.prefill_count), jnp.zeros((rows, cfg.d_model), cfg.dtype))
 
   def run(params, state, arrays, keys, settings):

@@ -10,8 +10,8 @@ lax.scan over them (one block compiled once), otherwise a Python loop over slice
 parameters, so checkpoints are interchangeable). The remat policy wraps one block.
 
 The same forward pass serves sampling: `hidden(..., cache, cache_index)` runs the blocks
-over new tokens that attend to a KV cache (model/kv_cache.py; its layout follows
-scan_layers), with a write position per row.
+over new tokens that attend to a KVCache (model/kv_cache.py; its layout follows
+scan_layers, and the type hides it), with a write position per row.
 The backend-specific forms of the projections and attention are p3sim_jax.kernels'.
 """
 
@@ -23,9 +23,9 @@ import jax
 import jax.numpy as jnp
 from flax import nnx
 
-from p3sim_jax.model import kv_cache
 from p3sim_jax.model.attention import Attention
 from p3sim_jax.model.config import PsiConfig
+from p3sim_jax.model.kv_cache import KVCache
 from p3sim_jax.model.layers import MLP, RMSNorm, param
 from p3sim_jax.model.rotary import rotary_tables
 from p3sim_jax.parallel.logical import constrain
@@ -50,9 +50,9 @@ class Block(nnx.Module):
     self.mlp_norm = RMSNorm(cfg.d_model, cfg, stack)
     self.mlp = MLP(cfg, rngs, stack)
 
-  def __call__(self, x, rope, cache=None, cache_index=None, write_cache=False):
+  def __call__(self, x, rope, cache=None, cache_index=None):
     """x (B, L, d) -> (x, what Attention returns for the cache: None without one); as in Attention."""
-    a, cache = self.attn(self.attn_norm(x), rope, cache, cache_index, write_cache)
+    a, cache = self.attn(self.attn_norm(x), rope, cache, cache_index)
     x = constrain(x + a, ACT)
     x = constrain(x + self.mlp(self.mlp_norm(x)), ACT)
     return x, cache
@@ -79,9 +79,9 @@ class Psi(nnx.Module):
     h = h + coords @ self.coord_proj[...].astype(jnp.float32) + self.coord_bias[...]
     return constrain(h.astype(cfg.dtype), ACT)
 
-  def init_cache(self, batch: int, max_len: int, dtype=None):
+  def init_cache(self, batch: int, max_len: int, dtype=None) -> KVCache:
     """An empty KV cache for `batch` rows of up to `max_len` tokens (model/kv_cache.py)."""
-    return kv_cache.init(self.cfg, batch, max_len, dtype)
+    return KVCache.init(self.cfg, batch, max_len, dtype)
 
   def rotary(self, positions):
     """The rotary (cos, sin) tables for `positions` (B, L, 4), shared by all layers."""
@@ -103,29 +103,31 @@ class Psi(nnx.Module):
     if cache is not None:
       if cache_index is None:
         raise ValueError("hidden: a cache needs cache_index (tokens already in it per row, or 0)")
-      _check_cache_layout(cache, cfg)
+      cache.check(cfg)
       index = jnp.broadcast_to(jnp.asarray(cache_index, jnp.int32), tokens.shape[:1])
       layer_index = 0 if isinstance(cache_index, int) and cache_index == 0 else index
     graph, stacked = nnx.split(self.blocks)
 
     def body(x, layer):
       state, layer_cache = layer
-      return nnx.merge(graph, state)(x, rope, layer_cache, layer_index, write_cache=not cfg.scan_layers)
+      return nnx.merge(graph, state)(x, rope, layer_cache, layer_index)
 
     if cfg.remat != "none" and cache is None:  # a cached pass (sampling) is never differentiated
       body = jax.checkpoint(body, policy=remat_policy(cfg.remat), prevent_cse=not cfg.scan_layers)
     if cfg.scan_layers:  # the layers read the stacked cache; their new (k, v) are written after the scan
-      x, new_kv = jax.lax.scan(body, x, (stacked, cache))
-      new_cache = None if cache is None else kv_cache.write(cache, *new_kv, index)
+
+      def scan_body(x, layer):
+        x, out = body(x, layer)
+        return x, None if out is None else out[1]
+
+      x, new_kv = jax.lax.scan(scan_body, x, (stacked, None if cache is None else cache.layers()))
+      new_cache = None if cache is None else cache.write(*new_kv, index)
     else:  # each layer writes its new (k, v) into its own buffer (in place) and returns it
       layers = []
       for i in range(cfg.num_layers):
-        layer_cache = None if cache is None else kv_cache.layer(cache, i)
-        x, layer_cache = body(x, (jax.tree.map(lambda a, i=i: a[i], stacked), layer_cache))
-        layers.append(layer_cache)
-      new_cache = (
-        None if cache is None else kv_cache.constrain_axes(tuple(tuple(c[j] for c in layers) for j in range(2)))
-      )
+        x, out = body(x, (jax.tree.map(lambda a, i=i: a[i], stacked), None if cache is None else cache.layer(i)))
+        layers.append(None if out is None else out[0])
+      new_cache = None if cache is None else cache.with_layers(layers)
     return self.final_norm(x), new_cache
 
   def logits(self, h):
@@ -152,18 +154,6 @@ def _check_inputs(tokens, positions, modality, cfg: PsiConfig):
   for name, a in (("tokens", tokens), ("positions", positions), ("modality", modality)):
     if not jnp.issubdtype(a.dtype, jnp.integer):
       raise TypeError(f"{name} must be an integer array, got {a.dtype}")
-
-
-def _check_cache_layout(cache, cfg: PsiConfig):
-  """The cache must be in the layout init_cache gives for cfg.scan_layers (model/kv_cache.py)."""
-  want = "one (L, B, KV, S, hd) array" if cfg.scan_layers else f"a tuple of {cfg.num_layers} (B, KV, S, hd) arrays"
-  for part in cache if isinstance(cache, tuple) and len(cache) == 2 else [None]:
-    if cfg.scan_layers:
-      ok = getattr(part, "ndim", None) == 5
-    else:
-      ok = isinstance(part, tuple) and len(part) == cfg.num_layers and all(getattr(a, "ndim", None) == 4 for a in part)
-    if not ok:
-      raise ValueError(f"hidden: the cache must be (k, v), each {want} (the layout init_cache gives for this config)")
 
 
 def init_psi(cfg: PsiConfig, seed: int = 0) -> Psi:

@@ -17,7 +17,7 @@ from typing import NamedTuple
 import jax
 import jax.numpy as jnp
 
-from p3sim_jax.model import Psi, kv_cache
+from p3sim_jax.model import KVCache, Psi
 from p3sim_jax.parallel.logical import constrain
 from p3sim_jax.sampling import filters
 from p3sim_jax.sampling.plan import SAMPLE, DecodeArrays
@@ -25,8 +25,7 @@ from p3sim_jax.sequence import PAD_ID
 
 
 class DecodeState(NamedTuple):
-  cache: tuple  # Psi's KV cache (model/kv_cache.py): (k, v), each (num_layers, R, kv_heads, max_len, head_dim)
-  #   or, with unrolled layers, a tuple of num_layers (R, kv_heads, max_len, head_dim) arrays
+  cache: KVCache  # Psi's KV cache (model/kv_cache.py), R rows of max_len tokens
   length: jax.Array  # int32 (R,) tokens written per row
   hidden: jax.Array  # (R, d_model) final-normed hidden state of each row's last token
 
@@ -87,7 +86,7 @@ def prefill(model: Psi, a: DecodeArrays, *, cache_len: int, chunk: int) -> Decod
       return (cache, last), None
 
     (cache, last), _ = jax.lax.scan(body, (cache, last), (jnp.arange(1, n // chunk), *(p[1:] for p in pieces)))
-  return DecodeState(kv_cache.constrain_axes(cache), count, constrain(last, ("batch", "act_embed")))
+  return DecodeState(cache.constrain(), count, constrain(last, ("batch", "act_embed")))
 
 
 def repeat_rows(state: DecodeState, num_samples: int) -> DecodeState:
@@ -95,7 +94,7 @@ def repeat_rows(state: DecodeState, num_samples: int) -> DecodeState:
   if num_samples == 1:
     return state
   return DecodeState(
-    kv_cache.repeat_rows(state.cache, num_samples),
+    state.cache.repeat_rows(num_samples),
     jnp.repeat(state.length, num_samples, axis=0),
     constrain(jnp.repeat(state.hidden, num_samples, axis=0), ("batch", "act_embed")),
   )
