@@ -110,8 +110,8 @@ def _pretrain_config():
 @pytest.fixture(scope="module")
 def workdir(tmp_path_factory):
   """A pretraining workdir: one checkpoint of a random tiny Psi and the run's config.json."""
+  from p3sim_jax import parallel as sharding_lib
   from p3sim_jax.train import run_config
-  from p3sim_jax.train import sharding as sharding_lib
   from p3sim_jax.train.checkpoint import Checkpointer
   from p3sim_jax.train.state import build
 
@@ -266,9 +266,9 @@ def test_sampler_mesh_splits_teacher_forced_prompts_over_the_devices_with_the_sa
   import jax
 
   from experiments.configs import rollout as rollout_config
+  from p3sim_jax.parallel import ShardingConfigError
   from p3sim_jax.simulator.build import sampler_mesh
   from p3sim_jax.simulator.teacher_forcing import TeacherForcer
-  from p3sim_jax.train.sharding import ShardingConfigError
 
   c = rollout_config.get_config()
   mesh, rules = sampler_mesh(c)  # default: rows over every device, Psi replicated

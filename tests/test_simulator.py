@@ -210,9 +210,9 @@ def test_bad_inputs_give_clear_errors(sim, clip, first, codecs):
 def test_load_psi_restores_only_the_parameters_of_a_pretraining_checkpoint(tmp_path, monkeypatch):
   from _psi_helpers import micro_config
 
+  from p3sim_jax import parallel as sharding_lib
   from p3sim_jax.simulator.build import load_psi
   from p3sim_jax.train import optimizer as optimizer_lib
-  from p3sim_jax.train import sharding as sharding_lib
   from p3sim_jax.train.checkpoint import Checkpointer
   from p3sim_jax.train.state import build
 

@@ -54,8 +54,8 @@ def abstract_psi(pretrain_config, mesh, rules=None):
   """(PsiConfig, graphdef, params' shardings as a pure dict) of the config's Psi on `mesh`
   under `rules` (default: the config's): what a restore or an ahead-of-time compile needs,
   without materialising a parameter."""
+  from p3sim_jax import parallel as sharding_lib
   from p3sim_jax.model import Psi, PsiConfig
-  from p3sim_jax.train import sharding as sharding_lib
 
   rules = sharding_lib.rules_from_config(pretrain_config) if rules is None else tuple(rules)
   model_cfg = PsiConfig.from_config(pretrain_config.model)
@@ -74,8 +74,8 @@ def load_psi(pretrain_config, workdir: str, step: int | None = None, *, mesh=Non
   mesh/rules: where the parameters are restored (default: one device, the config's rules)."""
   import orbax.checkpoint as ocp
 
+  from p3sim_jax import parallel as sharding_lib
   from p3sim_jax.train import run_config
-  from p3sim_jax.train import sharding as sharding_lib
 
   directory = _checkpoints(workdir)
   if "://" not in directory and not os.path.isdir(directory):
@@ -134,7 +134,7 @@ def load_codecs(specs: Mapping[str, object], seq_cfg, *, make_reference: Callabl
 def device_mesh(mesh_cfg=None):
   """The sampler's (data, fsdp, tensor) mesh over this process's devices (DEFAULT_SAMPLER_MESH
   when None); a mesh without -1 may use fewer of them (data=1: one)."""
-  from p3sim_jax.train import sharding as sharding_lib
+  from p3sim_jax import parallel as sharding_lib
 
   mesh_cfg = mesh_cfg or DEFAULT_SAMPLER_MESH
   devices = jax.local_devices()
@@ -147,7 +147,7 @@ def device_mesh(mesh_cfg=None):
 def sampler_mesh(config):
   """(mesh, logical-axis rules) the simulator samples under: `device_mesh` of config.sampler_mesh
   (the default when absent), the pretraining run's (config.pretrain) own rules."""
-  from p3sim_jax.train import sharding as sharding_lib
+  from p3sim_jax import parallel as sharding_lib
 
   return device_mesh(config.get("sampler_mesh", None)), sharding_lib.rules_from_config(config.pretrain)
 
