@@ -18,6 +18,7 @@ from __future__ import annotations
 
 import numpy as np
 
+from geometry.camera import project, world_to_camera
 from p3sim_jax.eval.benchmark import BenchmarkError
 from p3sim_jax.eval.clip_item import clip_item
 from p3sim_jax.eval.items import EvalItem
@@ -33,12 +34,9 @@ def grasp_prompt(clip, t0: int, t1: int):
   if not grasp:
     return None, None
   g = np.asarray(grasp["points"], np.float64)
-  pose = clip.poses[t0]
-  cam = (g[t0] - pose[:3, 3]) @ pose[:3, :3]
-  if cam[2] <= 1e-6:
+  xy, z = project(world_to_camera(g[t0], np.asarray(clip.poses[t0], np.float64)), np.asarray(clip.K, np.float64))
+  if z <= 1e-6:
     return None, None
-  uv = np.asarray(clip.K) @ cam
-  xy = uv[:2] / uv[2]
   h, w = clip.rgb.shape[1:3]
   if not (0 <= xy[0] <= w - 1 and 0 <= xy[1] <= h - 1):
     return None, None
