@@ -51,3 +51,9 @@ def test_heldout_clip_is_generate_clip_of_its_seed_config_and_family(case):
   assert got.meta == want.meta and got.meta["seed"] == heldout_seed(case, 2)
   for field in ("rgb", "depth", "seg", "K", "poses", "object_poses", "flow", "flow_valid"):
     np.testing.assert_array_equal(getattr(got, field), getattr(want, field), err_msg=field)
+
+
+@pytest.mark.parametrize("index", [-1, CLIPS_PER_CASE])
+def test_an_index_outside_the_case_range_is_an_error(index):
+  with pytest.raises(ValueError, match="held-out clip index"):
+    heldout_seed("nvs", index)

@@ -67,6 +67,9 @@ def _case(case: str) -> HeldoutCase:
 
 
 def heldout_seed(case: str, index: int) -> int:
+  """The seed of clip `index` of `case`; an index past CLIPS_PER_CASE would be the next case's clip."""
+  if not 0 <= int(index) < CLIPS_PER_CASE:
+    raise ValueError(f"held-out clip index must be in [0, {CLIPS_PER_CASE}), got {index} (case {case!r})")
   return _case(case).seed + int(index)
 
 
