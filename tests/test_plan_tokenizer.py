@@ -11,7 +11,7 @@ from ml_collections import ConfigDict
 
 from experiments import plan
 from experiments.configs.hlq_rgb import get_config
-from experiments.train_tokenizer import make_setup
+from p3sim_jax.tokenizer.run_setup import make_setup
 from p3sim_jax.train.sharding import make_mesh
 
 TINY = _tiny_codec.TINY_HLQ

@@ -15,11 +15,18 @@ import optax
 import pytest
 from flax import nnx
 
+from data_pipeline.tokenizer_data import build_data
 from p3sim_jax.tokenizer import HLQConfig, LossConfig, load_codec
+from p3sim_jax.tokenizer import loop as tokenizer_loop
 from p3sim_jax.tokenizer.train import FrameSampler, build_setup, learning_rate, make_step_fn
 from p3sim_jax.train.sharding import ShardingConfigError, make_mesh
 
 TINY = _tiny_codec.TINY_HLQ
+
+
+def train(config, data=build_data):
+  """experiments.train_tokenizer's run: the training loop on the data config.data names."""
+  return tokenizer_loop.train(config, data)
 
 
 def numpy_params(cfg, seed=0):
@@ -161,7 +168,6 @@ def clips_dir(tmp_path_factory):
 
 def test_entry_point_trains_exports_resumes_and_rejects_other_configs(tmp_path, clips_dir):
   from experiments.configs.hlq_flow import get_config
-  from experiments.train_tokenizer import train
 
   config = get_config("quick")
   config.workdir = str(tmp_path / "run")
@@ -270,7 +276,8 @@ class _Recorder:
 
 def _checkpoint(config, step=None):
   """(train state as host arrays, the data item's source state) of a workdir's checkpoint."""
-  from experiments.train_tokenizer import RunState, make_setup
+  from p3sim_jax.tokenizer.loop import RunState
+  from p3sim_jax.tokenizer.run_setup import make_setup
   from p3sim_jax.train.checkpoint import Checkpointer
 
   ts = make_setup(config, make_mesh(config.mesh))
@@ -296,7 +303,6 @@ def _assert_same_run(a_config, b_config):
 @pytest.fixture(scope="module")
 def straight(tmp_path_factory, clips_dir):
   """One uninterrupted 4-step run (checkpoints at 2 and 4) the interrupted runs are held to."""
-  from experiments.train_tokenizer import train
 
   config = _tiny_rgb_config(tmp_path_factory.mktemp("straight") / "run", clips_dir)
   summary = train(config)
@@ -305,7 +311,7 @@ def straight(tmp_path_factory, clips_dir):
 
 
 def test_two_runs_of_one_config_are_bit_identical_and_a_budget_only_picks_steps(tmp_path, clips_dir, straight):
-  from experiments.train_tokenizer import PLAN_FILE, train
+  from p3sim_jax.tokenizer.step_plan import PLAN_FILE
 
   config_a, a = straight
   b = train(_tiny_rgb_config(tmp_path / "b", clips_dir))
@@ -342,7 +348,6 @@ def test_two_runs_of_one_config_are_bit_identical_and_a_budget_only_picks_steps(
 
 
 def test_stop_after_minutes_stops_early_and_says_so(tmp_path, clips_dir):
-  from experiments.train_tokenizer import train
 
   config = _tiny_rgb_config(tmp_path / "run", clips_dir, steps=50)
   config.train.stop_after_minutes = 1e-6
@@ -372,24 +377,21 @@ class _Wrap:
     self.source.set_state(state)
 
 
-def _wrap_source(monkeypatch, on_batch):
-  import experiments.train_tokenizer as tt
-
-  build = tt.build_data
+def _wrapped_data(on_batch):
+  """build_data with its training source wrapped in _Wrap(on_batch)."""
 
   def wrapped(config):
-    source, heldout, facts = build(config)
+    source, heldout, facts = build_data(config)
     return _Wrap(source, on_batch), heldout, facts
 
-  monkeypatch.setattr(tt, "build_data", wrapped)
+  return wrapped
 
 
 def _steps(workdir):
   return sorted(int(d) for d in os.listdir(os.path.join(workdir, "checkpoints")) if d.isdigit())
 
 
-def test_sigterm_checkpoints_exits_and_the_rerun_resumes_bit_exact(tmp_path, clips_dir, straight, monkeypatch):
-  from experiments.train_tokenizer import train
+def test_sigterm_checkpoints_exits_and_the_rerun_resumes_bit_exact(tmp_path, clips_dir, straight):
 
   def sigterm_at_third(i, batch):
     if i == 2:  # while step 3 is being prepared, as a preemption notice would arrive
@@ -398,9 +400,7 @@ def test_sigterm_checkpoints_exits_and_the_rerun_resumes_bit_exact(tmp_path, cli
 
   config = _tiny_rgb_config(tmp_path / "run", clips_dir)
   handler = signal.getsignal(signal.SIGTERM)
-  with monkeypatch.context() as m:
-    _wrap_source(m, sigterm_at_third)
-    out = train(config)
+  out = train(config, _wrapped_data(sigterm_at_third))
   assert signal.getsignal(signal.SIGTERM) is handler  # the PreemptionWatch put it back
   assert out["preempted"] and out["step"] == 3 and out["planned_steps"] == 4
   assert _steps(config.workdir) == [2, 3]  # step 3 checkpointed on the way out
@@ -417,7 +417,6 @@ def test_sigterm_checkpoints_exits_and_the_rerun_resumes_bit_exact(tmp_path, cli
 
 
 def test_a_damaged_newest_checkpoint_falls_back_to_the_one_before(tmp_path, straight):
-  from experiments.train_tokenizer import train
 
   config = straight[0].copy_and_resolve_references()
   config.workdir = str(tmp_path / "run")
@@ -444,24 +443,20 @@ def test_a_damaged_newest_checkpoint_falls_back_to_the_one_before(tmp_path, stra
   _assert_same_run(straight[0], config)
 
 
-def test_a_non_finite_step_stops_the_run_without_saving_it(tmp_path, clips_dir, monkeypatch):
-  from experiments.train_tokenizer import train
+def test_a_non_finite_step_stops_the_run_without_saving_it(tmp_path, clips_dir):
   from p3sim_jax.train.finite import NonFiniteError
 
   def nan_third(i, batch):
     return dict(batch, x=batch["x"] * np.float32(np.nan)) if i == 2 else batch
 
   config = _tiny_rgb_config(tmp_path / "run", clips_dir)
-  with monkeypatch.context() as m:
-    _wrap_source(m, nan_third)
-    with pytest.raises(NonFiniteError, match=r"step 3 is not finite \(loss/total=nan.*newest checkpoint is step 2"):
-      train(config)
+  with pytest.raises(NonFiniteError, match=r"step 3 is not finite \(loss/total=nan.*newest checkpoint is step 2"):
+    train(config, _wrapped_data(nan_third))
   assert _steps(config.workdir) == [2]  # step 4 (due) came from step 3's state: never saved
   assert not os.path.exists(os.path.join(config.workdir, "codec"))
 
 
 def test_a_second_run_on_a_locked_workdir_is_refused(tmp_path, clips_dir):
-  from experiments.train_tokenizer import train
   from p3sim_jax.train.workdir_lock import WorkdirLock, WorkdirLockedError
 
   config = _tiny_rgb_config(tmp_path / "run", clips_dir)
@@ -472,7 +467,6 @@ def test_a_second_run_on_a_locked_workdir_is_refused(tmp_path, clips_dir):
 
 
 def test_fsdp_trains_as_data_parallel_does(tmp_path, clips_dir, straight):
-  from experiments.train_tokenizer import train
 
   config = _tiny_rgb_config(tmp_path / "fsdp", clips_dir)
   config.mesh.update(data=1, fsdp=-1, fsdp_min_size=0)  # FSDP over the 8 devices, every weight that divides
@@ -496,7 +490,7 @@ def test_fsdp_trains_as_data_parallel_does(tmp_path, clips_dir, straight):
   np.testing.assert_allclose(out["heldout"]["psnr"], straight[1]["heldout"]["psnr"], rtol=1e-4)
 
   # the restored FSDP state is sharded as the run held it: params and Adam's moments over fsdp
-  from experiments.train_tokenizer import make_setup
+  from p3sim_jax.tokenizer.run_setup import make_setup
 
   ts = make_setup(config, make_mesh(config.mesh))
   kernel = ts.abstract_state()["params"]["decoder"]["grid_blocks"][0]["conv1"]["kernel"]
@@ -504,7 +498,6 @@ def test_fsdp_trains_as_data_parallel_does(tmp_path, clips_dir, straight):
 
 
 def test_configs_that_cannot_shard_fail_before_anything_runs(tmp_path, clips_dir):
-  from experiments.train_tokenizer import train
 
   config = _tiny_rgb_config(tmp_path / "run", clips_dir)
   config.train.batch_size = 12
@@ -553,7 +546,6 @@ def _tiny_image_config(workdir, image_dir, steps=4):
 
 
 def test_trains_from_an_image_folder_and_resumes_bit_exact_with_the_data_order(tmp_path, image_dir):
-  from experiments.train_tokenizer import train
 
   config_a = _tiny_image_config(tmp_path / "a", image_dir)
   straight = train(config_a)
@@ -572,7 +564,6 @@ def test_trains_from_an_image_folder_and_resumes_bit_exact_with_the_data_order(t
 
 
 def test_a_mixture_of_images_and_clips_is_one_config_field(tmp_path, image_dir, clips_dir):
-  from experiments.train_tokenizer import train
 
   config = _tiny_image_config(tmp_path / "mix", image_dir, steps=2)
   config.data.update(clips_dir=clips_dir, mix="images=0.5,clips=0.5")
@@ -586,7 +577,7 @@ def test_a_mixture_of_images_and_clips_is_one_config_field(tmp_path, image_dir, 
 
 def test_loss_perceptual_names_the_network():
   from experiments.configs.hlq_rgb import get_config
-  from experiments.train_tokenizer import loss_config
+  from p3sim_jax.tokenizer.run_setup import loss_config
 
   config = get_config()
   assert loss_config(config).perceptual_network == "lpips_alexnet"  # the default

@@ -134,7 +134,7 @@ def frame_set(name: str, size: int, config) -> np.ndarray:
       raise RuntimeError("no bundled photos (scikit-image / scikit-learn missing)")
     return np.stack([centre_square(x, size) for x in photos.values()])
   if name == "synthetic":
-    from experiments.train_tokenizer import load_splits
+    from data_pipeline.tokenizer_data import load_splits
 
     c = config.copy_and_resolve_references()
     with c.unlocked():

@@ -46,7 +46,7 @@ def main(argv):
   if _CODEC.value:
     codec = load_codec(_CODEC.value)
   else:
-    from experiments.train_tokenizer import hlq_config
+    from p3sim_jax.tokenizer.run_setup import hlq_config
     from p3sim_jax.tokenizer.train import init_model
 
     cfg = hlq_config(_CONFIG.value)
