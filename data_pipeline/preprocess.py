@@ -25,6 +25,7 @@ from typing import Protocol
 import numpy as np
 
 from data_pipeline import clip_format
+from data_pipeline.reference_codec import ReferenceCodec
 from data_pipeline.store_integrity import missing_shards, verify_clip
 from data_pipeline.token_store import RENDER, StoreWriter, flow_array, make_plan, render_array
 
@@ -180,6 +181,32 @@ def check_codecs(codecs: Mapping[str, Codec], seq_cfg) -> None:
       problems.append(f"{m} codec patch {c.patch} != sequence patch_size {seq_cfg.patch_size}")
   if problems:
     raise ValueError("codecs do not fit the sequence config: " + "; ".join(problems))
+
+
+def build_codecs(seq_cfg, specs: list[str]) -> dict:
+  """The codecs of a store from --codec specs MODALITY=DIR | MODALITY=reference | MODALITY=none:
+  a trained codec (p3sim_jax.tokenizer.load_codec), the training-free reference codec (the
+  default for every modality of seq_cfg not named), or the modality left out."""
+  choice = {m: "reference" for m in seq_cfg.modalities}
+  for s in specs:
+    if "=" not in s:
+      raise ValueError(f"--codec {s!r}: expected MODALITY=DIR|reference|none")
+    m, v = s.split("=", 1)
+    if m not in seq_cfg.modalities:
+      raise ValueError(f"--codec {s!r}: unknown modality {m!r} (config has {sorted(seq_cfg.modalities)})")
+    choice[m] = v
+  codecs = {}
+  for m, v in choice.items():
+    if v == "none":
+      continue
+    if v == "reference":
+      spec = seq_cfg.modalities[m]
+      codecs[m] = ReferenceCodec(m, spec.n_codes, spec.codebook_size, seq_cfg.patch_size)
+    else:
+      from p3sim_jax.tokenizer import load_codec  # JAX only when a trained codec is named
+
+      codecs[m] = load_codec(v)
+  return codecs
 
 
 def encode_clip(

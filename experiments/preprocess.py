@@ -17,62 +17,29 @@ from __future__ import annotations
 import json
 import logging
 
-from absl import flags
 from tqdm import tqdm
 
 from data_pipeline.config_sections import rgb_render_rule
 from experiments import cli
-
-CONFIG = cli.define_config("data_cpu")
-CLIPS = flags.DEFINE_string("clips", None, "directory of clips (data_pipeline.clip_format)", required=True)
-OUT = flags.DEFINE_string("out", None, "token store path or URL (default: config.data.store)")
-CODEC = flags.DEFINE_multi_string("codec", [], "MODALITY=DIR | MODALITY=reference | MODALITY=none")
-SHARD = flags.DEFINE_string("shard", None, "i/n: this process writes clips i, i+n, ... (default: 0/1)")
-JAX_DISTRIBUTED = flags.DEFINE_bool(
-  "jax-distributed", False, "call jax.distributed.initialize() and shard by JAX process index"
+from experiments.preprocess_flags import (
+  BATCH,
+  CLIPS,
+  CODEC,
+  CONFIG,
+  FIGURE,
+  JAX_DISTRIBUTED,
+  MAX_FRAMES,
+  OUT,
+  SHARD,
+  SKIP_BAD,
+  VERIFY,
 )
-SKIP_BAD = flags.DEFINE_bool("skip-bad", False, "log and count unreadable clips instead of stopping")
-VERIFY = flags.DEFINE_bool(
-  "verify", False, "re-read every complete clip of this shard (checksums, digests) and rewrite the damaged ones"
-)
-MAX_FRAMES = flags.DEFINE_integer("max-frames", None, "frames kept per clip (default: the longest clip)")
-BATCH = flags.DEFINE_integer("batch", 16, "frames per codec call")
-FIGURE = flags.DEFINE_string(
-  "sequence-figure",
-  None,
-  "when the index is written, draw 8 training sequences of the config's length from the store into this PNG",
-)
-
-
-def build_codecs(seq_cfg, specs: list[str]) -> dict:
-  from data_pipeline.reference_codec import ReferenceCodec
-
-  choice = {m: "reference" for m in seq_cfg.modalities}
-  for s in specs:
-    if "=" not in s:
-      raise ValueError(f"--codec {s!r}: expected MODALITY=DIR|reference|none")
-    m, v = s.split("=", 1)
-    if m not in seq_cfg.modalities:
-      raise ValueError(f"--codec {s!r}: unknown modality {m!r} (config has {sorted(seq_cfg.modalities)})")
-    choice[m] = v
-  codecs = {}
-  for m, v in choice.items():
-    if v == "none":
-      continue
-    if v == "reference":
-      spec = seq_cfg.modalities[m]
-      codecs[m] = ReferenceCodec(m, spec.n_codes, spec.codebook_size, seq_cfg.patch_size)
-    else:
-      from p3sim_jax.tokenizer import load_codec
-
-      codecs[m] = load_codec(v)
-  return codecs
 
 
 def main(argv):
   del argv
   logging.basicConfig(level=logging.INFO, format="%(levelname)s %(name)s: %(message)s")
-  from data_pipeline.preprocess import preprocess
+  from data_pipeline.preprocess import build_codecs, preprocess
 
   config = CONFIG.value
   if SHARD.value:

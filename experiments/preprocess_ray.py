@@ -21,7 +21,7 @@ from tqdm import tqdm
 
 from data_pipeline.config_sections import rgb_render_rule
 from experiments import cli
-from experiments import preprocess as single  # its flags (--clips, --out, --codec, ...) and codec specs
+from experiments import preprocess_flags as shared  # the flags of experiments.preprocess (--clips, --out, --codec, ...)
 
 WORKERS = flags.DEFINE_integer("workers", 2, "Ray actors encoding clips (one CPU each)")
 ADDRESS = flags.DEFINE_string("address", None, "Ray cluster to join ('auto', 'ray://host:10001'); default: local")
@@ -32,21 +32,22 @@ def main(argv):
   del argv
   logging.basicConfig(level=logging.INFO, format="%(levelname)s %(name)s: %(message)s")
   from data_pipeline.distributed.ray_preprocess import preprocess_ray
+  from data_pipeline.preprocess import build_codecs
 
-  config = single.CONFIG.value
-  if single.SHARD.value or single.JAX_DISTRIBUTED.value:
+  config = shared.CONFIG.value
+  if shared.SHARD.value or shared.JAX_DISTRIBUTED.value:
     raise SystemExit("--shard / --jax-distributed do not apply: Ray splits the clips across its workers")
-  factory = functools.partial(single.build_codecs, config.sequence, list(single.CODEC.value))
+  factory = functools.partial(build_codecs, config.sequence, list(shared.CODEC.value))
   summary = preprocess_ray(
-    single.CLIPS.value,
-    single.OUT.value or config.data.store,
+    shared.CLIPS.value,
+    shared.OUT.value or config.data.store,
     factory,
     config.sequence,
     workers=WORKERS.value,
     clips_per_batch=CLIPS_PER_BATCH.value,
-    skip_bad=single.SKIP_BAD.value,
-    max_frames=single.MAX_FRAMES.value,
-    batch=single.BATCH.value,
+    skip_bad=shared.SKIP_BAD.value,
+    max_frames=shared.MAX_FRAMES.value,
+    batch=shared.BATCH.value,
     flow_gaps=int(config.data.get("flow_gaps", 1)),
     rgb_render=rgb_render_rule(config.data),
     address=ADDRESS.value,
