@@ -16,7 +16,6 @@ from __future__ import annotations
 
 import json
 import logging
-import os
 
 from absl import flags
 
@@ -39,61 +38,6 @@ def _define_flags():
   PID = flags.DEFINE_integer("process_id", None, "This process's index (non-TPU).")
 
 
-def make_source(config, mesh):
-  """The data source named by config.data.source."""
-  from p3sim_jax.train import sharding as sharding_lib
-
-  d = config.data
-  sharding = sharding_lib.batch_sharding(mesh, sharding_lib.rules_from_config(config))
-  if d.source == "synthetic_tokens":
-    from p3sim_jax.train.synthetic_tokens import SyntheticTokenSource
-
-    s = d.synthetic
-    return SyntheticTokenSource(
-      seed=d.seed, global_batch=d.global_batch, grid=s.grid, frames=s.frames, codebook=s.codebook, sharding=sharding
-    )
-  if d.source == "pipeline":
-    from data_pipeline.loader import make_train_loader
-    from p3sim_jax.sequence import Vocabulary
-    from p3sim_jax.train.curriculum_source import CurriculumSource
-
-    store = str(d.store)
-    if "://" not in store and not os.path.exists(store):
-      raise FileNotFoundError(
-        f"token store {store!r} not found: build it (make quickstart, or "
-        f"python -m experiments.preprocess --clips DIR --out {store}) or train on the "
-        f"stand-in with --config.data.source=synthetic_tokens"
-      )
-    vocab = Vocabulary.from_config(config.sequence)
-    return CurriculumSource(
-      lambda length: make_train_loader(config, mesh, sharding, length=length),
-      vocab_size=vocab.vocab_size,
-      num_token_types=vocab.num_token_types,
-      type_names=vocab.token_type_names,
-    )
-  raise ValueError(f"unknown data.source {d.source!r} (known: 'pipeline', 'synthetic_tokens')")
-
-
-def make_heldout(config, mesh, source):
-  """The held-out set named by config.heldout (None when heldout.store is empty)."""
-  h = config.get("heldout", None)
-  if h is None or not h.store or not int(h.every):
-    return None
-  if config.data.source != "pipeline":
-    raise ValueError("config.heldout needs data.source='pipeline' (held-out clips come from a token store)")
-  from data_pipeline.loader import make_train_loader
-  from data_pipeline.token_store import TokenStore
-  from p3sim_jax.train import sharding as sharding_lib
-  from p3sim_jax.train.heldout import HeldoutSet, check_disjoint
-
-  check_disjoint(TokenStore(str(config.data.store)).names, TokenStore(str(h.store)).names)
-  hc = config.copy_and_resolve_references()
-  with hc.unlocked():
-    hc.data.store, hc.data.seed, hc.data.worker_count = str(h.store), int(h.seed), 0
-  sharding = sharding_lib.batch_sharding(mesh, sharding_lib.rules_from_config(config))
-  return HeldoutSet(lambda length: make_train_loader(hc, mesh, sharding, length=length), int(h.batches))
-
-
 def main(argv):
   del argv
   import jax  # here, not at import: cli.run has deferred SIGINT/SIGTERM by now (see its docstring)
@@ -107,6 +51,7 @@ def main(argv):
       kwargs = dict(coordinator_address=COORD.value, num_processes=NPROC.value, process_id=PID.value)
     jax.distributed.initialize(**kwargs)
   config = CONFIG.value
+  from data_pipeline.psi_data import make_heldout, make_source
   from p3sim_jax.train import sharding as sharding_lib
   from p3sim_jax.train.loop import NonFiniteError, train
   from p3sim_jax.train.workdir_lock import WorkdirLockedError

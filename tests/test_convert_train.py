@@ -17,9 +17,9 @@ pytest.importorskip("cv2")
 
 
 def test_converted_co3d_clips_train_psi(tmp_path):
+  from data_pipeline.psi_data import make_source
   from experiments.configs import common_sequence as cs
   from experiments.configs import tiny
-  from experiments.pretrain import make_source
   from p3sim_jax.train import sharding as sharding_lib
   from p3sim_jax.train.loop import train
 

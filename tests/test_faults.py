@@ -18,9 +18,9 @@ import pytest
 from _psi_helpers import micro_config
 
 from data_pipeline.preprocess import BadClipError, preprocess
+from data_pipeline.psi_data import make_source
 from data_pipeline.testing import reference_codecs, tiny_config, write_fake_clips
 from data_pipeline.token_store import StoreError, TokenStore
-from experiments.pretrain import make_source
 from p3sim_jax.train import sharding as sharding_lib
 from p3sim_jax.train.loop import NonFiniteError, train
 from p3sim_jax.train.workdir_lock import WorkdirLock, WorkdirLockedError

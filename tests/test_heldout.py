@@ -9,10 +9,10 @@ from _psi_helpers import MICRO_MODEL
 
 from data_pipeline.clip_format import save_clip
 from data_pipeline.preprocess import preprocess
+from data_pipeline.psi_data import make_heldout, make_source
 from data_pipeline.testing import fake_clip, reference_codecs, tiny_config
 from experiments.configs import common_sequence as cs
 from experiments.configs import tiny
-from experiments.pretrain import make_heldout, make_source
 from p3sim_jax.train import sharding as sharding_lib
 from p3sim_jax.train.checkpoint import Checkpointer
 from p3sim_jax.train.heldout import evaluate

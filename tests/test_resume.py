@@ -10,7 +10,7 @@ import numpy as np
 import pytest
 from _psi_helpers import micro_config
 
-from experiments.pretrain import make_source
+from data_pipeline.psi_data import make_source
 from p3sim_jax.train import sharding as sharding_lib
 from p3sim_jax.train.checkpoint import Checkpointer
 from p3sim_jax.train.loop import train

@@ -65,7 +65,7 @@ def _same_config_in_process():
 
 
 def test_two_processes_on_loopback_match_one_process(tmp_path):
-  from experiments.pretrain import make_source
+  from data_pipeline.psi_data import make_source
   from p3sim_jax.train import sharding as sharding_lib
   from p3sim_jax.train.loop import train
 
