@@ -75,13 +75,13 @@ def prefill_chunking(n: int, prefill_chunk: int, bucket: int) -> tuple[int, int]
 
 def serving_mesh(devices, layout: str, mesh_cfg=None):
   """tensor: every chip on the tensor axis; fsdp: the config's (data, fsdp, tensor) mesh."""
-  from p3sim_jax import parallel as sharding_lib
+  from p3sim_jax import parallel
 
   if layout == "tensor":
     mesh_cfg = dict(data=1, fsdp=1, tensor=-1)
   elif layout != "fsdp":
     raise ValueError(f"layout must be 'tensor' or 'fsdp', got {layout!r}")
-  return sharding_lib.make_mesh(mesh_cfg, devices)
+  return parallel.make_mesh(mesh_cfg, devices)
 
 
 def _nbytes(x) -> int:
@@ -140,14 +140,14 @@ def plan_case(
   from jax.sharding import NamedSharding
   from jax.sharding import PartitionSpec as P
 
-  from p3sim_jax import parallel as sharding_lib
+  from p3sim_jax import parallel
   from p3sim_jax.model import Psi
   from p3sim_jax.sampling import decode as decode_lib
   from p3sim_jax.sampling import filters
   from p3sim_jax.sampling import sampler as sampler_lib
   from p3sim_jax.sampling.plan import DecodeArrays
 
-  rules = tuple(sharding_lib.RULES if rules is None else rules)
+  rules = tuple(parallel.RULES if rules is None else rules)
   num_samples, context, query_tokens = int(num_samples), int(context), int(query_tokens)
   if num_samples < 1 or not 0 < query_tokens < context:
     raise ValueError(
@@ -159,8 +159,8 @@ def plan_case(
 
   # Parameters as the Sampler holds them on an accelerator, sharded like training.
   abstract = nnx.state(nnx.eval_shape(lambda: Psi(model_cfg, rngs=nnx.Rngs(0))), nnx.Param)
-  specs = sharding_lib.param_specs(abstract, mesh, rules)
-  shardings = sharding_lib.to_shardings(specs, mesh)
+  specs = parallel.param_specs(abstract, mesh, rules)
+  shardings = parallel.to_shardings(specs, mesh)
   pure = nnx.to_pure_dict(abstract)
   cast = jax.eval_shape(lambda p: sampler_lib.cast_matrices(p, model_cfg.dtype), pure)
   shardings = nnx.to_pure_dict(shardings) if not isinstance(shardings, dict) else shardings
@@ -287,7 +287,7 @@ def main(argv):
   config = _FLAGS["config"].value
   from jax.experimental import topologies
 
-  from p3sim_jax import parallel as sharding_lib
+  from p3sim_jax import parallel
   from p3sim_jax.sequence import Vocabulary
   from p3sim_jax.simulator.build import abstract_psi
 
@@ -312,7 +312,7 @@ def main(argv):
           length_bucket=f.length_bucket,
           hbm_bytes=int(config.plan.hbm_bytes),
           hbm_bandwidth=f.hbm_bandwidth,
-          rules=sharding_lib.rules_from_config(config),
+          rules=parallel.rules_from_config(config),
         )
         r.update(slice=slice_name, device_kind=devices[0].device_kind, layout=f.layout)
         logging.info("case %s", json.dumps(r))

@@ -9,7 +9,7 @@ import os
 import pytest
 
 from experiments import cli
-from p3sim_jax import parallel as sharding_lib
+from p3sim_jax import parallel
 from p3sim_jax.train import chips
 
 GOLDEN = os.path.join(os.path.dirname(os.path.abspath(__file__)), "golden", "model_configs_before_base.json")
@@ -33,7 +33,7 @@ INTENDED = {
   "train.peak_flops_per_device": 0.0,
   "plan.peak_flops_per_device": 0.0,
   # The rules every config used (sharding.RULES), now a field a config can change.
-  "mesh.logical_axis_rules": {name: (list(t) if isinstance(t, tuple) else t) for name, t in sharding_lib.RULES},
+  "mesh.logical_axis_rules": {name: (list(t) if isinstance(t, tuple) else t) for name, t in parallel.RULES},
 }
 # The 7B now has the stand-in source's settings too (read only with data.source="synthetic_tokens").
 # Every config has data.rgb_evidence (Gamma's rendered target RGB in the training sequences);
@@ -133,9 +133,9 @@ def test_logical_axis_rules_come_from_the_config():
 
   from p3sim_jax.train.state import build
 
-  mesh = sharding_lib.make_mesh(dict(data=1, fsdp=-1, tensor=1), jax.devices()[:8])
+  mesh = parallel.make_mesh(dict(data=1, fsdp=-1, tensor=1), jax.devices()[:8])
   default = build(_tiny(), mesh)
-  assert dict(default.rules) == dict(sharding_lib.RULES)
+  assert dict(default.rules) == dict(parallel.RULES)
 
   def fsdp_sharded(setup):
     specs = jax.tree.leaves(setup.state_specs["params"], is_leaf=lambda x: isinstance(x, jax.sharding.PartitionSpec))
@@ -150,7 +150,7 @@ def test_logical_axis_rules_come_from_the_config():
 
 
 def test_bad_logical_axis_rules_fail_naming_the_rule():
-  with pytest.raises(sharding_lib.ShardingConfigError, match="embed.*not mesh axes"):
-    sharding_lib.rules_from_config(_tiny(embed="model"))
-  with pytest.raises(sharding_lib.ShardingConfigError, match="'embd' is not a logical axis name"):
-    sharding_lib.rules_from_config(_tiny(embd="fsdp"))
+  with pytest.raises(parallel.ShardingConfigError, match="embed.*not mesh axes"):
+    parallel.rules_from_config(_tiny(embed="model"))
+  with pytest.raises(parallel.ShardingConfigError, match="'embd' is not a logical axis name"):
+    parallel.rules_from_config(_tiny(embd="fsdp"))

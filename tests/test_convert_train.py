@@ -17,10 +17,10 @@ pytest.importorskip("cv2")
 
 
 def test_converted_co3d_clips_train_psi(tmp_path):
+  from data_pipeline.psi_data import make_source
   from experiments.configs import common_sequence as cs
   from experiments.configs import tiny
-  from experiments.pretrain import make_source
-  from p3sim_jax import parallel as sharding_lib
+  from p3sim_jax import parallel
   from p3sim_jax.train.loop import train
 
   src = write_co3d(str(tmp_path / "co3d"), seqs=("1_a", "2_b"), n=8)
@@ -42,7 +42,7 @@ def test_converted_co3d_clips_train_psi(tmp_path):
   c.train.update(dict(steps=3, log_every=1, ce_chunk=64, microbatches=1))
   c.schedule.update(total_steps=10, warmup_steps=1, decay_steps=4)
   c.checkpoint.update(every=100, keep=1, async_save=False)
-  mesh = sharding_lib.make_mesh(c.mesh)
+  mesh = parallel.make_mesh(c.mesh)
   out = train(c, str(tmp_path / "run"), make_source(c, mesh), mesh=mesh)
   assert out["step"] == 3
   rows = [json.loads(line) for line in open(os.path.join(tmp_path, "run", "metrics.jsonl"))]

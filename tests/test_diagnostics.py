@@ -110,14 +110,14 @@ def _pretrain_config():
 @pytest.fixture(scope="module")
 def workdir(tmp_path_factory):
   """A pretraining workdir: one checkpoint of a random tiny Psi and the run's config.json."""
-  from p3sim_jax import parallel as sharding_lib
+  from p3sim_jax import parallel
   from p3sim_jax.train import run_config
   from p3sim_jax.train.checkpoint import Checkpointer
   from p3sim_jax.train.state import build
 
   d = tmp_path_factory.mktemp("psi")
   config = _pretrain_config()
-  mesh = sharding_lib.make_mesh(dict(data=1, fsdp=1, tensor=1), devices=jax.devices()[:1])
+  mesh = parallel.make_mesh(dict(data=1, fsdp=1, tensor=1), devices=jax.devices()[:1])
   state = build(config, mesh).init_state(3)
   # A head 100x smaller than its init: logits near 0, so the model is near uniform (NLL ~ log V).
   state["params"]["head"] = state["params"]["head"] * 0.01

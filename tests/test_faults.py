@@ -18,10 +18,10 @@ import pytest
 from _psi_helpers import micro_config
 
 from data_pipeline.preprocess import BadClipError, preprocess
+from data_pipeline.psi_data import make_source
 from data_pipeline.testing import reference_codecs, tiny_config, write_fake_clips
 from data_pipeline.token_store import StoreError, TokenStore
-from experiments.pretrain import make_source
-from p3sim_jax import parallel as sharding_lib
+from p3sim_jax import parallel
 from p3sim_jax.train.loop import NonFiniteError, train
 from p3sim_jax.train.workdir_lock import WorkdirLock, WorkdirLockedError
 
@@ -148,7 +148,7 @@ def test_malformed_meta_json_is_a_named_bad_clip_even_with_skip_bad(cfg, tmp_pat
 
 
 def _run(config, workdir, source=None):
-  mesh = sharding_lib.make_mesh(config.mesh)
+  mesh = parallel.make_mesh(config.mesh)
   return train(config, str(workdir), source or make_source(config, mesh), mesh=mesh)
 
 
@@ -199,7 +199,7 @@ class _NanAt:
 def test_nan_step_stops_without_saving_the_poisoned_state(tmp_path):
   c = _resume_config()
   c.checkpoint.update(every=2, keep=0)
-  mesh = sharding_lib.make_mesh(c.mesh)
+  mesh = parallel.make_mesh(c.mesh)
   with pytest.raises(NonFiniteError, match="step 3 .*loss=nan.*newest checkpoint is step 2"):
     _run(c, tmp_path / "run", _NanAt(make_source(c, mesh), at=2))
   assert _steps(tmp_path / "run") == [2]  # step 4 (due) was never saved: it came from step 3's NaN state
@@ -249,7 +249,7 @@ class _SlowSource:
 
 def test_sigint_at_many_points_saves_and_returns(tmp_path):
   c = _resume_config()
-  mesh = sharding_lib.make_mesh(c.mesh)
+  mesh = parallel.make_mesh(c.mesh)
   c.train.steps = 1
   _run(c, tmp_path / "warm")  # compiled (shared with the tests above): the timings below are the exit's own
   c.train.steps = 40
@@ -299,7 +299,7 @@ def test_sigint_during_start_up_is_kept_for_the_loop_not_lost(tmp_path):
 def test_pretraining_configs_load_without_importing_jax():
   """cli.run defers signals before JAX is imported, but the --config file is loaded while the
   flags are defined, earlier: a config that imports JAX reopens the window (base.py did, for
-  the axis rules; they live in the JAX-free p3sim_jax/train/axis_rules.py now)."""
+  the axis rules; they live in the JAX-free p3sim_jax/parallel/rules.py now)."""
   code = (
     "import sys\n"
     "from experiments.configs import tiny, small, world_cpu, quickstart, p3sim_7b_v5e256\n"

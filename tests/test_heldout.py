@@ -9,11 +9,11 @@ from _psi_helpers import MICRO_MODEL
 
 from data_pipeline.clip_format import save_clip
 from data_pipeline.preprocess import preprocess
+from data_pipeline.psi_data import make_heldout, make_source
 from data_pipeline.testing import fake_clip, reference_codecs, tiny_config
 from experiments.configs import common_sequence as cs
 from experiments.configs import tiny
-from experiments.pretrain import make_heldout, make_source
-from p3sim_jax import parallel as sharding_lib
+from p3sim_jax import parallel
 from p3sim_jax.train.checkpoint import Checkpointer
 from p3sim_jax.train.heldout import evaluate
 from p3sim_jax.train.loop import _setup_and_steps, train
@@ -51,12 +51,12 @@ def test_heldout_clips_must_not_be_training_clips(stores):
   train_store, _ = stores
   config = _config(train_store, train_store)
   with pytest.raises(ValueError, match="shares 4 clips"):
-    make_heldout(config, sharding_lib.make_mesh(config.mesh), None)
+    make_heldout(config, parallel.make_mesh(config.mesh), None)
 
 
 def test_heldout_loss_is_logged_and_equals_a_recomputation(stores, tmp_path):
   config = _config(*stores)
-  mesh = sharding_lib.make_mesh(config.mesh)
+  mesh = parallel.make_mesh(config.mesh)
   heldout = make_heldout(config, mesh, None)
   first = heldout.batches(256)
   assert heldout.batches(256) is first and len(first) == 2  # fixed set, built once

@@ -10,8 +10,8 @@ import numpy as np
 import pytest
 from _psi_helpers import micro_config
 
-from experiments.pretrain import make_source
-from p3sim_jax import parallel as sharding_lib
+from data_pipeline.psi_data import make_source
+from p3sim_jax import parallel
 from p3sim_jax.train.checkpoint import Checkpointer
 from p3sim_jax.train.loop import train
 from p3sim_jax.train.state import build
@@ -37,7 +37,7 @@ def _rows(workdir):
 
 
 def _final_params(config, workdir):
-  mesh = sharding_lib.make_mesh(config.mesh)
+  mesh = parallel.make_mesh(config.mesh)
   setup = build(config, mesh)
   ckpt = Checkpointer(os.path.join(workdir, "checkpoints"), async_save=False)
   source = make_source(config, mesh)
@@ -49,7 +49,7 @@ def _final_params(config, workdir):
 def test_interrupted_and_resumed_run_is_bit_identical(tmp_path):
   config = micro_config()
   config.train.log_every = 1
-  mesh = sharding_lib.make_mesh(config.mesh)
+  mesh = parallel.make_mesh(config.mesh)
   full, part = str(tmp_path / "full"), str(tmp_path / "part")
 
   out = train(config, full, make_source(config, mesh), mesh=mesh)

@@ -14,7 +14,7 @@ import pytest
 from flax import nnx
 from ml_collections import ConfigDict
 
-from p3sim_jax import parallel as sharding_lib
+from p3sim_jax import parallel
 from p3sim_jax.model import Psi, PsiConfig
 from p3sim_jax.sampling import GREEDY, PAPER, Sampler, SamplingSettings
 from p3sim_jax.sequence import Segment, Vocabulary, build_prompt, serialize
@@ -297,7 +297,7 @@ def test_known_values_inside_a_query_plan(paper32, prompts_and_fixed):
 def test_decode_under_the_training_mesh_matches_one_device(trained, greedy32, prompts):
   """Parameters placed with the training shardings (FSDP over 8 devices), rows split over the
   batch axes, every activation constrained by the training rules."""
-  mesh = sharding_lib.make_mesh(ConfigDict(dict(data=1, fsdp=-1, tensor=1)))
+  mesh = parallel.make_mesh(ConfigDict(dict(data=1, fsdp=-1, tensor=1)))
   sharded = Sampler(GRAPH32, trained["params"], mesh=mesh, **BUCKETS)
   c = ConfigDict(
     dict(

@@ -18,7 +18,7 @@ from test_simulator import VOCAB, random_codec
 from data_pipeline.synthetic import SyntheticConfig, generate_clip
 from data_pipeline.synthetic.heldout import CASE_OVERRIDES
 from geometry import MemoryConfig
-from p3sim_jax import parallel as sharding_lib
+from p3sim_jax import parallel
 from p3sim_jax.sampling.sampler import rules_for_rows
 from p3sim_jax.simulator import Simulator, SimulatorConfig, StepItem, check_frame
 from p3sim_jax.simulator.compiles import CompileCounter
@@ -35,7 +35,7 @@ def make_simulator(**psi_overrides):
     "flow": ReferenceCodec("flow", 2, VOCAB.specs["flow"].codebook_size, 16),
   }
   psi = micro_psi(VOCAB, **psi_overrides)
-  mesh = sharding_lib.make_mesh(ConfigDict(dict(data=2, fsdp=-1, tensor=1)))
+  mesh = parallel.make_mesh(ConfigDict(dict(data=2, fsdp=-1, tensor=1)))
   cfg = SimulatorConfig(memory=MemoryConfig(resolution=32), conditioning="frame")
   return Simulator.from_model(psi, VOCAB, codecs, cfg, mesh=mesh, length_bucket=512, step_bucket=128, prefill_chunk=512)
 

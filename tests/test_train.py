@@ -7,7 +7,7 @@ import pytest
 from _psi_helpers import micro_batch, micro_config
 from jax.sharding import Mesh
 
-from p3sim_jax import parallel as sharding_lib
+from p3sim_jax import parallel
 from p3sim_jax.train.loss import chunked_cross_entropy, reference_cross_entropy, shift_targets
 from p3sim_jax.train.state import build
 from p3sim_jax.train.step import jit_train_step, make_loss_fn
@@ -16,7 +16,7 @@ from p3sim_jax.train.synthetic_tokens import SyntheticTokenSource
 
 def _mesh(data, fsdp, tensor):
   n = data * fsdp * tensor
-  return Mesh(np.asarray(jax.devices()[:n]).reshape(data, fsdp, tensor), sharding_lib.MESH_AXES)
+  return Mesh(np.asarray(jax.devices()[:n]).reshape(data, fsdp, tensor), parallel.MESH_AXES)
 
 
 @pytest.fixture(scope="module")
@@ -51,7 +51,7 @@ def test_sharded_loss_and_grads_equal_single_device(single):
   setup8 = build(config, _mesh(2, 2, 2))
   params8 = jax.device_put(jax.device_get(state1["params"]), setup8.state_shardings["params"])
   assert params8["head"].sharding.spec == jax.sharding.PartitionSpec("fsdp", "tensor")
-  bs = sharding_lib.batch_sharding(setup8.mesh)
+  bs = parallel.batch_sharding(setup8.mesh)
   loss8, g8 = _loss_and_grads(setup8, params8, jax.device_put(batch, bs))
   np.testing.assert_allclose(float(loss8), float(loss1), rtol=1e-5)
   for a, b in zip(jax.tree.leaves(g1), jax.tree.leaves(g8)):
@@ -108,16 +108,16 @@ def test_synthetic_batches_supervise_values_after_the_first_frame_only():
 
 def test_configs_that_cannot_shard_fail_with_the_numbers():
   mesh = _mesh(2, 2, 2)
-  with pytest.raises(sharding_lib.ShardingConfigError, match=r"10 sequences.*= 4 batch shards"):
-    sharding_lib.check_batch(20, 2, mesh)
-  with pytest.raises(sharding_lib.ShardingConfigError, match="not divisible by microbatches=5"):
-    sharding_lib.check_batch(24, 5, mesh)
-  with pytest.raises(sharding_lib.ShardingConfigError, match="16 slots but there are 8 devices"):
-    sharding_lib.make_mesh(dict(data=2, fsdp=4, tensor=2))
+  with pytest.raises(parallel.ShardingConfigError, match=r"10 sequences.*= 4 batch shards"):
+    parallel.check_batch(20, 2, mesh)
+  with pytest.raises(parallel.ShardingConfigError, match="not divisible by microbatches=5"):
+    parallel.check_batch(24, 5, mesh)
+  with pytest.raises(parallel.ShardingConfigError, match="16 slots but there are 8 devices"):
+    parallel.make_mesh(dict(data=2, fsdp=4, tensor=2))
   config = micro_config()
   config.model.num_heads = 3
   config.model.head_dim = 8
-  with pytest.raises(sharding_lib.ShardingConfigError, match="num_heads=3 is not divisible by tensor=2"):
+  with pytest.raises(parallel.ShardingConfigError, match="num_heads=3 is not divisible by tensor=2"):
     build(config, mesh)
 
 

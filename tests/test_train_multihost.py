@@ -65,8 +65,8 @@ def _same_config_in_process():
 
 
 def test_two_processes_on_loopback_match_one_process(tmp_path):
-  from experiments.pretrain import make_source
-  from p3sim_jax import parallel as sharding_lib
+  from data_pipeline.psi_data import make_source
+  from p3sim_jax import parallel
   from p3sim_jax.train.loop import train
 
   with socket.socket() as sock:  # a free port for the coordinator
@@ -85,7 +85,7 @@ def test_two_processes_on_loopback_match_one_process(tmp_path):
     for i in range(2)
   ]
   config = _same_config_in_process()  # meanwhile: one process, 8 devices
-  mesh = sharding_lib.make_mesh(config.mesh)
+  mesh = parallel.make_mesh(config.mesh)
   train(config, single, make_source(config, mesh), mesh=mesh)
   outs = [p.communicate(timeout=600)[0] for p in procs]
   for p, out in zip(procs, outs):

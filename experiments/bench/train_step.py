@@ -71,14 +71,14 @@ def matmul_peak(repeats: int = 5) -> dict:
 
 
 def _setup(config):
-  from p3sim_jax import parallel as sharding_lib
+  from p3sim_jax import parallel
   from p3sim_jax.train.state import build
   from p3sim_jax.train.step import jit_train_step
   from p3sim_jax.train.synthetic_tokens import SyntheticTokenSource
 
   with config.unlocked():
     config.mesh.update(dict(data=1, fsdp=1, tensor=1))
-  mesh = sharding_lib.make_mesh(config.mesh, jax.devices()[:1])
+  mesh = parallel.make_mesh(config.mesh, jax.devices()[:1])
   setup = build(config, mesh)
   state = setup.init_state(0)
   src = SyntheticTokenSource(
@@ -87,7 +87,7 @@ def _setup(config):
     grid=8,
     frames=4,
     codebook=64,
-    sharding=sharding_lib.batch_sharding(mesh),
+    sharding=parallel.batch_sharding(mesh),
   )
   if src.vocab_size > setup.model_cfg.vocab_size:
     raise ValueError("bench source vocabulary exceeds the model's")

@@ -85,7 +85,7 @@ def get_config() -> ConfigDict:
   )
   set_sequence(c)  # the vocabulary of the default sequence
 
-  # Device mesh (p3sim_jax/train/sharding.py): sizes of the (data, fsdp, tensor) axes, one of
+  # Device mesh (p3sim_jax/parallel/): sizes of the (data, fsdp, tensor) axes, one of
   # them -1 (all remaining devices). logical_axis_rules maps each logical axis name the model
   # uses to mesh axes (None: replicated); the default shards every weight over "fsdp" along
   # its embed dimension (ZeRO-3) and the batch over (data, fsdp).

@@ -116,7 +116,7 @@ def base_config(modality: str, variant: str | None = None) -> ConfigDict:
     )
   )
 
-  # Device mesh (p3sim_jax/train/sharding.py, as Psi's): sizes of the (data, fsdp, tensor) axes,
+  # Device mesh (p3sim_jax/parallel/, as Psi's): sizes of the (data, fsdp, tensor) axes,
   # one of them -1 (all remaining devices). The batch goes over (data, fsdp) by the "batch"
   # rule. The HLQ's weights carry no logical names: each one's widest channel dimension that
   # divides is named "embed", which the "embed" rule sends to fsdp, so fsdp > 1 shards the

@@ -26,7 +26,7 @@ import numpy as np
 from flax import nnx
 from jax.sharding import Mesh
 
-from p3sim_jax import parallel as sharding_lib
+from p3sim_jax import parallel
 from p3sim_jax.kernels import backend
 from p3sim_jax.model import Psi
 from p3sim_jax.parallel import batch_shards, logical
@@ -85,11 +85,11 @@ def cast_matrices(params, dtype):
   return jax.tree_util.tree_map_with_path(cast, params)
 
 
-def place_params(cfg, params, mesh: Mesh, rules=sharding_lib.RULES):
+def place_params(cfg, params, mesh: Mesh, rules=parallel.RULES):
   """Psi's parameters (a pure dict) placed on `mesh` with the training shardings of `rules`."""
   abstract = nnx.state(nnx.eval_shape(lambda: Psi(cfg, rngs=nnx.Rngs(0))), nnx.Param)
-  specs = sharding_lib.param_specs(abstract, mesh, tuple(rules))
-  return jax.device_put(params, sharding_lib.to_shardings(specs, mesh))
+  specs = parallel.param_specs(abstract, mesh, tuple(rules))
+  return jax.device_put(params, parallel.to_shardings(specs, mesh))
 
 
 def rules_for_rows(mesh: Mesh | None, rules, rows: int):
@@ -167,7 +167,7 @@ class Sampler:
     params,
     *,
     mesh: Mesh | None = None,
-    rules=sharding_lib.RULES,
+    rules=parallel.RULES,
     length_bucket: int = 128,
     step_bucket: int = 64,
     prefill_chunk: int = 4096,

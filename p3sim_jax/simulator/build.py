@@ -54,17 +54,17 @@ def abstract_psi(pretrain_config, mesh, rules=None):
   """(PsiConfig, graphdef, params' shardings as a pure dict) of the config's Psi on `mesh`
   under `rules` (default: the config's): what a restore or an ahead-of-time compile needs,
   without materialising a parameter."""
-  from p3sim_jax import parallel as sharding_lib
+  from p3sim_jax import parallel
   from p3sim_jax.model import Psi, PsiConfig
 
-  rules = sharding_lib.rules_from_config(pretrain_config) if rules is None else tuple(rules)
+  rules = parallel.rules_from_config(pretrain_config) if rules is None else tuple(rules)
   model_cfg = PsiConfig.from_config(pretrain_config.model)
-  sharding_lib.check_model(model_cfg, mesh)
+  parallel.check_model(model_cfg, mesh)
   graphdef, abstract = nnx.split(nnx.eval_shape(lambda: Psi(model_cfg, rngs=nnx.Rngs(0))))
-  specs = sharding_lib.param_specs(abstract, mesh, rules)
+  specs = parallel.param_specs(abstract, mesh, rules)
   shapes = nnx.to_pure_dict(abstract)
-  sharding_lib.check_divisible(shapes, specs, mesh)
-  shardings = sharding_lib.to_shardings(specs, mesh)
+  parallel.check_divisible(shapes, specs, mesh)
+  shardings = parallel.to_shardings(specs, mesh)
   params = jax.tree.map(lambda x, s: jax.ShapeDtypeStruct(x.shape, x.dtype, sharding=s), shapes, shardings)
   return model_cfg, graphdef, params
 
@@ -74,7 +74,7 @@ def load_psi(pretrain_config, workdir: str, step: int | None = None, *, mesh=Non
   mesh/rules: where the parameters are restored (default: one device, the config's rules)."""
   import orbax.checkpoint as ocp
 
-  from p3sim_jax import parallel as sharding_lib
+  from p3sim_jax import parallel
   from p3sim_jax.train import run_config
 
   directory = _checkpoints(workdir)
@@ -85,7 +85,7 @@ def load_psi(pretrain_config, workdir: str, step: int | None = None, *, mesh=Non
     )
   run_config.check_same_model(workdir, pretrain_config.model, "the rollout's config.pretrain")
   # One device is enough at rollout time; orbax reshards the saved arrays onto it.
-  mesh = mesh or sharding_lib.make_mesh(dict(data=1, fsdp=1, tensor=1), devices=jax.devices()[:1])
+  mesh = mesh or parallel.make_mesh(dict(data=1, fsdp=1, tensor=1), devices=jax.devices()[:1])
   model_cfg, graphdef, params = abstract_psi(pretrain_config, mesh, rules)
   # The train state's "params" subtree of the Checkpointer's "state" item (p3sim_jax/train/
   # checkpoint.py); partial_restore leaves its step and optimizer state unread.
@@ -134,22 +134,22 @@ def load_codecs(specs: Mapping[str, object], seq_cfg, *, make_reference: Callabl
 def device_mesh(mesh_cfg=None):
   """The sampler's (data, fsdp, tensor) mesh over this process's devices (DEFAULT_SAMPLER_MESH
   when None); a mesh without -1 may use fewer of them (data=1: one)."""
-  from p3sim_jax import parallel as sharding_lib
+  from p3sim_jax import parallel
 
   mesh_cfg = mesh_cfg or DEFAULT_SAMPLER_MESH
   devices = jax.local_devices()
-  sizes = [int(mesh_cfg[a]) for a in sharding_lib.MESH_AXES]
+  sizes = [int(mesh_cfg[a]) for a in parallel.MESH_AXES]
   if -1 not in sizes and 0 < math.prod(sizes) <= len(devices):
     devices = devices[: math.prod(sizes)]
-  return sharding_lib.make_mesh(mesh_cfg, devices)
+  return parallel.make_mesh(mesh_cfg, devices)
 
 
 def sampler_mesh(config):
   """(mesh, logical-axis rules) the simulator samples under: `device_mesh` of config.sampler_mesh
   (the default when absent), the pretraining run's (config.pretrain) own rules."""
-  from p3sim_jax import parallel as sharding_lib
+  from p3sim_jax import parallel
 
-  return device_mesh(config.get("sampler_mesh", None)), sharding_lib.rules_from_config(config.pretrain)
+  return device_mesh(config.get("sampler_mesh", None)), parallel.rules_from_config(config.pretrain)
 
 
 def random_psi(model_config, vocab, seed: int = 0):

@@ -2,9 +2,9 @@
 evaluation, batch sampling.
 
 The tokenizer trains on Psi's stack (p3sim_jax/train/): the ("data", "fsdp", "tensor") mesh of
-`sharding.make_mesh(config.mesh)` and its logical-axis rules. The batch is split over
+`parallel.make_mesh(config.mesh)` and its logical-axis rules. The batch is split over
 ("data", "fsdp") by the "batch" rule. The parameters carry no logical names of their own;
-`sharding.width_param_specs` names each weight's widest channel dimension "embed", which the
+`parallel.width_param_specs` names each weight's widest channel dimension "embed", which the
 rules send to "fsdp". So with fsdp = 1 (the default) parameters and optimizer state are
 replicated (data parallel: XLA all-reduces the gradients), and with fsdp > 1 they are split
 over that axis (FSDP: XLA all-gathers a layer's weights for its convolutions and
@@ -30,7 +30,7 @@ from flax import nnx
 from jax.sharding import Mesh, NamedSharding
 from jax.sharding import PartitionSpec as P
 
-from p3sim_jax import parallel as sharding_lib
+from p3sim_jax import parallel
 from p3sim_jax.tokenizer.codec import abstract_model
 from p3sim_jax.tokenizer.config import HLQConfig
 from p3sim_jax.tokenizer.hlq import HLQ
@@ -205,13 +205,13 @@ def build_setup(
   loss_cfg: LossConfig,
   mesh: Mesh,
   *,
-  rules=sharding_lib.RULES,
+  rules=parallel.RULES,
   grad_clip: float = 1.0,
   weight_decay: float = 0.0,
   distance_fn: Callable | None = None,
   fsdp_min_size: int = 0,
 ) -> TokenizerSetup:
-  """The setup of one tokenizer run on `mesh` (sharding_lib.make_mesh(config.mesh)).
+  """The setup of one tokenizer run on `mesh` (parallel.make_mesh(config.mesh)).
 
   Raises ShardingConfigError for a mesh the tokenizer cannot use (a tensor axis) or rules
   that do not shard its parameters evenly. Cached: a second run of the same config in one
@@ -224,16 +224,16 @@ def build_setup(
 @functools.lru_cache(maxsize=4)
 def _build_setup(cfg, loss_cfg, mesh, rules, grad_clip, weight_decay, distance_fn, fsdp_min_size) -> TokenizerSetup:
   if mesh.shape["tensor"] != 1:
-    raise sharding_lib.ShardingConfigError(
+    raise parallel.ShardingConfigError(
       f"mesh {dict(mesh.shape)}: the HLQ tokenizer has no tensor-parallel layers; set mesh.tensor=1 "
       f"(mesh.data for data parallelism, mesh.fsdp to shard its parameters)"
     )
   graphdef, abstract = nnx.split(abstract_model(cfg))
   abstract_params = nnx.to_pure_dict(abstract)
   tx = make_optimizer(clip=grad_clip)
-  p_specs = sharding_lib.width_param_specs(abstract_params, mesh, rules, min_size=fsdp_min_size)
-  sharding_lib.check_divisible(abstract_params, p_specs, mesh)
-  opt_specs = sharding_lib.optimizer_specs(tx, jax.eval_shape(tx.init, abstract_params), p_specs)
+  p_specs = parallel.width_param_specs(abstract_params, mesh, rules, min_size=fsdp_min_size)
+  parallel.check_divisible(abstract_params, p_specs, mesh)
+  opt_specs = parallel.optimizer_specs(tx, jax.eval_shape(tx.init, abstract_params), p_specs)
   specs = {"params": p_specs, "opt_state": opt_specs}
   return TokenizerSetup(
     cfg=cfg,
@@ -244,8 +244,8 @@ def _build_setup(cfg, loss_cfg, mesh, rules, grad_clip, weight_decay, distance_f
     rules=rules,
     abstract_params=abstract_params,
     state_specs=specs,
-    state_shardings=sharding_lib.to_shardings(specs, mesh),
-    batch_sharding=sharding_lib.batch_sharding(mesh, rules),
+    state_shardings=parallel.to_shardings(specs, mesh),
+    batch_sharding=parallel.batch_sharding(mesh, rules),
     replicated=NamedSharding(mesh, P()),
     distance_fn=distance_fn,
     weight_decay=weight_decay,
@@ -255,11 +255,11 @@ def _build_setup(cfg, loss_cfg, mesh, rules, grad_clip, weight_decay, distance_f
 def check_batch(batch_size: int, mesh: Mesh) -> None:
   """train.batch_size must split over the batch axes (data x fsdp) and over the processes."""
   try:
-    sharding_lib.check_batch(int(batch_size), 1, mesh, unit="images")
-  except sharding_lib.ShardingConfigError as e:
-    raise sharding_lib.ShardingConfigError(f"train.batch_size={batch_size} cannot shard: {e}") from None
+    parallel.check_batch(int(batch_size), 1, mesh, unit="images")
+  except parallel.ShardingConfigError as e:
+    raise parallel.ShardingConfigError(f"train.batch_size={batch_size} cannot shard: {e}") from None
   if batch_size % jax.process_count():
-    raise sharding_lib.ShardingConfigError(
+    raise parallel.ShardingConfigError(
       f"train.batch_size={batch_size} is not divisible by the {jax.process_count()} processes"
     )
 

@@ -22,7 +22,7 @@ import time
 import jax
 import numpy as np
 
-from p3sim_jax import parallel as sharding_lib
+from p3sim_jax import parallel
 from p3sim_jax.train import chips, run_config
 from p3sim_jax.train import flops as flops_lib
 from p3sim_jax.train import heldout as heldout_lib
@@ -146,12 +146,12 @@ def train(config, workdir: str, source, *, mesh=None, heldout=None) -> dict:
 
 
 def _train_locked(config, workdir: str, source, mesh, watch: PreemptionWatch, heldout) -> dict:
-  mesh = mesh or sharding_lib.make_mesh(config.mesh)
+  mesh = mesh or parallel.make_mesh(config.mesh)
   setup, step_fns = _setup_and_steps(config, mesh)
   cfg = setup.model_cfg
   gb = int(config.data.global_batch)
   for phase_len in {config.sequence.length, config.data.final_seq_len or config.sequence.length}:
-    sharding_lib.check_batch(gb, microbatches_for(config, phase_len), mesh)
+    parallel.check_batch(gb, microbatches_for(config, phase_len), mesh)
   if source.vocab_size > cfg.vocab_size or source.num_token_types > cfg.num_token_types:
     raise ValueError(
       f"data needs vocab {source.vocab_size} / {source.num_token_types} token "

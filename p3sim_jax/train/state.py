@@ -19,7 +19,7 @@ from flax import nnx
 from jax.sharding import Mesh
 from jax.sharding import PartitionSpec as P
 
-from p3sim_jax import parallel as sharding_lib
+from p3sim_jax import parallel
 from p3sim_jax.model import Psi, PsiConfig
 from p3sim_jax.train import optimizer as optimizer_lib
 
@@ -57,17 +57,17 @@ class TrainSetup:
 
 def build(config, mesh: Mesh, rules=None) -> TrainSetup:
   """rules: logical-axis rules (default: the config's, config.mesh.logical_axis_rules)."""
-  rules = sharding_lib.rules_from_config(config) if rules is None else rules
+  rules = parallel.rules_from_config(config) if rules is None else rules
   model_cfg = PsiConfig.from_config(config.model)
-  sharding_lib.check_model(model_cfg, mesh)
+  parallel.check_model(model_cfg, mesh)
   abs_model = nnx.eval_shape(lambda: Psi(model_cfg, rngs=nnx.Rngs(0)))
   graphdef, abstract_params = nnx.split(abs_model)
   opt = optimizer_lib.make_optimizer(config.optimizer, config.schedule, abstract_params)
-  p_specs = sharding_lib.param_specs(abstract_params, mesh, rules)
-  sharding_lib.check_divisible(nnx.to_pure_dict(abstract_params), p_specs, mesh)
+  p_specs = parallel.param_specs(abstract_params, mesh, rules)
+  parallel.check_divisible(nnx.to_pure_dict(abstract_params), p_specs, mesh)
   abs_pure = nnx.to_pure_dict(abstract_params)
   abs_opt = jax.eval_shape(opt.init, abs_pure)
-  opt_specs = sharding_lib.optimizer_specs(opt, abs_opt, p_specs)
+  opt_specs = parallel.optimizer_specs(opt, abs_opt, p_specs)
   specs = {"step": P(), "params": p_specs, "opt_state": opt_specs}
-  shardings = sharding_lib.to_shardings(specs, mesh)
+  shardings = parallel.to_shardings(specs, mesh)
   return TrainSetup(model_cfg, graphdef, abstract_params, opt, mesh, tuple(rules), specs, shardings)

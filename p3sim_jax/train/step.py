@@ -13,7 +13,7 @@ from flax import nnx
 from jax.sharding import NamedSharding
 from jax.sharding import PartitionSpec as P
 
-from p3sim_jax import parallel as sharding_lib
+from p3sim_jax import parallel
 from p3sim_jax.parallel import logical
 from p3sim_jax.train import schedule as schedule_lib
 from p3sim_jax.train.loss import chunked_cross_entropy, shift_targets
@@ -107,7 +107,7 @@ def make_train_step(setup: TrainSetup, train_cfg, sched_cfg):
 
 
 def batch_shardings(setup: TrainSetup):
-  bs = sharding_lib.batch_sharding(setup.mesh, setup.rules)
+  bs = parallel.batch_sharding(setup.mesh, setup.rules)
   return {k: bs for k in BATCH_KEYS}
 
 
