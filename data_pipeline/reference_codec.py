@@ -107,3 +107,9 @@ class ReferenceCodec:
 
   def decode_coarse(self, codes) -> np.ndarray:
     return self._render(self._bands(codes, coarse=True))
+
+
+def reference_codecs(seq_cfg) -> dict:
+  """One ReferenceCodec per modality of a `sequence` config section (its n_codes, codebook_size
+  and patch_size): the codecs preprocessing takes before (or without) trained HLQs."""
+  return {m: ReferenceCodec(m, s.n_codes, s.codebook_size, seq_cfg.patch_size) for m, s in seq_cfg.modalities.items()}

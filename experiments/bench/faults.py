@@ -46,13 +46,14 @@ COMPARED = ("loss", "grad_norm", "lr", "param_norm", "seq_len")
 
 def build_store(root: str) -> str:
   from data_pipeline.preprocess import preprocess
-  from data_pipeline.testing import reference_codecs, write_fake_clips
+  from data_pipeline.random_clips import write_random_clips
+  from data_pipeline.reference_codec import reference_codecs
   from experiments.configs import tiny
 
   store = os.path.join(root, "store")
   if not os.path.exists(os.path.join(store, "index.json")):
     config = tiny.get_config()
-    write_fake_clips(os.path.join(root, "clips"), 8, size=config.sequence.image_size, frames=(6, 7, 8))
+    write_random_clips(os.path.join(root, "clips"), 8, size=config.sequence.image_size, frames=(6, 7, 8))
     preprocess(os.path.join(root, "clips"), store, reference_codecs(config.sequence), config.sequence)
   return store
 
