@@ -1,7 +1,7 @@
 """The `sequence` and `data` config sections: the model's language and the loader's recipe.
 
 They live in the library, beside what reads them (p3sim_jax.sequence.Vocabulary.from_config,
-data_pipeline.loader), so that library code and its test fixtures (data_pipeline/testing.py)
+data_pipeline.loader), so that library code and the test fixtures (tests/fixtures/data.py)
 build them without importing the experiments package. Config files use them through
 experiments/configs/common_sequence.py.
 """

@@ -7,7 +7,11 @@ import shutil
 
 import numpy as np
 import pytest
-from _convert_fixtures import (
+from PIL import Image
+
+from data_pipeline.clip_format import list_clips, load_clip
+from data_pipeline.convert import ConvertConfig, ConvertError, convert
+from tests.fixtures.convert import (
   camera_poses,
   write_co3d,
   write_image_folder,
@@ -15,10 +19,6 @@ from _convert_fixtures import (
   write_poses_file,
   write_re10k,
 )
-from PIL import Image
-
-from data_pipeline.clip_format import list_clips, load_clip
-from data_pipeline.convert import ConvertConfig, ConvertError, convert
 
 pytest.importorskip("cv2")
 CFG = ConvertConfig(size=32, frames_per_clip=3)

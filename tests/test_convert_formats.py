@@ -10,7 +10,10 @@ import os
 
 import numpy as np
 import pytest
-from _convert_fixtures import (
+
+from data_pipeline.clip_format import list_clips, load_clip
+from data_pipeline.convert import ClipEstimators, ConvertConfig, convert
+from tests.fixtures.convert import (
   camera_poses,
   render,
   render_error,
@@ -20,9 +23,6 @@ from _convert_fixtures import (
   write_re10k,
   write_video,
 )
-
-from data_pipeline.clip_format import list_clips, load_clip
-from data_pipeline.convert import ClipEstimators, ConvertConfig, convert
 
 SIZE = 32
 CFG = ConvertConfig(size=SIZE, frames_per_clip=3)
@@ -123,7 +123,7 @@ def test_nerfstudio_distortion_is_removed(tmp_path):
   """Frames written through an OpenCV-distorted camera come out as the pinhole scene."""
   scene = write_nerfstudio(str(tmp_path / "scene"), depth=False)
   dist = {"k1": -0.3, "k2": 0.05, "p1": 0.002, "p2": -0.002}
-  from _convert_fixtures import K_SRC
+  from tests.fixtures.convert import K_SRC
 
   with open(os.path.join(scene, "transforms.json")) as f:
     meta = json.load(f)

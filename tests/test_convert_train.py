@@ -5,13 +5,13 @@ import os
 
 import numpy as np
 import pytest
-from _convert_fixtures import write_co3d
-from _psi_helpers import MICRO_MODEL
 
 from data_pipeline.convert import ConvertConfig, convert
 from data_pipeline.preprocess import preprocess
-from data_pipeline.testing import reference_codecs
+from data_pipeline.reference_codec import reference_codecs
 from data_pipeline.token_store import TokenStore
+from tests.fixtures.convert import write_co3d
+from tests.fixtures.psi import MICRO_MODEL
 
 pytest.importorskip("cv2")
 

@@ -10,8 +10,10 @@ import pytest
 
 from data_pipeline import clip_format
 from data_pipeline.preprocess import preprocess
-from data_pipeline.testing import reference_codecs, tiny_config, write_fake_clips
+from data_pipeline.random_clips import write_random_clips
+from data_pipeline.reference_codec import reference_codecs
 from data_pipeline.token_store import TokenStore, _Kv, store_url
+from tests.fixtures.data import tiny_config
 
 ray = pytest.importorskip("ray")
 from data_pipeline.distributed.ray_preprocess import SUMMARY_KEY, EncodeClips, preprocess_ray  # noqa: E402
@@ -31,7 +33,7 @@ def local_ray():
 @pytest.fixture(scope="module")
 def clips(tmp_path_factory):
   d = str(tmp_path_factory.mktemp("clips"))
-  write_fake_clips(d, 6)
+  write_random_clips(d, 6)
   return d
 
 
@@ -101,10 +103,9 @@ def test_bad_clips_are_named_and_kept_out(local_ray, clips, tmp_path):
 
 def test_ray_conversion_writes_the_clips_the_local_converter_writes(local_ray, tmp_path):
   pytest.importorskip("cv2")
-  from _convert_fixtures import write_re10k
-
   from data_pipeline.convert import ConvertConfig, convert
   from data_pipeline.distributed.ray_convert import convert_ray
+  from tests.fixtures.convert import write_re10k
 
   src = str(tmp_path / "src")
   for name in ("a", "b", "c"):

@@ -4,7 +4,6 @@ import dataclasses
 
 import numpy as np
 import pytest
-from _convert_fixtures import K_SRC, camera_poses, render
 
 from data_pipeline.clip_format import Clip
 from data_pipeline.estimators import ClipEstimators, complete_clip
@@ -16,6 +15,8 @@ from data_pipeline.estimators.depth_normalization import (
 )
 from data_pipeline.estimators.geometric_flow import static_flow
 from data_pipeline.estimators.scale_alignment import FlowPair, ScaleAlignmentError, align_scale
+from tests.fixtures.convert import K_SRC, camera_poses, render
+from tests.fixtures.estimators import save_tiny_depth_anything
 
 H, W = 48, 72
 POSES = camera_poses(4)
@@ -175,49 +176,6 @@ def test_depth_anything_loads_a_local_model(tmp_path):
     make_depth_estimator(f"depth_anything:{tmp_path / 'absent'}")
 
 
-def save_tiny_depth_anything(path, transformers, kind="metric"):
-  """A randomly initialised Depth Anything (V2 architecture), saved as a real checkpoint would be."""
-  import torch
-
-  backbone = transformers.Dinov2Config(
-    hidden_size=32,
-    num_hidden_layers=4,
-    num_attention_heads=2,
-    intermediate_size=64,
-    patch_size=14,
-    image_size=56,
-    out_features=["stage1", "stage2", "stage3", "stage4"],
-    reshape_hidden_states=False,
-  )
-  cfg = transformers.DepthAnythingConfig(
-    backbone_config=backbone,
-    fusion_hidden_size=16,
-    neck_hidden_sizes=[8, 16, 32, 32],
-    head_hidden_size=8,
-    reassemble_hidden_size=32,
-    patch_size=14,
-    depth_estimation_type=kind,
-    max_depth=20,
-  )
-  torch.manual_seed(0)
-  model = transformers.DepthAnythingForDepthEstimation(cfg)
-  with torch.no_grad():  # a non-constant head, so the output depends on the image
-    for p in model.parameters():
-      p.add_(0.05 * torch.randn_like(p))
-  model.save_pretrained(path)
-  transformers.AutoImageProcessor.from_pretrained  # noqa: B018  (the loader's class)
-  proc = transformers.DPTImageProcessor(
-    do_resize=True,
-    size={"height": 56, "width": 56},
-    keep_aspect_ratio=True,
-    ensure_multiple_of=14,
-    do_normalize=True,
-    image_mean=[0.485, 0.456, 0.406],
-    image_std=[0.229, 0.224, 0.225],
-  )
-  proc.save_pretrained(path)
-
-
 def test_colmap_poses_for_a_clip_without_them():
   pytest.importorskip("pycolmap")
   from scipy.ndimage import gaussian_filter, map_coordinates
@@ -232,7 +190,7 @@ def test_colmap_poses_for_a_clip_without_them():
     uv = [(X[..., 1] + 4) / 8 * 511, (X[..., 0] + 4) / 8 * 511]
     return np.stack([map_coordinates(tex[..., c], uv, order=1, mode="reflect") for c in range(3)], -1)
 
-  import _convert_fixtures as fx
+  from tests.fixtures import convert as fx
 
   K, h, w = K_SRC * np.array([[3], [3], [1]]), 144, 216
   poses = camera_poses(5)

@@ -1,100 +1,17 @@
-"""SEVA-style scenes and 3DEditBench items, from tiny fixtures written in each exact layout.
+"""SEVA-style scenes and 3DEditBench items, from tiny fixtures written in each exact layout
+(tests/fixtures/eval.py)."""
 
-The writers here are also used by test_eval_runner.py.
-"""
-
-import json
 import os
 
 import h5py
 import numpy as np
 import pytest
-from PIL import Image
 from skimage.transform import resize
 
 from p3sim_jax.eval.benchmark import BenchmarkError
 from p3sim_jax.eval.editbench import EditBenchBenchmark
 from p3sim_jax.eval.seva import SevaBenchmark
-
-SEVA_H, SEVA_W, SEVA_F = 40, 60, 50.0
-POINT = np.array([0.25, -0.15, -2.0])  # world point (GL world), 2 in front of the cameras
-
-
-def _gl_pose(tx: float) -> np.ndarray:
-  """GL camera-to-world: identity rotation (looking down -Z), moved by tx along X."""
-  T = np.eye(4)
-  T[0, 3] = tx
-  return T
-
-
-def _blob_image(tx: float) -> np.ndarray:
-  """A Gaussian blob where POINT projects, computed by hand in GL terms: x right, y up."""
-  x, y, z = POINT[0] - tx, POINT[1], -POINT[2]
-  # transforms.json puts cx, cy at the image centre measured from the top-left *corner*.
-  u = SEVA_F * x / z + SEVA_W / 2
-  v = -SEVA_F * y / z + SEVA_H / 2
-  yy, xx = np.mgrid[0:SEVA_H, 0:SEVA_W] + 0.5  # pixel centres in corner coordinates
-  g = np.exp(-((xx - u) ** 2 + (yy - v) ** 2) / (2 * 2.5**2))
-  return np.stack([g, 0.5 * g, np.full_like(g, 0.2)], -1)
-
-
-def write_seva_scene(root: str, name: str, txs=(0.0, 0.1, -0.1), train=(0,), test=(1, 2), depth=True) -> str:
-  d = os.path.join(root, name)
-  os.makedirs(os.path.join(d, "images"), exist_ok=True)
-  frames = []
-  for i, tx in enumerate(txs):
-    fp = f"images/frame_{i:03d}.png"
-    Image.fromarray(np.round(_blob_image(tx) * 255).astype(np.uint8)).save(os.path.join(d, fp))
-    fr = {"file_path": fp, "transform_matrix": _gl_pose(tx).tolist()}
-    if depth:
-      os.makedirs(os.path.join(d, "depth"), exist_ok=True)
-      np.save(os.path.join(d, f"depth/frame_{i:03d}.npy"), np.full((SEVA_H, SEVA_W), 2.0, np.float32))
-      fr["depth_file_path"] = f"depth/frame_{i:03d}.npy"
-    frames.append(fr)
-  meta = {
-    "fl_x": SEVA_F,
-    "fl_y": SEVA_F,
-    "cx": SEVA_W / 2,
-    "cy": SEVA_H / 2,
-    "w": SEVA_W,
-    "h": SEVA_H,
-    "frames": frames[::-1],
-  }  # not in file_path order: the loader must sort
-  with open(os.path.join(d, "transforms.json"), "w") as f:
-    json.dump(meta, f)
-  with open(os.path.join(d, f"train_test_split_{len(train)}.json"), "w") as f:
-    json.dump({"train_ids": list(train), "test_ids": list(test)}, f)
-  return d
-
-
-EB = 64  # fixture resolution (the real benchmark is 1024); evaluated at 32 in tests
-
-
-def write_editbench_item(root: str, name: str, seed: int = 0, depth: bool = False) -> str:
-  r = np.random.RandomState(seed)
-  yy, xx = np.mgrid[0:EB, 0:EB]
-  img1 = np.stack([xx * 4 % 256, yy * 4 % 256, np.full_like(xx, 80)], -1).astype(np.uint8)
-  seg = (np.abs(xx - 30) < 8) & (np.abs(yy - 34) < 6)
-  img1[seg] = [250, 30, 30]
-  img2 = img1.copy()
-  img2[seg] = img1[~seg][: seg.sum()]
-  img2[np.roll(seg, 5, axis=1)] = [250, 30, 30]
-  a = 0.2
-  R = np.array([[np.cos(a), -np.sin(a), 0], [np.sin(a), np.cos(a), 0], [0, 0, 1]])
-  pts1 = np.array([[26.0, 32.0], [34.0, 36.0], [30.0, 34.0]])
-  with h5py.File(os.path.join(root, f"{name}.hdf5"), "w") as f:
-    f["image1"], f["image2"] = img1, img2
-    f["K"] = np.array([[60.0, 0, 31.5], [0, 60.0, 31.5], [0, 0, 1]])
-    f["R"], f["T"] = R, np.array([0.1, 0.0, 0.02])
-    f["object_points_image1"] = pts1[None]  # the harness also accepts (1, N, 2)
-    f["object_points_image2"] = pts1 + [5.0, 0.0]
-    f["ground_points_image1"] = r.uniform(0, EB, (3, 2))
-    f["point_prompt"] = np.array([30.0, 34.0])
-    f["GT_segment"] = seg
-  if depth:
-    np.save(os.path.join(root, f"{name}.depth.npy"), np.full((EB, EB), 1.5, np.float32))
-  return os.path.join(root, f"{name}.hdf5")
-
+from tests.fixtures.eval import POINT, write_editbench_item, write_seva_scene
 
 # ---------------------------------------------------------------------------------------- SEVA
 

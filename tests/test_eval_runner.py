@@ -8,31 +8,14 @@ import sys
 
 import numpy as np
 import pytest
-from test_eval_formats import write_editbench_item, write_seva_scene
 
-from p3sim_jax.eval.editbench import EditBenchBenchmark
-from p3sim_jax.eval.lpips import LPIPS
 from p3sim_jax.eval.predictors import make_predictor
 from p3sim_jax.eval.runner import evaluate
 from p3sim_jax.eval.scoring import Scorer
 from p3sim_jax.eval.seva import SevaBenchmark
+from tests.fixtures.eval import FakeSam, editbench, scorer, write_seva_scene  # noqa: F401  (fixtures)
 
 REPO = os.path.dirname(os.path.dirname(os.path.abspath(__file__)))
-
-
-@pytest.fixture(scope="module")
-def scorer():
-  return Scorer(LPIPS())
-
-
-@pytest.fixture()
-def editbench(tmp_path):
-  root = tmp_path / "eb"
-  root.mkdir()
-  for i in range(3):
-    write_editbench_item(str(root), f"item_{i}", seed=i, depth=(i != 1))
-  (root / "item_broken.hdf5").write_bytes(b"\x00" * 64)
-  return EditBenchBenchmark(str(root), size=32)
 
 
 def _lines(path):
@@ -40,7 +23,7 @@ def _lines(path):
     return [json.loads(l) for l in f if l.strip()]
 
 
-def test_copy_source_scores_by_hand_and_counts_failures(editbench, scorer, tmp_path):
+def test_copy_source_scores_by_hand_and_counts_failures(editbench, scorer, tmp_path):  # noqa: F811
   out = str(tmp_path / "out")
   agg = evaluate(editbench, out, scorer, predictor=make_predictor("copy_source"), grid_items=2)
   assert agg["items"] == 3 and agg["failed"] == 1 and agg["failed_items"] == ["item_broken"]
@@ -55,7 +38,7 @@ def test_copy_source_scores_by_hand_and_counts_failures(editbench, scorer, tmp_p
   assert os.path.exists(os.path.join(out, "predictions", "item_2.png"))
 
 
-def test_resume_skips_scored_items_and_refuses_a_different_run(editbench, scorer, tmp_path):
+def test_resume_skips_scored_items_and_refuses_a_different_run(editbench, scorer, tmp_path):  # noqa: F811
   out = str(tmp_path / "out")
   evaluate(editbench, out, scorer, predictor=make_predictor("copy_source"), limit=2, grid_items=0)
   assert len(_lines(os.path.join(out, "items.jsonl"))) == 2
@@ -67,7 +50,7 @@ def test_resume_skips_scored_items_and_refuses_a_different_run(editbench, scorer
     evaluate(editbench, out, scorer, predictor=make_predictor("warp_holes"))
 
 
-def test_predictions_folder_mode_matches_predictor_mode(editbench, scorer, tmp_path):
+def test_predictions_folder_mode_matches_predictor_mode(editbench, scorer, tmp_path):  # noqa: F811
   a = evaluate(editbench, str(tmp_path / "a"), scorer, predictor=make_predictor("warp_filled"), grid_items=0)
   # item_1 has no depth beside it: the warp baseline fails on it, by name.
   assert "item_1" in a["failed_items"] and a["items"] == 2
@@ -79,7 +62,7 @@ def test_predictions_folder_mode_matches_predictor_mode(editbench, scorer, tmp_p
     assert b[k] == pytest.approx(a[k], abs=1e-6)
 
 
-def test_wrong_resolution_prediction_is_an_error(tmp_path, scorer):
+def test_wrong_resolution_prediction_is_an_error(tmp_path, scorer):  # noqa: F811
   write_seva_scene(str(tmp_path / "seva"), "sceneA")
   bench = SevaBenchmark(str(tmp_path / "seva"), size=32)
   pred_dir = tmp_path / "preds" / "sceneA"
@@ -94,7 +77,7 @@ def test_wrong_resolution_prediction_is_an_error(tmp_path, scorer):
   assert "never resized" in err and "40x40" in err
 
 
-def test_cli_synthetic_benchmark_end_to_end(tmp_path, scorer):
+def test_cli_synthetic_benchmark_end_to_end(tmp_path, scorer):  # noqa: F811
   """Generates a tiny held-out synthetic benchmark and runs the warp baseline through the
   CLI; then copy-source in-process on the same clips: warping must beat copying on
   covisible pixels of the novel-view cases."""
@@ -139,9 +122,7 @@ def test_cli_synthetic_benchmark_end_to_end(tmp_path, scorer):
   assert "edit_adherence" not in nvs_warp  # no edited object in pure camera motion
 
 
-def test_editbench_edit_adherence_with_a_sam_stand_in(editbench, scorer, tmp_path):
-  from test_metrics_edit_adherence import FakeSam
-
+def test_editbench_edit_adherence_with_a_sam_stand_in(editbench, scorer, tmp_path):  # noqa: F811
   from p3sim_jax.eval.edit_adherence import SamMasks
 
   # Prompts in the prediction: the source object points (copy-source leaves the object there).

@@ -6,10 +6,10 @@ import json
 import os
 
 import pytest
-from test_eval_runner import editbench, scorer  # noqa: F401  (fixtures)
 
 from p3sim_jax.eval.predictors import make_predictor
 from p3sim_jax.eval.runner import evaluate
+from tests.fixtures.eval import editbench, scorer  # noqa: F401  (fixtures)
 
 
 class BatchWarp:

@@ -15,15 +15,17 @@ import time
 
 import numpy as np
 import pytest
-from _psi_helpers import micro_config
 
 from data_pipeline.preprocess import BadClipError, preprocess
-from data_pipeline.testing import reference_codecs, tiny_config, write_fake_clips
+from data_pipeline.random_clips import write_random_clips
+from data_pipeline.reference_codec import reference_codecs
 from data_pipeline.token_store import StoreError, TokenStore
 from experiments.pretrain import make_source
 from p3sim_jax import parallel as sharding_lib
 from p3sim_jax.train.loop import NonFiniteError, train
 from p3sim_jax.train.workdir_lock import WorkdirLock, WorkdirLockedError
+from tests.fixtures.data import tiny_config
+from tests.fixtures.psi import micro_config
 
 # ---------------------------------------------------------------- token store
 
@@ -31,7 +33,7 @@ from p3sim_jax.train.workdir_lock import WorkdirLock, WorkdirLockedError
 @pytest.fixture(scope="module")
 def clips(tmp_path_factory):
   d = tmp_path_factory.mktemp("clips")
-  write_fake_clips(str(d), 3)
+  write_random_clips(str(d), 3)
   return str(d)
 
 
@@ -125,7 +127,7 @@ def test_malformed_meta_json_is_a_named_bad_clip_even_with_skip_bad(cfg, tmp_pat
   codecs = reference_codecs(cfg.sequence)
   for i, (what, variant) in enumerate(_meta_variants().items()):
     root = tmp_path / f"clips{i}"
-    write_fake_clips(str(root), 3)  # 5, 6 and 7 frames
+    write_random_clips(str(root), 3)  # 5, 6 and 7 frames
     meta = root / "clip_002" / "meta.json"
     if variant == "delete":
       meta.unlink()
@@ -382,7 +384,7 @@ os.environ["JAX_PLATFORMS"] = "cpu"
 import jax
 from jax.sharding import NamedSharding, PartitionSpec
 from data_pipeline.loader import make_train_loader
-from data_pipeline.testing import build_tiny_store, tiny_config
+from tests.fixtures.data import build_tiny_store, tiny_config
 
 def main():
   root = sys.argv[1]

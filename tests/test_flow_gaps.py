@@ -6,12 +6,13 @@ import pytest
 from data_pipeline.clip_format import save_clip
 from data_pipeline.pair_flow import flow_between
 from data_pipeline.preprocess import preprocess
+from data_pipeline.reference_codec import reference_codecs
 from data_pipeline.sequence_recipe import SequenceRecipe
 from data_pipeline.synthetic.config import SyntheticConfig
 from data_pipeline.synthetic.generate import generate_clip
-from data_pipeline.testing import reference_codecs, tiny_config
 from data_pipeline.token_store import StoreError, StoreWriter, TokenStore, make_plan
 from data_pipeline.training_sequences import SequenceBuilder
+from tests.fixtures.data import tiny_config
 
 GAPS = 3
 

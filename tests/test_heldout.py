@@ -5,11 +5,11 @@ import os
 
 import numpy as np
 import pytest
-from _psi_helpers import MICRO_MODEL
 
 from data_pipeline.clip_format import save_clip
 from data_pipeline.preprocess import preprocess
-from data_pipeline.testing import fake_clip, reference_codecs, tiny_config
+from data_pipeline.random_clips import random_clip
+from data_pipeline.reference_codec import reference_codecs
 from experiments.configs import common_sequence as cs
 from experiments.configs import tiny
 from experiments.pretrain import make_heldout, make_source
@@ -17,12 +17,14 @@ from p3sim_jax import parallel as sharding_lib
 from p3sim_jax.train.checkpoint import Checkpointer
 from p3sim_jax.train.heldout import evaluate
 from p3sim_jax.train.loop import _setup_and_steps, train
+from tests.fixtures.data import tiny_config
+from tests.fixtures.psi import MICRO_MODEL
 
 
 def _store(root, prefix, seeds):
   seq = tiny_config().sequence
   for s in seeds:
-    save_clip(fake_clip(s, 64, 5), os.path.join(root, "clips", f"{prefix}_{s:03d}"))
+    save_clip(random_clip(s, 64, 5), os.path.join(root, "clips", f"{prefix}_{s:03d}"))
   preprocess(os.path.join(root, "clips"), os.path.join(root, "store"), reference_codecs(seq), seq)
   return os.path.join(root, "store")
 

@@ -5,6 +5,7 @@ import pytest
 
 from p3sim_jax.eval.edit_adherence import GroundTruthMasks, SamMasks, edit_adherence, make_mask_source, mask_iou
 from p3sim_jax.eval.items import EvalItem, Prediction, PredictorInput
+from tests.fixtures.eval import FakeSam
 
 
 def _item(target_seg=None, labels=(1,), target_points=None):
@@ -52,24 +53,6 @@ def test_ground_truth_masks_mean_over_edited_labels():
   assert np.isnan(
     edit_adherence(_item(tseg, labels=()), Prediction(rgb=np.zeros((8, 8, 3)), seg=pseg), GroundTruthMasks())
   )
-
-
-class FakeSam:
-  """SamPredictor stand-in: three candidate masks, the best-scoring one is a disc at the prompt."""
-
-  def __init__(self):
-    self.calls = []
-
-  def set_image(self, img):
-    assert img.dtype == np.uint8 and img.ndim == 3
-    self.shape = img.shape[:2]
-
-  def predict(self, point_coords, point_labels, multimask_output):
-    self.calls.append(np.array(point_coords))
-    yy, xx = np.mgrid[0 : self.shape[0], 0 : self.shape[1]]
-    x, y = point_coords.mean(0)
-    disc = (xx - x) ** 2 + (yy - y) ** 2 <= 4
-    return np.stack([np.ones_like(disc), disc, np.zeros_like(disc)]), np.array([0.1, 0.9, 0.3]), None
 
 
 def test_sam_masks_prompt_with_points_and_pick_best_score():

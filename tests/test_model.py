@@ -4,11 +4,11 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 import pytest
-from _psi_helpers import micro_batch, micro_cfg
 from flax import nnx
 
 from p3sim_jax.model import KVCache, Psi, PsiConfig, init_psi
 from p3sim_jax.model.rotary import apply_rotary, rotary_tables
+from tests.fixtures.psi import micro_batch, micro_cfg
 
 
 @pytest.fixture(scope="module")

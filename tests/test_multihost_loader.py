@@ -29,7 +29,7 @@ def _host(pid: int, port: int, store: str, ckpt: str, out: str) -> None:
   from jax.sharding import Mesh
 
   from data_pipeline.loader import make_train_loader
-  from data_pipeline.testing import tiny_config
+  from tests.fixtures.data import tiny_config
 
   assert jax.process_count() == 2 and jax.device_count() == 4 and jax.local_device_count() == 2
   config = tiny_config(store, global_batch=GLOBAL_BATCH)
@@ -82,7 +82,7 @@ def _free_port() -> int:
 
 
 def test_two_hosts_share_the_global_batch(tmp_path):
-  from data_pipeline.testing import build_tiny_store
+  from tests.fixtures.data import build_tiny_store
 
   build_tiny_store(str(tmp_path / "clips"), str(tmp_path / "store"))
   port = _free_port()

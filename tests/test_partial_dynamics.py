@@ -3,7 +3,6 @@ collision clip: flow and sparse depth evidence exactly where motion is known (a 
 labels, point prompts), the rest of the flow sampled and decoded, labels moved by it,
 determinism, and the errors the API promises."""
 
-import _tiny_sim
 import numpy as np
 import pytest
 
@@ -14,13 +13,14 @@ from p3sim_jax.simulator import PartialItem, check_frame
 from p3sim_jax.simulator.amodal import amodal_step, orbit_poses
 from p3sim_jax.simulator.partial import PartialDynamics, splat_labels
 from p3sim_jax.simulator.types import PointPrompt
+from tests.fixtures import tiny_sim
 
-SIZE = _tiny_sim.SIZE
+SIZE = tiny_sim.SIZE
 
 
 @pytest.fixture(scope="module")
 def pd():
-  return PartialDynamics(_tiny_sim.tiny_simulator())
+  return PartialDynamics(tiny_sim.tiny_simulator())
 
 
 @pytest.fixture(scope="module")

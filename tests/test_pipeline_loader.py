@@ -9,7 +9,7 @@ from jax.sharding import Mesh, NamedSharding
 from jax.sharding import PartitionSpec as P
 
 from data_pipeline.loader import make_train_loader, process_rows
-from data_pipeline.testing import build_tiny_store, tiny_config
+from tests.fixtures.data import build_tiny_store, tiny_config
 
 KEYS = ("tokens", "positions", "modality", "loss_weights")
 

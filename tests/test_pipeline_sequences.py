@@ -5,11 +5,11 @@ import pytest
 
 from data_pipeline.allocator import InfeasibleError, allocate, is_feasible
 from data_pipeline.sequence_recipe import SequenceRecipe
-from data_pipeline.testing import build_tiny_store, tiny_config
 from data_pipeline.token_store import TokenStore
 from data_pipeline.training_sequences import SequenceBuilder, example_rng
 from experiments.configs import common_sequence as cs
 from p3sim_jax.sequence import parse
+from tests.fixtures.data import build_tiny_store, tiny_config
 
 ALL = {"rgb": True, "depth": True, "flow": True}
 
@@ -166,11 +166,12 @@ def test_deterministic_in_seed_epoch_index(builder):
 def test_clips_missing_modalities(tmp_path):
   from data_pipeline.clip_format import save_clip
   from data_pipeline.preprocess import preprocess
-  from data_pipeline.testing import fake_clip, reference_codecs, write_fake_clips
+  from data_pipeline.random_clips import random_clip, write_random_clips
+  from data_pipeline.reference_codec import reference_codecs
 
-  write_fake_clips(str(tmp_path / "clips"), 2)
-  save_clip(fake_clip(7, flow=False), str(tmp_path / "clips" / "clip_rgbd"))
-  save_clip(fake_clip(8, depth=False, flow=False), str(tmp_path / "clips" / "clip_rgb"))
+  write_random_clips(str(tmp_path / "clips"), 2)
+  save_clip(random_clip(7, flow=False), str(tmp_path / "clips" / "clip_rgbd"))
+  save_clip(random_clip(8, depth=False, flow=False), str(tmp_path / "clips" / "clip_rgb"))
   c = tiny_config(str(tmp_path / "store"))
   preprocess(str(tmp_path / "clips"), str(tmp_path / "store"), reference_codecs(c.sequence), c.sequence)
   store = TokenStore(str(tmp_path / "store"))

@@ -9,7 +9,7 @@ from flax import nnx
 from experiments import plan_serving
 from p3sim_jax.kernels.cached_attention import cache_dtype
 from p3sim_jax.model import Psi
-from tests._psi_helpers import micro_cfg
+from tests.fixtures.psi import micro_cfg
 
 CONTEXT, QUERY, BUCKET = 256, 64, 32
 

@@ -3,7 +3,6 @@ runs, lowered from abstract inputs and compiled ahead of time (plan_tokenizer), 
 FSDP; the memory it reports must be the arrays the step takes. The libtpu compile of the v5e config
 for a TPU topology is the entry point's job (docs/tokenizers.md has its figures), not a test's."""
 
-import _tiny_codec
 import jax
 import numpy as np
 import pytest
@@ -13,8 +12,9 @@ from experiments import plan
 from experiments.configs.hlq_rgb import get_config
 from experiments.train_tokenizer import make_setup
 from p3sim_jax.parallel import make_mesh
+from tests.fixtures import tiny_codec
 
-TINY = _tiny_codec.TINY_HLQ
+TINY = tiny_codec.TINY_HLQ
 BATCH, CROP, PEAK = 16, 32, 1e12  # AlexNet (LPIPS) needs crops of 32 px or more
 
 

@@ -8,13 +8,13 @@ import signal
 import jax
 import numpy as np
 import pytest
-from _psi_helpers import micro_config
 
 from experiments.pretrain import make_source
 from p3sim_jax import parallel as sharding_lib
 from p3sim_jax.train.checkpoint import Checkpointer
 from p3sim_jax.train.loop import train
 from p3sim_jax.train.state import build
+from tests.fixtures.psi import micro_config
 
 
 class _SigtermAt:

@@ -1,13 +1,12 @@
 """The simulator with target-RGB evidence from Gamma and the covisible composite (issue #23).
 
-On the shared tiny untrained Psi (64 px, reference codecs; tests/_tiny_sim.py): the prompt's
+On the shared tiny untrained Psi (64 px, reference codecs; tests/fixtures/tiny_sim.py): the prompt's
 rgb_sparse segment holds the RGB codec's codes of Gamma's render exactly on the patches Gamma
 renders reliably and the RGB queries are the others (disjoint, covering); rgb_evidence="none"
 gives the paper's prompt bit for bit; the composite takes Gamma's pixels where it sees and
 Psi's elsewhere; rollouts and partial dynamics use the same evidence.
 """
 
-import _tiny_sim
 import numpy as np
 import pytest
 
@@ -17,24 +16,25 @@ from p3sim_jax.simulator import Simulator, SimulatorConfig
 from p3sim_jax.simulator.composite import composite, composite_weight
 from p3sim_jax.simulator.partial import PartialDynamics
 from p3sim_jax.simulator.prompt import SlotLayout, step_prompt
+from tests.fixtures import tiny_sim
 
-SIZE = _tiny_sim.SIZE
+SIZE = tiny_sim.SIZE
 
 
 def _sim(**fields) -> Simulator:
-  base = _tiny_sim.tiny_simulator()  # one compiled sampler for every variant
+  base = tiny_sim.tiny_simulator()  # one compiled sampler for every variant
   cfg = SimulatorConfig(**{**base.config.__dict__, **fields})
   return Simulator(base.sampler, base.vocab, base.codecs, cfg)
 
 
 @pytest.fixture(scope="module")
 def clip():
-  return _tiny_sim.joint_clip()
+  return tiny_sim.joint_clip()
 
 
 @pytest.fixture(scope="module")
 def first(clip):
-  return _tiny_sim.first_frame(clip)
+  return tiny_sim.first_frame(clip)
 
 
 @pytest.fixture(scope="module")
@@ -53,7 +53,7 @@ def steps(clip, first):
 
 def test_rgb_evidence_is_the_render_on_valid_patches_and_queries_the_rest(steps):
   out = steps["evidence"]
-  sim = _tiny_sim.tiny_simulator()
+  sim = tiny_sim.tiny_simulator()
   vocab, cond, sp = sim.vocab, out.conditioning, out.prompt
   ev = rgb_evidence(cond, 16, SimulatorConfig().evidence_rule())
   valid = ev.patches
@@ -81,7 +81,7 @@ def test_none_is_the_paper_prompt_bit_for_bit(steps, clip, first):
   assert out.conditioning.rgb is None and out.prompt.counts["rgb_sparse"] == 0
   assert out.prompt.rgb_query.all() and not out.prompt.rgb_evidence.any()
   # step_prompt without the new arguments (the paper's call) gives the same tokens.
-  sim = _tiny_sim.tiny_simulator()
+  sim = tiny_sim.tiny_simulator()
   prep = sim.prepare(first, clip.poses[1], clip.motions(0, 1), key=5)
   np.testing.assert_array_equal(prep.prompt.prompt.evidence.tokens, out.prompt.prompt.evidence.tokens)
   np.testing.assert_array_equal(prep.prompt.prompt.query.tokens, out.prompt.prompt.query.tokens)
@@ -166,7 +166,7 @@ def test_bad_settings_are_clear_errors(clip, first):
   with pytest.raises(ValueError, match="composite"):
     SimulatorConfig(composite="all")
   sim = _sim(rgb_evidence="geometry")
-  no_rgb = _tiny_sim.tiny_simulator().condition(first, clip.poses[1], clip.motions(0, 1))
+  no_rgb = tiny_sim.tiny_simulator().condition(first, clip.poses[1], clip.motions(0, 1))
   with pytest.raises(ValueError, match="rendered RGB"):
     sim.step(first, clip.poses[1], clip.motions(0, 1), conditioning=no_rgb)
 

@@ -13,13 +13,14 @@ from ml_collections import ConfigDict
 
 from data_pipeline.clip_format import load_clip, save_clip
 from data_pipeline.preprocess import fit_clip, preprocess
+from data_pipeline.reference_codec import reference_codecs
 from data_pipeline.sequence_recipe import SequenceRecipe
 from data_pipeline.synthetic import SyntheticConfig, generate_clip
-from data_pipeline.testing import reference_codecs, tiny_config
 from data_pipeline.token_store import TokenStore
 from data_pipeline.training_sequences import SequenceBuilder, with_rgb_evidence
 from geometry import EvidenceRule, geometrize, rgb_evidence
 from p3sim_jax.sequence import Vocabulary
+from tests.fixtures.data import tiny_config
 
 SIZE, FRAMES, GAPS = 64, 4, 2
 FULL = (1.0, 1.0)

@@ -5,25 +5,25 @@ batched simulator steps: each trajectory's records equal those of rolling it out
 import json
 import os
 
-import _tiny_sim
 import numpy as np
 import pytest
 
 import experiments.rollout as rollout_mod
 from experiments.configs import rollout as rollout_config
 from p3sim_jax.simulator import build
+from tests.fixtures import tiny_sim
 
 
 @pytest.fixture()
 def patched(monkeypatch):
-  sim = _tiny_sim.tiny_simulator()
+  sim = tiny_sim.tiny_simulator()
   monkeypatch.setattr(build, "build_simulator", lambda config, **kw: (sim, 0))
   return sim
 
 
 def _config(batch_items: int):
   c = rollout_config.get_config()
-  c.pretrain.sequence = _tiny_sim.simulate_config().pretrain.sequence  # 64 px, the tiny simulator's
+  c.pretrain.sequence = tiny_sim.simulate_config().pretrain.sequence  # 64 px, the tiny simulator's
   c.clip.case, c.clip.count, c.clip.frames = "joint", 2, 3
   c.rollout.steps, c.rollout.futures, c.batch_items = 2, 2, batch_items
   return c

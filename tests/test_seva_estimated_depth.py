@@ -7,9 +7,9 @@ import sys
 
 import numpy as np
 import pytest
-from _convert_fixtures import GL_FLIP, K_SRC, camera_poses, render, to_png
 
 from p3sim_jax.eval.seva import SevaBenchmark
+from tests.fixtures.convert import GL_FLIP, K_SRC, camera_poses, render, to_png
 
 REPO = os.path.dirname(os.path.dirname(os.path.abspath(__file__)))
 cv2 = pytest.importorskip("cv2")
@@ -79,7 +79,7 @@ def test_estimated_depth_is_scaled_to_the_scene(tmp_path):
 def test_cli_seva_without_depth_files_through_the_estimator_path(tmp_path):
   pytest.importorskip("torch")
   transformers = pytest.importorskip("transformers")
-  from test_estimators import save_tiny_depth_anything
+  from tests.fixtures.estimators import save_tiny_depth_anything
 
   write_scene(str(tmp_path / "seva"))
   save_tiny_depth_anything(str(tmp_path / "da"), transformers, "metric")

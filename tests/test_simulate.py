@@ -4,34 +4,34 @@ codecs): the files each task promises, the JSON figures, determinism, and bad in
 import json
 import os
 
-import _tiny_sim
 import numpy as np
 import pytest
 from ml_collections import ConfigDict
 
 from experiments import simulate
+from tests.fixtures import tiny_sim
 
-SIZE = _tiny_sim.SIZE
+SIZE = tiny_sim.SIZE
 
 
 def _config(task, tmp, **kw) -> ConfigDict:
-  c = _tiny_sim.simulate_config(task, str(tmp / task))
+  c = tiny_sim.simulate_config(task, str(tmp / task))
   for k, v in kw.items():
     c[k] = v
   return c
 
 
 @pytest.fixture(scope="module")
-def tiny_sim():
-  return _tiny_sim.tiny_simulator()
+def simulator():
+  return tiny_sim.tiny_simulator()
 
 
 @pytest.fixture()
-def patched(monkeypatch, tiny_sim):
+def patched(monkeypatch, simulator):
   from p3sim_jax.simulator import build
 
-  monkeypatch.setattr(build, "build_simulator", lambda config, **kw: (tiny_sim, 0))
-  return tiny_sim
+  monkeypatch.setattr(build, "build_simulator", lambda config, **kw: (simulator, 0))
+  return simulator
 
 
 @pytest.mark.parametrize("task", simulate.TASKS)

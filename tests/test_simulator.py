@@ -9,47 +9,22 @@ labels follow Gamma's first hits, the evaluation predictor (with resampling), ch
 loading, and clear ValueErrors for bad inputs.
 """
 
-import _tiny_sim
 import jax
 import numpy as np
 import pytest
-from _tiny_sim import micro_psi
 from flax import nnx
 
 from geometry import MemoryConfig
 from geometry.conditioning import HIT_SURFACE
 from p3sim_jax.eval.items import PredictorInput
-from p3sim_jax.sequence import Vocabulary, parse
+from p3sim_jax.sequence import parse
 from p3sim_jax.simulator import Simulator, SimulatorConfig
 from p3sim_jax.simulator.predictor import SimulatorPredictor
-from p3sim_jax.tokenizer import HLQ, Codec, HLQConfig
+from tests.fixtures import tiny_sim
+from tests.fixtures.simulator import CODEBOOK, SIZE, VOCAB, random_codec
+from tests.fixtures.tiny_sim import micro_psi
 
-SIZE, CODEBOOK = 64, 16
-VOCAB = Vocabulary(
-  image_size=SIZE,
-  patch_size=16,
-  max_frames=3,
-  vocab_multiple=8,
-  modalities={"rgb": (4, CODEBOOK), "depth": (2, CODEBOOK), "flow": (2, CODEBOOK)},
-)
 P = VOCAB.num_patches
-SMALL_HLQ = dict(
-  levels=(4, 4),
-  encoder_widths=(8, 8, 8),
-  encoder_blocks=(0, 0, 0),
-  encoder_hidden=16,
-  decoder_grid_width=16,
-  decoder_grid_blocks=0,
-  decoder_widths=(8, 8),
-  coarse_hidden=8,
-  compute_dtype="float32",
-)
-
-
-def random_codec(modality: str, n_codes: int, seed: int) -> Codec:
-  cfg = HLQConfig(modality=modality, n_codes=n_codes, **SMALL_HLQ)
-  params = jax.jit(lambda: nnx.state(HLQ(cfg, rngs=nnx.Rngs(seed))))()
-  return Codec(cfg, params)
 
 
 @pytest.fixture(scope="module")
@@ -75,12 +50,12 @@ def sim(codecs):
 
 @pytest.fixture(scope="module")
 def clip():
-  return _tiny_sim.joint_clip()
+  return tiny_sim.joint_clip()
 
 
 @pytest.fixture(scope="module")
 def first(clip):
-  return _tiny_sim.first_frame(clip)
+  return tiny_sim.first_frame(clip)
 
 
 @pytest.fixture(scope="module")
@@ -208,13 +183,12 @@ def test_bad_inputs_give_clear_errors(sim, clip, first, codecs):
 
 
 def test_load_psi_restores_only_the_parameters_of_a_pretraining_checkpoint(tmp_path, monkeypatch):
-  from _psi_helpers import micro_config
-
   from p3sim_jax import parallel as sharding_lib
   from p3sim_jax.simulator.build import load_psi
   from p3sim_jax.train import optimizer as optimizer_lib
   from p3sim_jax.train.checkpoint import Checkpointer
   from p3sim_jax.train.state import build
+  from tests.fixtures.psi import micro_config
 
   config = micro_config()
   mesh = sharding_lib.make_mesh(config.mesh, devices=jax.devices()[:1])  # one device: cheap to compile

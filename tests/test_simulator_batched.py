@@ -11,9 +11,7 @@ per-prompt keys of the sampler, and that after a warm-up no batch of mixed evide
 import jax
 import numpy as np
 import pytest
-from _tiny_sim import micro_psi
 from ml_collections import ConfigDict
-from test_simulator import VOCAB, random_codec
 
 from data_pipeline.synthetic import SyntheticConfig, generate_clip
 from data_pipeline.synthetic.heldout import CASE_OVERRIDES
@@ -22,6 +20,8 @@ from p3sim_jax import parallel as sharding_lib
 from p3sim_jax.sampling.sampler import rules_for_rows
 from p3sim_jax.simulator import Simulator, SimulatorConfig, StepItem, check_frame
 from p3sim_jax.simulator.compiles import CompileCounter
+from tests.fixtures.simulator import VOCAB, random_codec
+from tests.fixtures.tiny_sim import micro_psi
 
 SIZE = VOCAB.image_size
 

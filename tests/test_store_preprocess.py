@@ -8,14 +8,16 @@ import pytest
 
 from data_pipeline import clip_format
 from data_pipeline.preprocess import BadClipError, fit_clip, preprocess
-from data_pipeline.testing import reference_codecs, tiny_config, write_fake_clips
+from data_pipeline.random_clips import write_random_clips
+from data_pipeline.reference_codec import reference_codecs
 from data_pipeline.token_store import StoreError, TokenStore
+from tests.fixtures.data import tiny_config
 
 
 @pytest.fixture(scope="module")
 def clips(tmp_path_factory):
   d = tmp_path_factory.mktemp("clips")
-  write_fake_clips(str(d), 4)
+  write_random_clips(str(d), 4)
   return str(d)
 
 
@@ -74,7 +76,7 @@ def test_shards_write_disjoint_clips(clips, cfg, tmp_path):
 
 def test_bad_clip_stops_with_its_name_or_is_counted(cfg, tmp_path):
   root = tmp_path / "clips"
-  write_fake_clips(str(root), 3)
+  write_random_clips(str(root), 3)
   (root / "clip_001" / "rgb.npy").write_bytes(b"garbage")
   codecs = reference_codecs(cfg.sequence)
   with pytest.raises(BadClipError, match="clip_001"):

@@ -4,36 +4,15 @@ import dataclasses
 import json
 import os
 
-import _tiny_codec
 import jax
 import jax.numpy as jnp
 import numpy as np
 import pytest
 from flax import nnx
 
-from p3sim_jax.tokenizer import Codec, CodecError, HLQConfig, haar_dwt, haar_idwt, load_codec, save_codec
-from p3sim_jax.tokenizer.codec import abstract_model
+from p3sim_jax.tokenizer import Codec, CodecError, haar_dwt, haar_idwt, load_codec, save_codec
 from p3sim_jax.tokenizer.modality import from_model, to_model
-
-TINY = _tiny_codec.TINY_HLQ
-
-
-def tiny(modality="rgb", **kw):
-  return HLQConfig(modality=modality, n_codes=4 if modality == "rgb" else 2, **{**TINY, **kw})
-
-
-def numpy_params(cfg, seed=0, code_gain=30.0):
-  """Random parameters made on the host (no XLA compile: fast on a busy CPU). The code
-  projection gets `code_gain` so an untrained encoder's codes react to input edits."""
-  rng = np.random.default_rng(seed)
-  leaves = []
-  for path, var in nnx.to_flat_state(nnx.state(abstract_model(cfg))):
-    shape = var.get_value().shape
-    std = 1.0 / np.sqrt(max(1, int(np.prod(shape[:-1])))) if path[-1] == "kernel" else 0.01
-    if path[:2] == ("encoder", "out") and path[-1] == "kernel":
-      std *= code_gain
-    leaves.append((path, var.replace(jnp.asarray(rng.normal(0, std, shape), jnp.float32))))
-  return nnx.from_flat_state(leaves)
+from tests.fixtures.tiny_codec import numpy_params, tiny
 
 
 @pytest.fixture(scope="module")

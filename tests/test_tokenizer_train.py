@@ -8,7 +8,6 @@ import os
 import shutil
 import signal
 
-import _tiny_codec
 import jax
 import numpy as np
 import optax
@@ -18,8 +17,9 @@ from flax import nnx
 from p3sim_jax.parallel import ShardingConfigError, make_mesh
 from p3sim_jax.tokenizer import HLQConfig, LossConfig, load_codec
 from p3sim_jax.tokenizer.train import FrameSampler, build_setup, learning_rate, make_step_fn
+from tests.fixtures import tiny_codec
 
-TINY = _tiny_codec.TINY_HLQ
+TINY = tiny_codec.TINY_HLQ
 
 
 def numpy_params(cfg, seed=0):

@@ -4,7 +4,6 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 import pytest
-from _psi_helpers import micro_batch, micro_config
 from jax.sharding import Mesh
 
 from p3sim_jax import parallel as sharding_lib
@@ -12,6 +11,7 @@ from p3sim_jax.train.loss import chunked_cross_entropy, reference_cross_entropy,
 from p3sim_jax.train.state import build
 from p3sim_jax.train.step import jit_train_step, make_loss_fn
 from p3sim_jax.train.synthetic_tokens import SyntheticTokenSource
+from tests.fixtures.psi import micro_batch, micro_config
 
 
 def _mesh(data, fsdp, tensor):

@@ -6,14 +6,14 @@ import os
 
 import numpy as np
 import pytest
-from test_tokenizer import numpy_params, tiny
 
 from data_pipeline import clip_format
-from data_pipeline.testing import fake_clip
+from data_pipeline.random_clips import random_clip
 from geometry import GeometrizerConfig, SceneMemory, geometrize
 from geometry import groundtruth as G
 from p3sim_jax.simulator import check_frame
 from p3sim_jax.tokenizer import Codec, CodecError, load_codec, save_codec
+from tests.fixtures.tiny_codec import numpy_params, tiny
 
 S = 16
 K = np.array([[16.0, 0, 8], [0, 16.0, 8], [0, 0, 1]])
@@ -116,7 +116,7 @@ def test_codec_encode_holds_to_the_contract(codecs):
 
 def test_clip_loader_checks_flow_where_valid_and_frames_against_meta(tmp_path):
   path = str(tmp_path / "clip")
-  clip_format.save_clip(fake_clip(0, size=S, frames=3), path)
+  clip_format.save_clip(random_clip(0, size=S, frames=3), path)
   flow = np.load(os.path.join(path, "flow.npy"))
   valid = np.load(os.path.join(path, "flow_valid.npy"))
   flow[~valid] = np.nan  # where the mask says invalid: fine
@@ -126,7 +126,7 @@ def test_clip_loader_checks_flow_where_valid_and_frames_against_meta(tmp_path):
   np.save(os.path.join(path, "flow.npy"), flow)
   with pytest.raises(clip_format.ClipFormatError, match="'flow'.*non-finite"):
     clip_format.load_clip(path)
-  clip_format.save_clip(fake_clip(0, size=S, frames=3), path)
+  clip_format.save_clip(random_clip(0, size=S, frames=3), path)
   meta = json.load(open(os.path.join(path, "meta.json")))
   json.dump(dict(meta, frames=99), open(os.path.join(path, "meta.json"), "w"))
   with pytest.raises(clip_format.ClipFormatError, match="frames=99, rgb.npy has 3"):
