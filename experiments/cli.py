@@ -12,6 +12,7 @@ with a message naming the field. `run(main)` parses the flags, sets up the proce
 
 from __future__ import annotations
 
+import contextlib
 import os
 import sys
 from collections.abc import Callable
@@ -107,11 +108,11 @@ def run(
     preemption.defer_signals()
 
   def set_up_then_main(argv):
-    if defer_signals:  # the set-up may re-execute the process, which would forget a recorded signal
-      preemption.exit_if_signalled_during_start_up()
-    process_setup.configure(
-      cpu_devices=None if cpu_devices is None else cpu_devices.value, tpu_compile_only=tpu_compile_only
-    )
+    # The set-up may re-execute the process, which would forget a recorded signal.
+    with preemption.held_across_exec() if defer_signals else contextlib.nullcontext():
+      process_setup.configure(
+        cpu_devices=None if cpu_devices is None else cpu_devices.value, tpu_compile_only=tpu_compile_only
+      )
     return main(argv)
 
   app.run(set_up_then_main, flags_parser=_parse_flags)

@@ -313,6 +313,43 @@ def test_pretraining_configs_load_without_importing_jax():
   assert r.returncode == 0 and r.stdout.strip() == "False", r.stderr[-2000:]
 
 
+EXEC_WINDOW = r"""
+import os, signal, sys
+from p3sim_jax.train import preemption
+
+preemption.defer_signals()
+if os.environ.get("REEXECUTED"):
+  print("recorded after the exec:", preemption._pending, flush=True)
+  sys.exit(0)
+with preemption.held_across_exec():
+  os.kill(os.getpid(), signal.SIGINT)  # arrives while the process replaces itself
+  os.execve(sys.executable, [sys.executable, "-c", sys.argv[1], sys.argv[1]], dict(os.environ, REEXECUTED="1"))
+"""
+
+
+def test_a_signal_that_arrives_while_the_process_re_executes_itself_is_not_lost():
+  """cli.run's set-up may os.execve (process_setup): a signal recorded in memory just before it
+  was lost with the old image, and the run trained to the end. Held across the exec, it stays
+  pending and the new process records it."""
+  r = subprocess.run(
+    [sys.executable, "-c", EXEC_WINDOW, EXEC_WINDOW], capture_output=True, text=True, cwd=os.getcwd(), timeout=120
+  )
+  assert r.returncode == 0 and "recorded after the exec: ['SIGINT']" in r.stdout, (r.returncode, r.stdout, r.stderr)
+
+
+def test_a_signal_before_the_exec_ends_the_process_by_its_default_action():
+  code = (
+    "import os, signal\n"
+    "from p3sim_jax.train import preemption\n"
+    "preemption.defer_signals()\n"
+    "os.kill(os.getpid(), signal.SIGTERM)\n"
+    "with preemption.held_across_exec():\n"
+    "  print('not reached', flush=True)\n"
+  )
+  r = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, cwd=os.getcwd(), timeout=120)
+  assert r.returncode == -signal.SIGTERM and "not reached" not in r.stdout, (r.returncode, r.stdout, r.stderr)
+
+
 def test_sigint_in_the_first_second_of_pretrain_is_not_ignored(tmp_path):
   """The bug this guards: a Ctrl-C while JAX was importing was discarded and the run trained to
   the end. Now it exits (during set-up, by the signal; later, before training) within seconds."""

@@ -87,7 +87,8 @@ def installed(tmp_path_factory):
   for f in ("setup.py", "pyproject.toml"):
     shutil.copy(os.path.join(ROOT, f), src / f)
   env = dict(os.environ, PIP_NO_INDEX="1", PIP_DISABLE_PIP_VERSION_CHECK="1")
-  env.pop("PIP_FIND_LINKS", None)
+  for var in ("PIP_FIND_LINKS", "PYTHONPATH"):  # PYTHONPATH would send pip's install into the wrong site
+    env.pop(var, None)
   pip = [sys.executable, "-m", "pip"]
   _run(
     [*pip, "wheel", "--no-deps", "--no-build-isolation", "--no-index", "-q", "-w", str(tmp / "dist"), str(src)], env=env

@@ -13,10 +13,15 @@ raised KeyboardInterrupt while importing JAX, where it often lands inside JAX's 
 and Python discards an exception raised there ("Exception ignored in _xla_gc_callback"): the
 run went on to the end as if nothing had happened. The deferred handlers only record the
 signal; the PreemptionWatch adopts it, and train() then returns before compiling anything.
+A process that replaces itself during start-up (process_setup's os.execve) would forget a
+record made in memory, so the signals are blocked across that step (`held_across_exec`): one
+that arrives then stays pending in the kernel, through the exec, until the new process's
+`defer_signals` unblocks it and records it.
 """
 
 from __future__ import annotations
 
+import contextlib
 import logging
 import os
 import signal
@@ -32,16 +37,34 @@ def defer_signals() -> None:
     previous = signal.signal(s, _record_deferred)
     if previous is not _record_deferred:
       _before_deferred[s] = previous
+  # A re-executed process starts with the mask its predecessor held across the exec: a signal
+  # that arrived then is pending, and is delivered (and recorded) here.
+  signal.pthread_sigmask(signal.SIG_UNBLOCK, SIGNALS)
 
 
 def exit_if_signalled_during_start_up() -> None:
-  """Before anything that would lose the record (process_setup's re-execution): a signal already
-  received ends the process now, by the signal's own default action (nothing has started)."""
+  """A signal already received ends the process now, by the signal's own default action
+  (nothing has started)."""
   if _pending:
     sig = getattr(signal, _pending[0])
     logging.warning("%s received during start-up: exiting before anything started", _pending[0])
     signal.signal(sig, signal.SIG_DFL)
     os.kill(os.getpid(), sig)
+    signal.pthread_sigmask(signal.SIG_UNBLOCK, [sig])  # delivered now, if it was held
+
+
+@contextlib.contextmanager
+def held_across_exec():
+  """Around a step that may replace the process (os.execve), which would lose a record made in
+  memory: a signal received before it ends the process now; one arriving during it stays
+  pending, blocked, and reaches this process's handlers when the step returns, or the new
+  process's `defer_signals` if it exec'd."""
+  signal.pthread_sigmask(signal.SIG_BLOCK, SIGNALS)
+  try:
+    exit_if_signalled_during_start_up()
+    yield
+  finally:
+    signal.pthread_sigmask(signal.SIG_UNBLOCK, SIGNALS)
 
 
 def _record_deferred(signum, frame):
