@@ -9,7 +9,7 @@ WORKDIR ?= runs/quickstart
 # override with `make quickstart PYOPENGL_PLATFORM=egl`.
 export PYOPENGL_PLATFORM ?= osmesa
 
-.PHONY: setup quickstart quickstart-rows test lint format clean world-cpu world-study plan-env
+.PHONY: setup quickstart quickstart-rows test test-fast lint format clean world-cpu world-study plan-env
 setup: $(VENV)/.installed
 
 $(VENV)/.installed: setup.py constraints.txt scripts/system_deps.sh
@@ -177,6 +177,10 @@ format: setup
 
 test: lint
 	$(PY) -m pytest -q tests
+
+# The tests without the end-to-end ones (marker `slow`, pyproject.toml): for the edit-test loop.
+test-fast: lint
+	$(PY) -m pytest -q -m "not slow" tests
 
 clean:
 	rm -rf $(VENV) runs

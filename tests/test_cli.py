@@ -52,6 +52,7 @@ def test_make_synthetic_overrides_resume_and_sheet(tmp_path):
   np.testing.assert_array_equal(again.rgb, clips[0].rgb)
 
 
+@pytest.mark.slow
 def test_make_synthetic_workers_write_the_same_clips_as_one_process(tmp_path):
   from data_pipeline.clip_format import list_clips, load_clip
 

@@ -13,6 +13,8 @@ from data_pipeline.token_store import TokenStore
 from tests.fixtures.convert import write_co3d
 from tests.fixtures.psi import MICRO_MODEL
 
+pytestmark = pytest.mark.slow  # end to end: an entry point, a training loop or a subprocess
+
 pytest.importorskip("cv2")
 
 

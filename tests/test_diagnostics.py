@@ -296,6 +296,7 @@ def test_sampler_mesh_splits_teacher_forced_prompts_over_the_devices_with_the_sa
     np.testing.assert_allclose(g.nll_vocab, e.nll_vocab, atol=1e-5)
 
 
+@pytest.mark.slow
 def test_diagnose_entry_point_writes_table_png_and_json(workdir, tmp_path, capsys):
   from experiments.diagnose import diagnose, find_clips
   from p3sim_jax.simulator.clip_diagnostics import step_pairs

@@ -9,6 +9,8 @@ import jax.numpy as jnp
 import numpy as np
 import pytest
 
+pytestmark = pytest.mark.slow  # a jitted train step through DINOv2 and torch: minutes on 2 cores
+
 torch = pytest.importorskip("torch")
 transformers = pytest.importorskip("transformers")
 

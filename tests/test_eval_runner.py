@@ -77,6 +77,7 @@ def test_wrong_resolution_prediction_is_an_error(tmp_path, scorer):  # noqa: F81
   assert "never resized" in err and "40x40" in err
 
 
+@pytest.mark.slow
 def test_cli_synthetic_benchmark_end_to_end(tmp_path, scorer):  # noqa: F811
   """Generates a tiny held-out synthetic benchmark and runs the warp baseline through the
   CLI; then copy-source in-process on the same clips: warping must beat copying on

@@ -27,6 +27,8 @@ from p3sim_jax.train.workdir_lock import WorkdirLock, WorkdirLockedError
 from tests.fixtures.data import tiny_config
 from tests.fixtures.psi import micro_config
 
+pytestmark = pytest.mark.slow  # end to end: an entry point, a training loop or a subprocess
+
 # ---------------------------------------------------------------- token store
 
 

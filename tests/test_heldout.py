@@ -20,6 +20,8 @@ from p3sim_jax.train.loop import _setup_and_steps, train
 from tests.fixtures.data import tiny_config
 from tests.fixtures.psi import MICRO_MODEL
 
+pytestmark = pytest.mark.slow  # end to end: an entry point, a training loop or a subprocess
+
 
 def _store(root, prefix, seeds):
   seq = tiny_config().sequence

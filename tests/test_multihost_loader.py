@@ -14,6 +14,8 @@ import sys
 import numpy as np
 import pytest
 
+pytestmark = pytest.mark.slow  # end to end: an entry point, a training loop or a subprocess
+
 GLOBAL_BATCH, STEPS = 8, 4
 KEYS = ("tokens", "positions", "modality", "loss_weights")
 

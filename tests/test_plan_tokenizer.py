@@ -14,6 +14,8 @@ from p3sim_jax.parallel import make_mesh
 from p3sim_jax.tokenizer.run_setup import make_setup
 from tests.fixtures import tiny_codec
 
+pytestmark = pytest.mark.slow  # end to end: an entry point, a training loop or a subprocess
+
 TINY = tiny_codec.TINY_HLQ
 BATCH, CROP, PEAK = 16, 32, 1e12  # AlexNet (LPIPS) needs crops of 32 px or more
 

@@ -16,6 +16,8 @@ from p3sim_jax.train.loop import train
 from p3sim_jax.train.state import build
 from tests.fixtures.psi import micro_config
 
+pytestmark = pytest.mark.slow  # end to end: an entry point, a training loop or a subprocess
+
 
 class _SigtermAt:
   """Wraps a source; sends this process SIGTERM when batch `at` is drawn (like a preemption)."""

@@ -13,6 +13,8 @@ from experiments.configs import rollout as rollout_config
 from p3sim_jax.simulator import build
 from tests.fixtures import tiny_sim
 
+pytestmark = pytest.mark.slow  # end to end: an entry point, a training loop or a subprocess
+
 
 @pytest.fixture()
 def patched(monkeypatch):

@@ -76,6 +76,7 @@ def test_estimated_depth_is_scaled_to_the_scene(tmp_path):
   assert agg["failed"] == 0 and agg["items"] == 2 and agg["psnr"] > 20
 
 
+@pytest.mark.slow
 def test_cli_seva_without_depth_files_through_the_estimator_path(tmp_path):
   pytest.importorskip("torch")
   transformers = pytest.importorskip("transformers")

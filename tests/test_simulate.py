@@ -11,6 +11,8 @@ from ml_collections import ConfigDict
 from experiments import simulate
 from tests.fixtures import tiny_sim
 
+pytestmark = pytest.mark.slow  # end to end: an entry point, a training loop or a subprocess
+
 SIZE = tiny_sim.SIZE
 
 

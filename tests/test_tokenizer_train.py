@@ -21,6 +21,8 @@ from p3sim_jax.tokenizer import loop as tokenizer_loop
 from p3sim_jax.tokenizer.train import FrameSampler, build_setup, learning_rate, make_step_fn
 from tests.fixtures import tiny_codec
 
+pytestmark = pytest.mark.slow  # end to end: an entry point, a training loop or a subprocess
+
 TINY = tiny_codec.TINY_HLQ
 
 

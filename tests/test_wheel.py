@@ -20,6 +20,8 @@ import zipfile
 
 import pytest
 
+pytestmark = pytest.mark.slow  # end to end: an entry point, a training loop or a subprocess
+
 ROOT = os.path.dirname(os.path.dirname(os.path.abspath(__file__)))
 PACKAGES = ("p3sim_jax", "data_pipeline", "geometry", "experiments")
 # Extras (setup.py extras_require) that a plain install need not have: a module that fails to
