@@ -45,6 +45,23 @@ def offscreen_renderer(width: int, height: int) -> "pyrender.OffscreenRenderer":
   return _renderers[key]
 
 
+class DrawOrderNode(pyrender.Node):
+  """A mesh node drawn in the order it was numbered (`index`, 0, 1, ... within one scene).
+
+  pyrender keeps a scene's mesh nodes in a set and draws them in that set's order (a stable
+  sort by distance to the camera, which is equal for nodes at one pose). With nodes hashed by
+  their address that order changed from run to run, and so did which of two surfaces at the
+  same depth passed the depth test. Hashed by a small index, a set iterates in index order,
+  so the first item drawn wins a tie, every run."""
+
+  def __init__(self, index: int, **kwargs):
+    super().__init__(**kwargs)
+    self._draw_index = int(index)
+
+  def __hash__(self) -> int:
+    return self._draw_index
+
+
 @atexit.register
 def _release_renderers() -> None:
   # Deleting GL contexts while the interpreter tears down modules prints PyOpenGL
@@ -56,4 +73,4 @@ def _release_renderers() -> None:
       pass
 
 
-__all__ = ["pyrender", "BACKEND", "offscreen_renderer"]
+__all__ = ["pyrender", "BACKEND", "DrawOrderNode", "offscreen_renderer"]

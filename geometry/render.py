@@ -1,7 +1,8 @@
 """First-hit rendering of labelled triangle meshes with pyrender (back faces culled).
 
 Every mesh carries an integer code; one SEG pass returns, per pixel, the code of the first
-front face hit and its z-depth. SEG mode disables MSAA, so codes never blend at edges.
+front face hit and its z-depth. Meshes are drawn in the items' order, so where two are hit at
+the same depth the earlier item's code is returned, every run (gl.DrawOrderNode). SEG mode disables MSAA, so codes never blend at edges.
 Primitives are built straight from arrays (Mesh.from_trimesh is ~100x slower) and the
 process keeps one offscreen renderer per image size.
 """
@@ -13,7 +14,7 @@ import dataclasses
 import numpy as np
 
 from geometry.camera import OPENCV_TO_OPENGL
-from geometry.gl import offscreen_renderer, pyrender
+from geometry.gl import DrawOrderNode, offscreen_renderer, pyrender
 
 NO_HIT = -1
 MAX_CODE = (1 << 24) - 2
@@ -49,7 +50,8 @@ def render_first_hit(
       indices=np.asarray(item.faces, np.uint32),
       mode=pyrender.constants.GLTF.TRIANGLES,
     )
-    node = scene.add(pyrender.Mesh([prim]))
+    node = DrawOrderNode(len(seg_map), mesh=pyrender.Mesh([prim]))  # ties: the earlier item wins
+    scene.add_node(node)
     c = item.code + 1  # colour 0 is "no hit"
     seg_map[node] = np.array([(c >> 16) & 255, (c >> 8) & 255, c & 255], dtype=np.float64)
   # pyrender's intrinsics treat pixel edges as integers; ours put pixel centres there.
