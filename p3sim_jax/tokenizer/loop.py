@@ -30,7 +30,7 @@ from p3sim_jax.tokenizer.train import FINITE_KEYS, evaluate_split, learning_rate
 from p3sim_jax.tokenizer.visualize import save_curves, save_reconstruction_grid
 from p3sim_jax.train import run_config
 from p3sim_jax.train.checkpoint import Checkpointer
-from p3sim_jax.train.finite import NonFiniteError, check_finite
+from p3sim_jax.train.finite import FiniteGuard
 from p3sim_jax.train.metrics import MetricsWriter
 from p3sim_jax.train.preemption import PreemptionWatch
 from p3sim_jax.train.workdir_lock import WorkdirLock
@@ -143,16 +143,7 @@ def _train_locked(config, build_data, workdir: str, setup, perceptual_params, wa
     log.info("step %d held-out %s (%.1fs)", step, {k: round(v, 4) for k, v in scalars.items()}, time.time() - te)
     return scalars
 
-  last_saved = start or None
-  unchecked = None  # (step, terms) whose finite flag is not yet read: one step behind
-
-  def guard(step, terms):
-    try:
-      check_finite(step, terms, last_saved, keys=FINITE_KEYS)
-    except NonFiniteError:
-      ckpt.close()  # finishes the earlier (finite) saves
-      writer.close()
-      raise
+  guard = FiniteGuard(start or None, closers=(ckpt.close, writer.close), keys=FINITE_KEYS)
 
   acc, done, preempted, stop_reason = {}, start, False, ""
   hard = float(t.get("stop_after_minutes", 0.0) or 0.0)
@@ -163,11 +154,7 @@ def _train_locked(config, build_data, workdir: str, setup, perceptual_params, wa
     lr = learning_rate(step / total_steps, step, t.lr, t.warmup)
     state, terms = setup.train_step(state, batch, perceptual_params, np.float32(lr))
     done = step + 1
-    if unchecked is not None:  # the previous step: done by now, so this read does not stall
-      guard(*unchecked)
-    unchecked = (done, terms)
-    if ckpt.due(done) or done == total_steps:
-      guard(done, terms)
+    guard.after_step(done, terms, now=ckpt.due(done) or done == total_steps)
     for k, v in terms.items():
       if k != "finite":
         acc[k] = acc.get(k, 0.0) + v
@@ -188,12 +175,12 @@ def _train_locked(config, build_data, workdir: str, setup, perceptual_params, wa
       )
       acc = {}
     if ckpt.save(done, state, run):
-      last_saved = done
+      guard.last_saved = done
     if done % t.eval_every == 0 and done != total_steps:
       run_eval(done)
     if watch.should_stop(done) or ckpt.reached_preemption(done):
       log.warning("preemption (%s): checkpointing step %d and exiting", watch.signalled or "notice", done)
-      guard(done, terms)
+      guard.check(done, terms)
       ckpt.save(done, state, run, force=True)
       preempted = True
       break
@@ -204,8 +191,7 @@ def _train_locked(config, build_data, workdir: str, setup, perceptual_params, wa
       )
       log.warning("%s", stop_reason)
       break
-  if unchecked is not None:
-    guard(*unchecked)
+  guard.flush()
   train_seconds = run.elapsed()
   if done > start and ckpt.latest_step() != done:
     ckpt.save(done, state, run, force=True)

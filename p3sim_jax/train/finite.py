@@ -28,3 +28,35 @@ def check_finite(step: int, metrics: dict, last_saved: int | None, keys=PSI_KEYS
     f"step {step} is not finite ({values}); stopped without saving this state. "
     + (f"The newest checkpoint is step {last_saved}." if last_saved else "No checkpoint was saved.")
   )
+
+
+class FiniteGuard:
+  """A loop's NaN guard: `after_step` reads the previous step's flag (done by now, so the read
+  does not stall) and, with `now`, this step's (before a save); `flush` reads the last one.
+  On a non-finite step it closes `closers` (the checkpointer, finishing its earlier finite
+  saves; the metrics writer) and raises NonFiniteError naming `last_saved`, which the loop
+  sets after each save."""
+
+  def __init__(self, last_saved: int | None, closers=(), keys=PSI_KEYS):
+    self.last_saved = last_saved
+    self._closers, self._keys = tuple(closers), keys
+    self._unchecked = None  # (step, metrics) whose finite flag is not yet read
+
+  def check(self, step: int, metrics: dict) -> None:
+    try:
+      check_finite(step, metrics, self.last_saved, self._keys)
+    except NonFiniteError:
+      for close in self._closers:
+        close()
+      raise
+
+  def after_step(self, step: int, metrics: dict, *, now: bool = False) -> None:
+    if self._unchecked is not None:
+      self.check(*self._unchecked)
+    self._unchecked = (step, metrics)
+    if now:
+      self.check(step, metrics)
+
+  def flush(self) -> None:
+    if self._unchecked is not None:
+      self.check(*self._unchecked)

@@ -28,7 +28,7 @@ from p3sim_jax.train import flops as flops_lib
 from p3sim_jax.train import heldout as heldout_lib
 from p3sim_jax.train import schedule as schedule_lib
 from p3sim_jax.train.checkpoint import Checkpointer, check_keep
-from p3sim_jax.train.finite import NonFiniteError, check_finite
+from p3sim_jax.train.finite import FiniteGuard, NonFiniteError  # noqa: F401  (train raises it; callers import it from here)
 from p3sim_jax.train.metrics import MetricsWriter
 from p3sim_jax.train.preemption import PreemptionWatch
 from p3sim_jax.train.state import TrainSetup, build
@@ -182,20 +182,13 @@ def _train_locked(config, workdir: str, source, mesh, watch: PreemptionWatch, he
   )
   names = list(getattr(source, "type_names", [f"type{i}" for i in range(cfg.num_token_types)]))
   t_last, s_last, preempted, summary = None, start, False, {}
-  unchecked, last_saved = None, start or None  # (step, metrics) whose finite flag is not yet read
   log_every = max(int(config.train.log_every), 1)
 
   heldout_every = int(config.get("heldout", {}).get("every", 0)) if heldout is not None else 0
   if heldout_every and "heldout" not in step_fns:
     step_fns["heldout"] = heldout_lib.make_eval_fn(setup, int(config.train.ce_chunk))
 
-  def guard(s, metrics):
-    try:
-      check_finite(s, metrics, last_saved)
-    except NonFiniteError:
-      ckpt.close()  # finishes the earlier (finite) saves
-      writer.close()
-      raise
+  guard = FiniteGuard(start or None, closers=(ckpt.close, writer.close))
 
   checked: set[int] = set()
   for step in range(start, steps):
@@ -211,11 +204,7 @@ def _train_locked(config, workdir: str, source, mesh, watch: PreemptionWatch, he
       step_fns[(seq_len, micro)] = jit_train_step(setup, _train_cfg_for(config, micro), config.schedule)
     state, metrics = step_fns[(seq_len, micro)](state, batch)
     s = step + 1
-    if unchecked is not None:  # the previous step: done by now, so this read does not stall
-      guard(*unchecked)
-    unchecked = (s, metrics)
-    if ckpt.due(s) or s == steps:
-      guard(s, metrics)
+    guard.after_step(s, metrics, now=ckpt.due(s) or s == steps)
     if t_last is None:  # first step: includes compilation
       jax.block_until_ready(metrics)
       summary["first_step_s"] = time.time() - t_step
@@ -241,10 +230,10 @@ def _train_locked(config, workdir: str, source, mesh, watch: PreemptionWatch, he
       summary.update(step=s, loss=scalars["loss"])
       t_last, s_last = time.time(), s
     if ckpt.save(s, state, source):
-      last_saved = s
+      guard.last_saved = s
     if watch.should_stop(s) or ckpt.reached_preemption(s):
       logging.warning("preemption (%s): checkpointing step %d and exiting", watch.signalled or "notice", s)
-      guard(s, metrics)
+      guard.check(s, metrics)
       ckpt.save(s, state, source, force=True)
       preempted = True
       break
