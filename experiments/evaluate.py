@@ -158,6 +158,8 @@ def main(argv) -> None:
         sim_config.simulator.rgb_evidence = config.p3sim_rgb_evidence
       if config.p3sim_composite:
         sim_config.simulator.composite = config.p3sim_composite
+      if config.p3sim_rgb_readout:
+        sim_config.simulator.rgb_readout = config.p3sim_rgb_readout
     predictor = make_predictor(
       "p3sim", config=sim_config, workdir=config.p3sim_workdir or None, make_reference=ReferenceCodec
     )

@@ -21,9 +21,11 @@ def get_config() -> ConfigDict:
   c.p3sim_sampling = ""
   # Target-RGB evidence and readout for --predictor p3sim ("" = the rollout config's):
   # rgb_evidence "none" (the paper's pathway) | "geometry"; composite "none" | "covisible"
-  # (docs/results.md §2).
+  # (docs/results.md §2); rgb_readout "sample" (decode the drawn codes) | "mean" (each
+  # queried code's expected latent; p3sim_jax/simulator/readout.py).
   c.p3sim_rgb_evidence = ""
   c.p3sim_composite = ""
+  c.p3sim_rgb_readout = ""
   c.predictions = ""  # or: a folder of predicted images in the benchmark's layout
   c.out = "runs/eval"
   c.views = 1  # SEVA: train_test_split_{views}.json (1 = single-view setting)

@@ -11,6 +11,7 @@ from geometry import GeometrizerConfig, MemoryConfig
 CONDITIONING = ("memory", "frame")
 RGB_EVIDENCE = ("none", "geometry")
 COMPOSITE = ("none", "covisible")
+RGB_READOUT = ("sample", "mean")
 
 
 def sampling_preset(name: str) -> dict:
@@ -69,6 +70,11 @@ class SimulatorConfig:
   # inside the rendered region's edge (composite.py).
   composite: str = "none"
   composite_blend: float = 1.0
+  # Readout of Psi's target RGB, beyond the paper (readout.py). "sample": the codec decodes
+  # the drawn codes. "mean": each queried code position decodes from its expected FSQ latent
+  # under Psi's distribution (the squared-error-optimal latent; the drawn values still
+  # condition the later ones).
+  rgb_readout: str = "sample"
   # "memory": Gamma from the persistent scene memory (every frame so far); "frame": from
   # the latest frame alone (geometry.geometrize).
   conditioning: str = "memory"
@@ -86,6 +92,8 @@ class SimulatorConfig:
       raise ValueError(f"rgb_evidence must be one of {RGB_EVIDENCE}, got {self.rgb_evidence!r}")
     if self.composite not in COMPOSITE:
       raise ValueError(f"composite must be one of {COMPOSITE}, got {self.composite!r}")
+    if self.rgb_readout not in RGB_READOUT:
+      raise ValueError(f"rgb_readout must be one of {RGB_READOUT}, got {self.rgb_readout!r}")
     self.evidence_rule()  # validates rgb_gap_px / rgb_depth_jump
     if not self.composite_blend >= 0:
       raise ValueError(f"composite_blend must be >= 0 pixels, got {self.composite_blend}")

@@ -305,10 +305,9 @@ class PartialDynamics:
 
     t0 = time.perf_counter()
     tgt, rows = layout.target, padded * num_samples
-    rgb_grids = [r.code_grid(vocab, "rgb", tgt) for r in parts]
     depth_grids = [r.code_grid(vocab, "depth", tgt) for r in parts]
     flow_grids = [r.code_grid(vocab, "flow", tgt) for r in parts]
-    rgbs = sim.decode_many("rgb", rgb_grids, rows)
+    rgbs = sim.decode_rgb(parts, [pp.prompt for pp in prompts], [tgt] * len(parts), rows)
     depths = sim.decode_many("depth", [np.maximum(d, 0) for d in depth_grids], rows)
     flows = sim.decode_many("flow", [np.maximum(f, 0) for f in flow_grids], rows)
     decode_s = time.perf_counter() - t0
@@ -318,7 +317,6 @@ class PartialDynamics:
       checked, prompts, parts, geo, rgbs, depths, depth_grids, flows, flow_grids
     ):
       cond, flow, flow_known, _, _, ev, geometry_s = geo_i
-      rgb = np.clip(rgb, 0, 1).astype(np.float32)
       if cfg.composite == "covisible":
         rgb = composite(rgb, ev.image, composite_weight(ev.pixels, cfg.composite_blend))
       depth = fill_decoded(depth, dgrid, patch, cond.depth[..., None], cond.depth_valid)[..., 0]  # exact where given

@@ -41,6 +41,7 @@ from p3sim_jax.simulator.fill import fill_decoded
 from p3sim_jax.simulator.frame import Frame, check_frame, check_motions
 from p3sim_jax.simulator.labels import target_labels
 from p3sim_jax.simulator.prompt import SlotLayout, step_prompt
+from p3sim_jax.simulator.readout import mean_latents
 from p3sim_jax.simulator.rollout import Rollout
 from p3sim_jax.simulator.types import PreparedStep, StepItem, StepResult
 
@@ -125,6 +126,12 @@ class Simulator:
       )
     need = ("rgb", "depth") + (("flow",) if self.config.use_flow else ())
     self.codecs = check_codecs(codecs, vocab, need)
+    rgb = self.codecs["rgb"]
+    if self.config.rgb_readout == "mean" and not (hasattr(rgb, "codebook") and hasattr(rgb, "decode_latents")):
+      raise ValueError(
+        f"rgb_readout='mean' needs an RGB codec with a latent code book (codebook, decode_latents: "
+        f"p3sim_jax.tokenizer.Codec), got {rgb!r}"
+      )
 
   @classmethod
   def from_model(
@@ -176,6 +183,23 @@ class Simulator:
     values = self.decode(modality, _pad_frames(np.concatenate(grids), min_frames))
     return np.split(values, np.cumsum([len(g) for g in grids]))[: len(grids)]
 
+  def decode_rgb(self, parts: Sequence, prompts: Sequence, slots: Sequence[int], min_frames: int = 0) -> list:
+    """Per item (num_samples, H, W, 3) target RGB in [0, 1] from its SampleResult, prompt
+    and target slot, by the config's rgb_readout (readout.py), in one codec call of at
+    least `min_frames` frames."""
+    if self.config.rgb_readout == "mean":
+      codec = self.codecs["rgb"]
+      book = codec.codebook
+      lat = [mean_latents(self.vocab, p, r, book, "rgb", s) for r, p, s in zip(parts, prompts, slots)]
+      values = codec.decode_latents(_pad_frames(np.concatenate(lat), min_frames))
+      rgbs = np.split(np.asarray(values, np.float32), np.cumsum([len(x) for x in lat]))[: len(lat)]
+    else:
+      grids = [r.code_grid(self.vocab, "rgb", s) for r, s in zip(parts, slots)]
+      if any(np.any(g < 0) for g in grids):
+        raise RuntimeError("the sampler left target RGB patches unanswered")  # every patch is queried
+      rgbs = self.decode_many("rgb", grids, min_frames)
+    return [np.clip(x, 0, 1).astype(np.float32) for x in rgbs]
+
   def batch_prompts(self, items: int, num_samples: int = 1) -> int:
     """Prompts a batch of `items` steps is padded to: the fewest whose rows divide the
     sampler mesh's batch shards (data x fsdp), so they split over it; one item is never padded."""
@@ -204,7 +228,9 @@ class Simulator:
     prompts = list(prompts) + [prompts[-1]] * (padded - b)
     keys = list(keys) + [keys[-1]] * (padded - b)
     t0 = time.perf_counter()
-    result = self.sampler.sample(prompts, keys, self.config.sampling(), num_samples=num_samples)
+    result = self.sampler.sample(
+      prompts, keys, self.config.sampling(), num_samples=num_samples, return_logits=self.config.rgb_readout == "mean"
+    )
     seconds = time.perf_counter() - t0
     return [_item_rows(result, i, num_samples) for i in range(b)], seconds
 
@@ -355,11 +381,10 @@ class Simulator:
     )
 
     t0 = time.perf_counter()
-    rgb_grids = [r.code_grid(vocab, "rgb", p.prompt.layout.target) for r, p in zip(parts, preps)]
-    depth_grids = [r.code_grid(vocab, "depth", p.prompt.layout.target) for r, p in zip(parts, preps)]
-    if any(np.any(g < 0) for g in rgb_grids):
-      raise RuntimeError("the sampler left target RGB patches unanswered")  # every patch is queried
-    rgbs = self.decode_many("rgb", rgb_grids, padded * num_samples)
+    targets = [p.prompt.layout.target for p in preps]
+    rgb_grids = [r.code_grid(vocab, "rgb", t) for r, t in zip(parts, targets)]
+    depth_grids = [r.code_grid(vocab, "depth", t) for r, t in zip(parts, targets)]
+    rgbs = self.decode_rgb(parts, [p.prompt.prompt for p in preps], targets, padded * num_samples)
     depths = self.decode_many("depth", [np.maximum(g, 0) for g in depth_grids], padded * num_samples)
     decode_s = time.perf_counter() - t0
 
@@ -369,7 +394,6 @@ class Simulator:
       paste = cfg.paste_evidence_depth and cfg.use_sparse_depth
       given = (cond.depth[..., None], cond.depth_valid) if paste else (None, None)
       depth = fill_decoded(depth, depth_grid, patch, *given)[..., 0]
-      rgb = np.clip(rgb, 0, 1).astype(np.float32)
       if cfg.composite == "covisible":
         ev = prep.rgb_evidence
         rgb = composite(rgb, ev.image, composite_weight(ev.pixels, cfg.composite_blend))

@@ -24,6 +24,7 @@ from flax import nnx
 from geometry import validation
 from p3sim_jax.atomic_dir import atomic_directory
 from p3sim_jax.tokenizer.config import HLQConfig
+from p3sim_jax.tokenizer.fsq import FSQ
 from p3sim_jax.tokenizer.hlq import HLQ
 from p3sim_jax.tokenizer.modality import from_model, to_model
 
@@ -83,7 +84,10 @@ def _compiled(cfg: HLQConfig):
     size = (idx.shape[1] * cfg.patch, idx.shape[2] * cfg.patch)
     return from_model(cfg, nnx.merge(graphdef, p).coarse_from_indexes(idx, size))
 
-  return graphdef, jax.jit(enc), jax.jit(dec), jax.jit(dec_coarse)
+  def dec_latents(p, z):
+    return from_model(cfg, nnx.merge(graphdef, p).decode_codes(z))
+
+  return graphdef, jax.jit(enc), jax.jit(dec), jax.jit(dec_coarse), jax.jit(dec_latents)
 
 
 def batch_bucket(n: int) -> int:
@@ -109,7 +113,7 @@ class Codec:
   def __init__(self, cfg: HLQConfig, params: nnx.State, meta: dict | None = None):
     self.config = cfg
     self.meta = dict(meta or {})
-    self._graphdef, self._encode, self._decode, self._decode_coarse = _compiled(cfg)
+    self._graphdef, self._encode, self._decode, self._decode_coarse, self._decode_latents = _compiled(cfg)
     _check_same_structure(nnx.state(abstract_model(cfg)), params, "codec parameters")
     self._params = params
     self.identity = make_identity(cfg, params)
@@ -132,6 +136,17 @@ class Codec:
   def decode(self, codes) -> np.ndarray:
     """int codes (B, h, w, n_codes) -> (B, h*P, w*P, C) float32 in user units."""
     return self._bucketed(self._decode, self.validate_codes(codes))
+
+  @property
+  def codebook(self) -> np.ndarray:
+    """(codebook_size, d) float32: the FSQ latent of each code index, in index order."""
+    return np.asarray(FSQ(self.config.levels).all_codes(), np.float32)
+
+  def decode_latents(self, latents) -> np.ndarray:
+    """float latents (B, h, w, n_codes, d) in [-1, 1] -> (B, h*P, w*P, C) float32 in user
+    units. `codebook[codes]` gives what `decode(codes)` decodes; a point between the code
+    book's entries (an expected latent, simulator/readout.py) decodes through the same network."""
+    return self._bucketed(self._decode_latents, self.validate_latents(latents))
 
   def decode_coarse(self, codes) -> np.ndarray:
     """Reconstruction from the coarse code alone, upsampled to (B, h*P, w*P, C)."""
@@ -179,6 +194,21 @@ class Codec:
         f"{self.modality} codec decode: codes must lie in [0, {self.codebook_size}), got range [{lo}, {hi}]"
       )
     return host.astype(np.int32)
+
+  def validate_latents(self, latents) -> np.ndarray:
+    name = f"{self.modality} codec decode_latents"
+    d = len(self.config.levels)
+    shape = getattr(latents, "shape", None)
+    if shape is None or len(shape) != 5 or shape[-2:] != (self.n_codes, d):
+      raise CodecError(f"{name}: expected (B, h, w, {self.n_codes}, {d}) latents, got shape {shape}")
+    if not jnp.issubdtype(latents.dtype, jnp.floating):
+      raise CodecError(f"{name}: latents must be floats, got {latents.dtype}")
+    host = np.asarray(latents, np.float32)
+    if host.shape[0] == 0:
+      raise CodecError(f"{name}: empty batch (shape {shape})")
+    if not np.all(np.isfinite(host)) or np.abs(host).max() > 1.0 + 1e-5:
+      raise CodecError(f"{name}: latents must be finite and lie in [-1, 1] (the FSQ code book's box)")
+    return host
 
   def __repr__(self):
     return f"Codec({self.identity})"
