@@ -160,6 +160,10 @@ def main(argv) -> None:
         sim_config.simulator.composite = config.p3sim_composite
       if config.p3sim_rgb_readout:
         sim_config.simulator.rgb_readout = config.p3sim_rgb_readout
+      if config.p3sim_carry_unknown:
+        if config.p3sim_carry_unknown not in ("true", "false"):
+          raise ValueError(f"p3sim_carry_unknown must be 'true' or 'false', got {config.p3sim_carry_unknown!r}")
+        sim_config.simulator.carry_unknown = config.p3sim_carry_unknown == "true"
     predictor = make_predictor(
       "p3sim", config=sim_config, workdir=config.p3sim_workdir or None, make_reference=ReferenceCodec
     )

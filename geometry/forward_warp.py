@@ -110,6 +110,57 @@ def forward_warp(
   front = z > 1e-6
   Xc, C, L, z = Xc[front], C[front], L[front], z[front]
   uv = (Xc @ np.asarray(K, np.float64).T)[:, :2] / z[:, None]
+  return splat(uv, z, C, L if seg is not None else None, (Ho, Wo), fill=fill, z_tol=z_tol, min_weight=min_weight)
+
+
+def flow_warp(
+  rgb: np.ndarray,
+  depth: np.ndarray,
+  flow: np.ndarray,
+  select: np.ndarray | None = None,
+  z_tol: float = 0.03,
+  min_weight: float = 0.05,
+) -> WarpResult:
+  """Carry source pixels along a 2D flow: pixel (x, y) lands at (x, y) + flow[y, x].
+
+  rgb (H, W, 3), depth (H, W) z-depth of the source (orders the splats: the nearer surface
+  wins; 0 / non-finite = no pixel), flow (H, W, 2) source grid in pixels, select (H, W)
+  bool: which pixels to carry (default all with depth). The result's depth is the carried
+  pixels' source depth (a 2D flow says nothing of the depth they arrive at).
+  """
+  rgb, depth, flow = np.asarray(rgb), np.asarray(depth), np.asarray(flow)
+  H, W = depth.shape
+  if rgb.shape != (H, W, 3) or flow.shape != (H, W, 2):
+    raise ValueError(
+      f"flow_warp: rgb {rgb.shape} and flow {flow.shape} must be (H, W, 3) and (H, W, 2), depth {depth.shape}"
+    )
+  ok = np.isfinite(depth) & (depth > 0) & np.all(np.isfinite(flow), axis=-1)
+  if select is not None:
+    ok &= np.asarray(select, bool)
+  rows, cols = np.nonzero(ok)
+  uv = np.stack([cols + flow[rows, cols, 0], rows + flow[rows, cols, 1]], -1).astype(np.float64)
+  return splat(
+    uv, depth[rows, cols].astype(np.float64), rgb[rows, cols], None, (H, W), z_tol=z_tol, min_weight=min_weight
+  )
+
+
+def splat(
+  uv: np.ndarray,
+  z: np.ndarray,
+  C: np.ndarray,
+  L: np.ndarray | None,
+  hw: tuple[int, int],
+  *,
+  fill: str = "none",
+  z_tol: float = 0.03,
+  min_weight: float = 0.05,
+) -> WarpResult:
+  """Points at image positions uv (N, 2) with depth z (N,), colours C (N, 3) and labels L
+  (N,) or None, splatted bilinearly onto an (H, W) image behind a soft z-buffer."""
+  Ho, Wo = hw
+  with_labels = L is not None
+  if not with_labels:
+    L = np.zeros(len(z), np.int32)
   x0, y0 = np.floor(uv[:, 0]), np.floor(uv[:, 1])
   fx, fy = uv[:, 0] - x0, uv[:, 1] - y0
 
@@ -142,7 +193,7 @@ def forward_warp(
   out = np.where(holes[:, None], 0.0, out / safe[:, None])
   dep = np.where(holes, 0.0, dsum / safe)
   lab_out = None
-  if seg is not None:
+  if with_labels:
     wmax = np.zeros(n)
     np.maximum.at(wmax, idx, w)
     best = w >= wmax[idx]

@@ -57,10 +57,22 @@ class RgbEvidence:
   patches: np.ndarray  # (H/p, W/p) bool
 
 
-def _nearest_fill(values: np.ndarray, valid: np.ndarray) -> np.ndarray:
+def nearest_fill(values: np.ndarray, valid: np.ndarray) -> np.ndarray:
   """values at the nearest valid pixel, everywhere (valid pixels keep theirs)."""
   _, (rows, cols) = ndimage.distance_transform_edt(~valid, return_indices=True)
   return values[rows, cols]
+
+
+def close_gaps(valid: np.ndarray, gap_px: int) -> np.ndarray:
+  """valid with its gaps up to 2 * gap_px wide closed (a binary closing; gap_px 0: valid)."""
+  if not gap_px:
+    return valid
+  g = int(gap_px)
+  window = np.ones((2 * g + 1,) * 2, bool)
+  # Edge-replicated padding: a gap that reaches the image border closes there too, and
+  # the erosion's zero border does not shave the image edge.
+  padded = np.pad(valid, 2 * g, mode="edge")
+  return valid | ndimage.binary_closing(padded, structure=window)[2 * g : -2 * g, 2 * g : -2 * g]
 
 
 def rgb_evidence(cond: Conditioning, patch: int, rule: EvidenceRule = EvidenceRule()) -> RgbEvidence:
@@ -73,18 +85,11 @@ def rgb_evidence(cond: Conditioning, patch: int, rule: EvidenceRule = EvidenceRu
     raise ValueError(f"patch must be a positive integer dividing the image size {(h, w)}, got {patch!r}")
   if not valid.any():
     return RgbEvidence(np.zeros((h, w, 3), np.float32), valid, np.zeros((h // patch, w // patch), bool))
-  pixels = valid
-  if rule.gap_px:
-    g = int(rule.gap_px)
-    window = np.ones((2 * g + 1,) * 2, bool)
-    # Edge-replicated padding: a gap that reaches the image border closes there too, and
-    # the erosion's zero border does not shave the image edge.
-    padded = np.pad(valid, 2 * g, mode="edge")
-    pixels = valid | ndimage.binary_closing(padded, structure=window)[2 * g : -2 * g, 2 * g : -2 * g]
-  image = np.clip(_nearest_fill(cond.rgb, valid), 0.0, 1.0).astype(np.float32)
+  pixels = close_gaps(valid, rule.gap_px)
+  image = np.clip(nearest_fill(cond.rgb, valid), 0.0, 1.0).astype(np.float32)
   ok = pixels.reshape(h // patch, patch, w // patch, patch).all(axis=(1, 3))
   if rule.max_depth_jump is not None:
-    depth = _nearest_fill(cond.depth, cond.depth_valid) if cond.depth_valid.any() else cond.depth
+    depth = nearest_fill(cond.depth, cond.depth_valid) if cond.depth_valid.any() else cond.depth
     jumps = _depth_jumps(depth, patch, float(rule.max_depth_jump))
     ok &= ~jumps.reshape(h // patch, patch, w // patch, patch).any(axis=(1, 3))
   return RgbEvidence(image, pixels, ok)

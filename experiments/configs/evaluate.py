@@ -26,6 +26,9 @@ def get_config() -> ConfigDict:
   c.p3sim_rgb_evidence = ""
   c.p3sim_composite = ""
   c.p3sim_rgb_readout = ""
+  # Partial cases: paste the source pixels of unknown motion carried along Psi's sampled flow
+  # ("" = the rollout config's, "true" | "false"; composite.carry_unknown).
+  c.p3sim_carry_unknown = ""
   c.predictions = ""  # or: a folder of predicted images in the benchmark's layout
   c.out = "runs/eval"
   c.views = 1  # SEVA: train_test_split_{views}.json (1 = single-view setting)

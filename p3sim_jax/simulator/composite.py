@@ -18,6 +18,9 @@ from __future__ import annotations
 import numpy as np
 from scipy import ndimage
 
+from geometry.forward_warp import flow_warp
+from geometry.rgb_evidence import close_gaps, nearest_fill
+
 
 def composite_weight(rgb_valid: np.ndarray, blend: float = 2.0) -> np.ndarray:
   """(H, W) float32 weight of Gamma's pixel: 0 where rgb_valid is False, ramping to 1 at
@@ -39,3 +42,44 @@ def composite(psi_rgb: np.ndarray, gamma_rgb: np.ndarray, weight: np.ndarray) ->
   w = np.asarray(weight, np.float32)[None, ..., None]
   out = (1.0 - w) * np.asarray(psi_rgb, np.float32) + w * np.asarray(gamma_rgb, np.float32)[None]
   return np.clip(out, 0.0, 1.0).astype(np.float32)
+
+
+def carry_unknown(
+  psi_rgb: np.ndarray,
+  source_rgb: np.ndarray,
+  source_depth: np.ndarray,
+  flows: np.ndarray,
+  unknown: np.ndarray,
+  gamma_depth: np.ndarray,
+  gamma_pixels: np.ndarray,
+  blend: float = 1.0,
+  gap_px: int = 1,
+  z_tol: float = 0.03,
+) -> np.ndarray:
+  """Partial dynamics' carried composite (SimulatorConfig.carry_unknown; beyond the paper).
+
+  Psi samples the flow of every pixel whose motion the user did not give: that flow is its
+  prediction of where those objects go. Each sample's source pixels of unknown motion are
+  carried along its own flow (geometry.forward_warp.flow_warp) and replace Psi's decoded
+  pixels where they land, unless Gamma renders a nearer surface of known motion there
+  (its depth is exact; the carried pixel's is its source depth). Cracks between carried
+  pixels up to 2 * gap_px wide (neighbouring patches' flows part) take the nearest carried
+  colour, as Gamma's render does (geometry.rgb_evidence). Blended over `blend` pixels
+  inside the carried region's edge, as the covisible composite.
+
+  psi_rgb (S, H, W, 3), source_rgb (H, W, 3), source_depth (H, W), flows (S, H, W, 2),
+  unknown (H, W) bool, gamma_depth (H, W) (0 = none), gamma_pixels (H, W) bool: Gamma's
+  composited pixels. Returns (S, H, W, 3).
+  """
+  out = np.array(psi_rgb, np.float32, copy=True)
+  gamma_depth = np.asarray(gamma_depth, np.float64)
+  for s, flow in enumerate(np.asarray(flows)):
+    w = flow_warp(source_rgb, source_depth, flow, select=unknown)
+    landed = ~w.holes
+    if not landed.any():
+      continue
+    carried = close_gaps(landed, gap_px)
+    rgb, depth = nearest_fill(w.rgb, landed), nearest_fill(w.depth, landed)
+    gamma_behind = ~np.asarray(gamma_pixels, bool) | (gamma_depth <= 0) | (depth < gamma_depth * (1 - z_tol))
+    out[s] = composite(out[s][None], rgb, composite_weight(carried & gamma_behind, blend))[0]
+  return out

@@ -70,6 +70,10 @@ class SimulatorConfig:
   # inside the rendered region's edge (composite.py).
   composite: str = "none"
   composite_blend: float = 1.0
+  # Partial dynamics with composite="covisible", beyond the paper (composite.carry_unknown):
+  # the source pixels of unknown motion, carried along the flow Psi sampled for them, replace
+  # Psi's decoded pixels where they land (Gamma's nearer known surfaces win).
+  carry_unknown: bool = False
   # Readout of Psi's target RGB, beyond the paper (readout.py). "sample": the codec decodes
   # the drawn codes. "mean": each queried code position decodes from its expected FSQ latent
   # under Psi's distribution (the squared-error-optimal latent; the drawn values still
@@ -92,6 +96,8 @@ class SimulatorConfig:
       raise ValueError(f"rgb_evidence must be one of {RGB_EVIDENCE}, got {self.rgb_evidence!r}")
     if self.composite not in COMPOSITE:
       raise ValueError(f"composite must be one of {COMPOSITE}, got {self.composite!r}")
+    if self.carry_unknown and self.composite == "none":
+      raise ValueError("carry_unknown pastes into the composite: it needs composite='covisible'")
     if self.rgb_readout not in RGB_READOUT:
       raise ValueError(f"rgb_readout must be one of {RGB_READOUT}, got {self.rgb_readout!r}")
     self.evidence_rule()  # validates rgb_gap_px / rgb_depth_jump

@@ -38,7 +38,7 @@ from geometry import Conditioning, rgb_evidence, validation
 from geometry.conditioning import HIT_SURFACE
 from p3sim_jax.sampling.keys import as_key
 from p3sim_jax.sequence import Segment, build_prompt
-from p3sim_jax.simulator.composite import composite, composite_weight
+from p3sim_jax.simulator.composite import carry_unknown, composite, composite_weight
 from p3sim_jax.simulator.fill import fill_decoded
 from p3sim_jax.simulator.frame import Frame, check_frame
 from p3sim_jax.simulator.prompt import SlotLayout
@@ -317,10 +317,23 @@ class PartialDynamics:
       checked, prompts, parts, geo, rgbs, depths, depth_grids, flows, flow_grids
     ):
       cond, flow, flow_known, _, _, ev, geometry_s = geo_i
-      if cfg.composite == "covisible":
-        rgb = composite(rgb, ev.image, composite_weight(ev.pixels, cfg.composite_blend))
       depth = fill_decoded(depth, dgrid, patch, cond.depth[..., None], cond.depth_valid)[..., 0]  # exact where given
       pred_flow = fill_decoded(pred_flow, fgrid, patch, flow, flow_known)
+      if cfg.composite == "covisible":
+        rgb = composite(rgb, ev.image, composite_weight(ev.pixels, cfg.composite_blend))
+      if cfg.carry_unknown:
+        gamma_depth = np.where(cond.depth_valid, cond.depth, 0.0)
+        rgb = carry_unknown(
+          rgb,
+          source.rgb,
+          source.depth,
+          pred_flow,
+          ~flow_known,
+          gamma_depth,
+          ev.pixels,
+          cfg.composite_blend,
+          cfg.rgb_gap_px,
+        )
       seg = None
       if source.seg is not None:
         seg = np.stack([splat_labels(source.seg, source.depth, f) for f in pred_flow])

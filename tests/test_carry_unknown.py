@@ -1,0 +1,137 @@
+"""Colour carried along Psi's sampled flow (geometry.forward_warp.flow_warp and
+p3sim_jax.simulator.composite.carry_unknown; SimulatorConfig.carry_unknown).
+
+flow_warp moves the selected source pixels by their flow (whole-pixel shifts land exactly,
+the nearer of two pixels that land together wins, unselected pixels leave holes);
+carry_unknown pastes the carried pixels over Psi's unless Gamma renders a nearer surface
+there; partial dynamics does it with each sample's own flow, and leaves it off by default.
+"""
+
+import numpy as np
+import pytest
+
+from geometry import geometrize
+from geometry.forward_warp import flow_warp, forward_warp
+from geometry.rgb_evidence import close_gaps
+from p3sim_jax.simulator import SimulatorConfig
+from p3sim_jax.simulator.composite import carry_unknown
+from p3sim_jax.simulator.partial import PartialDynamics
+from tests.fixtures import tiny_sim
+
+H = W = 16
+
+
+def _image(seed=0):
+  rng = np.random.default_rng(seed)
+  return rng.uniform(0, 1, (H, W, 3)).astype(np.float32), rng.uniform(1, 2, (H, W)).astype(np.float32)
+
+
+def test_flow_warp_moves_selected_pixels_by_their_flow():
+  rgb, depth = _image()
+  select = np.zeros((H, W), bool)
+  select[4:8, 2:6] = True
+  flow = np.zeros((H, W, 2), np.float32)
+  flow[..., 0], flow[..., 1] = 3.0, 2.0
+  out = flow_warp(rgb, depth, flow, select)
+  np.testing.assert_allclose(out.rgb[6:10, 5:9], rgb[4:8, 2:6], atol=1e-6)
+  np.testing.assert_allclose(out.depth[6:10, 5:9], depth[4:8, 2:6], atol=1e-6)
+  landed = np.zeros((H, W), bool)
+  landed[6:10, 5:9] = True
+  np.testing.assert_array_equal(~out.holes, landed)
+  # Zero flow on every pixel: the source itself.
+  same = flow_warp(rgb, depth, np.zeros((H, W, 2), np.float32))
+  np.testing.assert_allclose(same.rgb, rgb, atol=1e-6)
+  assert not same.holes.any()
+
+
+def test_flow_warp_keeps_the_nearer_pixel():
+  rgb, depth = _image(1)
+  depth[5, 5], depth[5, 9] = 1.0, 3.0
+  flow = np.zeros((H, W, 2), np.float32)
+  flow[5, 9, 0] = -4.0  # the far pixel lands on the near one
+  select = np.zeros((H, W), bool)
+  select[5, 5] = select[5, 9] = True
+  out = flow_warp(rgb, depth, flow, select)
+  np.testing.assert_allclose(out.rgb[5, 5], rgb[5, 5], atol=1e-6)
+  depth[5, 9] = 0.5  # now it is the nearer one
+  np.testing.assert_allclose(flow_warp(rgb, depth, flow, select).rgb[5, 5], rgb[5, 9], atol=1e-6)
+
+
+def test_flow_warp_agrees_with_the_forward_warp_on_a_rigid_move():
+  clip = tiny_sim.joint_clip()
+  rgb, depth, seg = clip.rgb[0], clip.depth[0], clip.seg[0]
+  ref = forward_warp(rgb, depth, clip.K, clip.poses[0], clip.poses[1], seg=seg, motions=clip.motions(0, 1))
+  cond = geometrize(depth, clip.K, clip.poses[0], clip.poses[1], seg=seg, motions=clip.motions(0, 1))
+  out = flow_warp(rgb, depth, cond.flow, select=cond.flow_valid)
+  both = ~ref.holes & ~out.holes
+  assert both.mean() > 0.8
+  assert np.abs(out.rgb - ref.rgb)[both].mean() < 0.02
+
+
+def test_flow_warp_rejects_bad_shapes():
+  rgb, depth = _image()
+  with pytest.raises(ValueError, match="flow_warp"):
+    flow_warp(rgb, depth, np.zeros((H, W, 3)))
+
+
+def test_carry_unknown_pastes_where_carried_pixels_land_unless_gamma_is_nearer():
+  rgb, depth = _image(2)
+  psi = np.full((2, H, W, 3), 0.5, np.float32)
+  unknown = np.zeros((H, W), bool)
+  unknown[2:6, 2:6] = True
+  flows = np.zeros((2, H, W, 2), np.float32)
+  flows[1, ..., 0] = 4.0  # sample 1 predicts a move 4 px to the right
+  gamma_pixels = np.zeros((H, W), bool)
+  gamma_depth = np.zeros((H, W), np.float32)
+  gamma_pixels[2:6, 2:4], gamma_depth[2:6, 2:4] = True, 0.1  # a nearer known surface
+  out = carry_unknown(psi, rgb, depth, flows, unknown, gamma_depth, gamma_pixels, blend=0.0)
+  np.testing.assert_allclose(out[0, 2:6, 4:6], rgb[2:6, 4:6], atol=1e-6)  # carried, Gamma absent
+  np.testing.assert_array_equal(out[0, 2:6, 2:4], psi[0, 2:6, 2:4])  # Gamma's nearer surface wins
+  np.testing.assert_allclose(out[1, 2:6, 6:10], rgb[2:6, 2:6], atol=1e-6)  # each sample its own flow
+  np.testing.assert_array_equal(out[1, 2:6, 2:6], psi[1, 2:6, 2:6])
+  gamma_depth[2:6, 2:4] = 5.0  # Gamma's surface is behind the carried pixels: they win
+  out = carry_unknown(psi, rgb, depth, flows, unknown, gamma_depth, gamma_pixels, blend=0.0)
+  np.testing.assert_allclose(out[0, 2:6, 2:4], rgb[2:6, 2:4], atol=1e-6)
+  keep = np.ones((H, W), bool)
+  keep[2:6, 2:6] = False
+  np.testing.assert_array_equal(out[0][keep], psi[0][keep])
+
+
+def test_carry_unknown_closes_cracks_between_carried_pixels():
+  rgb, depth = _image(3)
+  psi = np.full((1, H, W, 3), 0.5, np.float32)
+  unknown = np.zeros((H, W), bool)
+  unknown[4:10, 4:10] = True
+  flows = np.zeros((1, H, W, 2), np.float32)
+  flows[0, :, 7:, 0] = 1.0  # the right half moves one pixel: a one-pixel crack at column 7
+  none = np.zeros((H, W), bool)
+  assert flow_warp(rgb, depth, flows[0], unknown).holes[4:10, 7].all()
+  out = carry_unknown(psi, rgb, depth, flows, unknown, np.zeros((H, W)), none, blend=0.0, gap_px=1)
+  np.testing.assert_allclose(out[0, 4:10, 7], rgb[4:10, 6], atol=1e-6)  # nearest carried colour
+  open_crack = carry_unknown(psi, rgb, depth, flows, unknown, np.zeros((H, W)), none, blend=0.0, gap_px=0)
+  np.testing.assert_array_equal(open_crack[0, 4:10, 7], psi[0, 4:10, 7])
+
+
+def test_partial_dynamics_carries_unknown_pixels_along_its_sampled_flow():
+  clip = tiny_sim.joint_clip()
+  first = tiny_sim.first_frame(clip)
+  base = tiny_sim.tiny_simulator()
+  motions = clip.motions(0, 1)
+  labels = sorted(k for k in motions if k != 0)
+  known = {0: motions[0], labels[0]: motions[labels[0]]}
+  outs = {}
+  for carry in (False, True):
+    cfg = SimulatorConfig(**{**base.config.__dict__, "composite": "covisible", "carry_unknown": carry})
+    sim = type(base)(base.sampler, base.vocab, base.codecs, cfg)
+    outs[carry] = PartialDynamics(sim).step(first, clip.poses[1], known, key=1)
+  off, on = outs[False], outs[True]
+  np.testing.assert_array_equal(off.flow, on.flow)  # the same draws
+  unknown = ~on.flow_known
+  assert unknown.any()
+  carried = flow_warp(first.rgb, first.depth, on.flow[0], select=unknown)
+  landed = close_gaps(~carried.holes, base.config.rgb_gap_px)  # with the cracks between them
+  assert landed.any()
+  changed = np.any(np.abs(on.rgb[0] - off.rgb[0]) > 1e-6, axis=-1)
+  assert changed.any() and not changed[~landed].any()  # pasted only where carried pixels land
+  with pytest.raises(ValueError, match="carry_unknown"):
+    SimulatorConfig(carry_unknown=True)
