@@ -146,6 +146,20 @@ def test_splat_labels_moves_and_occludes():
   flow[2:4, 2:4] = [3.0, 1.0]
   out = splat_labels(seg, depth, flow)
   assert (out[3:5, 5:7] == 1).all() and out[2, 2] == 0
+  assert (splat_labels(seg, depth, flow, gap_px=1) == out).all()  # no crack to close
+
+
+def test_splat_labels_closes_cracks_between_parting_patches():
+  seg = np.zeros((12, 12), np.int32)
+  seg[3:9, 3:9] = 2
+  depth = np.full((12, 12), 5.0)
+  depth[3:9, 3:9] = 1.0
+  flow = np.zeros((12, 12, 2), np.float32)
+  flow[3:9, 6:9, 0] = 1.0  # the object's right half moves one pixel: column 6 is a crack
+  cracked = splat_labels(seg, depth, flow)
+  assert (cracked[3:9, 6] == 0).all()
+  closed = splat_labels(seg, depth, flow, gap_px=1)
+  assert (closed[3:9, 3:10] == 2).all() and (closed[:, :3] == 0).all() and (closed[:, 10:] == 0).all()
 
 
 def test_clear_errors(pd, clip, src):

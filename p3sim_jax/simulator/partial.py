@@ -36,6 +36,7 @@ import numpy as np
 
 from geometry import Conditioning, rgb_evidence, validation
 from geometry.conditioning import HIT_SURFACE
+from geometry.rgb_evidence import close_gaps, nearest_fill
 from p3sim_jax.sampling.keys import as_key
 from p3sim_jax.sequence import Segment, build_prompt
 from p3sim_jax.simulator.composite import carry_unknown, composite, composite_weight
@@ -104,8 +105,10 @@ def point_flow(source: Frame, target_pose: np.ndarray, cond: Conditioning, point
   return flow, known, patches
 
 
-def splat_labels(seg: np.ndarray, depth: np.ndarray, flow: np.ndarray) -> np.ndarray:
-  """(H, W) target labels: each source pixel moved by its flow (nearest), nearest depth wins; holes 0."""
+def splat_labels(seg: np.ndarray, depth: np.ndarray, flow: np.ndarray, gap_px: int = 0) -> np.ndarray:
+  """(H, W) target labels: each source pixel moved by its flow (nearest), nearest depth wins;
+  holes 0. gap_px > 0: cracks up to 2 * gap_px wide between landed pixels (neighbouring
+  patches' decoded flows part) take the nearest landed label (geometry.rgb_evidence.close_gaps)."""
   h, w = seg.shape
   rows, cols = np.mgrid[0:h, 0:w]
   x = np.round(cols + flow[..., 0]).astype(np.int64)
@@ -114,6 +117,11 @@ def splat_labels(seg: np.ndarray, depth: np.ndarray, flow: np.ndarray) -> np.nda
   order = np.argsort(-depth[ok], kind="stable")  # far first, near overwrites
   out = np.zeros((h, w), np.int32)
   out[y[ok][order], x[ok][order]] = seg[ok][order]
+  if gap_px and ok.any():
+    landed = np.zeros((h, w), bool)
+    landed[y[ok], x[ok]] = True
+    crack = close_gaps(landed, gap_px) & ~landed
+    out[crack] = nearest_fill(out, landed)[crack]
   return out
 
 
@@ -336,7 +344,7 @@ class PartialDynamics:
         )
       seg = None
       if source.seg is not None:
-        seg = np.stack([splat_labels(source.seg, source.depth, f) for f in pred_flow])
+        seg = np.stack([splat_labels(source.seg, source.depth, f, cfg.rgb_gap_px) for f in pred_flow])
         hit = (cond.hit_kind == HIT_SURFACE) & (cond.hit_label >= 0)
         seg[:, hit] = cond.hit_label[hit]
       t = dict(geometry=geometry_s, encode=encode_s, sample=sample_s, decode=decode_s, batch=b)
