@@ -57,7 +57,7 @@ def ensure_synthetic_benchmark(root: str, cfg) -> None:
   todo = [
     (case, i)
     for case in list(CASES) + partial
-    for i in range(cfg.clips_per_case)
+    for i in range(int(cfg.get("first_index", 0)), int(cfg.get("first_index", 0)) + cfg.clips_per_case)
     if not is_clip_dir(os.path.join(root, case, f"clip_{i:03d}"))
   ]
   t0 = time.time()
@@ -164,6 +164,8 @@ def main(argv) -> None:
         if config.p3sim_carry_unknown not in ("true", "false"):
           raise ValueError(f"p3sim_carry_unknown must be 'true' or 'false', got {config.p3sim_carry_unknown!r}")
         sim_config.simulator.carry_unknown = config.p3sim_carry_unknown == "true"
+      if config.p3sim_hidden_gate_tol >= 0:
+        sim_config.simulator.hidden_gate_tol = float(config.p3sim_hidden_gate_tol)
     predictor = make_predictor(
       "p3sim", config=sim_config, workdir=config.p3sim_workdir or None, make_reference=ReferenceCodec
     )

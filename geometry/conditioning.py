@@ -21,6 +21,19 @@ _KIND_SHIFT = 16
 
 
 @dataclasses.dataclass
+class BeyondHidden:
+  """Where a target pixel's first hit is hidden space (an object's undersurface: the unseen
+  volume behind what the source saw), the first observed surface of known motion behind it,
+  with its depth and its colour from the source (geometry/colour.py). Whether that surface
+  shows depends on what the hidden space holds, which the geometry cannot know; the
+  simulator lets Psi's predicted depth decide (SimulatorConfig.hidden_gate_tol)."""
+
+  depth: np.ndarray  # (H, W) float32 z-depth, 0 where invalid
+  rgb: np.ndarray  # (H, W, 3) float32, 0 where invalid
+  valid: np.ndarray  # (H, W) bool: hidden first hit, an observed surface behind it, coloured
+
+
+@dataclasses.dataclass
 class Conditioning:
   """Geometric conditioning for the target frame (arrays are on the (H, W) pixel grid).
 
@@ -39,6 +52,7 @@ class Conditioning:
   hit_label: np.ndarray  # (H, W) int64 label of the first hit (-1 if none)
   rgb: np.ndarray | None = None  # (H, W, 3) float32 target colour from the source, 0 where invalid
   rgb_valid: np.ndarray | None = None  # (H, W) bool
+  beyond: BeyondHidden | None = None  # only when asked for (geometrize(..., beyond_hidden=True))
 
   def patch_valid(self, patch: int, which: str = "depth", max_depth_jump: float = 0.05) -> np.ndarray:
     """(H/patch, W/patch) bool: true where every pixel of the patch is valid.
@@ -101,11 +115,18 @@ def motion_of(label: int, motions: dict[int, np.ndarray] | None) -> np.ndarray |
 
 
 def render_sparse_depth(
-  objects: list[ObjectGeometry], motions, K: np.ndarray, target_pose: np.ndarray, shape: tuple[int, int]
+  objects: list[ObjectGeometry],
+  motions,
+  K: np.ndarray,
+  target_pose: np.ndarray,
+  shape: tuple[int, int],
+  hidden: bool = True,
 ):
   """(depth, depth_valid, hit_kind, hit_label): first hits of the moved composite geometry.
 
   Objects of unknown motion stay where they were seen; hitting them first is invalid.
+  hidden=False renders the observed surfaces alone (no undersurface, no opaque back): what
+  lies behind the hidden volumes (BeyondHidden).
   """
   items, labels = [], []
   for index, obj in enumerate(objects):
@@ -114,8 +135,8 @@ def render_sparse_depth(
     transform = np.eye(4) if transform is None else transform
     labels.append(obj.label)
     identity = np.array_equal(transform, np.eye(4))
-    parts = [(obj.surface, kind), (obj.undersurface, HIT_UNDERSURFACE)]
-    if obj.opaque_back is not None:
+    parts = [(obj.surface, kind)] + ([(obj.undersurface, HIT_UNDERSURFACE)] if hidden else [])
+    if hidden and obj.opaque_back is not None:
       verts, faces = obj.opaque_back
       # Only the faces the target camera sees from behind can be hit (the rest would
       # be culled): select them here rather than rasterise the whole height field twice.
@@ -148,6 +169,15 @@ def render_sparse_depth(
   label[hit] = np.asarray(labels)[code[hit] & ((1 << _KIND_SHIFT) - 1)]
   depth_valid = hit & (kind == HIT_SURFACE) & (rendered > 0)
   return np.where(depth_valid, rendered, np.float32(0)), depth_valid, kind, label
+
+
+def render_beyond_hidden(objects, motions, K, target_pose, hit_kind: np.ndarray, colour) -> BeyondHidden:
+  """BeyondHidden of a target view whose first hits are `hit_kind`: the observed surfaces
+  alone rendered (render_sparse_depth(hidden=False)) on the pixels whose first hit is an
+  undersurface, coloured by `colour(depth, valid, label) -> (rgb, rgb_valid)`."""
+  depth, valid, _, label = render_sparse_depth(objects, motions, K, target_pose, hit_kind.shape, hidden=False)
+  rgb, rgb_valid = colour(depth, valid & (hit_kind == HIT_UNDERSURFACE), label)
+  return BeyondHidden(np.where(rgb_valid, depth, np.float32(0)).astype(np.float32), rgb, rgb_valid)
 
 
 def reproject_flow(

@@ -24,6 +24,7 @@ from geometry.conditioning import (
   Conditioning,
   ObjectGeometry,
   motion_of,
+  render_beyond_hidden,
   render_sparse_depth,
   reproject_flow,
 )
@@ -157,7 +158,15 @@ COLOUR_DEPTH_TOL = 0.02
 
 
 def geometrize(
-  depth, K, pose, target_pose, seg=None, motions=None, config: GeometrizerConfig | None = None, rgb=None
+  depth,
+  K,
+  pose,
+  target_pose,
+  seg=None,
+  motions=None,
+  config: GeometrizerConfig | None = None,
+  rgb=None,
+  beyond_hidden: bool = False,
 ) -> Conditioning:
   """Gamma(D, K, P_src, P_tgt, {T_o}) -> Conditioning (flow, flow_valid, depth, depth_valid,
   and with `rgb` also rgb, rgb_valid).
@@ -168,14 +177,24 @@ def geometrize(
   missing from it has unknown motion (no flow, no depth where it is hit first).
   rgb: None or the source image (H, W, 3) float in [0, 1]; then cond.rgb is its colour on
   the target grid through the same surfaces and z-test as cond.depth, cond.rgb_valid
-  (a subset of depth_valid) where that was found (geometry/colour.py).
+  (a subset of depth_valid) where that was found (geometry/colour.py). beyond_hidden (needs
+  rgb): also cond.beyond, the coloured observed surface behind each pixel whose first hit
+  is hidden space (geometry.conditioning.BeyondHidden).
   """
-  [cond] = geometrize_targets(depth, K, pose, [(target_pose, motions)], seg, config, rgb)
+  [cond] = geometrize_targets(depth, K, pose, [(target_pose, motions)], seg, config, rgb, beyond_hidden=beyond_hidden)
   return cond
 
 
 def geometrize_targets(
-  depth, K, pose, targets, seg=None, config: GeometrizerConfig | None = None, rgb=None, flow: bool = True
+  depth,
+  K,
+  pose,
+  targets,
+  seg=None,
+  config: GeometrizerConfig | None = None,
+  rgb=None,
+  flow: bool = True,
+  beyond_hidden: bool = False,
 ) -> list[Conditioning]:
   """`geometrize` of one source frame for several targets [(target_pose, motions)], the frame's
   geometry (surfaces, undersurface, colour view) built once: what the token store's per-pair
@@ -191,6 +210,8 @@ def geometrize_targets(
   seg = validation.check_seg(seg, depth.shape)
   if rgb is not None:
     rgb = validation.check_rgb(rgb, depth.shape)
+  elif beyond_hidden:
+    raise ValueError("beyond_hidden colours the surfaces behind hidden space: it needs the source rgb")
   checked = [(validation.check_se3("target_pose", t), validation.check_motions(m)) for t, m in targets]
   geometry = view = None
   out = []
@@ -217,9 +238,21 @@ def geometrize_targets(
       colour, colour_valid = render_colour(
         sparse, sparse_valid, label, K, target_pose, [view], back, COLOUR_DEPTH_TOL, cfg.epsilon
       )
+    beyond = None
+    if beyond_hidden:
+      beyond = render_beyond_hidden(
+        objects,
+        motions,
+        K,
+        target_pose,
+        kind,
+        lambda d, v, l, pose=target_pose, views=[view]: render_colour(
+          d, v, l, K, pose, views, back, COLOUR_DEPTH_TOL, cfg.epsilon
+        ),
+      )
     out.append(
       validation.check_conditioning(
-        Conditioning(flow_px, flow_valid, sparse, sparse_valid, kind, label, colour, colour_valid)
+        Conditioning(flow_px, flow_valid, sparse, sparse_valid, kind, label, colour, colour_valid, beyond)
       )
     )
   return out

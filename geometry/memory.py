@@ -38,6 +38,7 @@ from geometry.conditioning import (
   Conditioning,
   ObjectGeometry,
   motion_of,
+  render_beyond_hidden,
   render_sparse_depth,
   reproject_flow,
 )
@@ -335,9 +336,11 @@ class SceneMemory:
   def _geometry(self) -> list[ObjectGeometry]:
     return self._scene
 
-  def geometrize(self, target_pose, motions=None, K=None, shape=None) -> Conditioning:
+  def geometrize(self, target_pose, motions=None, K=None, shape=None, beyond_hidden: bool = False) -> Conditioning:
     """Gamma from the accumulated memory: sparse depth from every frame seen so far, flow
-    from the last frame's depth. `motions`: last integrated frame -> target."""
+    from the last frame's depth. `motions`: last integrated frame -> target. beyond_hidden
+    (frames integrated with rgb): also cond.beyond (geometry.conditioning.BeyondHidden), from
+    the memory's surfaces coloured by its frames."""
     if self._last is None:
       raise ValueError("the memory is empty: integrate a frame first")
     target_pose = validation.check_se3("target_pose", target_pose)
@@ -360,11 +363,18 @@ class SceneMemory:
       )
     else:  # flow lives on the source grid; another size has none
       flow, flow_valid = np.zeros(shape + (2,), np.float32), np.zeros(shape, bool)
-    colour = colour_valid = None
-    if any(v is not None for v in self._views):
+    colour = colour_valid = beyond = None
+    coloured = any(v is not None for v in self._views)
+    if coloured:
       colour, colour_valid = self._colour(sparse, sparse_valid, label, K, target_pose, motions)
+    if beyond_hidden:
+      if not coloured:
+        raise ValueError("beyond_hidden colours the surfaces behind hidden space: integrate frames with rgb")
+      beyond = render_beyond_hidden(
+        self._geometry(), motions, K, target_pose, kind, lambda d, v, l: self._colour(d, v, l, K, target_pose, motions)
+      )
     return validation.check_conditioning(
-      Conditioning(flow, flow_valid, sparse, sparse_valid, kind, label, colour, colour_valid)
+      Conditioning(flow, flow_valid, sparse, sparse_valid, kind, label, colour, colour_valid, beyond)
     )
 
   def _colour(self, depth, depth_valid, hit_label, K, target_pose, motions):

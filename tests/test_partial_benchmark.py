@@ -55,3 +55,15 @@ def test_baselines_leave_undriven_objects_in_place(bench):
   d = depth_abs_rel(warp.depth, item.target_depth, item.regions["undriven"])
   assert 0 <= d < 1.0
   assert np.isnan(depth_abs_rel(np.zeros_like(warp.depth), item.target_depth, item.regions["undriven"]))
+
+
+def test_a_validation_set_takes_other_indices(tmp_path):
+  from data_pipeline.synthetic.heldout import heldout_clip
+
+  cfg = ConfigDict(dict(clips_per_case=1, first_index=500, size=32, frames=2, partial_cases=""))
+  ensure_synthetic_benchmark(str(tmp_path), cfg)
+  for case in ("nvs", "object", "joint"):
+    assert sorted(p.name for p in (tmp_path / case).iterdir()) == ["clip_500"]
+    saved = load_clip(str(tmp_path / case / "clip_500")).rgb  # stored as 8-bit
+    np.testing.assert_allclose(saved, heldout_clip(case, 500, 32, 2).rgb, atol=0.5 / 255 + 1e-6)
+  assert not np.array_equal(heldout_clip("nvs", 500, 32, 2).rgb, heldout_clip("nvs", 0, 32, 2).rgb)

@@ -29,6 +29,9 @@ def get_config() -> ConfigDict:
   # Partial cases: paste the source pixels of unknown motion carried along Psi's sampled flow
   # ("" = the rollout config's, "true" | "false"; composite.carry_unknown).
   c.p3sim_carry_unknown = ""
+  # The covisible composite behind hidden space, gated by Psi's depth (-1 = the rollout
+  # config's, 0 = off, > 0 the relative tolerance; composite.covisible_composite).
+  c.p3sim_hidden_gate_tol = -1.0
   c.predictions = ""  # or: a folder of predicted images in the benchmark's layout
   c.out = "runs/eval"
   c.views = 1  # SEVA: train_test_split_{views}.json (1 = single-view setting)
@@ -52,6 +55,9 @@ def get_config() -> ConfigDict:
   c.grid_items = 4
   c.synthetic = ConfigDict()
   c.synthetic.clips_per_case = 4  # held-out clips per case (nvs, object, joint)
+  # Held-out clip indices first_index, ... (each case's seed base + index). The benchmarks use
+  # 0, 1, ...; a validation set for choosing a setting takes indices no benchmark uses (500+).
+  c.synthetic.first_index = 0
   c.synthetic.size = 128
   c.synthetic.frames = 8
   c.synthetic.target_frames = (3, -1)  # source is frame 0; a near and a far target

@@ -18,6 +18,7 @@ from __future__ import annotations
 import numpy as np
 from scipy import ndimage
 
+from geometry.conditioning import BeyondHidden
 from geometry.forward_warp import flow_warp
 from geometry.rgb_evidence import close_gaps, nearest_fill
 
@@ -35,6 +36,39 @@ def composite_weight(rgb_valid: np.ndarray, blend: float = 2.0) -> np.ndarray:
   # Distance (pixels) from each valid pixel to the nearest invalid one: 1 next to the edge.
   dist = ndimage.distance_transform_edt(valid)
   return np.where(valid, np.clip(dist / (float(blend) + 1.0), 0.0, 1.0), 0.0).astype(np.float32)
+
+
+def covisible_composite(
+  psi_rgb: np.ndarray,
+  psi_depth: np.ndarray,
+  gamma_rgb: np.ndarray,
+  gamma_pixels: np.ndarray,
+  beyond: BeyondHidden | None,
+  blend: float,
+  gate_tol: float = 0.0,
+) -> np.ndarray:
+  """The covisible composite of S samples: Gamma's render on gamma_pixels, and with
+  gate_tol > 0 (SimulatorConfig.hidden_gate_tol, beyond the paper) also, where Gamma's first
+  hit is hidden space, the observed surface behind it (`beyond`) in each sample whose own
+  predicted depth there is within gate_tol of that surface's: the hidden volume is only
+  where something *might* stand, and Psi's depth says whether it does. Psi's pixels elsewhere.
+
+  psi_rgb (S, H, W, 3), psi_depth (S, H, W), gamma_rgb (H, W, 3), gamma_pixels (H, W) bool."""
+  if gate_tol <= 0 or beyond is None:
+    return composite(psi_rgb, gamma_rgb, composite_weight(gamma_pixels, blend))
+  out = np.empty(np.shape(psi_rgb), np.float32)
+  for s, depth in enumerate(np.asarray(psi_depth)):
+    shows = hidden_gate(depth, beyond, gate_tol) & ~gamma_pixels
+    image = np.where(shows[..., None], beyond.rgb, gamma_rgb)
+    out[s] = composite(psi_rgb[s][None], image, composite_weight(gamma_pixels | shows, blend))[0]
+  return out
+
+
+def hidden_gate(psi_depth: np.ndarray, beyond: BeyondHidden, tol: float) -> np.ndarray:
+  """(H, W) bool: the pixels behind hidden space whose predicted depth is that of the
+  observed surface behind it, within a relative tolerance."""
+  d = beyond.depth.astype(np.float64)
+  return beyond.valid & (np.abs(np.asarray(psi_depth, np.float64) - d) <= tol * d)
 
 
 def composite(psi_rgb: np.ndarray, gamma_rgb: np.ndarray, weight: np.ndarray) -> np.ndarray:

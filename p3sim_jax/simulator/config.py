@@ -6,6 +6,8 @@ import dataclasses
 from collections.abc import Mapping
 from typing import Any
 
+import numpy as np
+
 from geometry import GeometrizerConfig, MemoryConfig
 
 CONDITIONING = ("memory", "frame")
@@ -74,6 +76,11 @@ class SimulatorConfig:
   # the source pixels of unknown motion, carried along the flow Psi sampled for them, replace
   # Psi's decoded pixels where they land (Gamma's nearer known surfaces win).
   carry_unknown: bool = False
+  # The covisible composite where Gamma's first hit is hidden space, beyond the paper
+  # (composite.covisible_composite): the observed surface behind it shows, in Gamma's colour,
+  # where Psi's sampled depth is within this relative tolerance of that surface's depth (Psi
+  # decides that nothing unseen stands in front). 0: off (Psi's pixels there).
+  hidden_gate_tol: float = 0.0
   # Readout of Psi's target RGB, beyond the paper (readout.py). "sample": the codec decodes
   # the drawn codes. "mean": each queried code position decodes from its expected FSQ latent
   # under Psi's distribution (the squared-error-optimal latent; the drawn values still
@@ -96,6 +103,10 @@ class SimulatorConfig:
       raise ValueError(f"rgb_evidence must be one of {RGB_EVIDENCE}, got {self.rgb_evidence!r}")
     if self.composite not in COMPOSITE:
       raise ValueError(f"composite must be one of {COMPOSITE}, got {self.composite!r}")
+    if not (np.isfinite(self.hidden_gate_tol) and self.hidden_gate_tol >= 0):
+      raise ValueError(f"hidden_gate_tol must be a finite number >= 0, got {self.hidden_gate_tol}")
+    if self.hidden_gate_tol > 0 and self.composite == "none":
+      raise ValueError("hidden_gate_tol pastes into the composite: it needs composite='covisible'")
     if self.carry_unknown and self.composite == "none":
       raise ValueError("carry_unknown pastes into the composite: it needs composite='covisible'")
     if self.rgb_readout not in RGB_READOUT:
@@ -112,6 +123,11 @@ class SimulatorConfig:
     from geometry import EvidenceRule
 
     return EvidenceRule.from_fields(self.rgb_gap_px, self.rgb_depth_jump)
+
+  @property
+  def beyond_hidden(self) -> bool:
+    """Gamma must also render what lies behind hidden space (the gated composite)."""
+    return self.hidden_gate_tol > 0
 
   @property
   def renders_rgb(self) -> bool:

@@ -39,7 +39,7 @@ from geometry.conditioning import HIT_SURFACE
 from geometry.rgb_evidence import close_gaps, nearest_fill
 from p3sim_jax.sampling.keys import as_key
 from p3sim_jax.sequence import Segment, build_prompt
-from p3sim_jax.simulator.composite import carry_unknown, composite, composite_weight
+from p3sim_jax.simulator.composite import carry_unknown, covisible_composite
 from p3sim_jax.simulator.fill import fill_decoded
 from p3sim_jax.simulator.frame import Frame, check_frame
 from p3sim_jax.simulator.prompt import SlotLayout
@@ -328,7 +328,9 @@ class PartialDynamics:
       depth = fill_decoded(depth, dgrid, patch, cond.depth[..., None], cond.depth_valid)[..., 0]  # exact where given
       pred_flow = fill_decoded(pred_flow, fgrid, patch, flow, flow_known)
       if cfg.composite == "covisible":
-        rgb = composite(rgb, ev.image, composite_weight(ev.pixels, cfg.composite_blend))
+        rgb = covisible_composite(
+          rgb, depth, ev.image, ev.pixels, cond.beyond, cfg.composite_blend, cfg.hidden_gate_tol
+        )
       if cfg.carry_unknown:
         gamma_depth = np.where(cond.depth_valid, cond.depth, 0.0)
         rgb = carry_unknown(

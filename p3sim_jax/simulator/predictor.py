@@ -91,7 +91,7 @@ class SimulatorPredictor:
       for v in list(range(1, V)) + [0]:
         rgb_v = rgb[v] if colour else None
         memory.integrate(depth[v], K, inputs.source_poses[v], seg if v == 0 else None, None, rgb=rgb_v)
-      cond = memory.geometrize(inputs.target_pose, inputs.motions)
+      cond = memory.geometrize(inputs.target_pose, inputs.motions, beyond_hidden=sim.config.beyond_hidden)
     key = (self.seed * 1_000_003 + zlib.crc32(inputs.name.encode())) % (1 << 31)
     return source, K, s, cond, key
 

@@ -51,7 +51,7 @@ class Rollout:
     motions = check_motions(motions)
     cond = None
     if self.simulator.config.conditioning == "memory":
-      cond = self.memory.geometrize(target_pose, motions)
+      cond = self.memory.geometrize(target_pose, motions, beyond_hidden=self.simulator.config.beyond_hidden)
     anchor = self.frames[0].rgb if self.uses_anchor else None
     return StepItem(self.frames[-1], target_pose, motions, key=key, anchor_rgb=anchor, conditioning=cond)
 

@@ -35,7 +35,7 @@ from p3sim_jax.parallel import batch_shards
 from p3sim_jax.sampling import Sampler, SampleResult
 from p3sim_jax.sampling.keys import as_key
 from p3sim_jax.sequence import Vocabulary
-from p3sim_jax.simulator.composite import composite, composite_weight
+from p3sim_jax.simulator.composite import covisible_composite
 from p3sim_jax.simulator.config import SimulatorConfig
 from p3sim_jax.simulator.fill import fill_decoded
 from p3sim_jax.simulator.frame import Frame, check_frame, check_motions
@@ -55,6 +55,11 @@ def check_rendered_rgb(config: SimulatorConfig, cond: Conditioning) -> None:
     raise ValueError(
       f"rgb_evidence={config.rgb_evidence!r} / composite={config.composite!r} need a conditioning "
       "with Gamma's rendered RGB (geometrize(..., rgb=...) or a SceneMemory integrated with rgb)"
+    )
+  if config.beyond_hidden and cond.beyond is None:
+    raise ValueError(
+      f"hidden_gate_tol={config.hidden_gate_tol} needs a conditioning with what lies behind hidden space "
+      "(geometrize(..., beyond_hidden=True) or SceneMemory.geometrize(..., beyond_hidden=True))"
     )
 
 
@@ -162,6 +167,7 @@ class Simulator:
       motions=motions,
       config=self.config.geometrizer,
       rgb=source.rgb if self.config.renders_rgb else None,
+      beyond_hidden=self.config.beyond_hidden,
     )
 
   def encode(self, modality: str, x: np.ndarray) -> np.ndarray:
@@ -396,7 +402,9 @@ class Simulator:
       depth = fill_decoded(depth, depth_grid, patch, *given)[..., 0]
       if cfg.composite == "covisible":
         ev = prep.rgb_evidence
-        rgb = composite(rgb, ev.image, composite_weight(ev.pixels, cfg.composite_blend))
+        rgb = covisible_composite(
+          rgb, depth, ev.image, ev.pixels, cond.beyond, cfg.composite_blend, cfg.hidden_gate_tol
+        )
       t0 = time.perf_counter()
       seg = target_labels(cond, prep.source, prep.target_pose, prep.motions)
       t["labels"] = time.perf_counter() - t0
