@@ -27,6 +27,7 @@ Last stdout line: one JSON object with keys
                                                       with geometrize_plain_s_<size>, without it)
   rgb_overhead_<size>                                 geometrize_rgb_s / geometrize_plain_s (wall)
   rgb_overhead_cpu_<size>                             the same for CPU seconds
+  beyond_hidden_overhead_<size>                       geometrize with rgb and beyond_hidden / with rgb alone (wall, alternated)
   integrate_first_s_<size>, integrate_s_<size>, integrate_cpu_s_<size>   (later frames: median)
   memory_geometrize_s_<size>, memory_geometrize_cpu_s_<size>   Gamma from the memory, first
                                                       call after each integrate (median over steps)
@@ -136,6 +137,10 @@ def bench_size(size: int, repeats: int) -> dict:
   wall, cpu = _timed(call, repeats)
   plain_wall, plain_cpu, rgb_wall, rgb_cpu = _timed_pair(call, call_rgb, repeats)
   rgb_overhead = rgb_wall / plain_wall
+  # What lies behind hidden space (SimulatorConfig.hidden_gate_tol): a second render and colour pass.
+  call_beyond = lambda: geometrize(depth, K, pose, target, seg, motions, rgb=rgb, beyond_hidden=True)
+  call_beyond()
+  pair_rgb_wall, _, beyond_wall, beyond_cpu = _timed_pair(call_rgb, call_beyond, repeats)
   cfg, valid = GeometrizerConfig(), depth > 0
   parts = {
     "surfaces": lambda: surface_meshes(backproject(depth, K, pose), valid, seg, pose[:3, 3]),
@@ -155,6 +160,11 @@ def bench_size(size: int, repeats: int) -> dict:
   print(
     f"{size}x{size} geometrize with rgb {rgb_wall:.3f} s wall, {rgb_cpu:.3f} s CPU; without {plain_wall:.3f} s "
     f"wall, {plain_cpu:.3f} s CPU (alternated, medians of {repeats}): overhead x{rgb_overhead:.3f}",
+    flush=True,
+  )
+  print(
+    f"{size}x{size} geometrize with rgb and beyond_hidden {beyond_wall:.3f} s wall, {beyond_cpu:.3f} s CPU; "
+    f"with rgb alone {pair_rgb_wall:.3f} s (alternated): x{beyond_wall / pair_rgb_wall:.3f} of the call with rgb",
     flush=True,
   )
 
@@ -235,6 +245,7 @@ def bench_size(size: int, repeats: int) -> dict:
     f"geometrize_rgb_cpu_s_{size}": round(rgb_cpu, 4),
     f"rgb_overhead_{size}": round(rgb_overhead, 3),
     f"rgb_overhead_cpu_{size}": round(rgb_cpu / plain_cpu, 3),
+    f"beyond_hidden_overhead_{size}": round(beyond_wall / pair_rgb_wall, 3),
     f"integrate_rgb_s_{size}": round(rgb_med["integrate"], 4),
     f"memory_geometrize_rgb_s_{size}": round(rgb_med["memory"], 4),
     f"memory_rgb_overhead_{size}": round(rgb_med["memory"] / med["memory"], 3),
