@@ -9,7 +9,7 @@ WORKDIR ?= runs/quickstart
 # override with `make quickstart PYOPENGL_PLATFORM=egl`.
 export PYOPENGL_PLATFORM ?= osmesa
 
-.PHONY: setup quickstart quickstart-rows test test-fast lint format clean world-cpu world-study plan-env
+.PHONY: setup quickstart quickstart-rows test test-fast lint format clean world-cpu world-study world-rows world-rows-paper plan-env
 setup: $(VENV)/.installed
 
 $(VENV)/.installed: setup.py constraints.txt scripts/system_deps.sh
@@ -124,6 +124,29 @@ world-eval:
 	$(PY) -m experiments.diagnose --config.workdir=$(WORLD_RUN) --config.clips=$(WORLD)/eval_data --config.simulator.rgb_evidence=geometry \
 		$(WORLD_DIAG_CODECS) --config.out=$(WORLD_RUN)/diagnose
 	$(PY) -m experiments.world_targets --run $(WORLD_RUN) --refs $(WORLD) --out $(WORLD_RUN)/targets
+
+# The target-RGB rows of docs/results.md §2 at the recipe's budget, on its benchmark (24 items) plus the
+# partial-dynamics cases (16 items): the settings of QS_ROWS that use the recipe's Psi (trained with the
+# rendered evidence); `make world-rows-paper` trains the second Psi (data.rgb_evidence=False,
+# another ~80 minutes here) and scores the rows that use it. copy_source and warp_bgfill are scored
+# on the same 40 items; the RGB codec's ceiling is world-eval's (24 items).
+WORLD_ROWS_EVAL = $(PY) -m experiments.evaluate --benchmark synthetic --data $(WORLD)/eval_data \
+	--config.synthetic.partial_cases=collision,deformable \
+	--config.p3sim_config=experiments/configs/rollout_world.py:$(SIZE) --config.p3sim_sampling=greedy \
+	$(foreach c,$(WORLD_CODECS),--config.p3sim_codecs.$(c))
+WORLD_ROW = $(WORLD_ROWS_EVAL) --predictor p3sim --config.p3sim_workdir=$(WORLD)/$(call row,2,$(1)) \
+	--config.p3sim_rgb_evidence=$(call row,3,$(1)) --config.p3sim_composite=$(call row,4,$(1)) \
+	--config.p3sim_rgb_readout=$(call row,5,$(1)) --config.p3sim_carry_unknown=$(call row,6,$(1)) \
+	--out $(WORLD)/rows/$(call row,1,$(1))
+world-rows: setup
+	$(foreach p,copy_source warp_bgfill,$(WORLD_ROWS_EVAL) --predictor $(p) --out $(WORLD)/rows/$(p) &&) true
+	$(foreach r,$(foreach x,$(QS_ROWS),$(if $(findstring :psi_paper:,$(x)),,$(x))),\
+		$(call WORLD_ROW,$(subst :psi:,:psi_$(SIZE):,$(r))) &&) true
+world-rows-paper: setup
+	$(PY) -m experiments.pretrain --config $(WORLD_CFG):$(SIZE) --workdir $(WORLD)/psi_$(SIZE)_paper --cpu_devices=1 \
+		--config.data.store=$(WORLD)/store --config.heldout.store=$(WORLD)/heldout_store --config.data.rgb_evidence=False
+	$(foreach r,$(foreach x,$(QS_ROWS),$(if $(findstring :psi_paper:,$(x)),$(x))),\
+		$(call WORLD_ROW,$(subst :psi_paper:,:psi_$(SIZE)_paper:,$(r))) &&) true
 
 $(WORLD)/clips/.done:
 	$(PY) -m experiments.make_synthetic --out $(WORLD)/clips --clips 2400 --seed 0 --workers 0 --contact-sheet $(WORLD)/contact_sheet.png
