@@ -69,8 +69,8 @@ QS_ROW = $(QS_ROWS_EVAL) --predictor p3sim --config.p3sim_config=$(QS_CFG):rollo
 # name:Psi:rgb_evidence:composite:rgb_readout:carry_unknown; `best` is the configs' default.
 QS_ROWS = paper:psi_paper:none:none:sample:false evidence_only:psi_paper:geometry:none:sample:false \
 	evidence_training:psi:geometry:none:sample:false composite_only:psi_paper:none:covisible:sample:false \
-	full:psi:geometry:covisible:sample:false composite_only_mean:psi_paper:none:covisible:mean:false \
-	full_mean:psi:geometry:covisible:mean:false best:psi:geometry:covisible:mean:true
+	full:psi:geometry:covisible:sample:false composite_only_best:psi_paper:none:observed:mean:true \
+	best:psi:geometry:observed:mean:true
 row = $(word $(1),$(subst :, ,$(2)))
 quickstart-rows: quickstart
 	$(PY) -m experiments.pretrain --config $(QS_CFG) --workdir $(WORKDIR)/psi_paper --cpu_devices=1 $(QS_STORES) \

@@ -1,11 +1,11 @@
-"""What lies behind Gamma's hidden space, and the composite that lets Psi's depth decide
-whether it shows (geometry.conditioning.BeyondHidden, SimulatorConfig.hidden_gate_tol).
+"""What lies behind Gamma's hidden space, and the composite that shows it
+(geometry.conditioning.BeyondHidden; SimulatorConfig.composite="observed", hidden_gate_tol).
 
 Gamma marks a target pixel invalid when its ray meets an object's undersurface first: the
 unseen volume behind what the source saw might hold more of the object. BeyondHidden renders
 the observed surfaces alone there; against the clip's true next frame it is the true surface
-on most such pixels. The gated composite shows it exactly where a sample's depth agrees
-with it; tolerance 0 is the covisible composite, bit for bit.
+on most such pixels. The "observed" composite shows it wherever Gamma has it, or with a gate
+exactly where a sample's depth agrees with it; without it the composite is the covisible one.
 """
 
 import numpy as np
@@ -86,45 +86,57 @@ def test_hidden_gate_takes_the_pixels_whose_depth_agrees():
   assert not hidden_gate(depth, b, 0.01).any()
 
 
-def test_gated_composite_shows_the_surface_behind_in_agreeing_samples_only():
+def test_observed_composite_shows_the_surface_behind_everywhere_or_where_depth_agrees():
   b = _beyond()
   psi = np.full((2, 8, 8, 3), 0.2, np.float32)
   gamma = np.full((8, 8, 3), 0.5, np.float32)
   pixels = np.zeros((8, 8), bool)
   pixels[:, 6:] = True
   depth = np.stack([np.full((8, 8), 2.0), np.full((8, 8), 1.0)])  # sample 1: something in front
-  off = covisible_composite(psi, depth, gamma, pixels, b, blend=0.0, gate_tol=0.0)
-  np.testing.assert_array_equal(off, composite(psi, gamma, composite_weight(pixels, 0.0)))
-  on = covisible_composite(psi, depth, gamma, pixels, b, blend=0.0, gate_tol=0.05)
-  np.testing.assert_allclose(on[0][b.valid], 0.9)
-  np.testing.assert_array_equal(on[1], off[1])
-  np.testing.assert_array_equal(on[0][~b.valid], off[0][~b.valid])
+  plain = covisible_composite(psi, depth, gamma, pixels, None, blend=0.0)
+  np.testing.assert_array_equal(plain, composite(psi, gamma, composite_weight(pixels, 0.0)))
+  always = covisible_composite(psi, depth, gamma, pixels, b, blend=0.0, gate_tol=0.0)
+  gated = covisible_composite(psi, depth, gamma, pixels, b, blend=0.0, gate_tol=0.05)
+  for out in (always, gated):
+    np.testing.assert_allclose(out[0][b.valid], 0.9)
+    np.testing.assert_array_equal(out[0][~b.valid], plain[0][~b.valid])
+  np.testing.assert_allclose(always[1][b.valid], 0.9)
+  np.testing.assert_array_equal(gated[1], plain[1])  # its depth says something stands in front
 
 
 def test_the_simulator_gates_with_each_samples_depth(clip):
   base = tiny_sim.tiny_simulator()
-  fields = {**base.config.__dict__, "rgb_evidence": "geometry", "composite": "covisible"}
+  fields = {**base.config.__dict__, "rgb_evidence": "geometry"}
   sims = {
-    tol: type(base)(base.sampler, base.vocab, base.codecs, SimulatorConfig(**{**fields, "hidden_gate_tol": tol}))
-    for tol in (0.0, 1.0)
+    name: type(base)(base.sampler, base.vocab, base.codecs, SimulatorConfig(**{**fields, **f}))
+    for name, f in {
+      "covisible": dict(composite="covisible"),
+      "observed": dict(composite="observed"),
+      "gated": dict(composite="observed", hidden_gate_tol=1.0),  # an untrained Psi: only a wide gate opens
+    }.items()
   }
   first = tiny_sim.first_frame(clip)
   args = (first, clip.poses[1], clip.motions(0, 1))
-  off, on = (sims[t].step(*args, key=6, num_samples=2) for t in (0.0, 1.0))
-  assert off.conditioning.beyond is None and on.conditioning.beyond is not None
-  np.testing.assert_array_equal(off.rgb_codes, on.rgb_codes)
-  np.testing.assert_array_equal(off.depth, on.depth)
-  b = on.conditioning.beyond
-  pixels = rgb_evidence(on.conditioning, 16, SimulatorConfig().evidence_rule()).pixels
-  for s in range(2):
-    shows = hidden_gate(on.depth[s], b, 1.0) & ~pixels  # an untrained Psi: only a wide gate opens
-    assert shows.any()
-    changed = np.any(on.rgb[s] != off.rgb[s], axis=-1)
-    near = ndimage.binary_dilation(shows, iterations=2)  # the seam's blend reaches 1-2 px
-    assert changed.any() and not changed[~near].any()
-    inner = ndimage.binary_erosion(shows, iterations=2)
-    np.testing.assert_allclose(on.rgb[s][inner], b.rgb[inner], atol=1e-6)
+  out = {k: sim.step(*args, key=6, num_samples=2) for k, sim in sims.items()}
+  off = out["covisible"]
+  assert off.conditioning.beyond is None and out["observed"].conditioning.beyond is not None
+  b = out["observed"].conditioning.beyond
+  pixels = rgb_evidence(out["observed"].conditioning, 16, SimulatorConfig().evidence_rule()).pixels
+  for name, on in out.items():
+    np.testing.assert_array_equal(off.rgb_codes, on.rgb_codes)
+    np.testing.assert_array_equal(off.depth, on.depth)
+    for s in range(2):
+      shows = (b.valid if name == "observed" else hidden_gate(on.depth[s], b, 1.0)) & ~pixels
+      changed = np.any(on.rgb[s] != off.rgb[s], axis=-1)
+      if name == "covisible":
+        assert not changed.any()
+        continue
+      assert shows.any()
+      near = ndimage.binary_dilation(shows, iterations=2)  # the seam's blend reaches 1-2 px
+      assert changed.any() and not changed[~near].any()
+      inner = ndimage.binary_erosion(shows, iterations=2)
+      np.testing.assert_allclose(on.rgb[s][inner], b.rgb[inner], atol=1e-6)
   with pytest.raises(ValueError, match="hidden_gate_tol"):
-    SimulatorConfig(hidden_gate_tol=0.05)
+    SimulatorConfig(composite="covisible", hidden_gate_tol=0.05)
   with pytest.raises(ValueError, match="hidden_gate_tol"):
-    SimulatorConfig(composite="covisible", hidden_gate_tol=-1.0)
+    SimulatorConfig(composite="observed", hidden_gate_tol=-1.0)

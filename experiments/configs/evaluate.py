@@ -20,7 +20,7 @@ def get_config() -> ConfigDict:
   # preset of p3sim_jax.simulator.config.sampling_preset: "paper", "greedy", "t0.5", ...
   c.p3sim_sampling = ""
   # Target-RGB evidence and readout for --predictor p3sim ("" = the rollout config's):
-  # rgb_evidence "none" (the paper's pathway) | "geometry"; composite "none" | "covisible"
+  # rgb_evidence "none" (the paper's pathway) | "geometry"; composite "none" | "covisible" | "observed"
   # (docs/results.md §2); rgb_readout "sample" (decode the drawn codes) | "mean" (each
   # queried code's expected latent; p3sim_jax/simulator/readout.py).
   c.p3sim_rgb_evidence = ""
@@ -29,8 +29,8 @@ def get_config() -> ConfigDict:
   # Partial cases: paste the source pixels of unknown motion carried along Psi's sampled flow
   # ("" = the rollout config's, "true" | "false"; composite.carry_unknown).
   c.p3sim_carry_unknown = ""
-  # The covisible composite behind hidden space, gated by Psi's depth (-1 = the rollout
-  # config's, 0 = off, > 0 the relative tolerance; composite.covisible_composite).
+  # composite "observed": what lies behind hidden space shows where Psi's depth agrees within
+  # this relative tolerance (-1 = the rollout config's, 0 = wherever Gamma has it).
   c.p3sim_hidden_gate_tol = -1.0
   c.predictions = ""  # or: a folder of predicted images in the benchmark's layout
   c.out = "runs/eval"

@@ -35,11 +35,12 @@ FULL = (1.0, 1.0)
 NONE = (0.0, 0.0)
 # The simulator setting of the rollout / evaluation configs of this recipe (quickstart.py,
 # rollout_world.py): Gamma's rendered target RGB as evidence (the model trains with it,
-# data.rgb_evidence), the covisible composite readout, Psi's target RGB decoded from its
-# expected latents, and in partial dynamics the colour of unknown-motion pixels carried along
-# Psi's sampled flow; docs/results.md §2 "Target RGB from the geometry" measures each against
-# the paper's pathway (rgb_evidence="none", composite="none", rgb_readout="sample").
-BEST_SIMULATOR = dict(rgb_evidence="geometry", composite="covisible", rgb_readout="mean", carry_unknown=True)
+# data.rgb_evidence); the composite readout with the observed surfaces behind Gamma's hidden
+# space; Psi's target RGB decoded from its expected latents; in partial dynamics the colour of
+# unknown-motion pixels carried along Psi's sampled flow. docs/results.md §2 "Target RGB from the
+# geometry" measures each against the paper's pathway (rgb_evidence="none", composite="none",
+# rgb_readout="sample") and chose the hidden-space gate (none) on a validation set.
+BEST_SIMULATOR = dict(rgb_evidence="geometry", composite="observed", rgb_readout="mean", carry_unknown=True)
 
 
 def data_modes() -> dict:

@@ -1,4 +1,4 @@
-"""The covisible composite readout (SimulatorConfig.composite="covisible"; beyond the paper).
+"""The composite readouts (SimulatorConfig.composite="covisible" | "observed"; beyond the paper).
 
 Where Gamma renders the target pixel reliably (Conditioning.rgb_valid: its first hit is an
 observed surface of known motion, coloured from the source), the output takes Gamma's
@@ -47,18 +47,18 @@ def covisible_composite(
   blend: float,
   gate_tol: float = 0.0,
 ) -> np.ndarray:
-  """The covisible composite of S samples: Gamma's render on gamma_pixels, and with
-  gate_tol > 0 (SimulatorConfig.hidden_gate_tol, beyond the paper) also, where Gamma's first
-  hit is hidden space, the observed surface behind it (`beyond`) in each sample whose own
-  predicted depth there is within gate_tol of that surface's: the hidden volume is only
-  where something *might* stand, and Psi's depth says whether it does. Psi's pixels elsewhere.
+  """The composite of S samples (SimulatorConfig.composite): Gamma's render on gamma_pixels;
+  with `beyond` ("observed") also, where Gamma's first hit is hidden space, the observed
+  surface behind it: everywhere (gate_tol 0), or (gate_tol > 0) in each sample whose own
+  predicted depth there is within gate_tol of that surface's, since the hidden volume is only
+  where something *might* stand and Psi's depth says whether it does. Psi's pixels elsewhere.
 
   psi_rgb (S, H, W, 3), psi_depth (S, H, W), gamma_rgb (H, W, 3), gamma_pixels (H, W) bool."""
-  if gate_tol <= 0 or beyond is None:
+  if beyond is None:
     return composite(psi_rgb, gamma_rgb, composite_weight(gamma_pixels, blend))
   out = np.empty(np.shape(psi_rgb), np.float32)
   for s, depth in enumerate(np.asarray(psi_depth)):
-    shows = hidden_gate(depth, beyond, gate_tol) & ~gamma_pixels
+    shows = (hidden_gate(depth, beyond, gate_tol) if gate_tol > 0 else beyond.valid) & ~gamma_pixels
     image = np.where(shows[..., None], beyond.rgb, gamma_rgb)
     out[s] = composite(psi_rgb[s][None], image, composite_weight(gamma_pixels | shows, blend))[0]
   return out

@@ -12,7 +12,7 @@ from geometry import GeometrizerConfig, MemoryConfig
 
 CONDITIONING = ("memory", "frame")
 RGB_EVIDENCE = ("none", "geometry")
-COMPOSITE = ("none", "covisible")
+COMPOSITE = ("none", "covisible", "observed")
 RGB_READOUT = ("sample", "mean")
 
 
@@ -67,20 +67,21 @@ class SimulatorConfig:
   # data.rgb_depth_jump; docs/results.md §2 measures the choice).
   rgb_gap_px: int = 1
   rgb_depth_jump: float = 0.0
-  # Readout, beyond the paper. "none": Psi's decoded frame. "covisible": Gamma's rendered
-  # pixels where it marks RGB valid, Psi's elsewhere, blended over `composite_blend` pixels
-  # inside the rendered region's edge (composite.py).
+  # Readout, beyond the paper (composite.py). "none": Psi's decoded frame. "covisible":
+  # Gamma's rendered pixels where it marks RGB valid, Psi's elsewhere, blended over
+  # `composite_blend` pixels inside the rendered region's edge. "observed": also, where
+  # Gamma's first hit is hidden space (the unseen volume behind an object, which might hold
+  # more of it), the observed surface behind it in Gamma's colour (geometry BeyondHidden).
   composite: str = "none"
   composite_blend: float = 1.0
-  # Partial dynamics with composite="covisible", beyond the paper (composite.carry_unknown):
-  # the source pixels of unknown motion, carried along the flow Psi sampled for them, replace
-  # Psi's decoded pixels where they land (Gamma's nearer known surfaces win).
-  carry_unknown: bool = False
-  # The covisible composite where Gamma's first hit is hidden space, beyond the paper
-  # (composite.covisible_composite): the observed surface behind it shows, in Gamma's colour,
-  # where Psi's sampled depth is within this relative tolerance of that surface's depth (Psi
-  # decides that nothing unseen stands in front). 0: off (Psi's pixels there).
+  # With composite="observed": > 0 shows the surface behind hidden space only in the samples
+  # whose own predicted depth is within this relative tolerance of that surface's (Psi
+  # decides whether something unseen stands in front); 0 shows it wherever Gamma has it.
   hidden_gate_tol: float = 0.0
+  # Partial dynamics with a composite, beyond the paper (composite.carry_unknown): the source
+  # pixels of unknown motion, carried along the flow Psi sampled for them, replace Psi's
+  # decoded pixels where they land (Gamma's nearer known surfaces win).
+  carry_unknown: bool = False
   # Readout of Psi's target RGB, beyond the paper (readout.py). "sample": the codec decodes
   # the drawn codes. "mean": each queried code position decodes from its expected FSQ latent
   # under Psi's distribution (the squared-error-optimal latent; the drawn values still
@@ -105,10 +106,10 @@ class SimulatorConfig:
       raise ValueError(f"composite must be one of {COMPOSITE}, got {self.composite!r}")
     if not (np.isfinite(self.hidden_gate_tol) and self.hidden_gate_tol >= 0):
       raise ValueError(f"hidden_gate_tol must be a finite number >= 0, got {self.hidden_gate_tol}")
-    if self.hidden_gate_tol > 0 and self.composite == "none":
-      raise ValueError("hidden_gate_tol pastes into the composite: it needs composite='covisible'")
+    if self.hidden_gate_tol > 0 and self.composite != "observed":
+      raise ValueError("hidden_gate_tol gates what lies behind hidden space: it needs composite='observed'")
     if self.carry_unknown and self.composite == "none":
-      raise ValueError("carry_unknown pastes into the composite: it needs composite='covisible'")
+      raise ValueError("carry_unknown pastes into the composite: it needs composite='covisible' or 'observed'")
     if self.rgb_readout not in RGB_READOUT:
       raise ValueError(f"rgb_readout must be one of {RGB_READOUT}, got {self.rgb_readout!r}")
     self.evidence_rule()  # validates rgb_gap_px / rgb_depth_jump
@@ -126,8 +127,8 @@ class SimulatorConfig:
 
   @property
   def beyond_hidden(self) -> bool:
-    """Gamma must also render what lies behind hidden space (the gated composite)."""
-    return self.hidden_gate_tol > 0
+    """Gamma must also render what lies behind hidden space (the observed composite)."""
+    return self.composite == "observed"
 
   @property
   def renders_rgb(self) -> bool:

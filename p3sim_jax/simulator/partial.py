@@ -327,7 +327,7 @@ class PartialDynamics:
       cond, flow, flow_known, _, _, ev, geometry_s = geo_i
       depth = fill_decoded(depth, dgrid, patch, cond.depth[..., None], cond.depth_valid)[..., 0]  # exact where given
       pred_flow = fill_decoded(pred_flow, fgrid, patch, flow, flow_known)
-      if cfg.composite == "covisible":
+      if cfg.composite != "none":
         rgb = covisible_composite(
           rgb, depth, ev.image, ev.pixels, cond.beyond, cfg.composite_blend, cfg.hidden_gate_tol
         )

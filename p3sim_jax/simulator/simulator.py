@@ -400,7 +400,7 @@ class Simulator:
       paste = cfg.paste_evidence_depth and cfg.use_sparse_depth
       given = (cond.depth[..., None], cond.depth_valid) if paste else (None, None)
       depth = fill_decoded(depth, depth_grid, patch, *given)[..., 0]
-      if cfg.composite == "covisible":
+      if cfg.composite != "none":
         ev = prep.rgb_evidence
         rgb = covisible_composite(
           rgb, depth, ev.image, ev.pixels, cond.beyond, cfg.composite_blend, cfg.hidden_gate_tol
