@@ -160,6 +160,8 @@ def main(argv) -> None:
         sim_config.simulator.composite = config.p3sim_composite
       if config.p3sim_rgb_readout:
         sim_config.simulator.rgb_readout = config.p3sim_rgb_readout
+      if config.p3sim_flow_readout:
+        sim_config.simulator.flow_readout = config.p3sim_flow_readout
       if config.p3sim_carry_unknown:
         if config.p3sim_carry_unknown not in ("true", "false"):
           raise ValueError(f"p3sim_carry_unknown must be 'true' or 'false', got {config.p3sim_carry_unknown!r}")

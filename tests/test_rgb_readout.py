@@ -130,10 +130,38 @@ def test_partial_dynamics_reads_out_the_same_way(rgb_codec, clip):
   assert not np.allclose(outs["sample"].rgb, outs["mean"].rgb, atol=1e-3)
 
 
+def test_partial_dynamics_reads_its_flow_out_the_same_way(clip):
+  vocab = tiny_sim.tiny_simulator().vocab
+  cfg = HLQConfig(modality="flow", n_codes=vocab.specs["flow"].n_codes, **{**SMALL_HLQ, "levels": (4, 4, 4)})
+  flow_codec = Codec(cfg, jax.jit(lambda: nnx.state(HLQ(cfg, rngs=nnx.Rngs(5))))())
+  base = tiny_sim.tiny_simulator()
+  first = tiny_sim.first_frame(clip)
+  known = {k: v for k, v in list(clip.motions(0, 1).items())[:1]}
+  outs = {}
+  for r in ("sample", "mean"):
+    sim = Simulator(
+      base.sampler,
+      base.vocab,
+      {**base.codecs, "flow": flow_codec},
+      SimulatorConfig(**{**base.config.__dict__, "flow_readout": r}),
+    )
+    outs[r] = PartialDynamics(sim).step(first, clip.poses[1], known, key=2)
+  sample, mean = outs["sample"], outs["mean"]
+  np.testing.assert_array_equal(sample.samples.values, mean.samples.values)
+  known_px = mean.flow_known
+  np.testing.assert_array_equal(sample.flow[:, known_px], mean.flow[:, known_px])  # given flow is exact either way
+  assert not np.allclose(sample.flow[:, ~known_px], mean.flow[:, ~known_px], atol=1e-3)
+  np.testing.assert_array_equal(sample.rgb, mean.rgb)  # RGB is read out as before
+
+
 def test_mean_needs_a_codec_with_a_code_book():
   base = tiny_sim.tiny_simulator()
   assert isinstance(base.codecs["rgb"], ReferenceCodec)
   with pytest.raises(ValueError, match="code book"):
     Simulator(base.sampler, base.vocab, base.codecs, SimulatorConfig(rgb_readout="mean"))
+  with pytest.raises(ValueError, match="flow codec with a latent code book"):
+    Simulator(base.sampler, base.vocab, base.codecs, SimulatorConfig(flow_readout="mean"))
   with pytest.raises(ValueError, match="rgb_readout"):
     SimulatorConfig(rgb_readout="median")
+  with pytest.raises(ValueError, match="flow_readout"):
+    SimulatorConfig(flow_readout="median")

@@ -26,6 +26,7 @@ def get_config() -> ConfigDict:
   c.p3sim_rgb_evidence = ""
   c.p3sim_composite = ""
   c.p3sim_rgb_readout = ""
+  c.p3sim_flow_readout = ""  # partial dynamics' sampled flow: "sample" | "mean"
   # Partial cases: paste the source pixels of unknown motion carried along Psi's sampled flow
   # ("" = the rollout config's, "true" | "false"; composite.carry_unknown).
   c.p3sim_carry_unknown = ""

@@ -13,7 +13,7 @@ from geometry import GeometrizerConfig, MemoryConfig
 CONDITIONING = ("memory", "frame")
 RGB_EVIDENCE = ("none", "geometry")
 COMPOSITE = ("none", "covisible", "observed")
-RGB_READOUT = ("sample", "mean")
+READOUTS = ("sample", "mean")
 
 
 def sampling_preset(name: str) -> dict:
@@ -87,6 +87,9 @@ class SimulatorConfig:
   # under Psi's distribution (the squared-error-optimal latent; the drawn values still
   # condition the later ones).
   rgb_readout: str = "sample"
+  # The same for the flow partial dynamics samples (the flow it returns, carries colour and
+  # labels along): "mean" decodes each drawn flow position from its expected latent.
+  flow_readout: str = "sample"
   # "memory": Gamma from the persistent scene memory (every frame so far); "frame": from
   # the latest frame alone (geometry.geometrize).
   conditioning: str = "memory"
@@ -110,8 +113,9 @@ class SimulatorConfig:
       raise ValueError("hidden_gate_tol gates what lies behind hidden space: it needs composite='observed'")
     if self.carry_unknown and self.composite == "none":
       raise ValueError("carry_unknown pastes into the composite: it needs composite='covisible' or 'observed'")
-    if self.rgb_readout not in RGB_READOUT:
-      raise ValueError(f"rgb_readout must be one of {RGB_READOUT}, got {self.rgb_readout!r}")
+    for name in ("rgb_readout", "flow_readout"):
+      if getattr(self, name) not in READOUTS:
+        raise ValueError(f"{name} must be one of {READOUTS}, got {getattr(self, name)!r}")
     self.evidence_rule()  # validates rgb_gap_px / rgb_depth_jump
     if not self.composite_blend >= 0:
       raise ValueError(f"composite_blend must be >= 0 pixels, got {self.composite_blend}")
@@ -124,6 +128,11 @@ class SimulatorConfig:
     from geometry import EvidenceRule
 
     return EvidenceRule.from_fields(self.rgb_gap_px, self.rgb_depth_jump)
+
+  @property
+  def needs_logits(self) -> bool:
+    """The sampler must return its logits (a mean readout)."""
+    return "mean" in (self.rgb_readout, self.flow_readout)
 
   @property
   def beyond_hidden(self) -> bool:

@@ -317,7 +317,10 @@ class PartialDynamics:
     flow_grids = [r.code_grid(vocab, "flow", tgt) for r in parts]
     rgbs = sim.decode_rgb(parts, [pp.prompt for pp in prompts], [tgt] * len(parts), rows)
     depths = sim.decode_many("depth", [np.maximum(d, 0) for d in depth_grids], rows)
-    flows = sim.decode_many("flow", [np.maximum(f, 0) for f in flow_grids], rows)
+    if cfg.flow_readout == "mean":
+      flows = sim.decode_mean("flow", parts, [pp.prompt for pp in prompts], [tgt] * len(parts), rows, absent_ok=True)
+    else:
+      flows = sim.decode_many("flow", [np.maximum(f, 0) for f in flow_grids], rows)
     decode_s = time.perf_counter() - t0
 
     outs = []

@@ -131,12 +131,13 @@ class Simulator:
       )
     need = ("rgb", "depth") + (("flow",) if self.config.use_flow else ())
     self.codecs = check_codecs(codecs, vocab, need)
-    rgb = self.codecs["rgb"]
-    if self.config.rgb_readout == "mean" and not (hasattr(rgb, "codebook") and hasattr(rgb, "decode_latents")):
-      raise ValueError(
-        f"rgb_readout='mean' needs an RGB codec with a latent code book (codebook, decode_latents: "
-        f"p3sim_jax.tokenizer.Codec), got {rgb!r}"
-      )
+    for modality, readout in (("rgb", self.config.rgb_readout), ("flow", self.config.flow_readout)):
+      codec = self.codecs.get(modality)
+      if readout == "mean" and not (hasattr(codec, "codebook") and hasattr(codec, "decode_latents")):
+        raise ValueError(
+          f"{modality}_readout='mean' needs a {modality} codec with a latent code book (codebook, "
+          f"decode_latents: p3sim_jax.tokenizer.Codec), got {codec!r}"
+        )
 
   @classmethod
   def from_model(
@@ -194,17 +195,22 @@ class Simulator:
     and target slot, by the config's rgb_readout (readout.py), in one codec call of at
     least `min_frames` frames."""
     if self.config.rgb_readout == "mean":
-      codec = self.codecs["rgb"]
-      book = codec.codebook
-      lat = [mean_latents(self.vocab, p, r, book, "rgb", s) for r, p, s in zip(parts, prompts, slots)]
-      values = codec.decode_latents(_pad_frames(np.concatenate(lat), min_frames))
-      rgbs = np.split(np.asarray(values, np.float32), np.cumsum([len(x) for x in lat]))[: len(lat)]
+      rgbs = self.decode_mean("rgb", parts, prompts, slots, min_frames)
     else:
       grids = [r.code_grid(self.vocab, "rgb", s) for r, s in zip(parts, slots)]
       if any(np.any(g < 0) for g in grids):
         raise RuntimeError("the sampler left target RGB patches unanswered")  # every patch is queried
       rgbs = self.decode_many("rgb", grids, min_frames)
     return [np.clip(x, 0, 1).astype(np.float32) for x in rgbs]
+
+  def decode_mean(self, modality, parts, prompts, slots, min_frames=0, absent_ok=False) -> list:
+    """Per item (num_samples, H, W, C): the modality's codec decoding each drawn position's
+    expected latent and each given one's code (readout.py), in one call of >= min_frames."""
+    codec = self.codecs[modality]
+    book = codec.codebook
+    lat = [mean_latents(self.vocab, p, r, book, modality, s, absent_ok) for r, p, s in zip(parts, prompts, slots)]
+    values = codec.decode_latents(_pad_frames(np.concatenate(lat), min_frames))
+    return np.split(np.asarray(values, np.float32), np.cumsum([len(x) for x in lat]))[: len(lat)]
 
   def batch_prompts(self, items: int, num_samples: int = 1) -> int:
     """Prompts a batch of `items` steps is padded to: the fewest whose rows divide the
@@ -235,7 +241,7 @@ class Simulator:
     keys = list(keys) + [keys[-1]] * (padded - b)
     t0 = time.perf_counter()
     result = self.sampler.sample(
-      prompts, keys, self.config.sampling(), num_samples=num_samples, return_logits=self.config.rgb_readout == "mean"
+      prompts, keys, self.config.sampling(), num_samples=num_samples, return_logits=self.config.needs_logits
     )
     seconds = time.perf_counter() - t0
     return [_item_rows(result, i, num_samples) for i in range(b)], seconds
