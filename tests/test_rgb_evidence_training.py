@@ -209,7 +209,7 @@ def test_simulator_evidence_rule_matches_the_training_store(spec):
 
   c = cli.load_config_file(f"experiments/configs/{spec}")
   d, s = c.pretrain.data, c.simulator
-  assert d.rgb_evidence and s.rgb_evidence == "geometry" and s.composite == "covisible"
+  assert d.rgb_evidence and s.rgb_evidence == "geometry" and s.composite == "observed"
   assert (s.rgb_gap_px, s.rgb_depth_jump) == (d.rgb_gap_px, d.rgb_depth_jump)
 
 
