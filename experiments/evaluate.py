@@ -168,6 +168,8 @@ def main(argv) -> None:
         sim_config.simulator.carry_unknown = config.p3sim_carry_unknown == "true"
       if config.p3sim_hidden_gate_tol >= 0:
         sim_config.simulator.hidden_gate_tol = float(config.p3sim_hidden_gate_tol)
+      if config.p3sim_depth_median_px >= 0:
+        sim_config.simulator.depth_median_px = int(config.p3sim_depth_median_px)
     predictor = make_predictor(
       "p3sim", config=sim_config, workdir=config.p3sim_workdir or None, make_reference=ReferenceCodec
     )

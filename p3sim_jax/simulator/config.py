@@ -54,6 +54,10 @@ class SimulatorConfig:
   # Where Gamma's exact sparse depth is valid, the output depth keeps it instead of its
   # codec reconstruction (the memory then fuses exact geometry there).
   paste_evidence_depth: bool = True
+  # A median of this many pixels (square) over Psi's decoded depth where Gamma gave none
+  # (fill.median_smoothed; beyond the paper): the codec's pixel noise there tears the surfaces
+  # the scene memory fuses from predicted frames. 0: off.
+  depth_median_px: int = 0
   # Target-RGB evidence (docs/results.md §2). "none": the paper's pathway,
   # Psi draws every target RGB patch. "geometry": Gamma renders the source pixels into the
   # target through the same surfaces and z-test as the sparse depth (the scene memory: from
@@ -107,6 +111,8 @@ class SimulatorConfig:
       raise ValueError(f"rgb_evidence must be one of {RGB_EVIDENCE}, got {self.rgb_evidence!r}")
     if self.composite not in COMPOSITE:
       raise ValueError(f"composite must be one of {COMPOSITE}, got {self.composite!r}")
+    if not (isinstance(self.depth_median_px, int) and self.depth_median_px >= 0):
+      raise ValueError(f"depth_median_px must be an int >= 0, got {self.depth_median_px!r}")
     if not (np.isfinite(self.hidden_gate_tol) and self.hidden_gate_tol >= 0):
       raise ValueError(f"hidden_gate_tol must be a finite number >= 0, got {self.hidden_gate_tol}")
     if self.hidden_gate_tol > 0 and self.composite != "observed":

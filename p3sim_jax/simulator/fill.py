@@ -4,6 +4,7 @@ codes, the given values exactly where they were given."""
 from __future__ import annotations
 
 import numpy as np
+from scipy import ndimage
 
 
 def fill_decoded(
@@ -21,4 +22,26 @@ def fill_decoded(
   out = np.where(hole[..., None], 0.0, decoded).astype(np.float32)
   if given is not None:
     out = np.where(given_valid[None, ..., None], given[None], out).astype(np.float32)
+  return out
+
+
+def median_smoothed(depth: np.ndarray, given_valid: np.ndarray | None, size: int) -> np.ndarray:
+  """(S, H, W) depth with a size x size median over the pixels Gamma did not give (given_valid
+  False: Psi's decoded depth, whose pixel noise is two orders above the exact depth's and tears
+  the surfaces the scene memory builds from it); exact pixels are kept, size <= 1 is a no-op.
+  The median keeps depth edges (a mean would bridge them)."""
+  if size <= 1:
+    return depth
+  out = np.array(depth, np.float32, copy=True)
+  for s in range(len(out)):
+    none = ~(out[s] > 0)  # no depth (a patch neither given nor drawn): stays none, feeds no median
+    if none.all():
+      continue
+    src = out[s]
+    if none.any():
+      _, (r, c) = ndimage.distance_transform_edt(none, return_indices=True)
+      src = src[r, c]
+    med = ndimage.median_filter(src, size=int(size), mode="nearest")
+    keep = none if given_valid is None else none | given_valid
+    out[s] = np.where(keep, out[s], med)
   return out

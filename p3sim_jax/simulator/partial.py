@@ -40,7 +40,7 @@ from geometry.rgb_evidence import close_gaps, nearest_fill
 from p3sim_jax.sampling.keys import as_key
 from p3sim_jax.sequence import Segment, build_prompt
 from p3sim_jax.simulator.composite import carry_unknown, covisible_composite
-from p3sim_jax.simulator.fill import fill_decoded
+from p3sim_jax.simulator.fill import fill_decoded, median_smoothed
 from p3sim_jax.simulator.frame import Frame, check_frame
 from p3sim_jax.simulator.prompt import SlotLayout
 from p3sim_jax.simulator.simulator import Simulator, check_rendered_rgb, split_step_key
@@ -329,6 +329,7 @@ class PartialDynamics:
     ):
       cond, flow, flow_known, _, _, ev, geometry_s = geo_i
       depth = fill_decoded(depth, dgrid, patch, cond.depth[..., None], cond.depth_valid)[..., 0]  # exact where given
+      depth = median_smoothed(depth, cond.depth_valid, cfg.depth_median_px)
       pred_flow = fill_decoded(pred_flow, fgrid, patch, flow, flow_known)
       if cfg.composite != "none":
         rgb = covisible_composite(

@@ -37,7 +37,7 @@ from p3sim_jax.sampling.keys import as_key
 from p3sim_jax.sequence import Vocabulary
 from p3sim_jax.simulator.composite import covisible_composite
 from p3sim_jax.simulator.config import SimulatorConfig
-from p3sim_jax.simulator.fill import fill_decoded
+from p3sim_jax.simulator.fill import fill_decoded, median_smoothed
 from p3sim_jax.simulator.frame import Frame, check_frame, check_motions
 from p3sim_jax.simulator.labels import target_labels
 from p3sim_jax.simulator.prompt import SlotLayout, step_prompt
@@ -406,6 +406,7 @@ class Simulator:
       paste = cfg.paste_evidence_depth and cfg.use_sparse_depth
       given = (cond.depth[..., None], cond.depth_valid) if paste else (None, None)
       depth = fill_decoded(depth, depth_grid, patch, *given)[..., 0]
+      depth = median_smoothed(depth, given[1], cfg.depth_median_px)
       if cfg.composite != "none":
         ev = prep.rgb_evidence
         rgb = covisible_composite(
