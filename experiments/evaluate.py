@@ -74,6 +74,18 @@ def ensure_synthetic_benchmark(root: str, cfg) -> None:
     )
 
 
+def p3sim_run_info(config, sim_config) -> dict:
+  """What p3sim's predictions depend on, for run.json: a resumed --out with other settings is
+  then an error (p3sim_jax.eval.runner compares run.json), not a silent mix of the old
+  predictions and the new flags."""
+  return dict(
+    workdir=os.path.abspath(config.p3sim_workdir) if config.p3sim_workdir else "",
+    config=config.p3sim_config,
+    codecs={m: str(c) for m, c in sim_config.codecs.items()},
+    simulator=json.loads(json.dumps(sim_config.simulator.to_dict(), default=str)),
+  )
+
+
 def seva_source_depth(config):
   """None (depth files) or the estimator path: monocular depth scaled to the poses per scene."""
   if config.depth_source == "dataset":
@@ -173,6 +185,7 @@ def main(argv) -> None:
     predictor = make_predictor(
       "p3sim", config=sim_config, workdir=config.p3sim_workdir or None, make_reference=ReferenceCodec
     )
+    run_info["p3sim"] = p3sim_run_info(config, sim_config)
   elif config.predictor:
     predictor = make_predictor(config.predictor)
   agg = evaluate(

@@ -163,3 +163,30 @@ def test_p3sim_is_known_to_the_registry_without_importing_the_simulator(monkeypa
   assert (
     seen == {"workdir": "runs/other", "make_reference": len} and c.workdir == "runs/tiny"
   )  # the caller's config kept
+
+
+def test_a_resumed_out_folder_must_hold_the_same_run(editbench, scorer, tmp_path):  # noqa: F811
+  out = str(tmp_path / "out")
+  evaluate(
+    editbench, out, scorer, predictor=make_predictor("copy_source"), run_info={"p3sim": {"a": 1}}, limit=1, grid_items=0
+  )
+  with pytest.raises(ValueError, match="holds a different run"):
+    evaluate(
+      editbench, out, scorer, predictor=make_predictor("copy_source"), run_info={"p3sim": {"a": 2}}, grid_items=0
+    )
+
+
+def test_p3sim_run_info_names_every_simulator_setting():
+  from ml_collections import ConfigDict
+
+  from experiments.configs import rollout
+  from experiments.evaluate import p3sim_run_info
+
+  config = ConfigDict(dict(p3sim_workdir="", p3sim_config="experiments/configs/quickstart.py:rollout"))
+  sim_config = rollout.get_config()
+  a = p3sim_run_info(config, sim_config)
+  json.dumps(a)  # JSON-safe for run.json
+  with sim_config.unlocked():
+    sim_config.simulator.depth_median_px = 9
+  b = p3sim_run_info(config, sim_config)
+  assert a != b and a["simulator"]["depth_median_px"] == 0 and b["simulator"]["depth_median_px"] == 9
