@@ -54,10 +54,11 @@ def ensure_synthetic_benchmark(root: str, cfg) -> None:
   bad = [c for c in partial if c not in PARTIAL_CASES]
   if bad:
     raise ValueError(f"synthetic.partial_cases {bad}: known are {PARTIAL_CASES}")
+  first = int(cfg.get("first_index", 0))
   todo = [
     (case, i)
     for case in list(CASES) + partial
-    for i in range(int(cfg.get("first_index", 0)), int(cfg.get("first_index", 0)) + cfg.clips_per_case)
+    for i in range(first, first + cfg.clips_per_case)
     if not is_clip_dir(os.path.join(root, case, f"clip_{i:03d}"))
   ]
   t0 = time.time()

@@ -26,7 +26,8 @@ class BeyondHidden:
   volume behind what the source saw), the first observed surface of known motion behind it,
   with its depth and its colour from the source (geometry/colour.py). Whether that surface
   shows depends on what the hidden space holds, which the geometry cannot know; the
-  simulator lets Psi's predicted depth decide (SimulatorConfig.hidden_gate_tol)."""
+  simulator's composite="observed" shows it, everywhere or where Psi's predicted depth
+  agrees (SimulatorConfig.hidden_gate_tol)."""
 
   depth: np.ndarray  # (H, W) float32 z-depth, 0 where invalid
   rgb: np.ndarray  # (H, W, 3) float32, 0 where invalid

@@ -228,28 +228,19 @@ def geometrize_targets(
       flow_px, flow_valid = reproject_flow(depth, valid, seg, K, local_pose, target_pose, motions, points)
     else:
       flow_px, flow_valid = np.zeros(depth.shape + (2,), np.float32), np.zeros(depth.shape, bool)
-    colour = colour_valid = None
+    colour = colour_valid = beyond = None
     if view is not None:
 
       def back(_, label, motions=motions):  # target-time world -> source-time world: the inverse motion
         m = motion_of(label, motions)
         return None if m is None else np.linalg.inv(m)
 
-      colour, colour_valid = render_colour(
-        sparse, sparse_valid, label, K, target_pose, [view], back, COLOUR_DEPTH_TOL, cfg.epsilon
-      )
-    beyond = None
-    if beyond_hidden:
-      beyond = render_beyond_hidden(
-        objects,
-        motions,
-        K,
-        target_pose,
-        kind,
-        lambda d, v, l, pose=target_pose, views=[view]: render_colour(
-          d, v, l, K, pose, views, back, COLOUR_DEPTH_TOL, cfg.epsilon
-        ),
-      )
+      def colour_of(d, v, l, target_pose=target_pose, back=back, views=(view,)):  # the source's colour
+        return render_colour(d, v, l, K, target_pose, list(views), back, COLOUR_DEPTH_TOL, cfg.epsilon)
+
+      colour, colour_valid = colour_of(sparse, sparse_valid, label)
+      if beyond_hidden:
+        beyond = render_beyond_hidden(objects, motions, K, target_pose, kind, colour_of)
     out.append(
       validation.check_conditioning(
         Conditioning(flow_px, flow_valid, sparse, sparse_valid, kind, label, colour, colour_valid, beyond)

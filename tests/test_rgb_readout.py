@@ -87,7 +87,7 @@ def test_mean_draws_the_same_codes_and_decodes_their_expected_latents(steps, rgb
   vocab, prompt, result = tiny_sim.tiny_simulator().vocab, mean.prompt.prompt, mean.samples
   slot = mean.prompt.layout.target
   book = rgb_codec.codebook
-  lat = mean_latents(vocab, prompt, result, book, "rgb", slot)
+  lat = mean_latents(vocab, prompt, result, result.code_grid(vocab, "rgb", slot), book, "rgb", slot)
   assert lat.shape == (2, 4, 4, rgb_codec.n_codes, 3)
   # Evidence positions keep their code's latent; drawn ones hold sum_k p_k codebook[k], with
   # p the softmax of the sampler's logits over the value's id range (computed here by id).
@@ -114,7 +114,8 @@ def test_mean_of_one_hot_distributions_is_the_sample_readout(steps, rgb_codec):
   one_hot = np.where(starts == result.values[..., None], 0.0, -np.inf).astype(np.float32)
   sharp = dataclasses.replace(result, logits=one_hot)
   sim = _sim(rgb_codec, rgb_evidence="geometry", rgb_readout="mean")
-  [rgb] = sim.decode_rgb([sharp], [mean.prompt.prompt], [mean.prompt.layout.target])
+  slot = mean.prompt.layout.target
+  [rgb] = sim.decode_rgb([sharp.code_grid(sim.vocab, "rgb", slot)], [sharp], [mean.prompt.prompt], [slot])
   np.testing.assert_allclose(rgb, sample.rgb, atol=1e-6)
 
 

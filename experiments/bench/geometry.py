@@ -137,7 +137,7 @@ def bench_size(size: int, repeats: int) -> dict:
   wall, cpu = _timed(call, repeats)
   plain_wall, plain_cpu, rgb_wall, rgb_cpu = _timed_pair(call, call_rgb, repeats)
   rgb_overhead = rgb_wall / plain_wall
-  # What lies behind hidden space (SimulatorConfig.hidden_gate_tol): a second render and colour pass.
+  # What lies behind hidden space (SimulatorConfig.composite="observed"): a second render and colour pass.
   call_beyond = lambda: geometrize(depth, K, pose, target, seg, motions, rgb=rgb, beyond_hidden=True)
   call_beyond()
   pair_rgb_wall, _, beyond_wall, beyond_cpu = _timed_pair(call_rgb, call_beyond, repeats)

@@ -313,14 +313,16 @@ class PartialDynamics:
 
     t0 = time.perf_counter()
     tgt, rows = layout.target, padded * num_samples
-    depth_grids = [r.code_grid(vocab, "depth", tgt) for r in parts]
-    flow_grids = [r.code_grid(vocab, "flow", tgt) for r in parts]
-    rgbs = sim.decode_rgb(parts, [pp.prompt for pp in prompts], [tgt] * len(parts), rows)
+    rgb_grids, depth_grids, flow_grids = ([r.code_grid(vocab, m, tgt) for r in parts] for m in ("rgb", "depth", "flow"))
+    plain, slots = [pp.prompt for pp in prompts], [tgt] * len(parts)
+    rgbs = sim.decode_rgb(rgb_grids, parts, plain, slots, rows)
     depths = sim.decode_many("depth", [np.maximum(d, 0) for d in depth_grids], rows)
+    # Flow patches neither given nor drawn decode from code 0; fill_decoded zeroes them below.
+    present_flow = [np.maximum(f, 0) for f in flow_grids]
     if cfg.flow_readout == "mean":
-      flows = sim.decode_mean("flow", parts, [pp.prompt for pp in prompts], [tgt] * len(parts), rows, absent_ok=True)
+      flows = sim.decode_mean("flow", present_flow, parts, plain, slots, rows)
     else:
-      flows = sim.decode_many("flow", [np.maximum(f, 0) for f in flow_grids], rows)
+      flows = sim.decode_many("flow", present_flow, rows)
     decode_s = time.perf_counter() - t0
 
     outs = []
@@ -335,15 +337,14 @@ class PartialDynamics:
         rgb = covisible_composite(
           rgb, depth, ev.image, ev.pixels, cond.beyond, cfg.composite_blend, cfg.hidden_gate_tol
         )
-      if cfg.carry_unknown:
-        gamma_depth = np.where(cond.depth_valid, cond.depth, 0.0)
+      if cfg.carry_unknown:  # cond.depth is 0 where Gamma has no depth
         rgb = carry_unknown(
           rgb,
           source.rgb,
           source.depth,
           pred_flow,
           ~flow_known,
-          gamma_depth,
+          cond.depth,
           ev.pixels,
           cfg.composite_blend,
           cfg.rgb_gap_px,

@@ -52,20 +52,17 @@ def mean_latents(
   vocab: Vocabulary,
   prompt: Prompt,
   result: SampleResult,
+  grids: np.ndarray,
   codebook: np.ndarray,
   modality: str,
   slot: int,
-  absent_ok: bool = False,
 ) -> np.ndarray:
   """(R, G, G, n_codes, d) float32 latents of one prompt's rows: the code book entry of every
-  evidence or drawn code, replaced at each drawn position by its expected latent. absent_ok:
-  a patch neither given nor drawn takes code 0's latent (its caller masks it, as the
-  sample readout's np.maximum(codes, 0) does); else it is an error."""
-  grids = result.code_grid(vocab, modality, slot)  # (R, G, G, n) evidence and drawn codes
+  code of `grids` (R, G, G, n_codes >= 0: result.code_grid of (modality, slot), evidence and
+  drawn, absent patches as the caller fills them), replaced at each drawn position by its
+  expected latent."""
   if np.any(grids < 0):
-    if not absent_ok:
-      raise ValueError(f"the mean readout needs every {modality} patch of slot {slot} given or drawn")
-    grids = np.maximum(grids, 0)
+    raise ValueError(f"the mean readout needs a code at every {modality} position of slot {slot}")
   latents = codebook[grids]
   draws, y, x, c = drawn_cells(vocab, prompt, modality, slot)
   if draws.size:

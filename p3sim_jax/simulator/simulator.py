@@ -58,7 +58,7 @@ def check_rendered_rgb(config: SimulatorConfig, cond: Conditioning) -> None:
     )
   if config.beyond_hidden and cond.beyond is None:
     raise ValueError(
-      f"hidden_gate_tol={config.hidden_gate_tol} needs a conditioning with what lies behind hidden space "
+      f"composite={config.composite!r} needs a conditioning with what lies behind hidden space "
       "(geometrize(..., beyond_hidden=True) or SceneMemory.geometrize(..., beyond_hidden=True))"
     )
 
@@ -190,25 +190,25 @@ class Simulator:
     values = self.decode(modality, _pad_frames(np.concatenate(grids), min_frames))
     return np.split(values, np.cumsum([len(g) for g in grids]))[: len(grids)]
 
-  def decode_rgb(self, parts: Sequence, prompts: Sequence, slots: Sequence[int], min_frames: int = 0) -> list:
-    """Per item (num_samples, H, W, 3) target RGB in [0, 1] from its SampleResult, prompt
-    and target slot, by the config's rgb_readout (readout.py), in one codec call of at
-    least `min_frames` frames."""
+  def decode_rgb(self, grids: Sequence, parts: Sequence, prompts: Sequence, slots: Sequence[int], min_frames=0):
+    """Per item (num_samples, H, W, 3) target RGB in [0, 1] from its code grid (SampleResult.
+    code_grid of its target slot), SampleResult, prompt and slot, by the config's rgb_readout
+    (readout.py), in one codec call of at least `min_frames` frames."""
+    if any(np.any(g < 0) for g in grids):
+      raise RuntimeError("the sampler left target RGB patches unanswered")  # every patch is queried
     if self.config.rgb_readout == "mean":
-      rgbs = self.decode_mean("rgb", parts, prompts, slots, min_frames)
+      rgbs = self.decode_mean("rgb", grids, parts, prompts, slots, min_frames)
     else:
-      grids = [r.code_grid(self.vocab, "rgb", s) for r, s in zip(parts, slots)]
-      if any(np.any(g < 0) for g in grids):
-        raise RuntimeError("the sampler left target RGB patches unanswered")  # every patch is queried
       rgbs = self.decode_many("rgb", grids, min_frames)
     return [np.clip(x, 0, 1).astype(np.float32) for x in rgbs]
 
-  def decode_mean(self, modality, parts, prompts, slots, min_frames=0, absent_ok=False) -> list:
+  def decode_mean(self, modality, grids, parts, prompts, slots, min_frames=0) -> list:
     """Per item (num_samples, H, W, C): the modality's codec decoding each drawn position's
     expected latent and each given one's code (readout.py), in one call of >= min_frames."""
     codec = self.codecs[modality]
-    book = codec.codebook
-    lat = [mean_latents(self.vocab, p, r, book, modality, s, absent_ok) for r, p, s in zip(parts, prompts, slots)]
+    lat = [
+      mean_latents(self.vocab, p, r, g, codec.codebook, modality, s) for g, r, p, s in zip(grids, parts, prompts, slots)
+    ]
     values = codec.decode_latents(_pad_frames(np.concatenate(lat), min_frames))
     return np.split(np.asarray(values, np.float32), np.cumsum([len(x) for x in lat]))[: len(lat)]
 
@@ -396,7 +396,7 @@ class Simulator:
     targets = [p.prompt.layout.target for p in preps]
     rgb_grids = [r.code_grid(vocab, "rgb", t) for r, t in zip(parts, targets)]
     depth_grids = [r.code_grid(vocab, "depth", t) for r, t in zip(parts, targets)]
-    rgbs = self.decode_rgb(parts, [p.prompt.prompt for p in preps], targets, padded * num_samples)
+    rgbs = self.decode_rgb(rgb_grids, parts, [p.prompt.prompt for p in preps], targets, padded * num_samples)
     depths = self.decode_many("depth", [np.maximum(g, 0) for g in depth_grids], padded * num_samples)
     decode_s = time.perf_counter() - t0
 

@@ -137,10 +137,12 @@ class Codec:
     """int codes (B, h, w, n_codes) -> (B, h*P, w*P, C) float32 in user units."""
     return self._bucketed(self._decode, self.validate_codes(codes))
 
-  @property
+  @functools.cached_property
   def codebook(self) -> np.ndarray:
-    """(codebook_size, d) float32: the FSQ latent of each code index, in index order."""
-    return np.asarray(FSQ(self.config.levels).all_codes(), np.float32)
+    """(codebook_size, d) float32 (read-only): the FSQ latent of each code index, in index order."""
+    book = np.array(FSQ(self.config.levels).all_codes(), np.float32)
+    book.flags.writeable = False
+    return book
 
   def decode_latents(self, latents) -> np.ndarray:
     """float latents (B, h, w, n_codes, d) in [-1, 1] -> (B, h*P, w*P, C) float32 in user
