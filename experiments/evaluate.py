@@ -75,6 +75,39 @@ def ensure_synthetic_benchmark(root: str, cfg) -> None:
     )
 
 
+# `--config.p3sim_<field>` flags that set SimulatorConfig.<field> (experiments/configs/evaluate.py):
+# a string field is set when non-empty, a bool from "true" / "false" when non-empty, a number
+# when >= 0; the defaults ("" / -1) keep the rollout config's value.
+SIMULATOR_FLAGS = dict(
+  rgb_evidence=str,
+  composite=str,
+  composite_seam=str,
+  rgb_readout=str,
+  flow_readout=str,
+  carry_unknown=bool,
+  flow_static_snap=bool,
+  composite_blend=float,
+  hidden_gate_tol=float,
+  depth_median_px=int,
+)
+
+
+def simulator_overrides(config) -> dict:
+  """The SimulatorConfig fields the `--config.p3sim_<field>` flags set (SIMULATOR_FLAGS)."""
+  out = {}
+  for field, kind in SIMULATOR_FLAGS.items():
+    value = config[f"p3sim_{field}"]
+    if kind is str and value:
+      out[field] = value
+    elif kind is bool and value:
+      if value not in ("true", "false"):
+        raise ValueError(f"p3sim_{field} must be 'true' or 'false', got {value!r}")
+      out[field] = value == "true"
+    elif kind in (int, float) and value >= 0:
+      out[field] = kind(value)
+  return out
+
+
 def p3sim_run_info(config, sim_config) -> dict:
   """What p3sim's predictions depend on, for run.json: a resumed --out with other settings is
   then an error (p3sim_jax.eval.runner compares run.json), not a silent mix of the old
@@ -167,22 +200,7 @@ def main(argv) -> None:
         from p3sim_jax.simulator.config import sampling_preset
 
         sim_config.simulator.update(sampling_preset(config.p3sim_sampling))
-      if config.p3sim_rgb_evidence:
-        sim_config.simulator.rgb_evidence = config.p3sim_rgb_evidence
-      if config.p3sim_composite:
-        sim_config.simulator.composite = config.p3sim_composite
-      if config.p3sim_rgb_readout:
-        sim_config.simulator.rgb_readout = config.p3sim_rgb_readout
-      if config.p3sim_flow_readout:
-        sim_config.simulator.flow_readout = config.p3sim_flow_readout
-      if config.p3sim_carry_unknown:
-        if config.p3sim_carry_unknown not in ("true", "false"):
-          raise ValueError(f"p3sim_carry_unknown must be 'true' or 'false', got {config.p3sim_carry_unknown!r}")
-        sim_config.simulator.carry_unknown = config.p3sim_carry_unknown == "true"
-      if config.p3sim_hidden_gate_tol >= 0:
-        sim_config.simulator.hidden_gate_tol = float(config.p3sim_hidden_gate_tol)
-      if config.p3sim_depth_median_px >= 0:
-        sim_config.simulator.depth_median_px = int(config.p3sim_depth_median_px)
+      sim_config.simulator.update(simulator_overrides(config))
     predictor = make_predictor(
       "p3sim", config=sim_config, workdir=config.p3sim_workdir or None, make_reference=ReferenceCodec
     )

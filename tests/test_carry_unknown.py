@@ -15,6 +15,7 @@ from geometry.forward_warp import flow_warp, forward_warp
 from geometry.rgb_evidence import close_gaps
 from p3sim_jax.simulator import SimulatorConfig
 from p3sim_jax.simulator.composite import carry_unknown
+from p3sim_jax.simulator.fill import snap_static
 from p3sim_jax.simulator.partial import PartialDynamics
 from tests.fixtures import tiny_sim
 
@@ -135,3 +136,48 @@ def test_partial_dynamics_carries_unknown_pixels_along_its_sampled_flow():
   assert changed.any() and not changed[~landed].any()  # pasted only where carried pixels land
   with pytest.raises(ValueError, match="carry_unknown"):
     SimulatorConfig(carry_unknown=True)
+
+
+def test_snap_static_zeroes_the_patches_drawn_as_the_zero_fields_code():
+  flow = np.full((2, 8, 8, 2), 0.3, np.float32)  # the codec's decode: a fraction of a pixel off
+  zero = np.zeros((2, 2, 2), np.int32)
+  zero[..., 1] = 7
+  grid = np.stack([zero, zero])
+  grid[0, 0, 1, 0] = 3  # sample 0's top-right patch: another code (not static)
+  grid[1, 1, 1, 1] = 5
+  out = snap_static(flow, grid, zero, patch=4)
+  expect = np.zeros_like(flow)
+  expect[0, 0:4, 4:8], expect[1, 4:8, 4:8] = 0.3, 0.3
+  np.testing.assert_array_equal(out, expect)
+
+
+def test_partial_dynamics_static_snap_zeroes_the_static_patches_psi_draws():
+  clip = tiny_sim.joint_clip()
+  first = tiny_sim.first_frame(clip)
+  base = tiny_sim.tiny_simulator()
+  known = {0: clip.motions(0, 1)[0]}
+  off = PartialDynamics(base).step(first, clip.poses[1], known, key=1)
+  grid = off.samples.code_grid(base.vocab, "flow", off.prompt.layout.target)
+  patch = base.vocab.patch_size
+  drawn = ~off.flow_known.reshape(grid.shape[1], patch, grid.shape[2], patch).all(axis=(1, 3))
+  r, c = np.argwhere(drawn)[0]
+  # A micro Psi seldom draws the zero field's exact codes: let the codec's zero field encode to
+  # the codes it drew on one unknown-motion patch, so that patch is "static".
+  cfg = SimulatorConfig(**{**base.config.__dict__, "flow_static_snap": True})
+  sim = type(base)(base.sampler, base.vocab, base.codecs, cfg)
+  real_encode = sim.encode
+
+  def encode(modality, x):
+    codes = real_encode(modality, x)
+    if modality == "flow" and not np.any(x):
+      codes[:] = grid[0, r, c]
+    return codes
+
+  sim.encode = encode
+  on = PartialDynamics(sim).step(first, clip.poses[1], known, key=1)
+  np.testing.assert_array_equal(on.samples.code_grid(base.vocab, "flow", on.prompt.layout.target), grid)
+  static = np.all(grid[0] == grid[0, r, c], axis=-1) & drawn
+  mask = np.repeat(np.repeat(static, patch, axis=0), patch, axis=1) & ~off.flow_known  # given flow stays
+  assert np.any(off.flow[0][mask] != 0)  # the decode of those codes is not zero...
+  np.testing.assert_array_equal(on.flow[0][mask], 0.0)  # ...their snapped flow is
+  np.testing.assert_array_equal(on.flow[0][~mask], off.flow[0][~mask])

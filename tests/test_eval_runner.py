@@ -190,3 +190,27 @@ def test_p3sim_run_info_names_every_simulator_setting():
     sim_config.simulator.depth_median_px = 9
   b = p3sim_run_info(config, sim_config)
   assert a != b and a["simulator"]["depth_median_px"] == 0 and b["simulator"]["depth_median_px"] == 9
+
+
+def test_p3sim_flags_set_their_simulator_fields_and_only_those():
+  import dataclasses
+
+  from experiments.configs import evaluate as evaluate_config
+  from experiments.evaluate import SIMULATOR_FLAGS, simulator_overrides
+  from p3sim_jax.simulator import SimulatorConfig
+
+  config = evaluate_config.get_config()
+  assert simulator_overrides(config) == {}  # the defaults keep the rollout config's values
+  fields = {f.name for f in dataclasses.fields(SimulatorConfig)}
+  assert set(SIMULATOR_FLAGS) <= fields
+  config.p3sim_composite_seam = "outside"
+  config.p3sim_flow_static_snap = "true"
+  config.p3sim_carry_unknown = "false"
+  config.p3sim_composite_blend = 2.0
+  config.p3sim_depth_median_px = 0
+  assert simulator_overrides(config) == dict(
+    composite_seam="outside", flow_static_snap=True, carry_unknown=False, composite_blend=2.0, depth_median_px=0
+  )
+  config.p3sim_flow_static_snap = "yes"
+  with pytest.raises(ValueError, match="p3sim_flow_static_snap must be 'true' or 'false'"):
+    simulator_overrides(config)

@@ -5,12 +5,17 @@ observed surface of known motion, coloured from the source), the output takes Ga
 pixels; elsewhere (disoccluded space, objects of unknown motion, the frame's border) it keeps
 what Psi drew. Psi's picture passes through the RGB codec, Gamma's does not, so pasting is
 sharper where the geometry sees; what Psi adds is everything else. The seam is blended over
-`blend` pixels inside the rendered region: the weight of Gamma's pixel rises linearly with
-its distance to the nearest pixel Gamma does not render, from 0 at the edge to 1 at `blend`
-pixels in, so a seam never shows a hard codec edge.
+`blend` pixels so that it never shows a hard codec edge, on one of two sides (`seam`):
+- "inside": the weight of Gamma's pixel rises linearly with its distance to the nearest
+  pixel Gamma does not render, from 0 at the edge to 1 at `blend` pixels in: the band mixes
+  Gamma's exact pixels with Psi's codec-blurred ones;
+- "outside": Gamma's pixels are kept as rendered, and the `blend` pixels outside its region
+  take a falling share of the nearest rendered colour: the band mixes Psi's guess with its
+  observed neighbour, and no observed pixel is degraded.
 
     weight = composite_weight(cond.rgb_valid, blend=2.0)    # (H, W) in [0, 1], 0 off rgb_valid
     rgb = composite(psi_rgb, cond.rgb, weight)               # (S, H, W, 3)
+    rgb = seam_composite(psi_rgb, cond.rgb, cond.rgb_valid, 1.0, "outside")
 """
 
 from __future__ import annotations
@@ -38,6 +43,45 @@ def composite_weight(rgb_valid: np.ndarray, blend: float = 2.0) -> np.ndarray:
   return np.where(valid, np.clip(dist / (float(blend) + 1.0), 0.0, 1.0), 0.0).astype(np.float32)
 
 
+SEAMS = ("inside", "outside")
+
+
+def outside_weight(valid: np.ndarray, blend: float) -> np.ndarray:
+  """(H, W) float32 weight of the nearest rendered colour for seam="outside": 1 on `valid`,
+  falling linearly to 0 at `blend` + 1 pixels outside it (blend 0: the mask itself)."""
+  valid = np.asarray(valid, bool)
+  if valid.ndim != 2:
+    raise ValueError(f"valid must be an (H, W) mask, got shape {valid.shape}")
+  if blend <= 0 or not valid.any() or valid.all():
+    return valid.astype(np.float32)
+  dist = ndimage.distance_transform_edt(~valid)  # 0 on valid, 1 next to it
+  return np.clip(1.0 - dist / (float(blend) + 1.0), 0.0, 1.0).astype(np.float32)
+
+
+def seam_composite(
+  psi_rgb: np.ndarray,
+  image: np.ndarray,
+  valid: np.ndarray,
+  blend: float,
+  seam: str = "inside",
+  protect: np.ndarray | None = None,
+) -> np.ndarray:
+  """(S, H, W, 3) Psi's frames with `image` pasted on `valid`, the seam blended on `seam`'s
+  side of the mask's edge (module docstring). `protect` (H, W) bool: pixels off `valid`
+  that an outside seam leaves as they are (an earlier paste's observed pixels)."""
+  if seam == "inside":
+    return composite(psi_rgb, image, composite_weight(valid, blend))
+  if seam != "outside":
+    raise ValueError(f"seam must be one of {SEAMS}, got {seam!r}")
+  valid = np.asarray(valid, bool)
+  if not valid.any():
+    return composite(psi_rgb, image, np.zeros(valid.shape, np.float32))
+  weight = outside_weight(valid, blend)
+  if protect is not None:
+    weight = np.where(np.asarray(protect, bool) & ~valid, 0.0, weight).astype(np.float32)
+  return composite(psi_rgb, nearest_fill(np.asarray(image, np.float32), valid), weight)
+
+
 def covisible_composite(
   psi_rgb: np.ndarray,
   psi_depth: np.ndarray,
@@ -46,6 +90,7 @@ def covisible_composite(
   beyond: BeyondHidden | None,
   blend: float,
   gate_tol: float = 0.0,
+  seam: str = "inside",
 ) -> np.ndarray:
   """The composite of S samples (SimulatorConfig.composite): Gamma's render on gamma_pixels;
   with `beyond` ("observed") also, where Gamma's first hit is hidden space, the observed
@@ -55,12 +100,12 @@ def covisible_composite(
 
   psi_rgb (S, H, W, 3), psi_depth (S, H, W), gamma_rgb (H, W, 3), gamma_pixels (H, W) bool."""
   if beyond is None:
-    return composite(psi_rgb, gamma_rgb, composite_weight(gamma_pixels, blend))
+    return seam_composite(psi_rgb, gamma_rgb, gamma_pixels, blend, seam)
   out = np.empty(np.shape(psi_rgb), np.float32)
   for s, depth in enumerate(np.asarray(psi_depth)):
     shows = (hidden_gate(depth, beyond, gate_tol) if gate_tol > 0 else beyond.valid) & ~gamma_pixels
     image = np.where(shows[..., None], beyond.rgb, gamma_rgb)
-    out[s] = composite(psi_rgb[s][None], image, composite_weight(gamma_pixels | shows, blend))[0]
+    out[s] = seam_composite(psi_rgb[s][None], image, gamma_pixels | shows, blend, seam)[0]
   return out
 
 
@@ -89,6 +134,7 @@ def carry_unknown(
   blend: float = 1.0,
   gap_px: int = 1,
   z_tol: float = 0.03,
+  seam: str = "inside",
 ) -> np.ndarray:
   """Partial dynamics' carried composite (SimulatorConfig.carry_unknown; beyond the paper).
 
@@ -98,8 +144,8 @@ def carry_unknown(
   pixels where they land, unless Gamma renders a nearer surface of known motion there
   (its depth is exact; the carried pixel's is its source depth). Cracks between carried
   pixels up to 2 * gap_px wide (neighbouring patches' flows part) take the nearest carried
-  colour, as Gamma's render does (geometry.rgb_evidence). Blended over `blend` pixels
-  inside the carried region's edge, as the covisible composite.
+  colour, as Gamma's render does (geometry.rgb_evidence). The seam is blended over `blend`
+  pixels on `seam`'s side of the carried region's edge, as the covisible composite's.
 
   psi_rgb (S, H, W, 3), source_rgb (H, W, 3), source_depth (H, W), flows (S, H, W, 2),
   unknown (H, W) bool, gamma_depth (H, W) (0 = none), gamma_pixels (H, W) bool: Gamma's
@@ -115,5 +161,6 @@ def carry_unknown(
     carried = close_gaps(landed, gap_px)
     rgb, depth = nearest_fill(w.rgb, landed), nearest_fill(w.depth, landed)
     gamma_behind = ~np.asarray(gamma_pixels, bool) | (gamma_depth <= 0) | (depth < gamma_depth * (1 - z_tol))
-    out[s] = composite(out[s][None], rgb, composite_weight(carried & gamma_behind, blend))[0]
+    paste = carried & gamma_behind
+    out[s] = seam_composite(out[s][None], rgb, paste, blend, seam, protect=np.asarray(gamma_pixels, bool))[0]
   return out

@@ -14,6 +14,7 @@ CONDITIONING = ("memory", "frame")
 RGB_EVIDENCE = ("none", "geometry")
 COMPOSITE = ("none", "covisible", "observed")
 READOUTS = ("sample", "mean")
+SEAMS = ("inside", "outside")  # composite.SEAMS
 
 
 def sampling_preset(name: str) -> dict:
@@ -73,11 +74,14 @@ class SimulatorConfig:
   rgb_depth_jump: float = 0.0
   # Readout, beyond the paper (composite.py). "none": Psi's decoded frame. "covisible":
   # Gamma's rendered pixels where it marks RGB valid, Psi's elsewhere, blended over
-  # `composite_blend` pixels inside the rendered region's edge. "observed": also, where
+  # `composite_blend` pixels on `composite_seam`'s side of the rendered region's edge
+  # ("inside": Gamma's edge pixels mix with Psi's; "outside": Gamma's pixels stay as
+  # rendered, Psi's next to them mix with the nearest rendered colour). "observed": also, where
   # Gamma's first hit is hidden space (the unseen volume behind an object, which might hold
   # more of it), the observed surface behind it in Gamma's colour (geometry BeyondHidden).
   composite: str = "none"
   composite_blend: float = 1.0
+  composite_seam: str = "inside"
   # With composite="observed": > 0 shows the surface behind hidden space only in the samples
   # whose own predicted depth is within this relative tolerance of that surface's (Psi
   # decides whether something unseen stands in front); 0 shows it wherever Gamma has it.
@@ -94,6 +98,10 @@ class SimulatorConfig:
   # The same for the flow partial dynamics samples (the flow it returns, carries colour and
   # labels along): "mean" decodes each drawn flow position from its expected latent.
   flow_readout: str = "sample"
+  # Partial dynamics, beyond the paper (fill.snap_static): the flow of patches Psi draws as the
+  # codes of a zero flow field is exactly 0 (the codec decodes that field a fraction of a
+  # pixel off, and carried colour then shifts static objects by a pixel).
+  flow_static_snap: bool = False
   # "memory": Gamma from the persistent scene memory (every frame so far); "frame": from
   # the latest frame alone (geometry.geometrize).
   conditioning: str = "memory"
@@ -123,6 +131,8 @@ class SimulatorConfig:
       if getattr(self, name) not in READOUTS:
         raise ValueError(f"{name} must be one of {READOUTS}, got {getattr(self, name)!r}")
     self.evidence_rule()  # validates rgb_gap_px / rgb_depth_jump
+    if self.composite_seam not in SEAMS:
+      raise ValueError(f"composite_seam must be one of {SEAMS}, got {self.composite_seam!r}")
     if not self.composite_blend >= 0:
       raise ValueError(f"composite_blend must be >= 0 pixels, got {self.composite_blend}")
     if not (self.use_flow or self.use_sparse_depth):

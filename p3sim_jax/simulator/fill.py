@@ -25,6 +25,17 @@ def fill_decoded(
   return out
 
 
+def snap_static(flow: np.ndarray, grid: np.ndarray, zero_codes: np.ndarray, patch: int) -> np.ndarray:
+  """(S, H, W, 2) decoded flow set to exactly 0 on the patches whose drawn codes in `grid`
+  (S, G, G, n) are those of a zero flow field (`zero_codes` (G, G, n): the codec's encoding of
+  np.zeros). The flow codec does not decode the zero field to zero (a fraction of a pixel,
+  varying over the frame), and colour carried along that flow moves static objects by a
+  pixel; a patch drawn as the zero field's code is Psi's prediction "static"."""
+  static = np.all(np.asarray(grid) == np.asarray(zero_codes)[None], axis=-1)
+  static = np.repeat(np.repeat(static, patch, axis=1), patch, axis=2)
+  return np.where(static[..., None], 0.0, flow).astype(np.float32)
+
+
 def median_smoothed(depth: np.ndarray, given_valid: np.ndarray | None, size: int) -> np.ndarray:
   """(S, H, W) depth with a size x size median over the pixels Gamma did not give (given_valid
   False: Psi's decoded depth, whose pixel noise is two orders above the exact depth's and tears

@@ -28,6 +28,7 @@ target patch. The known-dynamics pathway (Simulator.step, Rollout) is untouched.
 
 from __future__ import annotations
 
+import functools
 import time
 from collections.abc import Sequence
 
@@ -40,7 +41,7 @@ from geometry.rgb_evidence import close_gaps, nearest_fill
 from p3sim_jax.sampling.keys import as_key
 from p3sim_jax.sequence import Segment, build_prompt
 from p3sim_jax.simulator.composite import carry_unknown, covisible_composite
-from p3sim_jax.simulator.fill import fill_decoded, median_smoothed
+from p3sim_jax.simulator.fill import fill_decoded, median_smoothed, snap_static
 from p3sim_jax.simulator.frame import Frame, check_frame
 from p3sim_jax.simulator.prompt import SlotLayout
 from p3sim_jax.simulator.simulator import Simulator, check_rendered_rgb, split_step_key
@@ -325,6 +326,10 @@ class PartialDynamics:
       flows = sim.decode_many("flow", present_flow, rows)
     decode_s = time.perf_counter() - t0
 
+    @functools.lru_cache(maxsize=None)
+    def zero_flow_codes(shape):  # (G, G, n): the flow codec's codes of a zero field of this size
+      return sim.encode("flow", np.zeros((1, *shape, 2), np.float32))[0]
+
     outs = []
     for (source, target_pose, known, points, _), pp, part, geo_i, rgb, depth, dgrid, pred_flow, fgrid in zip(
       checked, prompts, parts, geo, rgbs, depths, depth_grids, flows, flow_grids
@@ -332,10 +337,12 @@ class PartialDynamics:
       cond, flow, flow_known, _, _, ev, geometry_s = geo_i
       depth = fill_decoded(depth, dgrid, patch, cond.depth[..., None], cond.depth_valid)[..., 0]  # exact where given
       depth = median_smoothed(depth, cond.depth_valid, cfg.depth_median_px)
+      if cfg.flow_static_snap:
+        pred_flow = snap_static(pred_flow, fgrid, zero_flow_codes(flow.shape[:2]), patch)
       pred_flow = fill_decoded(pred_flow, fgrid, patch, flow, flow_known)
       if cfg.composite != "none":
         rgb = covisible_composite(
-          rgb, depth, ev.image, ev.pixels, cond.beyond, cfg.composite_blend, cfg.hidden_gate_tol
+          rgb, depth, ev.image, ev.pixels, cond.beyond, cfg.composite_blend, cfg.hidden_gate_tol, cfg.composite_seam
         )
       if cfg.carry_unknown:  # cond.depth is 0 where Gamma has no depth
         rgb = carry_unknown(
@@ -348,6 +355,7 @@ class PartialDynamics:
           ev.pixels,
           cfg.composite_blend,
           cfg.rgb_gap_px,
+          seam=cfg.composite_seam,
         )
       seg = None
       if source.seg is not None:

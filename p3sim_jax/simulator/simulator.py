@@ -410,7 +410,7 @@ class Simulator:
       if cfg.composite != "none":
         ev = prep.rgb_evidence
         rgb = covisible_composite(
-          rgb, depth, ev.image, ev.pixels, cond.beyond, cfg.composite_blend, cfg.hidden_gate_tol
+          rgb, depth, ev.image, ev.pixels, cond.beyond, cfg.composite_blend, cfg.hidden_gate_tol, cfg.composite_seam
         )
       t0 = time.perf_counter()
       seg = target_labels(cond, prep.source, prep.target_pose, prep.motions)
