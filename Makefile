@@ -128,8 +128,8 @@ world-eval:
 # The target-RGB rows of docs/results.md §2 at the recipe's budget, on its benchmark (24 items) plus the
 # partial-dynamics cases (16 items): the settings of QS_ROWS that use the recipe's Psi (trained with the
 # rendered evidence); `make world-rows-paper` trains the second Psi (data.rgb_evidence=False,
-# another ~80 minutes here) and scores the rows that use it. copy_source and warp_bgfill are scored
-# on the same 40 items; the RGB codec's ceiling is world-eval's (24 items).
+# another ~80 minutes here) and scores the rows that use it. copy_source, warp_bgfill and the RGB
+# codec's ceiling are scored on the same 40 items.
 WORLD_ROWS_EVAL = $(PY) -m experiments.evaluate --benchmark synthetic --data $(WORLD)/eval_data \
 	--config.synthetic.partial_cases=collision,deformable \
 	--config.p3sim_config=experiments/configs/rollout_world.py:$(SIZE) --config.p3sim_sampling=greedy \
@@ -140,6 +140,10 @@ WORLD_ROW = $(WORLD_ROWS_EVAL) --predictor p3sim --config.p3sim_workdir=$(WORLD)
 	--out $(WORLD)/rows/$(call row,1,$(1))
 world-rows: setup
 	$(foreach p,copy_source warp_bgfill,$(WORLD_ROWS_EVAL) --predictor $(p) --out $(WORLD)/rows/$(p) &&) true
+	test -f $(WORLD)/rows/codec_ceiling/aggregate.json || ( \
+		$(PY) -m experiments.bench.codec_ceiling --codec $(WORLD)/hlq_rgb/codec --clips $(WORLD)/heldout_clips \
+			--benchmark_data $(WORLD)/eval_data --benchmark_out $(WORLD)/rows/codec_ceiling_predictions && \
+		$(WORLD_ROWS_EVAL) --predictions $(WORLD)/rows/codec_ceiling_predictions --out $(WORLD)/rows/codec_ceiling )
 	$(foreach r,$(foreach x,$(QS_ROWS),$(if $(findstring :psi_paper:,$(x)),,$(x))),\
 		$(call WORLD_ROW,$(subst :psi:,:psi_$(SIZE):,$(r))) &&) true
 world-rows-paper: setup

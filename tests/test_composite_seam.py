@@ -1,6 +1,6 @@
 """The composite's seam side (SimulatorConfig.composite_seam; p3sim_jax.simulator.composite).
 
-"inside" (the paper-free default so far) blends Gamma's edge pixels with Psi's; "outside"
+"inside" (SimulatorConfig's default; the configs use "outside") blends Gamma's edge pixels with Psi's; "outside"
 keeps every rendered pixel exactly and blends the `blend` pixels beyond the edge, Psi's,
 with the nearest rendered colour; an outside seam leaves protected pixels (an earlier
 paste's) alone; blend 0 is a hard paste on either side.
@@ -74,7 +74,9 @@ def test_carried_colour_never_bleeds_into_gammas_pixels():
   unknown = np.zeros((H, W), bool)
   unknown[3:9, 2:7] = True
   flows = np.zeros((1, H, W, 2), np.float32)
-  out = carry_unknown(psi, source_rgb, source_depth, flows, unknown, gamma_depth, gamma_pixels, blend=1.0, seam="outside")
+  out = carry_unknown(
+    psi, source_rgb, source_depth, flows, unknown, gamma_depth, gamma_pixels, blend=1.0, seam="outside"
+  )
   np.testing.assert_array_equal(out[0, :, 7:], psi[0, :, 7:])
   np.testing.assert_allclose(out[0, 3:9, 2:7], source_rgb[3:9, 2:7], atol=1e-6)
   np.testing.assert_allclose(out[0, 5, 1], 0.5 * 0.5 + 0.5 * source_rgb[5, 2], atol=1e-6)

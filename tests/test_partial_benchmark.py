@@ -67,3 +67,37 @@ def test_a_validation_set_takes_other_indices(tmp_path):
     saved = load_clip(str(tmp_path / case / "clip_500")).rgb  # stored as 8-bit
     np.testing.assert_allclose(saved, heldout_clip(case, 500, 32, 2).rgb, atol=0.5 / 255 + 1e-6)
   assert not np.array_equal(heldout_clip("nvs", 500, 32, 2).rgb, heldout_clip("nvs", 0, 32, 2).rgb)
+
+
+def test_the_benchmark_gives_an_items_clip_and_frames(bench):
+  name = next(n for n in bench.item_names() if n.startswith("collision/"))
+  item = bench.load(name)
+  clip, t0, t1 = bench.clip(name)
+  np.testing.assert_array_equal(clip.seg[t0], item.inputs.source_seg)
+  np.testing.assert_array_equal(clip.seg[t1], item.target_seg)
+  every = clip.motions(t0, t1)
+  assert set(item.edit_labels) <= set(every)  # the undriven objects' true motions, which the item withholds
+  for label, motion in item.inputs.motions.items():
+    np.testing.assert_allclose(every[label], motion)
+
+
+def test_undriven_flow_scores_each_carried_flow(bench):
+  from experiments.undriven_flow import FLOWS, item_figures
+  from geometry import geometrize
+  from p3sim_jax.simulator.predictor import SimulatorPredictor
+  from tests.fixtures import tiny_sim
+
+  predictor = SimulatorPredictor(tiny_sim.tiny_simulator(), diagnose=False)
+  name = next(n for n in bench.item_names() if n.startswith("collision/"))
+  fig = item_figures(predictor, bench, name)
+  assert all(np.isfinite(fig[f"carry_{k}_psnr"]) for k in FLOWS)
+  source, res = predictor.partial_step(bench.load(name).inputs)
+  clip, t0, t1 = bench.clip(name)
+  inp = bench.load(name).inputs
+  true = geometrize(source.depth, source.K, source.pose, inp.target_pose, source.seg, clip.motions(t0, t1)).flow
+  unknown = ~res.flow_known
+  assert fig["zero_flow_error_px"] == pytest.approx(float(np.mean(np.linalg.norm(true[unknown], axis=-1))), rel=1e-5)
+  # Carried along the true motion, the undriven objects land where they are: no worse than left still.
+  assert fig["carry_true_psnr"] >= fig["carry_zero_psnr"] - 0.5
+  with pytest.raises(Exception, match="not a partial-dynamics item"):
+    predictor.partial_step(bench.load(next(n for n in bench.item_names() if n.startswith("nvs/"))).inputs)

@@ -154,6 +154,13 @@ class SyntheticBenchmark:
     case, clip_name, t1 = self._index[name]
     return f"{case}/{clip_name}/{t1:03d}.png"
 
+  def clip(self, name: str):
+    """(clip, source frame, target frame) behind item `name`: its ground truth beyond the
+    item's inputs (every object's motion, for diagnostics)."""
+    case, clip_name, t1 = self._index[name]
+    clip = self._load_clip(os.path.join(self.root, case, clip_name))
+    return clip, 0, t1 % clip.rgb.shape[0]
+
   def load(self, name: str) -> EvalItem:
     case, clip_name, t1 = self._index[name]
     clip = self._load_clip(os.path.join(self.root, case, clip_name))

@@ -326,7 +326,7 @@ class PartialDynamics:
       flows = sim.decode_many("flow", present_flow, rows)
     decode_s = time.perf_counter() - t0
 
-    @functools.lru_cache(maxsize=None)
+    @functools.cache
     def zero_flow_codes(shape):  # (G, G, n): the flow codec's codes of a zero field of this size
       return sim.encode("flow", np.zeros((1, *shape, 2), np.float32))[0]
 

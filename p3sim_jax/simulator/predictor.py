@@ -64,6 +64,14 @@ class SimulatorPredictor:
     except ValueError as e:
       raise ItemError(f"item {inputs.name!r}: {e}") from e
 
+  def partial_step(self, inputs: PredictorInput):
+    """(source Frame, PartialStepResult), both at the model's resolution: what `predict` runs
+    for a partial item (a source label without a motion, or point displacements); diagnostics."""
+    source, K, s, _, key = self._prepare(inputs)
+    if not _is_partial(inputs, source.seg):
+      raise ItemError(f"item {inputs.name!r}: every motion is known; not a partial-dynamics item")
+    return source, self._partial_step(source, inputs, K, s, key)
+
   def _prepare(self, inputs: PredictorInput):
     """-> (source frame, K, scale, conditioning, key) at the model's resolution."""
     sim = self.simulator
