@@ -14,8 +14,8 @@ sharper where the geometry sees; what Psi adds is everything else. The seam is b
   observed neighbour, and no observed pixel is degraded.
 
     weight = composite_weight(cond.rgb_valid, blend=2.0)    # (H, W) in [0, 1], 0 off rgb_valid
-    rgb = composite(psi_rgb, cond.rgb, weight)               # (S, H, W, 3)
-    rgb = seam_composite(psi_rgb, cond.rgb, cond.rgb_valid, 1.0, "outside")
+    rgb = composite(psi_rgb, cond.rgb, weight)               # (S, H, W, 3): the inside seam
+    rgb = seam_composite(psi_rgb, cond.rgb, cond.rgb_valid, 2.0, "outside")  # or the outside one
 """
 
 from __future__ import annotations
