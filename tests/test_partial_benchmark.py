@@ -82,9 +82,9 @@ def test_the_benchmark_gives_an_items_clip_and_frames(bench):
 
 
 def test_undriven_flow_scores_each_carried_flow(bench):
-  from experiments.undriven_flow import FLOWS, item_figures
   from geometry import geometrize
   from p3sim_jax.simulator.predictor import SimulatorPredictor
+  from p3sim_jax.simulator.undriven import FLOWS, item_figures
   from tests.fixtures import tiny_sim
 
   predictor = SimulatorPredictor(tiny_sim.tiny_simulator(), diagnose=False)

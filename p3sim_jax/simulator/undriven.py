@@ -1,0 +1,59 @@
+"""Diagnostics of the partial cases' undriven objects (experiments.undriven_flow; docs/results.md
+§2.3.1): the flow Psi samples for the pixels of unknown motion against the truth, and the PSNR
+over the undriven region when the source pixels are carried along each of four flows: Psi's
+(what the simulator does, SimulatorConfig.carry_unknown), zero image motion, the objects
+still in the world (the warp's assumption), and the clip's true motion (the carry's ceiling).
+"""
+
+from __future__ import annotations
+
+import numpy as np
+
+FLOWS = ("psi", "zero", "still", "true")
+
+
+def _psnr(a: np.ndarray, b: np.ndarray, mask: np.ndarray) -> float:
+  return float(10 * np.log10(1.0 / np.mean((a[mask] - b[mask]) ** 2))) if mask.any() else float("nan")
+
+
+def item_figures(predictor, bench, name: str) -> dict:
+  """Flow errors (px, mean over the unknown-motion pixels) and carried PSNR (undriven region)
+  of one partial item `name` of a SyntheticBenchmark, sample 0 of a SimulatorPredictor."""
+  from geometry import geometrize
+  from p3sim_jax.simulator.composite import carry_unknown
+
+  item = bench.load(name)
+  inp = item.inputs
+  source, res = predictor.partial_step(inp)
+  clip, t0, t1 = bench.clip(name)
+  if source.depth.shape != item.target_rgb.shape[:2]:
+    raise ValueError(f"{name}: the model's resolution differs from the benchmark's; not supported here")
+  unknown, gamma = ~res.flow_known, res.conditioning
+  labels = [int(v) for v in np.unique(source.seg)]
+  still = {**inp.motions, **{v: np.eye(4) for v in labels if v not in inp.motions}}
+  render = lambda motions: geometrize(source.depth, source.K, source.pose, inp.target_pose, source.seg, motions)
+  flows = dict(
+    psi=res.flow[0],
+    zero=np.zeros_like(res.flow[0]),
+    still=render(still).flow.astype(np.float32),
+    true=render(clip.motions(t0, t1)).flow.astype(np.float32),
+  )
+  region, target, cfg = item.regions["undriven"], item.target_rgb, predictor.simulator.config
+  out = dict(name=name, case=name.split("/")[0], p3sim_psnr=_psnr(res.rgb[0], target, region))
+  for k, f in flows.items():
+    if k != "true":
+      out[f"{k}_flow_error_px"] = float(np.mean(np.linalg.norm((f - flows["true"])[unknown], axis=-1)))
+    carried = carry_unknown(
+      res.rgb[:1],
+      source.rgb,
+      source.depth,
+      f[None],
+      unknown,
+      gamma.depth,
+      gamma.depth_valid & ~unknown,
+      cfg.composite_blend,
+      cfg.rgb_gap_px,
+      seam=cfg.composite_seam,
+    )
+    out[f"carry_{k}_psnr"] = _psnr(carried[0], target, region)
+  return out
