@@ -15,7 +15,8 @@ from __future__ import annotations
 import numpy as np
 
 
-def _psnr(pred, target, mask) -> float:
+def masked_psnr(pred, target, mask) -> float:
+  """PSNR (peak 1) over the pixels of `mask`; NaN for an empty mask."""
   if not mask.any():
     return float("nan")
   mse = float(np.mean((pred[mask] - target[mask]) ** 2))
@@ -40,7 +41,7 @@ def undriven_scores(pred_rgb, pred_depth, pred_seg, target_rgb, target_depth, ta
   region = undriven_region(source_seg, target_seg, undriven)
   samples = len(pred_rgb)
   depth_ok = region & (target_depth > 0)
-  psnr = [_psnr(pred_rgb[s], target_rgb, region) for s in range(samples)]
+  psnr = [masked_psnr(pred_rgb[s], target_rgb, region) for s in range(samples)]
   absrel = []
   for s in range(samples):
     m = depth_ok & (pred_depth[s] > 0)

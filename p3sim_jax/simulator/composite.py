@@ -26,6 +26,7 @@ from scipy import ndimage
 from geometry.conditioning import BeyondHidden
 from geometry.forward_warp import flow_warp
 from geometry.rgb_evidence import close_gaps, nearest_fill
+from p3sim_jax.simulator.config import SEAMS
 
 
 def composite_weight(rgb_valid: np.ndarray, blend: float = 2.0) -> np.ndarray:
@@ -41,9 +42,6 @@ def composite_weight(rgb_valid: np.ndarray, blend: float = 2.0) -> np.ndarray:
   # Distance (pixels) from each valid pixel to the nearest invalid one: 1 next to the edge.
   dist = ndimage.distance_transform_edt(valid)
   return np.where(valid, np.clip(dist / (float(blend) + 1.0), 0.0, 1.0), 0.0).astype(np.float32)
-
-
-SEAMS = ("inside", "outside")
 
 
 def outside_weight(valid: np.ndarray, blend: float) -> np.ndarray:

@@ -14,7 +14,7 @@ CONDITIONING = ("memory", "frame")
 RGB_EVIDENCE = ("none", "geometry")
 COMPOSITE = ("none", "covisible", "observed")
 READOUTS = ("sample", "mean")
-SEAMS = ("inside", "outside")  # composite.SEAMS
+SEAMS = ("inside", "outside")  # composite.seam_composite
 
 
 def sampling_preset(name: str) -> dict:

@@ -7,6 +7,11 @@ import numpy as np
 from scipy import ndimage
 
 
+def patch_pixels(per_patch: np.ndarray, patch: int) -> np.ndarray:
+  """(S, G, G) per-patch values -> (S, G * patch, G * patch): each patch's value on its pixels."""
+  return np.repeat(np.repeat(per_patch, patch, axis=1), patch, axis=2)
+
+
 def fill_decoded(
   decoded: np.ndarray,
   grid: np.ndarray,
@@ -18,7 +23,7 @@ def fill_decoded(
   codes as 0) zeroed on the patches of `grid` (S, G, G, n, -1 = absent) that were neither
   given nor sampled (the codec's decode of code 0 there is not a value), then `given` (H, W, C)
   pasted exactly where `given_valid` (H, W) is (the codec would blur Gamma's exact evidence)."""
-  hole = np.repeat(np.repeat(~np.all(grid >= 0, axis=-1), patch, axis=1), patch, axis=2)
+  hole = patch_pixels(~np.all(grid >= 0, axis=-1), patch)
   out = np.where(hole[..., None], 0.0, decoded).astype(np.float32)
   if given is not None:
     out = np.where(given_valid[None, ..., None], given[None], out).astype(np.float32)
@@ -31,8 +36,7 @@ def snap_static(flow: np.ndarray, grid: np.ndarray, zero_codes: np.ndarray, patc
   np.zeros). The flow codec does not decode the zero field to zero (a fraction of a pixel,
   varying over the frame), and colour carried along that flow moves static objects by a
   pixel; a patch drawn as the zero field's code is Psi's prediction "static"."""
-  static = np.all(np.asarray(grid) == np.asarray(zero_codes)[None], axis=-1)
-  static = np.repeat(np.repeat(static, patch, axis=1), patch, axis=2)
+  static = patch_pixels(np.all(np.asarray(grid) == np.asarray(zero_codes)[None], axis=-1), patch)
   return np.where(static[..., None], 0.0, flow).astype(np.float32)
 
 

@@ -3,6 +3,9 @@
 over the undriven region when the source pixels are carried along each of four flows: Psi's
 (what the simulator does, SimulatorConfig.carry_unknown), zero image motion, the objects
 still in the world (the warp's assumption), and the clip's true motion (the carry's ceiling).
+Each flow's colour is carried, as the simulator carries it, onto the simulator's own output
+(whose unknown-motion pixels Psi's flow already carried), so the four differ only where their
+carried pixels land.
 """
 
 from __future__ import annotations
@@ -12,14 +15,11 @@ import numpy as np
 FLOWS = ("psi", "zero", "still", "true")
 
 
-def _psnr(a: np.ndarray, b: np.ndarray, mask: np.ndarray) -> float:
-  return float(10 * np.log10(1.0 / np.mean((a[mask] - b[mask]) ** 2))) if mask.any() else float("nan")
-
-
 def item_figures(predictor, bench, name: str) -> dict:
   """Flow errors (px, mean over the unknown-motion pixels) and carried PSNR (undriven region)
   of one partial item `name` of a SyntheticBenchmark, sample 0 of a SimulatorPredictor."""
-  from geometry import geometrize
+  from geometry import geometrize, rgb_evidence
+  from p3sim_jax.eval.partial_scores import masked_psnr
   from p3sim_jax.simulator.composite import carry_unknown
 
   item = bench.load(name)
@@ -39,7 +39,11 @@ def item_figures(predictor, bench, name: str) -> dict:
     true=render(clip.motions(t0, t1)).flow.astype(np.float32),
   )
   region, target, cfg = item.regions["undriven"], item.target_rgb, predictor.simulator.config
-  out = dict(name=name, case=name.split("/")[0], p3sim_psnr=_psnr(res.rgb[0], target, region))
+  out = dict(name=name, case=name.split("/")[0], p3sim_psnr=masked_psnr(res.rgb[0], target, region))
+  # Gamma's composited pixels, as PartialDynamics passes them to carry_unknown (none without its colour)
+  gamma_pixels = np.zeros(unknown.shape, bool)
+  if cfg.renders_rgb:
+    gamma_pixels = rgb_evidence(gamma, predictor.simulator.vocab.patch_size, cfg.evidence_rule()).pixels
   for k, f in flows.items():
     if k != "true":
       out[f"{k}_flow_error_px"] = float(np.mean(np.linalg.norm((f - flows["true"])[unknown], axis=-1)))
@@ -50,10 +54,10 @@ def item_figures(predictor, bench, name: str) -> dict:
       f[None],
       unknown,
       gamma.depth,
-      gamma.depth_valid & ~unknown,
+      gamma_pixels,
       cfg.composite_blend,
       cfg.rgb_gap_px,
       seam=cfg.composite_seam,
     )
-    out[f"carry_{k}_psnr"] = _psnr(carried[0], target, region)
+    out[f"carry_{k}_psnr"] = masked_psnr(carried[0], target, region)
   return out
