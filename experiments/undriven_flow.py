@@ -1,8 +1,9 @@
 """What limits p3sim on the partial cases' undriven objects (docs/results.md §2.3.1): the
 flow Psi samples for the pixels of unknown motion against the truth, and the PSNR over the
-undriven region when the source pixels are carried along each of four flows: Psi's (what
-the simulator does, SimulatorConfig.carry_unknown), zero image motion, the objects still in
-the world (the warp's assumption), and the true motion (the carry's own ceiling).
+undriven region when the source pixels are carried along each of five flows: Psi's (what
+the simulator does, SimulatorConfig.carry_unknown), the rigid motion per object that best
+explains Psi's flow, zero image motion, the objects still in the world (the warp's
+assumption), and the true motion (the carry's own ceiling).
 
     python -m experiments.undriven_flow --data runs/val_data --workdir runs/quickstart/psi \
         --config experiments/configs/quickstart.py:rollout \
@@ -59,11 +60,17 @@ def main(argv):
     if rows:
       keys = [k for k in rows[0] if k not in ("name", "case")]
       cases[case] = {k: float(np.nanmean([r[k] for r in rows])) for k in keys} | {"items": len(rows)}
-  print("| case | items | p3sim | carried along: " + " / ".join(FLOWS) + " | flow error px: psi / zero / still |")
+  print(
+    "| case | items | p3sim | carried along: "
+    + " / ".join(FLOWS)
+    + " | flow error px: "
+    + " / ".join(FLOWS[:-1])
+    + " |"
+  )
   print("|---|---|---|---|---|")
   for case, c in cases.items():
     carried = " / ".join(f"{c[f'carry_{k}_psnr']:.2f}" for k in FLOWS)
-    errors = " / ".join(f"{c[f'{k}_flow_error_px']:.2f}" for k in FLOWS[:3])
+    errors = " / ".join(f"{c[f'{k}_flow_error_px']:.2f}" for k in FLOWS[:-1])
     print(f"| {case} | {c['items']} | {c['p3sim_psnr']:.2f} | {carried} | {errors} |")
   if _OUT.value:  # written whole or not at all
     tmp = _OUT.value + ".tmp"

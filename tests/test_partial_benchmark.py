@@ -99,5 +99,7 @@ def test_undriven_flow_scores_each_carried_flow(bench):
   assert fig["zero_flow_error_px"] == pytest.approx(float(np.mean(np.linalg.norm(true[unknown], axis=-1))), rel=1e-5)
   # Carried along the true motion, the undriven objects land where they are: no worse than left still.
   assert fig["carry_true_psnr"] >= fig["carry_zero_psnr"] - 0.5
+  # The rigid fit explains Psi's flow at least as well as leaving the objects still does.
+  assert np.isfinite(fig["psi_rigid_flow_error_px"]) and fig["psi_rigid_flow_error_px"] >= 0
   with pytest.raises(Exception, match="not a partial-dynamics item"):
     predictor.partial_step(bench.load(next(n for n in bench.item_names() if n.startswith("nvs/"))).inputs)

@@ -1,8 +1,10 @@
 """Diagnostics of the partial cases' undriven objects (experiments.undriven_flow; docs/results.md
 §2.3.1): the flow Psi samples for the pixels of unknown motion against the truth, and the PSNR
-over the undriven region when the source pixels are carried along each of four flows: Psi's
-(what the simulator does, SimulatorConfig.carry_unknown), zero image motion, the objects
-still in the world (the warp's assumption), and the clip's true motion (the carry's ceiling).
+over the undriven region when the source pixels are carried along each of five flows: Psi's
+(what the simulator does, SimulatorConfig.carry_unknown), the rigid motion that best explains
+Psi's flow per undriven object (geometry.object_motion: is Psi's flow noisy, or coherent and
+wrong?), zero image motion, the objects still in the world (the warp's assumption), and the
+clip's true motion (the carry's ceiling).
 Each flow's colour is carried, as the simulator carries it, onto the simulator's own output
 (whose unknown-motion pixels Psi's flow already carried), so the four differ only where their
 carried pixels land.
@@ -12,13 +14,15 @@ from __future__ import annotations
 
 import numpy as np
 
-FLOWS = ("psi", "zero", "still", "true")
+FLOWS = ("psi", "psi_rigid", "zero", "still", "true")
 
 
 def item_figures(predictor, bench, name: str) -> dict:
   """Flow errors (px, mean over the unknown-motion pixels) and carried PSNR (undriven region)
   of one partial item `name` of a SyntheticBenchmark, sample 0 of a SimulatorPredictor."""
   from geometry import geometrize, rgb_evidence
+  from geometry.camera import backproject
+  from geometry.object_motion import fit_object_motion
   from p3sim_jax.eval.partial_scores import masked_psnr
   from p3sim_jax.simulator.composite import carry_unknown
 
@@ -32,8 +36,16 @@ def item_figures(predictor, bench, name: str) -> dict:
   labels = [int(v) for v in np.unique(source.seg)]
   still = {**inp.motions, **{v: np.eye(4) for v in labels if v not in inp.motions}}
   render = lambda motions: geometrize(source.depth, source.K, source.pose, inp.target_pose, source.seg, motions)
+  rigid = dict(still)
+  world, (rows, cols) = backproject(source.depth, source.K, source.pose), np.indices(source.depth.shape)
+  for v in labels:
+    own = unknown & (source.seg == v) & (source.depth > 0)
+    if v not in inp.motions and own.sum() >= 3:
+      landed = np.stack([cols[own], rows[own]], -1) + res.flow[0][own]
+      rigid[v] = fit_object_motion(world[own], landed, source.K, inp.target_pose)
   flows = dict(
     psi=res.flow[0],
+    psi_rigid=render(rigid).flow.astype(np.float32),
     zero=np.zeros_like(res.flow[0]),
     still=render(still).flow.astype(np.float32),
     true=render(clip.motions(t0, t1)).flow.astype(np.float32),
