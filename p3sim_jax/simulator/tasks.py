@@ -16,7 +16,7 @@ import os
 import jax
 import numpy as np
 
-from p3sim_jax.eval.partial_scores import undriven_scores
+from p3sim_jax.eval.partial_scores import masked_psnr, undriven_scores
 from p3sim_jax.simulator import check_frame
 from p3sim_jax.simulator.amodal import amodal_step, object_centre, orbit_poses
 from p3sim_jax.simulator.task_figures import depth_tile, flow_tile, labels_tile, outline, panel_grid, write_animation
@@ -47,9 +47,9 @@ class UserScene:
 
 
 def _psnr(a, b, mask=None):
-  m = np.ones(a.shape[:2], bool) if mask is None else mask
-  mse = float(np.mean((np.asarray(a, np.float64)[m] - np.asarray(b, np.float64)[m]) ** 2)) if m.any() else np.nan
-  return float(10 * np.log10(1.0 / max(mse, 1e-10)))
+  """PSNR over `mask` (None: every pixel), in float64; NaN for an empty mask."""
+  m = np.ones(np.shape(a)[:2], bool) if mask is None else mask
+  return masked_psnr(np.asarray(a, np.float64), np.asarray(b, np.float64), m)
 
 
 def first_frame(ctx, scene):
