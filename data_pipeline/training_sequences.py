@@ -69,6 +69,31 @@ class SequenceBuilder:
 
   def build(self, plan: Plan, clip: int) -> dict[str, np.ndarray]:
     v = self.vocab
+    segments = self.segments(plan, clip)
+    n = int(plan.counts.sum())
+    modality = np.empty(n, np.int64)
+    slot = np.empty(n, np.int64)
+    patch = np.empty(n, np.int64)
+    codes = np.zeros((n, v.max_codes), np.int64)
+    sup = np.empty(n, bool)
+    o = 0
+    for m, t, idx, c, supervised in segments:
+      k = len(idx)
+      modality[o : o + k] = v.modality_index[m]
+      slot[o : o + k] = t
+      patch[o : o + k] = idx
+      codes[o : o + k, : c.shape[1]] = c
+      sup[o : o + k] = supervised
+      o += k
+    seq = serialize_blocks(v, modality, slot, patch, codes, sup, check=False)
+    out = {"tokens": seq.tokens, "positions": seq.positions, "modality": seq.modality, "loss_weights": seq.loss_weights}
+    return out
+
+  def segments(self, plan: Plan, clip: int) -> list[tuple]:
+    """The plan's segments in sequence order, each (modality, slot, patch indices (k,), codes
+    (k, n_codes), supervised), with the rendered target-RGB evidence split off where the plan
+    takes it (with_rgb_evidence); `build` serialises them."""
+    v = self.vocab
     # One store read per array (modality, or flow over one gap), covering every frame it needs.
     need: dict[str, list[int]] = {}
     for (m, t), k in zip(plan.segments, plan.counts):
@@ -95,25 +120,7 @@ class SequenceBuilder:
     if evidence is not None:
       render = grids[render_array(evidence[2])][0].reshape(v.num_patches, -1)
       segments = with_rgb_evidence(segments, evidence[1], render)
-
-    n = int(plan.counts.sum())
-    modality = np.empty(n, np.int64)
-    slot = np.empty(n, np.int64)
-    patch = np.empty(n, np.int64)
-    codes = np.zeros((n, v.max_codes), np.int64)
-    sup = np.empty(n, bool)
-    o = 0
-    for m, t, idx, c, supervised in segments:
-      k = len(idx)
-      modality[o : o + k] = v.modality_index[m]
-      slot[o : o + k] = t
-      patch[o : o + k] = idx
-      codes[o : o + k, : c.shape[1]] = c
-      sup[o : o + k] = supervised
-      o += k
-    seq = serialize_blocks(v, modality, slot, patch, codes, sup, check=False)
-    out = {"tokens": seq.tokens, "positions": seq.positions, "modality": seq.modality, "loss_weights": seq.loss_weights}
-    return out
+    return segments
 
   def __call__(self, global_index: int, clip_position: int) -> dict[str, np.ndarray]:
     """grain map_with_index: global index (epoch * N + i) and the epoch-shuffled clip position."""

@@ -134,6 +134,43 @@ def test_sequences_give_rendered_codes_as_evidence_and_supervise_the_rest(stores
   assert seen_evidence > 0
 
 
+def test_evidence_queries_count_the_holes_next_to_rendered_patches(stores):
+  from data_pipeline.recipe_stats import _next_to, evidence_queries
+
+  # _next_to: the 8-neighbourhood on a 4x4 raster grid.
+  assert _next_to(np.arange(16), np.array([5]), 4).reshape(4, 4).tolist() == [
+    [True, True, True, False],
+    [True, True, True, False],
+    [True, True, True, False],
+    [False, False, False, False],
+  ]
+  root, _ = stores
+  store = TokenStore(str(root / "with"))
+  builder = SequenceBuilder(store, SequenceRecipe.from_config(_config(str(root / "with"), True)), seed=0)
+  stats = evidence_queries(builder, samples=6, seed=0)
+  # Independently: every pair's render validity on the 4x4 grid, the other patches asked.
+  grid, near, asked, rendered, count = 4, 0, 0, 0, 0
+  for index in range(6):
+    clip = int(builder.usable_clips[index % len(builder.usable_clips)])
+    plan = builder.plan(0, index, clip)
+    src, _, gap = builder.rgb_evidence_pair(plan, clip)
+    [render] = store.read([(f"rgb_render@{gap}", clip, [int(plan.frames[src])])])
+    valid = render[0, ..., -1].reshape(grid, grid) == 1
+    if not valid.any():
+      continue
+    count += 1
+    rendered += int(valid.sum())
+    grown = np.pad(valid, 1)
+    grown = np.any([np.roll(np.roll(grown, dy, 0), dx, 1) for dy in (-1, 0, 1) for dx in (-1, 0, 1)], axis=0)
+    near += int((grown[1:-1, 1:-1] & ~valid).sum())
+    asked += int((~valid).sum())
+  assert count > 0 and stats["share_with_evidence"] == count / 6
+  assert stats["evidence_patches"] == pytest.approx(rendered / count)
+  assert stats["target_queries"] == pytest.approx(asked / count)
+  assert stats["queries_next_to_evidence"] == pytest.approx(near / count)
+  assert 0 < stats["query_share_next_to_evidence"] <= 1
+
+
 def test_without_rgb_evidence_sequences_are_unchanged(stores):
   # The paper pathway's training data: bit-identical whether or not the store holds renders.
   root, _ = stores

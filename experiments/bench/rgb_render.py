@@ -12,6 +12,9 @@ against reading it per training sequence.
    data.rgb_evidence on and off, sequences per CPU-second of this process.
 The render is paid once per pair at preprocessing; a loader rendering per sequence would pay
 the store side's per-pair cost for every sequence, which the ratio below makes explicit.
+3. What the evidence asks of Psi (data_pipeline.recipe_stats.evidence_queries, --examples
+   sequences with data.rgb_evidence on): the target RGB queries next to a rendered patch
+   (hole filling from rendered neighbours) against those deeper in a hole.
 Last line: one JSON object (medians over --repeats).
 """
 
@@ -67,6 +70,7 @@ def store_side(config, clips_dir: str, n: int, codec) -> dict:
 
 
 def loader_side(config, store_path: str, examples: int, repeats: int) -> dict:
+  from data_pipeline.recipe_stats import evidence_queries
   from data_pipeline.sequence_recipe import SequenceRecipe
   from data_pipeline.token_store import TokenStore
   from data_pipeline.training_sequences import SequenceBuilder
@@ -90,6 +94,7 @@ def loader_side(config, store_path: str, examples: int, repeats: int) -> dict:
     key = "on" if on else "off"
     out[f"sequences_per_cpu_s_evidence_{key}"] = statistics.median(rates)
     out[f"share_with_evidence_{key}"] = with_evidence / (examples * repeats)
+  out["queries"] = evidence_queries(builder, examples)
   return out
 
 
@@ -120,6 +125,14 @@ def main(_):
       f"{out['sequences_per_cpu_s_evidence_on']:.0f} with ({100 * out['share_with_evidence_on']:.0f}% of them "
       f"carry rendered evidence); rendering in the loader instead would make each sequence "
       f"{out['loader_render_instead_ratio']:.0f}x as expensive"
+    )
+    q = out["queries"]
+    print(
+      f"queries: {100 * q['share_with_evidence']:.0f}% of sequences carry evidence; in those, of "
+      f"{q['num_patches']} target RGB patches {q['evidence_patches']:.1f} are rendered evidence and "
+      f"{q['target_queries']:.1f} are asked, {q['queries_next_to_evidence']:.1f} of them next to a rendered patch "
+      f"({100 * q['query_share_next_to_evidence']:.0f}% of target queries, "
+      f"{100 * q['rgb_token_share_next_to_evidence']:.0f}% of every supervised RGB patch)"
     )
   out["load_average"] = os.getloadavg()[0]
   print(json.dumps({k: (round(v, 4) if isinstance(v, float) else v) for k, v in out.items()}))
