@@ -1,0 +1,144 @@
+"""Where p3sim's covisible PSNR loses to the forward warp: Gamma's colour, or the pixels it leaves.
+
+  python -m experiments.bench.covisible_gap --data runs/val_data \
+      --predictions runs/val/default      # an experiments.evaluate --out folder of p3sim
+
+On the synthetic benchmark's covisible pixels (visible in the source by the true geometry), per
+case:
+1. Gamma's colour against the forward warp's (geometry.forward_warp, no fill) on the pixels both
+   colour (rgb_valid, not a warp hole): is the render itself below the warp?
+2. The share of covisible pixels that the composite does not take from Gamma (neither its
+   evidence pixels, under the default EvidenceRule, nor, composite="observed", the observed surface behind hidden space), by
+   Gamma's first hit there (geometry.conditioning.HIT_*), and the warp's PSNR on them.
+3. With --predictions: the prediction's PSNR (pooled over the case's pixels) on every, the
+   covisible and the disoccluded pixels, and the same after a point-splat fallback: the warp's
+   colour on those uncoloured pixels where it has one, the first hit is not an object of unknown
+   motion, and, where Gamma hits a surface, the warp's depth agrees with Gamma's (3%). An
+   estimate of that readout (not a simulator setting): the predictions are the saved 8-bit PNGs.
+Prints a table; the last line is JSON.
+"""
+
+from __future__ import annotations
+
+import json
+import os
+
+import numpy as np
+from absl import app, flags
+
+DATA = flags.DEFINE_string("data", None, "a synthetic benchmark folder (experiments.evaluate --data)", required=True)
+PREDICTIONS = flags.DEFINE_string("predictions", "", "an experiments.evaluate --out folder (items.jsonl, predictions/)")
+CASES = flags.DEFINE_list("cases", ["nvs", "object", "joint"], "cases with known motion")
+KINDS = ("nothing", "surface", "unknown_surface", "undersurface", "behind_surface")  # HIT_* order
+
+
+def _psnr(sse: float, n: int) -> float:
+  return float(10 * np.log10(n / sse)) if n and sse > 0 else float("nan")
+
+
+def item_figures(item, prediction: np.ndarray | None) -> dict:
+  """Sums of squared error and counts for one item (pooled over a case by the caller)."""
+  from geometry import EvidenceRule, geometrize, rgb_evidence
+  from geometry.conditioning import HIT_SURFACE, HIT_UNKNOWN_SURFACE
+  from geometry.forward_warp import forward_warp
+
+  i, target = item.inputs, item.target_rgb
+  cond = geometrize(
+    i.source_depth[0],
+    i.K,
+    i.source_poses[0],
+    i.target_pose,
+    i.source_seg,
+    i.motions,
+    rgb=i.source_rgb[0],
+    beyond_hidden=True,
+  )
+  shown = rgb_evidence(cond, 16, EvidenceRule()).pixels | cond.beyond.valid
+  warp = forward_warp(
+    i.source_rgb, i.source_depth, i.K, i.source_poses, i.target_pose, seg=i.source_seg, motions=i.motions, fill="none"
+  )
+  cov = item.regions["covisible"]
+  err = lambda img, m: (float(np.sum((img[m] - target[m]) ** 2)), int(m.sum()) * 3)
+  both = cov & cond.rgb_valid & ~warp.holes
+  rest = cov & ~shown
+  out = {
+    "gamma_both": err(cond.rgb, both),
+    "warp_both": err(warp.rgb, both),
+    "warp_rest": err(warp.rgb, rest & ~warp.holes),
+  }
+  out["covisible_px"], out["rest_px"] = int(cov.sum()), int(rest.sum())
+  for k, name in enumerate(KINDS):
+    out[f"rest_{name}_px"] = int((rest & (cond.hit_kind == k)).sum())
+  if prediction is not None:
+    agree = (cond.hit_kind != HIT_SURFACE) | (np.abs(warp.depth - cond.depth) <= 0.03 * np.maximum(cond.depth, 1e-6))
+    fallback = ~shown & ~warp.holes & (cond.hit_kind != HIT_UNKNOWN_SURFACE) & agree
+    splat = np.where(fallback[..., None], warp.rgb, prediction)
+    every = np.ones(cov.shape, bool)
+    for region, m in (("all", every), ("covisible", cov), ("disoccluded", item.regions["disoccluded"])):
+      out[f"pred_{region}"], out[f"splat_{region}"] = err(prediction, m), err(splat, m)
+    out["fallback_px"], out["pixels"] = int(fallback.sum()), int(every.sum())
+  return out
+
+
+def main(argv):
+  del argv
+  from data_pipeline.clip_format import load_clip
+  from p3sim_jax.eval.image_io import read_rgb
+  from p3sim_jax.eval.synthetic import SyntheticBenchmark
+
+  bench = SyntheticBenchmark(DATA.value, load_clip, target_frames=(3, -1))
+  saved = {}
+  if PREDICTIONS.value:
+    with open(os.path.join(PREDICTIONS.value, "items.jsonl")) as f:
+      saved = {r["name"]: r["prediction"] for r in map(json.loads, f)}
+  cases: dict = {}
+  for name in bench.item_names():
+    case = name.split("/")[0]
+    if case not in CASES.value:
+      continue
+    prediction = None
+    if PREDICTIONS.value:
+      if name not in saved:
+        raise SystemExit(f"{PREDICTIONS.value}: no prediction for {name}")
+      prediction = read_rgb(os.path.join(PREDICTIONS.value, "predictions", saved[name]))
+    fig = item_figures(bench.load(name), prediction)
+    acc = cases.setdefault(case, {})
+    for k, v in fig.items():
+      acc[k] = tuple(a + b for a, b in zip(acc.get(k, (0.0, 0)), v)) if isinstance(v, tuple) else acc.get(k, 0) + v
+  summary = {}
+  for case, a in cases.items():
+    s = {
+      "gamma_psnr_both": _psnr(*a["gamma_both"]),
+      "warp_psnr_both": _psnr(*a["warp_both"]),
+      "rest_share": a["rest_px"] / a["covisible_px"],
+      "warp_psnr_rest": _psnr(*a["warp_rest"]),
+      **{f"rest_{k}_share": a[f"rest_{k}_px"] / a["covisible_px"] for k in KINDS},
+    }
+    if PREDICTIONS.value:
+      for region in ("all", "covisible", "disoccluded"):
+        s[f"pred_{region}"], s[f"splat_{region}"] = _psnr(*a[f"pred_{region}"]), _psnr(*a[f"splat_{region}"])
+      s["fallback_share"] = a["fallback_px"] / a["pixels"]
+    summary[case] = s
+  print(
+    "| case | Gamma / warp where both colour | covisible left by the composite (undersurface / nothing / behind) | warp there |"
+  )
+  print("|---|---|---|---|")
+  for case, s in summary.items():
+    print(
+      f"| {case} | {s['gamma_psnr_both']:.2f} / {s['warp_psnr_both']:.2f} | {100 * s['rest_share']:.2f}% "
+      f"({100 * s['rest_undersurface_share']:.2f} / {100 * s['rest_nothing_share']:.2f} / "
+      f"{100 * s['rest_behind_surface_share']:.2f}) | {s['warp_psnr_rest']:.2f} |"
+    )
+  if PREDICTIONS.value:
+    print("\n| case | prediction: all / covisible / disoccluded | with the splat fallback | pixels it fills |")
+    print("|---|---|---|---|")
+    for case, s in summary.items():
+      print(
+        f"| {case} | {s['pred_all']:.2f} / {s['pred_covisible']:.2f} / {s['pred_disoccluded']:.2f} | "
+        f"{s['splat_all']:.2f} / {s['splat_covisible']:.2f} / {s['splat_disoccluded']:.2f} | {100 * s['fallback_share']:.2f}% |"
+      )
+  print(json.dumps({c: {k: round(v, 4) for k, v in s.items()} for c, s in summary.items()}))
+
+
+if __name__ == "__main__":
+  app.run(main)
