@@ -103,3 +103,26 @@ def test_undriven_flow_scores_each_carried_flow(bench):
   assert np.isfinite(fig["psi_rigid_flow_error_px"]) and fig["psi_rigid_flow_error_px"] >= 0
   with pytest.raises(Exception, match="not a partial-dynamics item"):
     predictor.partial_step(bench.load(next(n for n in bench.item_names() if n.startswith("nvs/"))).inputs)
+
+
+def test_covisible_gap_counts_and_the_splat_fallback_is_the_warps_colour(bench):
+  from geometry.forward_warp import forward_warp
+  from p3sim_jax.eval.covisible_gap import KINDS, item_figures, pooled_psnr
+
+  for name in [n for n in bench.item_names() if n.split("/")[0] in ("nvs", "object", "joint")]:
+    item, i = bench.load(name), bench.load(name).inputs
+    fig = item_figures(item, item.target_rgb)
+    assert 0 < fig["covisible_px"] and fig["rest_px"] <= fig["covisible_px"]
+    assert fig["rest_px"] == sum(fig[f"rest_{k}_px"] for k in KINDS)
+    assert fig["gamma_both"][1] == fig["warp_both"][1] > 0
+    assert np.isfinite(pooled_psnr(*fig["gamma_both"]))
+    for region in ("all", "covisible", "disoccluded"):
+      assert fig[f"pred_{region}"][0] == 0.0  # the truth scores no error
+      assert fig[f"splat_{region}"][1] == fig[f"pred_{region}"][1]
+    # The fallback pastes exactly the warp's colour: on the warp itself it changes nothing.
+    warp = forward_warp(i.source_rgb, i.source_depth, i.K, i.source_poses, i.target_pose, i.source_seg, i.motions)
+    on_warp = item_figures(item, warp.rgb)
+    for region in ("all", "covisible", "disoccluded"):
+      assert on_warp[f"splat_{region}"] == pytest.approx(on_warp[f"pred_{region}"], rel=1e-6)
+  assert pooled_psnr(0.0, 3) == float("inf") and np.isnan(pooled_psnr(0.0, 0))
+  assert pooled_psnr(3e-2, 3) == pytest.approx(20.0)

@@ -23,66 +23,17 @@ from __future__ import annotations
 import json
 import os
 
-import numpy as np
 from absl import app, flags
 
 DATA = flags.DEFINE_string("data", None, "a synthetic benchmark folder (experiments.evaluate --data)", required=True)
 PREDICTIONS = flags.DEFINE_string("predictions", "", "an experiments.evaluate --out folder (items.jsonl, predictions/)")
 CASES = flags.DEFINE_list("cases", ["nvs", "object", "joint"], "cases with known motion")
-KINDS = ("nothing", "surface", "unknown_surface", "undersurface", "behind_surface")  # HIT_* order
-
-
-def _psnr(sse: float, n: int) -> float:
-  return float(10 * np.log10(n / sse)) if n and sse > 0 else float("nan")
-
-
-def item_figures(item, prediction: np.ndarray | None) -> dict:
-  """Sums of squared error and counts for one item (pooled over a case by the caller)."""
-  from geometry import EvidenceRule, geometrize, rgb_evidence
-  from geometry.conditioning import HIT_SURFACE, HIT_UNKNOWN_SURFACE
-  from geometry.forward_warp import forward_warp
-
-  i, target = item.inputs, item.target_rgb
-  cond = geometrize(
-    i.source_depth[0],
-    i.K,
-    i.source_poses[0],
-    i.target_pose,
-    i.source_seg,
-    i.motions,
-    rgb=i.source_rgb[0],
-    beyond_hidden=True,
-  )
-  shown = rgb_evidence(cond, 16, EvidenceRule()).pixels | cond.beyond.valid
-  warp = forward_warp(
-    i.source_rgb, i.source_depth, i.K, i.source_poses, i.target_pose, seg=i.source_seg, motions=i.motions, fill="none"
-  )
-  cov = item.regions["covisible"]
-  err = lambda img, m: (float(np.sum((img[m] - target[m]) ** 2)), int(m.sum()) * 3)
-  both = cov & cond.rgb_valid & ~warp.holes
-  rest = cov & ~shown
-  out = {
-    "gamma_both": err(cond.rgb, both),
-    "warp_both": err(warp.rgb, both),
-    "warp_rest": err(warp.rgb, rest & ~warp.holes),
-  }
-  out["covisible_px"], out["rest_px"] = int(cov.sum()), int(rest.sum())
-  for k, name in enumerate(KINDS):
-    out[f"rest_{name}_px"] = int((rest & (cond.hit_kind == k)).sum())
-  if prediction is not None:
-    agree = (cond.hit_kind != HIT_SURFACE) | (np.abs(warp.depth - cond.depth) <= 0.03 * np.maximum(cond.depth, 1e-6))
-    fallback = ~shown & ~warp.holes & (cond.hit_kind != HIT_UNKNOWN_SURFACE) & agree
-    splat = np.where(fallback[..., None], warp.rgb, prediction)
-    every = np.ones(cov.shape, bool)
-    for region, m in (("all", every), ("covisible", cov), ("disoccluded", item.regions["disoccluded"])):
-      out[f"pred_{region}"], out[f"splat_{region}"] = err(prediction, m), err(splat, m)
-    out["fallback_px"], out["pixels"] = int(fallback.sum()), int(every.sum())
-  return out
 
 
 def main(argv):
   del argv
   from data_pipeline.clip_format import load_clip
+  from p3sim_jax.eval.covisible_gap import KINDS, item_figures, pooled_psnr
   from p3sim_jax.eval.image_io import read_rgb
   from p3sim_jax.eval.synthetic import SyntheticBenchmark
 
@@ -108,15 +59,18 @@ def main(argv):
   summary = {}
   for case, a in cases.items():
     s = {
-      "gamma_psnr_both": _psnr(*a["gamma_both"]),
-      "warp_psnr_both": _psnr(*a["warp_both"]),
+      "gamma_psnr_both": pooled_psnr(*a["gamma_both"]),
+      "warp_psnr_both": pooled_psnr(*a["warp_both"]),
       "rest_share": a["rest_px"] / a["covisible_px"],
-      "warp_psnr_rest": _psnr(*a["warp_rest"]),
+      "warp_psnr_rest": pooled_psnr(*a["warp_rest"]),
       **{f"rest_{k}_share": a[f"rest_{k}_px"] / a["covisible_px"] for k in KINDS},
     }
     if PREDICTIONS.value:
       for region in ("all", "covisible", "disoccluded"):
-        s[f"pred_{region}"], s[f"splat_{region}"] = _psnr(*a[f"pred_{region}"]), _psnr(*a[f"splat_{region}"])
+        s[f"pred_{region}"], s[f"splat_{region}"] = (
+          pooled_psnr(*a[f"pred_{region}"]),
+          pooled_psnr(*a[f"splat_{region}"]),
+        )
       s["fallback_share"] = a["fallback_px"] / a["pixels"]
     summary[case] = s
   print(
