@@ -127,9 +127,9 @@ world-eval:
 
 # The target-RGB rows of docs/results.md §2 at the recipe's budget, on its benchmark (24 items) plus the
 # partial-dynamics cases (16 items): the settings of QS_ROWS that use the recipe's Psi (trained with the
-# rendered evidence); `make world-rows-paper` trains the second Psi (data.rgb_evidence=False,
-# 1,500 steps: 65-110 minutes here, by load; then ~6 minutes for its four rows) and scores the rows that use it. copy_source, warp_bgfill and the RGB
-# codec's ceiling are scored on the same 40 items.
+# rendered evidence); `make world-rows-paper` trains the second Psi (data.rgb_evidence=False, 1,500
+# steps: 65-110 minutes here, by load) and scores the four rows that use it (~6 minutes).
+# copy_source, warp_bgfill and the RGB codec's ceiling are scored on the same 40 items.
 WORLD_ROWS_EVAL = $(PY) -m experiments.evaluate --benchmark synthetic --data $(WORLD)/eval_data \
 	--config.synthetic.partial_cases=collision,deformable \
 	--config.p3sim_config=experiments/configs/rollout_world.py:$(SIZE) --config.p3sim_sampling=greedy \

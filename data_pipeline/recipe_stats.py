@@ -64,8 +64,8 @@ def _next_to(patches: np.ndarray, of: np.ndarray, grid: int) -> np.ndarray:
   return near[rows + 1, cols + 1]
 
 
-def evidence_queries(builder, samples: int = 500, seed: int = 0) -> dict:
-  """Over `samples` sequences of a SequenceBuilder (epoch `seed`, its first usable clips in
+def evidence_queries(builder, samples: int = 500, epoch: int = 0) -> dict:
+  """Over `samples` sequences of a SequenceBuilder (of `epoch`, its first usable clips in
   turn): the share with rendered target-RGB evidence and, over those, per sequence, the mean
   number of evidence patches, of supervised target-RGB queries, and of those queries next to
   an evidence patch (8-neighbourhood); `query_share_next_to_evidence` is the last over the
@@ -78,7 +78,7 @@ def evidence_queries(builder, samples: int = 500, seed: int = 0) -> dict:
   with_evidence = evidence = queries = near = rgb_supervised = 0
   for i in range(int(samples)):
     clip = int(builder.usable_clips[i % n])
-    plan = builder.plan(seed, i, clip)
+    plan = builder.plan(epoch, i, clip)
     pair = builder.rgb_evidence_pair(plan, clip)
     segments = builder.segments(plan, clip)
     rgb_supervised += sum(len(idx) for m, _, idx, _, sup in segments if m == "rgb" and sup)

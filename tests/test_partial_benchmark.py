@@ -99,7 +99,7 @@ def test_undriven_flow_scores_each_carried_flow(bench):
   assert fig["zero_flow_error_px"] == pytest.approx(float(np.mean(np.linalg.norm(true[unknown], axis=-1))), rel=1e-5)
   # Carried along the true motion, the undriven objects land where they are: no worse than left still.
   assert fig["carry_true_psnr"] >= fig["carry_zero_psnr"] - 0.5
-  # The rigid fit explains Psi's flow at least as well as leaving the objects still does.
+  # The rigid fit of Psi's flow is scored like the other flows.
   assert np.isfinite(fig["psi_rigid_flow_error_px"]) and fig["psi_rigid_flow_error_px"] >= 0
   with pytest.raises(Exception, match="not a partial-dynamics item"):
     predictor.partial_step(bench.load(next(n for n in bench.item_names() if n.startswith("nvs/"))).inputs)
@@ -110,7 +110,8 @@ def test_covisible_gap_counts_and_the_splat_fallback_is_the_warps_colour(bench):
   from p3sim_jax.eval.covisible_gap import KINDS, item_figures, pooled_psnr
 
   for name in [n for n in bench.item_names() if n.split("/")[0] in ("nvs", "object", "joint")]:
-    item, i = bench.load(name), bench.load(name).inputs
+    item = bench.load(name)
+    i = item.inputs
     fig = item_figures(item, item.target_rgb)
     assert 0 < fig["covisible_px"] and fig["rest_px"] <= fig["covisible_px"]
     assert fig["rest_px"] == sum(fig[f"rest_{k}_px"] for k in KINDS)

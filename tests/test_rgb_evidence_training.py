@@ -147,7 +147,7 @@ def test_evidence_queries_count_the_holes_next_to_rendered_patches(stores):
   root, _ = stores
   store = TokenStore(str(root / "with"))
   builder = SequenceBuilder(store, SequenceRecipe.from_config(_config(str(root / "with"), True)), seed=0)
-  stats = evidence_queries(builder, samples=6, seed=0)
+  stats = evidence_queries(builder, samples=6, epoch=0)
   # Independently: every pair's render validity on the 4x4 grid, the other patches asked.
   grid, near, asked, rendered, count = 4, 0, 0, 0, 0
   for index in range(6):

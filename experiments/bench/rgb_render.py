@@ -94,7 +94,7 @@ def loader_side(config, store_path: str, examples: int, repeats: int) -> dict:
     key = "on" if on else "off"
     out[f"sequences_per_cpu_s_evidence_{key}"] = statistics.median(rates)
     out[f"share_with_evidence_{key}"] = with_evidence / (examples * repeats)
-  out["queries"] = evidence_queries(builder, examples)
+  out["queries"] = evidence_queries(builder, examples)  # the last builder: data.rgb_evidence on
   return out
 
 

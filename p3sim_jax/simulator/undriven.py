@@ -6,7 +6,7 @@ Psi's flow per undriven object (geometry.object_motion: is Psi's flow noisy, or 
 wrong?), zero image motion, the objects still in the world (the warp's assumption), and the
 clip's true motion (the carry's ceiling).
 Each flow's colour is carried, as the simulator carries it, onto the simulator's own output
-(whose unknown-motion pixels Psi's flow already carried), so the four differ only where their
+(whose unknown-motion pixels Psi's flow already carried), so the five differ only where their
 carried pixels land.
 """
 
