@@ -66,11 +66,11 @@ QS_ROWS_EVAL = $(PY) -m experiments.evaluate --benchmark synthetic --data $(WORK
 	--config.synthetic.clips_per_case=2 --config.synthetic.partial_cases=collision,deformable
 QS_ROW = $(QS_ROWS_EVAL) --predictor p3sim --config.p3sim_config=$(QS_CFG):rollout \
 	--config.p3sim_sampling=greedy $(foreach c,$(CODECS),--config.p3sim_codecs.$(c))
-# name:Psi:rgb_evidence:composite:rgb_readout:carry_unknown; `best` is the configs' default.
-QS_ROWS = paper:psi_paper:none:none:sample:false evidence_only:psi_paper:geometry:none:sample:false \
-	evidence_training:psi:geometry:none:sample:false composite_only:psi_paper:none:covisible:sample:false \
-	full:psi:geometry:covisible:sample:false composite_only_best:psi_paper:none:observed:mean:true \
-	best:psi:geometry:observed:mean:true
+# name:Psi:rgb_evidence:composite:rgb_readout:carry_unknown:composite_fallback; `best` is the configs' default.
+QS_ROWS = paper:psi_paper:none:none:sample:false:none evidence_only:psi_paper:geometry:none:sample:false:none \
+	evidence_training:psi:geometry:none:sample:false:none composite_only:psi_paper:none:covisible:sample:false:none \
+	full:psi:geometry:covisible:sample:false:none composite_only_best:psi_paper:none:observed:mean:true:splat \
+	best:psi:geometry:observed:mean:true:splat
 row = $(word $(1),$(subst :, ,$(2)))
 quickstart-rows: quickstart
 	$(PY) -m experiments.pretrain --config $(QS_CFG) --workdir $(WORKDIR)/psi_paper --cpu_devices=1 $(QS_STORES) \
@@ -83,7 +83,7 @@ quickstart-rows: quickstart
 	$(foreach r,$(QS_ROWS),$(QS_ROW) --config.p3sim_workdir=$(WORKDIR)/$(call row,2,$(r)) \
 		--config.p3sim_rgb_evidence=$(call row,3,$(r)) --config.p3sim_composite=$(call row,4,$(r)) \
 		--config.p3sim_rgb_readout=$(call row,5,$(r)) --config.p3sim_carry_unknown=$(call row,6,$(r)) \
-		--out $(WORKDIR)/rows/$(call row,1,$(r)) &&) true
+		--config.p3sim_composite_fallback=$(call row,7,$(r)) --out $(WORKDIR)/rows/$(call row,1,$(r)) &&) true
 	$(PY) -m experiments.rgb_rows $(foreach r,$(QS_ROWS),--row $(call row,1,$(r))=$(WORKDIR)/rows/$(call row,1,$(r))) \
 		$(foreach p,copy_source warp_bgfill codec_ceiling,--ref $(p)=$(WORKDIR)/rows/$(p)) --out $(WORKDIR)/rgb_rows
 
@@ -137,7 +137,7 @@ WORLD_ROWS_EVAL = $(PY) -m experiments.evaluate --benchmark synthetic --data $(W
 WORLD_ROW = $(WORLD_ROWS_EVAL) --predictor p3sim --config.p3sim_workdir=$(WORLD)/$(call row,2,$(1)) \
 	--config.p3sim_rgb_evidence=$(call row,3,$(1)) --config.p3sim_composite=$(call row,4,$(1)) \
 	--config.p3sim_rgb_readout=$(call row,5,$(1)) --config.p3sim_carry_unknown=$(call row,6,$(1)) \
-	--out $(WORLD)/rows/$(call row,1,$(1))
+	--config.p3sim_composite_fallback=$(call row,7,$(1)) --out $(WORLD)/rows/$(call row,1,$(1))
 world-rows: setup
 	$(foreach p,copy_source warp_bgfill,$(WORLD_ROWS_EVAL) --predictor $(p) --out $(WORLD)/rows/$(p) &&) true
 	test -f $(WORLD)/rows/codec_ceiling/aggregate.json || ( \

@@ -82,6 +82,7 @@ SIMULATOR_FLAGS = dict(
   rgb_evidence=str,
   composite=str,
   composite_seam=str,
+  composite_fallback=str,
   rgb_readout=str,
   flow_readout=str,
   carry_unknown=bool,

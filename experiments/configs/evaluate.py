@@ -34,6 +34,7 @@ def get_config() -> ConfigDict:
   # this relative tolerance (-1 = the rollout config's, 0 = wherever Gamma has it).
   c.p3sim_hidden_gate_tol = -1.0
   c.p3sim_flow_static_snap = ""  # partial dynamics: "true" | "false" ("" = the rollout config's)
+  c.p3sim_composite_fallback = ""  # composite's splat fallback: none | splat ("" = the rollout config's)
   c.p3sim_composite_seam = ""  # composite's seam side: inside | outside ("" = the rollout config's)
   c.p3sim_composite_blend = -1.0  # composite's seam width in pixels (-1 = the rollout config's)
   c.p3sim_depth_median_px = -1  # median over Psi's decoded depth (-1 = the rollout config's, 0 = off)

@@ -15,7 +15,8 @@ sees. Its stores hold Gamma's per-pair target-RGB renders and the simulator stag
 evidence with the covisible composite, the mean readout and, in partial dynamics, colour carried
 along Psi's flow (world_cpu.BEST_SIMULATOR; docs/results.md §2 "Target RGB from the geometry"; the
 paper's pathway: --config.simulator.rgb_evidence=none --config.simulator.composite=none
---config.simulator.rgb_readout=sample --config.simulator.carry_unknown=False).
+--config.simulator.composite_fallback=none --config.simulator.rgb_readout=sample
+--config.simulator.carry_unknown=False).
 Stages:
   "" / "pretrain"  the pretraining config (experiments.pretrain, experiments.preprocess)
   "rollout"        experiments.rollout and evaluate's `p3sim` predictor (--config.p3sim_config)

@@ -36,18 +36,21 @@ NONE = (0.0, 0.0)
 # The simulator setting of the rollout / evaluation configs of this recipe (quickstart.py,
 # rollout_world.py): Gamma's rendered target RGB as evidence (the model trains with it,
 # data.rgb_evidence); the composite readout with the observed surfaces behind Gamma's hidden
-# space, its seam blended over the 2 px outside the rendered pixels (which stay as rendered);
+# space, its seam blended over the 2 px outside the rendered pixels (which stay as rendered), and
+# the source's point splat on the silhouette pixels between Gamma's meshes;
 # Psi's target RGB decoded from its expected latents; in partial dynamics the colour of
 # unknown-motion pixels carried along Psi's sampled flow, exactly still where Psi draws the
 # zero field's flow codes; a 9 px median over Psi's decoded depth.
 # docs/results.md §2 "Target RGB from the geometry" measures each against the paper's pathway
 # (rgb_evidence="none", composite="none", rgb_readout="sample", depth_median_px=0) and chose the
-# hidden-space gate (none), the seam, the static snap and the median's size on a validation set.
+# hidden-space gate (none), the seam, the static snap, the splat fallback and the median's size on
+# a validation set.
 BEST_SIMULATOR = dict(
   rgb_evidence="geometry",
   composite="observed",
   composite_seam="outside",
   composite_blend=2.0,
+  composite_fallback="splat",
   rgb_readout="mean",
   carry_unknown=True,
   flow_static_snap=True,

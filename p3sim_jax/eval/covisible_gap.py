@@ -21,10 +21,10 @@ def item_figures(item, prediction: np.ndarray | None) -> dict:
   colour where both colour a covisible pixel), warp_rest (the warp on the covisible pixels the
   composite leaves), covisible_px, rest_px, rest_<kind>_px (by Gamma's first hit); with a
   prediction also pred_<region> / splat_<region> (region all, covisible, disoccluded: as is,
-  and with the point-splat fallback), fallback_px, pixels."""
+  and with the point-splat fallback, geometry.splat_fallback, pasted on it), fallback_px, pixels."""
   from geometry import EvidenceRule, geometrize, rgb_evidence
-  from geometry.conditioning import HIT_SURFACE, HIT_UNKNOWN_SURFACE
   from geometry.forward_warp import forward_warp
+  from geometry.splat_fallback import splat_fallback
 
   i, target = item.inputs, item.target_rgb
   cond = geometrize(
@@ -54,9 +54,10 @@ def item_figures(item, prediction: np.ndarray | None) -> dict:
   for k, name in enumerate(KINDS):
     out[f"rest_{name}_px"] = int((rest & (cond.hit_kind == k)).sum())
   if prediction is not None:
-    agree = (cond.hit_kind != HIT_SURFACE) | (np.abs(warp.depth - cond.depth) <= 0.03 * np.maximum(cond.depth, 1e-6))
-    fallback = ~shown & ~warp.holes & (cond.hit_kind != HIT_UNKNOWN_SURFACE) & agree
-    splat = np.where(fallback[..., None], warp.rgb, prediction)
+    fallback, splat = splat_fallback(
+      i.source_rgb[0], i.source_depth[0], i.K, i.source_poses[0], i.source_seg, i.target_pose, i.motions, cond, shown
+    )
+    splat = np.where(fallback[..., None], splat, prediction)
     every = np.ones(cov.shape, bool)
     for region, m in (("all", every), ("covisible", cov), ("disoccluded", item.regions["disoccluded"])):
       out[f"pred_{region}"], out[f"splat_{region}"] = err(prediction, m), err(splat, m)

@@ -16,6 +16,10 @@ sharper where the geometry sees; what Psi adds is everything else. The seam is b
     weight = composite_weight(cond.rgb_valid, blend=2.0)    # (H, W) in [0, 1], 0 off rgb_valid
     rgb = composite(psi_rgb, cond.rgb, weight)               # (S, H, W, 3): the inside seam
     rgb = seam_composite(psi_rgb, cond.rgb, cond.rgb_valid, 2.0, "outside")  # or the outside one
+
+With `composite_fallback="splat"` the pasted region also takes, on the covisible pixels
+Gamma's meshes leave uncoloured, the source's forward point splat (with_splat_fallback,
+geometry.splat_fallback).
 """
 
 from __future__ import annotations
@@ -23,9 +27,10 @@ from __future__ import annotations
 import numpy as np
 from scipy import ndimage
 
-from geometry.conditioning import BeyondHidden
+from geometry.conditioning import BeyondHidden, Conditioning
 from geometry.forward_warp import flow_warp
 from geometry.rgb_evidence import close_gaps, nearest_fill
+from geometry.splat_fallback import splat_fallback
 from p3sim_jax.simulator.config import SEAMS
 
 
@@ -105,6 +110,22 @@ def covisible_composite(
     image = np.where(shows[..., None], beyond.rgb, gamma_rgb)
     out[s] = seam_composite(psi_rgb[s][None], image, gamma_pixels | shows, blend, seam)[0]
   return out
+
+
+def with_splat_fallback(
+  image: np.ndarray, pixels: np.ndarray, cond: Conditioning, source, target_pose, motions
+) -> tuple[np.ndarray, np.ndarray]:
+  """Gamma's composited (image, pixels) with the source Frame's point splat (geometry.splat_fallback)
+  wherever Gamma itself colours no pixel (not rgb_valid), the splat lands and agrees with Gamma:
+  on pixels the composite would leave to Psi although the source sees them, and on the
+  silhouette gaps the evidence rule closes (`pixels` off rgb_valid), whose nearest colour is
+  often the far side of the edge. Of the pixels behind hidden space that composite="observed"
+  shows, those where the splat lies in front of the surface behind."""
+  shown = np.asarray(cond.rgb_valid, bool) | (cond.beyond.valid if cond.beyond is not None else False)
+  extra, splat = splat_fallback(
+    source.rgb, source.depth, source.K, source.pose, source.seg, target_pose, motions, cond, shown, cond.beyond
+  )
+  return np.where(extra[..., None], splat, image).astype(np.float32), np.asarray(pixels, bool) | extra
 
 
 def hidden_gate(psi_depth: np.ndarray, beyond: BeyondHidden, tol: float) -> np.ndarray:

@@ -15,6 +15,7 @@ RGB_EVIDENCE = ("none", "geometry")
 COMPOSITE = ("none", "covisible", "observed")
 READOUTS = ("sample", "mean")
 SEAMS = ("inside", "outside")  # composite.seam_composite
+FALLBACKS = ("none", "splat")  # geometry.splat_fallback (composite.with_splat_fallback)
 
 
 def sampling_preset(name: str) -> dict:
@@ -82,6 +83,11 @@ class SimulatorConfig:
   composite: str = "none"
   composite_blend: float = 1.0
   composite_seam: str = "inside"
+  # "splat": the composite also pastes, on the target pixels it would leave to Psi although
+  # the source sees them (silhouette pixels between Gamma's meshes), the source's forward
+  # point splat where it agrees with Gamma's first hit (geometry.splat_fallback). "none":
+  # Gamma's mesh render alone.
+  composite_fallback: str = "none"
   # With composite="observed": > 0 shows the surface behind hidden space only in the samples
   # whose own predicted depth is within this relative tolerance of that surface's (Psi
   # decides whether something unseen stands in front); 0 shows it wherever Gamma has it.
@@ -131,6 +137,10 @@ class SimulatorConfig:
       if getattr(self, name) not in READOUTS:
         raise ValueError(f"{name} must be one of {READOUTS}, got {getattr(self, name)!r}")
     self.evidence_rule()  # validates rgb_gap_px / rgb_depth_jump
+    if self.composite_fallback not in FALLBACKS:
+      raise ValueError(f"composite_fallback must be one of {FALLBACKS}, got {self.composite_fallback!r}")
+    if self.composite_fallback != "none" and self.composite == "none":
+      raise ValueError("composite_fallback adds pixels to the composite: it needs composite='covisible' or 'observed'")
     if self.composite_seam not in SEAMS:
       raise ValueError(f"composite_seam must be one of {SEAMS}, got {self.composite_seam!r}")
     if not self.composite_blend >= 0:

@@ -40,7 +40,7 @@ from geometry.conditioning import HIT_SURFACE
 from geometry.rgb_evidence import close_gaps, nearest_fill
 from p3sim_jax.sampling.keys import as_key
 from p3sim_jax.sequence import Segment, build_prompt
-from p3sim_jax.simulator.composite import carry_unknown, covisible_composite
+from p3sim_jax.simulator.composite import carry_unknown, covisible_composite, with_splat_fallback
 from p3sim_jax.simulator.fill import fill_decoded, median_smoothed, snap_static
 from p3sim_jax.simulator.frame import Frame, check_frame
 from p3sim_jax.simulator.prompt import SlotLayout
@@ -201,15 +201,26 @@ class PartialDynamics:
     context_keep=None,
     conditioning: Conditioning | None = None,
     sample_flow: bool | None = None,
+    source_observed: bool = True,
   ) -> PartialStepResult:
     """One partial-dynamics step (module docstring). known: {label: SE(3)} of the labels whose
     motion is given (background static unless given); points: PointPrompt; deformable: labels
     that have no SE(3) (an error if given one). context_keep: (G, G) bool, the source patches
     shown (default all; amodal completion hides the removed object's). conditioning: Gamma's
     output when the caller made it. sample_flow: query the flow of the other patches (default:
-    the instance's)."""
+    the instance's). source_observed: False where the source is an earlier prediction (then
+    composite_fallback="splat" does not splat it)."""
     item = PartialItem(
-      source, target_pose, known, points, key, tuple(deformable), context_keep, conditioning, sample_flow
+      source,
+      target_pose,
+      known,
+      points,
+      key,
+      tuple(deformable),
+      context_keep,
+      conditioning,
+      sample_flow,
+      source_observed,
     )
     return self.step_many([item], num_samples=num_samples)[0]
 
@@ -331,8 +342,8 @@ class PartialDynamics:
       return sim.encode("flow", np.zeros((1, *shape, 2), np.float32))[0]
 
     outs = []
-    for (source, target_pose, known, points, _), pp, part, geo_i, rgb, depth, dgrid, pred_flow, fgrid in zip(
-      checked, prompts, parts, geo, rgbs, depths, depth_grids, flows, flow_grids
+    for item, (source, target_pose, known, points, _), pp, part, geo_i, rgb, depth, dgrid, pred_flow, fgrid in zip(
+      items, checked, prompts, parts, geo, rgbs, depths, depth_grids, flows, flow_grids
     ):
       cond, flow, flow_known, _, _, ev, geometry_s = geo_i
       depth = fill_decoded(depth, dgrid, patch, cond.depth[..., None], cond.depth_valid)[..., 0]  # exact where given
@@ -340,9 +351,12 @@ class PartialDynamics:
       if cfg.flow_static_snap:
         pred_flow = snap_static(pred_flow, fgrid, zero_flow_codes(flow.shape[:2]), patch)
       pred_flow = fill_decoded(pred_flow, fgrid, patch, flow, flow_known)
+      image, pixels = (ev.image, ev.pixels) if ev is not None else (None, None)
+      if cfg.composite_fallback == "splat" and item.source_observed:
+        image, pixels = with_splat_fallback(image, pixels, cond, source, target_pose, known)
       if cfg.composite != "none":
         rgb = covisible_composite(
-          rgb, depth, ev.image, ev.pixels, cond.beyond, cfg.composite_blend, cfg.hidden_gate_tol, cfg.composite_seam
+          rgb, depth, image, pixels, cond.beyond, cfg.composite_blend, cfg.hidden_gate_tol, cfg.composite_seam
         )
       if cfg.carry_unknown:  # cond.depth is 0 where Gamma has no depth
         rgb = carry_unknown(
@@ -352,7 +366,7 @@ class PartialDynamics:
           pred_flow,
           ~flow_known,
           cond.depth,
-          ev.pixels,
+          pixels,
           cfg.composite_blend,
           cfg.rgb_gap_px,
           seam=cfg.composite_seam,
@@ -376,7 +390,9 @@ class PartialDynamics:
       raise ValueError("target_poses, known_per_step and points_per_step must have one entry per step")
     frame, outs = first, []
     for i, (pose, known, pts) in enumerate(zip(target_poses, known_per_step, points_per_step)):
-      out = self.step(frame, pose, known, pts, deformable=deformable, key=jax.random.fold_in(base, i))
+      out = self.step(
+        frame, pose, known, pts, deformable=deformable, key=jax.random.fold_in(base, i), source_observed=i == 0
+      )
       outs.append(out)
       frame = out.frame(0, first.K)
     return outs

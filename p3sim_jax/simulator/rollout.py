@@ -53,7 +53,10 @@ class Rollout:
     if self.simulator.config.conditioning == "memory":
       cond = self.memory.geometrize(target_pose, motions, beyond_hidden=self.simulator.config.beyond_hidden)
     anchor = self.frames[0].rgb if self.uses_anchor else None
-    return StepItem(self.frames[-1], target_pose, motions, key=key, anchor_rgb=anchor, conditioning=cond)
+    observed = len(self.frames) == 1  # later steps start from a prediction
+    return StepItem(
+      self.frames[-1], target_pose, motions, key=key, anchor_rgb=anchor, conditioning=cond, source_observed=observed
+    )
 
   def accept(self, item: StepItem, out, keep: int = 0) -> None:
     """Continue with sample `keep` of the step `item` predicted: into the memory and the frames."""

@@ -35,7 +35,7 @@ from p3sim_jax.parallel import batch_shards
 from p3sim_jax.sampling import Sampler, SampleResult
 from p3sim_jax.sampling.keys import as_key
 from p3sim_jax.sequence import Vocabulary
-from p3sim_jax.simulator.composite import covisible_composite
+from p3sim_jax.simulator.composite import covisible_composite, with_splat_fallback
 from p3sim_jax.simulator.config import SimulatorConfig
 from p3sim_jax.simulator.fill import fill_decoded, median_smoothed
 from p3sim_jax.simulator.frame import Frame, check_frame, check_motions
@@ -329,8 +329,15 @@ class Simulator:
     encode_s = time.perf_counter() - t0
 
     out, patch = [], vocab.patch_size
-    for (source, target_pose, motions, anchor_rgb, _, key), cond, ev, rgb_codes, depth_codes, flow_codes, g_s in zip(
-      checked, conds, renders, rgbs, depths, flows, geometry_s
+    for item, (
+      source,
+      target_pose,
+      motions,
+      anchor_rgb,
+      _,
+      key,
+    ), cond, ev, rgb_codes, depth_codes, flow_codes, g_s in zip(
+      items, checked, conds, renders, rgbs, depths, flows, geometry_s
     ):
       rng, sample_key = split_step_key(key)
       sp = step_prompt(
@@ -349,7 +356,7 @@ class Simulator:
         rgb_valid=ev.patches if evidence else None,
       )
       timings = dict(geometry=g_s, encode=encode_s)
-      out.append(PreparedStep(source, target_pose, motions, cond, sp, sample_key, timings, ev))
+      out.append(PreparedStep(source, target_pose, motions, cond, sp, sample_key, timings, ev, item.source_observed))
     return out
 
   def step(
@@ -408,9 +415,11 @@ class Simulator:
       depth = fill_decoded(depth, depth_grid, patch, *given)[..., 0]
       depth = median_smoothed(depth, given[1], cfg.depth_median_px)
       if cfg.composite != "none":
-        ev = prep.rgb_evidence
+        image, pixels = prep.rgb_evidence.image, prep.rgb_evidence.pixels
+        if cfg.composite_fallback == "splat" and prep.source_observed:
+          image, pixels = with_splat_fallback(image, pixels, cond, prep.source, prep.target_pose, prep.motions)
         rgb = covisible_composite(
-          rgb, depth, ev.image, ev.pixels, cond.beyond, cfg.composite_blend, cfg.hidden_gate_tol, cfg.composite_seam
+          rgb, depth, image, pixels, cond.beyond, cfg.composite_blend, cfg.hidden_gate_tol, cfg.composite_seam
         )
       t0 = time.perf_counter()
       seg = target_labels(cond, prep.source, prep.target_pose, prep.motions)

@@ -47,6 +47,9 @@ class StepItem:
   key: Any = 0  # int seed or scalar PRNG key
   anchor_rgb: np.ndarray | None = None
   conditioning: Conditioning | None = None
+  # The source frame is an observation (not a rollout's earlier prediction, whose pixels and
+  # depth are partly Psi's): only then does composite_fallback="splat" splat its pixels.
+  source_observed: bool = True
 
 
 @dataclasses.dataclass
@@ -63,6 +66,7 @@ class PreparedStep:
   # Gamma's RGB under the config's evidence rule, when the step renders RGB (its prompt's
   # rgb_sparse and the composite readout both use it)
   rgb_evidence: RgbEvidence | None = None
+  source_observed: bool = True  # StepItem.source_observed
 
 
 @dataclasses.dataclass(frozen=True)
@@ -85,6 +89,7 @@ class PartialItem:
   context_keep: np.ndarray | None = None  # (G, G) bool source patches shown (None: all)
   conditioning: Conditioning | None = None
   sample_flow: bool | None = None  # None: the PartialDynamics' own
+  source_observed: bool = True  # as StepItem's: a rollout's later sources are predictions
 
 
 @dataclasses.dataclass

@@ -24,7 +24,7 @@ def item_figures(predictor, bench, name: str) -> dict:
   from geometry.camera import backproject
   from geometry.object_motion import fit_object_motion
   from p3sim_jax.eval.partial_scores import masked_psnr
-  from p3sim_jax.simulator.composite import carry_unknown
+  from p3sim_jax.simulator.composite import carry_unknown, with_splat_fallback
 
   item = bench.load(name)
   inp = item.inputs
@@ -55,7 +55,10 @@ def item_figures(predictor, bench, name: str) -> dict:
   # Gamma's composited pixels, as PartialDynamics passes them to carry_unknown (none without its colour)
   gamma_pixels = np.zeros(unknown.shape, bool)
   if cfg.renders_rgb:
-    gamma_pixels = rgb_evidence(gamma, predictor.simulator.vocab.patch_size, cfg.evidence_rule()).pixels
+    ev = rgb_evidence(gamma, predictor.simulator.vocab.patch_size, cfg.evidence_rule())
+    gamma_pixels = ev.pixels
+    if cfg.composite_fallback == "splat":
+      gamma_pixels = with_splat_fallback(ev.image, ev.pixels, gamma, source, inp.target_pose, res.known)[1]
   for k, f in flows.items():
     if k != "true":
       out[f"{k}_flow_error_px"] = float(np.mean(np.linalg.norm((f - flows["true"])[unknown], axis=-1)))
