@@ -20,7 +20,7 @@ from geometry.conditioning import HIT_NOTHING, HIT_SURFACE, HIT_UNDERSURFACE, HI
 from geometry.splat_fallback import splat_fallback as _splat_fallback
 from p3sim_jax.simulator import SimulatorConfig
 from p3sim_jax.simulator.composite import with_splat_fallback
-from p3sim_jax.simulator.frame import Frame
+from p3sim_jax.simulator.frame import Frame, compose_motions
 from tests.fixtures import tiny_sim
 
 
@@ -165,11 +165,31 @@ def test_the_simulator_adds_the_splat_exactly_on_the_fallback_pixels(clip):
   np.testing.assert_array_equal(on.rgb[0][~pixels], off.rgb[0][~pixels])
 
 
-def test_a_rollout_splats_only_its_observed_first_frame(clip):
+def test_a_rollout_splats_its_observed_first_frame_with_the_motions_since(clip):
   base = tiny_sim.tiny_simulator()
   fields = {**base.config.__dict__, "rgb_evidence": "geometry", "composite": "observed", "composite_fallback": "splat"}
   sim = type(base)(base.sampler, base.vocab, base.codecs, SimulatorConfig(**fields))
-  run = sim.start(tiny_sim.first_frame(clip))
-  assert run.next_item(clip.poses[1], clip.motions(0, 1)).source_observed
+  first = tiny_sim.first_frame(clip)
+  run = sim.start(first)
+  step1 = run.next_item(clip.poses[1], clip.motions(0, 1))
+  assert step1.observation.frame is run.frames[0] and step1.source is run.frames[0]
   run.step(clip.poses[1], clip.motions(0, 1), key=3)
-  assert not run.next_item(clip.poses[2], clip.motions(1, 2)).source_observed  # frame 1 is Psi's
+  step2 = run.next_item(clip.poses[2], clip.motions(1, 2))
+  assert step2.source is run.frames[1] and step2.observation.frame is run.frames[0]  # frame 1 is Psi's
+  want = clip.motions(0, 2)
+  assert sorted(step2.observation.motions) == sorted(want)
+  for label, m in want.items():
+    np.testing.assert_allclose(step2.observation.motions[label], m, atol=1e-9)
+  with pytest.raises(ValueError, match="observation"):
+    sim.step_many([dataclasses.replace(step2, observation=first)])
+
+
+def test_composed_motions_are_known_only_where_both_spans_know_them():
+  a, b = np.eye(4), np.eye(4)
+  a[:3, 3], b[:3, 3] = (1.0, 0.0, 0.0), (0.0, 2.0, 0.0)
+  assert compose_motions(None, None) is None
+  assert compose_motions({1: a}, None) == {1: a}
+  assert sorted(compose_motions(None, {1: a, 2: b})) == [1, 2]
+  both = compose_motions({1: a, 2: a}, {1: b, 3: b})
+  assert sorted(both) == [1]  # 2 is unknown in the later span, 3 in the earlier
+  np.testing.assert_allclose(both[1][:3, 3], (1.0, 2.0, 0.0))

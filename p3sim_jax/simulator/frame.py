@@ -54,3 +54,13 @@ def check_frame(rgb, depth, K, pose, seg=None, *, size: int | None = None, name:
 def check_motions(motions, name: str = "motions"):
   """{int label: SE(3)} or None; a non-SE(3) motion is a ValueError naming its label."""
   return validation.check_motions(motions, name)
+
+
+def compose_motions(earlier: dict | None, later: dict | None) -> dict | None:
+  """World motions over two consecutive spans ({label: SE(3)}, absent labels unknown; None: a
+  static scene) -> over both: a label's motion is known only where it is known in both."""
+  if later is None:
+    return earlier
+  if earlier is None:
+    return dict(later)
+  return {label: later[label] @ m for label, m in earlier.items() if label in later}

@@ -42,10 +42,10 @@ from p3sim_jax.sampling.keys import as_key
 from p3sim_jax.sequence import Segment, build_prompt
 from p3sim_jax.simulator.composite import carry_unknown, covisible_composite, with_splat_fallback
 from p3sim_jax.simulator.fill import fill_decoded, median_smoothed, snap_static
-from p3sim_jax.simulator.frame import Frame, check_frame
+from p3sim_jax.simulator.frame import Frame, check_frame, compose_motions
 from p3sim_jax.simulator.prompt import SlotLayout
-from p3sim_jax.simulator.simulator import Simulator, check_rendered_rgb, split_step_key
-from p3sim_jax.simulator.types import PartialItem, PartialPrompt, PartialStepResult, PointPrompt
+from p3sim_jax.simulator.simulator import Simulator, check_observation, check_rendered_rgb, split_step_key
+from p3sim_jax.simulator.types import Observation, PartialItem, PartialPrompt, PartialStepResult, PointPrompt
 
 
 def check_points(points: PointPrompt | None, source: Frame) -> PointPrompt | None:
@@ -201,15 +201,15 @@ class PartialDynamics:
     context_keep=None,
     conditioning: Conditioning | None = None,
     sample_flow: bool | None = None,
-    source_observed: bool = True,
+    observation: Observation | None = None,
   ) -> PartialStepResult:
     """One partial-dynamics step (module docstring). known: {label: SE(3)} of the labels whose
     motion is given (background static unless given); points: PointPrompt; deformable: labels
     that have no SE(3) (an error if given one). context_keep: (G, G) bool, the source patches
     shown (default all; amodal completion hides the removed object's). conditioning: Gamma's
     output when the caller made it. sample_flow: query the flow of the other patches (default:
-    the instance's). source_observed: False where the source is an earlier prediction (then
-    composite_fallback="splat" does not splat it)."""
+    the instance's). observation: the observed frame composite_fallback="splat" splats, with the
+    known motions since (default: the source; a rollout's later sources are predictions)."""
     item = PartialItem(
       source,
       target_pose,
@@ -220,7 +220,7 @@ class PartialDynamics:
       context_keep,
       conditioning,
       sample_flow,
-      source_observed,
+      observation,
     )
     return self.step_many([item], num_samples=num_samples)[0]
 
@@ -244,6 +244,7 @@ class PartialDynamics:
       raise ValueError(f"conditioning is {cond.depth.shape}, the source frame {source.size}")
     if cond is not None:
       check_rendered_rgb(sim.config, cond)
+    check_observation(item.observation, source, known, sim.image_size)  # used after sampling
     return source, target_pose, known, points, as_key(item.key)
 
   def _check_items(self, items: Sequence[PartialItem]) -> list:
@@ -352,8 +353,9 @@ class PartialDynamics:
         pred_flow = snap_static(pred_flow, fgrid, zero_flow_codes(flow.shape[:2]), patch)
       pred_flow = fill_decoded(pred_flow, fgrid, patch, flow, flow_known)
       image, pixels = (ev.image, ev.pixels) if ev is not None else (None, None)
-      if cfg.composite_fallback == "splat" and item.source_observed:
-        image, pixels = with_splat_fallback(image, pixels, cond, source, target_pose, known)
+      if cfg.composite_fallback == "splat":
+        obs = check_observation(item.observation, source, known, sim.image_size)
+        image, pixels = with_splat_fallback(image, pixels, cond, obs.frame, target_pose, obs.motions)
       if cfg.composite != "none":
         rgb = covisible_composite(
           rgb, depth, image, pixels, cond.beyond, cfg.composite_blend, cfg.hidden_gate_tol, cfg.composite_seam
@@ -388,11 +390,14 @@ class PartialDynamics:
     points_per_step = points_per_step or [None] * len(target_poses)
     if not len(target_poses) == len(known_per_step) == len(points_per_step):
       raise ValueError("target_poses, known_per_step and points_per_step must have one entry per step")
-    frame, outs = first, []
+    frame, outs, since_first = first, [], None  # the known motions, first frame -> latest
     for i, (pose, known, pts) in enumerate(zip(target_poses, known_per_step, points_per_step)):
+      step_known = {0: np.eye(4), **(known or {})}  # check_known's: the background static unless given
+      observation = Observation(first, compose_motions(since_first, step_known))
       out = self.step(
-        frame, pose, known, pts, deformable=deformable, key=jax.random.fold_in(base, i), source_observed=i == 0
+        frame, pose, known, pts, deformable=deformable, key=jax.random.fold_in(base, i), observation=observation
       )
+      since_first = observation.motions
       outs.append(out)
       frame = out.frame(0, first.K)
     return outs

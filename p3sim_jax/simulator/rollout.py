@@ -19,8 +19,8 @@ from __future__ import annotations
 import jax
 
 from geometry import SceneMemory, validation
-from p3sim_jax.simulator.frame import Frame, check_frame, check_motions
-from p3sim_jax.simulator.types import StepItem
+from p3sim_jax.simulator.frame import Frame, check_frame, check_motions, compose_motions
+from p3sim_jax.simulator.types import Observation, StepItem
 
 
 class Rollout:
@@ -33,6 +33,7 @@ class Rollout:
     self.memory = SceneMemory(cfg.memory)
     self.memory.integrate(first.depth, first.K, first.pose, first.seg, None, rgb=self._colour(first))
     self.frames: list[Frame] = [first]
+    self.motions_since_first = None  # the objects' world motions, first frame -> latest (None: static)
     self.results = []
 
   def _colour(self, frame: Frame):
@@ -53,15 +54,17 @@ class Rollout:
     if self.simulator.config.conditioning == "memory":
       cond = self.memory.geometrize(target_pose, motions, beyond_hidden=self.simulator.config.beyond_hidden)
     anchor = self.frames[0].rgb if self.uses_anchor else None
-    observed = len(self.frames) == 1  # later steps start from a prediction
+    # The splat fallback's frame: the observed first one (the later sources are Psi's frames).
+    observation = Observation(self.frames[0], compose_motions(self.motions_since_first, motions))
     return StepItem(
-      self.frames[-1], target_pose, motions, key=key, anchor_rgb=anchor, conditioning=cond, source_observed=observed
+      self.frames[-1], target_pose, motions, key=key, anchor_rgb=anchor, conditioning=cond, observation=observation
     )
 
   def accept(self, item: StepItem, out, keep: int = 0) -> None:
     """Continue with sample `keep` of the step `item` predicted: into the memory and the frames."""
     frame = Frame(out.rgb[keep], out.depth[keep], item.source.K, item.target_pose, out.seg)
     self.memory.integrate(frame.depth, frame.K, frame.pose, frame.seg, item.motions, rgb=self._colour(frame))
+    self.motions_since_first = compose_motions(self.motions_since_first, item.motions)
     self.frames.append(frame)
     self.results.append(out)
 

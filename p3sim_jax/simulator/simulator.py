@@ -43,7 +43,7 @@ from p3sim_jax.simulator.labels import target_labels
 from p3sim_jax.simulator.prompt import SlotLayout, step_prompt
 from p3sim_jax.simulator.readout import mean_latents
 from p3sim_jax.simulator.rollout import Rollout
-from p3sim_jax.simulator.types import PreparedStep, StepItem, StepResult
+from p3sim_jax.simulator.types import Observation, PreparedStep, StepItem, StepResult
 
 log = logging.getLogger(__name__)
 CODEC_FIELDS = ("modality", "patch", "n_codes", "codebook_size", "encode", "decode")
@@ -61,6 +61,18 @@ def check_rendered_rgb(config: SimulatorConfig, cond: Conditioning) -> None:
       f"composite={config.composite!r} needs a conditioning with what lies behind hidden space "
       "(geometrize(..., beyond_hidden=True) or SceneMemory.geometrize(..., beyond_hidden=True))"
     )
+
+
+def check_observation(obs: Observation | None, source: Frame, motions, size: int) -> Observation:
+  """A step's checked Observation (StepItem / PartialItem.observation): None is the source
+  frame with the step's motions."""
+  if obs is None:
+    return Observation(source, motions)
+  if not isinstance(obs, Observation) or not isinstance(obs.frame, Frame):
+    raise ValueError(f"observation must be an Observation of a Frame, got {type(obs).__name__}")
+  f = obs.frame
+  frame = check_frame(f.rgb, f.depth, f.K, f.pose, f.seg, size=size, name="observation")
+  return Observation(frame, check_motions(obs.motions, "observation motions"))
 
 
 def check_codecs(codecs: Mapping, vocab: Vocabulary, need: tuple[str, ...]) -> dict:
@@ -283,7 +295,8 @@ class Simulator:
       raise ValueError(f"conditioning is {cond.depth.shape}, the source frame {source.size}")
     if cond is not None:
       check_rendered_rgb(self.config, cond)
-    return source, target_pose, motions, anchor_rgb, cond, as_key(item.key)
+    obs = check_observation(item.observation, source, motions, self.image_size)
+    return source, target_pose, motions, anchor_rgb, cond, as_key(item.key), obs
 
   def _check_items(self, items: Sequence[StepItem]) -> list:
     if not items:
@@ -305,7 +318,7 @@ class Simulator:
     checked = self._check_items(items)
     rows = max(len(items), int(pad_to))
     conds, geometry_s = [], []
-    for source, target_pose, motions, _, cond, _ in checked:
+    for source, target_pose, motions, _, cond, *_ in checked:
       t0 = time.perf_counter()
       conds.append(cond if cond is not None else self.condition(source, target_pose, motions))
       geometry_s.append(time.perf_counter() - t0)
@@ -316,7 +329,7 @@ class Simulator:
     renders = [rgb_evidence(c, vocab.patch_size, cfg.evidence_rule()) if cfg.renders_rgb else None for c in conds]
     rgb_frames = [
       np.stack(([] if a is None else [a]) + [s.rgb] + ([ev.image] if evidence else []))
-      for (s, _, _, a, _, _), ev in zip(checked, renders)
+      for (s, _, _, a, *_), ev in zip(checked, renders)
     ]
     rgbs = self.encode_many("rgb", rgb_frames, rows * (1 + int(evidence)))
     depth_frames = 1 + int(cfg.use_sparse_depth)
@@ -329,16 +342,9 @@ class Simulator:
     encode_s = time.perf_counter() - t0
 
     out, patch = [], vocab.patch_size
-    for item, (
-      source,
-      target_pose,
-      motions,
-      anchor_rgb,
-      _,
-      key,
-    ), cond, ev, rgb_codes, depth_codes, flow_codes, g_s in zip(
-      items, checked, conds, renders, rgbs, depths, flows, geometry_s
-    ):
+    per_item = zip(checked, conds, renders, rgbs, depths, flows, geometry_s)
+    for (source, target_pose, motions, anchor_rgb, _, key, observation), cond, ev, *codes, g_s in per_item:
+      rgb_codes, depth_codes, flow_codes = codes
       rng, sample_key = split_step_key(key)
       sp = step_prompt(
         vocab,
@@ -356,7 +362,7 @@ class Simulator:
         rgb_valid=ev.patches if evidence else None,
       )
       timings = dict(geometry=g_s, encode=encode_s)
-      out.append(PreparedStep(source, target_pose, motions, cond, sp, sample_key, timings, ev, item.source_observed))
+      out.append(PreparedStep(source, target_pose, motions, cond, sp, sample_key, timings, ev, observation))
     return out
 
   def step(
@@ -416,8 +422,9 @@ class Simulator:
       depth = median_smoothed(depth, given[1], cfg.depth_median_px)
       if cfg.composite != "none":
         image, pixels = prep.rgb_evidence.image, prep.rgb_evidence.pixels
-        if cfg.composite_fallback == "splat" and prep.source_observed:
-          image, pixels = with_splat_fallback(image, pixels, cond, prep.source, prep.target_pose, prep.motions)
+        if cfg.composite_fallback == "splat":
+          obs = prep.observation
+          image, pixels = with_splat_fallback(image, pixels, cond, obs.frame, prep.target_pose, obs.motions)
         rgb = covisible_composite(
           rgb, depth, image, pixels, cond.beyond, cfg.composite_blend, cfg.hidden_gate_tol, cfg.composite_seam
         )

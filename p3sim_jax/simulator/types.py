@@ -38,6 +38,16 @@ class StepResult:
 
 
 @dataclasses.dataclass(frozen=True)
+class Observation:
+  """An observed frame and its objects' world motions from its time to a step's target
+  ({label: SE(3)}, absent labels unknown; None: a static scene): the frame that
+  composite_fallback="splat" splats into the target (geometry.splat_fallback)."""
+
+  frame: Frame
+  motions: dict | None = None
+
+
+@dataclasses.dataclass(frozen=True)
 class StepItem:
   """One step of a batch (`Simulator.step_many`): the arguments of `Simulator.step`."""
 
@@ -47,9 +57,10 @@ class StepItem:
   key: Any = 0  # int seed or scalar PRNG key
   anchor_rgb: np.ndarray | None = None
   conditioning: Conditioning | None = None
-  # The source frame is an observation (not a rollout's earlier prediction, whose pixels and
-  # depth are partly Psi's): only then does composite_fallback="splat" splat its pixels.
-  source_observed: bool = True
+  # What composite_fallback="splat" splats. None: the source frame, with the step's motions. A
+  # rollout's later sources are Psi's frames (pixels and depth partly predicted): it passes its
+  # observed first frame, with the motions since.
+  observation: Observation | None = None
 
 
 @dataclasses.dataclass
@@ -66,7 +77,7 @@ class PreparedStep:
   # Gamma's RGB under the config's evidence rule, when the step renders RGB (its prompt's
   # rgb_sparse and the composite readout both use it)
   rgb_evidence: RgbEvidence | None = None
-  source_observed: bool = True  # StepItem.source_observed
+  observation: Observation | None = None  # StepItem.observation, resolved (None: no colour rendered)
 
 
 @dataclasses.dataclass(frozen=True)
@@ -89,7 +100,7 @@ class PartialItem:
   context_keep: np.ndarray | None = None  # (G, G) bool source patches shown (None: all)
   conditioning: Conditioning | None = None
   sample_flow: bool | None = None  # None: the PartialDynamics' own
-  source_observed: bool = True  # as StepItem's: a rollout's later sources are predictions
+  observation: Observation | None = None  # as StepItem's (a partial rollout passes its first frame)
 
 
 @dataclasses.dataclass
