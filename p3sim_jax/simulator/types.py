@@ -77,7 +77,7 @@ class PreparedStep:
   # Gamma's RGB under the config's evidence rule, when the step renders RGB (its prompt's
   # rgb_sparse and the composite readout both use it)
   rgb_evidence: RgbEvidence | None = None
-  observation: Observation | None = None  # StepItem.observation, resolved (None: no colour rendered)
+  observation: Observation | None = None  # StepItem.observation resolved (None there: the source, the step's motions)
 
 
 @dataclasses.dataclass(frozen=True)
