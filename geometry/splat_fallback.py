@@ -10,6 +10,7 @@ the first hit is hidden space, Gamma can show the observed surface behind it
 
     pixels, rgb = splat_fallback(rgb, depth, K, pose, seg, target_pose, motions, cond, shown)
     pixels, rgb = splat_fallback(..., shown, beyond=cond.beyond)   # also in front of what is behind hidden space
+    pixels, rgb = composite_fallback(rgb, depth, K, pose, seg, target_pose, motions, cond)  # the composite's rule
 """
 
 from __future__ import annotations
@@ -71,3 +72,11 @@ def splat_fallback(
   if beyond is not None:
     pixels |= beyond.valid & lands & (warp.depth < (1 - z_tol) * beyond.depth)
   return pixels, warp.rgb
+
+
+def composite_fallback(rgb, depth, K, pose, seg, target_pose, motions, cond: Conditioning):
+  """splat_fallback by the rule of the simulator's composite (composite_fallback="splat"): on every
+  pixel Gamma does not colour itself (neither rgb_valid nor, with cond.beyond, the observed surface
+  behind hidden space), and where the splat lies in front of that surface behind."""
+  shown = np.asarray(cond.rgb_valid, bool) | (cond.beyond.valid if cond.beyond is not None else False)
+  return splat_fallback(rgb, depth, K, pose, seg, target_pose, motions, cond, shown, cond.beyond)

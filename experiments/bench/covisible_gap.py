@@ -11,10 +11,11 @@ case:
    evidence pixels, under the default EvidenceRule, nor, composite="observed", the observed surface behind hidden space), by
    Gamma's first hit there (geometry.conditioning.HIT_*), and the warp's PSNR on them.
 3. With --predictions: the prediction's PSNR (pooled over the case's pixels) on every, the
-   covisible and the disoccluded pixels, and the same with the point-splat fallback
-   (geometry.splat_fallback: the source's splat on those uncoloured pixels
-   where it has one, the first hit is not an object of unknown motion, and, where Gamma hits a
-   surface, the splat's depth agrees with Gamma's, 3%) pasted on the saved 8-bit PNGs: what
+   covisible and the disoccluded pixels, and the same with the composite's point-splat fallback
+   (geometry.splat_fallback.composite_fallback: the source's splat on the pixels Gamma does not
+   colour itself where it has one, the first hit is not an object of unknown motion, and, where
+   Gamma hits a surface, the splat's depth agrees with Gamma's, 3%; and in front of the surface
+   behind hidden space) pasted on the saved 8-bit PNGs: what
    SimulatorConfig.composite_fallback="splat" adds to predictions made without it (on
    predictions made with it, nothing).
 Prints a table; the last line is JSON.

@@ -21,10 +21,10 @@ def item_figures(item, prediction: np.ndarray | None) -> dict:
   colour where both colour a covisible pixel), warp_rest (the warp on the covisible pixels the
   composite leaves), covisible_px, rest_px, rest_<kind>_px (by Gamma's first hit); with a
   prediction also pred_<region> / splat_<region> (region all, covisible, disoccluded: as is,
-  and with the point-splat fallback, geometry.splat_fallback, pasted on it), fallback_px, pixels."""
+  and with the composite's point-splat fallback, geometry.splat_fallback.composite_fallback, pasted on it), fallback_px, pixels."""
   from geometry import EvidenceRule, geometrize, rgb_evidence
   from geometry.forward_warp import forward_warp
-  from geometry.splat_fallback import splat_fallback
+  from geometry.splat_fallback import composite_fallback
 
   i, target = item.inputs, item.target_rgb
   cond = geometrize(
@@ -54,8 +54,8 @@ def item_figures(item, prediction: np.ndarray | None) -> dict:
   for k, name in enumerate(KINDS):
     out[f"rest_{name}_px"] = int((rest & (cond.hit_kind == k)).sum())
   if prediction is not None:
-    fallback, splat = splat_fallback(
-      i.source_rgb[0], i.source_depth[0], i.K, i.source_poses[0], i.source_seg, i.target_pose, i.motions, cond, shown
+    fallback, splat = composite_fallback(
+      i.source_rgb[0], i.source_depth[0], i.K, i.source_poses[0], i.source_seg, i.target_pose, i.motions, cond
     )
     splat = np.where(fallback[..., None], splat, prediction)
     every = np.ones(cov.shape, bool)

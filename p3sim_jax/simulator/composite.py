@@ -30,7 +30,7 @@ from scipy import ndimage
 from geometry.conditioning import BeyondHidden, Conditioning
 from geometry.forward_warp import flow_warp
 from geometry.rgb_evidence import close_gaps, nearest_fill
-from geometry.splat_fallback import splat_fallback
+from geometry.splat_fallback import composite_fallback
 from p3sim_jax.simulator.config import SEAMS
 
 
@@ -115,15 +115,14 @@ def covisible_composite(
 def with_splat_fallback(
   image: np.ndarray, pixels: np.ndarray, cond: Conditioning, source, target_pose, motions
 ) -> tuple[np.ndarray, np.ndarray]:
-  """Gamma's composited (image, pixels) with the source Frame's point splat (geometry.splat_fallback)
-  wherever Gamma itself colours no pixel (not rgb_valid), the splat lands and agrees with Gamma:
+  """Gamma's composited (image, pixels) with the source Frame's point splat
+  (geometry.splat_fallback.composite_fallback) wherever Gamma itself colours no pixel (not rgb_valid), the splat lands and agrees with Gamma:
   on pixels the composite would leave to Psi although the source sees them, and on the
   silhouette gaps the evidence rule closes (`pixels` off rgb_valid), whose nearest colour is
   often the far side of the edge. Of the pixels behind hidden space that composite="observed"
   shows, those where the splat lies in front of the surface behind."""
-  shown = np.asarray(cond.rgb_valid, bool) | (cond.beyond.valid if cond.beyond is not None else False)
-  extra, splat = splat_fallback(
-    source.rgb, source.depth, source.K, source.pose, source.seg, target_pose, motions, cond, shown, cond.beyond
+  extra, splat = composite_fallback(
+    source.rgb, source.depth, source.K, source.pose, source.seg, target_pose, motions, cond
   )
   return np.where(extra[..., None], splat, image).astype(np.float32), np.asarray(pixels, bool) | extra
 

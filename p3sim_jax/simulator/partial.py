@@ -244,8 +244,8 @@ class PartialDynamics:
       raise ValueError(f"conditioning is {cond.depth.shape}, the source frame {source.size}")
     if cond is not None:
       check_rendered_rgb(sim.config, cond)
-    check_observation(item.observation, source, known, sim.image_size)  # used after sampling
-    return source, target_pose, known, points, as_key(item.key)
+    observation = check_observation(item.observation, source, known, sim.image_size)
+    return source, target_pose, known, points, observation, as_key(item.key)
 
   def _check_items(self, items: Sequence[PartialItem]) -> list:
     if not items:
@@ -277,7 +277,7 @@ class PartialDynamics:
     evidence = cfg.rgb_evidence == "geometry"
 
     geo = []  # per item: (cond, flow, flow_known, flow_ev, depth_ev, rgb evidence, seconds)
-    for item, (source, target_pose, known, points, _) in zip(items, checked):
+    for item, (source, target_pose, known, points, *_) in zip(items, checked):
       t0 = time.perf_counter()
       cond = item.conditioning if item.conditioning is not None else sim.condition(source, target_pose, known)
       flow, flow_known, point_patches = point_flow(source, target_pose, cond, points, patch)
@@ -343,8 +343,8 @@ class PartialDynamics:
       return sim.encode("flow", np.zeros((1, *shape, 2), np.float32))[0]
 
     outs = []
-    for item, (source, target_pose, known, points, _), pp, part, geo_i, rgb, depth, dgrid, pred_flow, fgrid in zip(
-      items, checked, prompts, parts, geo, rgbs, depths, depth_grids, flows, flow_grids
+    for (source, target_pose, known, points, obs, _), pp, part, geo_i, rgb, depth, dgrid, pred_flow, fgrid in zip(
+      checked, prompts, parts, geo, rgbs, depths, depth_grids, flows, flow_grids
     ):
       cond, flow, flow_known, _, _, ev, geometry_s = geo_i
       depth = fill_decoded(depth, dgrid, patch, cond.depth[..., None], cond.depth_valid)[..., 0]  # exact where given
@@ -354,7 +354,6 @@ class PartialDynamics:
       pred_flow = fill_decoded(pred_flow, fgrid, patch, flow, flow_known)
       image, pixels = (ev.image, ev.pixels) if ev is not None else (None, None)
       if cfg.composite_fallback == "splat":
-        obs = check_observation(item.observation, source, known, sim.image_size)
         image, pixels = with_splat_fallback(image, pixels, cond, obs.frame, target_pose, obs.motions)
       if cfg.composite != "none":
         rgb = covisible_composite(
@@ -392,8 +391,7 @@ class PartialDynamics:
       raise ValueError("target_poses, known_per_step and points_per_step must have one entry per step")
     frame, outs, since_first = first, [], None  # the known motions, first frame -> latest
     for i, (pose, known, pts) in enumerate(zip(target_poses, known_per_step, points_per_step)):
-      step_known = {0: np.eye(4), **(known or {})}  # check_known's: the background static unless given
-      observation = Observation(first, compose_motions(since_first, step_known))
+      observation = Observation(first, compose_motions(since_first, check_known(known, first, deformable)))
       out = self.step(
         frame, pose, known, pts, deformable=deformable, key=jax.random.fold_in(base, i), observation=observation
       )
