@@ -72,9 +72,13 @@ QS_ROWS = paper:psi_paper:none:none:sample:false:none evidence_only:psi_paper:ge
 	full:psi:geometry:covisible:sample:false:none composite_only_best:psi_paper:none:observed:mean:true:splat \
 	best:psi:geometry:observed:mean:true:splat
 row = $(word $(1),$(subst :, ,$(2)))
+# The paper's data for psi_paper: image-flow tokens and no rendered evidence, in stores of its own.
+PAPER_DATA = --config.data.flow_reference=image --config.data.rgb_evidence=False
 quickstart-rows: quickstart
-	$(PY) -m experiments.pretrain --config $(QS_CFG) --workdir $(WORKDIR)/psi_paper --cpu_devices=1 $(QS_STORES) \
-		--config.data.rgb_evidence=False
+	$(call QS_PREPROCESS,heldout_clips,heldout_store_paper,$(PAPER_DATA))
+	$(call QS_PREPROCESS,clips,store_paper,$(PAPER_DATA))
+	$(PY) -m experiments.pretrain --config $(QS_CFG) --workdir $(WORKDIR)/psi_paper --cpu_devices=1 \
+		--config.data.store=$(WORKDIR)/store_paper --config.heldout.store=$(WORKDIR)/heldout_store_paper $(PAPER_DATA)
 	$(foreach p,copy_source warp_bgfill,$(QS_ROWS_EVAL) --predictor $(p) --out $(WORKDIR)/rows/$(p) &&) true
 	test -f $(WORKDIR)/rows/codec_ceiling/aggregate.json || ( \
 		$(PY) -m experiments.bench.codec_ceiling --codec $(WORKDIR)/hlq_rgb/codec --clips $(WORKDIR)/heldout_clips \
@@ -127,7 +131,8 @@ world-eval:
 
 # The target-RGB rows of docs/results.md §2 at the recipe's budget, on its benchmark (24 items) plus the
 # partial-dynamics cases (16 items): the settings of QS_ROWS that use the recipe's Psi (trained with the
-# rendered evidence); `make world-rows-paper` trains the second Psi (data.rgb_evidence=False, 1,500
+# rendered evidence); `make world-rows-paper` builds stores of the paper's data (image-flow tokens, no
+# renders: PAPER_DATA), trains the second Psi on them (1,500
 # steps: 65-110 minutes here, by load) and scores the four rows that use it (~6 minutes).
 # copy_source, warp_bgfill and the RGB codec's ceiling are scored on the same 40 items.
 WORLD_ROWS_EVAL = $(PY) -m experiments.evaluate --benchmark synthetic --data $(WORLD)/eval_data \
@@ -146,9 +151,15 @@ world-rows: setup
 		$(WORLD_ROWS_EVAL) --predictions $(WORLD)/rows/codec_ceiling_predictions --out $(WORLD)/rows/codec_ceiling )
 	$(foreach r,$(foreach x,$(QS_ROWS),$(if $(findstring :psi_paper:,$(x)),,$(x))),\
 		$(call WORLD_ROW,$(subst :psi:,:psi_$(SIZE):,$(r))) &&) true
+WORLD_PREPROCESS = $(PY) -m experiments.preprocess --config $(WORLD_CFG) --clips $(WORLD)/$(1) --out $(WORLD)/$(2) \
+	$(foreach c,$(WORLD_CODECS),--codec $(c)) --shard 0/2 $(3) & pid=$$!; \
+	$(PY) -m experiments.preprocess --config $(WORLD_CFG) --clips $(WORLD)/$(1) --out $(WORLD)/$(2) \
+	$(foreach c,$(WORLD_CODECS),--codec $(c)) --shard 1/2 $(3) && wait $$pid
 world-rows-paper: setup
+	$(call WORLD_PREPROCESS,heldout_clips,heldout_store_paper,$(PAPER_DATA))
+	$(call WORLD_PREPROCESS,clips,store_paper,$(PAPER_DATA))
 	$(PY) -m experiments.pretrain --config $(WORLD_CFG):$(SIZE) --workdir $(WORLD)/psi_$(SIZE)_paper --cpu_devices=1 \
-		--config.data.store=$(WORLD)/store --config.heldout.store=$(WORLD)/heldout_store --config.data.rgb_evidence=False
+		--config.data.store=$(WORLD)/store_paper --config.heldout.store=$(WORLD)/heldout_store_paper $(PAPER_DATA)
 	$(foreach r,$(foreach x,$(QS_ROWS),$(if $(findstring :psi_paper:,$(x)),$(x))),\
 		$(call WORLD_ROW,$(subst :psi_paper:,:psi_$(SIZE)_paper:,$(r))) &&) true
 

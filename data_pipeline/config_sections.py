@@ -68,6 +68,11 @@ def data_config(*, store: str = "runs/quickstart/store", global_batch: int = 16,
       # experiments.preprocess: also store flow over 2..flow_gaps frames (clips whose geometry
       # gives it); modes with flow then draw their gaps from the regimes below, up to this.
       flow_gaps=1,
+      # What the flow codes are relative to (geometry.flow_reference): "image", the paper's image
+      # flow; "static", the flow minus that of a still world (the camera's share, from the depth
+      # and poses), so zero codes mean "still in the world". The store, the training sequences
+      # and the simulator (simulator.flow_reference) must agree; each checks.
+      flow_reference="image",
       # Target-RGB evidence rendered by Gamma (data_pipeline/rgb_render.py): experiments.
       # preprocess stores it over gaps 1..flow_gaps, and modes with an `rgb_evidence`
       # (source slot, target slot) pair give Psi those codes on the patches Gamma renders

@@ -18,6 +18,7 @@ from __future__ import annotations
 import numpy as np
 
 from geometry.conditioning import reproject_flow
+from geometry.flow_reference import static_flow
 
 
 def can_compute(clip, static: bool = False) -> bool:
@@ -49,3 +50,11 @@ def flow_between(clip, t0: int, t1: int, static: bool = False) -> tuple[np.ndarr
   else:
     motions, seg = None, np.zeros(depth.shape, np.int32)  # static scene
   return reproject_flow(depth, valid, seg, np.asarray(clip.K, np.float64), clip.poses[t0], clip.poses[t1], motions)
+
+
+def static_flow_between(clip, t0: int, t1: int) -> tuple[np.ndarray, np.ndarray] | None:
+  """(flow, valid) of frame t0's pixels held still in the world, into frame t1
+  (geometry.flow_reference.static_flow), or None for a clip without depth or poses."""
+  if clip.depth is None or clip.poses is None or clip.K is None:
+    return None
+  return static_flow(clip.depth[t0], np.asarray(clip.K, np.float64), clip.poses[t0], clip.poses[t1])

@@ -28,6 +28,7 @@ from data_pipeline import clip_format
 from data_pipeline.reference_codec import ReferenceCodec
 from data_pipeline.store_integrity import missing_shards, verify_clip
 from data_pipeline.token_store import RENDER, StoreWriter, flow_array, make_plan, render_array
+from geometry.flow_reference import check_reference
 
 log = logging.getLogger(__name__)
 
@@ -140,10 +141,13 @@ def fit_flow(flow: np.ndarray, valid: np.ndarray | None, size: int) -> np.ndarra
   ).astype(np.float32)
 
 
-def gap_flows(clip: clip_format.Clip, frames: int, max_gap: int, size: int) -> dict[int, np.ndarray]:
+def gap_flows(
+  clip: clip_format.Clip, frames: int, max_gap: int, size: int, reference: str = "image"
+) -> dict[int, np.ndarray]:
   """{g: (frames - g, size, size, 2)} Gamma's flow over g = 1..max_gap frames, for the gaps the
   clip's geometry gives (data_pipeline.pair_flow; none for a clip without depth, poses or
-  object poses, which keeps its own adjacent flow)."""
+  object poses, which keeps its own adjacent flow). reference "static": relative to the static
+  flow (geometry.flow_reference)."""
   from data_pipeline.pair_flow import can_compute, flow_between
 
   out = {}
@@ -153,8 +157,32 @@ def gap_flows(clip: clip_format.Clip, frames: int, max_gap: int, size: int) -> d
     pairs = [flow_between(clip, t, t + g) for t in range(frames - g)]
     if any(p is None for p in pairs):
       break
-    out[g] = fit_flow(np.stack([f for f, _ in pairs]), np.stack([v for _, v in pairs]), size)
+    flows = [relative_flow(clip, t, t + g, f, v, reference) for t, (f, v) in enumerate(pairs)]
+    out[g] = fit_flow(np.stack(flows), np.stack([v for _, v in pairs]), size)
   return out
+
+
+def adjacent_flow(clip: clip_format.Clip, arrays: dict, frames: int, size: int, reference: str = "image") -> np.ndarray:
+  """(frames - 1, size, size, 2) the clip's own adjacent flow as fitted (reference "image"), or
+  relative to the static flow where the clip's depth and poses give it."""
+  if reference == "image" or clip.flow is None:
+    return arrays["flow"][: frames - 1]
+  valid = clip.flow_valid if clip.flow_valid is not None else np.ones(clip.flow.shape[:3], bool)
+  flows = [relative_flow(clip, t, t + 1, clip.flow[t], valid[t], reference) for t in range(frames - 1)]
+  return fit_flow(np.stack(flows), valid[: frames - 1], size)
+
+
+def relative_flow(clip: clip_format.Clip, t0: int, t1: int, flow: np.ndarray, valid: np.ndarray, reference: str):
+  """A clip-resolution flow from t0 to t1 in the store's reference (geometry.flow_reference)."""
+  from data_pipeline.pair_flow import static_flow_between
+  from geometry.flow_reference import relative_to_static
+
+  if reference == "image":
+    return flow
+  static = static_flow_between(clip, t0, t1)
+  if static is None:  # no depth or poses: the image flow (the static flow is undefined)
+    return flow
+  return relative_to_static(flow, valid, *static)
 
 
 def encode_frames(codec: Codec, x: np.ndarray, batch: int) -> np.ndarray:
@@ -218,6 +246,7 @@ def encode_clip(
   flow_gaps: int = 1,
   rgb_render: bool | dict = False,
   timings: dict | None = None,
+  flow_reference: str = "image",
 ) -> tuple[dict[str, np.ndarray], int, bool]:
   """The per-clip work of every engine (this loop, data_pipeline.distributed): fit, encode.
 
@@ -225,6 +254,8 @@ def encode_clip(
   codec (data_pipeline/rgb_render.py), where the clip's geometry gives it; a dict is the
   evidence rule's fields (geometry.EvidenceRule: gap_px, max_depth_jump; True: the default). timings: a dict
   that accumulates render_s / render_cpu_s (Gamma, wall / CPU), render_encode_s (the codec) and render_pairs.
+  flow_reference: "image" (the paper's flow) or "static" (relative to the static flow,
+  geometry.flow_reference; data.flow_reference).
   Returns ({store array: codes}, frames kept, whether the clip was truncated to max_frames).
   """
   arrays = fit_clip(clip, image_size)
@@ -237,8 +268,9 @@ def encode_clip(
   if "flow" in codecs and arrays["flow"] is not None and t > 1:
     # With flow_gaps > 1 the store is built for the simulator: Gamma's flow for every gap it
     # can give, gap 1 too; the clip's own adjacent flow only where Gamma's is not available.
-    gaps = gap_flows(clip, t, flow_gaps, image_size) if flow_gaps > 1 else {}
-    gaps.setdefault(1, arrays["flow"][: t - 1])
+    gaps = gap_flows(clip, t, flow_gaps, image_size, flow_reference) if flow_gaps > 1 else {}
+    if 1 not in gaps:
+      gaps[1] = adjacent_flow(clip, arrays, t, image_size, flow_reference)
     for g, f in gaps.items():
       codes[flow_array(g)] = encode_frames(codecs["flow"], f, batch)
   if rgb_render and arrays["depth"] is not None and t > 1:
@@ -269,12 +301,22 @@ def _render_rule(rgb_render: bool | dict):
 
 
 def store_plan(
-  names: list[str], codecs: Mapping[str, Codec], seq_cfg, max_frames: int, flow_gaps: int = 1, rgb_render: bool = False
+  names: list[str],
+  codecs: Mapping[str, Codec],
+  seq_cfg,
+  max_frames: int,
+  flow_gaps: int = 1,
+  rgb_render: bool = False,
+  flow_reference: str = "image",
 ) -> dict:
   """The store's plan.json for these clips and codecs (every engine writes the same store)."""
   modalities = {
     m: {"n_codes": c.n_codes, "codebook_size": c.codebook_size, "codec": c.identity} for m, c in codecs.items()
   }
+  if check_reference(flow_reference) != "image" and "flow" in modalities:
+    # Part of the plan: the codes of another reference mean another flow (an image-flow
+    # store's plan names none, as before the reference existed).
+    modalities["flow"]["reference"] = flow_reference
   if rgb_render:
     rgb = codecs["rgb"]
     # The rule is part of the plan: a store rendered under another rule does not match.
@@ -355,9 +397,11 @@ def preprocess(
   progress: Callable | None = None,
   flow_gaps: int = 1,
   rgb_render: bool | dict = False,
+  flow_reference: str = "image",
 ) -> Summary:
   """flow_gaps: G > 1 also stores flow over 2..G frames where a clip's geometry gives it.
-  rgb_render: also store Gamma's rendered RGB codes over gaps 1..G (data_pipeline.rgb_render)."""
+  rgb_render: also store Gamma's rendered RGB codes over gaps 1..G (data_pipeline.rgb_render).
+  flow_reference: the flow codes' reference (geometry.flow_reference; data.flow_reference)."""
   check_codecs(codecs, seq_cfg)
   i, n = shard
   if not 0 <= i < n:
@@ -373,7 +417,7 @@ def preprocess(
     max_frames = max(frames.values())
   if max_frames < 1:
     raise ValueError(f"max_frames must be >= 1, got {max_frames}")
-  plan = store_plan(names, codecs, seq_cfg, max_frames, flow_gaps, rgb_render)
+  plan = store_plan(names, codecs, seq_cfg, max_frames, flow_gaps, rgb_render, flow_reference)
   writer = StoreWriter(out, plan)
   mine = list(range(i, len(paths), n))
   summary = Summary(planned=len(paths), assigned=len(mine))
@@ -419,7 +463,7 @@ def preprocess(
       continue
     timings: dict = {}
     codes, t, truncated = encode_clip(
-      clip, codecs, seq_cfg.image_size, max_frames, batch, flow_gaps, rgb_render, timings
+      clip, codecs, seq_cfg.image_size, max_frames, batch, flow_gaps, rgb_render, timings, flow_reference
     )
     summary.render_pairs += int(timings.get("render_pairs", 0))
     summary.render_s += timings.get("render_s", 0.0)

@@ -28,6 +28,7 @@ from typing import Any
 import numpy as np
 
 from data_pipeline.allocator import allocate, is_feasible
+from geometry.flow_reference import check_reference
 from p3sim_jax.sequence.vocabulary import MODALITIES, Vocabulary
 
 log = logging.getLogger(__name__)
@@ -110,8 +111,10 @@ class SequenceRecipe:
     length: int,
     depth_before_rgb_prob: float = 0.5,
     rgb_evidence: bool = False,
+    flow_reference: str = "image",
   ):
     self.vocab, self.length = vocab, int(length)
+    self.flow_reference = check_reference(flow_reference)  # what the store's flow codes must be
     self.depth_before_rgb_prob = float(depth_before_rgb_prob)
     self.rgb_evidence = bool(rgb_evidence)
     for m in modes:
@@ -201,6 +204,7 @@ class SequenceRecipe:
       length or config.sequence.length,
       d.depth_before_rgb_prob,
       rgb_evidence=bool(d.get("rgb_evidence", False)),
+      flow_reference=str(d.get("flow_reference", "image")),
     )
 
   def _structure(self, m: Mode, f: int) -> Structure:

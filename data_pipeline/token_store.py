@@ -214,6 +214,7 @@ def make_plan(
         "codec": str(v["codec"]),
         "dtype": code_dtype(int(v["codebook_size"])),
         **({"rule": dict(v["rule"])} if "rule" in v else {}),
+        **({"reference": str(v["reference"])} if "reference" in v else {}),
       }
       for m, v in modalities.items()
     },
@@ -383,6 +384,8 @@ class TokenStore:
     self.flow_gaps = np.asarray(clips.get("flow_gaps", has_flow.astype(np.int64)), np.int64)
     # Longest gap of Gamma's rendered RGB per clip (0: none, e.g. a store built without it).
     self.render_gaps = np.asarray(clips.get("render_gaps", np.zeros(len(self.rows), np.int64)), np.int64)
+    # What the flow codes are relative to (geometry.flow_reference): a plan without one is image flow.
+    self.flow_reference = str(self.modalities.get("flow", {}).get("reference", "image"))
     self.layout = stored_arrays(self.modalities)
     self.names = [index["clip_names"][r] for r in self.rows]
     self._arrays = None

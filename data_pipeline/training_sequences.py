@@ -33,6 +33,12 @@ class SequenceBuilder:
         f"{store.path} holds no rgb_render arrays: rebuild it with experiments.preprocess and "
         f"--config.data.rgb_evidence=True (or train with --config.data.rgb_evidence=False)"
       )
+    if "flow" in store.modalities and store.flow_reference != recipe.flow_reference:
+      raise ValueError(
+        f"the token store {store.path} holds flow relative to {store.flow_reference!r}, but data.flow_reference is "
+        f"{recipe.flow_reference!r}: rebuild the store with experiments.preprocess under this config, or train "
+        f"with --config.data.flow_reference={store.flow_reference}"
+      )
     self.vocab = recipe.vocab
     # Per clip: which modalities it has, as a bitmask (3M clips must not cost 3M dicts).
     mods = list(store.modalities)

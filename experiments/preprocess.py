@@ -69,6 +69,7 @@ def main(argv):
     progress=tqdm,
     flow_gaps=int(config.data.get("flow_gaps", 1)),
     rgb_render=rgb_render_rule(config.data),
+    flow_reference=str(config.data.get("flow_reference", "image")),
   )
   d = summary.as_dict()
   verified = f" ({d['verified']} verified)" if VERIFY.value else ""

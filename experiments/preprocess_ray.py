@@ -50,6 +50,7 @@ def main(argv):
     batch=shared.BATCH.value,
     flow_gaps=int(config.data.get("flow_gaps", 1)),
     rgb_render=rgb_render_rule(config.data),
+    flow_reference=str(config.data.get("flow_reference", "image")),
     address=ADDRESS.value,
     progress=tqdm,
   )

@@ -38,9 +38,12 @@ INTENDED = {
 # The 7B now has the stand-in source's settings too (read only with data.source="synthetic_tokens").
 # Every config has data.rgb_evidence (Gamma's rendered target RGB in the training sequences);
 # the world_cpu recipe (and the quickstart built on it) turns it on for its simulator modes.
-_RULE = {"data.rgb_gap_px": 1, "data.rgb_depth_jump": 0.0}
+# Every config has data.flow_reference (geometry/flow_reference.py): the paper's image flow, except
+# the world_cpu recipe (and the quickstart), whose flow codes are relative to a still world.
+_RULE = {"data.rgb_gap_px": 1, "data.rgb_depth_jump": 0.0, "data.flow_reference": "image"}
 _RGB_EVIDENCE = {
   **_RULE,
+  "data.flow_reference": "static",
   "data.rgb_evidence": True,
   "data.modes.sim_step.rgb_evidence": [0, 1],
   "data.modes.anchor_step.rgb_evidence": [1, 2],

@@ -86,7 +86,14 @@ class EncodeClips:
         else:
           o = self.opts
           codes, frames, truncated = encode_clip(
-            clip, self.codecs, o["image_size"], o["max_frames"], o["batch"], o["flow_gaps"], o["rgb_render"]
+            clip,
+            self.codecs,
+            o["image_size"],
+            o["max_frames"],
+            o["batch"],
+            o["flow_gaps"],
+            o["rgb_render"],
+            flow_reference=o.get("flow_reference", "image"),
           )
           self.writer.write_clip(name, codes)
       for k, v in zip(out, (row, name, status, frames, truncated, reason)):
@@ -107,6 +114,7 @@ def preprocess_ray(
   batch: int = 16,
   flow_gaps: int = 1,
   rgb_render: bool = False,
+  flow_reference: str = "image",
   address: str | None = None,
   progress: Callable | None = None,
 ) -> RaySummary:
@@ -130,7 +138,7 @@ def preprocess_ray(
     if not readable:
       raise BadClipError(f"no readable clips under {clips_dir}")
     max_frames = max(readable.values())
-  plan = store_plan(names, codecs, seq_cfg, max_frames, flow_gaps, rgb_render)
+  plan = store_plan(names, codecs, seq_cfg, max_frames, flow_gaps, rgb_render, flow_reference)
   writer = StoreWriter(out, plan)
   done = writer.completed_rows()
   todo = [r for r in range(len(paths)) if r not in done]
@@ -148,6 +156,7 @@ def preprocess_ray(
       "batch": batch,
       "flow_gaps": flow_gaps,
       "rgb_render": rgb_render,
+      "flow_reference": flow_reference,
     }
     items = [{"row": r, "path": os.path.abspath(paths[r]), "name": names[r]} for r in todo]
     ds = ray.data.from_items(items, override_num_blocks=max(1, -(-len(items) // clips_per_batch)))

@@ -11,12 +11,13 @@ the recipe itself (world_cpu.py:s: 128 px, 2048-token sequences with the simulat
 prompts, flow over 1-7 frames), cut to a budget that fits the quickstart's ~20 minutes:
 `STEPS` steps of a smaller global batch (4 sequences: in this regime updates, not tokens per
 update, are what is scarce), on a few hundred clips, with a held-out loss on clips it never
-sees. Its stores hold Gamma's per-pair target-RGB renders and the simulator stages use them as
+sees. Its stores hold flow relative to a still world (data.flow_reference) and Gamma's per-pair
+target-RGB renders, and the simulator stages use them as
 evidence with the covisible composite, the mean readout and, in partial dynamics, colour carried
 along Psi's flow (world_cpu.BEST_SIMULATOR; docs/results.md §2 "Target RGB from the geometry"; the
 paper's pathway: --config.simulator.rgb_evidence=none --config.simulator.composite=none
 --config.simulator.composite_fallback=none --config.simulator.rgb_readout=sample
---config.simulator.carry_unknown=False).
+--config.simulator.carry_unknown=False, and a Psi trained with --config.data.flow_reference=image).
 Stages:
   "" / "pretrain"  the pretraining config (experiments.pretrain, experiments.preprocess)
   "rollout"        experiments.rollout and evaluate's `p3sim` predictor (--config.p3sim_config)

@@ -20,6 +20,9 @@ def simulator_config() -> ConfigDict:
 
   d = dataclasses.asdict(SimulatorConfig())
   d["memory"]["bounds"] = ConfigDict({"lo": (0.0, 0.0, 0.0), "hi": (0.0, 0.0, 0.0)})  # all 0: from frame 0
+  # A property of the Psi run, not of the rollout: build.build_simulator takes the run's own
+  # data.flow_reference from its config.json.
+  del d["flow_reference"]
   return ConfigDict(d)
 
 

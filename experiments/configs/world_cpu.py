@@ -17,7 +17,9 @@ generic recipe): 128 px, 2048-token sequences (so the simulator's whole step pro
 (data.flow_gaps: the benchmark jumps 3 and 7 frames), and two modes that reproduce the
 simulator's prompts slot for slot (`sim_step`, `anchor_step`), beside the generic ones; with
 data.rgb_evidence (on) those two give Psi Gamma's rendered target RGB on the patches it renders
-reliably, as the simulator's rgb_evidence="geometry" does (docs/results.md §2).
+reliably, as the simulator's rgb_evidence="geometry" does (docs/results.md §2). The flow codes
+are relative to a still world (data.flow_reference="static", docs/design.md §8): a store built
+before that (image flow) needs --config.data.flow_reference=image or a rebuild.
 """
 
 from ml_collections import ConfigDict
@@ -113,6 +115,11 @@ def get_config(size: str = "s") -> ConfigDict:
   # Target-RGB evidence rendered by Gamma in sim_step / anchor_step (docs/results.md §2 "Target RGB from
   # the geometry"); False trains the paper's pathway, where Psi sees no target RGB.
   c.data.rgb_evidence = True
+  # Flow codes relative to a still world (geometry/flow_reference.py): Psi draws an object's own
+  # motion, the camera's share comes from the geometry. On the quickstart's partial cases it lifts
+  # collision / deformable by 2.9 / 4.9 dB, the known-motion cases within 0.1 dB (docs/results.md
+  # §2.3.4); "image" trains the paper's flow tokens.
+  c.data.flow_reference = "static"
   c.data.synthetic = base.get_config().data.synthetic
   c.data.modes = data_modes()
   c.data.regimes = dict(

@@ -163,6 +163,21 @@ def random_psi(model_config, vocab, seed: int = 0):
   return init_psi(cfg, seed=seed)
 
 
+def check_flow_reference(workdir: str, reference: str) -> str:
+  """The simulator's flow_reference: the Psi run's data.flow_reference (WORKDIR/config.json; a
+  run without the field trained on image flow). "" takes it; another value must equal it, since
+  the flow codes mean what Psi learnt."""
+  from p3sim_jax.train import run_config
+
+  trained = str(run_config.saved_data_field(workdir, "flow_reference", "image"))
+  if reference and trained != reference:
+    raise ValueError(
+      f"Psi in {workdir!r} was trained with data.flow_reference={trained!r}, but the simulator's flow_reference is "
+      f"{reference!r}: its flow codes would be read as another flow (--config.simulator.flow_reference={trained})"
+    )
+  return trained
+
+
 def build_simulator(config, *, make_reference: Callable | None = None):
   """(Simulator, checkpoint step) from a rollout config (experiments/configs/rollout.py): Psi
   from config.workdir (config.step, 0 = latest) on the sampler mesh, codecs from config.codecs,
@@ -171,7 +186,9 @@ def build_simulator(config, *, make_reference: Callable | None = None):
   from p3sim_jax.simulator.config import SimulatorConfig
   from p3sim_jax.simulator.simulator import Simulator
 
-  sim_cfg = SimulatorConfig.from_config(config.simulator)
+  simulator = dict(config.simulator)
+  simulator["flow_reference"] = check_flow_reference(config.workdir, simulator.get("flow_reference") or "")
+  sim_cfg = SimulatorConfig.from_config(simulator)
   vocab = Vocabulary.from_config(config.pretrain.sequence)
   codecs = load_codecs(dict(config.codecs), config.pretrain.sequence, make_reference=make_reference)
   mesh, rules = sampler_mesh(config)

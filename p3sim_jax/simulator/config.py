@@ -9,6 +9,7 @@ from typing import Any
 import numpy as np
 
 from geometry import GeometrizerConfig, MemoryConfig
+from geometry.flow_reference import check_reference
 
 CONDITIONING = ("memory", "frame")
 RGB_EVIDENCE = ("none", "geometry")
@@ -108,6 +109,11 @@ class SimulatorConfig:
   # codes of a zero flow field is exactly 0 (the codec decodes that field a fraction of a
   # pixel off, and carried colour then shifts static objects by a pixel).
   flow_static_snap: bool = False
+  # What the flow codes are relative to (geometry.flow_reference): "image" (the paper's image
+  # flow) or "static" (minus the flow of a still world). A property of the Psi, not a choice
+  # at rollout time: it must equal the data.flow_reference Psi was trained with
+  # (build.build_simulator checks the run's config.json).
+  flow_reference: str = "image"
   # "memory": Gamma from the persistent scene memory (every frame so far); "frame": from
   # the latest frame alone (geometry.geometrize).
   conditioning: str = "memory"
@@ -136,6 +142,7 @@ class SimulatorConfig:
     for name in ("rgb_readout", "flow_readout"):
       if getattr(self, name) not in READOUTS:
         raise ValueError(f"{name} must be one of {READOUTS}, got {getattr(self, name)!r}")
+    check_reference(self.flow_reference)
     self.evidence_rule()  # validates rgb_gap_px / rgb_depth_jump
     if self.composite_fallback not in FALLBACKS:
       raise ValueError(f"composite_fallback must be one of {FALLBACKS}, got {self.composite_fallback!r}")

@@ -296,7 +296,11 @@ class PartialDynamics:
     depths = sim.encode_many(
       "depth", [np.stack([s.depth, c.depth])[..., None] for (s, *_), (c, *_) in zip(checked, geo)], padded * 2
     )
-    flows = sim.encode_many("flow", [flow[None] for _, flow, *_ in geo], padded)
+    flows = sim.encode_many(
+      "flow",
+      [sim.flow_for_codes(s, tp, flow, known)[None] for (s, tp, *_), (_, flow, known, *_) in zip(checked, geo)],
+      padded,
+    )
     encode_s = time.perf_counter() - t0
 
     prompts, keys = [], []
@@ -349,8 +353,9 @@ class PartialDynamics:
       cond, flow, flow_known, _, _, ev, geometry_s = geo_i
       depth = fill_decoded(depth, dgrid, patch, cond.depth[..., None], cond.depth_valid)[..., 0]  # exact where given
       depth = median_smoothed(depth, cond.depth_valid, cfg.depth_median_px)
-      if cfg.flow_static_snap:
+      if cfg.flow_static_snap:  # with flow_reference "static", zero codes are "still in the world"
         pred_flow = snap_static(pred_flow, fgrid, zero_flow_codes(flow.shape[:2]), patch)
+      pred_flow = sim.flow_from_codes(source, target_pose, pred_flow)
       pred_flow = fill_decoded(pred_flow, fgrid, patch, flow, flow_known)
       image, pixels = (ev.image, ev.pixels) if ev is not None else (None, None)
       if cfg.composite_fallback == "splat":

@@ -31,6 +31,7 @@ import jax
 import numpy as np
 
 from geometry import Conditioning, geometrize, rgb_evidence, validation
+from geometry.flow_reference import absolute_from_static, relative_to_static, static_flow
 from p3sim_jax.parallel import batch_shards
 from p3sim_jax.sampling import Sampler, SampleResult
 from p3sim_jax.sampling.keys import as_key
@@ -182,6 +183,19 @@ class Simulator:
       rgb=source.rgb if self.config.renders_rgb else None,
       beyond_hidden=self.config.beyond_hidden,
     )
+
+  def flow_for_codes(self, source: Frame, target_pose, flow: np.ndarray, valid: np.ndarray) -> np.ndarray:
+    """(H, W, 2) image flow -> the field the flow codes hold (config.flow_reference: the image flow
+    itself, or relative to the source's static flow; geometry.flow_reference)."""
+    if self.config.flow_reference == "image":
+      return flow
+    return relative_to_static(flow, valid, *static_flow(source.depth, source.K, source.pose, target_pose))
+
+  def flow_from_codes(self, source: Frame, target_pose, decoded: np.ndarray) -> np.ndarray:
+    """(S, H, W, 2) decoded flow codes -> image flow (the inverse of flow_for_codes)."""
+    if self.config.flow_reference == "image":
+      return decoded
+    return absolute_from_static(decoded, *static_flow(source.depth, source.K, source.pose, target_pose))
 
   def encode(self, modality: str, x: np.ndarray) -> np.ndarray:
     """(N, H, W, C) frames -> (N, G, G, n) int32 codes of the modality's codec."""
@@ -338,7 +352,15 @@ class Simulator:
       [np.stack([s.depth] + [c.depth] * (depth_frames - 1))[..., None] for (s, *_), c in zip(checked, conds)],
       rows * depth_frames,
     )
-    flows = self.encode_many("flow", [c.flow[None] for c in conds], rows) if cfg.use_flow else [None] * len(items)
+    flows = (
+      self.encode_many(
+        "flow",
+        [self.flow_for_codes(s, tp, c.flow, c.flow_valid)[None] for (s, tp, *_), c in zip(checked, conds)],
+        rows,
+      )
+      if cfg.use_flow
+      else [None] * len(items)
+    )
     encode_s = time.perf_counter() - t0
 
     out, patch = [], vocab.patch_size

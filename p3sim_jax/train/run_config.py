@@ -30,6 +30,18 @@ def saved_model_block(workdir: str) -> dict | None:
     raise ValueError(f"{path} is not a pretraining config file ({e})") from e
 
 
+def saved_data_field(workdir: str, key: str, default):
+  """The run's own data.<key> from WORKDIR/config.json (`default` if no config or no such field:
+  a run from before the field existed)."""
+  path = epath.Path(workdir) / FILE
+  if not path.exists():
+    return default
+  try:
+    return json.loads(path.read_text()).get("full", {}).get("data", {}).get(key, default)
+  except ValueError as e:
+    raise ValueError(f"{path} is not a pretraining config file ({e})") from e
+
+
 def model_differences(workdir: str, model_block) -> dict[str, tuple]:
   """{field: (saved, given)} where the run in `workdir` had another model; {} if none saved."""
   saved = saved_model_block(workdir)
