@@ -8,7 +8,9 @@ from __future__ import annotations
 import os
 
 from data_pipeline.loader import make_train_loader
+from data_pipeline.sequence_recipe import SequenceRecipe
 from data_pipeline.token_store import TokenStore
+from data_pipeline.training_sequences import check_store_for_recipe
 from p3sim_jax import parallel
 from p3sim_jax.sequence import Vocabulary
 from p3sim_jax.train.curriculum_source import CurriculumSource
@@ -33,6 +35,8 @@ def make_source(config, mesh):
         f"python -m experiments.preprocess --clips DIR --out {store}) or train on the "
         f"stand-in with --config.data.source=synthetic_tokens"
       )
+    # Before training writes its workdir: a store that cannot feed this recipe is a config error.
+    check_store_for_recipe(TokenStore(store), SequenceRecipe.from_config(config))
     vocab = Vocabulary.from_config(config.sequence)
     return CurriculumSource(
       lambda length: make_train_loader(config, mesh, sharding, length=length),
@@ -50,7 +54,9 @@ def make_heldout(config, mesh, source):
     return None
   if config.data.source != "pipeline":
     raise ValueError("config.heldout needs data.source='pipeline' (held-out clips come from a token store)")
-  check_disjoint(TokenStore(str(config.data.store)).names, TokenStore(str(h.store)).names)
+  heldout_store = TokenStore(str(h.store))
+  check_store_for_recipe(heldout_store, SequenceRecipe.from_config(config))
+  check_disjoint(TokenStore(str(config.data.store)).names, heldout_store.names)
   hc = config.copy_and_resolve_references()
   with hc.unlocked():
     hc.data.store, hc.data.seed, hc.data.worker_count = str(h.store), int(h.seed), 0

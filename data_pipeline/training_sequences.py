@@ -22,23 +22,30 @@ def example_rng(seed: int, epoch: int, index_in_epoch: int) -> np.random.Generat
   return np.random.Generator(np.random.Philox(key=(seed << 64) | (epoch << 40) | index))
 
 
+def check_store_for_recipe(store: TokenStore, recipe: SequenceRecipe) -> None:
+  """ValueError unless the store can feed the recipe: the same vocabulary, the rendered RGB its
+  evidence modes take, flow codes of its flow reference. Called by SequenceBuilder and, before
+  a run writes anything, by data_pipeline.psi_data."""
+  store.check_compatible(recipe.vocab)
+  wants = [m.name for m in recipe.modes.values() if m.rgb_evidence is not None and m.prob > 0]
+  if recipe.rgb_evidence and wants and not (len(store) and store.render_gaps.max() > 0):
+    raise ValueError(
+      f"data.rgb_evidence is on and modes {wants} take rendered target-RGB evidence, but the token store "
+      f"{store.path} holds no rgb_render arrays: rebuild it with experiments.preprocess and "
+      f"--config.data.rgb_evidence=True (or train with --config.data.rgb_evidence=False)"
+    )
+  if "flow" in store.modalities and store.flow_reference != recipe.flow_reference:
+    raise ValueError(
+      f"the token store {store.path} holds flow relative to {store.flow_reference!r}, but data.flow_reference is "
+      f"{recipe.flow_reference!r}: rebuild the store with experiments.preprocess under this config, or train "
+      f"with --config.data.flow_reference={store.flow_reference}"
+    )
+
+
 class SequenceBuilder:
   def __init__(self, store: TokenStore, recipe: SequenceRecipe, seed: int, *, with_index: bool = False):
-    store.check_compatible(recipe.vocab)
+    check_store_for_recipe(store, recipe)
     self.store, self.recipe, self.seed, self.with_index = store, recipe, int(seed), with_index
-    wants = [m.name for m in recipe.modes.values() if m.rgb_evidence is not None and m.prob > 0]
-    if recipe.rgb_evidence and wants and not (len(store) and store.render_gaps.max() > 0):
-      raise ValueError(
-        f"data.rgb_evidence is on and modes {wants} take rendered target-RGB evidence, but the token store "
-        f"{store.path} holds no rgb_render arrays: rebuild it with experiments.preprocess and "
-        f"--config.data.rgb_evidence=True (or train with --config.data.rgb_evidence=False)"
-      )
-    if "flow" in store.modalities and store.flow_reference != recipe.flow_reference:
-      raise ValueError(
-        f"the token store {store.path} holds flow relative to {store.flow_reference!r}, but data.flow_reference is "
-        f"{recipe.flow_reference!r}: rebuild the store with experiments.preprocess under this config, or train "
-        f"with --config.data.flow_reference={store.flow_reference}"
-      )
     self.vocab = recipe.vocab
     # Per clip: which modalities it has, as a bitmask (3M clips must not cost 3M dicts).
     mods = list(store.modalities)

@@ -58,8 +58,12 @@ def main(argv):
 
   try:
     mesh = parallel.make_mesh(config.mesh)
-    source = make_source(config, mesh)
-    summary = train(config, WORKDIR.value, source, mesh=mesh, heldout=make_heldout(config, mesh, source))
+    try:
+      source = make_source(config, mesh)
+      heldout = make_heldout(config, mesh, source)
+    except (ValueError, FileNotFoundError) as e:  # the config or its stores, before the workdir is touched
+      raise SystemExit(f"error: {e}") from None
+    summary = train(config, WORKDIR.value, source, mesh=mesh, heldout=heldout)
   except (WorkdirLockedError, NonFiniteError) as e:  # expected outcomes: a message, not a traceback
     logging.error("%s", e)
     raise SystemExit(f"error: {e}") from None

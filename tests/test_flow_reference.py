@@ -8,6 +8,7 @@ import dataclasses
 
 import numpy as np
 import pytest
+from ml_collections import ConfigDict
 
 from data_pipeline.clip_format import save_clip
 from data_pipeline.pair_flow import flow_between, static_flow_between
@@ -132,9 +133,24 @@ def test_sequences_refuse_a_store_of_the_other_reference(stores):
     config.data.flow_reference = "image"
 
 
-def test_the_simulator_takes_the_runs_reference(tmp_path):
-  from ml_collections import ConfigDict
+def test_a_run_refuses_a_store_of_the_other_reference_before_writing(stores, tmp_path):
+  from data_pipeline.psi_data import make_heldout, make_source
+  from p3sim_jax import parallel
 
+  _, out, _, config = stores
+  mesh = parallel.make_mesh(ConfigDict(dict(data=-1, fsdp=1, tensor=1)))
+  c = config.copy_and_resolve_references()
+  c.data.source, c.data.store, c.data.flow_reference = "pipeline", str(out["image"].path), "static"
+  with pytest.raises(ValueError, match="holds flow relative to 'image'"):
+    make_source(c, mesh)  # data_pipeline.psi_data checks before experiments.pretrain's train() writes
+  c.data.store = str(out["static"].path)
+  c.heldout = ConfigDict(dict(store=str(out["image"].path), every=1, batches=1, seed=1))
+  with pytest.raises(ValueError, match="holds flow relative to 'image'"):
+    make_heldout(c, mesh, None)
+  assert not list(tmp_path.iterdir())
+
+
+def test_the_simulator_takes_the_runs_reference(tmp_path):
   assert check_flow_reference(str(tmp_path / "none"), "") == "image"  # no config.json: image flow
   run = tmp_path / "run"
   run_config.save(str(run), ConfigDict(dict(model=dict(d_model=8), data=dict(flow_reference="static"))))
