@@ -92,6 +92,10 @@ def stores(tmp_path_factory):
     path = str(root / f"store_{reference}")
     preprocess(str(root / "clips"), path, codecs, config.sequence, flow_gaps=GAPS, flow_reference=reference)
     out[reference] = TokenStore(path)
+  # Adjacent frames only: the clips' own (visibility-tested) flow, as a real video's store has it.
+  path = str(root / "store_static_adjacent")
+  preprocess(str(root / "clips"), path, codecs, config.sequence, flow_reference="static")
+  out["static_adjacent"] = TokenStore(path)
   return clips, out, codecs, config
 
 
@@ -111,6 +115,16 @@ def test_the_store_holds_relative_codes_and_says_so(stores):
       np.testing.assert_array_equal(got, np.asarray(codecs["flow"].encode(np.stack(rel))))
     # the second clip's camera moves (the first's stands): its image-flow codes differ
     assert not np.array_equal(got, image.read([(name, 1, range(FRAMES - g))])[0])
+
+
+def test_a_clips_own_flow_is_stored_relative_too(stores):
+  clips, out, codecs, _ = stores
+  store = out["static_adjacent"]
+  assert store.flow_reference == "static" and int(store.flow_gaps.max()) == 1
+  for i, clip in enumerate(clips):
+    got = store.read([("flow", i, range(FRAMES - 1))])[0]
+    rel = [relative_to_static(clip.flow[t], clip.flow_valid[t], *static_flow_between(clip, t, t + 1)) for t in range(3)]
+    np.testing.assert_array_equal(got, np.asarray(codecs["flow"].encode(np.stack(rel))))
 
 
 def test_sequences_refuse_a_store_of_the_other_reference(stores):
