@@ -47,9 +47,8 @@ def flow_between(clip, t0: int, t1: int, static: bool = False) -> tuple[np.ndarr
     seg = clip.seg[t0] if clip.seg is not None else np.zeros(depth.shape, np.int32)
     if not set(np.unique(seg[valid]).tolist()) <= set(motions):
       return None  # a label without a pose: its motion is unknown
-  else:
-    motions, seg = None, np.zeros(depth.shape, np.int32)  # static scene
-  return reproject_flow(depth, valid, seg, np.asarray(clip.K, np.float64), clip.poses[t0], clip.poses[t1], motions)
+    return reproject_flow(depth, valid, seg, np.asarray(clip.K, np.float64), clip.poses[t0], clip.poses[t1], motions)
+  return static_flow(depth, np.asarray(clip.K, np.float64), clip.poses[t0], clip.poses[t1])  # static scene
 
 
 def static_flow_between(clip, t0: int, t1: int) -> tuple[np.ndarray, np.ndarray] | None:

@@ -28,7 +28,7 @@ from data_pipeline import clip_format
 from data_pipeline.reference_codec import ReferenceCodec
 from data_pipeline.store_integrity import missing_shards, verify_clip
 from data_pipeline.token_store import RENDER, StoreWriter, flow_array, make_plan, render_array
-from geometry.flow_reference import check_reference
+from geometry.flow_reference import check_reference, relative_to_static
 
 log = logging.getLogger(__name__)
 
@@ -175,7 +175,6 @@ def adjacent_flow(clip: clip_format.Clip, arrays: dict, frames: int, size: int, 
 def relative_flow(clip: clip_format.Clip, t0: int, t1: int, flow: np.ndarray, valid: np.ndarray, reference: str):
   """A clip-resolution flow from t0 to t1 in the store's reference (geometry.flow_reference)."""
   from data_pipeline.pair_flow import static_flow_between
-  from geometry.flow_reference import relative_to_static
 
   if reference == "image":
     return flow

@@ -20,26 +20,34 @@ def _plain(block) -> dict:
   return json.loads(json.dumps(d, default=str))
 
 
-def saved_model_block(workdir: str) -> dict | None:
+def _saved(workdir: str) -> tuple[epath.Path, dict | None]:
+  """(path, the parsed WORKDIR/config.json or None if there is none)."""
   path = epath.Path(workdir) / FILE
   if not path.exists():
-    return None
+    return path, None
   try:
-    return json.loads(path.read_text())["model"]
-  except (ValueError, KeyError) as e:
+    saved = json.loads(path.read_text())
+  except ValueError as e:
     raise ValueError(f"{path} is not a pretraining config file ({e})") from e
+  if not isinstance(saved, dict):
+    raise ValueError(f"{path} is not a pretraining config file (a {type(saved).__name__}, not an object)")
+  return path, saved
+
+
+def saved_model_block(workdir: str) -> dict | None:
+  path, saved = _saved(workdir)
+  if saved is None:
+    return None
+  if "model" not in saved:
+    raise ValueError(f"{path} is not a pretraining config file (no 'model' block)")
+  return saved["model"]
 
 
 def saved_data_field(workdir: str, key: str, default):
   """The run's own data.<key> from WORKDIR/config.json (`default` if no config or no such field:
   a run from before the field existed)."""
-  path = epath.Path(workdir) / FILE
-  if not path.exists():
-    return default
-  try:
-    return json.loads(path.read_text()).get("full", {}).get("data", {}).get(key, default)
-  except ValueError as e:
-    raise ValueError(f"{path} is not a pretraining config file ({e})") from e
+  _, saved = _saved(workdir)
+  return default if saved is None else saved.get("full", {}).get("data", {}).get(key, default)
 
 
 def model_differences(workdir: str, model_block) -> dict[str, tuple]:
