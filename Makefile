@@ -90,6 +90,8 @@ quickstart-rows: quickstart
 		--config.p3sim_composite_fallback=$(call row,7,$(r)) --out $(WORKDIR)/rows/$(call row,1,$(r)) &&) true
 	$(PY) -m experiments.rgb_rows $(foreach r,$(QS_ROWS),--row $(call row,1,$(r))=$(WORKDIR)/rows/$(call row,1,$(r))) \
 		$(foreach p,copy_source warp_bgfill codec_ceiling,--ref $(p)=$(WORKDIR)/rows/$(p)) --out $(WORKDIR)/rgb_rows
+	$(PY) -m experiments.bench.disoccluded_bands --data $(WORKDIR)/eval_data \
+		$(foreach r,best composite_only_best warp_bgfill copy_source,--run $(r)=$(WORKDIR)/rows/$(r)) --out $(WORKDIR)/rgb_rows
 
 # The reference recipe (docs/results.md §3): 2,400 synthetic clips, codecs,
 # token stores with flow over 1-7 frames, Psi (experiments/configs/world_cpu.py, SIZE=s),

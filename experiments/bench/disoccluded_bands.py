@@ -7,7 +7,7 @@ On the synthetic benchmark's items of known motion (nvs, object, joint), the dis
 (p3sim_jax.eval.synthetic: not visible in the source by the true geometry) fall in bands of
 0-2, 2-4, 4-8, 8-16 and > 16 px from the nearest covisible one (p3sim_jax.eval.disoccluded_bands);
 each run's saved predictions (an experiments.evaluate --out folder) are scored per band, pooled
-over a case's items. Prints a table; the last line is JSON.
+over a case's items. Prints a table; the last line is JSON; --out also writes bands.md / bands.json.
 """
 
 from __future__ import annotations
@@ -22,6 +22,7 @@ RUNS = flags.DEFINE_multi_string(
   "run", [], "NAME=DIR: an experiments.evaluate --out folder (items.jsonl, predictions/)"
 )
 CASES = flags.DEFINE_list("cases", ["nvs", "object", "joint"], "cases with known motion")
+OUT = flags.DEFINE_string("out", "", 'a folder for bands.md (the table) and bands.json ("" = print only)')
 
 
 def _runs() -> dict[str, dict[str, str]]:
@@ -69,16 +70,23 @@ def main(argv):
   labels = [
     f"{lo:g}-{hi:g} px" if np.isfinite(hi) else f"> {lo:g} px" for lo, hi in zip(BAND_EDGES[:-1], BAND_EDGES[1:])
   ]
-  print("| case | run | " + " | ".join(labels) + " |")
-  print("|---|---|" + "---|" * n)
+  lines = ["| case | run | " + " | ".join(labels) + " |", "|---|---|" + "---|" * n]
   summary: dict = {}
   for (case, name), e in sums.items():
     psnr = [pooled_psnr(s, int(c)) for s, c in e]
     summary.setdefault(case, {})[name] = {"psnr": psnr, "pixels": [int(c) // 3 for _, c in e]}
-    print(f"| {case} | {name} | " + " | ".join("-" if np.isnan(p) else f"{p:.2f}" for p in psnr) + " |")
-  for case, rows in summary.items():
-    print(f"{case} pixels per band: {next(iter(rows.values()))['pixels']}")
-  print(json.dumps({"bands": labels, "cases": summary}))
+    lines.append(f"| {case} | {name} | " + " | ".join("-" if np.isnan(p) else f"{p:.2f}" for p in psnr) + " |")
+  lines += [""] + [f"{case} pixels per band: {next(iter(rows.values()))['pixels']}" for case, rows in summary.items()]
+  record = {"bands": labels, "cases": summary}
+  print("\n".join(lines))
+  print(json.dumps(record))
+  if OUT.value:
+    os.makedirs(OUT.value, exist_ok=True)
+    for file, text in (("bands.md", "\n".join(lines) + "\n"), ("bands.json", json.dumps(record, indent=1) + "\n")):
+      path = os.path.join(OUT.value, file)
+      with open(path + ".tmp", "w") as f:  # each file whole or not at all
+        f.write(text)
+      os.replace(path + ".tmp", path)
 
 
 if __name__ == "__main__":
