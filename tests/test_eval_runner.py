@@ -121,6 +121,24 @@ def test_cli_synthetic_benchmark_end_to_end(tmp_path, scorer):  # noqa: F811
   nvs_copy, nvs_warp = copy["by_group"]["nvs"], warp["by_group"]["nvs"]
   assert nvs_warp["covisible_psnr"] > nvs_copy["covisible_psnr"]
   assert "edit_adherence" not in nvs_warp  # no edited object in pure camera motion
+  # The disoccluded bands of the saved warp predictions pool back to each case's disoccluded
+  # PSNR (one item per case here, so the runner's mean over items is that item's PSNR).
+  bands = subprocess.run(
+    [sys.executable, "-m", "experiments.bench.disoccluded_bands", "--data", data, "--run", f"warp={tmp_path / 'warp'}"]
+    + ["--out", str(tmp_path / "bands")],
+    cwd=REPO,
+    capture_output=True,
+    text=True,
+    timeout=300,
+  )
+  assert bands.returncode == 0, bands.stderr[-3000:]
+  record = json.load(open(tmp_path / "bands" / "bands.json"))
+  assert os.path.exists(tmp_path / "bands" / "bands.md")
+  for case in ("nvs", "object", "joint"):
+    row = record["cases"][case]["warp"]
+    mse = [10 ** (-p / 10) if p == p else 0.0 for p in row["psnr"]]  # NaN: an empty band
+    pooled = -10 * np.log10(np.dot(mse, row["pixels"]) / sum(row["pixels"]))
+    assert abs(pooled - warp["by_group"][case]["disoccluded_psnr"]) < 0.01, case
 
 
 def test_editbench_edit_adherence_with_a_sam_stand_in(editbench, scorer, tmp_path):  # noqa: F811
