@@ -8,17 +8,27 @@ splat (geometry.forward_warp) carries each source pixel on its own, and lands th
 the first hit is hidden space, Gamma can show the observed surface behind it
 (Conditioning.beyond); a splatted point in front of that surface is the nearer observed one.
 
-    pixels, rgb = splat_fallback(rgb, depth, K, pose, seg, target_pose, motions, cond, shown)
-    pixels, rgb = splat_fallback(..., shown, beyond=cond.beyond)   # also in front of what is behind hidden space
-    pixels, rgb = composite_fallback(rgb, depth, K, pose, seg, target_pose, motions, cond)  # the composite's rule
+    pixels, rgb, depth = splat_fallback(rgb, depth, K, pose, seg, target_pose, motions, cond, shown)
+    pixels, rgb, depth = splat_fallback(..., shown, beyond=cond.beyond)   # also in front of what is behind hidden space
+    pixels, rgb, depth = composite_fallback(rgb, depth, K, pose, seg, target_pose, motions, cond)  # the composite's rule
 """
 
 from __future__ import annotations
+
+from typing import NamedTuple
 
 import numpy as np
 
 from geometry.conditioning import HIT_SURFACE, HIT_UNKNOWN_SURFACE, BeyondHidden, Conditioning
 from geometry.forward_warp import forward_warp
+
+
+class SplatFallback(NamedTuple):
+  """Where the splat stands in for Gamma's colour, and the splat itself (all (H, W) in the target)."""
+
+  pixels: np.ndarray  # bool: the pixels the splat fills
+  rgb: np.ndarray  # (H, W, 3) float32: the splat's colour (meaningful on `pixels`)
+  depth: np.ndarray  # float32: the splatted point's depth (z in the target camera; 0 where none lands)
 
 
 def splat_fallback(
@@ -34,8 +44,8 @@ def splat_fallback(
   beyond: BeyondHidden | None = None,
   z_tol: float = 0.03,
   min_weight: float = 0.3,
-) -> tuple[np.ndarray, np.ndarray]:
-  """(H, W) bool pixels, (H, W, 3) float32 colour: the splat of the source frame (rgb (H, W, 3),
+) -> SplatFallback:
+  """SplatFallback (pixels, colour, depth): the splat of the source frame (rgb (H, W, 3),
   depth (H, W), K, pose world-from-camera, seg (H, W) labels or None) into target_pose, on
   the pixels off `shown` (H, W) bool where it lands and does not contradict Gamma's `cond`:
 
@@ -71,10 +81,10 @@ def splat_fallback(
   pixels = ~np.asarray(shown, bool) & lands & agrees
   if beyond is not None:
     pixels |= beyond.valid & lands & (warp.depth < (1 - z_tol) * beyond.depth)
-  return pixels, warp.rgb
+  return SplatFallback(pixels, warp.rgb, np.asarray(warp.depth, np.float32))
 
 
-def composite_fallback(rgb, depth, K, pose, seg, target_pose, motions, cond: Conditioning):
+def composite_fallback(rgb, depth, K, pose, seg, target_pose, motions, cond: Conditioning) -> SplatFallback:
   """splat_fallback by the rule of the simulator's composite (composite_fallback="splat"): on every
   pixel Gamma does not colour itself (neither rgb_valid nor, with cond.beyond, the observed surface
   behind hidden space), and where the splat lies in front of that surface behind."""

@@ -14,7 +14,7 @@ from geometry import geometrize
 from geometry.forward_warp import flow_warp, forward_warp
 from geometry.rgb_evidence import close_gaps
 from p3sim_jax.simulator import SimulatorConfig
-from p3sim_jax.simulator.composite import carry_unknown
+from p3sim_jax.simulator.composite import carry_unknown, composited_surface
 from p3sim_jax.simulator.fill import snap_static
 from p3sim_jax.simulator.partial import PartialDynamics
 from tests.fixtures import tiny_sim
@@ -181,3 +181,33 @@ def test_partial_dynamics_static_snap_zeroes_the_static_patches_psi_draws():
   assert np.any(off.flow[0][mask] != 0)  # the decode of those codes is not zero...
   np.testing.assert_array_equal(on.flow[0][mask], 0.0)  # ...their snapped flow is
   np.testing.assert_array_equal(on.flow[0][~mask], off.flow[0][~mask])
+
+
+def test_carried_pixels_stay_behind_the_surface_the_composite_shows_behind_hidden_space():
+  """The composite's surface behind hidden space (composite="observed") is a known surface too:
+  a carried pixel farther away must not replace it, a nearer one does (composited_surface)."""
+  from geometry.conditioning import BeyondHidden
+
+  rgb, depth = _image(4)  # carried pixels at depth 1-2
+  psi = np.full((1, H, W, 3), 0.5, np.float32)
+  unknown = np.zeros((H, W), bool)
+  unknown[2:6, 2:6] = True
+  flows = np.zeros((1, H, W, 2), np.float32)
+  render = np.zeros((H, W), bool)  # Gamma's render gives nothing here
+  beyond_valid = np.zeros((H, W), bool)
+  beyond_valid[2:6, 2:4] = True
+  beyond = BeyondHidden(np.full((H, W), 0.5, np.float32), np.zeros((H, W, 3), np.float32), beyond_valid)
+  shown, shown_depth = composited_surface(np.ones((1, H, W)), render, np.zeros((H, W)), beyond)
+  np.testing.assert_array_equal(shown[0], beyond_valid)
+  np.testing.assert_array_equal(shown_depth[0][beyond_valid], 0.5)
+  out = carry_unknown(psi, rgb, depth, flows, unknown, shown_depth, shown, blend=0.0)
+  np.testing.assert_array_equal(out[0, 2:6, 2:4], psi[0, 2:6, 2:4])  # the nearer shown surface stays
+  np.testing.assert_allclose(out[0, 2:6, 4:6], rgb[2:6, 4:6], atol=1e-6)  # nothing shown: carried
+  # Gamma's render alone (the rule before): the same pixels took the carried colour.
+  before = carry_unknown(psi, rgb, depth, flows, unknown, np.zeros((H, W)), render, blend=0.0)
+  np.testing.assert_allclose(before[0, 2:6, 2:4], rgb[2:6, 2:4], atol=1e-6)
+  # A shown surface behind the carried pixels gives way to them.
+  far = BeyondHidden(np.full((H, W), 9.0, np.float32), np.zeros((H, W, 3), np.float32), beyond_valid)
+  shown, shown_depth = composited_surface(np.ones((1, H, W)), render, np.zeros((H, W)), far)
+  out = carry_unknown(psi, rgb, depth, flows, unknown, shown_depth, shown, blend=0.0)
+  np.testing.assert_allclose(out[0, 2:6, 2:4], rgb[2:6, 2:4], atol=1e-6)

@@ -54,7 +54,7 @@ def _psnr(a, b):
 def test_fallback_colours_the_silhouette_pixels_better_than_the_nearest_rendered_colour(clip):
   motions = clip.motions(0, 1)
   cond, ev, shown = _gamma(clip, motions)
-  pixels, splat = splat_fallback(_source(clip), clip.poses[1], motions, cond, shown)
+  pixels, splat, _ = splat_fallback(_source(clip), clip.poses[1], motions, cond, shown)
   assert 0.01 * pixels.size < pixels.sum() < 0.1 * pixels.size  # a seam's worth, not the holes
   assert not (pixels & shown).any()
   assert set(np.unique(cond.hit_kind[pixels])) <= {HIT_NOTHING, HIT_SURFACE, HIT_UNDERSURFACE}
@@ -67,9 +67,14 @@ def test_the_composite_also_splats_the_silhouette_gaps_the_evidence_rule_closes(
   motions = clip.motions(0, 1)
   cond, ev, _ = _gamma(clip, motions)
   seen = cond.rgb_valid | cond.beyond.valid  # what Gamma itself colours
-  pixels, splat = splat_fallback(_source(clip), clip.poses[1], motions, cond, seen, cond.beyond)
-  image, composited = with_splat_fallback(ev.image, ev.pixels, cond, _source(clip), clip.poses[1], motions)
+  pixels, splat, _ = splat_fallback(_source(clip), clip.poses[1], motions, cond, seen, cond.beyond)
+  image, composited, shown_depth = with_splat_fallback(ev.image, ev.pixels, cond, _source(clip), clip.poses[1], motions)
   np.testing.assert_array_equal(composited, ev.pixels | pixels)
+  # the shown surface's depth: the splat's where it fills (a surface in front of the camera), Gamma's elsewhere
+  assert np.all(shown_depth[pixels] > 0)
+  np.testing.assert_array_equal(shown_depth[~pixels], cond.depth[~pixels])
+  agree = pixels & (cond.hit_kind == HIT_SURFACE)
+  np.testing.assert_allclose(shown_depth[agree], cond.depth[agree], rtol=0.031)  # within the splat rule's 3%
   np.testing.assert_array_equal(image[pixels], splat[pixels])
   np.testing.assert_array_equal(image[~pixels], ev.image[~pixels])
   np.testing.assert_array_equal(image[cond.rgb_valid], ev.image[cond.rgb_valid])  # Gamma's own colours stay
@@ -87,11 +92,11 @@ def test_an_object_of_unknown_motion_is_never_splatted(clip, label):
   cond, _, shown = _gamma(clip, motions)
   rgb = clip.rgb[0].copy()
   rgb[clip.seg[0] == label] = np.nan  # any splat of the object's own pixels would carry NaN
-  pixels, splat = splat_fallback(_source(clip, rgb), clip.poses[1], motions, cond, shown)
+  pixels, splat, _ = splat_fallback(_source(clip, rgb), clip.poses[1], motions, cond, shown)
   assert pixels.any() and np.isfinite(splat[pixels]).all()
   assert not (cond.hit_kind[pixels] == HIT_UNKNOWN_SURFACE).any()
   # The control: with its motion given the same object does land on fallback pixels.
-  pixels, splat = splat_fallback(_source(clip, rgb), clip.poses[1], clip.motions(0, 1), cond, shown)
+  pixels, splat, _ = splat_fallback(_source(clip, rgb), clip.poses[1], clip.motions(0, 1), cond, shown)
   assert (~np.isfinite(splat[pixels])).any()
 
 
@@ -101,8 +106,8 @@ def test_a_splat_in_front_of_the_surface_behind_hidden_space_replaces_it(clip):
     clip.depth[0], clip.K, clip.poses[0], clip.poses[2], clip.seg[0], motions, rgb=clip.rgb[0], beyond_hidden=True
   )
   seen = cond.rgb_valid | cond.beyond.valid
-  plain, _ = splat_fallback(_source(clip), clip.poses[2], motions, cond, seen)
-  pixels, splat = splat_fallback(_source(clip), clip.poses[2], motions, cond, seen, cond.beyond)
+  plain, _, _ = splat_fallback(_source(clip), clip.poses[2], motions, cond, seen)
+  pixels, splat, _ = splat_fallback(_source(clip), clip.poses[2], motions, cond, seen, cond.beyond)
   assert not (plain & ~pixels).any()
   front = pixels & ~plain
   assert front.sum() >= 10 and not (front & ~cond.beyond.valid).any()
@@ -119,7 +124,7 @@ def test_a_splat_in_front_of_the_surface_behind_hidden_space_replaces_it(clip):
 def test_a_splat_never_shows_through_a_surface_at_another_depth(clip):
   motions = clip.motions(0, 1)
   cond, _, shown = _gamma(clip, motions)
-  pixels, _ = splat_fallback(_source(clip), clip.poses[1], motions, cond, shown)
+  pixels, _, _ = splat_fallback(_source(clip), clip.poses[1], motions, cond, shown)
   empty = pixels & (cond.hit_kind == HIT_NOTHING)
   assert empty.sum() >= 20
   near, far = np.zeros_like(empty), np.zeros_like(empty)
@@ -135,7 +140,7 @@ def test_a_splat_never_shows_through_a_surface_at_another_depth(clip):
   kind = np.where(near | far, HIT_SURFACE, cond.hit_kind).astype(cond.hit_kind.dtype)
   depth = np.where(near, 0.5 * w.depth, np.where(far, w.depth, cond.depth)).astype(cond.depth.dtype)
   moved = dataclasses.replace(cond, hit_kind=kind, depth=depth)
-  again, _ = splat_fallback(_source(clip), clip.poses[1], motions, moved, shown)
+  again, _, _ = splat_fallback(_source(clip), clip.poses[1], motions, moved, shown)
   assert not (again & near).any() and (again & far).sum() == far.sum()
   np.testing.assert_array_equal(again & ~(near | far), pixels & ~(near | far))
 
@@ -159,7 +164,9 @@ def test_the_simulator_adds_the_splat_exactly_on_the_fallback_pixels(clip):
   np.testing.assert_array_equal(off.rgb_codes, on.rgb_codes)  # the prompt is unchanged
   cond = on.conditioning
   ev = rgb_evidence(cond, 16, SimulatorConfig().evidence_rule())
-  pixels, splat = splat_fallback(first, clip.poses[1], motions, cond, cond.rgb_valid | cond.beyond.valid, cond.beyond)
+  pixels, splat, _ = splat_fallback(
+    first, clip.poses[1], motions, cond, cond.rgb_valid | cond.beyond.valid, cond.beyond
+  )
   assert (pixels & ~ev.pixels).any() and (pixels & ev.pixels).any()  # Psi's pixels and closed gaps
   np.testing.assert_allclose(on.rgb[0][pixels], splat[pixels], atol=1e-6)
   np.testing.assert_array_equal(on.rgb[0][~pixels], off.rgb[0][~pixels])

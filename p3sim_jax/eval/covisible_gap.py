@@ -54,7 +54,7 @@ def item_figures(item, prediction: np.ndarray | None) -> dict:
   for k, name in enumerate(KINDS):
     out[f"rest_{name}_px"] = int((rest & (cond.hit_kind == k)).sum())
   if prediction is not None:
-    fallback, splat = composite_fallback(
+    fallback, splat, _ = composite_fallback(
       i.source_rgb[0], i.source_depth[0], i.K, i.source_poses[0], i.source_seg, i.target_pose, i.motions, cond
     )
     splat = np.where(fallback[..., None], splat, prediction)

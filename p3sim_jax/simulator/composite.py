@@ -106,25 +106,59 @@ def covisible_composite(
     return seam_composite(psi_rgb, gamma_rgb, gamma_pixels, blend, seam)
   out = np.empty(np.shape(psi_rgb), np.float32)
   for s, depth in enumerate(np.asarray(psi_depth)):
-    shows = (hidden_gate(depth, beyond, gate_tol) if gate_tol > 0 else beyond.valid) & ~gamma_pixels
+    shows = beyond_shown(depth, beyond, gate_tol, gamma_pixels)
     image = np.where(shows[..., None], beyond.rgb, gamma_rgb)
     out[s] = seam_composite(psi_rgb[s][None], image, gamma_pixels | shows, blend, seam)[0]
   return out
 
 
+def beyond_shown(psi_depth: np.ndarray, beyond: BeyondHidden, gate_tol: float, gamma_pixels: np.ndarray) -> np.ndarray:
+  """(H, W) bool: where covisible_composite shows the observed surface behind hidden space in a
+  sample of this predicted depth (off the pixels Gamma's render already gives)."""
+  return (hidden_gate(psi_depth, beyond, gate_tol) if gate_tol > 0 else beyond.valid) & ~np.asarray(gamma_pixels, bool)
+
+
+def composited_surface(
+  psi_depth: np.ndarray,
+  gamma_pixels: np.ndarray,
+  gamma_depth: np.ndarray,
+  beyond: BeyondHidden | None,
+  gate_tol: float = 0.0,
+) -> tuple[np.ndarray, np.ndarray]:
+  """What covisible_composite takes from the geometry in each of S samples, and how far away it
+  is: (S, H, W) bool pixels and (S, H, W) float64 depth (0 = unknown). gamma_pixels (H, W) and
+  gamma_depth (H, W): the pasted render and its surface's depth (with_splat_fallback's); with
+  `beyond`, also the surface behind hidden space where the composite shows it, at its depth.
+  carry_unknown tests carried pixels against this depth: a known surface the composite shows is
+  in front of a carried one or not, whichever of Gamma's sources shows it."""
+  psi_depth = np.asarray(psi_depth)
+  n = len(psi_depth)
+  pixels = np.repeat(np.asarray(gamma_pixels, bool)[None], n, axis=0)
+  depth = np.repeat(np.asarray(gamma_depth, np.float64)[None], n, axis=0)
+  if beyond is not None:
+    for s, d in enumerate(psi_depth):
+      shows = beyond_shown(d, beyond, gate_tol, gamma_pixels)
+      pixels[s] |= shows
+      depth[s] = np.where(shows, beyond.depth, depth[s])
+  return pixels, depth
+
+
 def with_splat_fallback(
   image: np.ndarray, pixels: np.ndarray, cond: Conditioning, source, target_pose, motions
-) -> tuple[np.ndarray, np.ndarray]:
+) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
   """Gamma's composited (image, pixels) with the source Frame's point splat
   (geometry.splat_fallback.composite_fallback) wherever Gamma itself colours no pixel (not rgb_valid), the splat lands and agrees with Gamma:
   on pixels the composite would leave to Psi although the source sees them, and on the
   silhouette gaps the evidence rule closes (`pixels` off rgb_valid), whose nearest colour is
   often the far side of the edge. Of the pixels behind hidden space that composite="observed"
-  shows, those where the splat lies in front of the surface behind."""
-  extra, splat = composite_fallback(
+  shows, those where the splat lies in front of the surface behind. Returns (image, pixels,
+  depth): depth is the shown surface's, the splat's where it fills and Gamma's elsewhere."""
+  extra, splat, splat_depth = composite_fallback(
     source.rgb, source.depth, source.K, source.pose, source.seg, target_pose, motions, cond
   )
-  return np.where(extra[..., None], splat, image).astype(np.float32), np.asarray(pixels, bool) | extra
+  image = np.where(extra[..., None], splat, image).astype(np.float32)
+  depth = np.where(extra, splat_depth, cond.depth).astype(np.float32)
+  return image, np.asarray(pixels, bool) | extra, depth
 
 
 def hidden_gate(psi_depth: np.ndarray, beyond: BeyondHidden, tol: float) -> np.ndarray:
@@ -166,11 +200,15 @@ def carry_unknown(
   pixels on `seam`'s side of the carried region's edge, as the covisible composite's.
 
   psi_rgb (S, H, W, 3), source_rgb (H, W, 3), source_depth (H, W), flows (S, H, W, 2),
-  unknown (H, W) bool, gamma_depth (H, W) (0 = none), gamma_pixels (H, W) bool: Gamma's
-  composited pixels. Returns (S, H, W, 3).
+  unknown (H, W) bool, gamma_depth (H, W) or (S, H, W) (0 = none), gamma_pixels (H, W) or
+  (S, H, W) bool: the pixels the composite took from the geometry and the depth of the surface
+  it shows there (composited_surface: Gamma's render, the splat, the surface behind hidden
+  space). Returns (S, H, W, 3).
   """
   out = np.array(psi_rgb, np.float32, copy=True)
-  gamma_depth = np.asarray(gamma_depth, np.float64)
+  shape = out.shape[:3]
+  gamma_depth = np.broadcast_to(np.asarray(gamma_depth, np.float64), shape)
+  gamma_pixels = np.broadcast_to(np.asarray(gamma_pixels, bool), shape)
   for s, flow in enumerate(np.asarray(flows)):
     w = flow_warp(source_rgb, source_depth, flow, select=unknown)
     landed = ~w.holes
@@ -178,7 +216,8 @@ def carry_unknown(
       continue
     carried = close_gaps(landed, gap_px)
     rgb, depth = nearest_fill(w.rgb, landed), nearest_fill(w.depth, landed)
-    gamma_behind = ~np.asarray(gamma_pixels, bool) | (gamma_depth <= 0) | (depth < gamma_depth * (1 - z_tol))
+    shown, shown_depth = gamma_pixels[s], gamma_depth[s]
+    gamma_behind = ~shown | (shown_depth <= 0) | (depth < shown_depth * (1 - z_tol))
     paste = carried & gamma_behind
-    out[s] = seam_composite(out[s][None], rgb, paste, blend, seam, protect=np.asarray(gamma_pixels, bool))[0]
+    out[s] = seam_composite(out[s][None], rgb, paste, blend, seam, protect=shown)[0]
   return out

@@ -40,7 +40,7 @@ from geometry.conditioning import HIT_SURFACE
 from geometry.rgb_evidence import close_gaps, nearest_fill
 from p3sim_jax.sampling.keys import as_key
 from p3sim_jax.sequence import Segment, build_prompt
-from p3sim_jax.simulator.composite import carry_unknown, covisible_composite, with_splat_fallback
+from p3sim_jax.simulator.composite import carry_unknown, composited_surface, covisible_composite, with_splat_fallback
 from p3sim_jax.simulator.fill import fill_decoded, median_smoothed, snap_static
 from p3sim_jax.simulator.frame import Frame, check_frame, compose_motions
 from p3sim_jax.simulator.prompt import SlotLayout
@@ -357,22 +357,23 @@ class PartialDynamics:
         pred_flow = snap_static(pred_flow, fgrid, zero_flow_codes(flow.shape[:2]), patch)
       pred_flow = sim.flow_from_codes(source, target_pose, pred_flow)
       pred_flow = fill_decoded(pred_flow, fgrid, patch, flow, flow_known)
-      image, pixels = (ev.image, ev.pixels) if ev is not None else (None, None)
+      image, pixels, shown_depth = (ev.image, ev.pixels, cond.depth) if ev is not None else (None, None, None)
       if cfg.composite_fallback == "splat":
-        image, pixels = with_splat_fallback(image, pixels, cond, obs.frame, target_pose, obs.motions)
+        image, pixels, shown_depth = with_splat_fallback(image, pixels, cond, obs.frame, target_pose, obs.motions)
       if cfg.composite != "none":
         rgb = covisible_composite(
           rgb, depth, image, pixels, cond.beyond, cfg.composite_blend, cfg.hidden_gate_tol, cfg.composite_seam
         )
-      if cfg.carry_unknown:  # cond.depth is 0 where Gamma has no depth
+      if cfg.carry_unknown:  # against every surface the composite shows (depth 0: none known)
+        shown, shown_depth = composited_surface(depth, pixels, shown_depth, cond.beyond, cfg.hidden_gate_tol)
         rgb = carry_unknown(
           rgb,
           source.rgb,
           source.depth,
           pred_flow,
           ~flow_known,
-          cond.depth,
-          pixels,
+          shown_depth,
+          shown,
           cfg.composite_blend,
           cfg.rgb_gap_px,
           seam=cfg.composite_seam,

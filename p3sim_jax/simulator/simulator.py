@@ -446,7 +446,7 @@ class Simulator:
         image, pixels = prep.rgb_evidence.image, prep.rgb_evidence.pixels
         if cfg.composite_fallback == "splat":
           obs = prep.observation
-          image, pixels = with_splat_fallback(image, pixels, cond, obs.frame, prep.target_pose, obs.motions)
+          image, pixels, _ = with_splat_fallback(image, pixels, cond, obs.frame, prep.target_pose, obs.motions)
         rgb = covisible_composite(
           rgb, depth, image, pixels, cond.beyond, cfg.composite_blend, cfg.hidden_gate_tol, cfg.composite_seam
         )

@@ -24,7 +24,7 @@ def item_figures(predictor, bench, name: str) -> dict:
   from geometry.camera import backproject
   from geometry.object_motion import fit_object_motion
   from p3sim_jax.eval.partial_scores import masked_psnr
-  from p3sim_jax.simulator.composite import carry_unknown, with_splat_fallback
+  from p3sim_jax.simulator.composite import carry_unknown, composited_surface, with_splat_fallback
 
   item = bench.load(name)
   inp = item.inputs
@@ -52,13 +52,14 @@ def item_figures(predictor, bench, name: str) -> dict:
   )
   region, target, cfg = item.regions["undriven"], item.target_rgb, predictor.simulator.config
   out = dict(name=name, case=name.split("/")[0], p3sim_psnr=masked_psnr(res.rgb[0], target, region))
-  # Gamma's composited pixels, as PartialDynamics passes them to carry_unknown (none without its colour)
-  gamma_pixels = np.zeros(unknown.shape, bool)
+  # What the composite shows and how far away, as PartialDynamics passes it to carry_unknown (none without colour)
+  shown, shown_depth = np.zeros((1, *unknown.shape), bool), np.zeros((1, *unknown.shape))
   if cfg.renders_rgb:
     ev = rgb_evidence(gamma, predictor.simulator.vocab.patch_size, cfg.evidence_rule())
-    gamma_pixels = ev.pixels
+    pixels, depth = ev.pixels, gamma.depth
     if cfg.composite_fallback == "splat":
-      gamma_pixels = with_splat_fallback(ev.image, ev.pixels, gamma, source, inp.target_pose, res.known)[1]
+      _, pixels, depth = with_splat_fallback(ev.image, ev.pixels, gamma, source, inp.target_pose, res.known)
+    shown, shown_depth = composited_surface(res.depth[:1], pixels, depth, gamma.beyond, cfg.hidden_gate_tol)
   for k, f in flows.items():
     if k != "true":
       out[f"{k}_flow_error_px"] = float(np.mean(np.linalg.norm((f - flows["true"])[unknown], axis=-1)))
@@ -68,8 +69,8 @@ def item_figures(predictor, bench, name: str) -> dict:
       source.depth,
       f[None],
       unknown,
-      gamma.depth,
-      gamma_pixels,
+      shown_depth,
+      shown,
       cfg.composite_blend,
       cfg.rgb_gap_px,
       seam=cfg.composite_seam,
