@@ -66,13 +66,6 @@ def markdown(t: dict) -> str:
   return "\n".join(lines) + "\n"
 
 
-def _predictions_dir(path: str) -> str:
-  """Where an evaluation's predicted images are: its predictions/ or the folder it scored."""
-  with open(os.path.join(path, "run.json")) as f:
-    source = json.load(f).get("source", "")
-  return source.split(":", 1)[1] if source.startswith("predictions:") else os.path.join(path, "predictions")
-
-
 def write_png(rows: list[tuple[str, str]], path: str, per_case: int) -> str | None:
   """For the first `per_case` items of each case: source, every row's prediction, target."""
   import matplotlib
@@ -82,12 +75,13 @@ def write_png(rows: list[tuple[str, str]], path: str, per_case: int) -> str | No
 
   from data_pipeline.clip_format import load_clip
   from p3sim_jax.eval.image_io import read_rgb
+  from p3sim_jax.eval.runner import prediction_folder
   from p3sim_jax.eval.synthetic import SyntheticBenchmark
 
   with open(os.path.join(rows[0][1], "run.json")) as f:
     run = json.load(f)
   bench = SyntheticBenchmark(run["data"], load_clip, tuple(run["target_frames"]))
-  dirs = [(name, _predictions_dir(p)) for name, p in rows]
+  dirs = [(name, prediction_folder(p)) for name, p in rows]
   picked, seen = [], {}
   for item in bench.item_names():
     case = item.split("/")[0]

@@ -10,7 +10,7 @@ import numpy as np
 import pytest
 
 from p3sim_jax.eval.predictors import make_predictor
-from p3sim_jax.eval.runner import evaluate
+from p3sim_jax.eval.runner import evaluate, saved_predictions
 from p3sim_jax.eval.scoring import Scorer
 from p3sim_jax.eval.seva import SevaBenchmark
 from tests.fixtures.eval import FakeSam, editbench, scorer, write_seva_scene  # noqa: F401  (fixtures)
@@ -60,6 +60,14 @@ def test_predictions_folder_mode_matches_predictor_mode(editbench, scorer, tmp_p
   assert sorted(b["failed_items"]) == ["item_1", "item_broken"]  # missing prediction + corrupt item
   for k in ("psnr", "ssim", "lpips"):
     assert b[k] == pytest.approx(a[k], abs=1e-6)
+  # Either out folder names every scored item's image: its own predictions/, or the folder it scored.
+  saved_a, saved_b = saved_predictions(str(tmp_path / "a")), saved_predictions(str(tmp_path / "b"))
+  assert sorted(saved_a) == sorted(saved_b) and len(saved_a) == 2
+  assert all(os.path.dirname(p).startswith(str(tmp_path / "a" / "predictions")) for p in saved_b.values())
+  for name in saved_a:
+    assert os.path.isfile(saved_a[name]) and os.path.samefile(saved_a[name], saved_b[name])
+  with pytest.raises(FileNotFoundError, match="not an evaluation"):
+    saved_predictions(str(tmp_path))
 
 
 def test_wrong_resolution_prediction_is_an_error(tmp_path, scorer):  # noqa: F811

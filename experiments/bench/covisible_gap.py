@@ -24,7 +24,6 @@ Prints a table; the last line is JSON.
 from __future__ import annotations
 
 import json
-import os
 
 from absl import app, flags
 
@@ -38,13 +37,11 @@ def main(argv):
   from data_pipeline.clip_format import load_clip
   from p3sim_jax.eval.covisible_gap import KINDS, item_figures, pooled_psnr
   from p3sim_jax.eval.image_io import read_rgb
+  from p3sim_jax.eval.runner import saved_predictions
   from p3sim_jax.eval.synthetic import SyntheticBenchmark
 
   bench = SyntheticBenchmark(DATA.value, load_clip, target_frames=(3, -1))
-  saved = {}
-  if PREDICTIONS.value:
-    with open(os.path.join(PREDICTIONS.value, "items.jsonl")) as f:
-      saved = {r["name"]: r["prediction"] for r in map(json.loads, f)}
+  saved = saved_predictions(PREDICTIONS.value) if PREDICTIONS.value else {}
   cases: dict = {}
   for name in bench.item_names():
     case = name.split("/")[0]
@@ -54,7 +51,7 @@ def main(argv):
     if PREDICTIONS.value:
       if name not in saved:
         raise SystemExit(f"{PREDICTIONS.value}: no prediction for {name}")
-      prediction = read_rgb(os.path.join(PREDICTIONS.value, "predictions", saved[name]))
+      prediction = read_rgb(saved[name])
     fig = item_figures(bench.load(name), prediction)
     acc = cases.setdefault(case, {})
     for k, v in fig.items():

@@ -26,17 +26,18 @@ OUT = flags.DEFINE_string("out", "", 'a folder for bands.md (the table) and band
 
 
 def _runs() -> dict[str, dict[str, str]]:
+  """{run name: {item name: predicted image path}} of the --run folders."""
+  from p3sim_jax.eval.runner import saved_predictions
+
   runs = {}
   for spec in RUNS.value:
     name, sep, folder = spec.partition("=")
     if not sep or not name or not folder:
       raise SystemExit(f"--run must be NAME=DIR, got {spec!r}")
-    path = os.path.join(folder, "items.jsonl")
-    if not os.path.isfile(path):
-      raise SystemExit(f"{folder}: no items.jsonl (an experiments.evaluate --out folder)")
-    with open(path) as f:
-      saved = {r["name"]: r["prediction"] for r in map(json.loads, f)}
-    runs[name] = {k: v if os.path.isabs(v) else os.path.join(folder, "predictions", v) for k, v in saved.items()}
+    try:
+      runs[name] = saved_predictions(folder)
+    except FileNotFoundError as e:
+      raise SystemExit(f"--run {name}: {e}") from e
   if not runs:
     raise SystemExit("give at least one --run NAME=DIR")
   return runs

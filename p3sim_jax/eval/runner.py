@@ -163,6 +163,26 @@ def _batched_or_each(many, one, args: list, what: str) -> list:
   return out
 
 
+def prediction_folder(out_dir: str) -> str:
+  """Where an `evaluate` out_dir's predicted images are: its predictions/ folder, or for a run that
+  scored a folder of predictions (run.json source "predictions:DIR") that folder."""
+  path = os.path.join(out_dir, RUN)
+  if not os.path.isfile(path):
+    raise FileNotFoundError(f"{out_dir}: no {RUN} (not an evaluation's out folder)")
+  with open(path) as f:
+    source = json.load(f).get("source", "")
+  return source.split(":", 1)[1] if source.startswith("predictions:") else os.path.join(out_dir, PREDICTIONS)
+
+
+def saved_predictions(out_dir: str) -> dict[str, str]:
+  """{item name: path of its predicted image} of every item an `evaluate` out_dir scored."""
+  path = os.path.join(out_dir, ITEMS)
+  if not os.path.isfile(path):
+    raise FileNotFoundError(f"{out_dir}: no {ITEMS} (not an evaluation's out folder)")
+  root = prediction_folder(out_dir)
+  return {r["name"]: os.path.join(root, r["prediction"]) for r in _read_jsonl(path)}
+
+
 def load_prediction_file(predictions_dir: str, rel: str, item) -> Prediction:
   path = os.path.join(predictions_dir, rel)
   if not os.path.exists(path):
